@@ -1,0 +1,436 @@
+//! Scenario configuration: every number of the merge world, with the defaults of DESIGN.md §3.
+
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+use crate::error::{ConfigError, EnvError};
+
+/// Largest platoon the fixed-size buffers hold.
+pub const MAX_HDVS: usize = 32;
+/// Largest number of merge candidates.
+pub const MAX_CANDIDATES: usize = 32;
+
+/// Every parameter of the merge world. Units are SI (m, s, m/s, m/s²).
+///
+/// Unknown keys are rejected when a config is read, so a typo never silently falls back to a
+/// default. Call [`ScenarioConfig::validate`] (the environment does) before use.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ScenarioConfig {
+    /// Simulation and control time step, s.
+    pub dt: f64,
+    /// Episode time limit, s (truncation).
+    pub time_limit: f64,
+    /// Number of merge candidates `L`.
+    pub num_candidates: usize,
+    /// Position of the first candidate along the road, m (the CAV starts at 0 on the ramp).
+    pub first_candidate: f64,
+    /// Distance between consecutive candidates, m.
+    pub candidate_spacing: f64,
+    /// Body length of every vehicle, m.
+    pub vehicle_length: f64,
+    /// Required time headway at the merge `delta` of eq. (5), s.
+    pub delta: f64,
+    /// Once the CAV has merged, the episode settles when every HDV has reached the merge point
+    /// or this long has passed since the merge (then the missing headways exceed it), s.
+    pub settle_horizon: f64,
+
+    /// CAV acceleration limits `u_min < 0 < u_max` of eq. (2), m/s².
+    pub cav_u_min: f64,
+    pub cav_u_max: f64,
+    /// CAV speed limits `0 < v_min < v_max` of eq. (3), m/s.
+    pub cav_v_min: f64,
+    pub cav_v_max: f64,
+    /// Range of the CAV's entry speed, m/s.
+    pub cav_entry_speed_min: f64,
+    pub cav_entry_speed_max: f64,
+
+    /// Range of the platoon size.
+    pub hdv_count_min: usize,
+    pub hdv_count_max: usize,
+    /// Range of the HDVs' initial speeds, m/s.
+    pub hdv_speed_min: f64,
+    pub hdv_speed_max: f64,
+    /// Range of the initial time gaps between consecutive HDVs, s.
+    pub hdv_gap_min: f64,
+    pub hdv_gap_max: f64,
+    /// Spread of the platoon's placement: the point of the platoon drawn to meet the CAV arrives
+    /// at the middle of the merging section within this many seconds of the CAV's nominal
+    /// arrival.
+    pub arrival_jitter: f64,
+
+    /// IDM desired speed range, m/s.
+    pub idm_desired_speed_min: f64,
+    pub idm_desired_speed_max: f64,
+    /// IDM desired time headway range, s.
+    pub idm_time_headway_min: f64,
+    pub idm_time_headway_max: f64,
+    /// IDM maximum acceleration range, m/s².
+    pub idm_max_accel_min: f64,
+    pub idm_max_accel_max: f64,
+    /// IDM comfortable deceleration, m/s².
+    pub idm_comfort_decel: f64,
+    /// IDM jam distance, m.
+    pub idm_jam_distance: f64,
+    /// IDM free-road exponent.
+    pub idm_exponent: f64,
+
+    /// Fraction of drivers who never yield (`rho = 0`).
+    pub selfish_fraction: f64,
+    /// Altruism level range of the yielding drivers, m/s².
+    pub altruism_min: f64,
+    pub altruism_max: f64,
+    /// Sensitivity `alpha` of the yielding term `rho exp(-alpha dp²)`, 1/m².
+    pub altruism_sensitivity: f64,
+
+    /// Standard deviation of the i.i.d. driving impulse on the acceleration, m/s².
+    pub impulse_std: f64,
+    /// Hidden driver mode: probability per step that an attentive driver becomes inattentive.
+    pub p_become_inattentive: f64,
+    /// Probability per step that an inattentive driver becomes attentive again.
+    pub p_become_attentive: f64,
+    /// Probability that a driver starts the episode inattentive.
+    pub p_start_inattentive: f64,
+    /// Inattentive drivers do not yield and their impulse is this many times larger.
+    pub inattentive_impulse_scale: f64,
+    /// Hardest braking any HDV can do, m/s² (positive).
+    pub hard_brake: f64,
+    /// Largest acceleration any HDV can do, m/s².
+    pub hdv_accel_limit: f64,
+
+    /// Number of HDV rows in the environment's observation.
+    pub obs_vehicles: usize,
+}
+
+impl Default for ScenarioConfig {
+    fn default() -> Self {
+        Self {
+            dt: 0.1,
+            time_limit: 60.0,
+            num_candidates: 10,
+            first_candidate: 200.0,
+            candidate_spacing: 20.0,
+            vehicle_length: 5.0,
+            delta: 1.0,
+            settle_horizon: 5.0,
+            cav_u_min: -4.0,
+            cav_u_max: 2.5,
+            cav_v_min: 5.0,
+            cav_v_max: 35.0,
+            cav_entry_speed_min: 15.0,
+            cav_entry_speed_max: 25.0,
+            hdv_count_min: 3,
+            hdv_count_max: 8,
+            hdv_speed_min: 22.0,
+            hdv_speed_max: 30.0,
+            hdv_gap_min: 1.0,
+            hdv_gap_max: 3.0,
+            arrival_jitter: 2.0,
+            idm_desired_speed_min: 25.0,
+            idm_desired_speed_max: 33.0,
+            idm_time_headway_min: 1.0,
+            idm_time_headway_max: 2.0,
+            idm_max_accel_min: 1.0,
+            idm_max_accel_max: 2.0,
+            idm_comfort_decel: 2.0,
+            idm_jam_distance: 2.0,
+            idm_exponent: 4.0,
+            selfish_fraction: 0.5,
+            altruism_min: 1.0,
+            altruism_max: 4.0,
+            altruism_sensitivity: 0.005,
+            impulse_std: 0.3,
+            p_become_inattentive: 0.01,
+            p_become_attentive: 0.05,
+            p_start_inattentive: 0.15,
+            inattentive_impulse_scale: 2.0,
+            hard_brake: 8.0,
+            hdv_accel_limit: 3.0,
+            obs_vehicles: 8,
+        }
+    }
+}
+
+fn rule(field: &'static str, rule: &str) -> ConfigError {
+    ConfigError::Invalid {
+        field,
+        rule: rule.to_string(),
+    }
+}
+
+fn finite(field: &'static str, x: f64) -> Result<(), ConfigError> {
+    if x.is_finite() {
+        Ok(())
+    } else {
+        Err(rule(field, "must be a finite number"))
+    }
+}
+
+fn positive(field: &'static str, x: f64) -> Result<(), ConfigError> {
+    finite(field, x)?;
+    if x > 0.0 {
+        Ok(())
+    } else {
+        Err(rule(field, "must be > 0"))
+    }
+}
+
+fn non_negative(field: &'static str, x: f64) -> Result<(), ConfigError> {
+    finite(field, x)?;
+    if x >= 0.0 {
+        Ok(())
+    } else {
+        Err(rule(field, "must be >= 0"))
+    }
+}
+
+fn probability(field: &'static str, x: f64) -> Result<(), ConfigError> {
+    finite(field, x)?;
+    if (0.0..=1.0).contains(&x) {
+        Ok(())
+    } else {
+        Err(rule(field, "must be a probability in [0, 1]"))
+    }
+}
+
+fn ordered(lo_field: &'static str, lo: f64, hi_field: &'static str, hi: f64) -> Result<(), ConfigError> {
+    finite(lo_field, lo)?;
+    finite(hi_field, hi)?;
+    if lo <= hi {
+        Ok(())
+    } else {
+        Err(ConfigError::Invalid {
+            field: lo_field,
+            rule: format!("must be <= {hi_field} ({lo} > {hi})"),
+        })
+    }
+}
+
+impl ScenarioConfig {
+    /// Checks every field; the error names the first field that breaks its rule.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        positive("dt", self.dt)?;
+        positive("time_limit", self.time_limit)?;
+        if self.time_limit < self.dt {
+            return Err(rule("time_limit", "must be at least one time step dt"));
+        }
+        if self.num_candidates == 0 || self.num_candidates > MAX_CANDIDATES {
+            return Err(ConfigError::Invalid {
+                field: "num_candidates",
+                rule: format!("must be in 1..={MAX_CANDIDATES}"),
+            });
+        }
+        positive("first_candidate", self.first_candidate)?;
+        positive("candidate_spacing", self.candidate_spacing)?;
+        positive("vehicle_length", self.vehicle_length)?;
+        non_negative("delta", self.delta)?;
+        positive("settle_horizon", self.settle_horizon)?;
+
+        finite("cav_u_min", self.cav_u_min)?;
+        if self.cav_u_min >= 0.0 {
+            return Err(rule("cav_u_min", "must be < 0"));
+        }
+        positive("cav_u_max", self.cav_u_max)?;
+        positive("cav_v_min", self.cav_v_min)?;
+        finite("cav_v_max", self.cav_v_max)?;
+        if self.cav_v_max <= self.cav_v_min {
+            return Err(rule("cav_v_max", "must be > cav_v_min"));
+        }
+        ordered(
+            "cav_entry_speed_min",
+            self.cav_entry_speed_min,
+            "cav_entry_speed_max",
+            self.cav_entry_speed_max,
+        )?;
+        if self.cav_entry_speed_min < self.cav_v_min || self.cav_entry_speed_max > self.cav_v_max {
+            return Err(rule(
+                "cav_entry_speed_min",
+                "entry speeds must lie within [cav_v_min, cav_v_max]",
+            ));
+        }
+
+        if self.hdv_count_min == 0 {
+            return Err(rule("hdv_count_min", "must be >= 1"));
+        }
+        if self.hdv_count_max > MAX_HDVS {
+            return Err(ConfigError::Invalid {
+                field: "hdv_count_max",
+                rule: format!("must be <= {MAX_HDVS}"),
+            });
+        }
+        if self.hdv_count_min > self.hdv_count_max {
+            return Err(rule("hdv_count_min", "must be <= hdv_count_max"));
+        }
+        positive("hdv_speed_min", self.hdv_speed_min)?;
+        ordered("hdv_speed_min", self.hdv_speed_min, "hdv_speed_max", self.hdv_speed_max)?;
+        positive("hdv_gap_min", self.hdv_gap_min)?;
+        ordered("hdv_gap_min", self.hdv_gap_min, "hdv_gap_max", self.hdv_gap_max)?;
+        non_negative("arrival_jitter", self.arrival_jitter)?;
+
+        positive("idm_desired_speed_min", self.idm_desired_speed_min)?;
+        ordered(
+            "idm_desired_speed_min",
+            self.idm_desired_speed_min,
+            "idm_desired_speed_max",
+            self.idm_desired_speed_max,
+        )?;
+        positive("idm_time_headway_min", self.idm_time_headway_min)?;
+        ordered(
+            "idm_time_headway_min",
+            self.idm_time_headway_min,
+            "idm_time_headway_max",
+            self.idm_time_headway_max,
+        )?;
+        positive("idm_max_accel_min", self.idm_max_accel_min)?;
+        ordered(
+            "idm_max_accel_min",
+            self.idm_max_accel_min,
+            "idm_max_accel_max",
+            self.idm_max_accel_max,
+        )?;
+        positive("idm_comfort_decel", self.idm_comfort_decel)?;
+        non_negative("idm_jam_distance", self.idm_jam_distance)?;
+        positive("idm_exponent", self.idm_exponent)?;
+
+        probability("selfish_fraction", self.selfish_fraction)?;
+        non_negative("altruism_min", self.altruism_min)?;
+        ordered("altruism_min", self.altruism_min, "altruism_max", self.altruism_max)?;
+        non_negative("altruism_sensitivity", self.altruism_sensitivity)?;
+        non_negative("impulse_std", self.impulse_std)?;
+        probability("p_become_inattentive", self.p_become_inattentive)?;
+        probability("p_become_attentive", self.p_become_attentive)?;
+        probability("p_start_inattentive", self.p_start_inattentive)?;
+        non_negative("inattentive_impulse_scale", self.inattentive_impulse_scale)?;
+        positive("hard_brake", self.hard_brake)?;
+        positive("hdv_accel_limit", self.hdv_accel_limit)?;
+        if self.obs_vehicles == 0 || self.obs_vehicles > MAX_HDVS {
+            return Err(ConfigError::Invalid {
+                field: "obs_vehicles",
+                rule: format!("must be in 1..={MAX_HDVS}"),
+            });
+        }
+        Ok(())
+    }
+
+    /// Parses a config from TOML text (missing keys take their defaults) and validates it.
+    pub fn from_toml_str(text: &str) -> Result<Self, EnvError> {
+        let cfg: Self = toml::from_str(text).map_err(|e| EnvError::Parse(e.to_string()))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Parses a config from JSON text (missing keys take their defaults) and validates it.
+    pub fn from_json_str(text: &str) -> Result<Self, EnvError> {
+        let cfg: Self = serde_json::from_str(text).map_err(|e| EnvError::Parse(e.to_string()))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Reads a `.toml` or `.json` file, chosen by its extension.
+    pub fn from_path(path: &Path) -> Result<Self, EnvError> {
+        let text = std::fs::read_to_string(path).map_err(|e| EnvError::Io(format!("{}: {e}", path.display())))?;
+        match path.extension().and_then(|e| e.to_str()) {
+            Some("json") => Self::from_json_str(&text),
+            Some("toml") => Self::from_toml_str(&text),
+            _ => Err(EnvError::Parse(format!(
+                "{}: config files must end in .toml or .json",
+                path.display()
+            ))),
+        }
+    }
+
+    /// Position of candidate `l` (0-based) along the road, m.
+    #[inline]
+    pub fn candidate_position(&self, l: usize) -> f64 {
+        self.first_candidate + l as f64 * self.candidate_spacing
+    }
+
+    /// End of the merging section: the last candidate, m.
+    pub fn merge_section_end(&self) -> f64 {
+        self.candidate_position(self.num_candidates - 1)
+    }
+
+    /// Time limit in steps.
+    pub fn max_steps(&self) -> usize {
+        (self.time_limit / self.dt).round() as usize
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_is_valid() {
+        ScenarioConfig::default().validate().unwrap();
+    }
+
+    #[test]
+    fn each_broken_rule_names_its_field() {
+        type Breaker = fn(&mut ScenarioConfig);
+        let cases: Vec<(&str, Breaker)> = vec![
+            ("dt", |c| c.dt = 0.0),
+            ("dt", |c| c.dt = f64::NAN),
+            ("time_limit", |c| c.time_limit = -1.0),
+            ("num_candidates", |c| c.num_candidates = 0),
+            ("candidate_spacing", |c| c.candidate_spacing = 0.0),
+            ("first_candidate", |c| c.first_candidate = -5.0),
+            ("vehicle_length", |c| c.vehicle_length = 0.0),
+            ("delta", |c| c.delta = -0.1),
+            ("cav_u_min", |c| c.cav_u_min = 0.5),
+            ("cav_u_max", |c| c.cav_u_max = -1.0),
+            ("cav_v_min", |c| c.cav_v_min = 0.0),
+            ("cav_v_max", |c| c.cav_v_max = 4.0),
+            ("cav_entry_speed_min", |c| c.cav_entry_speed_min = 30.0),
+            ("cav_entry_speed_min", |c| c.cav_entry_speed_min = 1.0),
+            ("hdv_count_min", |c| c.hdv_count_min = 0),
+            ("hdv_count_min", |c| c.hdv_count_min = 9),
+            ("hdv_count_max", |c| c.hdv_count_max = 100),
+            ("hdv_speed_min", |c| c.hdv_speed_min = 40.0),
+            ("hdv_gap_min", |c| c.hdv_gap_min = 0.0),
+            ("idm_desired_speed_min", |c| c.idm_desired_speed_min = 50.0),
+            ("idm_time_headway_min", |c| c.idm_time_headway_min = 0.0),
+            ("idm_max_accel_min", |c| c.idm_max_accel_min = 5.0),
+            ("idm_comfort_decel", |c| c.idm_comfort_decel = 0.0),
+            ("idm_jam_distance", |c| c.idm_jam_distance = -1.0),
+            ("idm_exponent", |c| c.idm_exponent = 0.0),
+            ("selfish_fraction", |c| c.selfish_fraction = 1.5),
+            ("altruism_min", |c| c.altruism_min = 5.0),
+            ("altruism_sensitivity", |c| c.altruism_sensitivity = -1.0),
+            ("impulse_std", |c| c.impulse_std = f64::INFINITY),
+            ("p_become_inattentive", |c| c.p_become_inattentive = -0.1),
+            ("p_become_attentive", |c| c.p_become_attentive = 2.0),
+            ("p_start_inattentive", |c| c.p_start_inattentive = f64::NAN),
+            ("hard_brake", |c| c.hard_brake = 0.0),
+            ("hdv_accel_limit", |c| c.hdv_accel_limit = 0.0),
+            ("obs_vehicles", |c| c.obs_vehicles = 0),
+            ("settle_horizon", |c| c.settle_horizon = 0.0),
+        ];
+        for (field, breaker) in cases {
+            let mut cfg = ScenarioConfig::default();
+            breaker(&mut cfg);
+            match cfg.validate() {
+                Err(ConfigError::Invalid { field: f, rule }) => {
+                    assert_eq!(f, field, "wrong field reported (rule: {rule})");
+                    assert!(!rule.is_empty());
+                }
+                Ok(()) => panic!("{field}: broken config accepted"),
+            }
+        }
+    }
+
+    #[test]
+    fn reads_toml_and_json_and_rejects_unknown_keys() {
+        let cfg = ScenarioConfig::from_toml_str("dt = 0.05\nnum_candidates = 4\n").unwrap();
+        assert_eq!(cfg.dt, 0.05);
+        assert_eq!(cfg.num_candidates, 4);
+        let cfg = ScenarioConfig::from_json_str(r#"{"delta": 1.5}"#).unwrap();
+        assert_eq!(cfg.delta, 1.5);
+        let err = ScenarioConfig::from_toml_str("dtt = 0.1\n").unwrap_err();
+        assert!(err.to_string().contains("dtt"), "{err}");
+        let err = ScenarioConfig::from_json_str(r#"{"dt": -1}"#).unwrap_err();
+        assert!(err.to_string().contains("dt"), "{err}");
+        let err = ScenarioConfig::from_toml_str("dt = \"fast\"\n").unwrap_err();
+        assert!(matches!(err, EnvError::Parse(_)));
+    }
+}

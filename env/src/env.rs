@@ -1,0 +1,307 @@
+//! The Gym-shaped environment over [`World`].
+
+use serde::Serialize;
+
+use crate::config::ScenarioConfig;
+use crate::error::{ActionError, EnvError};
+use crate::world::{CavLane, StepEvents, World};
+
+/// Features per row of the observation: presence, x, v, lane.
+pub const OBS_FEATURES: usize = 4;
+/// Components of the action: acceleration command and merge request.
+pub const ACTION_DIM: usize = 2;
+
+/// Reward terms (see the environment's doc).
+pub const REWARD_TIME_PER_SECOND: f64 = -0.1;
+pub const REWARD_ACCEL_PER_SECOND: f64 = -0.05;
+pub const REWARD_MERGE: f64 = 10.0;
+pub const REWARD_VIOLATION: f64 = -10.0;
+pub const REWARD_COLLISION: f64 = -100.0;
+pub const REWARD_FAILED_MERGE: f64 = -20.0;
+
+/// A box space descriptor that the Python layer turns into `gymnasium.spaces.Box`.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct BoxSpace {
+    pub shape: Vec<usize>,
+    pub low: f64,
+    pub high: f64,
+    pub dtype: &'static str,
+}
+
+/// Everything `info` reports; `NaN` / `-1` where a value does not exist yet.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Info {
+    pub time: f64,
+    pub step: usize,
+    pub merged: bool,
+    pub merge_time: f64,
+    pub merge_candidate: i64,
+    pub min_headway: f64,
+    pub violation: bool,
+    pub collision: bool,
+    pub failed_merge: bool,
+    pub settled: bool,
+    pub cav_position: f64,
+    pub cav_speed: f64,
+    pub cav_accel: f64,
+}
+
+/// Result of one `step`.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct StepOutcome {
+    pub reward: f64,
+    pub terminated: bool,
+    pub truncated: bool,
+    pub info: Info,
+}
+
+/// Checks an action and maps it to `(acceleration command, merge request)`.
+pub fn decode_action(cfg: &ScenarioConfig, action: &[f64]) -> Result<(f64, bool), ActionError> {
+    if action.len() != ACTION_DIM {
+        return Err(ActionError::WrongLength {
+            expected: ACTION_DIM,
+            got: action.len(),
+        });
+    }
+    for (index, &value) in action.iter().enumerate() {
+        if !value.is_finite() {
+            return Err(ActionError::NotFinite { index, value });
+        }
+        if !(-1.0..=1.0).contains(&value) {
+            return Err(ActionError::OutOfRange { index, value });
+        }
+    }
+    let u = cfg.cav_u_min + 0.5 * (action[0] + 1.0) * (cfg.cav_u_max - cfg.cav_u_min);
+    Ok((u, action[1] > 0.0))
+}
+
+/// Inverse of [`decode_action`]'s acceleration map: the action component for acceleration `u`.
+pub fn encode_accel(cfg: &ScenarioConfig, u: f64) -> f64 {
+    let a = 2.0 * (u - cfg.cav_u_min) / (cfg.cav_u_max - cfg.cav_u_min) - 1.0;
+    a.clamp(-1.0, 1.0)
+}
+
+/// # RampMerge
+///
+/// ## Description
+/// A connected automated vehicle (CAV) enters a highway on-ramp and must merge into a platoon
+/// of human-driven vehicles (HDVs) at one of `L` merge candidates (default 10, 20 m apart from
+/// 200 m). The HDVs follow the Intelligent Driver Model with per-driver parameters, an altruism
+/// term `-rho exp(-alpha dp²)` (half of the drivers never yield), a hidden Markov
+/// attentive/inattentive mode and a Gaussian impulse (Bang, Dave and Malikopoulos, *Safe
+/// Merging in Mixed Traffic with Confidence*). A merge at time `T_m` is safe when every HDV
+/// reaches the merge point more than `delta` (1 s) before or after the CAV.
+///
+/// ## Action Space
+/// `Box(-1, 1, (2,), float64)`: `a[0]` maps affinely to the acceleration
+/// `u = u_min + (a[0]+1)/2 (u_max - u_min)` (default `[-4, 2.5]` m/s², then clipped so the speed
+/// stays in `[v_min, v_max]`); `a[1] > 0` requests a merge, executed at the candidate the CAV
+/// crosses during the step. After the merge the CAV follows its new leader with an IDM
+/// controller and the action is ignored. NaN, infinite or out-of-range components are errors.
+///
+/// ## Observation Space
+/// `Box(-inf, inf, (1 + obs_vehicles, 4), float32)`, rows of `(presence, x, v, lane)`: row 0 is
+/// the CAV with its absolute position along the road; rows 1.. are the `obs_vehicles` HDVs
+/// nearest to the CAV (front first) with `x` relative to the CAV; `lane` is 0 for the ramp,
+/// 1 for the highway; absent rows are all zero. Units m and m/s.
+///
+/// ## Rewards
+/// Per step `-0.1 dt - 0.05 (u/max|u|)² dt`; `+10` when the merge executes; `-10` when the
+/// merge record settles with a headway `<= delta` (a safety violation); `-100` on collision;
+/// `-20` on a failed merge.
+///
+/// ## Starting State
+/// The CAV at `x = 0` on the ramp at 15–25 m/s; 3–8 HDVs at 22–30 m/s with 1–3 s gaps, placed so
+/// that their arrivals at the merging section overlap the CAV's (see [`World::reset`]).
+///
+/// ## Episode End
+/// Terminated on a collision, a failed merge (the CAV passes the last candidate without
+/// merging), or when the merge record settles (every HDV has reached the merge point, or
+/// `settle_horizon` has passed since the merge). Truncated at the time limit (60 s).
+///
+/// ## Arguments
+/// Every field of [`ScenarioConfig`], validated; see its documentation for the defaults.
+#[derive(Clone, Debug)]
+pub struct MergeEnv {
+    world: World,
+    obs: Vec<f32>,
+    done: bool,
+    u_scale: f64,
+}
+
+impl MergeEnv {
+    pub fn new(cfg: ScenarioConfig) -> Result<Self, EnvError> {
+        let rows = 1 + cfg.obs_vehicles;
+        let u_scale = cfg.cav_u_max.max(-cfg.cav_u_min);
+        let world = World::new(cfg)?;
+        let mut env = Self {
+            world,
+            obs: vec![0.0; rows * OBS_FEATURES],
+            done: true,
+            u_scale,
+        };
+        env.write_observation();
+        Ok(env)
+    }
+
+    pub fn config(&self) -> &ScenarioConfig {
+        self.world.config()
+    }
+
+    pub fn world(&self) -> &World {
+        &self.world
+    }
+
+    pub fn observation_space(&self) -> BoxSpace {
+        BoxSpace {
+            shape: vec![1 + self.config().obs_vehicles, OBS_FEATURES],
+            low: f64::NEG_INFINITY,
+            high: f64::INFINITY,
+            dtype: "float32",
+        }
+    }
+
+    pub fn action_space(&self) -> BoxSpace {
+        BoxSpace {
+            shape: vec![ACTION_DIM],
+            low: -1.0,
+            high: 1.0,
+            dtype: "float64",
+        }
+    }
+
+    /// Starts an episode from `seed`; the observation is then in [`Self::observation`].
+    pub fn reset(&mut self, seed: u64) -> Info {
+        self.world.reset(seed);
+        self.done = false;
+        self.write_observation();
+        self.info()
+    }
+
+    /// The current observation, row-major `(1 + obs_vehicles, 4)`.
+    pub fn observation(&self) -> &[f32] {
+        &self.obs
+    }
+
+    pub fn is_done(&self) -> bool {
+        self.done
+    }
+
+    /// One step; allocation-free. Errors leave the state unchanged.
+    pub fn step(&mut self, action: &[f64]) -> Result<StepOutcome, ActionError> {
+        if self.done {
+            return Err(ActionError::NeedsReset);
+        }
+        let (u_cmd, merge) = decode_action(self.config(), action)?;
+        let events = self.world.step(u_cmd, merge);
+        Ok(self.finish_step(events))
+    }
+
+    /// Steps with an already decoded command (for built-in policies, which need no clipping
+    /// of the `[-1, 1]` encoding). The state must not be done.
+    pub fn step_command(&mut self, u_cmd: f64, merge: bool) -> Result<StepOutcome, ActionError> {
+        if self.done {
+            return Err(ActionError::NeedsReset);
+        }
+        if !u_cmd.is_finite() {
+            return Err(ActionError::NotFinite { index: 0, value: u_cmd });
+        }
+        let events = self.world.step(u_cmd, merge);
+        Ok(self.finish_step(events))
+    }
+
+    fn finish_step(&mut self, events: StepEvents) -> StepOutcome {
+        let cfg = self.world.config();
+        let dt = cfg.dt;
+        let u = self.world.cav().u / self.u_scale;
+        let mut reward = REWARD_TIME_PER_SECOND * dt + REWARD_ACCEL_PER_SECOND * u * u * dt;
+        if events.merged && !events.collision {
+            reward += REWARD_MERGE;
+        }
+        let info = self.info();
+        if events.settled && info.violation {
+            reward += REWARD_VIOLATION;
+        }
+        if events.collision {
+            reward += REWARD_COLLISION;
+        }
+        if events.failed_merge {
+            reward += REWARD_FAILED_MERGE;
+        }
+        let terminated = info.collision || info.failed_merge || info.settled;
+        let truncated = !terminated && self.world.step_index() >= cfg.max_steps();
+        self.done = terminated || truncated;
+        self.write_observation();
+        StepOutcome {
+            reward,
+            terminated,
+            truncated,
+            info,
+        }
+    }
+
+    /// The info of the current state.
+    pub fn info(&self) -> Info {
+        let w = &self.world;
+        let rec = w.merge_record();
+        let cav = w.cav();
+        let settled = rec.is_some_and(|r| r.settled);
+        let min_headway = rec.map_or(f64::NAN, |r| r.min_headway);
+        Info {
+            time: w.time(),
+            step: w.step_index(),
+            merged: rec.is_some(),
+            merge_time: rec.map_or(f64::NAN, |r| r.time),
+            merge_candidate: rec.map_or(-1, |r| r.candidate as i64),
+            min_headway,
+            violation: settled && min_headway <= w.config().delta,
+            collision: w.collision().is_some(),
+            failed_merge: w.failed_merge(),
+            settled,
+            cav_position: cav.p,
+            cav_speed: cav.v,
+            cav_accel: cav.u,
+        }
+    }
+
+    fn write_observation(&mut self) {
+        let traffic = self.world.traffic();
+        let cav = traffic.cav;
+        self.obs.fill(0.0);
+        let lane_of_cav = match cav.lane {
+            CavLane::Ramp => 0.0,
+            _ => 1.0,
+        };
+        self.obs[..OBS_FEATURES].copy_from_slice(&[1.0, cav.p as f32, cav.v as f32, lane_of_cav]);
+        let n = traffic.num_hdvs();
+        let k = self.config().obs_vehicles.min(n);
+        // HDVs are stored front first, so the k nearest to the CAV form a contiguous window
+        // around its position: grow it one vehicle at a time towards the closer side.
+        let behind = traffic.hdv_p.iter().take_while(|&&p| p > cav.p).count();
+        let (mut lo, mut hi) = (behind, behind); // window [lo, hi)
+        while hi - lo < k {
+            let take_front = if lo == 0 {
+                false
+            } else if hi == n {
+                true
+            } else {
+                traffic.hdv_p[lo - 1] - cav.p <= cav.p - traffic.hdv_p[hi]
+            };
+            if take_front {
+                lo -= 1;
+            } else {
+                hi += 1;
+            }
+        }
+        let nearest = lo..hi;
+        for (row, i) in nearest.enumerate() {
+            let base = (row + 1) * OBS_FEATURES;
+            self.obs[base..base + OBS_FEATURES].copy_from_slice(&[
+                1.0,
+                (traffic.hdv_p[i] - cav.p) as f32,
+                traffic.hdv_v[i] as f32,
+                1.0,
+            ]);
+        }
+    }
+}

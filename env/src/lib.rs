@@ -1,0 +1,27 @@
+//! # confmerge-env
+//!
+//! The merge world of *Safe Merging in Mixed Traffic with Confidence* (Bang, Dave and
+//! Malikopoulos): a CAV with double-integrator dynamics on an on-ramp, a platoon of human
+//! drivers (IDM with an altruism term, a hidden Markov mode and random impulses) on the
+//! highway, `L` merge candidates, collision detection and the eq. (5) safety record; and the
+//! Gym-shaped [`MergeEnv`] over it. Pure Rust, deterministic per seed.
+
+pub mod config;
+pub mod driver;
+pub mod env;
+pub mod error;
+pub mod io;
+pub mod record;
+pub mod rng;
+pub mod world;
+
+pub use config::{ScenarioConfig, MAX_CANDIDATES, MAX_HDVS};
+pub use driver::{DriverMode, DriverParams};
+pub use env::{decode_action, encode_accel, BoxSpace, Info, MergeEnv, StepOutcome, ACTION_DIM, OBS_FEATURES};
+pub use error::{ActionError, ConfigError, EnvError};
+pub use io::write_atomic;
+pub use record::{PlanEvent, RecordRow, Recording};
+pub use rng::EpisodeRng;
+pub use world::{
+    CavLane, CavState, Collision, MergeRecord, StepEvents, Traffic, World, HDV_OBS_DIM, MISSING_NEIGHBOUR_GAP,
+};

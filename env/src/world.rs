@@ -1,0 +1,598 @@
+//! The merge world: one CAV on the on-ramp and a platoon of HDVs on the highway lane, on one
+//! longitudinal coordinate (paper §II, DESIGN.md §3).
+//!
+//! The world is the simulator only; the Gym-shaped reward, termination and observation live in
+//! [`crate::MergeEnv`]. Policies read the world through [`Traffic`], the coordinator's view
+//! (positions and speeds of every vehicle, never the drivers' parameters, modes or noise).
+
+use serde::Serialize;
+
+use crate::config::ScenarioConfig;
+use crate::driver::{hdv_acceleration, DriverMode, DriverParams};
+use crate::error::ConfigError;
+use crate::rng::{EpisodeRng, DYNAMICS_STREAM, SCENARIO_STREAM};
+
+/// Where the CAV is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub enum CavLane {
+    /// On the on-ramp (merging lane), before the merge.
+    Ramp,
+    /// On the highway lane, after the merge.
+    Highway,
+    /// Left the merging section without merging (failed merge); it no longer interacts.
+    Exited,
+}
+
+impl CavLane {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            CavLane::Ramp => "ramp",
+            CavLane::Highway => "highway",
+            CavLane::Exited => "exited",
+        }
+    }
+}
+
+/// Position, speed and last applied acceleration of the CAV.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct CavState {
+    pub p: f64,
+    pub v: f64,
+    pub u: f64,
+    pub lane: CavLane,
+}
+
+/// The merge and its safety record (paper eq. (5)).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct MergeRecord {
+    /// Merge time `T_m`, s (the instant the CAV crossed the candidate, interpolated in the step).
+    pub time: f64,
+    /// Candidate index `l` (0-based).
+    pub candidate: usize,
+    /// Smallest `|T_m - tau_n(p_l)|` over the HDVs whose arrival is known; `NaN` until settled.
+    pub min_headway: f64,
+    /// Whether every HDV's arrival at `p_l` was known when the record settled (otherwise the
+    /// missing ones arrive at least `settle_horizon` after the merge).
+    pub all_arrivals_known: bool,
+    /// Whether the record is final.
+    pub settled: bool,
+}
+
+/// Two bodies overlapped in the same lane.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Collision {
+    pub time: f64,
+    /// Vehicle ids: 0 is the CAV, `1 + n` is HDV `n`.
+    pub first: usize,
+    pub second: usize,
+}
+
+/// Offset of a missing neighbour in an HDV observation: a virtual vehicle this far away
+/// (ahead for a missing leader or CAV, behind for a missing follower) at the HDV's own speed,
+/// which exerts no influence in any car-following sense.
+pub const MISSING_NEIGHBOUR_GAP: f64 = 250.0;
+
+/// Width of an HDV observation `o_n(t)`: (leader p, v, own p, v, follower p, v, CAV p, v).
+pub const HDV_OBS_DIM: usize = 8;
+
+/// The coordinator's view of the traffic: everything the paper's CAV may observe.
+#[derive(Clone, Copy, Debug)]
+pub struct Traffic<'a> {
+    pub cfg: &'a ScenarioConfig,
+    /// Current time, s.
+    pub time: f64,
+    /// Current step index.
+    pub step: usize,
+    pub cav: CavState,
+    /// Number of HDVs ahead of the CAV in the highway lane (meaningful once merged).
+    pub cav_slot: usize,
+    /// HDV positions, front of the platoon first, m.
+    pub hdv_p: &'a [f64],
+    /// HDV speeds, m/s.
+    pub hdv_v: &'a [f64],
+    /// Observed arrival times `tau_n^l` (row `n`, column `l`), `NaN` while not yet reached.
+    pub hdv_arrivals: &'a [f64],
+    /// Candidate positions, m.
+    pub candidates: &'a [f64],
+}
+
+impl Traffic<'_> {
+    pub fn num_hdvs(&self) -> usize {
+        self.hdv_p.len()
+    }
+
+    /// Observed arrival of HDV `n` at candidate `l`, if it has reached it.
+    #[inline]
+    pub fn arrival(&self, n: usize, l: usize) -> Option<f64> {
+        let t = self.hdv_arrivals[n * self.candidates.len() + l];
+        (!t.is_nan()).then_some(t)
+    }
+
+    /// The paper's observation `o_n(t) = (x_{n-1}, x_n, x_{n+1}, x_c)` of HDV `n`, with `x = (p, v)`,
+    /// leader and follower taken in the highway lane (the CAV once it has merged). A missing
+    /// neighbour is a virtual vehicle [`MISSING_NEIGHBOUR_GAP`] away at the HDV's own speed; the
+    /// CAV is missing once it has exited without merging.
+    #[inline]
+    pub fn hdv_observation(&self, n: usize) -> [f64; HDV_OBS_DIM] {
+        let (p, v) = (self.hdv_p[n], self.hdv_v[n]);
+        let merged = self.cav.lane == CavLane::Highway;
+        let leader = if merged && self.cav_slot == n {
+            (self.cav.p, self.cav.v)
+        } else if n > 0 {
+            (self.hdv_p[n - 1], self.hdv_v[n - 1])
+        } else {
+            (p + MISSING_NEIGHBOUR_GAP, v)
+        };
+        let follower = if merged && self.cav_slot == n + 1 {
+            (self.cav.p, self.cav.v)
+        } else if n + 1 < self.hdv_p.len() {
+            (self.hdv_p[n + 1], self.hdv_v[n + 1])
+        } else {
+            (p - MISSING_NEIGHBOUR_GAP, v)
+        };
+        let cav = if self.cav.lane == CavLane::Exited {
+            (p + MISSING_NEIGHBOUR_GAP, v)
+        } else {
+            (self.cav.p, self.cav.v)
+        };
+        [leader.0, leader.1, p, v, follower.0, follower.1, cav.0, cav.1]
+    }
+}
+
+/// What one step changed.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StepEvents {
+    /// The CAV merged in this step.
+    pub merged: bool,
+    /// The CAV left the merging section without merging in this step.
+    pub failed_merge: bool,
+    /// A collision happened in this step (the first of the episode).
+    pub collision: bool,
+    /// The merge record settled in this step.
+    pub settled: bool,
+}
+
+/// The simulator state. `Clone` copies everything, random streams included, so a copy rolls
+/// forward exactly as the original would (the oracle policy relies on this).
+#[derive(Clone, Debug)]
+pub struct World {
+    cfg: ScenarioConfig,
+    candidates: Vec<f64>,
+    step: usize,
+    cav: CavState,
+    cav_slot: usize,
+    cav_params: DriverParams,
+    hdv_p: Vec<f64>,
+    hdv_v: Vec<f64>,
+    hdv_u: Vec<f64>,
+    params: Vec<DriverParams>,
+    modes: Vec<DriverMode>,
+    next_candidate: Vec<usize>,
+    arrivals: Vec<f64>,
+    rng: EpisodeRng,
+    seed: u64,
+    merge: Option<MergeRecord>,
+    collision: Option<Collision>,
+    failed_merge: bool,
+}
+
+impl World {
+    /// A world for `cfg`, reset with seed 0.
+    pub fn new(cfg: ScenarioConfig) -> Result<Self, ConfigError> {
+        cfg.validate()?;
+        let candidates = (0..cfg.num_candidates).map(|l| cfg.candidate_position(l)).collect();
+        let cav_params = DriverParams {
+            desired_speed: cfg.cav_v_max.min(30.0).max(cfg.cav_v_min + 1.0),
+            time_headway: 1.2,
+            max_accel: cfg.cav_u_max,
+            comfort_decel: 2.0_f64.min(-cfg.cav_u_min),
+            jam_distance: cfg.idm_jam_distance,
+            exponent: 4.0,
+            altruism: 0.0,
+        };
+        let mut world = Self {
+            candidates,
+            step: 0,
+            cav: CavState {
+                p: 0.0,
+                v: cfg.cav_entry_speed_min,
+                u: 0.0,
+                lane: CavLane::Ramp,
+            },
+            cav_slot: 0,
+            cav_params,
+            hdv_p: Vec::with_capacity(crate::MAX_HDVS),
+            hdv_v: Vec::with_capacity(crate::MAX_HDVS),
+            hdv_u: Vec::with_capacity(crate::MAX_HDVS),
+            params: Vec::with_capacity(crate::MAX_HDVS),
+            modes: Vec::with_capacity(crate::MAX_HDVS),
+            next_candidate: Vec::with_capacity(crate::MAX_HDVS),
+            arrivals: Vec::with_capacity(crate::MAX_HDVS * cfg.num_candidates),
+            rng: EpisodeRng::new(0, DYNAMICS_STREAM),
+            seed: 0,
+            merge: None,
+            collision: None,
+            failed_merge: false,
+            cfg,
+        };
+        world.reset(0);
+        Ok(world)
+    }
+
+    /// Starts a new episode drawn from `seed`.
+    ///
+    /// Starting state: the CAV at `p = 0` on the ramp with an entry speed drawn uniformly; a
+    /// platoon of HDVs (size uniform in the configured range) with i.i.d. drivers, initial
+    /// speeds and time gaps, placed so that a uniformly chosen point of the platoon reaches the
+    /// middle of the merging section within `arrival_jitter` of the CAV's nominal arrival there.
+    pub fn reset(&mut self, seed: u64) {
+        let cfg = &self.cfg;
+        let mut scenario = EpisodeRng::new(seed, SCENARIO_STREAM);
+        self.seed = seed;
+        self.step = 0;
+        self.merge = None;
+        self.collision = None;
+        self.failed_merge = false;
+        self.cav_slot = 0;
+        let cav_v0 = scenario.range(cfg.cav_entry_speed_min, cfg.cav_entry_speed_max);
+        self.cav = CavState {
+            p: 0.0,
+            v: cav_v0,
+            u: 0.0,
+            lane: CavLane::Ramp,
+        };
+        let n = scenario.int_inclusive(cfg.hdv_count_min, cfg.hdv_count_max);
+        self.hdv_p.clear();
+        self.hdv_v.clear();
+        self.hdv_u.clear();
+        self.params.clear();
+        self.modes.clear();
+        self.next_candidate.clear();
+        self.arrivals.clear();
+        let mut x = 0.0;
+        let mut speed_sum = 0.0;
+        for i in 0..n {
+            let v = scenario.range(cfg.hdv_speed_min, cfg.hdv_speed_max);
+            let gap = scenario.range(cfg.hdv_gap_min, cfg.hdv_gap_max);
+            if i > 0 {
+                x -= v * gap + cfg.vehicle_length + cfg.idm_jam_distance;
+            }
+            let params = DriverParams::sample(cfg, &mut scenario);
+            let mode = if scenario.bernoulli(cfg.p_start_inattentive) {
+                DriverMode::Inattentive
+            } else {
+                DriverMode::Attentive
+            };
+            self.hdv_p.push(x);
+            self.hdv_v.push(v);
+            self.hdv_u.push(0.0);
+            self.params.push(params);
+            self.modes.push(mode);
+            speed_sum += v;
+        }
+        let mean_speed = speed_sum / n as f64;
+        let middle = 0.5 * (cfg.first_candidate + cfg.merge_section_end());
+        let cav_arrival = middle / cav_v0 + scenario.range(-cfg.arrival_jitter, cfg.arrival_jitter);
+        let anchor = scenario.uniform() * x; // a point between the front (0) and the back (x)
+        let offset = middle - mean_speed * cav_arrival - anchor;
+        for p in &mut self.hdv_p {
+            *p += offset;
+        }
+        for i in 0..n {
+            let passed = self.candidates.iter().take_while(|&&c| c <= self.hdv_p[i]).count();
+            self.next_candidate.push(passed);
+            for l in 0..self.candidates.len() {
+                // Candidates already behind the HDV at the start have no observed arrival.
+                self.arrivals
+                    .push(if l < passed { f64::NEG_INFINITY } else { f64::NAN });
+            }
+        }
+        self.rng = EpisodeRng::new(seed, DYNAMICS_STREAM);
+    }
+
+    pub fn config(&self) -> &ScenarioConfig {
+        &self.cfg
+    }
+
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+
+    pub fn step_index(&self) -> usize {
+        self.step
+    }
+
+    pub fn time(&self) -> f64 {
+        self.step as f64 * self.cfg.dt
+    }
+
+    pub fn cav(&self) -> CavState {
+        self.cav
+    }
+
+    pub fn num_hdvs(&self) -> usize {
+        self.hdv_p.len()
+    }
+
+    pub fn candidates(&self) -> &[f64] {
+        &self.candidates
+    }
+
+    pub fn merge_record(&self) -> Option<MergeRecord> {
+        self.merge
+    }
+
+    pub fn collision(&self) -> Option<Collision> {
+        self.collision
+    }
+
+    pub fn failed_merge(&self) -> bool {
+        self.failed_merge
+    }
+
+    /// Privileged: the hidden parameters of HDV `n` (for recording and the oracle, never for
+    /// policies that play by the paper's rules).
+    pub fn driver_params(&self, n: usize) -> &DriverParams {
+        &self.params[n]
+    }
+
+    /// Privileged: the hidden mode of HDV `n`.
+    pub fn driver_mode(&self, n: usize) -> DriverMode {
+        self.modes[n]
+    }
+
+    /// Last applied acceleration of HDV `n`.
+    pub fn hdv_accel(&self, n: usize) -> f64 {
+        self.hdv_u[n]
+    }
+
+    /// The coordinator's view.
+    pub fn traffic(&self) -> Traffic<'_> {
+        Traffic {
+            cfg: &self.cfg,
+            time: self.time(),
+            step: self.step,
+            cav: self.cav,
+            cav_slot: self.cav_slot,
+            hdv_p: &self.hdv_p,
+            hdv_v: &self.hdv_v,
+            hdv_arrivals: &self.arrivals,
+            candidates: &self.candidates,
+        }
+    }
+
+    /// Whether every HDV has passed every candidate (nothing left to observe).
+    pub fn all_hdvs_cleared(&self) -> bool {
+        self.next_candidate.iter().all(|&c| c >= self.candidates.len())
+    }
+
+    /// The acceleration the CAV would really get for command `u_cmd`: clipped to eq. (2) and so
+    /// that the speed stays within eq. (3) at the end of the step.
+    #[inline]
+    pub fn admissible_cav_accel(&self, v: f64, u_cmd: f64) -> f64 {
+        let cfg = &self.cfg;
+        let u = u_cmd.clamp(cfg.cav_u_min, cfg.cav_u_max);
+        u.clamp(
+            ((cfg.cav_v_min - v) / cfg.dt).max(cfg.cav_u_min),
+            ((cfg.cav_v_max - v) / cfg.dt).min(cfg.cav_u_max),
+        )
+    }
+
+    /// Advances the world by one step `dt`. `u_cmd` is the CAV's acceleration command (used
+    /// while it is on the ramp; after the merge the CAV follows its new leader with an IDM
+    /// controller); `merge_request` merges the CAV at the candidate it crosses during this step.
+    ///
+    /// Allocation-free.
+    pub fn step(&mut self, u_cmd: f64, merge_request: bool) -> StepEvents {
+        let mut events = StepEvents::default();
+        let cfg = &self.cfg;
+        let dt = cfg.dt;
+        let len = cfg.vehicle_length;
+        let n = self.hdv_p.len();
+        let t0 = self.time();
+        let cav_on_ramp = self.cav.lane == CavLane::Ramp;
+        let cav_merged = self.cav.lane == CavLane::Highway;
+
+        // 1. Accelerations from the state at the start of the step (synchronous update).
+        for i in 0..n {
+            let v = self.hdv_v[i];
+            let leader = if cav_merged && self.cav_slot == i {
+                Some((self.cav.p - self.hdv_p[i] - len, v - self.cav.v))
+            } else if i > 0 {
+                Some((self.hdv_p[i - 1] - self.hdv_p[i] - len, v - self.hdv_v[i - 1]))
+            } else {
+                None
+            };
+            let dp = cav_on_ramp.then(|| self.hdv_p[i] - self.cav.p);
+            // Fixed draws per vehicle and step: the noise does not depend on the policy.
+            let z = self.rng.normal();
+            let switch = self.rng.uniform();
+            let a = hdv_acceleration(cfg, &self.params[i], self.modes[i], v, leader, dp, z);
+            self.hdv_u[i] = a.max(-v / dt); // speeds never become negative
+            self.modes[i] = self.modes[i].next(cfg, switch);
+        }
+        let cav_u = match self.cav.lane {
+            CavLane::Ramp => self.admissible_cav_accel(self.cav.v, u_cmd),
+            CavLane::Highway => {
+                let leader = (self.cav_slot > 0).then(|| {
+                    let j = self.cav_slot - 1;
+                    (self.hdv_p[j] - self.cav.p - len, self.cav.v - self.hdv_v[j])
+                });
+                let a = self.cav_params.idm_accel(self.cav.v, leader);
+                self.admissible_cav_accel(self.cav.v, a)
+            }
+            CavLane::Exited => 0.0,
+        };
+
+        // 2. Integrate (paper eq. (1) for every vehicle) and record candidate crossings.
+        let dt2 = 0.5 * dt * dt;
+        for i in 0..n {
+            let p_old = self.hdv_p[i];
+            let (v, a) = (self.hdv_v[i], self.hdv_u[i]);
+            let p_new = p_old + v * dt + a * dt2;
+            self.hdv_p[i] = p_new;
+            self.hdv_v[i] = (v + a * dt).max(0.0);
+            let row = i * self.candidates.len();
+            while self.next_candidate[i] < self.candidates.len() {
+                let l = self.next_candidate[i];
+                let c = self.candidates[l];
+                if p_new < c {
+                    break;
+                }
+                self.arrivals[row + l] = t0 + dt * (c - p_old) / (p_new - p_old);
+                self.next_candidate[i] += 1;
+            }
+        }
+        let cav_p_old = self.cav.p;
+        if self.cav.lane != CavLane::Exited {
+            self.cav.p += self.cav.v * dt + cav_u * dt2;
+            self.cav.v += cav_u * dt;
+            self.cav.u = cav_u;
+        }
+        self.step += 1;
+        let t1 = self.time();
+
+        // 3. Lane change and failed merge.
+        if cav_on_ramp {
+            let p_new = self.cav.p;
+            let crossed = self.candidates.iter().position(|&c| cav_p_old < c && c <= p_new);
+            if let (true, Some(l)) = (merge_request, crossed) {
+                let c = self.candidates[l];
+                let time = t0 + dt * (c - cav_p_old) / (p_new - cav_p_old);
+                self.cav.lane = CavLane::Highway;
+                self.cav_slot = self.hdv_p.iter().filter(|&&p| p > p_new).count();
+                self.merge = Some(MergeRecord {
+                    time,
+                    candidate: l,
+                    min_headway: f64::NAN,
+                    all_arrivals_known: false,
+                    settled: false,
+                });
+                events.merged = true;
+                // A body overlap at the instant of the lane change is a collision.
+                if self.collision.is_none() {
+                    if let Some(i) = self.hdv_p.iter().position(|&p| (p - p_new).abs() < len) {
+                        self.collision = Some(Collision {
+                            time: t1,
+                            first: 0,
+                            second: i + 1,
+                        });
+                        events.collision = true;
+                    }
+                }
+            } else if p_new > *self.candidates.last().expect("L >= 1") {
+                self.cav.lane = CavLane::Exited;
+                self.failed_merge = true;
+                events.failed_merge = true;
+            }
+        }
+
+        // 4. Collisions in the highway lane (consecutive bodies in lane order).
+        if self.collision.is_none() {
+            if let Some(c) = self.first_highway_overlap(t1) {
+                self.collision = Some(c);
+                events.collision = true;
+            }
+        }
+
+        // 5. Settle the merge record once the headways are known.
+        if let Some(rec) = self.merge.as_mut() {
+            if !rec.settled {
+                let l = rec.candidate;
+                let stride = self.candidates.len();
+                let mut min_headway = f64::INFINITY;
+                let mut all_known = true;
+                for i in 0..n {
+                    let tau = self.arrivals[i * stride + l];
+                    if tau.is_nan() {
+                        all_known = false;
+                    } else if tau.is_finite() {
+                        min_headway = min_headway.min((rec.time - tau).abs());
+                    }
+                }
+                let waited = t1 - rec.time;
+                if all_known || waited >= cfg.settle_horizon {
+                    if !all_known {
+                        min_headway = min_headway.min(waited);
+                    }
+                    rec.min_headway = min_headway;
+                    rec.all_arrivals_known = all_known;
+                    rec.settled = true;
+                    events.settled = true;
+                }
+            }
+        }
+        events
+    }
+
+    fn first_highway_overlap(&self, time: f64) -> Option<Collision> {
+        let len = self.cfg.vehicle_length;
+        let merged = self.cav.lane == CavLane::Highway;
+        for i in 1..self.hdv_p.len() {
+            if merged && self.cav_slot == i {
+                continue; // the CAV sits between i-1 and i; checked below
+            }
+            if self.hdv_p[i - 1] - self.hdv_p[i] < len {
+                return Some(Collision {
+                    time,
+                    first: i,
+                    second: i + 1,
+                });
+            }
+        }
+        if merged {
+            let s = self.cav_slot;
+            if s > 0 && self.hdv_p[s - 1] - self.cav.p < len {
+                return Some(Collision {
+                    time,
+                    first: s,
+                    second: 0,
+                });
+            }
+            if s < self.hdv_p.len() && self.cav.p - self.hdv_p[s] < len {
+                return Some(Collision {
+                    time,
+                    first: 0,
+                    second: s + 1,
+                });
+            }
+        }
+        None
+    }
+
+    /// Test and scenario-construction hook: places the vehicles by hand (front of the platoon
+    /// first) keeping the drivers drawn at reset for the first `hdvs.len()` slots.
+    pub fn set_state(&mut self, cav: (f64, f64), hdvs: &[(f64, f64)]) {
+        assert!(
+            hdvs.len() <= self.params.len(),
+            "set_state: more HDVs than drawn at reset"
+        );
+        self.cav.p = cav.0;
+        self.cav.v = cav.1;
+        self.cav.lane = CavLane::Ramp;
+        let stride = self.candidates.len();
+        self.hdv_p.truncate(hdvs.len());
+        self.hdv_v.truncate(hdvs.len());
+        self.hdv_u.truncate(hdvs.len());
+        self.params.truncate(hdvs.len());
+        self.modes.truncate(hdvs.len());
+        self.next_candidate.truncate(hdvs.len());
+        self.arrivals.truncate(hdvs.len() * stride);
+        for (i, &(p, v)) in hdvs.iter().enumerate() {
+            self.hdv_p[i] = p;
+            self.hdv_v[i] = v;
+            let passed = self.candidates.iter().take_while(|&&c| c <= p).count();
+            self.next_candidate[i] = passed;
+            for l in 0..stride {
+                self.arrivals[i * stride + l] = if l < passed { f64::NEG_INFINITY } else { f64::NAN };
+            }
+        }
+    }
+
+    /// Test and scenario-construction hook: overrides the drivers' parameters and modes.
+    pub fn set_drivers(&mut self, params: &[DriverParams], mode: DriverMode) {
+        assert_eq!(params.len(), self.params.len(), "set_drivers: one driver per HDV");
+        self.params.copy_from_slice(params);
+        self.modes.iter_mut().for_each(|m| *m = mode);
+    }
+}

@@ -1,0 +1,322 @@
+//! Behavioural tests of the merge world: they fail if the driver model, the dynamics, the
+//! collision and safety bookkeeping or the determinism were wrong.
+
+use confmerge_env::*;
+use proptest::prelude::*;
+
+fn quiet_config() -> ScenarioConfig {
+    ScenarioConfig {
+        impulse_std: 0.0,
+        p_start_inattentive: 0.0,
+        p_become_inattentive: 0.0,
+        hdv_count_min: 3,
+        hdv_count_max: 3,
+        ..ScenarioConfig::default()
+    }
+}
+
+fn driver(v0: f64, altruism: f64) -> DriverParams {
+    DriverParams {
+        desired_speed: v0,
+        time_headway: 1.5,
+        max_accel: 1.5,
+        comfort_decel: 2.0,
+        jam_distance: 2.0,
+        exponent: 4.0,
+        altruism,
+    }
+}
+
+#[test]
+fn free_road_driver_converges_to_desired_speed() {
+    let mut w = World::new(quiet_config()).unwrap();
+    w.reset(1);
+    w.set_state((-5000.0, 20.0), &[(0.0, 15.0)]);
+    w.set_drivers(&[driver(28.0, 0.0)], DriverMode::Attentive);
+    for _ in 0..1500 {
+        w.step(0.0, false);
+    }
+    let v = w.traffic().hdv_v[0];
+    assert!((v - 28.0).abs() < 0.05, "speed {v}");
+}
+
+#[test]
+fn platoon_settles_at_idm_equilibrium_gap() {
+    let mut w = World::new(quiet_config()).unwrap();
+    w.reset(2);
+    // Leader wants 20 m/s; the followers want 30 m/s and so end up following at 20 m/s.
+    w.set_state((-90_000.0, 5.0), &[(0.0, 20.0), (-60.0, 20.0), (-120.0, 20.0)]);
+    let drivers = [driver(20.0, 0.0), driver(30.0, 0.0), driver(30.0, 0.0)];
+    w.set_drivers(&drivers, DriverMode::Attentive);
+    for _ in 0..3000 {
+        w.step(0.0, false);
+    }
+    let t = w.traffic();
+    let v = t.hdv_v[0];
+    assert!((v - 20.0).abs() < 0.01, "leader speed {v}");
+    for (i, d) in drivers.iter().enumerate().skip(1) {
+        let gap = t.hdv_p[i - 1] - t.hdv_p[i] - 5.0;
+        let expected = d.equilibrium_gap(v);
+        assert!(
+            (gap - expected).abs() < 0.05,
+            "follower {i}: gap {gap}, equilibrium {expected}"
+        );
+        assert!((t.hdv_v[i] - v).abs() < 0.01);
+    }
+}
+
+fn speed_after_cav_alongside(altruism: f64) -> f64 {
+    let mut w = World::new(quiet_config()).unwrap();
+    w.reset(3);
+    w.set_state((100.0, 25.0), &[(105.0, 25.0)]);
+    w.set_drivers(&[driver(25.0, altruism)], DriverMode::Attentive);
+    for _ in 0..10 {
+        w.step(0.0, false);
+    }
+    w.traffic().hdv_v[0]
+}
+
+#[test]
+fn yielding_driver_slows_near_cav_and_selfish_does_not() {
+    let yielding = speed_after_cav_alongside(3.0);
+    let selfish = speed_after_cav_alongside(0.0);
+    assert!(yielding < 24.0, "yielding driver kept {yielding}");
+    assert!((selfish - 25.0).abs() < 1e-6, "selfish driver changed to {selfish}");
+}
+
+#[test]
+fn inattentive_driver_ignores_cav() {
+    let mut w = World::new(quiet_config()).unwrap();
+    w.reset(3);
+    w.set_state((100.0, 25.0), &[(105.0, 25.0)]);
+    w.set_drivers(&[driver(25.0, 3.0)], DriverMode::Inattentive);
+    for _ in 0..10 {
+        w.step(0.0, false);
+    }
+    assert!((w.traffic().hdv_v[0] - 25.0).abs() < 1e-6);
+}
+
+#[test]
+fn merging_onto_an_hdv_is_a_collision() {
+    let mut w = World::new(quiet_config()).unwrap();
+    w.reset(4);
+    // CAV just before candidate 0 (200 m) with an HDV alongside.
+    w.set_state((199.0, 20.0), &[(500.0, 20.0), (201.0, 20.0)]);
+    let events = w.step(0.0, true);
+    assert!(events.merged);
+    assert!(events.collision, "overlap at the lane change must collide");
+    assert_eq!(w.collision().unwrap().first, 0);
+}
+
+#[test]
+fn safe_merge_in_a_gap_has_no_collision_and_a_true_headway() {
+    let mut w = World::new(quiet_config()).unwrap();
+    w.reset(5);
+    w.set_state((199.0, 20.0), &[(260.0, 20.0), (140.0, 20.0)]);
+    let drivers = [driver(20.0, 0.0), driver(20.0, 0.0)];
+    w.set_drivers(&drivers, DriverMode::Attentive);
+    let mut merged = false;
+    for _ in 0..200 {
+        let ev = w.step(0.0, !merged);
+        merged |= ev.merged;
+        assert!(!ev.collision);
+        if ev.settled {
+            break;
+        }
+    }
+    let rec = w.merge_record().unwrap();
+    assert!(rec.settled && rec.all_arrivals_known);
+    assert_eq!(rec.candidate, 0);
+    // The HDV behind was 59 m back at 20 m/s: about 2.95 s later (it brakes a little behind the CAV).
+    assert!(
+        rec.min_headway > 2.5 && rec.min_headway < 4.0,
+        "headway {}",
+        rec.min_headway
+    );
+}
+
+#[test]
+fn rear_end_in_the_highway_lane_is_detected() {
+    let mut w = World::new(quiet_config()).unwrap();
+    w.reset(6);
+    w.set_state((-9000.0, 20.0), &[(100.0, 0.0), (96.0, 20.0)]);
+    let ev = w.step(0.0, false);
+    assert!(ev.collision);
+    assert_eq!(w.collision().unwrap().first, 1);
+}
+
+#[test]
+fn passing_the_last_candidate_without_merging_fails() {
+    let cfg = quiet_config();
+    let end = cfg.merge_section_end();
+    let mut env = MergeEnv::new(cfg).unwrap();
+    env.reset(7);
+    let mut last = None;
+    for _ in 0..600 {
+        let out = env.step(&[1.0, -1.0]).unwrap();
+        if out.terminated || out.truncated {
+            last = Some(out);
+            break;
+        }
+    }
+    let out = last.expect("episode must end");
+    assert!(out.terminated && out.info.failed_merge, "{out:?}");
+    assert!(out.info.cav_position > end);
+    assert!(matches!(env.step(&[0.0, 0.0]), Err(ActionError::NeedsReset)));
+}
+
+#[test]
+fn bad_actions_are_typed_errors_and_change_nothing() {
+    let mut env = MergeEnv::new(ScenarioConfig::default()).unwrap();
+    env.reset(8);
+    let before = env.observation().to_vec();
+    assert!(matches!(
+        env.step(&[f64::NAN, 0.0]),
+        Err(ActionError::NotFinite { index: 0, .. })
+    ));
+    assert!(matches!(
+        env.step(&[0.0, 1.5]),
+        Err(ActionError::OutOfRange { index: 1, .. })
+    ));
+    assert!(matches!(
+        env.step(&[0.0]),
+        Err(ActionError::WrongLength { expected: 2, got: 1 })
+    ));
+    assert_eq!(env.observation(), &before[..]);
+    let msg = env.step(&[f64::INFINITY, 0.0]).unwrap_err().to_string();
+    assert!(msg.contains("finite"), "{msg}");
+}
+
+#[test]
+fn invalid_config_is_rejected_by_the_environment() {
+    let cfg = ScenarioConfig {
+        cav_v_min: -1.0,
+        ..ScenarioConfig::default()
+    };
+    let err = MergeEnv::new(cfg).unwrap_err();
+    assert!(err.to_string().contains("cav_v_min"), "{err}");
+}
+
+fn record_episode(seed: u64) -> Vec<u8> {
+    let mut w = World::new(ScenarioConfig::default()).unwrap();
+    w.reset(seed);
+    let mut rec = Recording::new(seed);
+    rec.capture(&w);
+    for k in 0..300 {
+        let u = if k % 20 < 10 { 1.0 } else { -1.0 };
+        w.step(u, k > 80);
+        rec.capture(&w);
+    }
+    rec.to_csv().unwrap()
+}
+
+#[test]
+fn same_seed_same_csv_different_seed_different_csv() {
+    let a = record_episode(11);
+    let b = record_episode(11);
+    let c = record_episode(12);
+    assert_eq!(a, b);
+    assert_ne!(a, c);
+    let text = String::from_utf8(a).unwrap();
+    assert!(text.starts_with("step,time,vehicle,kind,lane,position,speed,accel,mode,altruism\n"));
+}
+
+#[test]
+fn parallel_recording_is_identical_on_one_and_two_threads() {
+    use rayon::prelude::*;
+    let run = |threads: usize| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| (0..16u64).into_par_iter().map(record_episode).collect::<Vec<_>>())
+    };
+    assert_eq!(run(1), run(2));
+}
+
+#[test]
+fn observation_has_documented_shape_and_rows() {
+    let mut env = MergeEnv::new(ScenarioConfig::default()).unwrap();
+    env.reset(9);
+    let space = env.observation_space();
+    assert_eq!(space.shape, vec![9, 4]);
+    let obs = env.observation();
+    assert_eq!(obs.len(), 36);
+    assert_eq!(&obs[..4], &[1.0, 0.0, env.world().cav().v as f32, 0.0]);
+    let n = env.world().num_hdvs();
+    for row in 1..9 {
+        let present = obs[row * 4];
+        assert_eq!(present, if row <= n { 1.0 } else { 0.0 });
+    }
+    // Front first: relative positions decrease down the rows.
+    for row in 2..=n.min(8) {
+        assert!(obs[row * 4 + 1] < obs[(row - 1) * 4 + 1]);
+    }
+}
+
+#[test]
+fn hdv_observation_uses_missing_neighbour_convention() {
+    let mut w = World::new(quiet_config()).unwrap();
+    w.reset(10);
+    w.set_state((50.0, 20.0), &[(300.0, 25.0), (250.0, 24.0)]);
+    let t = w.traffic();
+    let o0 = t.hdv_observation(0);
+    assert_eq!(
+        o0,
+        [
+            300.0 + MISSING_NEIGHBOUR_GAP,
+            25.0,
+            300.0,
+            25.0,
+            250.0,
+            24.0,
+            50.0,
+            20.0
+        ]
+    );
+    let o1 = t.hdv_observation(1);
+    assert_eq!(
+        o1,
+        [
+            300.0,
+            25.0,
+            250.0,
+            24.0,
+            250.0 - MISSING_NEIGHBOUR_GAP,
+            24.0,
+            50.0,
+            20.0
+        ]
+    );
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(48))]
+
+    /// Whatever the actions, the CAV stays within eqs. (2)-(3), HDVs within their physical
+    /// limits, and nobody drives backwards.
+    #[test]
+    fn kinematic_limits_always_hold(seed in 0u64..10_000, actions in prop::collection::vec((-1.0f64..=1.0, -1.0f64..=1.0), 1..400)) {
+        let cfg = ScenarioConfig::default();
+        let mut env = MergeEnv::new(cfg.clone()).unwrap();
+        env.reset(seed);
+        for (a, m) in actions {
+            let before = env.world().cav();
+            let out = env.step(&[a, m]).unwrap();
+            let w = env.world();
+            let cav = w.cav();
+            if before.lane == CavLane::Ramp {
+                prop_assert!(cav.u >= cfg.cav_u_min - 1e-12 && cav.u <= cfg.cav_u_max + 1e-12);
+                prop_assert!(cav.v >= cfg.cav_v_min - 1e-9 && cav.v <= cfg.cav_v_max + 1e-9, "v {}", cav.v);
+            }
+            for n in 0..w.num_hdvs() {
+                prop_assert!(w.traffic().hdv_v[n] >= 0.0);
+                let a = w.hdv_accel(n);
+                prop_assert!(a >= -cfg.hard_brake - 1e-12 && a <= cfg.hdv_accel_limit + 1e-12);
+            }
+            if out.terminated || out.truncated {
+                break;
+            }
+        }
+    }
+}
