@@ -1,1 +1,20 @@
+//! # confmerge-predict
+//!
+//! Arrival-time predictors for the merge problem: the paper's LSTM encoder–decoder (§III),
+//! trained with a hand-written forward and backward pass, and the constant-velocity baseline;
+//! data sets built from simulated episodes (and, in [`ngsim`], from real recordings).
 
+pub mod dataset;
+pub mod error;
+pub mod network;
+pub mod predictor;
+pub mod real;
+pub mod train;
+
+pub use dataset::{
+    collect_episode, collect_splits, BehaviourPolicy, Dataset, Normalisation, SimulatedSplits, SplitSizes, Trajectory,
+};
+pub use error::PredictError;
+pub use network::Layout;
+pub use predictor::{masked_mse, ConstantVelocityPredictor, LstmPredictor, Predictor, PredictorStream};
+pub use train::{train, TrainConfig, TrainReport};

@@ -1,0 +1,387 @@
+//! Arrival-time data sets: per HDV, the history of `o_n(t)` and the targets `tau_n^l - t`.
+//!
+//! The time index `t` of a trajectory counts steps since the HDV was first observed (the
+//! start of the episode in the simulator, the first frame in real data); the conformal table
+//! is indexed by it. A target is masked (`NaN`) where the HDV has already reached the
+//! candidate, or never reached it while observed.
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use confmerge_env::{CavLane, EpisodeRng, ScenarioConfig, World, HDV_OBS_DIM};
+
+use crate::error::PredictError;
+
+/// One HDV's recorded trajectory.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Trajectory {
+    /// `o_n(t)` for every step.
+    pub obs: Vec<[f32; HDV_OBS_DIM]>,
+    /// Time to arrival at each candidate, s, `steps x L` row-major; `NaN` where masked.
+    pub targets: Vec<f32>,
+    /// Where it came from: episode seed (or recording id) and vehicle index.
+    pub source: u64,
+    pub vehicle: u64,
+}
+
+impl Trajectory {
+    pub fn steps(&self) -> usize {
+        self.obs.len()
+    }
+
+    /// Checks shapes and finiteness; `index` names the trajectory in the error.
+    pub fn validate(&self, index: usize, num_candidates: usize) -> Result<(), PredictError> {
+        let expected = self.obs.len() * num_candidates;
+        if self.targets.len() != expected {
+            return Err(PredictError::WrongTargetShape {
+                expected,
+                steps: self.obs.len(),
+                candidates: num_candidates,
+                got: self.targets.len(),
+            });
+        }
+        for (step, o) in self.obs.iter().enumerate() {
+            if let Some(feature) = o.iter().position(|v| !v.is_finite()) {
+                return Err(PredictError::NonFiniteObservation {
+                    trajectory: index,
+                    step,
+                    feature,
+                    value: o[feature] as f64,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// Builds a trajectory from a flat `steps x width` observation array (the batch API's
+    /// input), checking the width.
+    pub fn from_flat(obs: &[f32], width: usize, targets: Vec<f32>) -> Result<Self, PredictError> {
+        if width != HDV_OBS_DIM || !obs.len().is_multiple_of(HDV_OBS_DIM) {
+            return Err(PredictError::WrongInputWidth {
+                expected: HDV_OBS_DIM,
+                got: width,
+            });
+        }
+        let obs = obs
+            .chunks_exact(HDV_OBS_DIM)
+            .map(|c| c.try_into().expect("chunk of 8"))
+            .collect();
+        Ok(Self {
+            obs,
+            targets,
+            source: 0,
+            vehicle: 0,
+        })
+    }
+}
+
+/// A set of trajectories over the same candidates.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Dataset {
+    pub candidates: Vec<f64>,
+    pub dt: f64,
+    pub trajectories: Vec<Trajectory>,
+}
+
+impl Dataset {
+    pub fn num_candidates(&self) -> usize {
+        self.candidates.len()
+    }
+
+    pub fn len(&self) -> usize {
+        self.trajectories.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.trajectories.is_empty()
+    }
+
+    pub fn validate(&self) -> Result<(), PredictError> {
+        if self.trajectories.is_empty() {
+            return Err(PredictError::EmptyDataset("no trajectories".into()));
+        }
+        for (i, t) in self.trajectories.iter().enumerate() {
+            t.validate(i, self.num_candidates())?;
+        }
+        Ok(())
+    }
+
+    /// Number of unmasked targets.
+    pub fn num_targets(&self) -> usize {
+        self.trajectories
+            .iter()
+            .map(|t| t.targets.iter().filter(|v| !v.is_nan()).count())
+            .sum()
+    }
+
+    /// The longest trajectory, in steps.
+    pub fn max_steps(&self) -> usize {
+        self.trajectories.iter().map(|t| t.steps()).max().unwrap_or(0)
+    }
+
+    /// A data set with the trajectories at `indices`.
+    pub fn subset(&self, indices: &[usize]) -> Dataset {
+        Dataset {
+            candidates: self.candidates.clone(),
+            dt: self.dt,
+            trajectories: indices.iter().map(|&i| self.trajectories[i].clone()).collect(),
+        }
+    }
+}
+
+/// Stream of the behaviour policy's draws (streams 0 and 1 belong to the world).
+pub const BEHAVIOUR_STREAM: u64 = 2;
+
+/// The randomised CAV behaviour policy used to collect data: a per-episode mean acceleration
+/// drawn in `[-1.5, 1.0]` m/s² plus an Ornstein–Uhlenbeck perturbation (correlation 0.95 per
+/// step, innovation 0.3 m/s²), and a target candidate drawn uniformly; from the target on, it
+/// merges at the first candidate where no HDV body is within 2 m of its own, and otherwise leaves
+/// the ramp (failed merge). The plans it visits range from early to late merges, so yielding
+/// and non-yielding reactions both appear in the data.
+#[derive(Clone, Debug)]
+pub struct BehaviourPolicy {
+    rng: EpisodeRng,
+    mean_accel: f64,
+    perturbation: f64,
+    target_candidate: usize,
+}
+
+impl BehaviourPolicy {
+    pub fn new(seed: u64, num_candidates: usize) -> Self {
+        let mut rng = EpisodeRng::new(seed, BEHAVIOUR_STREAM);
+        let mean_accel = rng.range(-1.5, 1.0);
+        let target_candidate = rng.int_inclusive(0, num_candidates - 1);
+        Self {
+            rng,
+            mean_accel,
+            perturbation: 0.0,
+            target_candidate,
+        }
+    }
+
+    /// Acceleration command and merge request for the current state.
+    pub fn act(&mut self, world: &World) -> (f64, bool) {
+        self.perturbation = 0.95 * self.perturbation + 0.3 * self.rng.normal();
+        let u = self.mean_accel + self.perturbation;
+        let traffic = world.traffic();
+        let cav = traffic.cav;
+        if cav.lane != CavLane::Ramp {
+            return (u, false);
+        }
+        let cfg = traffic.cfg;
+        let next = traffic.candidates.iter().position(|&c| c > cav.p);
+        let merge = match next {
+            Some(l) if l >= self.target_candidate => {
+                let clear = cfg.vehicle_length + 2.0;
+                traffic.hdv_p.iter().all(|&p| (p - traffic.candidates[l]).abs() > clear)
+            }
+            _ => false,
+        };
+        (u, merge)
+    }
+}
+
+/// Runs one data-collection episode under the behaviour policy until every HDV has passed the
+/// last candidate (or the time limit) and returns one trajectory per HDV.
+pub fn collect_episode(cfg: &ScenarioConfig, seed: u64) -> Result<Vec<Trajectory>, PredictError> {
+    let mut world = World::new(cfg.clone()).map_err(confmerge_env::EnvError::from)?;
+    world.reset(seed);
+    let mut policy = BehaviourPolicy::new(seed, cfg.num_candidates);
+    let n = world.num_hdvs();
+    let mut obs: Vec<Vec<[f32; HDV_OBS_DIM]>> = vec![Vec::new(); n];
+    let max_steps = cfg.max_steps();
+    while world.step_index() < max_steps && !world.all_hdvs_cleared() {
+        let traffic = world.traffic();
+        for (i, o) in obs.iter_mut().enumerate() {
+            o.push(traffic.hdv_observation(i).map(|x| x as f32));
+        }
+        let (u, merge) = policy.act(&world);
+        world.step(u, merge);
+    }
+    let traffic = world.traffic();
+    let l_count = cfg.num_candidates;
+    let mut out = Vec::with_capacity(n);
+    for (i, o) in obs.into_iter().enumerate() {
+        let steps = o.len();
+        let mut targets = vec![f32::NAN; steps * l_count];
+        let mut last_useful = 0;
+        for t in 0..steps {
+            let now = t as f64 * cfg.dt;
+            for l in 0..l_count {
+                if let Some(tau) = traffic.arrival(i, l) {
+                    if tau.is_finite() && tau > now {
+                        targets[t * l_count + l] = (tau - now) as f32;
+                        last_useful = t + 1;
+                    }
+                }
+            }
+        }
+        if last_useful == 0 {
+            continue; // nothing to learn from (it passed every candidate before the start)
+        }
+        let mut o = o;
+        o.truncate(last_useful);
+        targets.truncate(last_useful * l_count);
+        out.push(Trajectory {
+            obs: o,
+            targets,
+            source: seed,
+            vehicle: i as u64,
+        });
+    }
+    Ok(out)
+}
+
+/// Sizes of the three splits (in HDV trajectories) and the seed of the split.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SplitSizes {
+    pub train: usize,
+    pub calibration: usize,
+    pub test: usize,
+    pub seed: u64,
+}
+
+impl Default for SplitSizes {
+    fn default() -> Self {
+        Self {
+            train: 3000,
+            calibration: 500,
+            test: 100,
+            seed: 0,
+        }
+    }
+}
+
+/// Train, calibration and test data from disjoint episodes.
+#[derive(Clone, Debug)]
+pub struct SimulatedSplits {
+    pub train: Dataset,
+    pub calibration: Dataset,
+    pub test: Dataset,
+}
+
+/// Episode-seed offsets of the three splits, far apart so that they never share an episode.
+const CALIBRATION_SEED_OFFSET: u64 = 1 << 40;
+const TEST_SEED_OFFSET: u64 = 2 << 40;
+
+/// Collects the three splits in parallel (one seed per episode).
+///
+/// Train takes every HDV of its episodes. Calibration and test take **one HDV per episode**,
+/// chosen uniformly by the episode's seed: episodes are i.i.d., so these trajectories are
+/// i.i.d. too and the split-conformal guarantee holds exactly (HDVs of one platoon are not
+/// independent of each other).
+pub fn collect_splits(cfg: &ScenarioConfig, sizes: &SplitSizes) -> Result<SimulatedSplits, PredictError> {
+    cfg.validate().map_err(confmerge_env::EnvError::from)?;
+    let dataset = |trajectories| Dataset {
+        candidates: (0..cfg.num_candidates).map(|l| cfg.candidate_position(l)).collect(),
+        dt: cfg.dt,
+        trajectories,
+    };
+    // Train: episodes in parallel batches until enough trajectories.
+    let mut train = Vec::with_capacity(sizes.train);
+    let mut next_episode = 0u64;
+    while train.len() < sizes.train {
+        let need = sizes.train - train.len();
+        let batch = (need / 4).max(16) as u64;
+        let seeds: Vec<u64> = (next_episode..next_episode + batch)
+            .map(|e| sizes.seed.wrapping_add(e))
+            .collect();
+        next_episode += batch;
+        let episodes: Result<Vec<_>, _> = seeds.par_iter().map(|&s| collect_episode(cfg, s)).collect();
+        for ep in episodes? {
+            for t in ep {
+                if train.len() < sizes.train {
+                    train.push(t);
+                }
+            }
+        }
+    }
+    let one_per_episode = |offset: u64, count: usize| -> Result<Vec<Trajectory>, PredictError> {
+        let picks: Result<Vec<Option<Trajectory>>, PredictError> = (0..count as u64)
+            .into_par_iter()
+            .map(|e| {
+                let seed = sizes.seed.wrapping_add(offset).wrapping_add(e);
+                let mut ep = collect_episode(cfg, seed)?;
+                let mut rng = EpisodeRng::new(seed, BEHAVIOUR_STREAM + 1);
+                let k = rng.int_inclusive(0, ep.len().saturating_sub(1));
+                Ok::<_, PredictError>(if ep.is_empty() { None } else { Some(ep.swap_remove(k)) })
+            })
+            .collect();
+        Ok(picks?.into_iter().flatten().collect())
+    };
+    Ok(SimulatedSplits {
+        train: dataset(train),
+        calibration: dataset(one_per_episode(CALIBRATION_SEED_OFFSET, sizes.calibration)?),
+        test: dataset(one_per_episode(TEST_SEED_OFFSET, sizes.test)?),
+    })
+}
+
+/// The network's input encoding of `o_n(t)`: the neighbours' positions relative to the HDV's
+/// own (leader gap, follower gap, CAV offset), own position and all speeds as they are; then
+/// each feature standardised with the mean and standard deviation fitted on training data.
+#[inline]
+pub fn relative_features(o: &[f32; HDV_OBS_DIM]) -> [f32; HDV_OBS_DIM] {
+    let p = o[2];
+    [o[0] - p, o[1], p, o[3], p - o[4], o[5], o[6] - p, o[7]]
+}
+
+/// Per-feature mean and standard deviation of the encoded observations
+/// ([`relative_features`]), fitted on training data.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Normalisation {
+    pub input_mean: [f32; HDV_OBS_DIM],
+    pub input_std: [f32; HDV_OBS_DIM],
+    /// Targets are divided by this (s) for training; the root mean square of the targets.
+    pub target_scale: f32,
+}
+
+impl Normalisation {
+    pub fn fit(data: &Dataset) -> Result<Self, PredictError> {
+        let mut sum = [0.0f64; HDV_OBS_DIM];
+        let mut sq = [0.0f64; HDV_OBS_DIM];
+        let mut count = 0usize;
+        let (mut tsq, mut tcount) = (0.0f64, 0usize);
+        for t in &data.trajectories {
+            for o in &t.obs {
+                let o = relative_features(o);
+                for k in 0..HDV_OBS_DIM {
+                    sum[k] += o[k] as f64;
+                    sq[k] += (o[k] as f64).powi(2);
+                }
+                count += 1;
+            }
+            for &y in t.targets.iter().filter(|y| !y.is_nan()) {
+                tsq += (y as f64).powi(2);
+                tcount += 1;
+            }
+        }
+        if count == 0 || tcount == 0 {
+            return Err(PredictError::EmptyDataset(
+                "no observations or no targets to fit on".into(),
+            ));
+        }
+        let mut input_mean = [0.0f32; HDV_OBS_DIM];
+        let mut input_std = [1.0f32; HDV_OBS_DIM];
+        for k in 0..HDV_OBS_DIM {
+            let m = sum[k] / count as f64;
+            let var = (sq[k] / count as f64 - m * m).max(0.0);
+            input_mean[k] = m as f32;
+            input_std[k] = if var > 1e-12 { var.sqrt() as f32 } else { 1.0 };
+        }
+        Ok(Self {
+            input_mean,
+            input_std,
+            target_scale: ((tsq / tcount as f64).sqrt() as f32).max(1e-3),
+        })
+    }
+
+    /// The standardised network input for observation `o`.
+    #[inline]
+    pub fn encode(&self, o: &[f32; HDV_OBS_DIM]) -> [f32; HDV_OBS_DIM] {
+        let mut x = relative_features(o);
+        for k in 0..HDV_OBS_DIM {
+            x[k] = (x[k] - self.input_mean[k]) / self.input_std[k];
+        }
+        x
+    }
+}

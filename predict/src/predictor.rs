@@ -1,0 +1,419 @@
+//! The predictor interface, the LSTM predictor and the constant-velocity baseline.
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+use confmerge_env::{HDV_OBS_DIM, MAX_HDVS};
+
+use crate::dataset::{Dataset, Normalisation, Trajectory};
+use crate::error::PredictError;
+use crate::network::{forward_chunk, forward_step, Chunk, Layout, StepBuffers, Workspace, INPUT, STATE};
+
+/// Predicts, for every HDV and candidate, the time until the HDV reaches the candidate (s).
+pub trait Predictor: Send + Sync {
+    fn name(&self) -> &str;
+    fn num_candidates(&self) -> usize;
+    /// Time-to-arrival predictions for every step of a recorded trajectory, `steps x L`.
+    fn predict(&self, trajectory: &Trajectory) -> Vec<f32>;
+    /// A fresh streaming state for one episode.
+    fn stream(&self) -> Box<dyn PredictorStream + '_>;
+
+    /// Batch API: predictions for every trajectory of a data set, in parallel.
+    fn predict_dataset(&self, data: &Dataset) -> Result<Vec<Vec<f32>>, PredictError> {
+        if data.num_candidates() != self.num_candidates() {
+            return Err(PredictError::CandidateMismatch {
+                model: self.num_candidates(),
+                data: data.num_candidates(),
+            });
+        }
+        data.validate()?;
+        Ok(data.trajectories.par_iter().map(|t| self.predict(t)).collect())
+    }
+}
+
+/// Closed-loop inference: one hidden state per HDV, advanced one step at a time.
+pub trait PredictorStream: Send {
+    /// Starts an episode with `num_hdvs` HDVs (at most [`MAX_HDVS`]).
+    fn reset(&mut self, num_hdvs: usize);
+    /// Advances every HDV by one observation (`obs[n] = o_n(t)`) and writes the predicted time
+    /// to arrival of HDV `n` at candidate `l` into `out[n * L + l]`. Allocation-free.
+    fn step(&mut self, obs: &[[f64; HDV_OBS_DIM]], out: &mut [f64]);
+}
+
+/// The paper's LSTM encoder–decoder with its input normalisation.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LstmPredictor {
+    pub layout: Layout,
+    pub params: Vec<f32>,
+    pub norm: Normalisation,
+}
+
+/// Lanes per chunk of the batch-contiguous layout.
+pub const CHUNK_LANES: usize = 32;
+
+/// Lays out trajectories `items` as a chunk (padding lanes and steps with zero mask).
+pub fn build_chunk(norm: &Normalisation, l_count: usize, items: &[&Trajectory], chunk: &mut Chunk<f32>) {
+    let lanes = items.len();
+    let steps = items.iter().map(|t| t.steps()).max().unwrap_or(0);
+    chunk.lanes = lanes;
+    chunk.steps = steps;
+    chunk.x.clear();
+    chunk.x.resize(steps * INPUT * lanes, 0.0);
+    chunk.target.clear();
+    chunk.target.resize(steps * l_count * lanes, 0.0);
+    chunk.mask.clear();
+    chunk.mask.resize(steps * l_count * lanes, 0.0);
+    let scale = norm.target_scale;
+    for (lane, traj) in items.iter().enumerate() {
+        for (t, o) in traj.obs.iter().enumerate() {
+            let x = norm.encode(o);
+            for k in 0..INPUT {
+                chunk.x[(t * INPUT + k) * lanes + lane] = x[k];
+            }
+            for l in 0..l_count {
+                let y = traj.targets[t * l_count + l];
+                if !y.is_nan() {
+                    let idx = (t * l_count + l) * lanes + lane;
+                    chunk.target[idx] = y / scale;
+                    chunk.mask[idx] = 1.0;
+                }
+            }
+        }
+    }
+}
+
+impl LstmPredictor {
+    pub fn num_params(&self) -> usize {
+        self.layout.total
+    }
+
+    /// Predictions for many trajectories at once (chunks in parallel), each `steps x L`.
+    pub fn predict_many(&self, items: &[&Trajectory]) -> Vec<Vec<f32>> {
+        let l_count = self.layout.num_candidates;
+        let per_chunk: Vec<Vec<Vec<f32>>> = items
+            .par_chunks(CHUNK_LANES)
+            .map(|group| {
+                let mut chunk = Chunk::default();
+                build_chunk(&self.norm, l_count, group, &mut chunk);
+                let mut ws = Workspace::default();
+                forward_chunk(&self.params, &self.layout, &chunk, &mut ws);
+                let lanes = chunk.lanes;
+                group
+                    .iter()
+                    .enumerate()
+                    .map(|(lane, traj)| {
+                        let mut out = Vec::with_capacity(traj.steps() * l_count);
+                        for t in 0..traj.steps() {
+                            let y = ws.outputs(t);
+                            for l in 0..l_count {
+                                out.push(y[l * lanes + lane].max(0.0) * self.norm.target_scale);
+                            }
+                        }
+                        out
+                    })
+                    .collect()
+            })
+            .collect();
+        per_chunk.into_iter().flatten().collect()
+    }
+}
+
+impl Predictor for LstmPredictor {
+    fn name(&self) -> &str {
+        "lstm"
+    }
+
+    fn num_candidates(&self) -> usize {
+        self.layout.num_candidates
+    }
+
+    fn predict(&self, trajectory: &Trajectory) -> Vec<f32> {
+        self.predict_many(&[trajectory]).pop().unwrap_or_default()
+    }
+
+    fn predict_dataset(&self, data: &Dataset) -> Result<Vec<Vec<f32>>, PredictError> {
+        if data.num_candidates() != self.num_candidates() {
+            return Err(PredictError::CandidateMismatch {
+                model: self.num_candidates(),
+                data: data.num_candidates(),
+            });
+        }
+        data.validate()?;
+        let items: Vec<&Trajectory> = data.trajectories.iter().collect();
+        Ok(self.predict_many(&items))
+    }
+
+    fn stream(&self) -> Box<dyn PredictorStream + '_> {
+        Box::new(LstmStream::new(self))
+    }
+}
+
+/// Streaming LSTM state for up to [`MAX_HDVS`] HDVs; buffers are sized once.
+#[derive(Debug)]
+pub struct LstmStream<'a> {
+    model: &'a LstmPredictor,
+    lanes: usize,
+    x: Vec<f32>,
+    h: Vec<f32>,
+    c: Vec<f32>,
+    buffers: StepBuffers<f32>,
+}
+
+impl<'a> LstmStream<'a> {
+    pub fn new(model: &'a LstmPredictor) -> Self {
+        let mut s = Self {
+            model,
+            lanes: 0,
+            x: Vec::new(),
+            h: Vec::new(),
+            c: Vec::new(),
+            buffers: StepBuffers::new(0, model.layout.num_candidates),
+        };
+        s.reset(0);
+        s
+    }
+}
+
+impl PredictorStream for LstmStream<'_> {
+    fn reset(&mut self, num_hdvs: usize) {
+        assert!(num_hdvs <= MAX_HDVS, "at most {MAX_HDVS} HDVs");
+        if num_hdvs != self.lanes {
+            self.lanes = num_hdvs;
+            self.x = vec![0.0; INPUT * num_hdvs];
+            self.h = vec![0.0; STATE * num_hdvs];
+            self.c = vec![0.0; STATE * num_hdvs];
+            self.buffers = StepBuffers::new(num_hdvs, self.model.layout.num_candidates);
+        }
+        self.h.fill(0.0);
+        self.c.fill(0.0);
+    }
+
+    fn step(&mut self, obs: &[[f64; HDV_OBS_DIM]], out: &mut [f64]) {
+        let lanes = self.lanes;
+        debug_assert_eq!(obs.len(), lanes);
+        let norm = &self.model.norm;
+        for (lane, o) in obs.iter().enumerate() {
+            let x = norm.encode(&o.map(|v| v as f32));
+            for k in 0..INPUT {
+                self.x[k * lanes + lane] = x[k];
+            }
+        }
+        let m = self.model;
+        forward_step(
+            &m.params,
+            &m.layout,
+            lanes,
+            &self.x,
+            &self.h,
+            &self.c,
+            &mut self.buffers,
+        );
+        self.h.copy_from_slice(&self.buffers.h);
+        self.c.copy_from_slice(&self.buffers.c);
+        let l_count = m.layout.num_candidates;
+        for lane in 0..lanes {
+            for l in 0..l_count {
+                let y = self.buffers.z4[l * lanes + lane].max(0.0);
+                out[lane * l_count + l] = (y * norm.target_scale) as f64;
+            }
+        }
+    }
+}
+
+/// The kinematic baseline: every HDV keeps its current speed, so its time to candidate `l` is
+/// `(p_l - p) / max(v, 0.1 m/s)` (0 once passed).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ConstantVelocityPredictor {
+    pub candidates: Vec<f64>,
+}
+
+/// Speed floor of the constant-velocity predictor, m/s.
+pub const CV_MIN_SPEED: f64 = 0.1;
+
+impl ConstantVelocityPredictor {
+    pub fn new(candidates: Vec<f64>) -> Self {
+        Self { candidates }
+    }
+
+    #[inline]
+    fn time_to(&self, l: usize, p: f64, v: f64) -> f64 {
+        ((self.candidates[l] - p) / v.max(CV_MIN_SPEED)).max(0.0)
+    }
+}
+
+impl Predictor for ConstantVelocityPredictor {
+    fn name(&self) -> &str {
+        "constant-velocity"
+    }
+
+    fn num_candidates(&self) -> usize {
+        self.candidates.len()
+    }
+
+    fn predict(&self, trajectory: &Trajectory) -> Vec<f32> {
+        let mut out = Vec::with_capacity(trajectory.steps() * self.candidates.len());
+        for o in &trajectory.obs {
+            for l in 0..self.candidates.len() {
+                out.push(self.time_to(l, o[2] as f64, o[3] as f64) as f32);
+            }
+        }
+        out
+    }
+
+    fn stream(&self) -> Box<dyn PredictorStream + '_> {
+        Box::new(CvStream(self))
+    }
+}
+
+struct CvStream<'a>(&'a ConstantVelocityPredictor);
+
+impl PredictorStream for CvStream<'_> {
+    fn reset(&mut self, _num_hdvs: usize) {}
+
+    fn step(&mut self, obs: &[[f64; HDV_OBS_DIM]], out: &mut [f64]) {
+        let l_count = self.0.candidates.len();
+        for (n, o) in obs.iter().enumerate() {
+            for l in 0..l_count {
+                out[n * l_count + l] = self.0.time_to(l, o[2], o[3]);
+            }
+        }
+    }
+}
+
+/// Masked mean squared error of predictions against a data set's targets, s².
+pub fn masked_mse(data: &Dataset, predictions: &[Vec<f32>]) -> f64 {
+    let (mut sse, mut count) = (0.0f64, 0usize);
+    for (traj, pred) in data.trajectories.iter().zip(predictions) {
+        for (&y, &p) in traj.targets.iter().zip(pred) {
+            if !y.is_nan() {
+                sse += ((p - y) as f64).powi(2);
+                count += 1;
+            }
+        }
+    }
+    if count == 0 {
+        f64::NAN
+    } else {
+        sse / count as f64
+    }
+}
+
+// ----------------------------------------------------------------------------------------------
+// Model file format.
+
+/// Identifies the model file format.
+pub const MODEL_FORMAT: &str = "confmerge-lstm";
+/// Version of the model file format; bumped on any incompatible change.
+pub const MODEL_FORMAT_VERSION: u32 = 1;
+
+/// The model file: UTF-8 JSON with these fields. `checksum` is the FNV-1a 64-bit hash (hex) of
+/// the little-endian bytes of `params`, so that a corrupted number is caught even when the
+/// JSON still parses.
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ModelFile {
+    format: String,
+    version: u32,
+    num_candidates: usize,
+    architecture: String,
+    normalisation: Normalisation,
+    num_params: usize,
+    params: Vec<f32>,
+    checksum: String,
+}
+
+const ARCHITECTURE: &str = "Linear(8,10)+ReLU,Linear(10,6)+ReLU,LSTMCell(6,6),L x [Linear(6,8)+ReLU,Linear(8,1)+ReLU]";
+
+fn fnv1a(params: &[f32]) -> String {
+    let mut h: u64 = 0xcbf29ce484222325;
+    for p in params {
+        for b in p.to_le_bytes() {
+            h ^= b as u64;
+            h = h.wrapping_mul(0x100000001b3);
+        }
+    }
+    format!("{h:016x}")
+}
+
+impl LstmPredictor {
+    /// Serialises the model (see the format's fields).
+    pub fn to_json(&self) -> String {
+        let file = ModelFile {
+            format: MODEL_FORMAT.into(),
+            version: MODEL_FORMAT_VERSION,
+            num_candidates: self.layout.num_candidates,
+            architecture: ARCHITECTURE.into(),
+            normalisation: self.norm.clone(),
+            num_params: self.params.len(),
+            checksum: fnv1a(&self.params),
+            params: self.params.clone(),
+        };
+        serde_json::to_string(&file).expect("model serialises")
+    }
+
+    /// Parses and checks a model; `origin` names the source in errors.
+    pub fn from_json(text: &str, origin: &str) -> Result<Self, PredictError> {
+        let bad = |reason: String| PredictError::ModelFormat {
+            path: origin.to_string(),
+            reason,
+        };
+        let file: ModelFile = serde_json::from_str(text)
+            .map_err(|e| bad(format!("not a valid model file (truncated or corrupted?): {e}")))?;
+        if file.format != MODEL_FORMAT {
+            return Err(bad(format!("format is `{}`, expected `{MODEL_FORMAT}`", file.format)));
+        }
+        if file.version != MODEL_FORMAT_VERSION {
+            return Err(bad(format!(
+                "format version {} is not supported (expected {MODEL_FORMAT_VERSION})",
+                file.version
+            )));
+        }
+        if file.num_candidates == 0 || file.num_candidates > confmerge_env::MAX_CANDIDATES {
+            return Err(bad(format!("invalid number of candidates {}", file.num_candidates)));
+        }
+        let layout = Layout::new(file.num_candidates);
+        if file.params.len() != layout.total || file.num_params != layout.total {
+            return Err(bad(format!(
+                "expected {} parameters for L = {}, found {}",
+                layout.total,
+                file.num_candidates,
+                file.params.len()
+            )));
+        }
+        if fnv1a(&file.params) != file.checksum {
+            return Err(bad("checksum mismatch: the parameters are corrupted".into()));
+        }
+        let n = &file.normalisation;
+        let finite = file
+            .params
+            .iter()
+            .chain(&n.input_mean)
+            .chain(&n.input_std)
+            .all(|v| v.is_finite());
+        if !finite || n.input_std.iter().any(|&s| s <= 0.0) || n.target_scale.is_nan() || n.target_scale <= 0.0 {
+            return Err(bad("non-finite parameters or invalid normalisation".into()));
+        }
+        Ok(Self {
+            layout,
+            params: file.params,
+            norm: file.normalisation,
+        })
+    }
+
+    /// Writes the model atomically (temporary file, then rename).
+    pub fn save(&self, path: &Path) -> Result<(), PredictError> {
+        confmerge_env::write_atomic(path, self.to_json().as_bytes()).map_err(|source| PredictError::Io {
+            path: path.display().to_string(),
+            source,
+        })
+    }
+
+    pub fn load(path: &Path) -> Result<Self, PredictError> {
+        let text = std::fs::read_to_string(path).map_err(|source| PredictError::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::from_json(&text, &path.display().to_string())
+    }
+}

@@ -1,0 +1,302 @@
+//! Training: masked MSE over every step and candidate, full backpropagation through time over
+//! mini-batches of trajectories, Adam, a validation split and early stopping.
+//!
+//! Deterministic for a given seed on any number of threads: each batch is cut into fixed
+//! chunks of [`CHUNK_LANES`] trajectories whose gradients are computed in parallel and summed in
+//! chunk order.
+
+use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+use confmerge_env::EpisodeRng;
+
+use crate::dataset::{Dataset, Normalisation, Trajectory};
+use crate::error::PredictError;
+use crate::network::{forward_backward_chunk, forward_chunk, init_params, Chunk, Layout, Workspace};
+use crate::predictor::{build_chunk, LstmPredictor, CHUNK_LANES};
+
+/// Training settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    pub max_epochs: usize,
+    pub batch_size: usize,
+    pub learning_rate: f64,
+    /// Stop after this many epochs without a better validation loss.
+    pub patience: usize,
+    /// Fraction of the training trajectories held out for validation.
+    pub validation_fraction: f64,
+    /// Global gradient-norm clip (0 disables).
+    pub grad_clip: f64,
+    pub seed: u64,
+    /// Show a progress bar on stderr.
+    pub progress: bool,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            max_epochs: 60,
+            batch_size: 64,
+            learning_rate: 5e-3,
+            patience: 8,
+            validation_fraction: 0.1,
+            grad_clip: 5.0,
+            seed: 0,
+            progress: true,
+        }
+    }
+}
+
+impl TrainConfig {
+    pub fn validate(&self) -> Result<(), PredictError> {
+        let bad = |field, rule: &str| {
+            Err(PredictError::InvalidTrainConfig {
+                field,
+                rule: rule.to_string(),
+            })
+        };
+        if self.max_epochs == 0 {
+            return bad("max_epochs", "must be >= 1");
+        }
+        if self.batch_size == 0 {
+            return bad("batch_size", "must be >= 1");
+        }
+        if !(self.learning_rate > 0.0 && self.learning_rate.is_finite()) {
+            return bad("learning_rate", "must be a finite number > 0");
+        }
+        if !(0.0..1.0).contains(&self.validation_fraction) {
+            return bad("validation_fraction", "must be in [0, 1)");
+        }
+        if !(self.grad_clip >= 0.0 && self.grad_clip.is_finite()) {
+            return bad("grad_clip", "must be a finite number >= 0");
+        }
+        Ok(())
+    }
+}
+
+/// What training did.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainReport {
+    /// Per epoch: (training MSE, validation MSE), in normalised units.
+    pub epochs: Vec<(f64, f64)>,
+    pub best_epoch: usize,
+    pub best_validation_mse: f64,
+    /// Median wall time of one epoch, s (not deterministic; for reports only).
+    pub median_epoch_seconds: f64,
+}
+
+/// Adam with the usual defaults (beta1 0.9, beta2 0.999, eps 1e-8).
+#[derive(Clone, Debug)]
+pub struct Adam {
+    lr: f64,
+    m: Vec<f64>,
+    v: Vec<f64>,
+    t: i32,
+}
+
+impl Adam {
+    pub fn new(n: usize, lr: f64) -> Self {
+        Self {
+            lr,
+            m: vec![0.0; n],
+            v: vec![0.0; n],
+            t: 0,
+        }
+    }
+
+    pub fn step(&mut self, params: &mut [f32], grad: &[f32]) {
+        let (b1, b2, eps): (f64, f64, f64) = (0.9, 0.999, 1e-8);
+        self.t += 1;
+        let c1 = 1.0 - b1.powi(self.t);
+        let c2 = 1.0 - b2.powi(self.t);
+        for i in 0..params.len() {
+            let g = grad[i] as f64;
+            self.m[i] = b1 * self.m[i] + (1.0 - b1) * g;
+            self.v[i] = b2 * self.v[i] + (1.0 - b2) * g * g;
+            let update = self.lr * (self.m[i] / c1) / ((self.v[i] / c2).sqrt() + eps);
+            params[i] -= update as f32;
+        }
+    }
+}
+
+/// Chunks of a batch: trajectories sorted by length (less padding), cut into lanes.
+fn make_chunks(norm: &Normalisation, l_count: usize, batch: &[&Trajectory]) -> Vec<Chunk<f32>> {
+    let mut sorted: Vec<&Trajectory> = batch.to_vec();
+    sorted.sort_by_key(|t| std::cmp::Reverse(t.steps()));
+    sorted
+        .chunks(CHUNK_LANES)
+        .map(|group| {
+            let mut c = Chunk::default();
+            build_chunk(norm, l_count, group, &mut c);
+            c
+        })
+        .collect()
+}
+
+fn count_targets(chunks: &[Chunk<f32>]) -> f64 {
+    chunks.iter().map(|c| c.mask.iter().sum::<f32>() as f64).sum()
+}
+
+/// Masked mean squared error (normalised units) of `params` on `chunks`.
+pub fn evaluate(params: &[f32], layout: &Layout, chunks: &[Chunk<f32>]) -> f64 {
+    let count = count_targets(chunks);
+    let sse: f64 = chunks
+        .par_iter()
+        .map_init(Workspace::default, |ws, c| forward_chunk(params, layout, c, ws) as f64)
+        .collect::<Vec<_>>()
+        .into_iter()
+        .sum();
+    if count > 0.0 {
+        sse / count
+    } else {
+        f64::NAN
+    }
+}
+
+/// Gradient of the batch's masked MSE; chunks in parallel, summed in chunk order.
+pub fn batch_gradient(params: &[f32], layout: &Layout, chunks: &[Chunk<f32>], grad: &mut [f32]) -> f64 {
+    let count = count_targets(chunks);
+    grad.fill(0.0);
+    if count == 0.0 {
+        return 0.0;
+    }
+    let scale = (1.0 / count) as f32;
+    let parts: Vec<(Vec<f32>, f64)> = chunks
+        .par_iter()
+        .map_init(Workspace::default, |ws, c| {
+            let mut g = vec![0.0f32; layout.total];
+            let sse = forward_backward_chunk(params, layout, c, ws, &mut g, scale);
+            (g, sse as f64)
+        })
+        .collect();
+    let mut sse = 0.0;
+    for (g, s) in parts {
+        for (a, b) in grad.iter_mut().zip(&g) {
+            *a += b;
+        }
+        sse += s;
+    }
+    sse / count
+}
+
+/// Trains the paper's network on `data` (normalisation fitted on it).
+pub fn train(data: &Dataset, cfg: &TrainConfig) -> Result<(LstmPredictor, TrainReport), PredictError> {
+    cfg.validate()?;
+    data.validate()?;
+    let l_count = data.num_candidates();
+    let layout = Layout::new(l_count);
+    let mut rng = EpisodeRng::new(cfg.seed, 0);
+    // Validation split by trajectory.
+    let mut order: Vec<usize> = (0..data.len()).collect();
+    shuffle(&mut order, &mut rng);
+    let n_val = ((data.len() as f64) * cfg.validation_fraction).round() as usize;
+    let n_val = n_val.min(data.len().saturating_sub(1));
+    let (val_idx, train_idx) = order.split_at(n_val);
+    let train_set: Vec<&Trajectory> = train_idx.iter().map(|&i| &data.trajectories[i]).collect();
+    let val_set: Vec<&Trajectory> = val_idx.iter().map(|&i| &data.trajectories[i]).collect();
+    let norm = Normalisation::fit(&data.subset(train_idx))?;
+    let val_chunks = make_chunks(&norm, l_count, &val_set);
+
+    let mut params = init_params(&layout, || rng.uniform());
+    let mut adam = Adam::new(layout.total, cfg.learning_rate);
+    let mut grad = vec![0.0f32; layout.total];
+    let mut best = (f64::INFINITY, 0usize, params.clone());
+    let mut epochs = Vec::new();
+    let mut epoch_seconds = Vec::new();
+    let bar = if cfg.progress {
+        let b = ProgressBar::new(cfg.max_epochs as u64);
+        b.set_style(
+            ProgressStyle::with_template("train {bar:30} epoch {pos}/{len} {msg} [{elapsed}]").expect("valid template"),
+        );
+        b
+    } else {
+        ProgressBar::hidden()
+    };
+    let mut batch_order: Vec<usize> = (0..train_set.len()).collect();
+    for epoch in 0..cfg.max_epochs {
+        let start = Instant::now();
+        shuffle(&mut batch_order, &mut rng);
+        let (mut sse_sum, mut batches) = (0.0, 0usize);
+        for batch_idx in batch_order.chunks(cfg.batch_size) {
+            let batch: Vec<&Trajectory> = batch_idx.iter().map(|&i| train_set[i]).collect();
+            let chunks = make_chunks(&norm, l_count, &batch);
+            let loss = batch_gradient(&params, &layout, &chunks, &mut grad);
+            clip(&mut grad, cfg.grad_clip);
+            adam.step(&mut params, &grad);
+            sse_sum += loss;
+            batches += 1;
+        }
+        let train_loss = sse_sum / batches.max(1) as f64;
+        let val_loss = if val_chunks.is_empty() {
+            train_loss
+        } else {
+            evaluate(&params, &layout, &val_chunks)
+        };
+        epoch_seconds.push(start.elapsed().as_secs_f64());
+        epochs.push((train_loss, val_loss));
+        if val_loss < best.0 {
+            best = (val_loss, epoch, params.clone());
+        }
+        bar.set_message(format!("train {train_loss:.4} val {val_loss:.4} best {:.4}", best.0));
+        bar.inc(1);
+        if epoch - best.1 >= cfg.patience {
+            break;
+        }
+    }
+    bar.finish_and_clear();
+    epoch_seconds.sort_by(f64::total_cmp);
+    let report = TrainReport {
+        best_epoch: best.1,
+        best_validation_mse: best.0,
+        median_epoch_seconds: epoch_seconds[epoch_seconds.len() / 2],
+        epochs,
+    };
+    Ok((
+        LstmPredictor {
+            layout,
+            params: best.2,
+            norm,
+        },
+        report,
+    ))
+}
+
+/// Runs one epoch over `data` with fixed settings and returns its wall time (benchmarks).
+pub fn time_one_epoch(data: &Dataset, batch_size: usize) -> Result<f64, PredictError> {
+    let layout = Layout::new(data.num_candidates());
+    let norm = Normalisation::fit(data)?;
+    let mut rng = EpisodeRng::new(0, 0);
+    let mut params = init_params(&layout, || rng.uniform());
+    let mut adam = Adam::new(layout.total, 1e-3);
+    let mut grad = vec![0.0f32; layout.total];
+    let items: Vec<&Trajectory> = data.trajectories.iter().collect();
+    let start = Instant::now();
+    for batch in items.chunks(batch_size) {
+        let chunks = make_chunks(&norm, data.num_candidates(), batch);
+        batch_gradient(&params, &layout, &chunks, &mut grad);
+        adam.step(&mut params, &grad);
+    }
+    Ok(start.elapsed().as_secs_f64())
+}
+
+fn clip(grad: &mut [f32], max_norm: f64) {
+    if max_norm <= 0.0 {
+        return;
+    }
+    let norm = grad.iter().map(|&g| (g as f64).powi(2)).sum::<f64>().sqrt();
+    if norm > max_norm {
+        let s = (max_norm / norm) as f32;
+        grad.iter_mut().for_each(|g| *g *= s);
+    }
+}
+
+/// Fisher–Yates shuffle from a seeded stream.
+pub fn shuffle<T>(items: &mut [T], rng: &mut EpisodeRng) {
+    for i in (1..items.len()).rev() {
+        let j = rng.int_inclusive(0, i);
+        items.swap(i, j);
+    }
+}

@@ -1,0 +1,91 @@
+//! Finite-difference check of the hand-written backward pass, for every parameter tensor.
+
+use confmerge_predict::network::{forward_backward_chunk, forward_chunk, init_params, Chunk, Layout, Workspace, INPUT};
+
+fn test_chunk(lanes: usize, steps: usize, l_count: usize, seed: u64) -> Chunk<f64> {
+    let mut rng = confmerge_env::EpisodeRng::new(seed, 9);
+    let mut c = Chunk {
+        lanes,
+        steps,
+        x: (0..steps * INPUT * lanes).map(|_| rng.normal()).collect(),
+        target: (0..steps * l_count * lanes).map(|_| rng.range(0.0, 2.0)).collect(),
+        mask: (0..steps * l_count * lanes)
+            .map(|_| if rng.bernoulli(0.7) { 1.0 } else { 0.0 })
+            .collect(),
+    };
+    // Every lane ends masked for its last step, like padding.
+    for l in 0..l_count {
+        c.mask[((steps - 1) * l_count + l) * lanes] = 0.0;
+    }
+    c
+}
+
+#[test]
+fn backward_matches_central_differences_for_every_tensor() {
+    let l_count = 3;
+    let layout = Layout::new(l_count);
+    let mut rng = confmerge_env::EpisodeRng::new(1, 0);
+    let params32 = init_params(&layout, || rng.uniform());
+    // Positive head biases keep the final ReLUs active so that every head gets a gradient.
+    let mut params: Vec<f64> = params32.iter().map(|&v| v as f64).collect();
+    for l in 0..l_count {
+        params[layout.head(l).3] = 0.5;
+        for m in 0..8 {
+            params[layout.head(l).1 + m] = 0.3;
+        }
+    }
+    let chunk = test_chunk(5, 7, l_count, 3);
+    let mut ws = Workspace::default();
+    let mut grad = vec![0.0; layout.total];
+    forward_backward_chunk(&params, &layout, &chunk, &mut ws, &mut grad, 1.0);
+    let h = 1e-6;
+    for spec in layout.tensors() {
+        let mut worst: f64 = 0.0;
+        for i in spec.offset..spec.offset + spec.rows * spec.cols {
+            let mut p = params.clone();
+            p[i] += h;
+            let up = forward_chunk(&p, &layout, &chunk, &mut ws);
+            p[i] -= 2.0 * h;
+            let down = forward_chunk(&p, &layout, &chunk, &mut ws);
+            let numeric = (up - down) / (2.0 * h);
+            let err = (numeric - grad[i]).abs() / (1e-6 + numeric.abs().max(grad[i].abs()));
+            if numeric.abs().max(grad[i].abs()) > 1e-7 {
+                worst = worst.max(err);
+            }
+        }
+        assert!(worst < 1e-4, "{}: worst relative error {worst:e}", spec.name);
+    }
+    assert!(grad.iter().any(|&g| g != 0.0));
+}
+
+#[test]
+fn chunk_gradient_is_the_sum_of_lane_gradients() {
+    // Lanes are independent: the gradient of a chunk equals the sum over one-lane chunks.
+    let l_count = 2;
+    let layout = Layout::new(l_count);
+    let mut rng = confmerge_env::EpisodeRng::new(2, 0);
+    let params: Vec<f64> = init_params(&layout, || rng.uniform())
+        .iter()
+        .map(|&v| v as f64)
+        .collect();
+    let chunk = test_chunk(3, 4, l_count, 5);
+    let mut ws = Workspace::default();
+    let mut full = vec![0.0; layout.total];
+    forward_backward_chunk(&params, &layout, &chunk, &mut ws, &mut full, 1.0);
+    let mut summed = vec![0.0; layout.total];
+    for lane in 0..3 {
+        let pick =
+            |v: &[f64], dim: usize| -> Vec<f64> { (0..chunk.steps * dim).map(|k| v[k * chunk.lanes + lane]).collect() };
+        let one = Chunk {
+            lanes: 1,
+            steps: chunk.steps,
+            x: pick(&chunk.x, INPUT),
+            target: pick(&chunk.target, l_count),
+            mask: pick(&chunk.mask, l_count),
+        };
+        forward_backward_chunk(&params, &layout, &one, &mut Workspace::default(), &mut summed, 1.0);
+    }
+    for (a, b) in full.iter().zip(&summed) {
+        assert!((a - b).abs() < 1e-10 * (1.0 + a.abs()));
+    }
+}

@@ -1,0 +1,186 @@
+//! Training, streaming, persistence and bad input of the predictors.
+
+use confmerge_env::ScenarioConfig;
+use confmerge_predict::*;
+
+fn small_splits() -> SimulatedSplits {
+    let sizes = SplitSizes {
+        train: 300,
+        calibration: 40,
+        test: 40,
+        seed: 5,
+    };
+    collect_splits(&ScenarioConfig::default(), &sizes).unwrap()
+}
+
+fn quick_train(data: &Dataset) -> LstmPredictor {
+    let cfg = TrainConfig {
+        max_epochs: 6,
+        progress: false,
+        ..TrainConfig::default()
+    };
+    train(data, &cfg).unwrap().0
+}
+
+#[test]
+fn splits_have_requested_sizes_masks_and_disjoint_episodes() {
+    let s = small_splits();
+    assert_eq!(s.train.len(), 300);
+    assert_eq!(s.calibration.len(), 40);
+    assert_eq!(s.test.len(), 40);
+    let train_eps: std::collections::HashSet<u64> = s.train.trajectories.iter().map(|t| t.source).collect();
+    assert!(s
+        .calibration
+        .trajectories
+        .iter()
+        .all(|t| !train_eps.contains(&t.source)));
+    for t in &s.train.trajectories {
+        t.validate(0, 10).unwrap();
+        // Once a candidate is masked (passed), it stays masked.
+        for l in 0..10 {
+            let col: Vec<bool> = (0..t.steps()).map(|k| t.targets[k * 10 + l].is_nan()).collect();
+            if let Some(first) = col.iter().position(|&m| m) {
+                assert!(col[first..].iter().all(|&m| m), "mask reopens");
+            }
+        }
+        // Unmasked time-to-arrival decreases by dt per step.
+        for k in 1..t.steps() {
+            for l in 0..10 {
+                let (a, b) = (t.targets[(k - 1) * 10 + l], t.targets[k * 10 + l]);
+                if !a.is_nan() && !b.is_nan() {
+                    assert!((a - b - 0.1).abs() < 1e-4);
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn training_is_deterministic_and_reduces_the_loss() {
+    let s = small_splits();
+    let cfg = TrainConfig {
+        max_epochs: 4,
+        patience: 10,
+        progress: false,
+        ..TrainConfig::default()
+    };
+    let (a, ra) = train(&s.train, &cfg).unwrap();
+    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+    let (b, _) = one.install(|| train(&s.train, &cfg)).unwrap();
+    assert_eq!(a.params, b.params, "training must not depend on the thread count");
+    let first = ra.epochs[0].1;
+    assert!(ra.best_validation_mse < first, "{:?}", ra.epochs);
+}
+
+#[test]
+fn streaming_matches_batch_prediction() {
+    let s = small_splits();
+    let model = quick_train(&s.train);
+    let items: Vec<&Trajectory> = s.test.trajectories.iter().take(3).collect();
+    let batch = model.predict_many(&items);
+    let steps = items.iter().map(|t| t.steps()).min().unwrap();
+    let mut stream = model.stream();
+    stream.reset(3);
+    let mut out = vec![0.0; 3 * 10];
+    for k in 0..steps {
+        let obs: Vec<[f64; 8]> = items.iter().map(|t| t.obs[k].map(|v| v as f64)).collect();
+        stream.step(&obs, &mut out);
+        for (n, pred) in batch.iter().enumerate() {
+            for l in 0..10 {
+                let (a, b) = (out[n * 10 + l], pred[k * 10 + l] as f64);
+                assert!(
+                    (a - b).abs() < 1e-4 * (1.0 + b.abs()),
+                    "step {k} hdv {n} l {l}: {a} vs {b}"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn constant_velocity_predicts_distance_over_speed() {
+    let cv = ConstantVelocityPredictor::new(vec![100.0, 120.0]);
+    let t = Trajectory::from_flat(&[0.0, 0.0, 60.0, 20.0, 0.0, 0.0, 0.0, 0.0], 8, vec![0.0, 0.0]).unwrap();
+    let p = cv.predict(&t);
+    assert_eq!(p, vec![2.0, 3.0]);
+}
+
+#[test]
+fn save_load_roundtrip_and_corruption_errors() {
+    let s = small_splits();
+    let model = quick_train(&s.train);
+    let dir = std::env::temp_dir().join(format!("confmerge-model-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("model.json");
+    model.save(&path).unwrap();
+    let loaded = LstmPredictor::load(&path).unwrap();
+    assert_eq!(loaded, model);
+
+    let text = std::fs::read_to_string(&path).unwrap();
+    let truncated = &text[..text.len() / 2];
+    let err = LstmPredictor::from_json(truncated, "t").unwrap_err().to_string();
+    assert!(err.contains("truncated or corrupted"), "{err}");
+    // Change one digit of the parameters: still valid JSON, caught by the checksum.
+    let at = text.find("\"params\":[").unwrap() + 12;
+    let mut bytes = text.into_bytes();
+    let pos = (at..bytes.len())
+        .find(|&i| bytes[i].is_ascii_digit() && bytes[i] != b'7')
+        .unwrap();
+    bytes[pos] = b'7';
+    let err = LstmPredictor::from_json(std::str::from_utf8(&bytes).unwrap(), "c")
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("checksum"), "{err}");
+    let err = LstmPredictor::load(&dir.join("missing.json")).unwrap_err();
+    assert!(matches!(err, PredictError::Io { .. }));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn bad_input_gives_typed_errors() {
+    assert!(matches!(
+        Trajectory::from_flat(&[0.0; 14], 7, vec![]),
+        Err(PredictError::WrongInputWidth { expected: 8, got: 7 })
+    ));
+    let mut s = small_splits();
+    s.train.trajectories[3].obs[2][5] = f32::NAN;
+    let err = train(
+        &s.train,
+        &TrainConfig {
+            progress: false,
+            ..TrainConfig::default()
+        },
+    )
+    .unwrap_err();
+    assert!(
+        matches!(
+            err,
+            PredictError::NonFiniteObservation {
+                trajectory: 3,
+                step: 2,
+                feature: 5,
+                ..
+            }
+        ),
+        "{err}"
+    );
+    let empty = Dataset {
+        candidates: vec![1.0],
+        dt: 0.1,
+        trajectories: vec![],
+    };
+    assert!(matches!(
+        train(&empty, &TrainConfig::default()),
+        Err(PredictError::EmptyDataset(_))
+    ));
+    let model = quick_train(&small_splits().train);
+    let other = Dataset {
+        candidates: vec![1.0, 2.0],
+        dt: 0.1,
+        trajectories: vec![],
+    };
+    assert!(matches!(
+        model.predict_dataset(&other),
+        Err(PredictError::CandidateMismatch { model: 10, data: 2 })
+    ));
+}
