@@ -16,8 +16,8 @@ pub trait Predictor: Send + Sync {
     fn num_candidates(&self) -> usize;
     /// Time-to-arrival predictions for every step of a recorded trajectory, `steps x L`.
     fn predict(&self, trajectory: &Trajectory) -> Vec<f32>;
-    /// A fresh streaming state for one episode.
-    fn stream(&self) -> Box<dyn PredictorStream + '_>;
+    /// A fresh streaming state for one episode (owns what it needs, so a policy can keep it).
+    fn stream(&self) -> Box<dyn PredictorStream>;
 
     /// Batch API: predictions for every trajectory of a data set, in parallel.
     fn predict_dataset(&self, data: &Dataset) -> Result<Vec<Vec<f32>>, PredictError> {
@@ -144,15 +144,15 @@ impl Predictor for LstmPredictor {
         Ok(self.predict_many(&items))
     }
 
-    fn stream(&self) -> Box<dyn PredictorStream + '_> {
-        Box::new(LstmStream::new(self))
+    fn stream(&self) -> Box<dyn PredictorStream> {
+        Box::new(LstmStream::new(std::sync::Arc::new(self.clone())))
     }
 }
 
 /// Streaming LSTM state for up to [`MAX_HDVS`] HDVs; buffers are sized once.
 #[derive(Debug)]
-pub struct LstmStream<'a> {
-    model: &'a LstmPredictor,
+pub struct LstmStream {
+    model: std::sync::Arc<LstmPredictor>,
     lanes: usize,
     x: Vec<f32>,
     h: Vec<f32>,
@@ -160,22 +160,23 @@ pub struct LstmStream<'a> {
     buffers: StepBuffers<f32>,
 }
 
-impl<'a> LstmStream<'a> {
-    pub fn new(model: &'a LstmPredictor) -> Self {
+impl LstmStream {
+    pub fn new(model: std::sync::Arc<LstmPredictor>) -> Self {
+        let l_count = model.layout.num_candidates;
         let mut s = Self {
             model,
             lanes: 0,
             x: Vec::new(),
             h: Vec::new(),
             c: Vec::new(),
-            buffers: StepBuffers::new(0, model.layout.num_candidates),
+            buffers: StepBuffers::new(0, l_count),
         };
         s.reset(0);
         s
     }
 }
 
-impl PredictorStream for LstmStream<'_> {
+impl PredictorStream for LstmStream {
     fn reset(&mut self, num_hdvs: usize) {
         assert!(num_hdvs <= MAX_HDVS, "at most {MAX_HDVS} HDVs");
         if num_hdvs != self.lanes {
@@ -199,7 +200,7 @@ impl PredictorStream for LstmStream<'_> {
                 self.x[k * lanes + lane] = x[k];
             }
         }
-        let m = self.model;
+        let m = &*self.model;
         forward_step(
             &m.params,
             &m.layout,
@@ -261,14 +262,14 @@ impl Predictor for ConstantVelocityPredictor {
         out
     }
 
-    fn stream(&self) -> Box<dyn PredictorStream + '_> {
-        Box::new(CvStream(self))
+    fn stream(&self) -> Box<dyn PredictorStream> {
+        Box::new(CvStream(self.clone()))
     }
 }
 
-struct CvStream<'a>(&'a ConstantVelocityPredictor);
+struct CvStream(ConstantVelocityPredictor);
 
-impl PredictorStream for CvStream<'_> {
+impl PredictorStream for CvStream {
     fn reset(&mut self, _num_hdvs: usize) {}
 
     fn step(&mut self, obs: &[[f64; HDV_OBS_DIM]], out: &mut [f64]) {

@@ -1,0 +1,403 @@
+//! Uncertainty bounds `C^l(t)` per time index and candidate (paper §IV): split conformal,
+//! Gaussian and none, all from the same calibration scores.
+
+use serde::Serialize;
+use thiserror::Error;
+
+use confmerge_predict::Dataset;
+
+#[derive(Clone, Debug, Error, PartialEq)]
+pub enum BoundError {
+    #[error("eps must lie in (0, 1), got {0}")]
+    InvalidEps(f64),
+    #[error("calibration predictions do not match the data set: {0}")]
+    Shape(String),
+}
+
+/// Checks `eps` and returns it.
+pub fn check_eps(eps: f64) -> Result<f64, BoundError> {
+    if eps.is_finite() && eps > 0.0 && eps < 1.0 {
+        Ok(eps)
+    } else {
+        Err(BoundError::InvalidEps(eps))
+    }
+}
+
+/// `eps` as the exact decimal fraction `num / 10^digits` a user wrote (the shortest decimal that
+/// round-trips to the same `f64`), so that `0.1` means one tenth, not `0.1000000000000000055…`.
+fn decimal_fraction(eps: f64) -> (u128, u128) {
+    let text = format!("{eps}");
+    let (int_part, frac_part) = text.split_once('.').unwrap_or((&text, ""));
+    debug_assert_eq!(int_part, "0");
+    let digits = frac_part.len() as u32;
+    let num: u128 = if frac_part.is_empty() {
+        0
+    } else {
+        frac_part.parse().expect("digits")
+    };
+    (num, 10u128.pow(digits))
+}
+
+/// The conformal rank `q = ceil((K + 1)(1 - eps))`, computed in exact integer arithmetic.
+/// `None` when `q > K` (the bound is `+inf`; it is never clamped to the largest score).
+pub fn conformal_rank(k: usize, eps: f64) -> Result<Option<usize>, BoundError> {
+    let eps = check_eps(eps)?;
+    let (num, den) = decimal_fraction(eps);
+    let total = (k as u128 + 1) * (den - num);
+    let q = total.div_ceil(den) as usize;
+    Ok((q <= k).then_some(q))
+}
+
+/// The split-conformal bound from nonconformity scores: the `q`-th smallest, or `+inf`.
+pub fn conformal_bound(scores: &[f64], eps: f64) -> Result<f64, BoundError> {
+    match conformal_rank(scores.len(), eps)? {
+        None => Ok(f64::INFINITY),
+        Some(q) => {
+            let mut s: Vec<f64> = scores.to_vec();
+            let (_, kth, _) = s.select_nth_unstable_by(q - 1, f64::total_cmp);
+            Ok(*kth)
+        }
+    }
+}
+
+/// Standard normal quantile (Acklam's rational approximation; relative error below 1.2e-9).
+pub fn normal_quantile(p: f64) -> f64 {
+    assert!(p > 0.0 && p < 1.0, "normal_quantile needs p in (0, 1)");
+    const A: [f64; 6] = [
+        -3.969683028665376e1,
+        2.209460984245205e2,
+        -2.759285104469687e2,
+        1.383577518672690e2,
+        -3.066479806614716e1,
+        2.506628277459239,
+    ];
+    const B: [f64; 5] = [
+        -5.447609879822406e1,
+        1.615858368580409e2,
+        -1.556989798598866e2,
+        6.680131188771972e1,
+        -1.328068155288572e1,
+    ];
+    const C: [f64; 6] = [
+        -7.784894002430293e-3,
+        -3.223964580411365e-1,
+        -2.400758277161838,
+        -2.549732539343734,
+        4.374664141464968,
+        2.938163982698783,
+    ];
+    const D: [f64; 4] = [
+        7.784695709041462e-3,
+        3.224671290700398e-1,
+        2.445134137142996,
+        3.754408661907416,
+    ];
+    if p < 0.02425 {
+        let q = (-2.0 * p.ln()).sqrt();
+        (((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5])
+            / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
+    } else if p > 1.0 - 0.02425 {
+        let q = (-2.0 * (1.0 - p).ln()).sqrt();
+        -(((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5])
+            / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
+    } else {
+        let q = p - 0.5;
+        let r = q * q;
+        (((((A[0] * r + A[1]) * r + A[2]) * r + A[3]) * r + A[4]) * r + A[5]) * q
+            / (((((B[0] * r + B[1]) * r + B[2]) * r + B[3]) * r + B[4]) * r + 1.0)
+    }
+}
+
+/// Sorted nonconformity scores `|tau - mu|` per cell `(t, l)` of the calibration data.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct CalibrationTable {
+    pub steps: usize,
+    pub num_candidates: usize,
+    /// Ascending scores of cell `t * L + l`.
+    pub scores: Vec<Vec<f64>>,
+}
+
+impl CalibrationTable {
+    /// Scores of `predictions` (time to arrival, `steps x L` per trajectory) against the data's
+    /// targets; masked targets are left out, so cell `(t, l)` holds `K_t^l` scores.
+    pub fn from_predictions(data: &Dataset, predictions: &[Vec<f32>]) -> Result<Self, BoundError> {
+        if predictions.len() != data.len() {
+            return Err(BoundError::Shape(format!(
+                "{} predictions for {} trajectories",
+                predictions.len(),
+                data.len()
+            )));
+        }
+        let l_count = data.num_candidates();
+        let steps = data.max_steps();
+        let mut scores = vec![Vec::new(); steps * l_count];
+        for (traj, pred) in data.trajectories.iter().zip(predictions) {
+            if pred.len() != traj.targets.len() {
+                return Err(BoundError::Shape(format!(
+                    "prediction of {} values for {} targets",
+                    pred.len(),
+                    traj.targets.len()
+                )));
+            }
+            for (cell, (&y, &mu)) in traj.targets.iter().zip(pred).enumerate() {
+                if !y.is_nan() {
+                    scores[cell].push((y - mu).abs() as f64);
+                }
+            }
+        }
+        for s in &mut scores {
+            s.sort_by(f64::total_cmp);
+        }
+        Ok(Self {
+            steps,
+            num_candidates: l_count,
+            scores,
+        })
+    }
+
+    /// `K_t^l`; 0 beyond the table.
+    pub fn count(&self, t: usize, l: usize) -> usize {
+        if t < self.steps {
+            self.scores[t * self.num_candidates + l].len()
+        } else {
+            0
+        }
+    }
+}
+
+/// Which bound.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub enum BoundKind {
+    /// Split conformal at miscoverage `eps`.
+    Conformal { eps: f64 },
+    /// `z_{1-eps/2}` times the root-mean-square residual of the cell.
+    Gaussian { eps: f64 },
+    /// `C = 0`.
+    None,
+}
+
+impl BoundKind {
+    pub fn label(&self) -> String {
+        match self {
+            BoundKind::Conformal { .. } => "conformal".into(),
+            BoundKind::Gaussian { .. } => "gaussian".into(),
+            BoundKind::None => "none".into(),
+        }
+    }
+
+    pub fn eps(&self) -> Option<f64> {
+        match self {
+            BoundKind::Conformal { eps } | BoundKind::Gaussian { eps } => Some(*eps),
+            BoundKind::None => None,
+        }
+    }
+}
+
+/// Uncertainty margin `C^l(t)` for time index `t` and candidate `l`.
+pub trait UncertaintyBound: Send + Sync {
+    fn margin(&self, t: usize, l: usize) -> f64;
+}
+
+/// A bound evaluated for every cell of a calibration table: a lookup at run time.
+///
+/// Conservative edges: a time index beyond the table, or a cell with fewer scores than the
+/// bound needs (`q > K` for conformal, `K < 2` for Gaussian), gives `+inf`: the planner then
+/// keeps clear of the HDV altogether. `None` is 0 everywhere.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct BoundTable {
+    pub kind: BoundKind,
+    pub steps: usize,
+    pub num_candidates: usize,
+    pub values: Vec<f64>,
+}
+
+impl BoundTable {
+    pub fn new(kind: BoundKind, table: &CalibrationTable) -> Result<Self, BoundError> {
+        let values = match kind {
+            BoundKind::Conformal { eps } => {
+                check_eps(eps)?;
+                table
+                    .scores
+                    .iter()
+                    .map(|s| conformal_rank(s.len(), eps).map(|q| q.map_or(f64::INFINITY, |q| s[q - 1])))
+                    .collect::<Result<Vec<_>, _>>()?
+            }
+            BoundKind::Gaussian { eps } => {
+                check_eps(eps)?;
+                let z = normal_quantile(1.0 - eps / 2.0);
+                table
+                    .scores
+                    .iter()
+                    .map(|s| {
+                        if s.len() < 2 {
+                            f64::INFINITY
+                        } else {
+                            z * (s.iter().map(|r| r * r).sum::<f64>() / s.len() as f64).sqrt()
+                        }
+                    })
+                    .collect()
+            }
+            BoundKind::None => vec![0.0; table.scores.len()],
+        };
+        Ok(Self {
+            kind,
+            steps: table.steps,
+            num_candidates: table.num_candidates,
+            values,
+        })
+    }
+}
+
+impl UncertaintyBound for BoundTable {
+    #[inline]
+    fn margin(&self, t: usize, l: usize) -> f64 {
+        if matches!(self.kind, BoundKind::None) {
+            0.0
+        } else if t < self.steps {
+            self.values[t * self.num_candidates + l]
+        } else {
+            f64::INFINITY
+        }
+    }
+}
+
+/// Open-loop coverage of a bound on test trajectories.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Coverage {
+    /// Covered and total `(trajectory, t, l)` cells.
+    pub covered: usize,
+    pub total: usize,
+    /// Per time index: (covered, total).
+    pub per_step: Vec<(usize, usize)>,
+    /// Per candidate: (covered, total).
+    pub per_candidate: Vec<(usize, usize)>,
+    /// Mean width `2C` over the finite cells, s, and the number of infinite ones.
+    pub mean_width: f64,
+    pub infinite_cells: usize,
+}
+
+impl Coverage {
+    pub fn rate(&self) -> f64 {
+        self.covered as f64 / self.total.max(1) as f64
+    }
+}
+
+/// Fraction of test cells whose true time to arrival lies in `[mu - C, mu + C]`.
+pub fn coverage(data: &Dataset, predictions: &[Vec<f32>], bound: &dyn UncertaintyBound) -> Coverage {
+    let l_count = data.num_candidates();
+    let steps = data.max_steps();
+    let mut per_step = vec![(0, 0); steps];
+    let mut per_candidate = vec![(0, 0); l_count];
+    let (mut covered, mut total, mut width_sum, mut finite, mut infinite) = (0, 0, 0.0, 0usize, 0);
+    for (traj, pred) in data.trajectories.iter().zip(predictions) {
+        for t in 0..traj.steps() {
+            for l in 0..l_count {
+                let y = traj.targets[t * l_count + l];
+                if y.is_nan() {
+                    continue;
+                }
+                let c = bound.margin(t, l);
+                let inside = ((y - pred[t * l_count + l]) as f64).abs() <= c;
+                total += 1;
+                covered += inside as usize;
+                per_step[t].1 += 1;
+                per_step[t].0 += inside as usize;
+                per_candidate[l].1 += 1;
+                per_candidate[l].0 += inside as usize;
+                if c.is_finite() {
+                    width_sum += 2.0 * c;
+                    finite += 1;
+                } else {
+                    infinite += 1;
+                }
+            }
+        }
+    }
+    Coverage {
+        covered,
+        total,
+        per_step,
+        per_candidate,
+        mean_width: if finite > 0 {
+            width_sum / finite as f64
+        } else {
+            f64::INFINITY
+        },
+        infinite_cells: infinite,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rank_edge_cases_of_the_issue() {
+        // K = 9, eps = 0.1: q = ceil(10 * 0.9) = 9 = K, the largest score.
+        assert_eq!(conformal_rank(9, 0.1).unwrap(), Some(9));
+        // K = 8: q = ceil(9 * 0.9) = ceil(8.1) = 9 > 8: +inf.
+        assert_eq!(conformal_rank(8, 0.1).unwrap(), None);
+        let scores: Vec<f64> = (1..=9).map(|i| i as f64).collect();
+        assert_eq!(conformal_bound(&scores, 0.1).unwrap(), 9.0);
+        assert_eq!(conformal_bound(&scores[..8], 0.1).unwrap(), f64::INFINITY);
+        assert_eq!(conformal_bound(&[], 0.1).unwrap(), f64::INFINITY);
+    }
+
+    #[test]
+    fn exact_rank_where_floating_point_fails() {
+        // (K+1)(1-eps) is an integer in exact arithmetic; floating point rounds it up.
+        for (k, eps, q) in [
+            (9usize, 0.1, 9usize),
+            (19, 0.05, 19),
+            (99, 0.01, 99),
+            (499, 0.1, 450),
+            (999, 0.3, 700),
+        ] {
+            assert_eq!(conformal_rank(k, eps).unwrap(), Some(q), "K {k} eps {eps}");
+        }
+        assert_eq!(conformal_rank(500, 0.1).unwrap(), Some(451));
+    }
+
+    #[test]
+    fn ties_and_order() {
+        assert_eq!(
+            conformal_bound(&[3.0, 1.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 5.0], 0.5).unwrap(),
+            2.0
+        );
+        assert_eq!(conformal_bound(&[2.0; 19], 0.05).unwrap(), 2.0);
+    }
+
+    #[test]
+    fn eps_outside_unit_interval_is_a_typed_error() {
+        for eps in [0.0, 1.0, -0.1, 1.5, f64::NAN] {
+            assert!(matches!(conformal_rank(10, eps), Err(BoundError::InvalidEps(_))));
+        }
+    }
+
+    #[test]
+    fn normal_quantile_known_values() {
+        assert!((normal_quantile(0.975) - 1.959963984540054).abs() < 1e-8);
+        assert!((normal_quantile(0.95) - 1.6448536269514722).abs() < 1e-8);
+        assert!((normal_quantile(0.995) - 2.5758293035489).abs() < 1e-8);
+        assert!((normal_quantile(0.5)).abs() < 1e-12);
+        assert!((normal_quantile(0.001) + 3.090232306167813).abs() < 1e-8);
+    }
+
+    #[test]
+    fn all_masked_cells_give_infinite_bounds() {
+        let table = CalibrationTable {
+            steps: 1,
+            num_candidates: 2,
+            scores: vec![vec![], vec![1.0, 2.0, 3.0]],
+        };
+        let c = BoundTable::new(BoundKind::Conformal { eps: 0.5 }, &table).unwrap();
+        assert_eq!(c.margin(0, 0), f64::INFINITY);
+        assert_eq!(c.margin(0, 1), 2.0);
+        assert_eq!(c.margin(5, 1), f64::INFINITY, "beyond the table is conservative");
+        let g = BoundTable::new(BoundKind::Gaussian { eps: 0.1 }, &table).unwrap();
+        assert_eq!(g.margin(0, 0), f64::INFINITY);
+        assert!((g.margin(0, 1) - 1.6448536269514722 * (14.0f64 / 3.0).sqrt()).abs() < 1e-7);
+        let n = BoundTable::new(BoundKind::None, &table).unwrap();
+        assert_eq!(n.margin(9, 0), 0.0);
+    }
+}

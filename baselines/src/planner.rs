@@ -1,0 +1,410 @@
+//! The safe merging planner (paper Problem 2): the smallest merge time `T_m` on the `dt` grid
+//! and its candidate `l` such that the energy-optimal cubic of eq. (6) through the boundary
+//! conditions (7)–(8) satisfies the limits (2)–(3) over the whole horizon and the surrogate
+//! headway constraint (13) `|mu_n^l - T_m| >= delta + C_n^l` holds for every HDV.
+//!
+//! Allocation-free: all scratch lives in fixed-size arrays on the stack.
+
+use serde::Serialize;
+use thiserror::Error;
+
+use confmerge_env::{ScenarioConfig, MAX_CANDIDATES, MAX_HDVS};
+
+#[derive(Clone, Debug, Error, PartialEq)]
+pub enum PlanError {
+    #[error("no merge candidates given")]
+    NoCandidates,
+    #[error("too many HDVs ({0}; at most {MAX_HDVS}) or candidates (at most {MAX_CANDIDATES})")]
+    TooLarge(usize),
+    #[error("arrival time of HDV {hdv} at candidate {candidate} is NaN")]
+    NanArrival { hdv: usize, candidate: usize },
+    #[error("margin of HDV {hdv} at candidate {candidate} is {value}; margins must be >= 0 (or +inf)")]
+    BadMargin { hdv: usize, candidate: usize, value: f64 },
+    #[error("CAV state is not finite: p = {p}, v = {v}")]
+    BadState { p: f64, v: f64 },
+    #[error("arrays have {got} entries, expected {expected} (HDVs x candidates)")]
+    Shape { expected: usize, got: usize },
+}
+
+/// Limits the planner works within (from the scenario).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct PlannerLimits {
+    pub dt: f64,
+    pub u_min: f64,
+    pub u_max: f64,
+    pub v_min: f64,
+    pub v_max: f64,
+    pub delta: f64,
+    /// Longest look-ahead, s.
+    pub horizon: f64,
+}
+
+impl PlannerLimits {
+    pub fn from_config(cfg: &ScenarioConfig) -> Self {
+        Self {
+            dt: cfg.dt,
+            u_min: cfg.cav_u_min,
+            u_max: cfg.cav_u_max,
+            v_min: cfg.cav_v_min,
+            v_max: cfg.cav_v_max,
+            delta: cfg.delta,
+            horizon: cfg.time_limit,
+        }
+    }
+}
+
+/// A merge plan: `p(s) = p0 + v0 s + b s² + a s³` for `s` in `[0, T_m - now]`.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Plan {
+    pub candidate: usize,
+    /// Absolute merge time, s.
+    pub merge_time: f64,
+    /// Merge speed `v_m`, m/s.
+    pub merge_speed: f64,
+    /// Cubic coefficients `[a, b, c, d]` of eq. (6) in local time `s = t - now`
+    /// (`c = v0`, `d = p0`).
+    pub coefficients: [f64; 4],
+    /// Steps until the merge.
+    pub steps: usize,
+}
+
+impl Plan {
+    /// Acceleration at local time `s`, m/s².
+    #[inline]
+    pub fn accel(&self, s: f64) -> f64 {
+        6.0 * self.coefficients[0] * s + 2.0 * self.coefficients[1]
+    }
+
+    #[inline]
+    pub fn speed(&self, s: f64) -> f64 {
+        let [a, b, c, _] = self.coefficients;
+        3.0 * a * s * s + 2.0 * b * s + c
+    }
+
+    #[inline]
+    pub fn position(&self, s: f64) -> f64 {
+        let [a, b, c, d] = self.coefficients;
+        ((a * s + b) * s + c) * s + d
+    }
+}
+
+/// What the planner is given at one step.
+#[derive(Clone, Copy, Debug)]
+pub struct PlanRequest<'a> {
+    pub now: f64,
+    pub p: f64,
+    pub v: f64,
+    pub candidates: &'a [f64],
+    /// Absolute arrival times `mu_n^l` (row `n` = HDV `n`, front first); observed arrivals for
+    /// candidates an HDV has passed.
+    pub arrivals: &'a [f64],
+    /// Margins `C_n^l >= 0` (0 for observed arrivals; `+inf` rules out the slots next to the HDV).
+    pub margins: &'a [f64],
+}
+
+/// The velocity profile of the cubic for `w = v_m - v0`: `(u(0), u(T), interior extremum)`.
+#[inline]
+fn profile(t: f64, slack: f64, v0: f64, w: f64) -> (f64, f64, Option<f64>) {
+    // slack = D - v0 T; u(0) = (6 slack - 2 w T)/T², u(T) = (4 w T - 6 slack)/T².
+    let t2 = t * t;
+    let u0 = (6.0 * slack - 2.0 * w * t) / t2;
+    let ut = (4.0 * w * t - 6.0 * slack) / t2;
+    // u is linear in time, so v has an interior extremum iff u changes sign.
+    let ext = if (u0 < 0.0 && ut > 0.0) || (u0 > 0.0 && ut < 0.0) {
+        Some(v0 + u0 * u0 * t / (2.0 * (u0 - ut)))
+    } else {
+        None
+    };
+    (u0, ut, ext)
+}
+
+/// How far the speed profile for `w` leaves `[v_min, v_max]` (<= 0 when it does not); convex in `w`.
+#[inline]
+fn speed_violation(lim: &PlannerLimits, t: f64, slack: f64, v0: f64, w: f64) -> f64 {
+    let (_, _, ext) = profile(t, slack, v0, w);
+    let vm = v0 + w;
+    let (lo, hi) = match ext {
+        Some(e) => (vm.min(v0).min(e), vm.max(v0).max(e)),
+        None => (vm.min(v0), vm.max(v0)),
+    };
+    (lim.v_min - lo).max(hi - lim.v_max)
+}
+
+/// The terminal speed change `w = v_m - v0` for reaching distance `dist` in time `t`: the
+/// energy-optimal `u(T) = 0` (`w = 1.5 slack / T`) when feasible, else the feasible value closest
+/// to it; `None` when no `v_m` satisfies (2)–(3) over the whole horizon.
+pub fn choose_terminal_speed(lim: &PlannerLimits, t: f64, dist: f64, v0: f64) -> Option<f64> {
+    let slack = dist - v0 * t;
+    let t2 = t * t;
+    // Linear constraints: u(0), u(T) in [u_min, u_max]; v_m in [v_min, v_max].
+    let lo = ((6.0 * slack - lim.u_max * t2) / (2.0 * t))
+        .max((6.0 * slack + lim.u_min * t2) / (4.0 * t))
+        .max(lim.v_min - v0);
+    let hi = ((6.0 * slack - lim.u_min * t2) / (2.0 * t))
+        .min((6.0 * slack + lim.u_max * t2) / (4.0 * t))
+        .min(lim.v_max - v0);
+    const TOL: f64 = 1e-9;
+    if lo > hi + TOL {
+        return None;
+    }
+    let w_opt = 1.5 * slack / t;
+    let w0 = w_opt.clamp(lo, hi.max(lo));
+    if speed_violation(lim, t, slack, v0, w0) <= TOL {
+        return Some(w0);
+    }
+    // The violation is convex in w: find its minimum on [lo, hi] by ternary search...
+    let (mut a, mut b) = (lo, hi.max(lo));
+    for _ in 0..100 {
+        let m1 = a + (b - a) / 3.0;
+        let m2 = b - (b - a) / 3.0;
+        if speed_violation(lim, t, slack, v0, m1) < speed_violation(lim, t, slack, v0, m2) {
+            b = m2;
+        } else {
+            a = m1;
+        }
+    }
+    let best = 0.5 * (a + b);
+    if speed_violation(lim, t, slack, v0, best) > TOL {
+        return None;
+    }
+    // ...then bisect from w0 towards it for the feasible point nearest to w0.
+    let (mut bad, mut good) = (w0, best);
+    for _ in 0..100 {
+        let mid = 0.5 * (bad + good);
+        if speed_violation(lim, t, slack, v0, mid) <= TOL {
+            good = mid;
+        } else {
+            bad = mid;
+        }
+    }
+    Some(good)
+}
+
+/// Coefficients of the cubic through `p(0) = p0, v(0) = v0, p(T) = p0 + dist, v(T) = v0 + w`.
+pub fn cubic(p0: f64, v0: f64, dist: f64, t: f64, w: f64) -> [f64; 4] {
+    let slack = dist - v0 * t;
+    let b = (3.0 * slack - w * t) / (t * t);
+    let a = (w * t - 2.0 * slack) / (t * t * t);
+    [a, b, v0, p0]
+}
+
+/// Lower bound on the time to cover `dist` from `v0` under `u <= u_max`, `v <= v_max`.
+fn earliest_arrival(lim: &PlannerLimits, dist: f64, v0: f64) -> f64 {
+    let t_acc = ((lim.v_max - v0) / lim.u_max).max(0.0);
+    let d_acc = v0 * t_acc + 0.5 * lim.u_max * t_acc * t_acc;
+    if dist <= d_acc {
+        (-v0 + (v0 * v0 + 2.0 * lim.u_max * dist).sqrt()) / lim.u_max
+    } else {
+        t_acc + (dist - d_acc) / lim.v_max
+    }
+}
+
+/// Upper bound on the time to cover `dist` from `v0` under `u >= u_min`, `v >= v_min`.
+fn latest_arrival(lim: &PlannerLimits, dist: f64, v0: f64) -> f64 {
+    let t_dec = ((v0 - lim.v_min) / -lim.u_min).max(0.0);
+    let d_dec = v0 * t_dec + 0.5 * lim.u_min * t_dec * t_dec;
+    if dist <= d_dec {
+        let disc = (v0 * v0 + 2.0 * lim.u_min * dist).max(0.0);
+        (v0 - disc.sqrt()) / -lim.u_min
+    } else {
+        t_dec + (dist - d_dec) / lim.v_min
+    }
+}
+
+/// Checks a request; errors name the offending entry.
+pub fn check_request(req: &PlanRequest<'_>) -> Result<usize, PlanError> {
+    let l_count = req.candidates.len();
+    if l_count == 0 {
+        return Err(PlanError::NoCandidates);
+    }
+    if !req.p.is_finite() || !req.v.is_finite() {
+        return Err(PlanError::BadState { p: req.p, v: req.v });
+    }
+    if req.arrivals.len() != req.margins.len() || req.arrivals.len() % l_count != 0 {
+        return Err(PlanError::Shape {
+            expected: req.margins.len(),
+            got: req.arrivals.len(),
+        });
+    }
+    let n = req.arrivals.len() / l_count;
+    if n > MAX_HDVS || l_count > MAX_CANDIDATES {
+        return Err(PlanError::TooLarge(n));
+    }
+    for (i, (&mu, &c)) in req.arrivals.iter().zip(req.margins).enumerate() {
+        let (hdv, candidate) = (i / l_count, i % l_count);
+        if mu.is_nan() {
+            return Err(PlanError::NanArrival { hdv, candidate });
+        }
+        if c.is_nan() || c < 0.0 {
+            return Err(PlanError::BadMargin {
+                hdv,
+                candidate,
+                value: c,
+            });
+        }
+    }
+    Ok(n)
+}
+
+/// Forbidden open windows `(lo, hi)` of merge times at candidate `l`, one per HDV.
+fn windows(req: &PlanRequest<'_>, lim: &PlannerLimits, n: usize, l: usize, out: &mut [(f64, f64); MAX_HDVS]) {
+    let l_count = req.candidates.len();
+    for i in 0..n {
+        let (mu, c) = (req.arrivals[i * l_count + l], req.margins[i * l_count + l]);
+        out[i] = (mu - lim.delta - c, mu + lim.delta + c);
+    }
+    // An unbounded HDV arrives somewhere between its leader and its follower (no overtaking in
+    // one lane): forbid everything from the leader's window to the follower's.
+    for i in 0..n {
+        if out[i].0.is_infinite() {
+            let lo = (0..i)
+                .rev()
+                .find(|&j| out[j].0.is_finite())
+                .map_or(f64::NEG_INFINITY, |j| out[j].0);
+            out[i].0 = lo;
+        }
+    }
+    for i in (0..n).rev() {
+        if out[i].1.is_infinite() {
+            let hi = (i + 1..n)
+                .find(|&j| out[j].1.is_finite())
+                .map_or(f64::INFINITY, |j| out[j].1);
+            out[i].1 = hi;
+        }
+    }
+}
+
+/// Solves Problem 2 for one step. `Ok(None)` means no feasible plan exists.
+pub fn plan(req: &PlanRequest<'_>, lim: &PlannerLimits) -> Result<Option<Plan>, PlanError> {
+    let n = check_request(req)?;
+    let dt = lim.dt;
+    let max_steps = (lim.horizon / dt).floor() as usize;
+    let mut best: Option<Plan> = None;
+    let mut win = [(0.0, 0.0); MAX_HDVS];
+    for (l, &c) in req.candidates.iter().enumerate() {
+        let dist = c - req.p;
+        if dist <= 0.0 {
+            continue;
+        }
+        let k_lo = ((earliest_arrival(lim, dist, req.v) / dt) - 1e-9).ceil().max(1.0) as usize;
+        let k_hi = (((latest_arrival(lim, dist, req.v) / dt) + 1e-9).floor() as usize).min(max_steps);
+        let k_hi = match &best {
+            Some(b) => k_hi.min(b.steps.saturating_sub(1)), // only strictly earlier plans help
+            None => k_hi,
+        };
+        if k_lo > k_hi {
+            continue;
+        }
+        windows(req, lim, n, l, &mut win);
+        let mut k = k_lo;
+        while k <= k_hi {
+            let t_abs = req.now + k as f64 * dt;
+            // Inside a forbidden window? Jump to its end.
+            if let Some(&(_, hi)) = win[..n].iter().find(|&&(lo, hi)| t_abs > lo && t_abs < hi) {
+                if hi.is_infinite() {
+                    break;
+                }
+                let next = ((hi - req.now) / dt - 1e-9).ceil() as usize;
+                k = next.max(k + 1);
+                continue;
+            }
+            let t = k as f64 * dt;
+            if let Some(w) = choose_terminal_speed(lim, t, dist, req.v) {
+                best = Some(Plan {
+                    candidate: l,
+                    merge_time: t_abs,
+                    merge_speed: req.v + w,
+                    coefficients: cubic(req.p, req.v, dist, t, w),
+                    steps: k,
+                });
+                break;
+            }
+            k += 1;
+        }
+    }
+    Ok(best)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn limits() -> PlannerLimits {
+        PlannerLimits::from_config(&ScenarioConfig::default())
+    }
+
+    #[test]
+    fn empty_road_merges_at_earliest_feasible_time() {
+        let lim = limits();
+        let cands = [200.0, 220.0];
+        let req = PlanRequest {
+            now: 0.0,
+            p: 0.0,
+            v: 20.0,
+            candidates: &cands,
+            arrivals: &[],
+            margins: &[],
+        };
+        let plan = plan(&req, &lim).unwrap().unwrap();
+        assert_eq!(plan.candidate, 0);
+        assert!((plan.position(plan.steps as f64 * lim.dt) - 200.0).abs() < 1e-9);
+        assert!(plan.merge_time < 10.0);
+    }
+
+    #[test]
+    fn typed_errors() {
+        let lim = limits();
+        let cands = [200.0];
+        let base = PlanRequest {
+            now: 0.0,
+            p: 0.0,
+            v: 20.0,
+            candidates: &cands,
+            arrivals: &[5.0],
+            margins: &[0.5],
+        };
+        assert!(matches!(
+            plan(
+                &PlanRequest {
+                    candidates: &[],
+                    ..base
+                },
+                &lim
+            ),
+            Err(PlanError::NoCandidates)
+        ));
+        assert!(matches!(
+            plan(
+                &PlanRequest {
+                    arrivals: &[f64::NAN],
+                    ..base
+                },
+                &lim
+            ),
+            Err(PlanError::NanArrival { .. })
+        ));
+        assert!(matches!(
+            plan(
+                &PlanRequest {
+                    margins: &[-1.0],
+                    ..base
+                },
+                &lim
+            ),
+            Err(PlanError::BadMargin { .. })
+        ));
+        assert!(matches!(
+            plan(&PlanRequest { v: f64::NAN, ..base }, &lim),
+            Err(PlanError::BadState { .. })
+        ));
+        assert!(plan(
+            &PlanRequest {
+                margins: &[f64::INFINITY],
+                ..base
+            },
+            &lim
+        )
+        .unwrap()
+        .is_none());
+    }
+}

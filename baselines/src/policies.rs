@@ -1,0 +1,447 @@
+//! Merge policies behind one trait. Every policy but the oracle sees only the coordinator's
+//! view ([`Traffic`]); the oracle's type ([`OraclePolicy`]) says that it reads the world.
+
+use serde::Serialize;
+use std::sync::Arc;
+
+use confmerge_env::{CavLane, PlanEvent, Traffic, World, HDV_OBS_DIM, MAX_CANDIDATES, MAX_HDVS};
+use confmerge_predict::{ConstantVelocityPredictor, Predictor, PredictorStream};
+
+use crate::bounds::{BoundKind, BoundTable, UncertaintyBound};
+use crate::planner::{plan, Plan, PlanRequest, PlannerLimits};
+
+/// What a policy asks the CAV to do.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Command {
+    pub accel: f64,
+    pub merge: bool,
+}
+
+/// One prediction a policy used: HDV `hdv` at candidate `candidate`, made at `step`.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct UsedPrediction {
+    pub step: u32,
+    pub hdv: u8,
+    pub candidate: u8,
+    /// Predicted absolute arrival time, s.
+    pub arrival: f64,
+    /// Margin used, s.
+    pub margin: f64,
+}
+
+/// What a policy records during an episode.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct Diagnostics {
+    pub infeasible_steps: usize,
+    pub plans: Vec<PlanEvent>,
+    pub predictions: Vec<UsedPrediction>,
+    /// Whether every `C^l(t)` used was non-increasing in `t` (Proposition 2's condition).
+    pub bounds_monotone: bool,
+    /// Wall time spent planning, s (not deterministic).
+    pub planner_seconds: f64,
+    pub planner_calls: usize,
+}
+
+/// A merge policy.
+pub trait MergePolicy: Send {
+    fn name(&self) -> String;
+    /// Starts an episode (the traffic at its first step).
+    fn reset(&mut self, traffic: &Traffic<'_>);
+    /// The command for the current state. `world` is given only to privileged policies
+    /// (those whose [`MergePolicy::privileged`] is true).
+    fn act(&mut self, traffic: &Traffic<'_>, world: Option<&World>) -> Command;
+    fn diagnostics(&self) -> &Diagnostics;
+    fn privileged(&self) -> bool {
+        false
+    }
+}
+
+/// The paper's fallback when no plan exists: slow down (half the braking limit, not below
+/// `v_min`) and let HDVs pass.
+fn fallback(traffic: &Traffic<'_>) -> Command {
+    let cfg = traffic.cfg;
+    let u = (0.5 * cfg.cav_u_min).max((cfg.cav_v_min - traffic.cav.v) / cfg.dt);
+    Command { accel: u, merge: false }
+}
+
+/// Follows a plan: its first control, and the merge request when the planned candidate is
+/// crossed in this step.
+fn follow(traffic: &Traffic<'_>, p: &Plan) -> Command {
+    let dt = traffic.cfg.dt;
+    let u = p.accel(0.0);
+    let cav = traffic.cav;
+    let next = cav.p + cav.v * dt + 0.5 * u * dt * dt;
+    let merge = next >= traffic.candidates[p.candidate] - 1e-6;
+    Command { accel: u, merge }
+}
+
+fn plan_event(traffic: &Traffic<'_>, p: Option<&Plan>) -> PlanEvent {
+    PlanEvent {
+        step: traffic.step,
+        time: traffic.time,
+        feasible: p.is_some(),
+        candidate: p.map_or(-1, |p| p.candidate as i64),
+        merge_time: p.map_or(f64::NAN, |p| p.merge_time),
+        merge_speed: p.map_or(f64::NAN, |p| p.merge_speed),
+    }
+}
+
+/// Predictor + bound + planner, re-solved every step (receding horizon).
+pub struct PlannerPolicy {
+    label: String,
+    stream: Box<dyn PredictorStream>,
+    bound: Arc<BoundTable>,
+    limits: PlannerLimits,
+    obs: Vec<[f64; HDV_OBS_DIM]>,
+    mu: Vec<f64>,
+    arrivals: Vec<f64>,
+    margins: Vec<f64>,
+    last_margin: [f64; MAX_CANDIDATES],
+    diag: Diagnostics,
+}
+
+impl std::fmt::Debug for PlannerPolicy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PlannerPolicy").field("label", &self.label).finish()
+    }
+}
+
+impl PlannerPolicy {
+    pub fn new(
+        label: impl Into<String>,
+        predictor: &dyn Predictor,
+        bound: Arc<BoundTable>,
+        limits: PlannerLimits,
+    ) -> Self {
+        Self {
+            label: label.into(),
+            stream: predictor.stream(),
+            bound,
+            limits,
+            obs: Vec::with_capacity(MAX_HDVS),
+            mu: vec![0.0; MAX_HDVS * MAX_CANDIDATES],
+            arrivals: Vec::with_capacity(MAX_HDVS * MAX_CANDIDATES),
+            margins: Vec::with_capacity(MAX_HDVS * MAX_CANDIDATES),
+            last_margin: [f64::INFINITY; MAX_CANDIDATES],
+            diag: Diagnostics::default(),
+        }
+    }
+
+    pub fn bound_kind(&self) -> BoundKind {
+        self.bound.kind
+    }
+}
+
+impl MergePolicy for PlannerPolicy {
+    fn name(&self) -> String {
+        self.label.clone()
+    }
+
+    fn reset(&mut self, traffic: &Traffic<'_>) {
+        self.stream.reset(traffic.num_hdvs());
+        self.diag = Diagnostics {
+            bounds_monotone: true,
+            ..Diagnostics::default()
+        };
+        self.last_margin = [f64::INFINITY; MAX_CANDIDATES];
+    }
+
+    fn act(&mut self, traffic: &Traffic<'_>, _world: Option<&World>) -> Command {
+        let n = traffic.num_hdvs();
+        let l_count = traffic.candidates.len();
+        self.obs.clear();
+        for i in 0..n {
+            self.obs.push(traffic.hdv_observation(i));
+        }
+        // The hidden state advances every step, also after the merge, like in training.
+        self.stream.step(&self.obs, &mut self.mu[..n * l_count]);
+        if traffic.cav.lane != CavLane::Ramp {
+            return Command {
+                accel: 0.0,
+                merge: false,
+            };
+        }
+        self.arrivals.clear();
+        self.margins.clear();
+        for l in 0..l_count {
+            let c = self.bound.margin(traffic.step, l);
+            if c > self.last_margin[l] + 1e-12 {
+                self.diag.bounds_monotone = false;
+            }
+            self.last_margin[l] = c;
+        }
+        for i in 0..n {
+            for l in 0..l_count {
+                match traffic.arrival(i, l) {
+                    Some(tau) => {
+                        self.arrivals.push(tau);
+                        self.margins.push(0.0);
+                    }
+                    None => {
+                        let mu = traffic.time + self.mu[i * l_count + l];
+                        let c = self.bound.margin(traffic.step, l);
+                        self.arrivals.push(mu);
+                        self.margins.push(c);
+                        self.diag.predictions.push(UsedPrediction {
+                            step: traffic.step as u32,
+                            hdv: i as u8,
+                            candidate: l as u8,
+                            arrival: mu,
+                            margin: c,
+                        });
+                    }
+                }
+            }
+        }
+        let req = PlanRequest {
+            now: traffic.time,
+            p: traffic.cav.p,
+            v: traffic.cav.v,
+            candidates: traffic.candidates,
+            arrivals: &self.arrivals,
+            margins: &self.margins,
+        };
+        let start = std::time::Instant::now();
+        let result = plan(&req, &self.limits).unwrap_or(None);
+        self.diag.planner_seconds += start.elapsed().as_secs_f64();
+        self.diag.planner_calls += 1;
+        self.diag.plans.push(plan_event(traffic, result.as_ref()));
+        match result {
+            Some(p) => follow(traffic, &p),
+            None => {
+                self.diag.infeasible_steps += 1;
+                fallback(traffic)
+            }
+        }
+    }
+
+    fn diagnostics(&self) -> &Diagnostics {
+        &self.diag
+    }
+}
+
+/// Privileged upper bound: predicts the true arrival times by rolling a copy of the world (its
+/// random streams included) forward under each candidate plan, with `C = 0`, and commits to the
+/// first plan whose rollout merges with every headway above `delta` and no collision. The world
+/// is deterministic given its streams, so the committed plan then happens exactly.
+#[derive(Debug)]
+pub struct OraclePolicy {
+    limits: PlannerLimits,
+    committed: Vec<(f64, bool)>,
+    cursor: usize,
+    diag: Diagnostics,
+}
+
+/// Fixed-point iterations of the oracle's plan/rollout search per step.
+const ORACLE_ITERATIONS: usize = 8;
+
+impl OraclePolicy {
+    pub fn new(limits: PlannerLimits) -> Self {
+        Self {
+            limits,
+            committed: Vec::new(),
+            cursor: 0,
+            diag: Diagnostics::default(),
+        }
+    }
+
+    /// Rolls `world` forward under the plan's controls (piecewise constant, the cubic's
+    /// acceleration at each step's midpoint, then the fallback) and returns the controls and
+    /// whether the merge was safe; `arrivals` receives the rollout's true arrival times.
+    fn rollout(&self, world: &World, p: Option<&Plan>, arrivals: &mut Vec<f64>) -> (Vec<(f64, bool)>, bool) {
+        let mut w = world.clone();
+        let mut controls = Vec::new();
+        let dt = self.limits.dt;
+        let max = w.config().max_steps();
+        let mut k = 0usize;
+        while w.step_index() < max && !w.all_hdvs_cleared() {
+            let cav = w.cav();
+            let (u, merge) = match (p, cav.lane) {
+                (Some(p), CavLane::Ramp) if k < p.steps + 2 => {
+                    let s = (k.min(p.steps.saturating_sub(1)) as f64 + 0.5) * dt;
+                    let u = p.accel(s);
+                    let next = cav.p + cav.v * dt + 0.5 * u * dt * dt;
+                    (u, next >= w.candidates()[p.candidate] - 1e-6)
+                }
+                (_, CavLane::Ramp) => (0.0, false),
+                _ => (0.0, false),
+            };
+            controls.push((u, merge));
+            w.step(u, merge);
+            k += 1;
+            if w.collision().is_some() {
+                break;
+            }
+        }
+        arrivals.clear();
+        arrivals.extend_from_slice(w.traffic().hdv_arrivals);
+        let safe = match (p, w.merge_record()) {
+            (Some(p), Some(rec)) => {
+                rec.candidate == p.candidate && w.collision().is_none() && {
+                    let l_count = w.candidates().len();
+                    (0..w.num_hdvs()).all(|i| {
+                        let tau = arrivals[i * l_count + rec.candidate];
+                        tau.is_nan() || (tau - rec.time).abs() > self.limits.delta
+                    })
+                }
+            }
+            _ => false,
+        };
+        (controls, safe)
+    }
+}
+
+impl MergePolicy for OraclePolicy {
+    fn name(&self) -> String {
+        "oracle".into()
+    }
+
+    fn privileged(&self) -> bool {
+        true
+    }
+
+    fn reset(&mut self, _traffic: &Traffic<'_>) {
+        self.committed.clear();
+        self.cursor = 0;
+        self.diag = Diagnostics {
+            bounds_monotone: true,
+            ..Diagnostics::default()
+        };
+    }
+
+    fn act(&mut self, traffic: &Traffic<'_>, world: Option<&World>) -> Command {
+        if traffic.cav.lane != CavLane::Ramp {
+            return Command {
+                accel: 0.0,
+                merge: false,
+            };
+        }
+        if self.cursor < self.committed.len() {
+            let (accel, merge) = self.committed[self.cursor];
+            self.cursor += 1;
+            return Command { accel, merge };
+        }
+        let world = world.expect("the oracle needs the world");
+        let start = std::time::Instant::now();
+        let mut arrivals = Vec::new();
+        self.rollout(world, None, &mut arrivals);
+        let l_count = traffic.candidates.len();
+        let margins = vec![0.0; arrivals.len()];
+        let mut found = None;
+        for _ in 0..ORACLE_ITERATIONS {
+            // HDVs that never reach a candidate in the rollout arrive after the time limit.
+            let known: Vec<f64> = arrivals
+                .iter()
+                .map(|&t| if t.is_nan() { f64::MAX } else { t })
+                .collect();
+            let req = PlanRequest {
+                now: traffic.time,
+                p: traffic.cav.p,
+                v: traffic.cav.v,
+                candidates: traffic.candidates,
+                arrivals: &known,
+                margins: &margins,
+            };
+            let Some(p) = plan(&req, &self.limits).unwrap_or(None) else {
+                break;
+            };
+            let (controls, safe) = self.rollout(world, Some(&p), &mut arrivals);
+            if safe {
+                found = Some((p, controls));
+                break;
+            }
+        }
+        let _ = l_count;
+        self.diag.planner_seconds += start.elapsed().as_secs_f64();
+        self.diag.planner_calls += 1;
+        self.diag.plans.push(plan_event(traffic, found.as_ref().map(|f| &f.0)));
+        match found {
+            Some((_, controls)) => {
+                self.committed = controls;
+                self.cursor = 1;
+                let (accel, merge) = self.committed[0];
+                Command { accel, merge }
+            }
+            None => {
+                self.diag.infeasible_steps += 1;
+                fallback(traffic)
+            }
+        }
+    }
+
+    fn diagnostics(&self) -> &Diagnostics {
+        &self.diag
+    }
+}
+
+/// The rule a traffic engineer would write: constant-velocity predictions; approaching each
+/// candidate, merge there if the predicted time headways to every HDV exceed `critical_gap`,
+/// otherwise keep the speed when the gap may still open or slow down to let HDVs pass.
+#[derive(Debug)]
+pub struct GapAcceptancePolicy {
+    cv: ConstantVelocityPredictor,
+    /// Smallest accepted time headway, s.
+    pub critical_gap: f64,
+    diag: Diagnostics,
+}
+
+impl GapAcceptancePolicy {
+    pub fn new(candidates: Vec<f64>, critical_gap: f64) -> Self {
+        Self {
+            cv: ConstantVelocityPredictor::new(candidates),
+            critical_gap,
+            diag: Diagnostics::default(),
+        }
+    }
+}
+
+impl MergePolicy for GapAcceptancePolicy {
+    fn name(&self) -> String {
+        "gap-acceptance".into()
+    }
+
+    fn reset(&mut self, _traffic: &Traffic<'_>) {
+        self.diag = Diagnostics {
+            bounds_monotone: true,
+            ..Diagnostics::default()
+        };
+    }
+
+    fn act(&mut self, traffic: &Traffic<'_>, _world: Option<&World>) -> Command {
+        let cav = traffic.cav;
+        if cav.lane != CavLane::Ramp {
+            return Command {
+                accel: 0.0,
+                merge: false,
+            };
+        }
+        let Some(l) = traffic.candidates.iter().position(|&c| c > cav.p) else {
+            return Command {
+                accel: 0.0,
+                merge: false,
+            };
+        };
+        let c = self.cv.candidates[l];
+        let t_cav = traffic.time + (c - cav.p) / cav.v.max(0.1);
+        let accepted = (0..traffic.num_hdvs()).all(|i| {
+            let tau = traffic
+                .arrival(i, l)
+                .unwrap_or(traffic.time + (c - traffic.hdv_p[i]).max(0.0) / traffic.hdv_v[i].max(0.1));
+            (tau - t_cav).abs() > self.critical_gap
+        });
+        if accepted {
+            let dt = traffic.cfg.dt;
+            Command {
+                accel: 0.0,
+                merge: cav.p + cav.v * dt >= c,
+            }
+        } else {
+            self.diag.infeasible_steps += 1;
+            fallback(traffic)
+        }
+    }
+
+    fn diagnostics(&self) -> &Diagnostics {
+        &self.diag
+    }
+}
