@@ -8,8 +8,8 @@ pub mod planner;
 pub mod policies;
 
 pub use bounds::{
-    conformal_bound, conformal_rank, coverage, BoundError, BoundKind, BoundTable, CalibrationTable, Coverage,
-    UncertaintyBound,
+    check_eps, conformal_bound, conformal_rank, coverage, BoundError, BoundKind, BoundTable, CalibrationTable,
+    Coverage, UncertaintyBound,
 };
 pub use planner::{plan, Plan, PlanError, PlanRequest, PlannerLimits};
 pub use policies::*;

@@ -1,1 +1,167 @@
-fn main() {}
+//! The `confmerge` command.
+
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+
+use confmerge_baselines::CalibrationTable;
+use confmerge_bench::*;
+use confmerge_env::{Recording, ScenarioConfig};
+use confmerge_predict::LstmPredictor;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "confmerge",
+    version,
+    about = "Safe merging in mixed traffic with confidence: simulate, train, calibrate, evaluate"
+)]
+struct Cli {
+    /// Scenario config (.toml or .json); defaults to the built-in scenario.
+    #[arg(long, global = true)]
+    config: Option<PathBuf>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// The whole reproduction: simulate, train, calibrate, open-loop coverage, closed-loop sweep.
+    Reproduce {
+        #[arg(long, default_value = "results")]
+        out: PathBuf,
+        /// A small version for tests and CI.
+        #[arg(long)]
+        quick: bool,
+    },
+    /// One episode's full recording as CSV (every vehicle every step).
+    Simulate {
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value = "conformal")]
+        policy: String,
+        #[arg(long, default_value_t = 0.1)]
+        eps: f64,
+        /// Folder with model.json and calibration.json (from `reproduce`).
+        #[arg(long, default_value = "results")]
+        model_dir: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// The closed-loop sweep from a saved model and calibration.
+    Sweep {
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "conformal,naive,gaussian,oracle,gap-acceptance"
+        )]
+        policies: Vec<String>,
+        #[arg(long, value_delimiter = ',', default_value = "0.1,0.05,0.01")]
+        eps: Vec<f64>,
+        #[arg(long, default_value_t = 1000)]
+        seeds: usize,
+        #[arg(long, default_value = "results")]
+        model_dir: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+fn load_tools(scenario: ScenarioConfig, dir: &std::path::Path) -> Result<Toolbox, String> {
+    let model = LstmPredictor::load(&dir.join("model.json")).map_err(|e| e.to_string())?;
+    let path = dir.join("calibration.json");
+    let text = std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let calibration = calibration_from_json(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+    if calibration.num_candidates != model.layout.num_candidates {
+        return Err(format!(
+            "{}: calibration has {} candidates, model {}",
+            path.display(),
+            calibration.num_candidates,
+            model.layout.num_candidates
+        ));
+    }
+    Ok(Toolbox {
+        config: scenario,
+        model: Arc::new(model),
+        calibration: Arc::new(calibration),
+    })
+}
+
+fn calibration_from_json(text: &str) -> Result<CalibrationTable, String> {
+    #[derive(serde::Deserialize)]
+    struct Raw {
+        steps: usize,
+        num_candidates: usize,
+        scores: Vec<Vec<f64>>,
+    }
+    let raw: Raw = serde_json::from_str(text).map_err(|e| format!("not a valid calibration file: {e}"))?;
+    if raw.scores.len() != raw.steps * raw.num_candidates
+        || raw.scores.iter().flatten().any(|s| !s.is_finite() || *s < 0.0)
+    {
+        return Err("calibration table is inconsistent or holds invalid scores".into());
+    }
+    Ok(CalibrationTable {
+        steps: raw.steps,
+        num_candidates: raw.num_candidates,
+        scores: raw.scores,
+    })
+}
+
+fn run(cli: Cli) -> Result<(), String> {
+    let scenario = match &cli.config {
+        Some(p) => ScenarioConfig::from_path(p).map_err(|e| e.to_string())?,
+        None => ScenarioConfig::default(),
+    };
+    match cli.command {
+        Command::Reproduce { out, quick } => {
+            let cfg = if quick {
+                ReproduceConfig::quick(out)
+            } else {
+                ReproduceConfig::full(out)
+            };
+            let (summary, _) = reproduce(&cfg, &scenario).map_err(|e| e.to_string())?;
+            println!("{}", summary_markdown(&summary));
+        }
+        Command::Simulate {
+            seed,
+            policy,
+            eps,
+            model_dir,
+            out,
+        } => {
+            let tools = load_tools(scenario.clone(), &model_dir)?;
+            let mut p = tools.policy(&policy, eps).map_err(|e| e.to_string())?;
+            let mut rec = Recording::new(seed);
+            let (row, _) = run_episode(&scenario, p.as_mut(), eps, seed, Some(&mut rec)).map_err(|e| e.to_string())?;
+            write_file(&out, &rec.to_csv().map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
+            println!("{}", serde_json::to_string(&row).expect("serialises"));
+        }
+        Command::Sweep {
+            policies,
+            eps,
+            seeds,
+            model_dir,
+            out,
+        } => {
+            let tools = load_tools(scenario, &model_dir)?;
+            let (episodes, timings) = sweep(&tools, &policies, &eps, seeds, &out).map_err(|e| e.to_string())?;
+            let summary = summary_rows(&episodes);
+            write_csv(&out.join("episodes.csv"), &episodes).map_err(|e| e.to_string())?;
+            write_csv(&out.join("summary.csv"), &summary).map_err(|e| e.to_string())?;
+            write_csv(&out.join("timing_episodes.csv"), &timings).map_err(|e| e.to_string())?;
+            write_file(&out.join("summary.md"), summary_markdown(&summary).as_bytes()).map_err(|e| e.to_string())?;
+            println!("{}", summary_markdown(&summary));
+        }
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

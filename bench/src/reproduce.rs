@@ -1,0 +1,330 @@
+//! The whole reproduction: simulate, train, calibrate, measure open-loop coverage, run the
+//! closed-loop sweep and write every table to the output folder.
+
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use confmerge_baselines::*;
+use confmerge_env::ScenarioConfig;
+use confmerge_predict::*;
+
+use crate::harness::*;
+
+/// Sizes of a reproduction.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ReproduceConfig {
+    pub out: PathBuf,
+    pub splits: SplitSizes,
+    pub train: TrainConfig,
+    pub policies: Vec<String>,
+    pub eps: Vec<f64>,
+    pub seeds: usize,
+}
+
+impl ReproduceConfig {
+    /// The paper's sizes: 3000 / 500 / 100 trajectories; 1000 seeds per sweep cell.
+    pub fn full(out: PathBuf) -> Self {
+        Self {
+            out,
+            splits: SplitSizes::default(),
+            train: TrainConfig::default(),
+            policies: POLICY_NAMES.iter().map(|s| s.to_string()).collect(),
+            eps: vec![0.1, 0.05, 0.01],
+            seeds: 1000,
+        }
+    }
+
+    /// A small version for tests and CI.
+    pub fn quick(out: PathBuf) -> Self {
+        Self {
+            splits: SplitSizes {
+                train: 400,
+                calibration: 200,
+                test: 50,
+                seed: 0,
+            },
+            train: TrainConfig {
+                max_epochs: 8,
+                ..TrainConfig::default()
+            },
+            seeds: 40,
+            ..Self::full(out)
+        }
+    }
+}
+
+/// One row of the open-loop coverage table.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct CoverageRow {
+    pub data: String,
+    pub predictor: String,
+    pub bound: String,
+    pub eps: f64,
+    pub nominal: f64,
+    pub coverage: f64,
+    pub cells: usize,
+    pub mean_width: f64,
+    pub infinite_cells: usize,
+}
+
+/// One row of the per-time-index coverage table.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct CoverageStepRow {
+    pub data: String,
+    pub predictor: String,
+    pub bound: String,
+    pub eps: f64,
+    pub step: usize,
+    pub covered: usize,
+    pub cells: usize,
+}
+
+/// Open-loop coverage of every (predictor, bound, eps) on `test`, calibrated on `calibration`.
+pub fn open_loop_study(
+    data_label: &str,
+    predictors: &[&dyn Predictor],
+    calibration: &Dataset,
+    test: &Dataset,
+    eps_list: &[f64],
+) -> Result<(Vec<CoverageRow>, Vec<CoverageStepRow>), HarnessError> {
+    let mut rows = Vec::new();
+    let mut steps = Vec::new();
+    for predictor in predictors {
+        let table = CalibrationTable::from_predictions(calibration, &predictor.predict_dataset(calibration)?)?;
+        let test_pred = predictor.predict_dataset(test)?;
+        for &eps in eps_list {
+            for kind in [
+                BoundKind::Conformal { eps },
+                BoundKind::Gaussian { eps },
+                BoundKind::None,
+            ] {
+                if matches!(kind, BoundKind::None) && eps != eps_list[0] {
+                    continue;
+                }
+                let bound = BoundTable::new(kind, &table)?;
+                let cov = coverage(test, &test_pred, &bound);
+                let e = kind.eps().unwrap_or(f64::NAN);
+                rows.push(CoverageRow {
+                    data: data_label.into(),
+                    predictor: predictor.name().into(),
+                    bound: kind.label(),
+                    eps: e,
+                    nominal: 1.0 - e,
+                    coverage: cov.rate(),
+                    cells: cov.total,
+                    mean_width: cov.mean_width,
+                    infinite_cells: cov.infinite_cells,
+                });
+                for (t, &(c, n)) in cov.per_step.iter().enumerate() {
+                    if n > 0 {
+                        steps.push(CoverageStepRow {
+                            data: data_label.into(),
+                            predictor: predictor.name().into(),
+                            bound: kind.label(),
+                            eps: e,
+                            step: t,
+                            covered: c,
+                            cells: n,
+                        });
+                    }
+                }
+            }
+        }
+    }
+    Ok((rows, steps))
+}
+
+/// Wall time of each stage, s (reported, not part of the deterministic output).
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct StageTimes {
+    pub stage: String,
+    pub seconds: f64,
+}
+
+/// Runs the closed-loop sweep, resuming from finished cells in `out/cells/`.
+pub fn sweep(
+    tools: &Toolbox,
+    policies: &[String],
+    eps: &[f64],
+    seeds: usize,
+    out: &Path,
+) -> Result<(Vec<EpisodeRow>, Vec<TimingRow>), HarnessError> {
+    for p in policies {
+        if !POLICY_NAMES.contains(&p.as_str()) {
+            return Err(HarnessError::UnknownPolicy(p.clone()));
+        }
+    }
+    for &e in eps {
+        check_eps(e)?;
+    }
+    let cell_dir = out.join("cells");
+    std::fs::create_dir_all(&cell_dir).map_err(|e| HarnessError::Write {
+        path: cell_dir.display().to_string(),
+        reason: e.to_string(),
+    })?;
+    let seed_list: Vec<u64> = (0..seeds as u64).map(|s| 10_000_000 + s).collect();
+    let mut episodes = Vec::new();
+    let mut timings = Vec::new();
+    for cell in cells(policies, eps) {
+        let path = cell_dir.join(format!("{}_eps{}_n{}.csv", cell.policy, cell.eps, seeds));
+        if let Some(rows) = read_cell(&path) {
+            episodes.extend(rows);
+            continue;
+        }
+        let results = run_cell(tools, &cell, &seed_list)?;
+        let (rows, times): (Vec<_>, Vec<_>) = results.into_iter().unzip();
+        write_csv(&path, &rows)?;
+        episodes.extend(rows);
+        timings.extend(times);
+    }
+    Ok((episodes, timings))
+}
+
+fn read_cell(path: &Path) -> Option<Vec<EpisodeRow>> {
+    let mut r = csv::Reader::from_path(path).ok()?;
+    r.deserialize().collect::<Result<Vec<EpisodeRow>, _>>().ok()
+}
+
+/// Summary rows per (policy, eps) in sweep order.
+pub fn summary_rows(episodes: &[EpisodeRow]) -> Vec<SummaryRow> {
+    let mut keys: Vec<(String, u64)> = Vec::new();
+    for e in episodes {
+        let k = (e.policy.clone(), e.eps.to_bits());
+        if !keys.contains(&k) {
+            keys.push(k);
+        }
+    }
+    keys.iter()
+        .map(|(p, e)| {
+            let rows: Vec<EpisodeRow> = episodes
+                .iter()
+                .filter(|r| &r.policy == p && r.eps.to_bits() == *e)
+                .cloned()
+                .collect();
+            summarise(&rows)
+        })
+        .collect()
+}
+
+/// The summary as a Markdown table.
+pub fn summary_markdown(rows: &[SummaryRow]) -> String {
+    let mut s = String::from(
+        "| policy | eps | episodes | success | violation (95% CI) | collision | merge time s (95% CI) | energy | closed-loop coverage | infeasible steps |\n|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    for r in rows {
+        let eps = if r.eps.is_nan() {
+            "-".to_string()
+        } else {
+            format!("{}", r.eps)
+        };
+        s.push_str(&format!(
+            "| {} | {} | {} | {:.3} | {:.3} [{:.3}, {:.3}] | {:.3} | {:.2} [{:.2}, {:.2}] | {:.1} | {:.3} | {:.1} |\n",
+            r.policy,
+            eps,
+            r.episodes,
+            r.success_rate,
+            r.violation_rate,
+            r.violation_lo,
+            r.violation_hi,
+            r.collision_rate,
+            r.mean_merge_time,
+            r.merge_time_lo,
+            r.merge_time_hi,
+            r.mean_energy,
+            r.closed_loop_coverage,
+            r.mean_infeasible_steps
+        ));
+    }
+    s
+}
+
+/// The whole reproduction. Returns the summary rows and the stage times.
+pub fn reproduce(
+    cfg: &ReproduceConfig,
+    scenario: &ScenarioConfig,
+) -> Result<(Vec<SummaryRow>, Vec<StageTimes>), HarnessError> {
+    let out = &cfg.out;
+    std::fs::create_dir_all(out).map_err(|e| HarnessError::Write {
+        path: out.display().to_string(),
+        reason: e.to_string(),
+    })?;
+    let mut times = Vec::new();
+    let mut stage = |name: &str, start: Instant| {
+        let seconds = start.elapsed().as_secs_f64();
+        eprintln!("[{name}] {seconds:.2} s");
+        times.push(StageTimes {
+            stage: name.into(),
+            seconds,
+        });
+    };
+    let t = Instant::now();
+    let splits = collect_splits(scenario, &cfg.splits)?;
+    stage("simulate", t);
+
+    let t = Instant::now();
+    let (model, report) = train(&splits.train, &cfg.train)?;
+    model.save(&out.join("model.json"))?;
+    write_file(
+        &out.join("train_report.json"),
+        serde_json::to_string_pretty(&report).expect("serialises").as_bytes(),
+    )?;
+    stage("train", t);
+
+    let t = Instant::now();
+    let calibration =
+        CalibrationTable::from_predictions(&splits.calibration, &model.predict_dataset(&splits.calibration)?)?;
+    write_file(
+        &out.join("calibration.json"),
+        serde_json::to_string(&calibration).expect("serialises").as_bytes(),
+    )?;
+    let cv = ConstantVelocityPredictor::new(splits.test.candidates.clone());
+    let (cov_rows, step_rows) =
+        open_loop_study("simulated", &[&model, &cv], &splits.calibration, &splits.test, &cfg.eps)?;
+    write_csv(&out.join("coverage.csv"), &cov_rows)?;
+    write_csv(&out.join("coverage_per_step.csv"), &step_rows)?;
+    let mse = [
+        ("lstm", masked_mse(&splits.test, &model.predict_dataset(&splits.test)?)),
+        (
+            "constant-velocity",
+            masked_mse(&splits.test, &cv.predict_dataset(&splits.test)?),
+        ),
+    ];
+    let mse_csv: Vec<_> = mse
+        .iter()
+        .map(|(p, m)| serde_json::json!({"predictor": p, "test_mse_s2": m}))
+        .collect();
+    write_file(
+        &out.join("test_mse.json"),
+        serde_json::to_string_pretty(&mse_csv).expect("serialises").as_bytes(),
+    )?;
+    stage("calibrate+coverage", t);
+
+    let t = Instant::now();
+    let tools = Toolbox {
+        config: scenario.clone(),
+        model: Arc::new(model),
+        calibration: Arc::new(calibration),
+    };
+    let (episodes, timings) = sweep(&tools, &cfg.policies, &cfg.eps, cfg.seeds, out)?;
+    let summary = summary_rows(&episodes);
+    write_csv(&out.join("episodes.csv"), &episodes)?;
+    write_csv(&out.join("summary.csv"), &summary)?;
+    write_file(&out.join("summary.md"), summary_markdown(&summary).as_bytes())?;
+    write_csv(&out.join("timing_episodes.csv"), &timings)?;
+    stage("sweep", t);
+    let episodes_per_s = episodes.len() as f64 / times.last().map_or(1.0, |s| s.seconds);
+    eprintln!("sweep: {} episodes, {:.0} episodes/s", episodes.len(), episodes_per_s);
+    write_csv(&out.join("timing_stages.csv"), &times)?;
+    for (p, m) in mse {
+        eprintln!("test MSE {p}: {m:.4} s^2");
+    }
+    for r in cov_rows.iter().filter(|r| r.eps == 0.1 || r.bound == "none") {
+        eprintln!(
+            "open-loop coverage {} {} eps {}: {:.4} (nominal {:.2}), mean width {:.3} s",
+            r.predictor, r.bound, r.eps, r.coverage, r.nominal, r.mean_width
+        );
+    }
+    Ok((summary, times))
+}
