@@ -8,6 +8,8 @@ use crate::world::{CavLane, StepEvents, World};
 
 /// Features per row of the observation: presence, x, v, lane.
 pub const OBS_FEATURES: usize = 4;
+/// Every observation value lies within `±OBS_BOUND` (positions within 100 km of the start).
+pub const OBS_BOUND: f64 = 1e5;
 /// Components of the action: acceleration command and merge request.
 pub const ACTION_DIM: usize = 2;
 
@@ -100,7 +102,7 @@ pub fn encode_accel(cfg: &ScenarioConfig, u: f64) -> f64 {
 /// controller and the action is ignored. NaN, infinite or out-of-range components are errors.
 ///
 /// ## Observation Space
-/// `Box(-inf, inf, (1 + obs_vehicles, 4), float32)`, rows of `(presence, x, v, lane)`: row 0 is
+/// `Box(-1e5, 1e5, (1 + obs_vehicles, 4), float32)`, rows of `(presence, x, v, lane)`: row 0 is
 /// the CAV with its absolute position along the road; rows 1.. are the `obs_vehicles` HDVs
 /// nearest to the CAV (front first) with `x` relative to the CAV; `lane` is 0 for the ramp,
 /// 1 for the highway; absent rows are all zero. Units m and m/s.
@@ -155,8 +157,8 @@ impl MergeEnv {
     pub fn observation_space(&self) -> BoxSpace {
         BoxSpace {
             shape: vec![1 + self.config().obs_vehicles, OBS_FEATURES],
-            low: f64::NEG_INFINITY,
-            high: f64::INFINITY,
+            low: -OBS_BOUND,
+            high: OBS_BOUND,
             dtype: "float32",
         }
     }

@@ -12,6 +12,7 @@ pub mod env;
 pub mod error;
 pub mod io;
 pub mod record;
+pub mod render;
 pub mod rng;
 pub mod world;
 
@@ -21,6 +22,7 @@ pub use env::{decode_action, encode_accel, BoxSpace, Info, MergeEnv, StepOutcome
 pub use error::{ActionError, ConfigError, EnvError};
 pub use io::write_atomic;
 pub use record::{PlanEvent, RecordRow, Recording};
+pub use render::render_rgb;
 pub use rng::EpisodeRng;
 pub use world::{
     CavLane, CavState, Collision, MergeRecord, StepEvents, Traffic, World, HDV_OBS_DIM, MISSING_NEIGHBOUR_GAP,

@@ -1,0 +1,145 @@
+"""confmerge: safe merging in mixed traffic with confidence.
+
+``import confmerge`` registers the Gymnasium ids ``confmerge/RampMerge-v0`` (and its vector
+entry point, so ``gymnasium.make_vec("confmerge/RampMerge-v0", num_envs=N)`` is batched in Rust).
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+
+from . import _confmerge
+from ._confmerge import conformal_bound
+
+__all__ = ["RampMergeEnv", "RampMergeVecEnv", "conformal_bound", "default_config"]
+
+
+def default_config() -> dict[str, Any]:
+    """The built-in scenario configuration (every field of the Rust ``ScenarioConfig``)."""
+    return json.loads(_confmerge.default_config_json())
+
+
+def _config_json(config: dict[str, Any]) -> str:
+    known = default_config()
+    unknown = sorted(set(config) - set(known))
+    if unknown:
+        raise ValueError(f"unknown config key(s) {unknown}; known keys: {sorted(known)}")
+    return json.dumps(config)
+
+
+def _spaces(env: Any) -> tuple[spaces.Box, spaces.Box]:
+    rows, feats = env.observation_shape
+    bound = env.observation_bound
+    obs = spaces.Box(-bound, bound, shape=(rows, feats), dtype=np.float32)
+    act = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float64)
+    return obs, act
+
+
+class RampMergeEnv(gymnasium.Env):
+    """On-ramp merge of one CAV among human drivers (see the Rust ``MergeEnv`` docs).
+
+    Action: ``Box(-1, 1, (2,))``, acceleration (affine to ``[u_min, u_max]``) and merge request
+    (``> 0``). Observation: ``(1 + obs_vehicles, 4)`` rows of presence, x, v, lane. Keyword
+    arguments are scenario config fields; ``reset(options={"config": {...}})`` changes them.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, render_mode: str | None = None, **config: Any) -> None:
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.render_mode = render_mode
+        self._config = dict(config)
+        self._env = _confmerge.Env(_config_json(self._config))
+        self.observation_space, self.action_space = _spaces(self._env)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        if options and "config" in options:
+            self._config.update(options["config"])
+            self._env = _confmerge.Env(_config_json(self._config))
+            self.observation_space, self.action_space = _spaces(self._env)
+        episode_seed = int(self.np_random.integers(0, 2**63 - 1))  # same draw as RampMergeVecEnv
+        obs, info = self._env.reset(episode_seed)
+        return obs, info
+
+    def step(self, action):
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (2,):
+            raise ValueError(f"action must have shape (2,), got {a.shape}")
+        return self._env.step(np.ascontiguousarray(a))
+
+    def render(self):
+        if self.render_mode == "rgb_array":
+            return self._env.render(600, 200)
+        return None
+
+    def close(self) -> None:
+        pass
+
+
+class RampMergeVecEnv(VectorEnv):
+    """``num_envs`` merge environments stepped together in Rust (rayon, GIL released)."""
+
+    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
+
+    def __init__(self, num_envs: int = 1, max_episode_steps: int | None = None, **config: Any) -> None:
+        # The time limit is the scenario's `time_limit`; `max_episode_steps` (passed by
+        # gymnasium.make_vec from the registration) must agree with it.
+        self.num_envs = int(num_envs)
+        self._config = dict(config)
+        self._vec = _confmerge.VecEnv(_config_json(self._config), self.num_envs)
+        single = _confmerge.Env(_config_json(self._config))
+        if max_episode_steps is not None and max_episode_steps < single.max_steps:
+            raise ValueError(f"max_episode_steps={max_episode_steps} is below the scenario's time limit of {single.max_steps} steps")
+        self.single_observation_space, self.single_action_space = _spaces(single)
+        self.observation_space = gymnasium.vector.utils.batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = gymnasium.vector.utils.batch_space(self.single_action_space, self.num_envs)
+
+    def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
+        if seed is None:
+            seeds = [int(s) for s in np.random.SeedSequence().generate_state(self.num_envs, dtype=np.uint64) % (2**63)]
+        elif isinstance(seed, int):
+            seeds = [seed + i for i in range(self.num_envs)]
+        else:
+            seeds = [int(s) for s in seed]
+        # Env i gets the episode seed a single RampMergeEnv seeded with seeds[i] would use.
+        # Each env keeps its own generator, exactly as gymnasium.Env.np_random would, so autoreset
+        # episodes match a SyncVectorEnv of RampMergeEnv step for step.
+        self._rngs = [gymnasium.utils.seeding.np_random(s)[0] for s in seeds]
+        obs = self._vec.reset([self._next_seed(i) for i in range(self.num_envs)])
+        return obs, self._info()
+
+    def step(self, actions):
+        a = np.ascontiguousarray(np.asarray(actions, dtype=np.float64))
+        pending = self._vec.pending_resets()
+        seeds = [self._next_seed(i) if p else 0 for i, p in enumerate(pending)] if any(pending) else None
+        obs, rewards, terminated, truncated = self._vec.step(a, seeds)
+        return obs, rewards, terminated, truncated, self._info()
+
+    def _next_seed(self, i: int) -> int:
+        return int(self._rngs[i].integers(0, 2**63 - 1))
+
+    def _info(self) -> dict[str, Any]:
+        info = self._vec.info()
+        defined = {"merge_time": info["merged"], "merge_candidate": info["merged"], "min_headway": info["settled"]}
+        for key in list(info):
+            info["_" + key] = defined.get(key, np.ones(self.num_envs, dtype=bool)).copy()
+        return info
+
+    def close_extras(self, **kwargs: Any) -> None:
+        pass
+
+
+gymnasium.register(
+    id="confmerge/RampMerge-v0",
+    entry_point="confmerge:RampMergeEnv",
+    vector_entry_point="confmerge:RampMergeVecEnv",
+    max_episode_steps=600,
+)

@@ -1,0 +1,112 @@
+import warnings
+
+import gymnasium
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import confmerge
+
+
+def test_check_env_passes_without_warnings():
+    env = gymnasium.make("confmerge/RampMerge-v0").unwrapped
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env, skip_render_check=True)
+
+
+def test_passive_checker_silent_over_a_whole_episode():
+    env = gymnasium.make("confmerge/RampMerge-v0")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        env.reset(seed=3)
+        env.action_space.seed(3)
+        for _ in range(700):
+            _, _, term, trunc, _ = env.step(env.action_space.sample())
+            if term or trunc:
+                break
+    assert term or trunc
+
+
+def run(env, seed, steps=200):
+    obs, _ = env.reset(seed=seed)
+    trace = [obs.copy()]
+    for k in range(steps):
+        obs, r, term, trunc, info = env.step(np.array([np.sin(k / 7.0), 1.0 if k > 60 else -1.0]))
+        trace.append((obs.copy(), r, term, trunc, info.get("merge_time")))
+        if term or trunc:
+            break
+    return trace
+
+
+def test_same_seed_same_episode_different_seed_different():
+    a = run(confmerge.RampMergeEnv(), 5)
+    b = run(confmerge.RampMergeEnv(), 5)
+    c = run(confmerge.RampMergeEnv(), 6)
+    assert repr(a) == repr(b)
+    assert repr(a) != repr(c)
+
+
+def test_make_vec_matches_sync_vector_env_step_for_step():
+    n = 4
+    vec = gymnasium.make_vec("confmerge/RampMerge-v0", num_envs=n)
+    assert isinstance(vec.unwrapped, confmerge.RampMergeVecEnv) or isinstance(vec, confmerge.RampMergeVecEnv)
+    sync = gymnasium.vector.SyncVectorEnv([lambda: confmerge.RampMergeEnv() for _ in range(n)], autoreset_mode=gymnasium.vector.AutoresetMode.NEXT_STEP)
+    o1, _ = vec.reset(seed=10)
+    o2, _ = sync.reset(seed=10)
+    np.testing.assert_array_equal(o1, o2)
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        a = rng.uniform(-1, 1, size=(n, 2))
+        r1 = vec.step(a)
+        r2 = sync.step(a)
+        for x, y in zip(r1[:4], r2[:4]):
+            np.testing.assert_array_equal(x, y)
+        for key in ("merge_time", "cav_position"):
+            m1 = r1[4]["_" + key]
+            np.testing.assert_array_equal(m1, r2[4].get("_" + key, np.zeros(n, bool)))
+            if m1.any():
+                np.testing.assert_array_equal(r1[4][key][m1], r2[4][key][m1])
+
+
+def test_render_frame_shape_and_not_blank():
+    env = confmerge.RampMergeEnv(render_mode="rgb_array")
+    env.reset(seed=1)
+    frame = env.render()
+    assert frame.shape == (200, 600, 3) and frame.dtype == np.uint8
+    assert len(np.unique(frame.reshape(-1, 3), axis=0)) >= 4
+    env.close()
+    env.close()
+
+
+def test_bad_input_raises_clear_exceptions():
+    env = confmerge.RampMergeEnv()
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="finite"):
+        env.step(np.array([np.nan, 0.0]))
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros(3))
+    with pytest.raises(ValueError, match="outside"):
+        env.step(np.array([2.0, 0.0]))
+    with pytest.raises(ValueError, match="unknown config key"):
+        confmerge.RampMergeEnv(dtt=0.1)
+    with pytest.raises(ValueError, match="cav_v_min"):
+        confmerge.RampMergeEnv(cav_v_min=-1.0)
+    with pytest.raises(ValueError, match="hdv_count_max"):
+        env.reset(options={"config": {"hdv_count_max": 1000}})
+
+
+def test_config_kwargs_and_reset_options():
+    env = confmerge.RampMergeEnv(obs_vehicles=4)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (5, 4)
+    obs, _ = env.reset(seed=0, options={"config": {"obs_vehicles": 2}})
+    assert obs.shape == (3, 4)
+
+
+def test_conformal_bound_function():
+    scores = np.arange(1.0, 10.0)
+    assert confmerge.conformal_bound(scores, 0.1) == 9.0
+    assert confmerge.conformal_bound(scores[:8], 0.1) == float("inf")
+    with pytest.raises(ValueError):
+        confmerge.conformal_bound(scores, 1.5)
