@@ -1,0 +1,133 @@
+//! Property tests of the planner against an independent brute force over a fine grid of merge
+//! times and merge speeds.
+
+use confmerge_baselines::planner::{cubic, plan, PlanRequest, PlannerLimits};
+use confmerge_env::ScenarioConfig;
+use proptest::prelude::*;
+
+fn limits() -> PlannerLimits {
+    PlannerLimits {
+        horizon: 30.0,
+        ..PlannerLimits::from_config(&ScenarioConfig::default())
+    }
+}
+
+/// Whether the cubic through `(p, v)` reaching `dist` after `t` at speed `v + w` keeps the
+/// limits at every tenth of a step (with a small safety margin).
+fn kinematics_ok(lim: &PlannerLimits, v: f64, dist: f64, t: f64, w: f64, margin: f64) -> bool {
+    let [a, b, c, _] = cubic(0.0, v, dist, t, w);
+    let n = ((t / lim.dt) * 10.0).round() as usize;
+    (0..=n).all(|i| {
+        let s = t * i as f64 / n as f64;
+        let u = 6.0 * a * s + 2.0 * b;
+        let vel = 3.0 * a * s * s + 2.0 * b * s + c;
+        u >= lim.u_min + margin && u <= lim.u_max - margin && vel >= lim.v_min + margin && vel <= lim.v_max - margin
+    })
+}
+
+fn headway_ok(lim: &PlannerLimits, req: &PlanRequest<'_>, l: usize, t_abs: f64) -> bool {
+    let l_count = req.candidates.len();
+    (0..req.arrivals.len() / l_count).all(|n| {
+        let i = n * l_count + l;
+        (req.arrivals[i] - t_abs).abs() >= lim.delta + req.margins[i]
+    })
+}
+
+/// Smallest merge time on the dt grid over every candidate and a grid of 301 merge speeds.
+fn brute_force(req: &PlanRequest<'_>, lim: &PlannerLimits) -> Option<f64> {
+    let max_k = (lim.horizon / lim.dt).floor() as usize;
+    for k in 1..=max_k {
+        let t = k as f64 * lim.dt;
+        let t_abs = req.now + t;
+        for (l, &c) in req.candidates.iter().enumerate() {
+            let dist = c - req.p;
+            if dist <= 0.0 || !headway_ok(lim, req, l, t_abs) {
+                continue;
+            }
+            for j in 0..=300 {
+                let vm = lim.v_min + (lim.v_max - lim.v_min) * j as f64 / 300.0;
+                if kinematics_ok(lim, req.v, dist, t, vm - req.v, 1e-6) {
+                    return Some(t_abs);
+                }
+            }
+        }
+    }
+    None
+}
+
+prop_compose! {
+    fn scenario()(
+        p in 0.0f64..190.0,
+        v in 5.0f64..35.0,
+        n in 0usize..8,
+        seed in any::<u64>(),
+    ) -> (f64, f64, Vec<f64>, Vec<f64>) {
+        let mut rng = confmerge_env::EpisodeRng::new(seed, 0);
+        let l_count = 10;
+        let mut arrivals = Vec::new();
+        let mut margins = Vec::new();
+        for i in 0..n {
+            // HDVs ordered front first: later HDVs arrive later at every candidate.
+            let base = 2.0 * i as f64 + rng.range(0.0, 6.0);
+            for l in 0..l_count {
+                arrivals.push(base + 0.8 * l as f64);
+                margins.push(if rng.bernoulli(0.2) { 0.0 } else { rng.range(0.0, 2.0) });
+            }
+        }
+        (p, v, arrivals, margins)
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(200))]
+
+    #[test]
+    fn plans_are_feasible_minimal_and_infeasible_only_when_nothing_exists((p, v, arrivals, margins) in scenario()) {
+        let lim = limits();
+        let cands: Vec<f64> = (0..10).map(|l| 200.0 + 20.0 * l as f64).collect();
+        let req = PlanRequest { now: 0.0, p, v, candidates: &cands, arrivals: &arrivals, margins: &margins };
+        let got = plan(&req, &lim).unwrap();
+        let brute = brute_force(&req, &lim);
+        match got {
+            Some(pl) => {
+                let t = pl.steps as f64 * lim.dt;
+                prop_assert!((pl.merge_time - t).abs() < 1e-9);
+                // Reaches the candidate at the planned speed.
+                prop_assert!((pl.position(t) - cands[pl.candidate]).abs() < 1e-6);
+                prop_assert!((pl.speed(t) - pl.merge_speed).abs() < 1e-6);
+                // Limits at every grid step (and every tenth of one).
+                prop_assert!(kinematics_ok(&lim, v, cands[pl.candidate] - p, t, pl.merge_speed - v, -1e-7));
+                prop_assert!(headway_ok(&lim, &req, pl.candidate, pl.merge_time));
+                // Minimal: no brute-force plan is earlier.
+                if let Some(b) = brute {
+                    prop_assert!(pl.merge_time <= b + 1e-9, "planner {} later than brute force {}", pl.merge_time, b);
+                }
+            }
+            None => prop_assert!(brute.is_none(), "planner found nothing, brute force found {:?}", brute),
+        }
+    }
+}
+
+#[test]
+fn unbounded_hdv_rules_out_the_slots_next_to_it() {
+    let lim = limits();
+    let cands = [200.0];
+    // HDV 0 arrives at 5 s (C = 0.2), HDV 1 unbounded, HDV 2 at 15 s (C = 0.2).
+    let arrivals = [5.0, 10.0, 15.0];
+    let margins = [0.2, f64::INFINITY, 0.2];
+    let req = PlanRequest {
+        now: 0.0,
+        p: 0.0,
+        v: 20.0,
+        candidates: &cands,
+        arrivals: &arrivals,
+        margins: &margins,
+    };
+    let pl = plan(&req, &lim).unwrap().unwrap();
+    // Not between HDV 0 and HDV 2: either before HDV 0's window or after HDV 2's.
+    assert!(
+        pl.merge_time <= 5.0 - 1.2 + 1e-9 || pl.merge_time >= 15.0 + 1.2 - 1e-9,
+        "{}",
+        pl.merge_time
+    );
+}

@@ -1,0 +1,96 @@
+//! The hot loops allocate nothing: the environment step, the planner solve and the streaming
+//! predictor step, counted with a global allocator that tallies every allocation.
+// A counting allocator has to implement `GlobalAlloc`, an unsafe trait; it only forwards to
+// the system allocator.
+#![allow(unsafe_code)]
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use confmerge_baselines::planner::{plan, PlanRequest, PlannerLimits};
+use confmerge_env::{MergeEnv, ScenarioConfig};
+use confmerge_predict::network::{init_params, Layout as NetLayout};
+use confmerge_predict::{LstmPredictor, Normalisation, Predictor};
+
+struct Counting;
+static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn allocations_during(f: impl FnOnce()) -> usize {
+    let before = ALLOCATIONS.load(Ordering::SeqCst);
+    f();
+    ALLOCATIONS.load(Ordering::SeqCst) - before
+}
+
+// One test function, so no other test thread allocates while counting.
+#[test]
+fn hot_loops_do_not_allocate() {
+    let cfg = ScenarioConfig::default();
+    let mut env = MergeEnv::new(cfg.clone()).unwrap();
+    env.reset(3);
+    let n = allocations_during(|| {
+        for k in 0..300 {
+            if env.is_done() {
+                break;
+            }
+            env.step(&[((k % 7) as f64 - 3.0) / 3.0, if k > 100 { 1.0 } else { -1.0 }])
+                .unwrap();
+        }
+    });
+    assert_eq!(n, 0, "MergeEnv::step allocated {n} times");
+
+    let lim = PlannerLimits::from_config(&cfg);
+    let cands: Vec<f64> = (0..10).map(|l| 200.0 + 20.0 * l as f64).collect();
+    let arrivals: Vec<f64> = (0..80)
+        .map(|i| 4.0 + 1.6 * (i / 10) as f64 + 0.75 * (i % 10) as f64)
+        .collect();
+    let margins = vec![0.4; 80];
+    let req = PlanRequest {
+        now: 0.0,
+        p: 0.0,
+        v: 20.0,
+        candidates: &cands,
+        arrivals: &arrivals,
+        margins: &margins,
+    };
+    let n = allocations_during(|| {
+        for _ in 0..100 {
+            std::hint::black_box(plan(&req, &lim).unwrap());
+        }
+    });
+    assert_eq!(n, 0, "the planner allocated {n} times");
+
+    let layout = NetLayout::new(10);
+    let mut rng = confmerge_env::EpisodeRng::new(0, 0);
+    let model = LstmPredictor {
+        layout,
+        params: init_params(&layout, || rng.uniform()),
+        norm: Normalisation {
+            input_mean: [0.0; 8],
+            input_std: [1.0; 8],
+            target_scale: 10.0,
+        },
+    };
+    let mut stream = model.stream();
+    stream.reset(8);
+    let obs = [[1.0; 8]; 8];
+    let mut out = vec![0.0; 80];
+    let n = allocations_during(|| {
+        for _ in 0..100 {
+            stream.step(&obs, &mut out);
+        }
+    });
+    assert_eq!(n, 0, "the streaming predictor allocated {n} times");
+}
