@@ -4,6 +4,7 @@
 //! metrics with Wilson and bootstrap intervals, CSV tables, and the whole reproduction.
 
 pub mod harness;
+pub mod plots;
 pub mod reproduce;
 pub mod stats;
 

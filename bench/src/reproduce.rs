@@ -136,6 +136,56 @@ pub fn open_loop_study(
     Ok((rows, steps))
 }
 
+/// Coverage aggregated over 5-second bins of the time index (where a bound falls below nominal).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct CoverageBinRow {
+    pub data: String,
+    pub predictor: String,
+    pub bound: String,
+    pub eps: f64,
+    pub from_s: f64,
+    pub to_s: f64,
+    pub coverage: f64,
+    pub cells: usize,
+    pub below_nominal: bool,
+}
+
+pub fn coverage_bins(steps: &[CoverageStepRow], dt: f64, bin_s: f64) -> Vec<CoverageBinRow> {
+    let mut out: Vec<CoverageBinRow> = Vec::new();
+    let mut acc: Vec<(usize, usize)> = Vec::new();
+    for r in steps.iter().filter(|r| r.bound != "none") {
+        let from = (r.step as f64 * dt / bin_s).floor() * bin_s;
+        let pos = out
+            .iter()
+            .position(|o| o.predictor == r.predictor && o.bound == r.bound && o.eps == r.eps && o.from_s == from);
+        let i = pos.unwrap_or_else(|| {
+            out.push(CoverageBinRow {
+                data: r.data.clone(),
+                predictor: r.predictor.clone(),
+                bound: r.bound.clone(),
+                eps: r.eps,
+                from_s: from,
+                to_s: from + bin_s,
+                coverage: 0.0,
+                cells: 0,
+                below_nominal: false,
+            });
+            acc.push((0, 0));
+            out.len() - 1
+        });
+        acc[i].0 += r.covered;
+        acc[i].1 += r.cells;
+    }
+    for (o, (c, n)) in out.iter_mut().zip(acc) {
+        o.cells = n;
+        o.coverage = c as f64 / n.max(1) as f64;
+        // Below nominal by more than two binomial standard errors.
+        let se = (o.eps * (1.0 - o.eps) / n.max(1) as f64).sqrt();
+        o.below_nominal = o.coverage < 1.0 - o.eps - 2.0 * se;
+    }
+    out
+}
+
 /// Wall time of each stage, s (reported, not part of the deterministic output).
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct StageTimes {
@@ -240,6 +290,48 @@ pub fn summary_markdown(rows: &[SummaryRow]) -> String {
     s
 }
 
+/// Seed of the episode drawn in `trajectories.png` (the first seed of the sweep).
+pub const FIGURE_SEED: u64 = 10_000_000;
+
+/// The Fig. 2 view for the longest test trajectory, candidates 1 and 6.
+fn band_figure(
+    model: &LstmPredictor,
+    calibration: &Dataset,
+    test: &Dataset,
+    eps: f64,
+    dt: f64,
+    path: &Path,
+) -> Result<(), HarnessError> {
+    let table = CalibrationTable::from_predictions(calibration, &model.predict_dataset(calibration)?)?;
+    let bound = BoundTable::new(BoundKind::Conformal { eps }, &table)?;
+    let Some(traj) = test.trajectories.iter().max_by_key(|t| t.steps()) else {
+        return Ok(());
+    };
+    let pred = model.predict(traj);
+    let l_count = test.num_candidates();
+    let series: Vec<crate::plots::BandSeries> = [0usize, 5.min(l_count - 1)]
+        .iter()
+        .map(|&l| {
+            let mut points = Vec::new();
+            let mut true_arrival = f64::NAN;
+            for k in 0..traj.steps() {
+                let y = traj.targets[k * l_count + l];
+                if !y.is_nan() {
+                    let now = k as f64 * dt;
+                    true_arrival = now + y as f64;
+                    points.push((now, now + pred[k * l_count + l] as f64, bound.margin(k, l)));
+                }
+            }
+            crate::plots::BandSeries {
+                candidate: l,
+                points,
+                true_arrival,
+            }
+        })
+        .collect();
+    crate::plots::prediction_band(&series, eps, path)
+}
+
 /// The whole reproduction. Returns the summary rows and the stage times.
 pub fn reproduce(
     cfg: &ReproduceConfig,
@@ -284,6 +376,19 @@ pub fn reproduce(
         open_loop_study("simulated", &[&model, &cv], &splits.calibration, &splits.test, &cfg.eps)?;
     write_csv(&out.join("coverage.csv"), &cov_rows)?;
     write_csv(&out.join("coverage_per_step.csv"), &step_rows)?;
+    write_csv(
+        &out.join("coverage_by_time.csv"),
+        &coverage_bins(&step_rows, scenario.dt, 5.0),
+    )?;
+    crate::plots::coverage_vs_time(&step_rows, cfg.eps[0], scenario.dt, &out.join("coverage_vs_t.png"))?;
+    band_figure(
+        &model,
+        &splits.calibration,
+        &splits.test,
+        cfg.eps[0],
+        scenario.dt,
+        &out.join("prediction_band.png"),
+    )?;
     let mse = [
         ("lstm", masked_mse(&splits.test, &model.predict_dataset(&splits.test)?)),
         (
@@ -314,6 +419,17 @@ pub fn reproduce(
     write_file(&out.join("summary.md"), summary_markdown(&summary).as_bytes())?;
     write_csv(&out.join("timing_episodes.csv"), &timings)?;
     stage("sweep", t);
+    let t = Instant::now();
+    crate::plots::violation_vs_merge_time(&summary, &out.join("violation_vs_merge_time.png"))?;
+    let mut recordings = Vec::new();
+    for name in &cfg.policies {
+        let mut policy = tools.policy(name, cfg.eps[0])?;
+        let mut rec = confmerge_env::Recording::new(FIGURE_SEED);
+        run_episode(scenario, policy.as_mut(), cfg.eps[0], FIGURE_SEED, Some(&mut rec))?;
+        recordings.push((name.clone(), rec));
+    }
+    crate::plots::trajectories(&recordings, &out.join("trajectories.png"))?;
+    stage("figures", t);
     let episodes_per_s = episodes.len() as f64 / times.last().map_or(1.0, |s| s.seconds);
     eprintln!("sweep: {} episodes, {:.0} episodes/s", episodes.len(), episodes_per_s);
     write_csv(&out.join("timing_stages.csv"), &times)?;

@@ -1,0 +1,314 @@
+//! PNG figures, rendered headless with plotters' bitmap backend and a bundled font
+//! (DejaVu Sans, `assets/`), so they need no display and no system fonts.
+
+use plotters::prelude::*;
+use plotters::style::FontStyle;
+use std::path::Path;
+use std::sync::Once;
+
+use confmerge_env::Recording;
+
+use crate::harness::{write_file, HarnessError, SummaryRow};
+use crate::reproduce::CoverageStepRow;
+
+static FONT: Once = Once::new();
+const FONT_BYTES: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
+const PALETTE: [RGBColor; 6] = [
+    RGBColor(31, 119, 180),
+    RGBColor(214, 39, 40),
+    RGBColor(44, 160, 44),
+    RGBColor(255, 127, 14),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+];
+
+type DrawResult = Result<(), Box<dyn std::error::Error>>;
+
+/// Renders `draw` into a `width x height` RGB buffer and writes it as PNG (atomically).
+fn save_png(
+    path: &Path,
+    width: u32,
+    height: u32,
+    draw: impl FnOnce(&DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>) -> DrawResult,
+) -> Result<(), HarnessError> {
+    FONT.call_once(|| {
+        plotters::style::register_font("sans-serif", FontStyle::Normal, FONT_BYTES)
+            .map_err(|_| ())
+            .expect("bundled font is valid");
+    });
+    let err = |e: String| HarnessError::Write {
+        path: path.display().to_string(),
+        reason: e,
+    };
+    let mut buf = vec![0u8; (width * height * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (width, height)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+        draw(&root).map_err(|e| err(e.to_string()))?;
+        root.present().map_err(|e| err(e.to_string()))?;
+    }
+    let mut png_bytes = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut png_bytes, width, height);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut w = enc.write_header().map_err(|e| err(e.to_string()))?;
+        w.write_image_data(&buf).map_err(|e| err(e.to_string()))?;
+    }
+    write_file(path, &png_bytes)
+}
+
+/// Open-loop coverage versus time index per (predictor, bound) at one `eps`, with the nominal line.
+pub fn coverage_vs_time(rows: &[CoverageStepRow], eps: f64, dt: f64, path: &Path) -> Result<(), HarnessError> {
+    let mut series: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
+    for r in rows.iter().filter(|r| r.eps == eps && r.cells >= 20) {
+        let key = format!("{} + {}", r.predictor, r.bound);
+        let point = (r.step as f64 * dt, r.covered as f64 / r.cells as f64);
+        match series.iter_mut().find(|(k, _)| *k == key) {
+            Some((_, v)) => v.push(point),
+            None => series.push((key, vec![point])),
+        }
+    }
+    let x_max = series
+        .iter()
+        .flat_map(|(_, v)| v.iter().map(|p| p.0))
+        .fold(1.0, f64::max);
+    let y_min = (1.0 - 3.0 * eps).max(0.0);
+    save_png(path, 900, 540, |root| {
+        let mut chart = ChartBuilder::on(root)
+            .caption(
+                format!("Open-loop coverage per time step (nominal {:.2})", 1.0 - eps),
+                ("sans-serif", 22),
+            )
+            .margin(12)
+            .x_label_area_size(44)
+            .y_label_area_size(56)
+            .build_cartesian_2d(0.0..x_max, y_min..1.0)?;
+        chart
+            .configure_mesh()
+            .x_desc("time since first observed (s)")
+            .y_desc("coverage")
+            .label_style(("sans-serif", 14))
+            .draw()?;
+        chart
+            .draw_series(LineSeries::new(
+                vec![(0.0, 1.0 - eps), (x_max, 1.0 - eps)],
+                BLACK.stroke_width(2),
+            ))?
+            .label("nominal 1 - eps")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK));
+        for (i, (name, pts)) in series.iter().enumerate() {
+            let c = PALETTE[i % PALETTE.len()];
+            chart
+                .draw_series(LineSeries::new(
+                    pts.iter().map(|&(x, y)| (x, y.max(y_min))),
+                    c.stroke_width(2),
+                ))?
+                .label(name.clone())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::LowerLeft)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 14))
+            .draw()?;
+        Ok(())
+    })
+}
+
+/// The paper's Fig. 2 view: one HDV's predicted arrival time at two candidates over time, with
+/// its conformal band and the true arrival.
+#[derive(Clone, Debug)]
+pub struct BandSeries {
+    pub candidate: usize,
+    /// (time, predicted arrival, margin)
+    pub points: Vec<(f64, f64, f64)>,
+    pub true_arrival: f64,
+}
+
+pub fn prediction_band(series: &[BandSeries], eps: f64, path: &Path) -> Result<(), HarnessError> {
+    let x_max = series
+        .iter()
+        .flat_map(|s| s.points.iter().map(|p| p.0))
+        .fold(1.0, f64::max);
+    let finite = |v: f64| if v.is_finite() { v } else { f64::NAN };
+    let y_max = series
+        .iter()
+        .flat_map(|s| s.points.iter().map(|p| finite(p.1 + p.2)))
+        .fold(1.0, f64::max)
+        * 1.05;
+    save_png(path, 900, 540, |root| {
+        let mut chart = ChartBuilder::on(root)
+            .caption(
+                format!(
+                    "Predicted arrival time with conformal range (1 - eps = {:.2})",
+                    1.0 - eps
+                ),
+                ("sans-serif", 22),
+            )
+            .margin(12)
+            .x_label_area_size(44)
+            .y_label_area_size(56)
+            .build_cartesian_2d(0.0..x_max, 0.0..y_max)?;
+        chart
+            .configure_mesh()
+            .x_desc("prediction time t (s)")
+            .y_desc("arrival time (s)")
+            .label_style(("sans-serif", 14))
+            .draw()?;
+        for (i, s) in series.iter().enumerate() {
+            let c = PALETTE[i % PALETTE.len()];
+            let band: Vec<(f64, f64)> = s
+                .points
+                .iter()
+                .filter(|p| p.2.is_finite())
+                .map(|p| (p.0, (p.1 + p.2).min(y_max)))
+                .chain(
+                    s.points
+                        .iter()
+                        .rev()
+                        .filter(|p| p.2.is_finite())
+                        .map(|p| (p.0, (p.1 - p.2).max(0.0))),
+                )
+                .collect();
+            chart.draw_series(std::iter::once(Polygon::new(band, c.mix(0.2).filled())))?;
+            chart
+                .draw_series(LineSeries::new(s.points.iter().map(|p| (p.0, p.1)), c.stroke_width(2)))?
+                .label(format!("candidate {}: prediction", s.candidate + 1))
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+            let (xs, xe) = (
+                s.points.first().map_or(0.0, |p| p.0),
+                s.points.last().map_or(0.0, |p| p.0),
+            );
+            chart
+                .draw_series(DashedLineSeries::new(
+                    vec![(xs, s.true_arrival), (xe, s.true_arrival)],
+                    6,
+                    4,
+                    c.stroke_width(1),
+                ))?
+                .label(format!("candidate {}: true arrival", s.candidate + 1))
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c));
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 14))
+            .draw()?;
+        Ok(())
+    })
+}
+
+/// Violation rate against mean merge time per policy and eps (with the Wilson interval).
+pub fn violation_vs_merge_time(rows: &[SummaryRow], path: &Path) -> Result<(), HarnessError> {
+    let x_max = rows.iter().map(|r| r.mean_merge_time).fold(1.0, f64::max) * 1.1;
+    let y_max = rows.iter().map(|r| r.violation_hi).fold(0.01, f64::max) * 1.1;
+    save_png(path, 900, 540, |root| {
+        let mut chart = ChartBuilder::on(root)
+            .caption("Safety against efficiency (closed loop)", ("sans-serif", 22))
+            .margin(12)
+            .x_label_area_size(44)
+            .y_label_area_size(64)
+            .build_cartesian_2d(0.0..x_max, 0.0..y_max)?;
+        chart
+            .configure_mesh()
+            .x_desc("mean merge time (s)")
+            .y_desc("violation or collision rate")
+            .label_style(("sans-serif", 14))
+            .draw()?;
+        let mut names: Vec<&str> = Vec::new();
+        for r in rows {
+            if !names.contains(&r.policy.as_str()) {
+                names.push(&r.policy);
+            }
+        }
+        for (i, name) in names.iter().enumerate() {
+            let c = PALETTE[i % PALETTE.len()];
+            let mine: Vec<&SummaryRow> = rows.iter().filter(|r| r.policy == *name).collect();
+            chart.draw_series(mine.iter().map(|r| {
+                PathElement::new(
+                    vec![(r.mean_merge_time, r.violation_lo), (r.mean_merge_time, r.violation_hi)],
+                    c,
+                )
+            }))?;
+            chart
+                .draw_series(
+                    mine.iter()
+                        .map(|r| Circle::new((r.mean_merge_time, r.violation_rate), 6, c.filled())),
+                )?
+                .label(name.to_string())
+                .legend(move |(x, y)| Circle::new((x + 10, y), 6, c.filled()));
+            for r in &mine {
+                if !r.eps.is_nan() {
+                    chart.draw_series(std::iter::once(Text::new(
+                        format!("eps {}", r.eps),
+                        (r.mean_merge_time, r.violation_rate),
+                        ("sans-serif", 13),
+                    )))?;
+                }
+            }
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 14))
+            .draw()?;
+        Ok(())
+    })
+}
+
+/// Position over time of every vehicle in one episode per policy; the merge is marked.
+pub fn trajectories(recordings: &[(String, Recording)], path: &Path) -> Result<(), HarnessError> {
+    let panels = recordings.len().max(1);
+    let cols = panels.min(3);
+    let rows_n = panels.div_ceil(cols);
+    save_png(path, 460 * cols as u32, 360 * rows_n as u32, |root| {
+        let areas = root.split_evenly((rows_n, cols));
+        for ((name, rec), area) in recordings.iter().zip(areas.iter()) {
+            let t_max = rec.rows.iter().map(|r| r.time).fold(1.0, f64::max);
+            let mut chart = ChartBuilder::on(area)
+                .caption(name.clone(), ("sans-serif", 18))
+                .margin(8)
+                .x_label_area_size(36)
+                .y_label_area_size(48)
+                .build_cartesian_2d(0.0..t_max, -100.0..500.0)?;
+            chart
+                .configure_mesh()
+                .x_desc("time (s)")
+                .y_desc("position (m)")
+                .label_style(("sans-serif", 12))
+                .draw()?;
+            let vehicles = rec.rows.iter().map(|r| r.vehicle).max().unwrap_or(0);
+            for v in 0..=vehicles {
+                let pts: Vec<(f64, f64)> = rec
+                    .rows
+                    .iter()
+                    .filter(|r| r.vehicle == v)
+                    .map(|r| (r.time, r.position))
+                    .collect();
+                let style = if v == 0 {
+                    RGBColor(230, 160, 0).stroke_width(3)
+                } else {
+                    PALETTE[0].stroke_width(1)
+                };
+                chart.draw_series(LineSeries::new(pts, style))?;
+            }
+            if let Some(m) = rec.merge {
+                let p = rec
+                    .rows
+                    .iter()
+                    .filter(|r| r.vehicle == 0)
+                    .min_by(|a, b| (a.time - m.time).abs().total_cmp(&(b.time - m.time).abs()))
+                    .map_or(0.0, |r| r.position);
+                chart.draw_series(std::iter::once(Cross::new((m.time, p), 8, RED.stroke_width(3))))?;
+            }
+        }
+        Ok(())
+    })
+}
