@@ -118,9 +118,11 @@ fn profile(t: f64, slack: f64, v0: f64, w: f64) -> (f64, f64, Option<f64>) {
     (u0, ut, ext)
 }
 
-/// How far the speed profile for `w` leaves `[v_min, v_max]` (<= 0 when it does not); convex in `w`.
+/// How far the speed profile for `w` leaves `[v_min, v_max]` (<= 0 when it does not); convex in
+/// `w`. Used to check the closed form.
 #[inline]
-fn speed_violation(lim: &PlannerLimits, t: f64, slack: f64, v0: f64, w: f64) -> f64 {
+#[cfg_attr(not(debug_assertions), allow(dead_code))]
+pub fn speed_violation(lim: &PlannerLimits, t: f64, slack: f64, v0: f64, w: f64) -> f64 {
     let (_, _, ext) = profile(t, slack, v0, w);
     let vm = v0 + w;
     let (lo, hi) = match ext {
@@ -133,51 +135,55 @@ fn speed_violation(lim: &PlannerLimits, t: f64, slack: f64, v0: f64, w: f64) -> 
 /// The terminal speed change `w = v_m - v0` for reaching distance `dist` in time `t`: the
 /// energy-optimal `u(T) = 0` (`w = 1.5 slack / T`) when feasible, else the feasible value closest
 /// to it; `None` when no `v_m` satisfies (2)–(3) over the whole horizon.
+///
+/// Exact and O(1). With `x = w T` and `S = dist - v0 T`: `u(0) T² = 6S - 2x`, `u(T) T² = 4x - 6S`.
+/// The acceleration limits and `v_m` in `[v_min, v_max]` bound `x` linearly. The speed has an
+/// interior extremum only when `u` changes sign: a minimum `v0 - (x-3S)²/(3T(x-2S))` for
+/// `x > max(3S, 1.5S)`, a maximum `v0 + (3S-x)²/(3T(2S-x))` for `x < min(3S, 1.5S)`; keeping
+/// them within `[v_min, v_max]` is a quadratic inequality in `x` whose root caps that side of the
+/// interval (the feasible set is convex, so it stays one interval).
 pub fn choose_terminal_speed(lim: &PlannerLimits, t: f64, dist: f64, v0: f64) -> Option<f64> {
-    let slack = dist - v0 * t;
+    let s = dist - v0 * t;
     let t2 = t * t;
-    // Linear constraints: u(0), u(T) in [u_min, u_max]; v_m in [v_min, v_max].
-    let lo = ((6.0 * slack - lim.u_max * t2) / (2.0 * t))
-        .max((6.0 * slack + lim.u_min * t2) / (4.0 * t))
-        .max(lim.v_min - v0);
-    let hi = ((6.0 * slack - lim.u_min * t2) / (2.0 * t))
-        .min((6.0 * slack + lim.u_max * t2) / (4.0 * t))
-        .min(lim.v_max - v0);
-    const TOL: f64 = 1e-9;
-    if lo > hi + TOL {
+    // Linear constraints on x = w T.
+    let mut lo = ((6.0 * s - lim.u_max * t2) / 2.0).max((6.0 * s + lim.u_min * t2) / 4.0).max((lim.v_min - v0) * t);
+    let mut hi = ((6.0 * s - lim.u_min * t2) / 2.0).min((6.0 * s + lim.u_max * t2) / 4.0).min((lim.v_max - v0) * t);
+    // Where an interior extremum exists, keeping it within the limits is a quadratic
+    // inequality; the allowed x are the union of three pieces, one interval since the feasible
+    // set is convex.
+    let c_min = (3.0 * s).max(1.5 * s); // above: interior minimum
+    let c_max = (3.0 * s).min(1.5 * s); // below: interior maximum
+    let a = 3.0 * t * (v0 - lim.v_min).max(0.0);
+    let b = 3.0 * t * (lim.v_max - v0).max(0.0);
+    let disc_min = a * (a + 4.0 * s);
+    let disc_max = b * (b - 4.0 * s);
+    let mut start = f64::INFINITY;
+    let mut end = f64::NEG_INFINITY;
+    let mut take = |from: f64, to: f64| {
+        if from <= to {
+            start = start.min(from);
+            end = end.max(to);
+        }
+    };
+    if disc_max >= 0.0 {
+        let r = disc_max.sqrt();
+        take(lo.max(0.5 * (6.0 * s - b - r)), hi.min(c_max).min(0.5 * (6.0 * s - b + r)));
+    }
+    take(lo.max(c_max), hi.min(c_min));
+    if disc_min >= 0.0 {
+        let r = disc_min.sqrt();
+        take(lo.max(c_min).max(0.5 * (6.0 * s + a - r)), hi.min(0.5 * (6.0 * s + a + r)));
+    }
+    let tol = 1e-9 * t.max(1.0);
+    if start > end + tol {
         return None;
     }
-    let w_opt = 1.5 * slack / t;
-    let w0 = w_opt.clamp(lo, hi.max(lo));
-    if speed_violation(lim, t, slack, v0, w0) <= TOL {
-        return Some(w0);
-    }
-    // The violation is convex in w: find its minimum on [lo, hi] by ternary search...
-    let (mut a, mut b) = (lo, hi.max(lo));
-    for _ in 0..100 {
-        let m1 = a + (b - a) / 3.0;
-        let m2 = b - (b - a) / 3.0;
-        if speed_violation(lim, t, slack, v0, m1) < speed_violation(lim, t, slack, v0, m2) {
-            b = m2;
-        } else {
-            a = m1;
-        }
-    }
-    let best = 0.5 * (a + b);
-    if speed_violation(lim, t, slack, v0, best) > TOL {
-        return None;
-    }
-    // ...then bisect from w0 towards it for the feasible point nearest to w0.
-    let (mut bad, mut good) = (w0, best);
-    for _ in 0..100 {
-        let mid = 0.5 * (bad + good);
-        if speed_violation(lim, t, slack, v0, mid) <= TOL {
-            good = mid;
-        } else {
-            bad = mid;
-        }
-    }
-    Some(good)
+    lo = start;
+    hi = end;
+    let x = (1.5 * s).clamp(lo, hi.max(lo));
+    let w = x / t;
+    debug_assert!(speed_violation(lim, t, s, v0, w) <= 1e-6, "speed violated by {}", speed_violation(lim, t, s, v0, w));
+    Some(w)
 }
 
 /// Coefficients of the cubic through `p(0) = p0, v(0) = v0, p(T) = p0 + dist, v(T) = v0 + w`.

@@ -418,7 +418,13 @@ pub fn reproduce(
     write_csv(&out.join("summary.csv"), &summary)?;
     write_file(&out.join("summary.md"), summary_markdown(&summary).as_bytes())?;
     write_csv(&out.join("timing_episodes.csv"), &timings)?;
+    let sweep_seconds = t.elapsed().as_secs_f64();
     stage("sweep", t);
+    eprintln!(
+        "sweep: {} episodes, {:.0} episodes/s",
+        episodes.len(),
+        episodes.len() as f64 / sweep_seconds.max(1e-9)
+    );
     let t = Instant::now();
     crate::plots::violation_vs_merge_time(&summary, &out.join("violation_vs_merge_time.png"))?;
     let mut recordings = Vec::new();
@@ -430,8 +436,6 @@ pub fn reproduce(
     }
     crate::plots::trajectories(&recordings, &out.join("trajectories.png"))?;
     stage("figures", t);
-    let episodes_per_s = episodes.len() as f64 / times.last().map_or(1.0, |s| s.seconds);
-    eprintln!("sweep: {} episodes, {:.0} episodes/s", episodes.len(), episodes_per_s);
     write_csv(&out.join("timing_stages.csv"), &times)?;
     for (p, m) in mse {
         eprintln!("test MSE {p}: {m:.4} s^2");

@@ -1,0 +1,62 @@
+//! `reproduce` writes byte-identical tables on one and on two threads (timing files aside).
+
+use confmerge_bench::*;
+use confmerge_env::ScenarioConfig;
+use confmerge_predict::{SplitSizes, TrainConfig};
+use std::path::Path;
+
+fn tiny(out: &Path) -> ReproduceConfig {
+    ReproduceConfig {
+        splits: SplitSizes {
+            train: 120,
+            calibration: 60,
+            test: 20,
+            seed: 4,
+        },
+        train: TrainConfig {
+            max_epochs: 2,
+            progress: false,
+            ..TrainConfig::default()
+        },
+        seeds: 8,
+        ..ReproduceConfig::full(out.to_path_buf())
+    }
+}
+
+fn deterministic_files(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut files: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.is_file())
+        .filter(|p| {
+            let name = p.file_name().unwrap().to_string_lossy().to_string();
+            !name.starts_with("timing") && name != "train_report.json"
+        })
+        .map(|p| (p.file_name().unwrap().to_string_lossy().to_string(), std::fs::read(&p).unwrap()))
+        .collect();
+    files.sort();
+    files
+}
+
+#[test]
+fn one_and_two_threads_write_identical_files() {
+    let base = std::env::temp_dir().join(format!("confmerge-repro-{}", std::process::id()));
+    let run = |threads: usize| {
+        let out = base.join(format!("t{threads}"));
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| reproduce(&tiny(&out), &ScenarioConfig::default())).unwrap();
+        deterministic_files(&out)
+    };
+    let one = run(1);
+    let two = run(2);
+    let names: Vec<&str> = one.iter().map(|(n, _)| n.as_str()).collect();
+    for expected in ["episodes.csv", "summary.csv", "coverage.csv", "model.json", "calibration.json", "coverage_vs_t.png"] {
+        assert!(names.contains(&expected), "{expected} missing from {names:?}");
+    }
+    assert_eq!(one.len(), two.len());
+    for ((n1, b1), (n2, b2)) in one.iter().zip(&two) {
+        assert_eq!(n1, n2);
+        assert!(b1 == b2, "{n1} differs between 1 and 2 threads");
+    }
+    std::fs::remove_dir_all(&base).unwrap();
+}
