@@ -49,8 +49,15 @@ pub struct LstmPredictor {
     pub norm: Normalisation,
 }
 
-/// Lanes per chunk of the batch-contiguous layout.
+/// Lanes per chunk of the batch-contiguous layout for inference.
 pub const CHUNK_LANES: usize = 32;
+
+/// Lanes per chunk when training with `batch_size` trajectories per batch: half a batch (so
+/// that two cores share the work), a multiple of 8, at most 128. It depends on the batch size
+/// only, never on the thread count, so training is reproducible on any number of threads.
+pub fn training_chunk_lanes(batch_size: usize) -> usize {
+    batch_size.div_ceil(2).next_multiple_of(8).clamp(8, 128)
+}
 
 /// Lays out trajectories `items` as a chunk (padding lanes and steps with zero mask).
 pub fn build_chunk(norm: &Normalisation, l_count: usize, items: &[&Trajectory], chunk: &mut Chunk<f32>) {

@@ -53,11 +53,12 @@ impl Real for f32 {
     }
     #[inline]
     fn exp(self) -> Self {
-        f32::exp(self)
+        fast_exp(self)
     }
     #[inline]
     fn tanh(self) -> Self {
-        f32::tanh(self)
+        // tanh x = 1 - 2 / (e^{2x} + 1): exact limits ±1 where e^{2x} saturates.
+        1.0 - 2.0 / (fast_exp(2.0 * self) + 1.0)
     }
 }
 
@@ -80,6 +81,24 @@ impl Real for f64 {
     fn tanh(self) -> Self {
         f64::tanh(self)
     }
+}
+
+/// `e^x` for `f32` without a library call, so that loops over lanes vectorise: `x = k ln 2 + r`
+/// with `k` rounded by the 1.5·2^23 trick and `r` reduced with a two-part `ln 2` (Cody–Waite),
+/// `e^r` by its degree-6 Taylor polynomial (`|r| <= 0.35`; relative error below 3e-7 on the whole
+/// range), and `2^k` assembled in the exponent bits. Inputs are clamped to `[-87, 88]`, where
+/// `f32` is normal.
+#[inline]
+pub fn fast_exp(x: f32) -> f32 {
+    const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23
+    const LN2_HI: f32 = 0.693_145_75; // exactly representable high part of ln 2
+    const LN2_LO: f32 = 1.428_606_8e-6; // ln 2 - LN2_HI
+    let x = x.clamp(-87.0, 88.0);
+    let k = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
+    let r = (x - k * LN2_HI) - k * LN2_LO;
+    let p = 1.0 + r * (1.0 + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    let scale = f32::from_bits(((k as i32 + 127) << 23) as u32);
+    p * scale
 }
 
 /// `y += a x`, elementwise over the batch lanes (vectorises).
@@ -129,6 +148,27 @@ pub fn sum<R: Real>(a: &[R]) -> R {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn fast_exp_and_tanh_match_the_library() {
+        let mut worst_exp: f64 = 0.0;
+        let mut worst_tanh: f64 = 0.0;
+        for i in -200_000..=200_000 {
+            let x = i as f32 * 4.3e-4; // [-86, 86]
+            let e = fast_exp(x) as f64;
+            let r = (x as f64).exp();
+            worst_exp = worst_exp.max(((e - r) / r).abs());
+            let th = <f32 as Real>::tanh(x / 10.0) as f64;
+            worst_tanh = worst_tanh.max((th - ((x / 10.0) as f64).tanh()).abs());
+        }
+        assert!(worst_exp < 3e-7, "exp relative error {worst_exp:e}");
+        assert!(worst_tanh < 3e-7, "tanh absolute error {worst_tanh:e}");
+        assert_eq!(fast_exp(-1000.0), fast_exp(-87.0));
+        assert!(fast_exp(1000.0).is_finite());
+        assert_eq!(<f32 as Real>::tanh(50.0), 1.0);
+        assert_eq!(<f32 as Real>::tanh(-50.0), -1.0);
+        assert_eq!(<f32 as Real>::sigmoid(-100.0), 0.0_f32.max(<f32 as Real>::sigmoid(-100.0)));
+    }
 
     #[test]
     fn dot_and_sum_match_naive() {

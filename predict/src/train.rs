@@ -2,7 +2,7 @@
 //! mini-batches of trajectories, Adam, a validation split and early stopping.
 //!
 //! Deterministic for a given seed on any number of threads: each batch is cut into fixed
-//! chunks of [`CHUNK_LANES`] trajectories whose gradients are computed in parallel and summed in
+//! chunks of [`training_chunk_lanes`] trajectories whose gradients are computed in parallel and summed in
 //! chunk order.
 
 use indicatif::{ProgressBar, ProgressStyle};
@@ -15,7 +15,7 @@ use confmerge_env::EpisodeRng;
 use crate::dataset::{Dataset, Normalisation, Trajectory};
 use crate::error::PredictError;
 use crate::network::{forward_backward_chunk, forward_chunk, init_params, Chunk, Layout, Workspace};
-use crate::predictor::{build_chunk, LstmPredictor, CHUNK_LANES};
+use crate::predictor::{build_chunk, training_chunk_lanes, LstmPredictor};
 
 /// Training settings.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -123,11 +123,11 @@ impl Adam {
 }
 
 /// Chunks of a batch: trajectories sorted by length (less padding), cut into lanes.
-fn make_chunks(norm: &Normalisation, l_count: usize, batch: &[&Trajectory]) -> Vec<Chunk<f32>> {
+fn make_chunks(norm: &Normalisation, l_count: usize, batch: &[&Trajectory], lanes: usize) -> Vec<Chunk<f32>> {
     let mut sorted: Vec<&Trajectory> = batch.to_vec();
     sorted.sort_by_key(|t| std::cmp::Reverse(t.steps()));
     sorted
-        .chunks(CHUNK_LANES)
+        .chunks(lanes)
         .map(|group| {
             let mut c = Chunk::default();
             build_chunk(norm, l_count, group, &mut c);
@@ -198,7 +198,8 @@ pub fn train(data: &Dataset, cfg: &TrainConfig) -> Result<(LstmPredictor, TrainR
     let train_set: Vec<&Trajectory> = train_idx.iter().map(|&i| &data.trajectories[i]).collect();
     let val_set: Vec<&Trajectory> = val_idx.iter().map(|&i| &data.trajectories[i]).collect();
     let norm = Normalisation::fit(&data.subset(train_idx))?;
-    let val_chunks = make_chunks(&norm, l_count, &val_set);
+    let lanes = training_chunk_lanes(cfg.batch_size);
+    let val_chunks = make_chunks(&norm, l_count, &val_set, lanes);
 
     let mut params = init_params(&layout, || rng.uniform());
     let mut adam = Adam::new(layout.total, cfg.learning_rate);
@@ -222,7 +223,7 @@ pub fn train(data: &Dataset, cfg: &TrainConfig) -> Result<(LstmPredictor, TrainR
         let (mut sse_sum, mut batches) = (0.0, 0usize);
         for batch_idx in batch_order.chunks(cfg.batch_size) {
             let batch: Vec<&Trajectory> = batch_idx.iter().map(|&i| train_set[i]).collect();
-            let chunks = make_chunks(&norm, l_count, &batch);
+            let chunks = make_chunks(&norm, l_count, &batch, lanes);
             let loss = batch_gradient(&params, &layout, &chunks, &mut grad);
             clip(&mut grad, cfg.grad_clip);
             adam.step(&mut params, &grad);
@@ -275,7 +276,7 @@ pub fn time_one_epoch(data: &Dataset, batch_size: usize) -> Result<f64, PredictE
     let items: Vec<&Trajectory> = data.trajectories.iter().collect();
     let start = Instant::now();
     for batch in items.chunks(batch_size) {
-        let chunks = make_chunks(&norm, data.num_candidates(), batch);
+        let chunks = make_chunks(&norm, data.num_candidates(), batch, training_chunk_lanes(batch_size));
         batch_gradient(&params, &layout, &chunks, &mut grad);
         adam.step(&mut params, &grad);
     }
