@@ -146,8 +146,12 @@ pub fn choose_terminal_speed(lim: &PlannerLimits, t: f64, dist: f64, v0: f64) ->
     let s = dist - v0 * t;
     let t2 = t * t;
     // Linear constraints on x = w T.
-    let mut lo = ((6.0 * s - lim.u_max * t2) / 2.0).max((6.0 * s + lim.u_min * t2) / 4.0).max((lim.v_min - v0) * t);
-    let mut hi = ((6.0 * s - lim.u_min * t2) / 2.0).min((6.0 * s + lim.u_max * t2) / 4.0).min((lim.v_max - v0) * t);
+    let mut lo = ((6.0 * s - lim.u_max * t2) / 2.0)
+        .max((6.0 * s + lim.u_min * t2) / 4.0)
+        .max((lim.v_min - v0) * t);
+    let mut hi = ((6.0 * s - lim.u_min * t2) / 2.0)
+        .min((6.0 * s + lim.u_max * t2) / 4.0)
+        .min((lim.v_max - v0) * t);
     // Where an interior extremum exists, keeping it within the limits is a quadratic
     // inequality; the allowed x are the union of three pieces, one interval since the feasible
     // set is convex.
@@ -167,12 +171,18 @@ pub fn choose_terminal_speed(lim: &PlannerLimits, t: f64, dist: f64, v0: f64) ->
     };
     if disc_max >= 0.0 {
         let r = disc_max.sqrt();
-        take(lo.max(0.5 * (6.0 * s - b - r)), hi.min(c_max).min(0.5 * (6.0 * s - b + r)));
+        take(
+            lo.max(0.5 * (6.0 * s - b - r)),
+            hi.min(c_max).min(0.5 * (6.0 * s - b + r)),
+        );
     }
     take(lo.max(c_max), hi.min(c_min));
     if disc_min >= 0.0 {
         let r = disc_min.sqrt();
-        take(lo.max(c_min).max(0.5 * (6.0 * s + a - r)), hi.min(0.5 * (6.0 * s + a + r)));
+        take(
+            lo.max(c_min).max(0.5 * (6.0 * s + a - r)),
+            hi.min(0.5 * (6.0 * s + a + r)),
+        );
     }
     let tol = 1e-9 * t.max(1.0);
     if start > end + tol {
@@ -182,7 +192,11 @@ pub fn choose_terminal_speed(lim: &PlannerLimits, t: f64, dist: f64, v0: f64) ->
     hi = end;
     let x = (1.5 * s).clamp(lo, hi.max(lo));
     let w = x / t;
-    debug_assert!(speed_violation(lim, t, s, v0, w) <= 1e-6, "speed violated by {}", speed_violation(lim, t, s, v0, w));
+    debug_assert!(
+        speed_violation(lim, t, s, v0, w) <= 1e-6,
+        "speed violated by {}",
+        speed_violation(lim, t, s, v0, w)
+    );
     Some(w)
 }
 

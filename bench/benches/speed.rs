@@ -32,7 +32,11 @@ fn toolbox() -> (Toolbox, SimulatedSplits) {
         },
     )
     .unwrap();
-    let calibration = CalibrationTable::from_predictions(&splits.calibration, &model.predict_dataset(&splits.calibration).unwrap()).unwrap();
+    let calibration = CalibrationTable::from_predictions(
+        &splits.calibration,
+        &model.predict_dataset(&splits.calibration).unwrap(),
+    )
+    .unwrap();
     (
         Toolbox {
             config: cfg,
@@ -54,7 +58,8 @@ fn paper_shape(splits: &SimulatedSplits) -> Dataset {
     }
     let have = data.trajectories.clone();
     while data.trajectories.len() < 3000 {
-        data.trajectories.push(have[data.trajectories.len() % have.len()].clone());
+        data.trajectories
+            .push(have[data.trajectories.len() % have.len()].clone());
     }
     data.trajectories.truncate(3000);
     data
@@ -64,11 +69,15 @@ fn bench(c: &mut Criterion) {
     let (tools, splits) = toolbox();
     let mut stream = tools.model.stream();
     stream.reset(8);
-    let obs: Vec<[f64; 8]> = (0..8).map(|i| splits.test.trajectories[i % splits.test.len()].obs[0].map(|v| v as f64)).collect();
+    let obs: Vec<[f64; 8]> = (0..8)
+        .map(|i| splits.test.trajectories[i % splits.test.len()].obs[0].map(|v| v as f64))
+        .collect();
     let mut out = vec![0.0; 80];
     let mut g = c.benchmark_group("predictor");
     g.throughput(criterion::Throughput::Elements(8));
-    g.bench_function("lstm_stream_step_8_hdvs", |b| b.iter(|| stream.step(black_box(&obs), &mut out)));
+    g.bench_function("lstm_stream_step_8_hdvs", |b| {
+        b.iter(|| stream.step(black_box(&obs), &mut out))
+    });
     g.finish();
 
     let data = paper_shape(&splits);
@@ -79,7 +88,9 @@ fn bench(c: &mut Criterion) {
             b.iter_custom(|iters| {
                 let mut total = std::time::Duration::ZERO;
                 for _ in 0..iters {
-                    total += std::time::Duration::from_secs_f64(confmerge_predict::train::time_one_epoch(&data, batch).unwrap());
+                    total += std::time::Duration::from_secs_f64(
+                        confmerge_predict::train::time_one_epoch(&data, batch).unwrap(),
+                    );
                 }
                 total
             })

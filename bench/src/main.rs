@@ -34,6 +34,19 @@ enum Command {
         #[arg(long)]
         quick: bool,
     },
+    /// Open-loop coverage on real data (NGSIM US-101 format): train, calibrate and test on a
+    /// seeded split of its vehicles, or test on the vehicles of `--test`.
+    Coverage {
+        #[arg(long)]
+        ngsim: PathBuf,
+        /// A separate test file in the same format (vehicles never seen in training).
+        #[arg(long)]
+        test: Option<PathBuf>,
+        #[arg(long, default_value = "results")]
+        out: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// One episode's full recording as CSV (every vehicle every step).
     Simulate {
         #[arg(long, default_value_t = 0)]
@@ -121,6 +134,18 @@ fn run(cli: Cli) -> Result<(), String> {
             };
             let (summary, _) = reproduce(&cfg, &scenario).map_err(|e| e.to_string())?;
             println!("{}", summary_markdown(&summary));
+        }
+        Command::Coverage { ngsim, test, out, seed } => {
+            let train = confmerge_predict::TrainConfig::default();
+            let rows = ngsim_study(&ngsim, test.as_deref(), &out, seed, &train, &[0.1, 0.05, 0.01])
+                .map_err(|e| e.to_string())?;
+            println!("| predictor | bound | 1-eps | coverage | mean width (s) |\n|---|---|---|---|---|");
+            for r in rows {
+                println!(
+                    "| {} | {} | {:.2} | {:.4} | {:.2} |",
+                    r.predictor, r.bound, r.nominal, r.coverage, r.mean_width
+                );
+            }
         }
         Command::Simulate {
             seed,

@@ -21,6 +21,8 @@ pub struct ReproduceConfig {
     pub policies: Vec<String>,
     pub eps: Vec<f64>,
     pub seeds: usize,
+    /// The NGSIM file for the real-data study (skipped when absent).
+    pub ngsim: Option<PathBuf>,
 }
 
 impl ReproduceConfig {
@@ -33,6 +35,7 @@ impl ReproduceConfig {
             policies: POLICY_NAMES.iter().map(|s| s.to_string()).collect(),
             eps: vec![0.1, 0.05, 0.01],
             seeds: 1000,
+            ngsim: Some(PathBuf::from(DEFAULT_NGSIM)),
         }
     }
 
@@ -290,6 +293,87 @@ pub fn summary_markdown(rows: &[SummaryRow]) -> String {
     s
 }
 
+/// Where the NGSIM US-101 sample lives relative to the repository (the shared data folder).
+pub const DEFAULT_NGSIM: &str = "../shared/data/ngsim-us101/ngsim-us101-sample.csv";
+
+/// The real-data coverage study: train the paper's network on a seeded split of the NGSIM
+/// vehicles, calibrate on another, and measure open-loop coverage on the rest (or on the
+/// vehicles of `test_path`). Writes `ngsim_*.csv` and `ngsim_coverage_vs_t.png` into `out`.
+pub fn ngsim_study(
+    path: &Path,
+    test_path: Option<&Path>,
+    out: &Path,
+    seed: u64,
+    train_cfg: &TrainConfig,
+    eps: &[f64],
+) -> Result<Vec<CoverageRow>, HarnessError> {
+    std::fs::create_dir_all(out).map_err(|e| HarnessError::Write {
+        path: out.display().to_string(),
+        reason: e.to_string(),
+    })?;
+    let data = confmerge_predict::ngsim::load_ngsim(path)?;
+    let mut order: Vec<usize> = (0..data.len()).collect();
+    confmerge_predict::train::shuffle(&mut order, &mut confmerge_env::EpisodeRng::new(seed, 5));
+    let n = order.len();
+    let (train_set, calibration, test) = match test_path {
+        Some(tp) => {
+            let cut = n * 3 / 5;
+            (
+                data.subset(&order[..cut]),
+                data.subset(&order[cut..]),
+                confmerge_predict::ngsim::load_ngsim(tp)?,
+            )
+        }
+        None => {
+            let (a, b) = (n / 2, n / 2 + n / 3);
+            (
+                data.subset(&order[..a]),
+                data.subset(&order[a..b]),
+                data.subset(&order[b..]),
+            )
+        }
+    };
+    eprintln!(
+        "ngsim: {} train / {} calibration / {} test vehicles",
+        train_set.len(),
+        calibration.len(),
+        test.len()
+    );
+    let (model, _) = train(&train_set, train_cfg)?;
+    model.save(&out.join("ngsim_model.json"))?;
+    let cv = ConstantVelocityPredictor::new(data.candidates.clone());
+    let (rows, steps) = open_loop_study("ngsim", &[&model, &cv], &calibration, &test, eps)?;
+    write_csv(&out.join("ngsim_coverage.csv"), &rows)?;
+    write_csv(&out.join("ngsim_coverage_per_step.csv"), &steps)?;
+    write_csv(
+        &out.join("ngsim_coverage_by_time.csv"),
+        &coverage_bins(&steps, data.dt, 10.0),
+    )?;
+    crate::plots::coverage_vs_time(&steps, eps[0], data.dt, &out.join("ngsim_coverage_vs_t.png"))?;
+    let mse = [
+        ("lstm", masked_mse(&test, &model.predict_dataset(&test)?)),
+        ("constant-velocity", masked_mse(&test, &cv.predict_dataset(&test)?)),
+    ];
+    let mse_json: Vec<_> = mse
+        .iter()
+        .map(|(p, m)| serde_json::json!({"predictor": p, "test_mse_s2": m}))
+        .collect();
+    write_file(
+        &out.join("ngsim_test_mse.json"),
+        serde_json::to_string_pretty(&mse_json).expect("serialises").as_bytes(),
+    )?;
+    for r in rows.iter().filter(|r| r.eps == eps[0]) {
+        eprintln!(
+            "ngsim coverage {} {} eps {}: {:.4} (nominal {:.2}), mean width {:.2} s",
+            r.predictor, r.bound, r.eps, r.coverage, r.nominal, r.mean_width
+        );
+    }
+    for (p, m) in mse {
+        eprintln!("ngsim test MSE {p}: {m:.3} s^2");
+    }
+    Ok(rows)
+}
+
 /// Seed of the episode drawn in `trajectories.png` (the first seed of the sweep).
 pub const FIGURE_SEED: u64 = 10_000_000;
 
@@ -436,6 +520,18 @@ pub fn reproduce(
     }
     crate::plots::trajectories(&recordings, &out.join("trajectories.png"))?;
     stage("figures", t);
+    if let Some(path) = &cfg.ngsim {
+        let t = Instant::now();
+        if path.exists() {
+            ngsim_study(path, None, out, cfg.splits.seed, &cfg.train, &cfg.eps)?;
+            stage("ngsim", t);
+        } else {
+            eprintln!(
+                "ngsim: {} not found; the real-data study is skipped (confmerge coverage --ngsim PATH runs it)",
+                path.display()
+            );
+        }
+    }
     write_csv(&out.join("timing_stages.csv"), &times)?;
     for (p, m) in mse {
         eprintln!("test MSE {p}: {m:.4} s^2");

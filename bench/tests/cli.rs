@@ -4,7 +4,10 @@ use std::path::Path;
 use std::process::Command;
 
 fn confmerge(args: &[&str]) -> (bool, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_confmerge")).args(args).output().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_confmerge"))
+        .args(args)
+        .output()
+        .unwrap();
     (out.status.success(), String::from_utf8_lossy(&out.stderr).to_string())
 }
 
@@ -33,13 +36,31 @@ fn bad_input_is_a_clear_error_with_nonzero_exit() {
     let out = dir.join("sweep-out");
     let o = out.to_str().unwrap();
 
-    let (ok, err) = confmerge(&["sweep", "--policies", "conformal,telepathy", "--seeds", "2", "--model-dir", d, "--out", o]);
+    let (ok, err) = confmerge(&[
+        "sweep",
+        "--policies",
+        "conformal,telepathy",
+        "--seeds",
+        "2",
+        "--model-dir",
+        d,
+        "--out",
+        o,
+    ]);
     assert!(!ok && err.contains("unknown policy `telepathy`"), "{err}");
     let (ok, err) = confmerge(&["sweep", "--eps", "1.5", "--seeds", "2", "--model-dir", d, "--out", o]);
     assert!(!ok && err.contains("eps must lie in (0, 1)"), "{err}");
 
     let missing = dir.join("nowhere");
-    let (ok, err) = confmerge(&["sweep", "--seeds", "2", "--model-dir", missing.to_str().unwrap(), "--out", o]);
+    let (ok, err) = confmerge(&[
+        "sweep",
+        "--seeds",
+        "2",
+        "--model-dir",
+        missing.to_str().unwrap(),
+        "--out",
+        o,
+    ]);
     assert!(!ok && err.contains("model.json"), "{err}");
 
     let corrupt = dir.join("corrupt");
@@ -47,13 +68,29 @@ fn bad_input_is_a_clear_error_with_nonzero_exit() {
     let text = std::fs::read_to_string(dir.join("model.json")).unwrap();
     std::fs::write(corrupt.join("model.json"), &text[..text.len() / 3]).unwrap();
     std::fs::copy(dir.join("calibration.json"), corrupt.join("calibration.json")).unwrap();
-    let (ok, err) = confmerge(&["sweep", "--seeds", "2", "--model-dir", corrupt.to_str().unwrap(), "--out", o]);
+    let (ok, err) = confmerge(&[
+        "sweep",
+        "--seeds",
+        "2",
+        "--model-dir",
+        corrupt.to_str().unwrap(),
+        "--out",
+        o,
+    ]);
     assert!(!ok && err.contains("truncated or corrupted"), "{err}");
 
     let blocker = dir.join("a-file");
     std::fs::write(&blocker, b"x").unwrap();
     let unwritable = blocker.join("sub");
-    let (ok, err) = confmerge(&["sweep", "--seeds", "2", "--model-dir", d, "--out", unwritable.to_str().unwrap()]);
+    let (ok, err) = confmerge(&[
+        "sweep",
+        "--seeds",
+        "2",
+        "--model-dir",
+        d,
+        "--out",
+        unwritable.to_str().unwrap(),
+    ]);
     assert!(!ok && err.contains("cannot write"), "{err}");
 
     let (ok, err) = confmerge(&["--config", "/nonexistent.toml", "sweep", "--model-dir", d, "--out", o]);
@@ -65,7 +102,17 @@ fn bad_input_is_a_clear_error_with_nonzero_exit() {
 fn simulate_writes_a_recording() {
     let dir = model_dir();
     let csv = dir.join("episode.csv");
-    let (ok, err) = confmerge(&["simulate", "--seed", "3", "--policy", "oracle", "--model-dir", dir.to_str().unwrap(), "--out", csv.to_str().unwrap()]);
+    let (ok, err) = confmerge(&[
+        "simulate",
+        "--seed",
+        "3",
+        "--policy",
+        "oracle",
+        "--model-dir",
+        dir.to_str().unwrap(),
+        "--out",
+        csv.to_str().unwrap(),
+    ]);
     assert!(ok, "{err}");
     let text = std::fs::read_to_string(&csv).unwrap();
     assert!(text.starts_with("step,time,vehicle,kind,lane,position,speed,accel,mode,altruism\n"));

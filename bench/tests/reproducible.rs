@@ -19,6 +19,7 @@ fn tiny(out: &Path) -> ReproduceConfig {
             ..TrainConfig::default()
         },
         seeds: 8,
+        ngsim: None,
         ..ReproduceConfig::full(out.to_path_buf())
     }
 }
@@ -32,7 +33,12 @@ fn deterministic_files(dir: &Path) -> Vec<(String, Vec<u8>)> {
             let name = p.file_name().unwrap().to_string_lossy().to_string();
             !name.starts_with("timing") && name != "train_report.json"
         })
-        .map(|p| (p.file_name().unwrap().to_string_lossy().to_string(), std::fs::read(&p).unwrap()))
+        .map(|p| {
+            (
+                p.file_name().unwrap().to_string_lossy().to_string(),
+                std::fs::read(&p).unwrap(),
+            )
+        })
         .collect();
     files.sort();
     files
@@ -44,13 +50,21 @@ fn one_and_two_threads_write_identical_files() {
     let run = |threads: usize| {
         let out = base.join(format!("t{threads}"));
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-        pool.install(|| reproduce(&tiny(&out), &ScenarioConfig::default())).unwrap();
+        pool.install(|| reproduce(&tiny(&out), &ScenarioConfig::default()))
+            .unwrap();
         deterministic_files(&out)
     };
     let one = run(1);
     let two = run(2);
     let names: Vec<&str> = one.iter().map(|(n, _)| n.as_str()).collect();
-    for expected in ["episodes.csv", "summary.csv", "coverage.csv", "model.json", "calibration.json", "coverage_vs_t.png"] {
+    for expected in [
+        "episodes.csv",
+        "summary.csv",
+        "coverage.csv",
+        "model.json",
+        "calibration.json",
+        "coverage_vs_t.png",
+    ] {
         assert!(names.contains(&expected), "{expected} missing from {names:?}");
     }
     assert_eq!(one.len(), two.len());

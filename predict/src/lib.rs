@@ -7,6 +7,7 @@
 pub mod dataset;
 pub mod error;
 pub mod network;
+pub mod ngsim;
 pub mod predictor;
 pub mod real;
 pub mod train;

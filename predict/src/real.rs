@@ -167,7 +167,10 @@ mod tests {
         assert!(fast_exp(1000.0).is_finite());
         assert_eq!(<f32 as Real>::tanh(50.0), 1.0);
         assert_eq!(<f32 as Real>::tanh(-50.0), -1.0);
-        assert_eq!(<f32 as Real>::sigmoid(-100.0), 0.0_f32.max(<f32 as Real>::sigmoid(-100.0)));
+        assert_eq!(
+            <f32 as Real>::sigmoid(-100.0),
+            0.0_f32.max(<f32 as Real>::sigmoid(-100.0))
+        );
     }
 
     #[test]

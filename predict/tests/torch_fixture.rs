@@ -14,15 +14,22 @@ fn forward_and_backward_match_pytorch() {
     let text = include_str!("fixtures/torch_reference.json");
     let f: Value = serde_json::from_str(text).unwrap();
     let l_count = f["num_candidates"].as_u64().unwrap() as usize;
-    let (steps, lanes) = (f["steps"].as_u64().unwrap() as usize, f["lanes"].as_u64().unwrap() as usize);
+    let (steps, lanes) = (
+        f["steps"].as_u64().unwrap() as usize,
+        f["lanes"].as_u64().unwrap() as usize,
+    );
     let layout = Layout::new(l_count);
     let mut params = vec![f64::NAN; layout.total];
     for spec in layout.tensors() {
-        let values: Vec<f64> = serde_json::from_value(f["params"][&spec.name].clone()).unwrap_or_else(|_| panic!("{} missing", spec.name));
+        let values: Vec<f64> =
+            serde_json::from_value(f["params"][&spec.name].clone()).unwrap_or_else(|_| panic!("{} missing", spec.name));
         assert_eq!(values.len(), spec.rows * spec.cols, "{}", spec.name);
         params[spec.offset..spec.offset + values.len()].copy_from_slice(&values);
     }
-    assert!(params.iter().all(|p| p.is_finite()), "every parameter is set by the fixture");
+    assert!(
+        params.iter().all(|p| p.is_finite()),
+        "every parameter is set by the fixture"
+    );
     // torch (T, B, features) -> ours [t][feature][lane].
     let to_ours = |v: &Vec<Vec<Vec<f64>>>, dim: usize| -> Vec<f64> {
         let mut out = vec![0.0; steps * dim * lanes];
@@ -54,14 +61,21 @@ fn forward_and_backward_match_pytorch() {
         let ours = ws.outputs(t);
         for e in 0..l_count * lanes {
             let (a, b) = (ours[e].max(0.0), outputs[t * l_count * lanes + e]);
-            assert!((a - b).abs() < 1e-10 * (1.0 + b.abs()), "output t {t} e {e}: {a} vs {b}");
+            assert!(
+                (a - b).abs() < 1e-10 * (1.0 + b.abs()),
+                "output t {t} e {e}: {a} vs {b}"
+            );
         }
     }
     for spec in layout.tensors() {
         let expected: Vec<f64> = serde_json::from_value(f["grads"][&spec.name].clone()).unwrap();
         for (i, &e) in expected.iter().enumerate() {
             let g = grad[spec.offset + i];
-            assert!(rel(g, e) < 1e-5 || (g - e).abs() < 1e-12, "{}[{i}]: {g} vs torch {e}", spec.name);
+            assert!(
+                rel(g, e) < 1e-5 || (g - e).abs() < 1e-12,
+                "{}[{i}]: {g} vs torch {e}",
+                spec.name
+            );
         }
     }
 }
