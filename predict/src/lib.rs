@@ -6,6 +6,7 @@
 
 pub mod dataset;
 pub mod error;
+pub mod exid;
 pub mod network;
 pub mod ngsim;
 pub mod predictor;
