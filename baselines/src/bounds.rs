@@ -109,7 +109,7 @@ pub fn normal_quantile(p: f64) -> f64 {
 }
 
 /// Sorted nonconformity scores `|tau - mu|` per cell `(t, l)` of the calibration data.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct CalibrationTable {
     pub steps: usize,
     pub num_candidates: usize,

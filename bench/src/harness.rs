@@ -23,6 +23,8 @@ pub enum HarnessError {
     Predict(#[from] confmerge_predict::PredictError),
     #[error("cannot write {path}: {reason}")]
     Write { path: String, reason: String },
+    #[error("{path}: {reason}")]
+    Calibration { path: String, reason: String },
 }
 
 /// Policy names the harness can build.
@@ -37,6 +39,40 @@ pub struct Toolbox {
 }
 
 impl Toolbox {
+    /// Loads `model.json` and `calibration.json` from `dir` (as written by `reproduce`).
+    pub fn load(config: ScenarioConfig, dir: &std::path::Path) -> Result<Self, HarnessError> {
+        let model = LstmPredictor::load(&dir.join("model.json"))?;
+        let path = dir.join("calibration.json");
+        let bad = |reason: String| HarnessError::Calibration {
+            path: path.display().to_string(),
+            reason,
+        };
+        let text = std::fs::read_to_string(&path).map_err(|e| bad(e.to_string()))?;
+        let calibration: CalibrationTable =
+            serde_json::from_str(&text).map_err(|e| bad(format!("not a valid calibration file: {e}")))?;
+        if calibration.scores.len() != calibration.steps * calibration.num_candidates
+            || calibration
+                .scores
+                .iter()
+                .any(|s| s.iter().any(|v| !v.is_finite() || *v < 0.0) || s.windows(2).any(|w| w[0] > w[1]))
+        {
+            return Err(bad("calibration table is inconsistent or holds invalid scores".into()));
+        }
+        if calibration.num_candidates != model.layout.num_candidates
+            || calibration.num_candidates != config.num_candidates
+        {
+            return Err(bad(format!(
+                "calibration has {} candidates, the model {} and the scenario {}",
+                calibration.num_candidates, model.layout.num_candidates, config.num_candidates
+            )));
+        }
+        Ok(Self {
+            config,
+            model: Arc::new(model),
+            calibration: Arc::new(calibration),
+        })
+    }
+
     /// Builds policy `name` at miscoverage `eps` (ignored by policies without a bound).
     pub fn policy(&self, name: &str, eps: f64) -> Result<Box<dyn MergePolicy>, HarnessError> {
         let limits = PlannerLimits::from_config(&self.config);

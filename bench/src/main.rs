@@ -3,12 +3,9 @@
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::Arc;
 
-use confmerge_baselines::CalibrationTable;
 use confmerge_bench::*;
 use confmerge_env::{Recording, ScenarioConfig};
-use confmerge_predict::LstmPredictor;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -81,43 +78,7 @@ enum Command {
 }
 
 fn load_tools(scenario: ScenarioConfig, dir: &std::path::Path) -> Result<Toolbox, String> {
-    let model = LstmPredictor::load(&dir.join("model.json")).map_err(|e| e.to_string())?;
-    let path = dir.join("calibration.json");
-    let text = std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let calibration = calibration_from_json(&text).map_err(|e| format!("{}: {e}", path.display()))?;
-    if calibration.num_candidates != model.layout.num_candidates {
-        return Err(format!(
-            "{}: calibration has {} candidates, model {}",
-            path.display(),
-            calibration.num_candidates,
-            model.layout.num_candidates
-        ));
-    }
-    Ok(Toolbox {
-        config: scenario,
-        model: Arc::new(model),
-        calibration: Arc::new(calibration),
-    })
-}
-
-fn calibration_from_json(text: &str) -> Result<CalibrationTable, String> {
-    #[derive(serde::Deserialize)]
-    struct Raw {
-        steps: usize,
-        num_candidates: usize,
-        scores: Vec<Vec<f64>>,
-    }
-    let raw: Raw = serde_json::from_str(text).map_err(|e| format!("not a valid calibration file: {e}"))?;
-    if raw.scores.len() != raw.steps * raw.num_candidates
-        || raw.scores.iter().flatten().any(|s| !s.is_finite() || *s < 0.0)
-    {
-        return Err("calibration table is inconsistent or holds invalid scores".into());
-    }
-    Ok(CalibrationTable {
-        steps: raw.steps,
-        num_candidates: raw.num_candidates,
-        scores: raw.scores,
-    })
+    Toolbox::load(scenario, dir).map_err(|e| e.to_string())
 }
 
 fn run(cli: Cli) -> Result<(), String> {

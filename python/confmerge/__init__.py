@@ -17,7 +17,18 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from . import _confmerge
 from ._confmerge import conformal_bound
 
-__all__ = ["RampMergeEnv", "RampMergeVecEnv", "conformal_bound", "default_config"]
+__all__ = [
+    "Policy",
+    "RampMergeEnv",
+    "RampMergeVecEnv",
+    "conformal_bound",
+    "default_config",
+    "make_policy",
+    "sweep",
+]
+
+#: Policy names (see the README): the reference conformal planner and its baselines.
+POLICIES = ("conformal", "naive", "gaussian", "oracle", "gap-acceptance")
 
 
 def default_config() -> dict[str, Any]:
@@ -135,6 +146,62 @@ class RampMergeVecEnv(VectorEnv):
 
     def close_extras(self, **kwargs: Any) -> None:
         pass
+
+
+class Policy:
+    """A merge policy built in Rust (``make_policy``). Call ``reset(env)`` after ``env.reset``
+    and ``act(env)`` before every ``env.step``; it reads the coordinator's view of ``env``
+    (every vehicle's position and speed), as the paper's CAV does, not the observation array."""
+
+    def __init__(self, inner: Any) -> None:
+        self._inner = inner
+
+    @property
+    def name(self) -> str:
+        return self._inner.name
+
+    @property
+    def infeasible_steps(self) -> int:
+        return self._inner.infeasible_steps
+
+    def reset(self, env: gymnasium.Env) -> None:
+        self._inner.reset(_rust_env(env))
+
+    def act(self, env: gymnasium.Env) -> np.ndarray:
+        return self._inner.act(_rust_env(env))
+
+
+def _rust_env(env: gymnasium.Env) -> Any:
+    base = getattr(env, "unwrapped", env)
+    if not isinstance(base, RampMergeEnv):
+        raise TypeError(f"a confmerge policy drives a RampMergeEnv, got {type(base).__name__}")
+    return base._env
+
+
+def _tools(model_dir: str, config: dict[str, Any]) -> Any:
+    return _confmerge.Tools(str(model_dir), _config_json(config))
+
+
+def make_policy(name: str, eps: float = 0.1, model_dir: str = "results", **config: Any) -> Policy:
+    """Builds policy ``name`` (one of ``POLICIES``) at miscoverage ``eps`` from the trained model
+    and calibration in ``model_dir`` (``model.json`` and ``calibration.json``, as written by
+    ``confmerge reproduce``). Unknown names and invalid ``eps`` raise ``ValueError``; a missing
+    model raises ``FileNotFoundError``."""
+    return Policy(_tools(model_dir, config).policy(name, float(eps)))
+
+
+def sweep(
+    policies: list[str],
+    eps: list[float] = (0.1, 0.05, 0.01),
+    seeds: Any = 100,
+    model_dir: str = "results",
+    **config: Any,
+) -> dict[str, np.ndarray]:
+    """The closed-loop sweep (rayon-parallel in Rust, GIL released): every policy x eps x seed;
+    returns the episode table as a dict of numpy columns. ``seeds`` is a count (seeds
+    ``0..seeds``) or an iterable of seeds."""
+    seed_list = list(range(seeds)) if isinstance(seeds, int) else [int(s) for s in seeds]
+    return _tools(model_dir, config).sweep(list(policies), [float(e) for e in eps], seed_list)
 
 
 gymnasium.register(

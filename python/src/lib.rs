@@ -6,10 +6,30 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use rayon::prelude::*;
 
+use confmerge_bench::{HarnessError, Toolbox};
 use confmerge_env::{render_rgb, Info, MergeEnv, ScenarioConfig};
 
 fn value_error(e: impl std::fmt::Display) -> PyErr {
     PyValueError::new_err(e.to_string())
+}
+
+/// Harness errors as the exceptions a Python user expects: a missing file is `FileNotFoundError`
+/// (`OSError`), anything else about the input a `ValueError`.
+fn harness_error(e: HarnessError) -> PyErr {
+    let missing = match &e {
+        HarnessError::Predict(confmerge_predict::PredictError::Io { source, .. }) => {
+            source.kind() == std::io::ErrorKind::NotFound
+        }
+        HarnessError::Calibration { reason, .. } => reason.contains("No such file"),
+        _ => false,
+    };
+    if missing {
+        pyo3::exceptions::PyFileNotFoundError::new_err(e.to_string())
+    } else if matches!(e, HarnessError::Write { .. }) {
+        pyo3::exceptions::PyOSError::new_err(e.to_string())
+    } else {
+        value_error(e)
+    }
 }
 
 fn config_from_json(config_json: &str) -> PyResult<ScenarioConfig> {
@@ -270,6 +290,124 @@ impl VecEnv {
     }
 }
 
+/// A trained model and its calibration, loaded from a `reproduce` output folder.
+#[pyclass(module = "confmerge._confmerge")]
+struct Tools {
+    inner: Toolbox,
+}
+
+#[pymethods]
+impl Tools {
+    #[new]
+    fn new(model_dir: &str, config_json: &str) -> PyResult<Self> {
+        let cfg = config_from_json(config_json)?;
+        Ok(Self {
+            inner: Toolbox::load(cfg, std::path::Path::new(model_dir)).map_err(harness_error)?,
+        })
+    }
+
+    /// Builds policy `name` at miscoverage `eps`.
+    fn policy(&self, name: &str, eps: f64) -> PyResult<Policy> {
+        Ok(Policy {
+            inner: std::sync::Mutex::new(self.inner.policy(name, eps).map_err(harness_error)?),
+        })
+    }
+
+    /// Closed-loop sweep: every policy x eps x `seeds` episodes (rayon, GIL released); the
+    /// episode table as a dict of columns.
+    fn sweep<'py>(
+        &self,
+        py: Python<'py>,
+        policies: Vec<String>,
+        eps: Vec<f64>,
+        seeds: Vec<u64>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        for e in &eps {
+            confmerge_baselines::check_eps(*e).map_err(value_error)?;
+        }
+        let tools = &self.inner;
+        let rows = py.detach(|| -> Result<Vec<confmerge_bench::EpisodeRow>, HarnessError> {
+            let mut rows = Vec::new();
+            for cell in confmerge_bench::cells(&policies, &eps) {
+                rows.extend(
+                    confmerge_bench::run_cell(tools, &cell, &seeds)?
+                        .into_iter()
+                        .map(|(r, _)| r),
+                );
+            }
+            Ok(rows)
+        });
+        let rows = rows.map_err(harness_error)?;
+        let d = PyDict::new(py);
+        d.set_item("policy", rows.iter().map(|r| r.policy.clone()).collect::<Vec<_>>())?;
+        macro_rules! column {
+            ($($field:ident),*) => {
+                $(d.set_item(stringify!($field), PyArray1::from_vec(py, rows.iter().map(|r| r.$field).collect()))?;)*
+            };
+        }
+        column!(
+            eps,
+            seed,
+            merged,
+            merge_time,
+            candidate,
+            min_headway,
+            violation,
+            collision,
+            failed_merge,
+            truncated,
+            energy,
+            coverage,
+            bounds_monotone
+        );
+        column!(infeasible_steps, predictions, covered);
+        Ok(d)
+    }
+}
+
+/// A merge policy; `act(env)` reads the coordinator's view of `env` (every vehicle's position
+/// and speed, as the paper's CAV gets it) and returns the action for `env.step`.
+#[pyclass(module = "confmerge._confmerge")]
+struct Policy {
+    // A policy keeps per-episode state; the mutex makes the object shareable as Python requires.
+    inner: std::sync::Mutex<Box<dyn confmerge_baselines::MergePolicy>>,
+}
+
+impl Policy {
+    fn lock(&self) -> std::sync::MutexGuard<'_, Box<dyn confmerge_baselines::MergePolicy>> {
+        self.inner.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
+}
+
+#[pymethods]
+impl Policy {
+    #[getter]
+    fn name(&self) -> String {
+        self.lock().name()
+    }
+
+    /// Starts an episode; call right after `env.reset`.
+    fn reset(&mut self, env: &Env) {
+        self.lock().reset(&env.inner.world().traffic());
+    }
+
+    /// The action `[accel, merge]` in `[-1, 1]` for the current state of `env`.
+    fn act<'py>(&mut self, py: Python<'py>, env: &Env) -> Bound<'py, PyArray1<f64>> {
+        let world = env.inner.world();
+        let mut policy = self.lock();
+        let privileged = policy.privileged();
+        let cmd = policy.act(&world.traffic(), privileged.then_some(world));
+        let a = confmerge_env::encode_accel(world.config(), world.admissible_cav_accel(world.cav().v, cmd.accel));
+        PyArray1::from_vec(py, vec![a, if cmd.merge { 1.0 } else { -1.0 }])
+    }
+
+    /// Steps where no plan existed so far this episode.
+    #[getter]
+    fn infeasible_steps(&self) -> usize {
+        self.lock().diagnostics().infeasible_steps
+    }
+}
+
 /// The split-conformal bound of `scores` at miscoverage `eps` (`inf` when the rank exceeds the count).
 #[pyfunction]
 fn conformal_bound(scores: PyReadonlyArray1<'_, f64>, eps: f64) -> PyResult<f64> {
@@ -290,6 +428,8 @@ fn default_config_json() -> String {
 fn _confmerge(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Env>()?;
     m.add_class::<VecEnv>()?;
+    m.add_class::<Tools>()?;
+    m.add_class::<Policy>()?;
     m.add_function(wrap_pyfunction!(conformal_bound, m)?)?;
     m.add_function(wrap_pyfunction!(default_config_json, m)?)?;
     Ok(())

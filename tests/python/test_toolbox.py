@@ -1,0 +1,59 @@
+"""The toolbox from Python: policies and sweeps from the committed reference model."""
+
+import pathlib
+
+import numpy as np
+import pytest
+
+import confmerge
+
+RESULTS = pathlib.Path(__file__).resolve().parents[2] / "results"
+
+
+def test_conformal_policy_drives_an_episode():
+    env = confmerge.RampMergeEnv()
+    policy = confmerge.make_policy("conformal", eps=0.1, model_dir=RESULTS)
+    env.reset(seed=4)
+    policy.reset(env)
+    for _ in range(600):
+        action = policy.act(env)
+        assert action.shape == (2,) and np.all(np.abs(action) <= 1.0)
+        _, _, term, trunc, info = env.step(action)
+        if term or trunc:
+            break
+    assert term or trunc
+    assert not info["collision"]
+
+
+def test_oracle_never_violates_from_python():
+    env = confmerge.RampMergeEnv()
+    policy = confmerge.make_policy("oracle", model_dir=RESULTS)
+    for seed in range(5):
+        env.reset(seed=seed)
+        policy.reset(env)
+        while True:
+            _, _, term, trunc, info = env.step(policy.act(env))
+            if term or trunc:
+                break
+        assert info["merged"] and not info["violation"] and not info["collision"]
+
+
+def test_sweep_returns_numpy_columns():
+    table = confmerge.sweep(["conformal", "oracle"], eps=[0.1, 0.05], seeds=6, model_dir=RESULTS)
+    assert len(table["policy"]) == 18
+    assert table["merge_time"].dtype == np.float64 and table["violation"].dtype == np.bool_
+    again = confmerge.sweep(["conformal", "oracle"], eps=[0.1, 0.05], seeds=6, model_dir=RESULTS)
+    np.testing.assert_array_equal(table["min_headway"], again["min_headway"])
+
+
+def test_bad_toolbox_input_raises_the_expected_exceptions():
+    with pytest.raises(ValueError, match="unknown policy"):
+        confmerge.make_policy("telepathy", model_dir=RESULTS)
+    with pytest.raises(ValueError, match="eps"):
+        confmerge.make_policy("conformal", eps=1.5, model_dir=RESULTS)
+    with pytest.raises(FileNotFoundError):
+        confmerge.make_policy("conformal", model_dir="/nonexistent")
+    with pytest.raises(ValueError, match="eps"):
+        confmerge.sweep(["conformal"], eps=[0.0], seeds=2, model_dir=RESULTS)
+    with pytest.raises(TypeError):
+        confmerge.make_policy("naive", model_dir=RESULTS).act(object())
