@@ -44,10 +44,23 @@ impl DriverParams {
         }
     }
 
+    /// The per-driver constants the IDM needs every step, computed once.
+    pub fn idm_constants(&self) -> IdmConstants {
+        IdmConstants {
+            inv_desired_speed: 1.0 / self.desired_speed,
+            inv_two_sqrt_ab: 1.0 / (2.0 * (self.max_accel * self.comfort_decel).sqrt()),
+        }
+    }
+
     /// IDM desired gap `s*(v, dv) = s0 + max(0, v T + v dv / (2 sqrt(a b)))`, m.
     #[inline]
     pub fn desired_gap(&self, v: f64, dv: f64) -> f64 {
-        let dynamic = v * self.time_headway + v * dv / (2.0 * (self.max_accel * self.comfort_decel).sqrt());
+        self.desired_gap_with(&self.idm_constants(), v, dv)
+    }
+
+    #[inline]
+    fn desired_gap_with(&self, k: &IdmConstants, v: f64, dv: f64) -> f64 {
+        let dynamic = v * self.time_headway + v * dv * k.inv_two_sqrt_ab;
         self.jam_distance + dynamic.max(0.0)
     }
 
@@ -55,7 +68,13 @@ impl DriverParams {
     /// bumper-to-bumper distance, or `None` on a free road.
     #[inline]
     pub fn idm_accel(&self, v: f64, leader: Option<(f64, f64)>) -> f64 {
-        let ratio = v / self.desired_speed;
+        self.idm_accel_with(&self.idm_constants(), v, leader)
+    }
+
+    /// [`Self::idm_accel`] with the constants precomputed (the simulator's hot loop).
+    #[inline]
+    pub fn idm_accel_with(&self, k: &IdmConstants, v: f64, leader: Option<(f64, f64)>) -> f64 {
+        let ratio = v * k.inv_desired_speed;
         let free = if self.exponent == 4.0 {
             let r2 = ratio * ratio;
             r2 * r2
@@ -64,7 +83,7 @@ impl DriverParams {
         };
         let interaction = match leader {
             Some((gap, dv)) => {
-                let s = self.desired_gap(v, dv) / gap.max(0.01);
+                let s = self.desired_gap_with(k, v, dv) / gap.max(0.01);
                 s * s
             }
             None => 0.0,
@@ -96,6 +115,13 @@ impl DriverParams {
             self.altruism * (-e).exp()
         }
     }
+}
+
+/// Constants of one driver's IDM, derived from its [`DriverParams`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct IdmConstants {
+    pub inv_desired_speed: f64,
+    pub inv_two_sqrt_ab: f64,
 }
 
 /// The driver's hidden internal state `s_n(t)` (paper eq. (4)): a two-state Markov chain.
@@ -133,13 +159,14 @@ impl DriverMode {
 pub fn hdv_acceleration(
     cfg: &ScenarioConfig,
     params: &DriverParams,
+    constants: &IdmConstants,
     mode: DriverMode,
     v: f64,
     leader: Option<(f64, f64)>,
     cav_on_ramp_dp: Option<f64>,
     standard_normal: f64,
 ) -> f64 {
-    let mut a = params.idm_accel(v, leader);
+    let mut a = params.idm_accel_with(constants, v, leader);
     let impulse_scale = match mode {
         DriverMode::Attentive => {
             if let Some(dp) = cav_on_ramp_dp {

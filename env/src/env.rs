@@ -129,18 +129,21 @@ pub struct MergeEnv {
     obs: Vec<f32>,
     done: bool,
     u_scale: f64,
+    max_steps: usize,
 }
 
 impl MergeEnv {
     pub fn new(cfg: ScenarioConfig) -> Result<Self, EnvError> {
         let rows = 1 + cfg.obs_vehicles;
         let u_scale = cfg.cav_u_max.max(-cfg.cav_u_min);
+        let max_steps = cfg.max_steps();
         let world = World::new(cfg)?;
         let mut env = Self {
             world,
             obs: vec![0.0; rows * OBS_FEATURES],
             done: true,
             u_scale,
+            max_steps,
         };
         env.write_observation();
         Ok(env)
@@ -231,7 +234,7 @@ impl MergeEnv {
             reward += REWARD_FAILED_MERGE;
         }
         let terminated = info.collision || info.failed_merge || info.settled;
-        let truncated = !terminated && self.world.step_index() >= cfg.max_steps();
+        let truncated = !terminated && self.world.step_index() >= self.max_steps;
         self.done = terminated || truncated;
         self.write_observation();
         StepOutcome {

@@ -19,7 +19,6 @@ pub const DYNAMICS_STREAM: u64 = 1;
 #[derive(Clone, Debug)]
 pub struct EpisodeRng {
     inner: ChaCha8Rng,
-    spare_normal: Option<f64>,
 }
 
 impl EpisodeRng {
@@ -27,10 +26,7 @@ impl EpisodeRng {
     pub fn new(seed: u64, stream: u64) -> Self {
         let mut inner = ChaCha8Rng::seed_from_u64(seed);
         inner.set_stream(stream);
-        Self {
-            inner,
-            spare_normal: None,
-        }
+        Self { inner }
     }
 
     /// Uniform on `[0, 1)` with 53 random bits.
@@ -64,24 +60,72 @@ impl EpisodeRng {
         self.uniform() < p
     }
 
-    /// Standard normal by Marsaglia's polar method: one logarithm and one square root per
-    /// pair, no trigonometry; the second value of each pair is kept for the next call.
+    /// Standard normal by the ziggurat method (Marsaglia and Tsang, 128 layers): one 64-bit
+    /// draw and a table comparison in about 99% of calls; the wedges and the tail fall back to
+    /// exact rejection steps.
     #[inline]
     pub fn normal(&mut self) -> f64 {
-        if let Some(z) = self.spare_normal.take() {
-            return z;
-        }
+        let z = ziggurat();
         loop {
-            let x = 2.0 * self.uniform() - 1.0;
-            let y = 2.0 * self.uniform() - 1.0;
-            let s = x * x + y * y;
-            if s > 0.0 && s < 1.0 {
-                let factor = (-2.0 * s.ln() / s).sqrt();
-                self.spare_normal = Some(y * factor);
-                return x * factor;
+            let bits = self.inner.next_u64();
+            let i = (bits & 0x7f) as usize;
+            let sign = if bits & 0x80 != 0 { -1.0 } else { 1.0 };
+            // 53 bits of the rest as a uniform in [0, 1).
+            let u = (bits >> 11) as f64 * (1.0 / (1u64 << 53) as f64);
+            let x = u * z.x[i];
+            if x < z.x[i + 1] {
+                return sign * x; // inside the rectangle under the next layer
+            }
+            if i == 0 {
+                // Tail beyond R: Marsaglia's exact tail method.
+                loop {
+                    let a = -(1.0 - self.uniform()).ln() / ZIGGURAT_R;
+                    let b = -(1.0 - self.uniform()).ln();
+                    if 2.0 * b > a * a {
+                        return sign * (ZIGGURAT_R + a);
+                    }
+                }
+            }
+            // Wedge: accept with the density's height.
+            let y = z.f[i + 1] + self.uniform() * (z.f[i] - z.f[i + 1]);
+            if y < (-0.5 * x * x).exp() {
+                return sign * x;
             }
         }
     }
+}
+
+/// Right edge of the base layer of the 128-layer ziggurat for the half-normal density.
+const ZIGGURAT_R: f64 = 3.442619855899;
+/// Area of each layer.
+const ZIGGURAT_V: f64 = 9.91256303526217e-3;
+
+struct Ziggurat {
+    /// Layer edges `x[0] = V / f(R)` (the base layer's equivalent width), `x[1] = R`, ...,
+    /// `x[128] = 0`.
+    x: [f64; 129],
+    /// Density `exp(-x²/2)` at the edges.
+    f: [f64; 129],
+}
+
+fn ziggurat() -> &'static Ziggurat {
+    static TABLE: std::sync::OnceLock<Ziggurat> = std::sync::OnceLock::new();
+    TABLE.get_or_init(|| {
+        let density = |x: f64| (-0.5 * x * x).exp();
+        let mut x = [0.0; 129];
+        let mut f = [0.0; 129];
+        x[0] = ZIGGURAT_V / density(ZIGGURAT_R);
+        x[1] = ZIGGURAT_R;
+        for i in 2..128 {
+            x[i] = (-2.0 * (ZIGGURAT_V / x[i - 1] + density(x[i - 1])).ln()).sqrt();
+        }
+        x[128] = 0.0;
+        for i in 0..129 {
+            f[i] = density(x[i]);
+        }
+        f[0] = density(ZIGGURAT_R).min(1.0);
+        Ziggurat { x, f }
+    })
 }
 
 #[cfg(test)]
@@ -114,6 +158,29 @@ mod tests {
         assert!((s1 / nf).abs() < 0.01, "mean {}", s1 / nf);
         assert!((s2 / nf - 1.0).abs() < 0.02, "variance {}", s2 / nf);
         assert!((s4 / nf - 3.0).abs() < 0.1, "kurtosis {}", s4 / nf);
+    }
+
+    /// The normal's CDF at a few points, against exact values (200,000 draws: standard error
+    /// about 0.001).
+    #[test]
+    fn normal_matches_the_cdf_and_its_tails() {
+        let mut rng = EpisodeRng::new(5, 0);
+        let n = 400_000;
+        let draws: Vec<f64> = (0..n).map(|_| rng.normal()).collect();
+        for (x, cdf) in [
+            (-2.0, 0.022750131948179),
+            (-1.0, 0.158655253931457),
+            (0.0, 0.5),
+            (0.5, 0.691462461274013),
+            (1.5, 0.933192798731142),
+            (3.5, 0.999767370920964),
+        ] {
+            let frac = draws.iter().filter(|&&z| z < x).count() as f64 / n as f64;
+            assert!((frac - cdf).abs() < 0.003, "P(Z < {x}) = {frac}, expected {cdf}");
+        }
+        // The tail beyond R = 3.44 is reached: P(|Z| > R) = 5.8e-4, about 230 of 400,000.
+        let tail = draws.iter().filter(|z| z.abs() > 3.442619855899).count();
+        assert!((170..300).contains(&tail), "tail count {tail}");
     }
 
     #[test]

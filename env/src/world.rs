@@ -8,7 +8,7 @@
 use serde::Serialize;
 
 use crate::config::ScenarioConfig;
-use crate::driver::{hdv_acceleration, DriverMode, DriverParams};
+use crate::driver::{hdv_acceleration, DriverMode, DriverParams, IdmConstants};
 use crate::error::ConfigError;
 use crate::rng::{EpisodeRng, DYNAMICS_STREAM, SCENARIO_STREAM};
 
@@ -166,6 +166,8 @@ pub struct World {
     hdv_v: Vec<f64>,
     hdv_u: Vec<f64>,
     params: Vec<DriverParams>,
+    /// `params[n].idm_constants()`, kept beside them.
+    constants: Vec<IdmConstants>,
     modes: Vec<DriverMode>,
     next_candidate: Vec<usize>,
     arrivals: Vec<f64>,
@@ -205,6 +207,7 @@ impl World {
             hdv_v: Vec::with_capacity(crate::MAX_HDVS),
             hdv_u: Vec::with_capacity(crate::MAX_HDVS),
             params: Vec::with_capacity(crate::MAX_HDVS),
+            constants: Vec::with_capacity(crate::MAX_HDVS),
             modes: Vec::with_capacity(crate::MAX_HDVS),
             next_candidate: Vec::with_capacity(crate::MAX_HDVS),
             arrivals: Vec::with_capacity(crate::MAX_HDVS * cfg.num_candidates),
@@ -246,6 +249,7 @@ impl World {
         self.hdv_v.clear();
         self.hdv_u.clear();
         self.params.clear();
+        self.constants.clear();
         self.modes.clear();
         self.next_candidate.clear();
         self.arrivals.clear();
@@ -267,6 +271,7 @@ impl World {
             self.hdv_v.push(v);
             self.hdv_u.push(0.0);
             self.params.push(params);
+            self.constants.push(params.idm_constants());
             self.modes.push(mode);
             speed_sum += v;
         }
@@ -407,7 +412,16 @@ impl World {
             // Fixed draws per vehicle and step: the noise does not depend on the policy.
             let z = self.rng.normal();
             let switch = self.rng.uniform();
-            let a = hdv_acceleration(cfg, &self.params[i], self.modes[i], v, leader, dp, z);
+            let a = hdv_acceleration(
+                cfg,
+                &self.params[i],
+                &self.constants[i],
+                self.modes[i],
+                v,
+                leader,
+                dp,
+                z,
+            );
             self.hdv_u[i] = a.max(-v / dt); // speeds never become negative
             self.modes[i] = self.modes[i].next(cfg, switch);
         }
@@ -575,6 +589,7 @@ impl World {
         self.hdv_v.truncate(hdvs.len());
         self.hdv_u.truncate(hdvs.len());
         self.params.truncate(hdvs.len());
+        self.constants.truncate(hdvs.len());
         self.modes.truncate(hdvs.len());
         self.next_candidate.truncate(hdvs.len());
         self.arrivals.truncate(hdvs.len() * stride);
@@ -593,6 +608,8 @@ impl World {
     pub fn set_drivers(&mut self, params: &[DriverParams], mode: DriverMode) {
         assert_eq!(params.len(), self.params.len(), "set_drivers: one driver per HDV");
         self.params.copy_from_slice(params);
+        self.constants.clear();
+        self.constants.extend(params.iter().map(DriverParams::idm_constants));
         self.modes.iter_mut().for_each(|m| *m = mode);
     }
 }
