@@ -220,10 +220,18 @@ pub fn sweep(
     let seed_list: Vec<u64> = (0..seeds as u64).map(|s| 10_000_000 + s).collect();
     let mut episodes = Vec::new();
     let mut timings = Vec::new();
-    for cell in cells(policies, eps) {
+    let all = cells(policies, eps);
+    let bar = indicatif::ProgressBar::new((all.len() * seeds) as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("sweep {bar:30} {pos}/{len} episodes {msg} [{elapsed}]")
+            .expect("valid template"),
+    );
+    for cell in all {
+        bar.set_message(format!("{} eps {}", cell.policy, cell.eps));
         let path = cell_dir.join(format!("{}_eps{}_n{}.csv", cell.policy, cell.eps, seeds));
         if let Some(rows) = read_cell(&path) {
             episodes.extend(rows);
+            bar.inc(seeds as u64);
             continue;
         }
         let results = run_cell(tools, &cell, &seed_list)?;
@@ -231,7 +239,9 @@ pub fn sweep(
         write_csv(&path, &rows)?;
         episodes.extend(rows);
         timings.extend(times);
+        bar.inc(seeds as u64);
     }
+    bar.finish_and_clear();
     Ok((episodes, timings))
 }
 
@@ -416,6 +426,42 @@ fn band_figure(
     crate::plots::prediction_band(&series, eps, path)
 }
 
+/// `RUN.md`: the command, the git revision and the machine of a run (metadata; not compared
+/// between runs).
+fn run_info() -> String {
+    let command: Vec<String> = std::env::args().collect();
+    let git = std::process::Command::new("git")
+        .args(["rev-parse", "HEAD"])
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map_or("unknown".to_string(), |o| {
+            String::from_utf8_lossy(&o.stdout).trim().to_string()
+        });
+    let dirty = std::process::Command::new("git")
+        .args(["status", "--porcelain", "--untracked-files=no"])
+        .output()
+        .ok()
+        .is_some_and(|o| !o.stdout.is_empty());
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown".into());
+    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    let threads = rayon::current_num_threads();
+    format!(
+        "# How these results were made\n\n- command: `{}`\n- git revision: `{git}`{}\n- machine: {cpu}, {cores} cores, {threads} rayon threads, {} {}\n\nEvery CSV here is deterministic for this revision (timing_*.csv and train_report.json's epoch time aside).\n",
+        command.join(" "),
+        if dirty { " (with uncommitted changes)" } else { "" },
+        std::env::consts::OS,
+        std::env::consts::ARCH
+    )
+}
+
 /// The whole reproduction. Returns the summary rows and the stage times.
 pub fn reproduce(
     cfg: &ReproduceConfig,
@@ -533,6 +579,7 @@ pub fn reproduce(
         }
     }
     write_csv(&out.join("timing_stages.csv"), &times)?;
+    write_file(&out.join("RUN.md"), run_info().as_bytes())?;
     for (p, m) in mse {
         eprintln!("test MSE {p}: {m:.4} s^2");
     }

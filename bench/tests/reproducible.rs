@@ -31,7 +31,7 @@ fn deterministic_files(dir: &Path) -> Vec<(String, Vec<u8>)> {
         .filter(|p| p.is_file())
         .filter(|p| {
             let name = p.file_name().unwrap().to_string_lossy().to_string();
-            !name.starts_with("timing") && name != "train_report.json"
+            !name.starts_with("timing") && name != "train_report.json" && name != "RUN.md"
         })
         .map(|p| {
             (

@@ -110,3 +110,9 @@ def test_conformal_bound_function():
     assert confmerge.conformal_bound(scores[:8], 0.1) == float("inf")
     with pytest.raises(ValueError):
         confmerge.conformal_bound(scores, 1.5)
+
+
+def test_make_with_module_prefix_and_time_limit():
+    env = gymnasium.make("confmerge:confmerge/RampMerge-v0")
+    assert env.spec.max_episode_steps == 600 == int(confmerge.default_config()["time_limit"] / confmerge.default_config()["dt"])
+    assert isinstance(env.unwrapped, confmerge.RampMergeEnv)
