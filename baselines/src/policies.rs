@@ -42,6 +42,24 @@ pub struct Diagnostics {
     pub planner_calls: usize,
 }
 
+impl Diagnostics {
+    /// Empty diagnostics for a new episode.
+    pub fn fresh() -> Self {
+        Self {
+            bounds_monotone: true,
+            ..Self::default()
+        }
+    }
+
+    /// Records one planning step: the plan (or its absence) and the time it took.
+    fn record_plan(&mut self, traffic: &Traffic<'_>, plan: Option<&Plan>, started: std::time::Instant) {
+        self.planner_seconds += started.elapsed().as_secs_f64();
+        self.planner_calls += 1;
+        self.plans.push(plan_event(traffic, plan));
+        self.infeasible_steps += plan.is_none() as usize;
+    }
+}
+
 /// A merge policy.
 pub trait MergePolicy: Send {
     fn name(&self) -> String;
@@ -139,10 +157,7 @@ impl MergePolicy for PlannerPolicy {
 
     fn reset(&mut self, traffic: &Traffic<'_>) {
         self.stream.reset(traffic.num_hdvs());
-        self.diag = Diagnostics {
-            bounds_monotone: true,
-            ..Diagnostics::default()
-        };
+        self.diag = Diagnostics::fresh();
         self.last_margin = [f64::INFINITY; MAX_CANDIDATES];
     }
 
@@ -203,15 +218,10 @@ impl MergePolicy for PlannerPolicy {
         };
         let start = std::time::Instant::now();
         let result = plan(&req, &self.limits).unwrap_or(None);
-        self.diag.planner_seconds += start.elapsed().as_secs_f64();
-        self.diag.planner_calls += 1;
-        self.diag.plans.push(plan_event(traffic, result.as_ref()));
+        self.diag.record_plan(traffic, result.as_ref(), start);
         match result {
             Some(p) => follow(traffic, &p),
-            None => {
-                self.diag.infeasible_steps += 1;
-                fallback(traffic)
-            }
+            None => fallback(traffic),
         }
     }
 
@@ -303,10 +313,7 @@ impl MergePolicy for OraclePolicy {
     fn reset(&mut self, _traffic: &Traffic<'_>) {
         self.committed.clear();
         self.cursor = 0;
-        self.diag = Diagnostics {
-            bounds_monotone: true,
-            ..Diagnostics::default()
-        };
+        self.diag = Diagnostics::fresh();
     }
 
     fn act(&mut self, traffic: &Traffic<'_>, world: Option<&World>) -> Command {
@@ -325,7 +332,6 @@ impl MergePolicy for OraclePolicy {
         let start = std::time::Instant::now();
         let mut arrivals = Vec::new();
         self.rollout(world, None, &mut arrivals);
-        let l_count = traffic.candidates.len();
         let margins = vec![0.0; arrivals.len()];
         let mut found = None;
         for _ in 0..ORACLE_ITERATIONS {
@@ -351,10 +357,7 @@ impl MergePolicy for OraclePolicy {
                 break;
             }
         }
-        let _ = l_count;
-        self.diag.planner_seconds += start.elapsed().as_secs_f64();
-        self.diag.planner_calls += 1;
-        self.diag.plans.push(plan_event(traffic, found.as_ref().map(|f| &f.0)));
+        self.diag.record_plan(traffic, found.as_ref().map(|f| &f.0), start);
         match found {
             Some((_, controls)) => {
                 self.committed = controls;
@@ -362,10 +365,7 @@ impl MergePolicy for OraclePolicy {
                 let (accel, merge) = self.committed[0];
                 Command { accel, merge }
             }
-            None => {
-                self.diag.infeasible_steps += 1;
-                fallback(traffic)
-            }
+            None => fallback(traffic),
         }
     }
 
@@ -401,10 +401,7 @@ impl MergePolicy for GapAcceptancePolicy {
     }
 
     fn reset(&mut self, _traffic: &Traffic<'_>) {
-        self.diag = Diagnostics {
-            bounds_monotone: true,
-            ..Diagnostics::default()
-        };
+        self.diag = Diagnostics::fresh();
     }
 
     fn act(&mut self, traffic: &Traffic<'_>, _world: Option<&World>) -> Command {

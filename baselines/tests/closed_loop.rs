@@ -3,27 +3,12 @@
 use confmerge_baselines::*;
 use confmerge_env::{CavLane, DriverMode, DriverParams, MergeEnv, ScenarioConfig, World};
 
-fn quiet() -> ScenarioConfig {
-    ScenarioConfig {
-        impulse_std: 0.0,
-        p_start_inattentive: 0.0,
-        p_become_inattentive: 0.0,
-        hdv_count_min: 3,
-        hdv_count_max: 3,
-        ..ScenarioConfig::default()
-    }
+fn quiet_config() -> ScenarioConfig {
+    ScenarioConfig::noise_free(3)
 }
 
 fn driver(v0: f64, altruism: f64) -> DriverParams {
-    DriverParams {
-        desired_speed: v0,
-        time_headway: 1.5,
-        max_accel: 1.5,
-        comfort_decel: 2.0,
-        jam_distance: 2.0,
-        exponent: 4.0,
-        altruism,
-    }
+    DriverParams::typical(v0, altruism)
 }
 
 /// Runs `policy` on a world until the merge settles; returns (slot, merge record).
@@ -47,7 +32,7 @@ use confmerge_env::MergeRecord;
 /// HDV 2 starts just ahead of the CAV: when it yields, the CAV merges in front of it; when it
 /// does not, the CAV merges behind it (the two columns of the paper's Fig. 4).
 fn fig4_slot(altruism: f64) -> usize {
-    let cfg = quiet();
+    let cfg = quiet_config();
     let mut world = World::new(cfg.clone()).unwrap();
     world.reset(1);
     world.set_state((0.0, 20.0), &[(200.0, 28.0), (5.0, 28.0), (-120.0, 28.0)]);

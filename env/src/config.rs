@@ -339,6 +339,19 @@ impl ScenarioConfig {
         }
     }
 
+    /// The default scenario without randomness in the drivers' behaviour (no impulse, always
+    /// attentive) and a fixed platoon size: for constructed scenarios in tests and examples.
+    pub fn noise_free(num_hdvs: usize) -> Self {
+        Self {
+            impulse_std: 0.0,
+            p_start_inattentive: 0.0,
+            p_become_inattentive: 0.0,
+            hdv_count_min: num_hdvs,
+            hdv_count_max: num_hdvs,
+            ..Self::default()
+        }
+    }
+
     /// Position of candidate `l` (0-based) along the road, m.
     #[inline]
     pub fn candidate_position(&self, l: usize) -> f64 {

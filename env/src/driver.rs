@@ -44,6 +44,20 @@ impl DriverParams {
         }
     }
 
+    /// A typical driver (T = 1.5 s, a = 1.5 m/s², b = 2 m/s², s0 = 2 m, δ = 4) with the given
+    /// desired speed and altruism: for constructed scenarios in tests and examples.
+    pub fn typical(desired_speed: f64, altruism: f64) -> Self {
+        Self {
+            desired_speed,
+            time_headway: 1.5,
+            max_accel: 1.5,
+            comfort_decel: 2.0,
+            jam_distance: 2.0,
+            exponent: 4.0,
+            altruism,
+        }
+    }
+
     /// The per-driver constants the IDM needs every step, computed once.
     pub fn idm_constants(&self) -> IdmConstants {
         IdmConstants {
@@ -185,15 +199,7 @@ mod tests {
     use super::*;
 
     fn driver() -> DriverParams {
-        DriverParams {
-            desired_speed: 30.0,
-            time_headway: 1.5,
-            max_accel: 1.5,
-            comfort_decel: 2.0,
-            jam_distance: 2.0,
-            exponent: 4.0,
-            altruism: 2.0,
-        }
+        DriverParams::typical(30.0, 2.0)
     }
 
     #[test]

@@ -5,26 +5,11 @@ use confmerge_env::*;
 use proptest::prelude::*;
 
 fn quiet_config() -> ScenarioConfig {
-    ScenarioConfig {
-        impulse_std: 0.0,
-        p_start_inattentive: 0.0,
-        p_become_inattentive: 0.0,
-        hdv_count_min: 3,
-        hdv_count_max: 3,
-        ..ScenarioConfig::default()
-    }
+    ScenarioConfig::noise_free(3)
 }
 
 fn driver(v0: f64, altruism: f64) -> DriverParams {
-    DriverParams {
-        desired_speed: v0,
-        time_headway: 1.5,
-        max_accel: 1.5,
-        comfort_decel: 2.0,
-        jam_distance: 2.0,
-        exponent: 4.0,
-        altruism,
-    }
+    DriverParams::typical(v0, altruism)
 }
 
 #[test]

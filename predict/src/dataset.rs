@@ -129,6 +129,52 @@ impl Dataset {
     }
 }
 
+/// Where the sampled path `pos` first reaches `c`: `(k, frac)` with the crossing between samples
+/// `k - 1` and `k` at fraction `frac`; `None` if it never does (or starts beyond it).
+pub fn first_crossing(pos: &[f64], c: f64) -> Option<(usize, f64)> {
+    (1..pos.len())
+        .find(|&k| pos[k - 1] < c && pos[k] >= c)
+        .map(|k| (k, (c - pos[k - 1]) / (pos[k] - pos[k - 1])))
+}
+
+/// A trajectory from per-step observations, the time of each step (`time(k)`, s since the
+/// first) and the arrival time at each candidate (same clock; `NaN` when never reached):
+/// targets `tau - time(k)`, masked once reached; trailing steps with nothing left to predict are
+/// dropped. `None` when nothing is left to learn at all.
+pub fn trajectory_from_arrivals(
+    mut obs: Vec<[f32; HDV_OBS_DIM]>,
+    time: impl Fn(usize) -> f64,
+    arrivals: &[f64],
+    source: u64,
+    vehicle: u64,
+) -> Option<Trajectory> {
+    let l_count = arrivals.len();
+    let mut targets = Vec::with_capacity(obs.len() * l_count);
+    let mut last_useful = 0;
+    for k in 0..obs.len() {
+        let now = time(k);
+        for &tau in arrivals {
+            if tau.is_finite() && tau > now {
+                targets.push((tau - now) as f32);
+                last_useful = k + 1;
+            } else {
+                targets.push(f32::NAN);
+            }
+        }
+    }
+    if last_useful == 0 {
+        return None;
+    }
+    obs.truncate(last_useful);
+    targets.truncate(last_useful * l_count);
+    Some(Trajectory {
+        obs,
+        targets,
+        source,
+        vehicle,
+    })
+}
+
 /// Stream of the behaviour policy's draws (streams 0 and 1 belong to the world).
 pub const BEHAVIOUR_STREAM: u64 = 2;
 
@@ -199,36 +245,17 @@ pub fn collect_episode(cfg: &ScenarioConfig, seed: u64) -> Result<Vec<Trajectory
         world.step(u, merge);
     }
     let traffic = world.traffic();
-    let l_count = cfg.num_candidates;
-    let mut out = Vec::with_capacity(n);
-    for (i, o) in obs.into_iter().enumerate() {
-        let steps = o.len();
-        let mut targets = vec![f32::NAN; steps * l_count];
-        let mut last_useful = 0;
-        for t in 0..steps {
-            let now = t as f64 * cfg.dt;
-            for l in 0..l_count {
-                if let Some(tau) = traffic.arrival(i, l) {
-                    if tau.is_finite() && tau > now {
-                        targets[t * l_count + l] = (tau - now) as f32;
-                        last_useful = t + 1;
-                    }
-                }
-            }
-        }
-        if last_useful == 0 {
-            continue; // nothing to learn from (it passed every candidate before the start)
-        }
-        let mut o = o;
-        o.truncate(last_useful);
-        targets.truncate(last_useful * l_count);
-        out.push(Trajectory {
-            obs: o,
-            targets,
-            source: seed,
-            vehicle: i as u64,
-        });
-    }
+    let out = obs
+        .into_iter()
+        .enumerate()
+        .filter_map(|(i, o)| {
+            // Candidates passed before the start (-inf) have no observed arrival.
+            let arrivals: Vec<f64> = (0..cfg.num_candidates)
+                .map(|l| traffic.arrival(i, l).filter(|t| t.is_finite()).unwrap_or(f64::NAN))
+                .collect();
+            trajectory_from_arrivals(o, |k| k as f64 * cfg.dt, &arrivals, seed, i as u64)
+        })
+        .collect();
     Ok(out)
 }
 

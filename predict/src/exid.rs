@@ -18,9 +18,9 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use confmerge_env::{HDV_OBS_DIM, MISSING_NEIGHBOUR_GAP};
+use confmerge_env::MISSING_NEIGHBOUR_GAP;
 
-use crate::dataset::{Dataset, Trajectory};
+use crate::dataset::{first_crossing, trajectory_from_arrivals, Dataset};
 use crate::error::PredictError;
 
 /// What to extract from a recording.
@@ -239,7 +239,6 @@ pub fn load_exid(prefix: &Path, opts: &ExidOptions) -> Result<Dataset, PredictEr
             .filter(|r| r.frame == frame)?;
         Some((project(r) - origin, r.v))
     };
-    let l_count = opts.points.len();
     let mut trajectories = Vec::new();
     for id in order {
         let rows = &tracks[&id];
@@ -263,51 +262,31 @@ pub fn load_exid(prefix: &Path, opts: &ExidOptions) -> Result<Dataset, PredictEr
             continue;
         }
         let pos: Vec<f64> = run.iter().map(|r| project(r) - origin).collect();
-        let mut arrival = vec![f64::NAN; l_count];
-        for (l, &c) in opts.points.iter().enumerate() {
-            if let Some(k) = (1..run.len()).find(|&k| pos[k - 1] < c && pos[k] >= c) {
-                arrival[l] = ((k - 1) as f64 + (c - pos[k - 1]) / (pos[k] - pos[k - 1])) * dt;
-            }
-        }
-        let mut obs = Vec::with_capacity(run.len());
-        let mut targets = Vec::with_capacity(run.len() * l_count);
-        let mut last_useful = 0;
-        for (k, r) in run.iter().enumerate() {
-            let (p, v) = (pos[k], r.v);
-            let neighbour = |nid: i64, ahead: bool| {
-                (nid >= 0).then(|| at(nid, r.frame)).flatten().unwrap_or((
-                    if ahead {
-                        p + MISSING_NEIGHBOUR_GAP
-                    } else {
-                        p - MISSING_NEIGHBOUR_GAP
-                    },
-                    v,
-                ))
-            };
-            let (lead, rear) = (neighbour(r.lead, true), neighbour(r.rear, false));
-            let o: [f64; HDV_OBS_DIM] = [lead.0, lead.1, p, v, rear.0, rear.1, p + MISSING_NEIGHBOUR_GAP, v];
-            obs.push(o.map(|x| x as f32));
-            let now = k as f64 * dt;
-            for &tau in &arrival {
-                if tau.is_finite() && tau > now {
-                    targets.push((tau - now) as f32);
-                    last_useful = k + 1;
-                } else {
-                    targets.push(f32::NAN);
-                }
-            }
-        }
-        if last_useful == 0 {
-            continue;
-        }
-        obs.truncate(last_useful);
-        targets.truncate(last_useful * l_count);
-        trajectories.push(Trajectory {
-            obs,
-            targets,
-            source: 0,
-            vehicle: id as u64,
-        });
+        let arrival: Vec<f64> = opts
+            .points
+            .iter()
+            .map(|&c| first_crossing(&pos, c).map_or(f64::NAN, |(k, frac)| ((k - 1) as f64 + frac) * dt))
+            .collect();
+        let obs = run
+            .iter()
+            .zip(&pos)
+            .map(|(r, &p)| {
+                let v = r.v;
+                let neighbour = |nid: i64, ahead: bool| {
+                    (nid >= 0).then(|| at(nid, r.frame)).flatten().unwrap_or((
+                        if ahead {
+                            p + MISSING_NEIGHBOUR_GAP
+                        } else {
+                            p - MISSING_NEIGHBOUR_GAP
+                        },
+                        v,
+                    ))
+                };
+                let (lead, rear) = (neighbour(r.lead, true), neighbour(r.rear, false));
+                [lead.0, lead.1, p, v, rear.0, rear.1, p + MISSING_NEIGHBOUR_GAP, v].map(|x| x as f32)
+            })
+            .collect();
+        trajectories.extend(trajectory_from_arrivals(obs, |k| k as f64 * dt, &arrival, 0, id as u64));
     }
     if trajectories.is_empty() {
         return Err(PredictError::EmptyDataset(format!(

@@ -19,9 +19,9 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use confmerge_env::{HDV_OBS_DIM, MISSING_NEIGHBOUR_GAP};
+use confmerge_env::MISSING_NEIGHBOUR_GAP;
 
-use crate::dataset::{Dataset, Trajectory};
+use crate::dataset::{first_crossing, trajectory_from_arrivals, Dataset, Trajectory};
 use crate::error::PredictError;
 
 /// Sampling time of NGSIM, s.
@@ -177,56 +177,29 @@ pub fn leader_speed(track: &Track, dt: f64) -> Vec<f64> {
 
 /// Turns a track into a trajectory over `points` (observation convention of the simulator).
 pub fn track_to_trajectory(track: &Track, points: &[f64], dt: f64) -> Option<Trajectory> {
-    let n = track.position.len();
-    let l_count = points.len();
     // Arrival times by linear interpolation between frames (time from the first frame).
-    let mut arrival = vec![f64::NAN; l_count];
-    for (l, &c) in points.iter().enumerate() {
-        for k in 1..n {
-            let (a, b) = (track.position[k - 1], track.position[k]);
-            if a < c && b >= c {
-                let frac = (c - a) / (b - a);
-                arrival[l] = ((track.frames[k - 1] - track.frames[0]) as f64
-                    + frac * (track.frames[k] - track.frames[k - 1]) as f64)
-                    * dt;
-                break;
-            }
-        }
-    }
+    let elapsed = |k: usize| (track.frames[k] - track.frames[0]) as f64 * dt;
+    let arrival: Vec<f64> = points
+        .iter()
+        .map(|&c| {
+            first_crossing(&track.position, c).map_or(f64::NAN, |(k, frac)| {
+                elapsed(k - 1) + frac * (elapsed(k) - elapsed(k - 1))
+            })
+        })
+        .collect();
     let lead_v = leader_speed(track, dt);
-    let mut obs = Vec::with_capacity(n);
-    let mut targets = Vec::with_capacity(n * l_count);
-    let mut last_useful = 0;
-    for k in 0..n {
-        let (p, v) = (track.position[k], track.speed[k]);
-        let (lp, lv) = if track.leader[k].is_finite() && lead_v[k].is_finite() {
-            (track.leader[k], lead_v[k])
-        } else {
-            (p + MISSING_NEIGHBOUR_GAP, v)
-        };
-        let o: [f64; HDV_OBS_DIM] = [lp, lv, p, v, p - MISSING_NEIGHBOUR_GAP, v, p + MISSING_NEIGHBOUR_GAP, v];
-        obs.push(o.map(|x| x as f32));
-        let now = (track.frames[k] - track.frames[0]) as f64 * dt;
-        for &tau in &arrival {
-            if tau.is_finite() && tau > now {
-                targets.push((tau - now) as f32);
-                last_useful = k + 1;
+    let obs = (0..track.position.len())
+        .map(|k| {
+            let (p, v) = (track.position[k], track.speed[k]);
+            let (lp, lv) = if track.leader[k].is_finite() && lead_v[k].is_finite() {
+                (track.leader[k], lead_v[k])
             } else {
-                targets.push(f32::NAN);
-            }
-        }
-    }
-    if last_useful == 0 {
-        return None;
-    }
-    obs.truncate(last_useful);
-    targets.truncate(last_useful * l_count);
-    Some(Trajectory {
-        obs,
-        targets,
-        source: 0,
-        vehicle: track.id,
-    })
+                (p + MISSING_NEIGHBOUR_GAP, v)
+            };
+            [lp, lv, p, v, p - MISSING_NEIGHBOUR_GAP, v, p + MISSING_NEIGHBOUR_GAP, v].map(|x| x as f32)
+        })
+        .collect();
+    trajectory_from_arrivals(obs, elapsed, &arrival, 0, track.id)
 }
 
 /// The NGSIM file as a data set over [`NGSIM_POINTS`].

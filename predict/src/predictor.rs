@@ -19,7 +19,12 @@ pub trait Predictor: Send + Sync {
     /// A fresh streaming state for one episode (owns what it needs, so a policy can keep it).
     fn stream(&self) -> Box<dyn PredictorStream>;
 
-    /// Batch API: predictions for every trajectory of a data set, in parallel.
+    /// Predictions for many trajectories, in parallel (a batched model overrides this).
+    fn predict_many(&self, items: &[&Trajectory]) -> Vec<Vec<f32>> {
+        items.par_iter().map(|t| self.predict(t)).collect()
+    }
+
+    /// Batch API: predictions for every trajectory of a data set, checked against it.
     fn predict_dataset(&self, data: &Dataset) -> Result<Vec<Vec<f32>>, PredictError> {
         if data.num_candidates() != self.num_candidates() {
             return Err(PredictError::CandidateMismatch {
@@ -28,7 +33,8 @@ pub trait Predictor: Send + Sync {
             });
         }
         data.validate()?;
-        Ok(data.trajectories.par_iter().map(|t| self.predict(t)).collect())
+        let items: Vec<&Trajectory> = data.trajectories.iter().collect();
+        Ok(self.predict_many(&items))
     }
 }
 
@@ -96,7 +102,7 @@ impl LstmPredictor {
     }
 
     /// Predictions for many trajectories at once (chunks in parallel), each `steps x L`.
-    pub fn predict_many(&self, items: &[&Trajectory]) -> Vec<Vec<f32>> {
+    fn predict_chunks(&self, items: &[&Trajectory]) -> Vec<Vec<f32>> {
         let l_count = self.layout.num_candidates;
         let per_chunk: Vec<Vec<Vec<f32>>> = items
             .par_chunks(CHUNK_LANES)
@@ -136,19 +142,11 @@ impl Predictor for LstmPredictor {
     }
 
     fn predict(&self, trajectory: &Trajectory) -> Vec<f32> {
-        self.predict_many(&[trajectory]).pop().unwrap_or_default()
+        self.predict_chunks(&[trajectory]).pop().unwrap_or_default()
     }
 
-    fn predict_dataset(&self, data: &Dataset) -> Result<Vec<Vec<f32>>, PredictError> {
-        if data.num_candidates() != self.num_candidates() {
-            return Err(PredictError::CandidateMismatch {
-                model: self.num_candidates(),
-                data: data.num_candidates(),
-            });
-        }
-        data.validate()?;
-        let items: Vec<&Trajectory> = data.trajectories.iter().collect();
-        Ok(self.predict_many(&items))
+    fn predict_many(&self, items: &[&Trajectory]) -> Vec<Vec<f32>> {
+        self.predict_chunks(items)
     }
 
     fn stream(&self) -> Box<dyn PredictorStream> {

@@ -38,20 +38,32 @@ fn backward_matches_central_differences_for_every_tensor() {
     let mut ws = Workspace::default();
     let mut grad = vec![0.0; layout.total];
     forward_backward_chunk(&params, &layout, &chunk, &mut ws, &mut grad, 1.0);
-    let h = 1e-6;
+    // Central differences at two step sizes: a ReLU kink inside one interval spoils that
+    // estimate but rarely both, while a wrong derivative disagrees with both.
+    let mut central = |i: usize, h: f64| {
+        let mut p = params.clone();
+        p[i] += h;
+        let up = forward_chunk(&p, &layout, &chunk, &mut ws);
+        p[i] -= 2.0 * h;
+        let down = forward_chunk(&p, &layout, &chunk, &mut ws);
+        (up - down) / (2.0 * h)
+    };
     for spec in layout.tensors() {
         let mut worst: f64 = 0.0;
         for i in spec.offset..spec.offset + spec.rows * spec.cols {
-            let mut p = params.clone();
-            p[i] += h;
-            let up = forward_chunk(&p, &layout, &chunk, &mut ws);
-            p[i] -= 2.0 * h;
-            let down = forward_chunk(&p, &layout, &chunk, &mut ws);
-            let numeric = (up - down) / (2.0 * h);
-            let err = (numeric - grad[i]).abs() / (1e-6 + numeric.abs().max(grad[i].abs()));
-            if numeric.abs().max(grad[i].abs()) > 1e-7 {
-                worst = worst.max(err);
-            }
+            let err = [1e-5, 1e-6]
+                .map(|h| {
+                    let numeric = central(i, h);
+                    let scale = numeric.abs().max(grad[i].abs());
+                    if scale > 1e-7 {
+                        (numeric - grad[i]).abs() / (1e-6 + scale)
+                    } else {
+                        0.0
+                    }
+                })
+                .into_iter()
+                .fold(f64::INFINITY, f64::min);
+            worst = worst.max(err);
         }
         assert!(worst < 1e-4, "{}: worst relative error {worst:e}", spec.name);
     }
