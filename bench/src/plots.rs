@@ -58,6 +58,21 @@ fn save_png(
     write_file(path, &png_bytes)
 }
 
+/// The legend box every figure uses.
+fn legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(chart: &mut ChartContext<'a, DB, CT>, position: SeriesLabelPosition) -> DrawResult
+where
+    DB::ErrorType: 'static,
+{
+    chart
+        .configure_series_labels()
+        .position(position)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 14))
+        .draw()?;
+    Ok(())
+}
+
 /// Open-loop coverage versus time index per (predictor, bound) at one `eps`, with the nominal line.
 pub fn coverage_vs_time(rows: &[CoverageStepRow], eps: f64, dt: f64, path: &Path) -> Result<(), HarnessError> {
     let mut series: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
@@ -107,13 +122,7 @@ pub fn coverage_vs_time(rows: &[CoverageStepRow], eps: f64, dt: f64, path: &Path
                 .label(name.clone())
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::LowerLeft)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 14))
-            .draw()?;
+        legend(&mut chart, SeriesLabelPosition::LowerLeft)?;
         Ok(())
     })
 }
@@ -192,13 +201,7 @@ pub fn prediction_band(series: &[BandSeries], eps: f64, path: &Path) -> Result<(
                 .label(format!("candidate {}: true arrival", s.candidate + 1))
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c));
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 14))
-            .draw()?;
+        legend(&mut chart, SeriesLabelPosition::UpperRight)?;
         Ok(())
     })
 }
@@ -252,13 +255,7 @@ pub fn violation_vs_merge_time(rows: &[SummaryRow], path: &Path) -> Result<(), H
                 }
             }
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font(("sans-serif", 14))
-            .draw()?;
+        legend(&mut chart, SeriesLabelPosition::UpperRight)?;
         Ok(())
     })
 }

@@ -189,6 +189,17 @@ pub fn coverage_bins(steps: &[CoverageStepRow], dt: f64, bin_s: f64) -> Vec<Cove
     out
 }
 
+/// Masked test MSE of each predictor (s²), written to `path` as JSON.
+pub fn test_mse(test: &Dataset, predictors: &[&dyn Predictor], path: &Path) -> Result<Vec<(String, f64)>, HarnessError> {
+    let mut mse = Vec::new();
+    for p in predictors {
+        mse.push((p.name().to_string(), masked_mse(test, &p.predict_dataset(test)?)));
+    }
+    let json: Vec<_> = mse.iter().map(|(p, m)| serde_json::json!({"predictor": p, "test_mse_s2": m})).collect();
+    write_file(path, serde_json::to_string_pretty(&json).expect("serialises").as_bytes())?;
+    Ok(mse)
+}
+
 /// Wall time of each stage, s (reported, not part of the deterministic output).
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct StageTimes {
@@ -360,18 +371,7 @@ pub fn ngsim_study(
         &coverage_bins(&steps, data.dt, 10.0),
     )?;
     crate::plots::coverage_vs_time(&steps, eps[0], data.dt, &out.join("ngsim_coverage_vs_t.png"))?;
-    let mse = [
-        ("lstm", masked_mse(&test, &model.predict_dataset(&test)?)),
-        ("constant-velocity", masked_mse(&test, &cv.predict_dataset(&test)?)),
-    ];
-    let mse_json: Vec<_> = mse
-        .iter()
-        .map(|(p, m)| serde_json::json!({"predictor": p, "test_mse_s2": m}))
-        .collect();
-    write_file(
-        &out.join("ngsim_test_mse.json"),
-        serde_json::to_string_pretty(&mse_json).expect("serialises").as_bytes(),
-    )?;
+    let mse = test_mse(&test, &[&model, &cv], &out.join("ngsim_test_mse.json"))?;
     for r in rows.iter().filter(|r| r.eps == eps[0]) {
         eprintln!(
             "ngsim coverage {} {} eps {}: {:.4} (nominal {:.2}), mean width {:.2} s",
@@ -519,21 +519,7 @@ pub fn reproduce(
         scenario.dt,
         &out.join("prediction_band.png"),
     )?;
-    let mse = [
-        ("lstm", masked_mse(&splits.test, &model.predict_dataset(&splits.test)?)),
-        (
-            "constant-velocity",
-            masked_mse(&splits.test, &cv.predict_dataset(&splits.test)?),
-        ),
-    ];
-    let mse_csv: Vec<_> = mse
-        .iter()
-        .map(|(p, m)| serde_json::json!({"predictor": p, "test_mse_s2": m}))
-        .collect();
-    write_file(
-        &out.join("test_mse.json"),
-        serde_json::to_string_pretty(&mse_csv).expect("serialises").as_bytes(),
-    )?;
+    let mse = test_mse(&splits.test, &[&model, &cv], &out.join("test_mse.json"))?;
     stage("calibrate+coverage", t);
 
     let t = Instant::now();
