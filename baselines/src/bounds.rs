@@ -327,6 +327,117 @@ pub fn coverage(data: &Dataset, predictions: &[Vec<f32>], bound: &dyn Uncertaint
     }
 }
 
+/// Nonconformity scores `|tau - mu|` of every cell of every trajectory (`NaN` where masked).
+pub fn nonconformity_scores(data: &Dataset, predictions: &[Vec<f32>]) -> Vec<Vec<f64>> {
+    data.trajectories
+        .iter()
+        .zip(predictions)
+        .map(|(t, p)| {
+            t.targets
+                .iter()
+                .zip(p)
+                .map(|(&y, &m)| if y.is_nan() { f64::NAN } else { (y - m).abs() as f64 })
+                .collect()
+        })
+        .collect()
+}
+
+/// Per-cell totals of a split study.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct CellTotals {
+    pub covered: f64,
+    pub total: f64,
+    /// Smallest calibration count `K` the cell had over the splits.
+    pub min_k: usize,
+}
+
+/// Conformal coverage over random calibration/test re-splits of one pool of i.i.d. trajectories.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct SplitStudy {
+    /// Overall test coverage of each split.
+    pub per_split: Vec<f64>,
+    /// Per cell `(t, l)`, summed over the splits.
+    pub cells: Vec<CellTotals>,
+}
+
+impl SplitStudy {
+    pub fn mean(&self) -> f64 {
+        self.per_split.iter().sum::<f64>() / self.per_split.len().max(1) as f64
+    }
+
+    /// The `q`-quantile of the per-split coverage.
+    pub fn quantile(&self, q: f64) -> f64 {
+        let mut v = self.per_split.clone();
+        v.sort_by(f64::total_cmp);
+        v[((v.len() - 1) as f64 * q).round() as usize]
+    }
+}
+
+/// Draws `splits` random partitions of the pool into `calibration` and `test` trajectories,
+/// calibrates the conformal bound of every cell on the first part and measures coverage on the
+/// second: the distribution the paper's single number (91.28%) is one draw of.
+pub fn split_study(
+    scores: &[Vec<f64>],
+    calibration: usize,
+    test: usize,
+    splits: usize,
+    eps: f64,
+    seed: u64,
+) -> Result<SplitStudy, BoundError> {
+    check_eps(eps)?;
+    if calibration + test > scores.len() {
+        return Err(BoundError::Shape(format!(
+            "{calibration} + {test} trajectories asked of a pool of {}",
+            scores.len()
+        )));
+    }
+    let cells = scores.iter().map(|s| s.len()).max().unwrap_or(0);
+    let mut totals = vec![
+        CellTotals {
+            min_k: usize::MAX,
+            ..CellTotals::default()
+        };
+        cells
+    ];
+    let mut rng = confmerge_env::EpisodeRng::new(seed, 3);
+    let mut order: Vec<usize> = (0..scores.len()).collect();
+    let mut calib = Vec::with_capacity(calibration);
+    let mut per_split = Vec::with_capacity(splits);
+    for _ in 0..splits {
+        confmerge_predict::train::shuffle(&mut order, &mut rng);
+        let (cal_idx, rest) = order.split_at(calibration);
+        let (mut covered, mut total) = (0.0f64, 0.0f64);
+        for (cell, st) in totals.iter_mut().enumerate() {
+            calib.clear();
+            calib.extend(
+                cal_idx
+                    .iter()
+                    .filter_map(|&i| scores[i].get(cell).copied().filter(|s| !s.is_nan())),
+            );
+            let k = calib.len();
+            let bound = match conformal_rank(k, eps)? {
+                None => f64::INFINITY,
+                Some(q) => *calib.select_nth_unstable_by(q - 1, f64::total_cmp).1,
+            };
+            for &i in &rest[..test] {
+                if let Some(&s) = scores[i].get(cell).filter(|s| !s.is_nan()) {
+                    let inside = (s <= bound) as u8 as f64;
+                    st.total += 1.0;
+                    st.covered += inside;
+                    st.min_k = st.min_k.min(k);
+                    covered += inside;
+                    total += 1.0;
+                }
+            }
+        }
+        per_split.push(covered / total.max(1.0));
+    }
+    Ok(SplitStudy {
+        per_split,
+        cells: totals,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -3,65 +3,17 @@
 //! `[1 - eps, 1 - eps + 1/(K+1)]` up to Monte-Carlo error, for the LSTM and for the
 //! constant-velocity predictor.
 
-use confmerge_baselines::conformal_rank;
-use confmerge_env::{EpisodeRng, ScenarioConfig};
+use confmerge_baselines::bounds::{nonconformity_scores, split_study};
+use confmerge_env::ScenarioConfig;
 use confmerge_predict::*;
 
 const SPLITS: usize = 200;
 const CALIBRATION: usize = 500;
 const TEST: usize = 100;
 
-struct CellStats {
-    covered: f64,
-    total: f64,
-    min_k: usize,
-}
-
-/// Mean coverage per cell over random splits of `pool` (scores per trajectory, `NaN` masked).
-fn split_study(scores: &[Vec<f64>], l_count: usize, eps: f64, seed: u64) -> Vec<CellStats> {
-    let cells = scores.iter().map(|s| s.len()).max().unwrap();
-    let mut stats: Vec<CellStats> = (0..cells)
-        .map(|_| CellStats {
-            covered: 0.0,
-            total: 0.0,
-            min_k: usize::MAX,
-        })
-        .collect();
-    let mut rng = EpisodeRng::new(seed, 3);
-    let mut order: Vec<usize> = (0..scores.len()).collect();
-    let mut calib = Vec::with_capacity(CALIBRATION);
-    for _ in 0..SPLITS {
-        confmerge_predict::train::shuffle(&mut order, &mut rng);
-        let (cal_idx, rest) = order.split_at(CALIBRATION);
-        let test_idx = &rest[..TEST];
-        for (cell, st) in stats.iter_mut().enumerate() {
-            calib.clear();
-            calib.extend(
-                cal_idx
-                    .iter()
-                    .filter_map(|&i| scores[i].get(cell).copied().filter(|s| !s.is_nan())),
-            );
-            let k = calib.len();
-            let bound = match conformal_rank(k, eps).unwrap() {
-                None => f64::INFINITY,
-                Some(q) => *calib.select_nth_unstable_by(q - 1, f64::total_cmp).1,
-            };
-            for &i in test_idx {
-                if let Some(&s) = scores[i].get(cell).filter(|s| !s.is_nan()) {
-                    st.total += 1.0;
-                    st.covered += (s <= bound) as u8 as f64;
-                    st.min_k = st.min_k.min(k);
-                }
-            }
-        }
-    }
-    let _ = l_count;
-    stats
-}
-
-fn check(name: &str, scores: &[Vec<f64>], l_count: usize) {
+fn check(name: &str, scores: &[Vec<f64>]) {
     for eps in [0.1, 0.05] {
-        let stats = split_study(scores, l_count, eps, 17);
+        let stats = split_study(scores, CALIBRATION, TEST, SPLITS, eps, 17).unwrap().cells;
         let (mut cov, mut tot, mut checked, mut slack) = (0.0, 0.0, 0, 0.0);
         for (cell, st) in stats.iter().enumerate() {
             if st.total < 100.0 {
@@ -97,20 +49,6 @@ fn check(name: &str, scores: &[Vec<f64>], l_count: usize) {
     }
 }
 
-fn scores_of(pool: &Dataset, predictions: &[Vec<f32>]) -> Vec<Vec<f64>> {
-    pool.trajectories
-        .iter()
-        .zip(predictions)
-        .map(|(t, p)| {
-            t.targets
-                .iter()
-                .zip(p)
-                .map(|(&y, &m)| if y.is_nan() { f64::NAN } else { (y - m).abs() as f64 })
-                .collect()
-        })
-        .collect()
-}
-
 #[test]
 fn mean_coverage_per_cell_is_within_the_conformal_bounds() {
     let cfg = ScenarioConfig::default();
@@ -132,10 +70,12 @@ fn mean_coverage_per_cell_is_within_the_conformal_bounds() {
     )
     .unwrap();
     let cv = ConstantVelocityPredictor::new(pool.candidates.clone());
-    check("lstm", &scores_of(pool, &model.predict_dataset(pool).unwrap()), 10);
+    check(
+        "lstm",
+        &nonconformity_scores(pool, &model.predict_dataset(pool).unwrap()),
+    );
     check(
         "constant-velocity",
-        &scores_of(pool, &cv.predict_dataset(pool).unwrap()),
-        10,
+        &nonconformity_scores(pool, &cv.predict_dataset(pool).unwrap()),
     );
 }

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
+use confmerge_baselines::bounds::{nonconformity_scores, split_study};
 use confmerge_baselines::*;
 use confmerge_env::ScenarioConfig;
 use confmerge_predict::*;
@@ -189,14 +190,75 @@ pub fn coverage_bins(steps: &[CoverageStepRow], dt: f64, bin_s: f64) -> Vec<Cove
     out
 }
 
+/// Coverage over random re-splits of the calibration and test trajectories together.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ResampledRow {
+    pub data: String,
+    pub predictor: String,
+    pub eps: f64,
+    pub nominal: f64,
+    pub calibration: usize,
+    pub test: usize,
+    pub splits: usize,
+    pub mean_coverage: f64,
+    pub q05: f64,
+    pub q95: f64,
+}
+
+/// Number of random re-splits in [`resampled_coverage`].
+pub const RESPLITS: usize = 200;
+
+/// The conformal coverage of the split sizes used, over [`RESPLITS`] random re-splits of the
+/// calibration and test trajectories pooled: the spread that one split's number comes from.
+pub fn resampled_coverage(
+    data_label: &str,
+    predictors: &[&dyn Predictor],
+    calibration: &Dataset,
+    test: &Dataset,
+    eps_list: &[f64],
+) -> Result<Vec<ResampledRow>, HarnessError> {
+    let mut pool = calibration.clone();
+    pool.trajectories.extend(test.trajectories.iter().cloned());
+    let mut rows = Vec::new();
+    for p in predictors {
+        let scores = nonconformity_scores(&pool, &p.predict_dataset(&pool)?);
+        for &eps in eps_list {
+            let study = split_study(&scores, calibration.len(), test.len(), RESPLITS, eps, 23)?;
+            rows.push(ResampledRow {
+                data: data_label.into(),
+                predictor: p.name().into(),
+                eps,
+                nominal: 1.0 - eps,
+                calibration: calibration.len(),
+                test: test.len(),
+                splits: RESPLITS,
+                mean_coverage: study.mean(),
+                q05: study.quantile(0.05),
+                q95: study.quantile(0.95),
+            });
+        }
+    }
+    Ok(rows)
+}
+
 /// Masked test MSE of each predictor (s²), written to `path` as JSON.
-pub fn test_mse(test: &Dataset, predictors: &[&dyn Predictor], path: &Path) -> Result<Vec<(String, f64)>, HarnessError> {
+pub fn test_mse(
+    test: &Dataset,
+    predictors: &[&dyn Predictor],
+    path: &Path,
+) -> Result<Vec<(String, f64)>, HarnessError> {
     let mut mse = Vec::new();
     for p in predictors {
         mse.push((p.name().to_string(), masked_mse(test, &p.predict_dataset(test)?)));
     }
-    let json: Vec<_> = mse.iter().map(|(p, m)| serde_json::json!({"predictor": p, "test_mse_s2": m})).collect();
-    write_file(path, serde_json::to_string_pretty(&json).expect("serialises").as_bytes())?;
+    let json: Vec<_> = mse
+        .iter()
+        .map(|(p, m)| serde_json::json!({"predictor": p, "test_mse_s2": m}))
+        .collect();
+    write_file(
+        path,
+        serde_json::to_string_pretty(&json).expect("serialises").as_bytes(),
+    )?;
     Ok(mse)
 }
 
@@ -372,6 +434,10 @@ pub fn ngsim_study(
     )?;
     crate::plots::coverage_vs_time(&steps, eps[0], data.dt, &out.join("ngsim_coverage_vs_t.png"))?;
     let mse = test_mse(&test, &[&model, &cv], &out.join("ngsim_test_mse.json"))?;
+    if test_path.is_none() {
+        let resampled = resampled_coverage("ngsim", &[&model, &cv], &calibration, &test, eps)?;
+        write_csv(&out.join("ngsim_coverage_resampled.csv"), &resampled)?;
+    }
     for r in rows.iter().filter(|r| r.eps == eps[0]) {
         eprintln!(
             "ngsim coverage {} {} eps {}: {:.4} (nominal {:.2}), mean width {:.2} s",
@@ -520,6 +586,8 @@ pub fn reproduce(
         &out.join("prediction_band.png"),
     )?;
     let mse = test_mse(&splits.test, &[&model, &cv], &out.join("test_mse.json"))?;
+    let resampled = resampled_coverage("simulated", &[&model, &cv], &splits.calibration, &splits.test, &cfg.eps)?;
+    write_csv(&out.join("coverage_resampled.csv"), &resampled)?;
     stage("calibrate+coverage", t);
 
     let t = Instant::now();
@@ -568,6 +636,12 @@ pub fn reproduce(
     write_file(&out.join("RUN.md"), run_info().as_bytes())?;
     for (p, m) in mse {
         eprintln!("test MSE {p}: {m:.4} s^2");
+    }
+    for r in &resampled {
+        eprintln!(
+            "conformal coverage over {} re-splits ({} / {}), {} eps {}: mean {:.4}, 90% of splits in [{:.4}, {:.4}]",
+            r.splits, r.calibration, r.test, r.predictor, r.eps, r.mean_coverage, r.q05, r.q95
+        );
     }
     for r in cov_rows.iter().filter(|r| r.eps == 0.1 || r.bound == "none") {
         eprintln!(
