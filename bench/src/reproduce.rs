@@ -494,7 +494,7 @@ fn band_figure(
 
 /// `RUN.md`: the command, the git revision and the machine of a run (metadata; not compared
 /// between runs).
-fn run_info() -> String {
+fn run_info(out: &Path) -> String {
     let command: Vec<String> = std::env::args().collect();
     let git = std::process::Command::new("git")
         .args(["rev-parse", "HEAD"])
@@ -505,7 +505,8 @@ fn run_info() -> String {
             String::from_utf8_lossy(&o.stdout).trim().to_string()
         });
     let dirty = std::process::Command::new("git")
-        .args(["status", "--porcelain", "--untracked-files=no"])
+        .args(["status", "--porcelain", "--untracked-files=no", "--", "."])
+        .arg(format!(":(exclude){}", out.display()))
         .output()
         .ok()
         .is_some_and(|o| !o.stdout.is_empty());
@@ -633,7 +634,7 @@ pub fn reproduce(
         }
     }
     write_csv(&out.join("timing_stages.csv"), &times)?;
-    write_file(&out.join("RUN.md"), run_info().as_bytes())?;
+    write_file(&out.join("RUN.md"), run_info(out).as_bytes())?;
     for (p, m) in mse {
         eprintln!("test MSE {p}: {m:.4} s^2");
     }
