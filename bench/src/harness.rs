@@ -102,6 +102,18 @@ impl Toolbox {
         })
     }
 
+    /// A fingerprint of the model, calibration and scenario, so that cached sweep cells are
+    /// reused only for exactly these inputs.
+    pub fn fingerprint(&self) -> String {
+        let text = format!(
+            "{}{}{}",
+            self.model.to_json(),
+            serde_json::to_string(&*self.calibration).expect("serialises"),
+            serde_json::to_string(&self.config).expect("serialises")
+        );
+        confmerge_env::fnv1a_hex(text.into_bytes())
+    }
+
     /// Whether a policy uses `eps` (the others are run once).
     pub fn uses_eps(name: &str) -> bool {
         matches!(name, "conformal" | "gaussian")

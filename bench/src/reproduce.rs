@@ -269,7 +269,8 @@ pub struct StageTimes {
     pub seconds: f64,
 }
 
-/// Runs the closed-loop sweep, resuming from finished cells in `out/cells/`.
+/// Runs the closed-loop sweep, resuming from finished cells in `out/cells/<fingerprint>/` (the
+/// fingerprint of the model, calibration and scenario, so stale cells are never reused).
 pub fn sweep(
     tools: &Toolbox,
     policies: &[String],
@@ -285,7 +286,7 @@ pub fn sweep(
     for &e in eps {
         check_eps(e)?;
     }
-    let cell_dir = out.join("cells");
+    let cell_dir = out.join("cells").join(tools.fingerprint());
     std::fs::create_dir_all(&cell_dir).map_err(|e| HarnessError::Write {
         path: cell_dir.display().to_string(),
         reason: e.to_string(),

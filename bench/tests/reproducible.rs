@@ -74,3 +74,34 @@ fn one_and_two_threads_write_identical_files() {
     }
     std::fs::remove_dir_all(&base).unwrap();
 }
+
+#[test]
+fn an_interrupted_sweep_resumes_from_finished_cells_of_the_same_inputs_only() {
+    let out = std::env::temp_dir().join(format!("confmerge-resume-{}", std::process::id()));
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+    pool.install(|| reproduce(&tiny(&out), &ScenarioConfig::default()))
+        .unwrap();
+    let tools = Toolbox::load(ScenarioConfig::default(), &out).unwrap();
+    let policies = vec!["naive".to_string(), "conformal".to_string()];
+    let sweep_dir = out.join("sweep");
+    let (first, timings) = sweep(&tools, &policies, &[0.1], 6, &sweep_dir).unwrap();
+    assert_eq!(timings.len(), 12, "everything computed the first time");
+    let (again, timings) = sweep(&tools, &policies, &[0.1], 6, &sweep_dir).unwrap();
+    assert!(timings.is_empty(), "finished cells are read back, not recomputed");
+    assert_eq!(
+        to_csv(&first).unwrap(),
+        to_csv(&again).unwrap(),
+        "the same rows (compared as CSV: NaN equals NaN)"
+    );
+    // Other inputs (a different scenario) never reuse those cells.
+    let other = Toolbox {
+        config: ScenarioConfig {
+            delta: 1.5,
+            ..ScenarioConfig::default()
+        },
+        ..tools.clone()
+    };
+    let (_, timings) = sweep(&other, &policies, &[0.1], 6, &sweep_dir).unwrap();
+    assert_eq!(timings.len(), 12);
+    std::fs::remove_dir_all(&out).unwrap();
+}

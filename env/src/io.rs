@@ -26,9 +26,26 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     result
 }
 
+/// FNV-1a 64-bit hash of a byte stream, as 16 hex digits: a checksum for model files and a
+/// fingerprint for cached results (not for security).
+pub fn fnv1a_hex(bytes: impl IntoIterator<Item = u8>) -> String {
+    let mut h: u64 = 0xcbf29ce484222325;
+    for b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x100000001b3);
+    }
+    format!("{h:016x}")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn fnv1a_known_values() {
+        assert_eq!(fnv1a_hex(*b""), "cbf29ce484222325");
+        assert_eq!(fnv1a_hex(*b"a"), "af63dc4c8601ec8c");
+    }
 
     #[test]
     fn writes_and_replaces_without_leftovers() {

@@ -20,7 +20,7 @@ pub use config::{ScenarioConfig, MAX_CANDIDATES, MAX_HDVS};
 pub use driver::{DriverMode, DriverParams};
 pub use env::{decode_action, encode_accel, BoxSpace, Info, MergeEnv, StepOutcome, ACTION_DIM, OBS_FEATURES};
 pub use error::{ActionError, ConfigError, EnvError};
-pub use io::write_atomic;
+pub use io::{fnv1a_hex, write_atomic};
 pub use record::{PlanEvent, RecordRow, Recording};
 pub use render::render_rgb;
 pub use rng::EpisodeRng;

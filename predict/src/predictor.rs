@@ -332,14 +332,7 @@ struct ModelFile {
 const ARCHITECTURE: &str = "Linear(8,10)+ReLU,Linear(10,6)+ReLU,LSTMCell(6,6),L x [Linear(6,8)+ReLU,Linear(8,1)+ReLU]";
 
 fn fnv1a(params: &[f32]) -> String {
-    let mut h: u64 = 0xcbf29ce484222325;
-    for p in params {
-        for b in p.to_le_bytes() {
-            h ^= b as u64;
-            h = h.wrapping_mul(0x100000001b3);
-        }
-    }
-    format!("{h:016x}")
+    confmerge_env::fnv1a_hex(params.iter().flat_map(|p| p.to_le_bytes()))
 }
 
 impl LstmPredictor {
