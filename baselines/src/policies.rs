@@ -7,7 +7,7 @@ use std::sync::Arc;
 use confmerge_env::{CavLane, PlanEvent, Traffic, World, HDV_OBS_DIM, MAX_CANDIDATES, MAX_HDVS};
 use confmerge_predict::{ConstantVelocityPredictor, Predictor, PredictorStream};
 
-use crate::bounds::{BoundKind, BoundTable, UncertaintyBound};
+use crate::bounds::{BoundTable, UncertaintyBound};
 use crate::planner::{plan, Plan, PlanRequest, PlannerLimits};
 
 /// What a policy asks the CAV to do.
@@ -143,10 +143,6 @@ impl PlannerPolicy {
             last_margin: [f64::INFINITY; MAX_CANDIDATES],
             diag: Diagnostics::default(),
         }
-    }
-
-    pub fn bound_kind(&self) -> BoundKind {
-        self.bound.kind
     }
 }
 

@@ -6,7 +6,7 @@ use std::sync::Arc;
 
 use confmerge_baselines::*;
 use confmerge_env::{MergeEnv, Recording, ScenarioConfig};
-use confmerge_predict::{ConstantVelocityPredictor, LstmPredictor};
+use confmerge_predict::LstmPredictor;
 
 use crate::stats::{bootstrap_mean, wilson};
 
@@ -117,14 +117,6 @@ impl Toolbox {
     /// Whether a policy uses `eps` (the others are run once).
     pub fn uses_eps(name: &str) -> bool {
         matches!(name, "conformal" | "gaussian")
-    }
-
-    pub fn constant_velocity(&self) -> ConstantVelocityPredictor {
-        ConstantVelocityPredictor::new(
-            (0..self.config.num_candidates)
-                .map(|l| self.config.candidate_position(l))
-                .collect(),
-        )
     }
 }
 

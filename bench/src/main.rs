@@ -44,7 +44,8 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
-    /// One episode's full recording as CSV (every vehicle every step).
+    /// One episode's full recording: every vehicle every step as CSV in `--out`, the policy's
+    /// plan at every step in `<out>_plans.csv`, and the episode row (merge record) on stdout.
     Simulate {
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -120,6 +121,11 @@ fn run(cli: Cli) -> Result<(), String> {
             let mut rec = Recording::new(seed);
             let (row, _) = run_episode(&scenario, p.as_mut(), eps, seed, Some(&mut rec)).map_err(|e| e.to_string())?;
             write_file(&out, &rec.to_csv().map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
+            let plans = out.with_file_name(format!(
+                "{}_plans.csv",
+                out.file_stem().map_or("episode".into(), |s| s.to_string_lossy())
+            ));
+            write_file(&plans, &rec.plans_to_csv().map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
             println!("{}", serde_json::to_string(&row).expect("serialises"));
         }
         Command::Sweep {

@@ -117,4 +117,9 @@ fn simulate_writes_a_recording() {
     let text = std::fs::read_to_string(&csv).unwrap();
     assert!(text.starts_with("step,time,vehicle,kind,lane,position,speed,accel,mode,altruism\n"));
     assert!(text.lines().count() > 50);
+    let plans = std::fs::read_to_string(dir.join("episode_plans.csv")).unwrap();
+    assert!(
+        plans.starts_with("step,time,feasible,candidate,merge_time,merge_speed\n"),
+        "{plans}"
+    );
 }
