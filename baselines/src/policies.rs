@@ -213,6 +213,8 @@ impl MergePolicy for PlannerPolicy {
             margins: &self.margins,
         };
         let start = std::time::Instant::now();
+        // A request the planner rejects (say, a NaN prediction) is treated like an infeasible one:
+        // the CAV falls back to slowing down, the conservative choice, and the step is counted.
         let result = plan(&req, &self.limits).unwrap_or(None);
         self.diag.record_plan(traffic, result.as_ref(), start);
         match result {
