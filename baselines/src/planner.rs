@@ -121,7 +121,6 @@ fn profile(t: f64, slack: f64, v0: f64, w: f64) -> (f64, f64, Option<f64>) {
 /// How far the speed profile for `w` leaves `[v_min, v_max]` (<= 0 when it does not); convex in
 /// `w`. Used to check the closed form.
 #[inline]
-#[cfg_attr(not(debug_assertions), allow(dead_code))]
 pub fn speed_violation(lim: &PlannerLimits, t: f64, slack: f64, v0: f64, w: f64) -> f64 {
     let (_, _, ext) = profile(t, slack, v0, w);
     let vm = v0 + w;

@@ -357,6 +357,14 @@ pub fn write_csv<T: Serialize>(path: &std::path::Path, rows: &[T]) -> Result<(),
     write_file(path, &bytes)
 }
 
+/// Creates an output folder (and its parents).
+pub fn create_dir(path: &std::path::Path) -> Result<(), HarnessError> {
+    std::fs::create_dir_all(path).map_err(|e| HarnessError::Write {
+        path: path.display().to_string(),
+        reason: e.to_string(),
+    })
+}
+
 pub fn write_file(path: &std::path::Path, bytes: &[u8]) -> Result<(), HarnessError> {
     confmerge_env::write_atomic(path, bytes).map_err(|e| HarnessError::Write {
         path: path.display().to_string(),

@@ -287,11 +287,8 @@ pub fn sweep(
         check_eps(e)?;
     }
     let cell_dir = out.join("cells").join(tools.fingerprint());
-    std::fs::create_dir_all(&cell_dir).map_err(|e| HarnessError::Write {
-        path: cell_dir.display().to_string(),
-        reason: e.to_string(),
-    })?;
-    let seed_list: Vec<u64> = (0..seeds as u64).map(|s| 10_000_000 + s).collect();
+    create_dir(&cell_dir)?;
+    let seed_list: Vec<u64> = (0..seeds as u64).map(|s| SWEEP_SEED_BASE + s).collect();
     let mut episodes = Vec::new();
     let mut timings = Vec::new();
     let all = cells(policies, eps);
@@ -391,10 +388,7 @@ pub fn ngsim_study(
     train_cfg: &TrainConfig,
     eps: &[f64],
 ) -> Result<Vec<CoverageRow>, HarnessError> {
-    std::fs::create_dir_all(out).map_err(|e| HarnessError::Write {
-        path: out.display().to_string(),
-        reason: e.to_string(),
-    })?;
+    create_dir(out)?;
     let data = confmerge_predict::ngsim::load_ngsim(path)?;
     let mut order: Vec<usize> = (0..data.len()).collect();
     confmerge_predict::train::shuffle(&mut order, &mut confmerge_env::EpisodeRng::new(seed, 5));
@@ -451,8 +445,10 @@ pub fn ngsim_study(
     Ok(rows)
 }
 
+/// The sweep's seeds are `SWEEP_SEED_BASE + i`, far from the data-collection episodes' seeds.
+pub const SWEEP_SEED_BASE: u64 = 10_000_000;
 /// Seed of the episode drawn in `trajectories.png` (the first seed of the sweep).
-pub const FIGURE_SEED: u64 = 10_000_000;
+pub const FIGURE_SEED: u64 = SWEEP_SEED_BASE;
 
 /// The Fig. 2 view for the longest test trajectory, candidates 1 and 6.
 fn band_figure(
@@ -536,10 +532,7 @@ pub fn reproduce(
     scenario: &ScenarioConfig,
 ) -> Result<(Vec<SummaryRow>, Vec<StageTimes>), HarnessError> {
     let out = &cfg.out;
-    std::fs::create_dir_all(out).map_err(|e| HarnessError::Write {
-        path: out.display().to_string(),
-        reason: e.to_string(),
-    })?;
+    create_dir(out)?;
     let mut times = Vec::new();
     let mut stage = |name: &str, start: Instant| {
         let seconds = start.elapsed().as_secs_f64();

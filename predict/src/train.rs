@@ -220,17 +220,14 @@ pub fn train(data: &Dataset, cfg: &TrainConfig) -> Result<(LstmPredictor, TrainR
     for epoch in 0..cfg.max_epochs {
         let start = Instant::now();
         shuffle(&mut batch_order, &mut rng);
-        let (mut sse_sum, mut batches) = (0.0, 0usize);
-        for batch_idx in batch_order.chunks(cfg.batch_size) {
-            let batch: Vec<&Trajectory> = batch_idx.iter().map(|&i| train_set[i]).collect();
-            let chunks = make_chunks(&norm, l_count, &batch, lanes);
-            let loss = batch_gradient(&params, &layout, &chunks, &mut grad);
-            clip(&mut grad, cfg.grad_clip);
-            adam.step(&mut params, &grad);
-            sse_sum += loss;
-            batches += 1;
-        }
-        let train_loss = sse_sum / batches.max(1) as f64;
+        let ordered: Vec<&Trajectory> = batch_order.iter().map(|&i| train_set[i]).collect();
+        let step = EpochStep {
+            layout: &layout,
+            norm: &norm,
+            batch_size: cfg.batch_size,
+            grad_clip: cfg.grad_clip,
+        };
+        let train_loss = step.run(&ordered, &mut params, &mut adam, &mut grad);
         let val_loss = if val_chunks.is_empty() {
             train_loss
         } else {
@@ -274,13 +271,40 @@ pub fn time_one_epoch(data: &Dataset, batch_size: usize) -> Result<f64, PredictE
     let mut adam = Adam::new(layout.total, 1e-3);
     let mut grad = vec![0.0f32; layout.total];
     let items: Vec<&Trajectory> = data.trajectories.iter().collect();
+    let step = EpochStep {
+        layout: &layout,
+        norm: &norm,
+        batch_size,
+        grad_clip: TrainConfig::default().grad_clip,
+    };
     let start = Instant::now();
-    for batch in items.chunks(batch_size) {
-        let chunks = make_chunks(&norm, data.num_candidates(), batch, training_chunk_lanes(batch_size));
-        batch_gradient(&params, &layout, &chunks, &mut grad);
-        adam.step(&mut params, &grad);
-    }
+    step.run(&items, &mut params, &mut adam, &mut grad);
     Ok(start.elapsed().as_secs_f64())
+}
+
+/// One pass over trajectories in the given order: per mini-batch, the gradient of the masked
+/// MSE, the norm clip and an Adam step. `train` and the benchmark both run exactly this.
+struct EpochStep<'a> {
+    layout: &'a Layout,
+    norm: &'a Normalisation,
+    batch_size: usize,
+    grad_clip: f64,
+}
+
+impl EpochStep<'_> {
+    /// Returns the mean of the batches' training losses.
+    fn run(&self, items: &[&Trajectory], params: &mut [f32], adam: &mut Adam, grad: &mut [f32]) -> f64 {
+        let lanes = training_chunk_lanes(self.batch_size);
+        let (mut sse_sum, mut batches) = (0.0, 0usize);
+        for batch in items.chunks(self.batch_size) {
+            let chunks = make_chunks(self.norm, self.layout.num_candidates, batch, lanes);
+            sse_sum += batch_gradient(params, self.layout, &chunks, grad);
+            clip(grad, self.grad_clip);
+            adam.step(params, grad);
+            batches += 1;
+        }
+        sse_sum / batches.max(1) as f64
+    }
 }
 
 fn clip(grad: &mut [f32], max_norm: f64) {
