@@ -1,14 +1,23 @@
 //! The paper's encoder–decoder (§III): Linear(8,10)+ReLU, Linear(10,6)+ReLU, an LSTM cell with
 //! hidden size 6, then `L` heads of Linear(6,8)+ReLU, Linear(8,1)+ReLU reading the hidden state
-//! at every step. Forward and backward are written by hand over a batch-contiguous layout:
-//! every activation is stored as `[feature][lane]`, so the inner loops run over the lanes of a
-//! chunk of trajectories and vectorise.
+//! at every step. Forward and backward are written by hand.
+//!
+//! The unit of work is a *block* of [`BLOCK`] trajectories advanced together: every activation is
+//! a [`Lanes`] array, one value per trajectory, and a whole step of the network runs on values
+//! the compiler keeps in vector registers, with the weights unpacked once into fixed-size arrays
+//! ([`Net`]). Two choices keep training fast:
+//!
+//! * the heads are differentiated during the forward pass (their gradient at step `t` needs only
+//!   `h_t` and the targets of step `t`), so their activations are never stored; the backward pass
+//!   over time then only carries the LSTM and the encoder;
+//! * weight gradients are summed per lane ([`Net`] of [`Lanes`]) and reduced across lanes once
+//!   per chunk, in a fixed order, so results do not depend on the thread count.
 //!
 //! Parameter shapes and the gate order (input, forget, cell, output) follow
 //! `torch.nn.Linear` and `torch.nn.LSTMCell`, both biases of the LSTM included, so that
 //! weights can be exchanged with PyTorch (see `predict/tests/fixtures/`).
 
-use crate::real::{axpy, dot, Real};
+use crate::real::Real;
 
 pub const INPUT: usize = 8;
 pub const HIDDEN1: usize = 10;
@@ -17,6 +26,12 @@ pub const STATE: usize = 6;
 pub const GATES: usize = 4 * STATE;
 pub const HEAD_HIDDEN: usize = 8;
 const HEAD_SIZE: usize = HEAD_HIDDEN * STATE + HEAD_HIDDEN + HEAD_HIDDEN + 1;
+
+/// Trajectories advanced together: eight `f32` fill one AVX register (two SSE registers).
+pub const BLOCK: usize = 8;
+
+/// One value per trajectory of a block.
+pub type Lanes<R> = [R; BLOCK];
 
 /// Offsets of every tensor in the flat parameter vector.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -107,182 +122,667 @@ impl Layout {
     }
 }
 
-/// Activations of one step for `lanes` lanes, all `[feature][lane]`.
-#[derive(Clone, Debug, Default)]
-pub struct StepBuffers<R> {
-    pub z1: Vec<R>,
-    pub z2: Vec<R>,
-    /// Activated gates i, f, g, o.
-    pub gates: Vec<R>,
-    pub c: Vec<R>,
-    pub tanh_c: Vec<R>,
-    pub h: Vec<R>,
-    pub z3: Vec<R>,
-    /// Head outputs before the final ReLU.
-    pub z4: Vec<R>,
+/// One head: Linear(6,8)+ReLU, Linear(8,1) (the final ReLU is applied by the caller).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Head<T> {
+    w: [[T; STATE]; HEAD_HIDDEN],
+    b: [T; HEAD_HIDDEN],
+    w2: [T; HEAD_HIDDEN],
+    b2: T,
 }
 
-impl<R: Real> StepBuffers<R> {
-    pub fn new(lanes: usize, num_candidates: usize) -> Self {
-        let z = |n: usize| vec![R::ZERO; n * lanes];
+/// Every tensor of the network in fixed-size arrays: `Net<R>` holds parameters, `Net<Lanes<R>>`
+/// per-lane gradient sums. The flat vector (see [`Layout`]) stays the format for the optimiser
+/// and the model file; [`Net::visit`] is the one place that maps between the two.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Net<T> {
+    w1: [[T; INPUT]; HIDDEN1],
+    b1: [T; HIDDEN1],
+    w2: [[T; HIDDEN1]; HIDDEN2],
+    b2: [T; HIDDEN2],
+    w_ih: [[T; HIDDEN2]; GATES],
+    b_ih: [T; GATES],
+    w_hh: [[T; STATE]; GATES],
+    b_hh: [T; GATES],
+    heads: Vec<Head<T>>,
+}
+
+impl<T: Copy> Net<T> {
+    /// Every element set to `v`.
+    pub fn filled(num_candidates: usize, v: T) -> Self {
         Self {
-            z1: z(HIDDEN1),
-            z2: z(HIDDEN2),
-            gates: z(GATES),
-            c: z(STATE),
-            tanh_c: z(STATE),
-            h: z(STATE),
-            z3: z(num_candidates * HEAD_HIDDEN),
-            z4: z(num_candidates),
+            w1: [[v; INPUT]; HIDDEN1],
+            b1: [v; HIDDEN1],
+            w2: [[v; HIDDEN1]; HIDDEN2],
+            b2: [v; HIDDEN2],
+            w_ih: [[v; HIDDEN2]; GATES],
+            b_ih: [v; GATES],
+            w_hh: [[v; STATE]; GATES],
+            b_hh: [v; GATES],
+            heads: vec![
+                Head {
+                    w: [[v; STATE]; HEAD_HIDDEN],
+                    b: [v; HEAD_HIDDEN],
+                    w2: [v; HEAD_HIDDEN],
+                    b2: v,
+                };
+                num_candidates
+            ],
+        }
+    }
+
+    pub fn num_candidates(&self) -> usize {
+        self.heads.len()
+    }
+
+    /// Calls `f(flat index, element)` for every element, in the order of [`Layout::tensors`].
+    pub fn visit(&mut self, lay: &Layout, mut f: impl FnMut(usize, &mut T)) {
+        let mut tensor = |offset: usize, values: &mut [T]| {
+            for (i, v) in values.iter_mut().enumerate() {
+                f(offset + i, v);
+            }
+        };
+        tensor(lay.w1, self.w1.as_flattened_mut());
+        tensor(lay.b1, &mut self.b1);
+        tensor(lay.w2, self.w2.as_flattened_mut());
+        tensor(lay.b2, &mut self.b2);
+        tensor(lay.w_ih, self.w_ih.as_flattened_mut());
+        tensor(lay.b_ih, &mut self.b_ih);
+        tensor(lay.w_hh, self.w_hh.as_flattened_mut());
+        tensor(lay.b_hh, &mut self.b_hh);
+        for (l, head) in self.heads.iter_mut().enumerate() {
+            let (w, b, w2, b2) = lay.head(l);
+            tensor(w, head.w.as_flattened_mut());
+            tensor(b, &mut head.b);
+            tensor(w2, &mut head.w2);
+            tensor(b2, std::slice::from_mut(&mut head.b2));
         }
     }
 }
 
-/// `out[o][..] = bias[o] + sum_i w[o][i] x[i][..]` over `lanes` lanes.
-#[inline]
-fn linear<R: Real>(w: &[R], bias: &[R], x: &[R], out: &mut [R], n_in: usize, lanes: usize) {
-    for (o, row) in out.chunks_exact_mut(lanes).enumerate() {
-        row.fill(bias[o]);
-        for i in 0..n_in {
-            axpy(row, w[o * n_in + i], &x[i * lanes..(i + 1) * lanes]);
+impl<R: Real> Net<R> {
+    /// Unpacks a flat parameter vector laid out by `lay`.
+    pub fn from_flat(params: &[R], lay: &Layout) -> Self {
+        let mut net = Self::filled(lay.num_candidates, R::ZERO);
+        net.load(params, lay);
+        net
+    }
+
+    /// Refills from a flat parameter vector (no allocation when `L` is unchanged).
+    pub fn load(&mut self, params: &[R], lay: &Layout) {
+        assert_eq!(params.len(), lay.total, "parameter vector does not match the layout");
+        if self.num_candidates() != lay.num_candidates {
+            *self = Self::filled(lay.num_candidates, R::ZERO);
+        }
+        self.visit(lay, |i, v| *v = params[i]);
+    }
+}
+
+impl<R: Real> Net<Lanes<R>> {
+    /// Adds the lane sums (fixed order) into the flat gradient `grad`.
+    fn reduce_into(&mut self, lay: &Layout, grad: &mut [R]) {
+        self.visit(lay, |i, v| grad[i] += lane_sum(v));
+    }
+}
+
+#[inline(always)]
+fn zeros<R: Real, const N: usize>() -> [Lanes<R>; N] {
+    [[R::ZERO; BLOCK]; N]
+}
+
+/// `acc += a x` lane by lane.
+#[inline(always)]
+fn mul_add<R: Real>(acc: &mut Lanes<R>, a: R, x: &Lanes<R>) {
+    // Whole-array loads and stores: the compiler then vectorises across the lanes.
+    let (mut sum, x) = (*acc, *x);
+    for k in 0..BLOCK {
+        sum[k] += a * x[k];
+    }
+    *acc = sum;
+}
+
+/// `acc += x y` lane by lane.
+#[inline(always)]
+fn add_product<R: Real>(acc: &mut Lanes<R>, x: &Lanes<R>, y: &Lanes<R>) {
+    let (mut sum, x, y) = (*acc, *x, *y);
+    for k in 0..BLOCK {
+        sum[k] += x[k] * y[k];
+    }
+    *acc = sum;
+}
+
+#[inline(always)]
+fn add<R: Real>(acc: &mut Lanes<R>, x: &Lanes<R>) {
+    let (mut sum, x) = (*acc, *x);
+    for k in 0..BLOCK {
+        sum[k] += x[k];
+    }
+    *acc = sum;
+}
+
+/// `b + sum_i w[i] x[i]`, then ReLU.
+#[inline(always)]
+fn neuron_relu<R: Real, const N: usize>(w: &[R; N], b: R, x: &[Lanes<R>; N]) -> Lanes<R> {
+    let mut a = [b; BLOCK];
+    for i in 0..N {
+        mul_add(&mut a, w[i], &x[i]);
+    }
+    for v in &mut a {
+        *v = v.relu();
+    }
+    a
+}
+
+/// Zeroes the lanes of `d` where the ReLU output `a` is not positive (its derivative is 0).
+#[inline(always)]
+fn relu_mask<R: Real>(d: &mut Lanes<R>, a: &Lanes<R>) {
+    for k in 0..BLOCK {
+        d[k] = if a[k] > R::ZERO { d[k] } else { R::ZERO };
+    }
+}
+
+/// Sum of the lanes in a fixed order.
+#[inline(always)]
+fn lane_sum<R: Real>(v: &Lanes<R>) -> R {
+    ((v[0] + v[1]) + (v[2] + v[3])) + ((v[4] + v[5]) + (v[6] + v[7]))
+}
+
+/// Activations of one step of a block that the backward pass needs.
+#[derive(Clone, Copy, Debug)]
+struct BlockStep<R> {
+    /// relu(z1) and relu(z2): the ReLU mask is recovered from them (a > 0 iff z > 0).
+    z1: [Lanes<R>; HIDDEN1],
+    z2: [Lanes<R>; HIDDEN2],
+    /// Activated gates i, f, g, o.
+    gates: [Lanes<R>; GATES],
+    c: [Lanes<R>; STATE],
+    tanh_c: [Lanes<R>; STATE],
+    h: [Lanes<R>; STATE],
+    /// d(loss)/d(h) from this step's heads.
+    dh_heads: [Lanes<R>; STATE],
+}
+
+impl<R: Real> BlockStep<R> {
+    fn zero() -> Self {
+        Self {
+            z1: zeros(),
+            z2: zeros(),
+            gates: zeros(),
+            c: zeros(),
+            tanh_c: zeros(),
+            h: zeros(),
+            dh_heads: zeros(),
         }
     }
 }
 
-/// One forward step for `lanes` lanes: normalised input `x` `[8][lanes]`, previous state
-/// `h_prev`, `c_prev` `[6][lanes]`; writes every activation into `s`.
-pub fn forward_step<R: Real>(
-    p: &[R],
-    lay: &Layout,
-    lanes: usize,
-    x: &[R],
-    h_prev: &[R],
-    c_prev: &[R],
-    s: &mut StepBuffers<R>,
+/// Encoder and LSTM cell for one step of a block: normalised input `x`, previous state
+/// `h_prev`, `c_prev`.
+#[inline(always)]
+fn cell_forward<R: Real>(
+    net: &Net<R>,
+    x: &[Lanes<R>; INPUT],
+    h_prev: &[Lanes<R>; STATE],
+    c_prev: &[Lanes<R>; STATE],
+    s: &mut BlockStep<R>,
 ) {
-    linear(&p[lay.w1..], &p[lay.b1..], x, &mut s.z1, INPUT, lanes);
-    for v in s.z1.iter_mut() {
-        *v = v.relu();
+    for o in 0..HIDDEN1 {
+        s.z1[o] = neuron_relu(&net.w1[o], net.b1[o], x);
     }
-    // s.z1 now holds relu(z1); the backward pass recovers the ReLU mask from it (a > 0 iff z > 0).
-    linear(&p[lay.w2..], &p[lay.b2..], &s.z1, &mut s.z2, HIDDEN1, lanes);
-    for v in s.z2.iter_mut() {
-        *v = v.relu();
+    for o in 0..HIDDEN2 {
+        s.z2[o] = neuron_relu(&net.w2[o], net.b2[o], &s.z1);
     }
-    for (k, row) in s.gates.chunks_exact_mut(lanes).enumerate() {
-        row.fill(p[lay.b_ih + k] + p[lay.b_hh + k]);
+    for k in 0..GATES {
+        let mut a = [net.b_ih[k] + net.b_hh[k]; BLOCK];
         for j in 0..HIDDEN2 {
-            axpy(row, p[lay.w_ih + k * HIDDEN2 + j], &s.z2[j * lanes..(j + 1) * lanes]);
+            mul_add(&mut a, net.w_ih[k][j], &s.z2[j]);
         }
         for j in 0..STATE {
-            axpy(row, p[lay.w_hh + k * STATE + j], &h_prev[j * lanes..(j + 1) * lanes]);
+            mul_add(&mut a, net.w_hh[k][j], &h_prev[j]);
         }
-        let cell_gate = (2 * STATE..3 * STATE).contains(&k);
-        for v in row.iter_mut() {
-            *v = if cell_gate { v.tanh() } else { v.sigmoid() };
+        if (2 * STATE..3 * STATE).contains(&k) {
+            for v in &mut a {
+                *v = v.tanh();
+            }
+        } else {
+            for v in &mut a {
+                *v = v.sigmoid();
+            }
         }
+        s.gates[k] = a;
     }
-    let n = STATE * lanes;
-    let (gi, rest) = s.gates.split_at(n);
-    let (gf, rest) = rest.split_at(n);
-    let (gg, go) = rest.split_at(n);
-    for e in 0..n {
-        let c = gf[e] * c_prev[e] + gi[e] * gg[e];
-        s.c[e] = c;
-        let tc = c.tanh();
-        s.tanh_c[e] = tc;
-        s.h[e] = go[e] * tc;
-    }
-    for l in 0..lay.num_candidates {
-        let (w, b, w2, b2) = lay.head(l);
-        let z3 = &mut s.z3[l * HEAD_HIDDEN * lanes..(l + 1) * HEAD_HIDDEN * lanes];
-        linear(&p[w..], &p[b..], &s.h, z3, STATE, lanes);
-        for v in z3.iter_mut() {
-            *v = v.relu();
+    for j in 0..STATE {
+        let (gi, gf, gg, go) = (
+            &s.gates[j],
+            &s.gates[STATE + j],
+            &s.gates[2 * STATE + j],
+            &s.gates[3 * STATE + j],
+        );
+        for k in 0..BLOCK {
+            let c = gf[k] * c_prev[j][k] + gi[k] * gg[k];
+            let tc = c.tanh();
+            s.c[j][k] = c;
+            s.tanh_c[j][k] = tc;
+            s.h[j][k] = go[k] * tc;
         }
-        let z4 = &mut s.z4[l * lanes..(l + 1) * lanes];
-        linear(&p[w2..], &p[b2..], z3, z4, HEAD_HIDDEN, lanes);
     }
 }
 
-/// A chunk of trajectories laid out for the network: `x` `[t][8][lanes]` (normalised), targets
-/// and mask `[t][L][lanes]`.
+/// Hidden layer of a head.
+#[inline(always)]
+fn head_hidden<R: Real>(head: &Head<R>, h: &[Lanes<R>; STATE]) -> [Lanes<R>; HEAD_HIDDEN] {
+    let mut a3 = zeros();
+    for m in 0..HEAD_HIDDEN {
+        a3[m] = neuron_relu(&head.w[m], head.b[m], h);
+    }
+    a3
+}
+
+/// Output of a head before the final ReLU.
+#[inline(always)]
+fn head_output<R: Real>(head: &Head<R>, a3: &[Lanes<R>; HEAD_HIDDEN]) -> Lanes<R> {
+    let mut z4 = [head.b2; BLOCK];
+    for m in 0..HEAD_HIDDEN {
+        mul_add(&mut z4, head.w2[m], &a3[m]);
+    }
+    z4
+}
+
+/// `sse += mask (relu(z4) - target)^2` lane by lane.
+#[inline(always)]
+fn add_squared_error<R: Real>(sse: &mut Lanes<R>, z4: &Lanes<R>, target: &Lanes<R>, mask: &Lanes<R>) {
+    for k in 0..BLOCK {
+        let d = z4[k].relu() - target[k];
+        sse[k] += mask[k] * d * d;
+    }
+}
+
+/// Every head at one step: writes the outputs before the final ReLU into `io.z4` and adds the
+/// squared errors to `sse`. With `grads = Some((g, scale))` it also adds the heads' weight
+/// gradients (scaled by `scale`) to `g` and sets `dh` to d(loss)/d(h).
+#[inline(always)]
+fn heads_step<R: Real>(
+    net: &Net<R>,
+    mut grads: Option<(&mut Net<Lanes<R>>, R)>,
+    h: &[Lanes<R>; STATE],
+    io: StepTargets<'_, R>,
+    sse: &mut Lanes<R>,
+    dh: &mut [Lanes<R>; STATE],
+) {
+    *dh = zeros();
+    for (l, head) in net.heads.iter().enumerate() {
+        let a3 = head_hidden(head, h);
+        let z4 = head_output(head, &a3);
+        io.z4[l] = z4;
+        add_squared_error(sse, &z4, &io.target[l], &io.mask[l]);
+        let Some((grads, scale)) = grads.as_mut() else {
+            continue;
+        };
+        let two_scale = R::from_f64(2.0) * *scale;
+        let mut dy = [R::ZERO; BLOCK];
+        for k in 0..BLOCK {
+            dy[k] = two_scale * (z4[k] - io.target[l][k]) * io.mask[l][k];
+        }
+        relu_mask(&mut dy, &z4);
+        if dy == [R::ZERO; BLOCK] {
+            continue;
+        }
+        let g = &mut grads.heads[l];
+        add(&mut g.b2, &dy);
+        for m in 0..HEAD_HIDDEN {
+            add_product(&mut g.w2[m], &dy, &a3[m]);
+            let mut dz3 = [R::ZERO; BLOCK];
+            mul_add(&mut dz3, head.w2[m], &dy);
+            relu_mask(&mut dz3, &a3[m]);
+            add(&mut g.b[m], &dz3);
+            for j in 0..STATE {
+                add_product(&mut g.w[m][j], &dz3, &h[j]);
+                mul_add(&mut dh[j], head.w[m][j], &dz3);
+            }
+        }
+    }
+}
+
+/// Targets, mask and output slots of one step of a block, `L` each.
+struct StepTargets<'a, R> {
+    target: &'a [Lanes<R>],
+    mask: &'a [Lanes<R>],
+    z4: &'a mut [Lanes<R>],
+}
+
+/// Backward of the LSTM cell and the encoder at one step. `dh` and `dc` come in as the
+/// gradients carried from step `t+1` and leave as those for step `t-1`.
+#[inline(always)]
+fn cell_backward<R: Real>(
+    net: &Net<R>,
+    g: &mut Net<Lanes<R>>,
+    x: &[Lanes<R>; INPUT],
+    s: &BlockStep<R>,
+    h_prev: &[Lanes<R>; STATE],
+    c_prev: &[Lanes<R>; STATE],
+    dh: &mut [Lanes<R>; STATE],
+    dc: &mut [Lanes<R>; STATE],
+) {
+    let mut dgates: [Lanes<R>; GATES] = zeros();
+    for j in 0..STATE {
+        let (gi, gf, gg, go) = (
+            &s.gates[j],
+            &s.gates[STATE + j],
+            &s.gates[2 * STATE + j],
+            &s.gates[3 * STATE + j],
+        );
+        for k in 0..BLOCK {
+            let tc = s.tanh_c[j][k];
+            let dh_t = dh[j][k] + s.dh_heads[j][k];
+            let d_o = dh_t * tc;
+            let dc_t = dc[j][k] + dh_t * go[k] * (R::ONE - tc * tc);
+            dgates[j][k] = dc_t * gg[k] * gi[k] * (R::ONE - gi[k]);
+            dgates[STATE + j][k] = dc_t * c_prev[j][k] * gf[k] * (R::ONE - gf[k]);
+            dgates[2 * STATE + j][k] = dc_t * gi[k] * (R::ONE - gg[k] * gg[k]);
+            dgates[3 * STATE + j][k] = d_o * go[k] * (R::ONE - go[k]);
+            dc[j][k] = dc_t * gf[k];
+        }
+    }
+    let mut da2: [Lanes<R>; HIDDEN2] = zeros();
+    let mut dh_prev: [Lanes<R>; STATE] = zeros();
+    for k in 0..GATES {
+        let dg = &dgates[k];
+        add(&mut g.b_ih[k], dg);
+        add(&mut g.b_hh[k], dg);
+        for j in 0..HIDDEN2 {
+            add_product(&mut g.w_ih[k][j], dg, &s.z2[j]);
+            mul_add(&mut da2[j], net.w_ih[k][j], dg);
+        }
+        for j in 0..STATE {
+            add_product(&mut g.w_hh[k][j], dg, &h_prev[j]);
+            mul_add(&mut dh_prev[j], net.w_hh[k][j], dg);
+        }
+    }
+    *dh = dh_prev;
+    let mut da1: [Lanes<R>; HIDDEN1] = zeros();
+    for o in 0..HIDDEN2 {
+        let mut dz = da2[o];
+        relu_mask(&mut dz, &s.z2[o]);
+        add(&mut g.b2[o], &dz);
+        for i in 0..HIDDEN1 {
+            add_product(&mut g.w2[o][i], &dz, &s.z1[i]);
+            mul_add(&mut da1[i], net.w2[o][i], &dz);
+        }
+    }
+    for o in 0..HIDDEN1 {
+        let mut dz = da1[o];
+        relu_mask(&mut dz, &s.z1[o]);
+        add(&mut g.b1[o], &dz);
+        for i in 0..INPUT {
+            add_product(&mut g.w1[o][i], &dz, &x[i]);
+        }
+    }
+}
+
+/// A chunk of trajectories laid out for the network in blocks of [`BLOCK`] lanes: normalised
+/// inputs `[block][t]`, targets and mask `[block][t][L]`. Lanes past `lanes` and steps past a
+/// trajectory's end are zero with zero mask. Buffers are reused by [`Chunk::reset`].
 #[derive(Clone, Debug, Default)]
 pub struct Chunk<R> {
-    pub lanes: usize,
-    pub steps: usize,
-    pub x: Vec<R>,
-    pub target: Vec<R>,
-    pub mask: Vec<R>,
+    lanes: usize,
+    steps: usize,
+    num_candidates: usize,
+    x: Vec<[Lanes<R>; INPUT]>,
+    target: Vec<Lanes<R>>,
+    mask: Vec<Lanes<R>>,
 }
 
-/// Stored activations of a whole chunk for backpropagation through time, reused across calls.
-#[derive(Clone, Debug, Default)]
+impl<R: Real> Chunk<R> {
+    /// Empties the chunk for `lanes` trajectories of at most `steps` steps and `L` candidates.
+    pub fn reset(&mut self, lanes: usize, steps: usize, num_candidates: usize) {
+        let cells = lanes.div_ceil(BLOCK) * steps;
+        self.lanes = lanes;
+        self.steps = steps;
+        self.num_candidates = num_candidates;
+        self.x.clear();
+        self.x.resize(cells, zeros());
+        self.target.clear();
+        self.target.resize(cells * num_candidates, [R::ZERO; BLOCK]);
+        self.mask.clear();
+        self.mask.resize(cells * num_candidates, [R::ZERO; BLOCK]);
+    }
+
+    /// Sets step `t` of trajectory `lane`: normalised input, and per candidate the target and
+    /// the mask (1 where the target counts, 0 where it does not).
+    #[inline]
+    pub fn set_step(&mut self, lane: usize, t: usize, x: &[R; INPUT], target: &[R], mask: &[R]) {
+        let (cell, k) = ((lane / BLOCK) * self.steps + t, lane % BLOCK);
+        for i in 0..INPUT {
+            self.x[cell][i][k] = x[i];
+        }
+        let row = cell * self.num_candidates;
+        for l in 0..self.num_candidates {
+            self.target[row + l][k] = target[l];
+            self.mask[row + l][k] = mask[l];
+        }
+    }
+
+    /// A chunk from lane-major arrays: `x` `[t][8][lanes]`, `target` and `mask` `[t][L][lanes]`.
+    pub fn from_lane_major(
+        lanes: usize,
+        steps: usize,
+        num_candidates: usize,
+        x: &[R],
+        target: &[R],
+        mask: &[R],
+    ) -> Self {
+        let mut c = Self::default();
+        c.reset(lanes, steps, num_candidates);
+        let pick = |v: &[R], dim: usize, t: usize, lane: usize| -> Vec<R> {
+            (0..dim).map(|k| v[(t * dim + k) * lanes + lane]).collect()
+        };
+        for t in 0..steps {
+            for lane in 0..lanes {
+                let xs: [R; INPUT] = pick(x, INPUT, t, lane).try_into().expect("INPUT features");
+                c.set_step(
+                    lane,
+                    t,
+                    &xs,
+                    &pick(target, num_candidates, t, lane),
+                    &pick(mask, num_candidates, t, lane),
+                );
+            }
+        }
+        c
+    }
+
+    pub fn lanes(&self) -> usize {
+        self.lanes
+    }
+
+    pub fn steps(&self) -> usize {
+        self.steps
+    }
+
+    /// Number of targets that count (the sum of the mask).
+    pub fn num_targets(&self) -> f64 {
+        self.mask.iter().flatten().map(|m| m.to_f64()).sum()
+    }
+
+    /// Steps of block `block` up to its last target that counts.
+    fn block_steps(&self, block: usize) -> usize {
+        let l_count = self.num_candidates;
+        let cells = &self.mask[block * self.steps * l_count..(block + 1) * self.steps * l_count];
+        (0..self.steps)
+            .rev()
+            .find(|&t| {
+                cells[t * l_count..(t + 1) * l_count]
+                    .iter()
+                    .any(|m| *m != [R::ZERO; BLOCK])
+            })
+            .map_or(0, |t| t + 1)
+    }
+}
+
+/// Buffers of a chunk pass, reused across calls.
+#[derive(Clone, Debug)]
 pub struct Workspace<R> {
-    steps: Vec<StepBuffers<R>>,
-    lanes: usize,
+    net: Net<R>,
+    grads: Net<Lanes<R>>,
+    /// One block's activations `[t]`.
+    steps: Vec<BlockStep<R>>,
+    /// Head outputs before the final ReLU, `[block][t][L]`.
+    outputs: Vec<Lanes<R>>,
+    chunk_steps: usize,
     num_candidates: usize,
-    dh: Vec<R>,
-    dc: Vec<R>,
-    dh_prev: Vec<R>,
-    dgates: Vec<R>,
-    da2: Vec<R>,
-    da1: Vec<R>,
-    dz3: Vec<R>,
-    dy: Vec<R>,
-    zeros: Vec<R>,
+}
+
+impl<R: Real> Default for Workspace<R> {
+    fn default() -> Self {
+        Self {
+            net: Net::filled(0, R::ZERO),
+            grads: Net::filled(0, [R::ZERO; BLOCK]),
+            steps: Vec::new(),
+            outputs: Vec::new(),
+            chunk_steps: 0,
+            num_candidates: 0,
+        }
+    }
 }
 
 impl<R: Real> Workspace<R> {
-    fn prepare(&mut self, steps: usize, lanes: usize, num_candidates: usize) {
-        if self.lanes != lanes || self.num_candidates != num_candidates {
-            self.steps.clear();
-            self.lanes = lanes;
-            self.num_candidates = num_candidates;
-            let z = |n: usize| vec![R::ZERO; n * lanes];
-            self.dh = z(STATE);
-            self.dc = z(STATE);
-            self.dh_prev = z(STATE);
-            self.dgates = z(GATES);
-            self.da2 = z(HIDDEN2);
-            self.da1 = z(HIDDEN1);
-            self.dz3 = z(HEAD_HIDDEN);
-            self.dy = z(1);
-            self.zeros = z(STATE);
-        }
-        while self.steps.len() < steps {
-            self.steps.push(StepBuffers::new(lanes, num_candidates));
-        }
-    }
-
-    /// Head outputs (before scaling) of step `t`, `[L][lanes]`, after [`forward_chunk`].
-    pub fn outputs(&self, t: usize) -> &[R] {
-        &self.steps[t].z4
+    /// Output of head `l` for trajectory `lane` at step `t` after a chunk pass, before scaling
+    /// and the final ReLU.
+    #[inline]
+    pub fn output(&self, lane: usize, t: usize, l: usize) -> R {
+        let cell = (lane / BLOCK) * self.chunk_steps + t;
+        self.outputs[cell * self.num_candidates + l][lane % BLOCK]
     }
 }
 
-/// Forward over a whole chunk; returns the masked sum of squared errors.
-pub fn forward_chunk<R: Real>(p: &[R], lay: &Layout, chunk: &Chunk<R>, ws: &mut Workspace<R>) -> R {
-    let (lanes, l_count) = (chunk.lanes, lay.num_candidates);
-    ws.prepare(chunk.steps, lanes, l_count);
-    let mut sse = R::ZERO;
-    for t in 0..chunk.steps {
-        let (before, after) = ws.steps.split_at_mut(t);
-        let (h_prev, c_prev) = match before.last() {
-            Some(prev) => (&prev.h[..], &prev.c[..]),
-            None => (&ws.zeros[..], &ws.zeros[..]),
+/// Forward (and, with `grad = Some((grad, scale))`, backward) over every block of a chunk;
+/// returns the masked SSE.
+///
+/// On x86-64 CPUs with AVX2 the same code is compiled a second time with AVX2 enabled, where a
+/// [`Lanes`] of `f32` fills one register instead of two, and chosen at run time. No fused
+/// multiply-add is enabled, and lanes never mix, so both versions give bit-identical results
+/// (tested): a model trains the same on any x86-64 machine.
+fn chunk_pass<R: Real>(
+    p: &[R],
+    lay: &Layout,
+    chunk: &Chunk<R>,
+    ws: &mut Workspace<R>,
+    grad: Option<(&mut [R], R)>,
+) -> R {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        #[allow(unsafe_code)]
+        // SAFETY: `chunk_pass_avx2` only needs AVX2, which the CPU has (checked just above).
+        return unsafe { chunk_pass_avx2(p, lay, chunk, ws, grad) };
+    }
+    chunk_pass_portable(p, lay, chunk, ws, grad)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn chunk_pass_avx2<R: Real>(
+    p: &[R],
+    lay: &Layout,
+    chunk: &Chunk<R>,
+    ws: &mut Workspace<R>,
+    grad: Option<(&mut [R], R)>,
+) -> R {
+    chunk_pass_portable(p, lay, chunk, ws, grad)
+}
+
+/// [`forward_backward_chunk`] on the portable code path only (to test that the AVX2 path agrees).
+#[doc(hidden)]
+pub fn forward_backward_chunk_portable<R: Real>(
+    p: &[R],
+    lay: &Layout,
+    chunk: &Chunk<R>,
+    ws: &mut Workspace<R>,
+    grad: &mut [R],
+    scale: R,
+) -> R {
+    chunk_pass_portable(p, lay, chunk, ws, Some((grad, scale)))
+}
+
+#[inline(always)]
+fn chunk_pass_portable<R: Real>(
+    p: &[R],
+    lay: &Layout,
+    chunk: &Chunk<R>,
+    ws: &mut Workspace<R>,
+    grad: Option<(&mut [R], R)>,
+) -> R {
+    let l_count = lay.num_candidates;
+    assert_eq!(chunk.num_candidates, l_count, "chunk and layout disagree on L");
+    ws.net.load(p, lay);
+    if ws.grads.num_candidates() != l_count {
+        ws.grads = Net::filled(l_count, [R::ZERO; BLOCK]);
+    }
+    ws.grads.visit(lay, |_, v| *v = [R::ZERO; BLOCK]);
+    ws.chunk_steps = chunk.steps;
+    ws.num_candidates = l_count;
+    ws.outputs.clear();
+    ws.outputs.resize(chunk.target.len(), [R::ZERO; BLOCK]);
+    ws.steps.resize(chunk.steps, BlockStep::zero());
+    let scale = grad.as_ref().map(|g| g.1);
+    let mut sse: Lanes<R> = [R::ZERO; BLOCK];
+    let zero_state: [Lanes<R>; STATE] = zeros();
+    for block in 0..chunk.lanes.div_ceil(BLOCK) {
+        // Training stops after the block's last target; inference predicts every step.
+        let steps = if scale.is_some() {
+            chunk.block_steps(block)
+        } else {
+            chunk.steps
         };
-        let x = &chunk.x[t * INPUT * lanes..(t + 1) * INPUT * lanes];
-        let s = &mut after[0];
-        forward_step(p, lay, lanes, x, h_prev, c_prev, s);
-        let base = t * l_count * lanes;
-        for e in 0..l_count * lanes {
-            let y = s.z4[e].relu();
-            let d = y - chunk.target[base + e];
-            sse += chunk.mask[base + e] * d * d;
+        let first_cell = block * chunk.steps;
+        for t in 0..steps {
+            let (before, after) = ws.steps.split_at_mut(t);
+            let (h_prev, c_prev) = match before.last() {
+                Some(prev) => (&prev.h, &prev.c),
+                None => (&zero_state, &zero_state),
+            };
+            let s = &mut after[0];
+            let cell = first_cell + t;
+            cell_forward(&ws.net, &chunk.x[cell], h_prev, c_prev, s);
+            let rows = cell * l_count..(cell + 1) * l_count;
+            let io = StepTargets {
+                target: &chunk.target[rows.clone()],
+                mask: &chunk.mask[rows.clone()],
+                z4: &mut ws.outputs[rows],
+            };
+            let grads = scale.map(|scale| (&mut ws.grads, scale));
+            heads_step(&ws.net, grads, &s.h, io, &mut sse, &mut s.dh_heads);
+        }
+        if scale.is_some() {
+            let (mut dh, mut dc) = (zeros(), zeros());
+            for t in (0..steps).rev() {
+                let (h_prev, c_prev) = match t.checked_sub(1) {
+                    Some(prev) => (&ws.steps[prev].h, &ws.steps[prev].c),
+                    None => (&zero_state, &zero_state),
+                };
+                let x = &chunk.x[first_cell + t];
+                cell_backward(
+                    &ws.net,
+                    &mut ws.grads,
+                    x,
+                    &ws.steps[t],
+                    h_prev,
+                    c_prev,
+                    &mut dh,
+                    &mut dc,
+                );
+            }
         }
     }
-    sse
+    if let Some((grad, _)) = grad {
+        ws.grads.reduce_into(lay, grad);
+    }
+    lane_sum(&sse)
+}
+
+/// Forward over a whole chunk; returns the masked sum of squared errors. The head outputs are
+/// then in [`Workspace::output`].
+pub fn forward_chunk<R: Real>(p: &[R], lay: &Layout, chunk: &Chunk<R>, ws: &mut Workspace<R>) -> R {
+    chunk_pass(p, lay, chunk, ws, None)
 }
 
 /// Forward and backward over a chunk: adds `scale * d(SSE)/d(params)` to `grad` and returns the
@@ -296,134 +796,94 @@ pub fn forward_backward_chunk<R: Real>(
     grad: &mut [R],
     scale: R,
 ) -> R {
-    let sse = forward_chunk(p, lay, chunk, ws);
-    let (lanes, l_count) = (chunk.lanes, lay.num_candidates);
-    let two = R::from_f64(2.0);
-    ws.dh.fill(R::ZERO);
-    ws.dc.fill(R::ZERO);
-    for t in (0..chunk.steps).rev() {
-        let (before, after) = ws.steps.split_at(t);
-        let s = &after[0];
-        let (h_prev, c_prev) = match before.last() {
-            Some(prev) => (&prev.h[..], &prev.c[..]),
-            None => (&ws.zeros[..], &ws.zeros[..]),
+    chunk_pass(p, lay, chunk, ws, Some((grad, scale)))
+}
+
+/// Closed-loop inference: the recurrent state of a fixed number of trajectories, advanced one
+/// step at a time, block by block. Buffers are sized by [`BlockStream::reset`]; `step`
+/// allocates nothing.
+#[derive(Clone, Debug)]
+pub struct BlockStream<R> {
+    net: Net<R>,
+    lanes: usize,
+    /// Per block: the next normalised input, and the step buffers holding the state `h`, `c`.
+    x: Vec<[Lanes<R>; INPUT]>,
+    state: Vec<BlockStep<R>>,
+    scratch: BlockStep<R>,
+    /// Head outputs before the final ReLU, `[block][L]`.
+    z4: Vec<Lanes<R>>,
+    /// All-zero targets and mask for the heads (inference has no loss).
+    no_target: Vec<Lanes<R>>,
+}
+
+impl<R: Real> BlockStream<R> {
+    pub fn new(params: &[R], lay: &Layout) -> Self {
+        let mut s = Self {
+            net: Net::from_flat(params, lay),
+            lanes: 0,
+            x: Vec::new(),
+            state: Vec::new(),
+            scratch: BlockStep::zero(),
+            z4: Vec::new(),
+            no_target: vec![[R::ZERO; BLOCK]; lay.num_candidates],
         };
-        let base = t * l_count * lanes;
-        // Heads: dh (carried from t+1) gets the heads' contributions.
-        for l in 0..l_count {
-            let (w, b, w2, b2) = lay.head(l);
-            let z4 = &s.z4[l * lanes..(l + 1) * lanes];
-            let mut any = false;
-            for e in 0..lanes {
-                let m = chunk.mask[base + l * lanes + e];
-                let d = if z4[e] > R::ZERO {
-                    two * (z4[e] - chunk.target[base + l * lanes + e]) * m * scale
-                } else {
-                    R::ZERO
-                };
-                ws.dy[e] = d;
-                any |= d != R::ZERO;
-            }
-            if !any {
-                continue;
-            }
-            let a3 = &s.z3[l * HEAD_HIDDEN * lanes..(l + 1) * HEAD_HIDDEN * lanes];
-            grad[b2] += crate::real::sum(&ws.dy);
-            for m in 0..HEAD_HIDDEN {
-                let a3m = &a3[m * lanes..(m + 1) * lanes];
-                grad[w2 + m] += dot(&ws.dy, a3m);
-                let wm = p[w2 + m];
-                let dz3m = &mut ws.dz3[m * lanes..(m + 1) * lanes];
-                for e in 0..lanes {
-                    dz3m[e] = if a3m[e] > R::ZERO { ws.dy[e] * wm } else { R::ZERO };
-                }
-            }
-            for m in 0..HEAD_HIDDEN {
-                let dz3m = &ws.dz3[m * lanes..(m + 1) * lanes];
-                grad[b + m] += crate::real::sum(dz3m);
-                for j in 0..STATE {
-                    grad[w + m * STATE + j] += dot(dz3m, &s.h[j * lanes..(j + 1) * lanes]);
-                    axpy(&mut ws.dh[j * lanes..(j + 1) * lanes], p[w + m * STATE + j], dz3m);
-                }
-            }
-        }
-        // LSTM cell.
-        let n = STATE * lanes;
-        let (gi, rest) = s.gates.split_at(n);
-        let (gf, rest) = rest.split_at(n);
-        let (gg, go) = rest.split_at(n);
-        {
-            let (dgi, rest) = ws.dgates.split_at_mut(n);
-            let (dgf, rest) = rest.split_at_mut(n);
-            let (dgg, dgo) = rest.split_at_mut(n);
-            for e in 0..n {
-                let tc = s.tanh_c[e];
-                let dh = ws.dh[e];
-                let d_o = dh * tc;
-                let dc = ws.dc[e] + dh * go[e] * (R::ONE - tc * tc);
-                dgi[e] = dc * gg[e] * gi[e] * (R::ONE - gi[e]);
-                dgf[e] = dc * c_prev[e] * gf[e] * (R::ONE - gf[e]);
-                dgg[e] = dc * gi[e] * (R::ONE - gg[e] * gg[e]);
-                dgo[e] = d_o * go[e] * (R::ONE - go[e]);
-                ws.dc[e] = dc * gf[e]; // carried to t-1
-            }
-        }
-        ws.da2.fill(R::ZERO);
-        ws.dh_prev.fill(R::ZERO);
-        for k in 0..GATES {
-            let dgk = &ws.dgates[k * lanes..(k + 1) * lanes];
-            let db = crate::real::sum(dgk);
-            grad[lay.b_ih + k] += db;
-            grad[lay.b_hh + k] += db;
-            for j in 0..HIDDEN2 {
-                grad[lay.w_ih + k * HIDDEN2 + j] += dot(dgk, &s.z2[j * lanes..(j + 1) * lanes]);
-                axpy(
-                    &mut ws.da2[j * lanes..(j + 1) * lanes],
-                    p[lay.w_ih + k * HIDDEN2 + j],
-                    dgk,
-                );
-            }
-            for j in 0..STATE {
-                grad[lay.w_hh + k * STATE + j] += dot(dgk, &h_prev[j * lanes..(j + 1) * lanes]);
-                axpy(
-                    &mut ws.dh_prev[j * lanes..(j + 1) * lanes],
-                    p[lay.w_hh + k * STATE + j],
-                    dgk,
-                );
-            }
-        }
-        std::mem::swap(&mut ws.dh, &mut ws.dh_prev);
-        // Encoder layer 2 (z2 holds relu(z2)).
-        for (v, &a) in ws.da2.iter_mut().zip(&s.z2) {
-            if a <= R::ZERO {
-                *v = R::ZERO;
-            }
-        }
-        ws.da1.fill(R::ZERO);
-        for o in 0..HIDDEN2 {
-            let dz = &ws.da2[o * lanes..(o + 1) * lanes];
-            grad[lay.b2 + o] += crate::real::sum(dz);
-            for i in 0..HIDDEN1 {
-                grad[lay.w2 + o * HIDDEN1 + i] += dot(dz, &s.z1[i * lanes..(i + 1) * lanes]);
-                axpy(&mut ws.da1[i * lanes..(i + 1) * lanes], p[lay.w2 + o * HIDDEN1 + i], dz);
-            }
-        }
-        // Encoder layer 1.
-        for (v, &a) in ws.da1.iter_mut().zip(&s.z1) {
-            if a <= R::ZERO {
-                *v = R::ZERO;
-            }
-        }
-        let x = &chunk.x[t * INPUT * lanes..(t + 1) * INPUT * lanes];
-        for o in 0..HIDDEN1 {
-            let dz = &ws.da1[o * lanes..(o + 1) * lanes];
-            grad[lay.b1 + o] += crate::real::sum(dz);
-            for i in 0..INPUT {
-                grad[lay.w1 + o * INPUT + i] += dot(dz, &x[i * lanes..(i + 1) * lanes]);
-            }
+        s.reset(0);
+        s
+    }
+
+    /// Starts over with `lanes` trajectories, every state zero.
+    pub fn reset(&mut self, lanes: usize) {
+        let blocks = lanes.div_ceil(BLOCK);
+        self.lanes = lanes;
+        self.x.clear();
+        self.x.resize(blocks, zeros());
+        self.state.clear();
+        self.state.resize(blocks, BlockStep::zero());
+        self.z4.clear();
+        self.z4.resize(blocks * self.net.num_candidates(), [R::ZERO; BLOCK]);
+    }
+
+    pub fn lanes(&self) -> usize {
+        self.lanes
+    }
+
+    /// Sets the normalised input of trajectory `lane` for the next step.
+    #[inline]
+    pub fn set_input(&mut self, lane: usize, x: &[R; INPUT]) {
+        let block = &mut self.x[lane / BLOCK];
+        for i in 0..INPUT {
+            block[i][lane % BLOCK] = x[i];
         }
     }
-    sse
+
+    /// Advances every trajectory by the inputs set since the last step.
+    pub fn step(&mut self) {
+        let l_count = self.net.num_candidates();
+        let mut sse = [R::ZERO; BLOCK];
+        for (block, (x, state)) in self.x.iter().zip(self.state.iter_mut()).enumerate() {
+            cell_forward(&self.net, x, &state.h, &state.c, &mut self.scratch);
+            let io = StepTargets {
+                target: &self.no_target,
+                mask: &self.no_target,
+                z4: &mut self.z4[block * l_count..(block + 1) * l_count],
+            };
+            heads_step(
+                &self.net,
+                None,
+                &self.scratch.h,
+                io,
+                &mut sse,
+                &mut self.scratch.dh_heads,
+            );
+            std::mem::swap(state, &mut self.scratch);
+        }
+    }
+
+    /// Output of head `l` for trajectory `lane` after the last step, before the final ReLU.
+    #[inline]
+    pub fn output(&self, lane: usize, l: usize) -> R {
+        self.z4[(lane / BLOCK) * self.net.num_candidates() + l][lane % BLOCK]
+    }
 }
 
 /// PyTorch's default initialisation: every tensor uniform in `±1/sqrt(fan_in)`, drawn from

@@ -8,7 +8,7 @@ use confmerge_env::{HDV_OBS_DIM, MAX_HDVS};
 
 use crate::dataset::{Dataset, Normalisation, Trajectory};
 use crate::error::PredictError;
-use crate::network::{forward_chunk, forward_step, Chunk, Layout, StepBuffers, Workspace, INPUT, STATE};
+use crate::network::{forward_chunk, BlockStream, Chunk, Layout, Workspace, INPUT};
 
 /// Predicts, for every HDV and candidate, the time until the HDV reaches the candidate (s).
 pub trait Predictor: Send + Sync {
@@ -65,33 +65,55 @@ pub fn training_chunk_lanes(batch_size: usize) -> usize {
     batch_size.div_ceil(2).next_multiple_of(8).clamp(8, 128)
 }
 
-/// Lays out trajectories `items` as a chunk (padding lanes and steps with zero mask).
-pub fn build_chunk(norm: &Normalisation, l_count: usize, items: &[&Trajectory], chunk: &mut Chunk<f32>) {
-    let lanes = items.len();
+/// A trajectory encoded for the network once: normalised inputs `[t]`, targets divided by the
+/// target scale and the mask `[t][L]` (0 where the target is undefined, with target 0).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct EncodedTrajectory {
+    x: Vec<[f32; INPUT]>,
+    target: Vec<f32>,
+    mask: Vec<f32>,
+}
+
+impl EncodedTrajectory {
+    pub fn new(norm: &Normalisation, l_count: usize, traj: &Trajectory) -> Self {
+        let x = traj.obs.iter().map(|o| norm.encode(o)).collect();
+        let target = traj
+            .targets
+            .iter()
+            .map(|&y| if y.is_nan() { 0.0 } else { y / norm.target_scale })
+            .collect();
+        let mask = traj
+            .targets
+            .iter()
+            .map(|y| if y.is_nan() { 0.0 } else { 1.0 })
+            .collect();
+        debug_assert_eq!(traj.targets.len(), traj.steps() * l_count);
+        Self { x, target, mask }
+    }
+
+    /// Encodes every trajectory (in parallel).
+    pub fn encode_all(norm: &Normalisation, l_count: usize, items: &[&Trajectory]) -> Vec<Self> {
+        items.par_iter().map(|t| Self::new(norm, l_count, t)).collect()
+    }
+
+    pub fn steps(&self) -> usize {
+        self.x.len()
+    }
+
+    /// Number of targets that count.
+    pub fn num_targets(&self) -> f64 {
+        self.mask.iter().map(|&m| m as f64).sum()
+    }
+}
+
+/// Lays out encoded trajectories `items` as a chunk, one lane each.
+pub fn build_chunk(l_count: usize, items: &[&EncodedTrajectory], chunk: &mut Chunk<f32>) {
     let steps = items.iter().map(|t| t.steps()).max().unwrap_or(0);
-    chunk.lanes = lanes;
-    chunk.steps = steps;
-    chunk.x.clear();
-    chunk.x.resize(steps * INPUT * lanes, 0.0);
-    chunk.target.clear();
-    chunk.target.resize(steps * l_count * lanes, 0.0);
-    chunk.mask.clear();
-    chunk.mask.resize(steps * l_count * lanes, 0.0);
-    let scale = norm.target_scale;
-    for (lane, traj) in items.iter().enumerate() {
-        for (t, o) in traj.obs.iter().enumerate() {
-            let x = norm.encode(o);
-            for k in 0..INPUT {
-                chunk.x[(t * INPUT + k) * lanes + lane] = x[k];
-            }
-            for l in 0..l_count {
-                let y = traj.targets[t * l_count + l];
-                if !y.is_nan() {
-                    let idx = (t * l_count + l) * lanes + lane;
-                    chunk.target[idx] = y / scale;
-                    chunk.mask[idx] = 1.0;
-                }
-            }
+    chunk.reset(items.len(), steps, l_count);
+    for (lane, e) in items.iter().enumerate() {
+        for t in 0..e.steps() {
+            let rows = t * l_count..(t + 1) * l_count;
+            chunk.set_step(lane, t, &e.x[t], &e.target[rows.clone()], &e.mask[rows]);
         }
     }
 }
@@ -107,20 +129,22 @@ impl LstmPredictor {
         let per_chunk: Vec<Vec<Vec<f32>>> = items
             .par_chunks(CHUNK_LANES)
             .map(|group| {
+                let encoded: Vec<EncodedTrajectory> = group
+                    .iter()
+                    .map(|t| EncodedTrajectory::new(&self.norm, l_count, t))
+                    .collect();
                 let mut chunk = Chunk::default();
-                build_chunk(&self.norm, l_count, group, &mut chunk);
+                build_chunk(l_count, &encoded.iter().collect::<Vec<_>>(), &mut chunk);
                 let mut ws = Workspace::default();
                 forward_chunk(&self.params, &self.layout, &chunk, &mut ws);
-                let lanes = chunk.lanes;
                 group
                     .iter()
                     .enumerate()
                     .map(|(lane, traj)| {
                         let mut out = Vec::with_capacity(traj.steps() * l_count);
                         for t in 0..traj.steps() {
-                            let y = ws.outputs(t);
                             for l in 0..l_count {
-                                out.push(y[l * lanes + lane].max(0.0) * self.norm.target_scale);
+                                out.push(ws.output(lane, t, l).max(0.0) * self.norm.target_scale);
                             }
                         }
                         out
@@ -154,73 +178,37 @@ impl Predictor for LstmPredictor {
     }
 }
 
-/// Streaming LSTM state for up to [`MAX_HDVS`] HDVs; buffers are sized once.
+/// Streaming LSTM state for up to [`MAX_HDVS`] HDVs; buffers are sized at `reset`.
 #[derive(Debug)]
 pub struct LstmStream {
     model: std::sync::Arc<LstmPredictor>,
-    lanes: usize,
-    x: Vec<f32>,
-    h: Vec<f32>,
-    c: Vec<f32>,
-    buffers: StepBuffers<f32>,
+    net: BlockStream<f32>,
 }
 
 impl LstmStream {
     pub fn new(model: std::sync::Arc<LstmPredictor>) -> Self {
-        let l_count = model.layout.num_candidates;
-        let mut s = Self {
-            model,
-            lanes: 0,
-            x: Vec::new(),
-            h: Vec::new(),
-            c: Vec::new(),
-            buffers: StepBuffers::new(0, l_count),
-        };
-        s.reset(0);
-        s
+        let net = BlockStream::new(&model.params, &model.layout);
+        Self { model, net }
     }
 }
 
 impl PredictorStream for LstmStream {
     fn reset(&mut self, num_hdvs: usize) {
         assert!(num_hdvs <= MAX_HDVS, "at most {MAX_HDVS} HDVs");
-        if num_hdvs != self.lanes {
-            self.lanes = num_hdvs;
-            self.x = vec![0.0; INPUT * num_hdvs];
-            self.h = vec![0.0; STATE * num_hdvs];
-            self.c = vec![0.0; STATE * num_hdvs];
-            self.buffers = StepBuffers::new(num_hdvs, self.model.layout.num_candidates);
-        }
-        self.h.fill(0.0);
-        self.c.fill(0.0);
+        self.net.reset(num_hdvs);
     }
 
     fn step(&mut self, obs: &[[f64; HDV_OBS_DIM]], out: &mut [f64]) {
-        let lanes = self.lanes;
-        debug_assert_eq!(obs.len(), lanes);
+        debug_assert_eq!(obs.len(), self.net.lanes());
         let norm = &self.model.norm;
         for (lane, o) in obs.iter().enumerate() {
-            let x = norm.encode(&o.map(|v| v as f32));
-            for k in 0..INPUT {
-                self.x[k * lanes + lane] = x[k];
-            }
+            self.net.set_input(lane, &norm.encode(&o.map(|v| v as f32)));
         }
-        let m = &*self.model;
-        forward_step(
-            &m.params,
-            &m.layout,
-            lanes,
-            &self.x,
-            &self.h,
-            &self.c,
-            &mut self.buffers,
-        );
-        self.h.copy_from_slice(&self.buffers.h);
-        self.c.copy_from_slice(&self.buffers.c);
-        let l_count = m.layout.num_candidates;
-        for lane in 0..lanes {
+        self.net.step();
+        let l_count = self.model.layout.num_candidates;
+        for lane in 0..obs.len() {
             for l in 0..l_count {
-                let y = self.buffers.z4[l * lanes + lane].max(0.0);
+                let y = self.net.output(lane, l).max(0.0);
                 out[lane * l_count + l] = (y * norm.target_scale) as f64;
             }
         }

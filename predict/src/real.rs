@@ -26,7 +26,7 @@ pub trait Real:
     fn to_f64(self) -> f64;
     fn exp(self) -> Self;
     fn tanh(self) -> Self;
-    #[inline]
+    #[inline(always)]
     fn relu(self) -> Self {
         if self > Self::ZERO {
             self
@@ -34,7 +34,7 @@ pub trait Real:
             Self::ZERO
         }
     }
-    #[inline]
+    #[inline(always)]
     fn sigmoid(self) -> Self {
         Self::ONE / (Self::ONE + (-self).exp())
     }
@@ -43,19 +43,19 @@ pub trait Real:
 impl Real for f32 {
     const ZERO: Self = 0.0;
     const ONE: Self = 1.0;
-    #[inline]
+    #[inline(always)]
     fn from_f64(x: f64) -> Self {
         x as f32
     }
-    #[inline]
+    #[inline(always)]
     fn to_f64(self) -> f64 {
         self as f64
     }
-    #[inline]
+    #[inline(always)]
     fn exp(self) -> Self {
         fast_exp(self)
     }
-    #[inline]
+    #[inline(always)]
     fn tanh(self) -> Self {
         // tanh x = 1 - 2 / (e^{2x} + 1): exact limits ±1 where e^{2x} saturates.
         1.0 - 2.0 / (fast_exp(2.0 * self) + 1.0)
@@ -65,19 +65,19 @@ impl Real for f32 {
 impl Real for f64 {
     const ZERO: Self = 0.0;
     const ONE: Self = 1.0;
-    #[inline]
+    #[inline(always)]
     fn from_f64(x: f64) -> Self {
         x
     }
-    #[inline]
+    #[inline(always)]
     fn to_f64(self) -> f64 {
         self
     }
-    #[inline]
+    #[inline(always)]
     fn exp(self) -> Self {
         f64::exp(self)
     }
-    #[inline]
+    #[inline(always)]
     fn tanh(self) -> Self {
         f64::tanh(self)
     }
@@ -87,62 +87,22 @@ impl Real for f64 {
 /// with `k` rounded by the 1.5·2^23 trick and `r` reduced with a two-part `ln 2` (Cody–Waite),
 /// `e^r` by its degree-6 Taylor polynomial (`|r| <= 0.35`; relative error below 3e-7 on the whole
 /// range), and `2^k` assembled in the exponent bits. Inputs are clamped to `[-87, 88]`, where
-/// `f32` is normal.
-#[inline]
+/// `f32` is normal; NaN stays NaN. Only comparisons, arithmetic and bit operations: no
+/// float-to-int cast (Rust's saturating `as` would keep the loop scalar).
+#[inline(always)]
 pub fn fast_exp(x: f32) -> f32 {
     const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23
     const LN2_HI: f32 = 0.693_145_75; // exactly representable high part of ln 2
     const LN2_LO: f32 = 1.428_606_8e-6; // ln 2 - LN2_HI
-    let x = x.clamp(-87.0, 88.0);
-    let k = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
+    let x = if x < -87.0 { -87.0 } else { x };
+    let x = if x > 88.0 { 88.0 } else { x };
+    // The low mantissa bits of `shifted` hold the integer k = round(x log2 e).
+    let shifted = x * std::f32::consts::LOG2_E + ROUND;
+    let k = shifted - ROUND;
     let r = (x - k * LN2_HI) - k * LN2_LO;
     let p = 1.0 + r * (1.0 + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
-    let scale = f32::from_bits(((k as i32 + 127) << 23) as u32);
-    p * scale
-}
-
-/// `y += a x`, elementwise over the batch lanes (vectorises).
-#[inline]
-pub fn axpy<R: Real>(y: &mut [R], a: R, x: &[R]) {
-    for (yi, &xi) in y.iter_mut().zip(x) {
-        *yi += a * xi;
-    }
-}
-
-/// Dot product with eight independent accumulators, so that the compiler can vectorise it
-/// without reassociating (the order is fixed, so results are reproducible).
-#[inline]
-pub fn dot<R: Real>(a: &[R], b: &[R]) -> R {
-    let mut acc = [R::ZERO; 8];
-    let chunks = a.len() / 8;
-    for c in 0..chunks {
-        let (ac, bc) = (&a[c * 8..c * 8 + 8], &b[c * 8..c * 8 + 8]);
-        for k in 0..8 {
-            acc[k] += ac[k] * bc[k];
-        }
-    }
-    let mut tail = R::ZERO;
-    for k in chunks * 8..a.len() {
-        tail += a[k] * b[k];
-    }
-    ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7])) + tail
-}
-
-/// Sum of a slice with the same fixed-order eight-lane scheme as [`dot`].
-#[inline]
-pub fn sum<R: Real>(a: &[R]) -> R {
-    let mut acc = [R::ZERO; 8];
-    let chunks = a.len() / 8;
-    for c in 0..chunks {
-        for k in 0..8 {
-            acc[k] += a[c * 8 + k];
-        }
-    }
-    let mut tail = R::ZERO;
-    for &x in &a[chunks * 8..] {
-        tail += x;
-    }
-    ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7])) + tail
+    let biased = shifted.to_bits().wrapping_sub(ROUND.to_bits()).wrapping_add(127);
+    p * f32::from_bits(biased << 23)
 }
 
 #[cfg(test)]
@@ -171,16 +131,6 @@ mod tests {
             <f32 as Real>::sigmoid(-100.0),
             0.0_f32.max(<f32 as Real>::sigmoid(-100.0))
         );
-    }
-
-    #[test]
-    fn dot_and_sum_match_naive() {
-        for n in [0usize, 1, 7, 8, 9, 33] {
-            let a: Vec<f64> = (0..n).map(|i| i as f64 * 0.5 - 3.0).collect();
-            let b: Vec<f64> = (0..n).map(|i| (i as f64).sin()).collect();
-            let naive: f64 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
-            assert!((dot(&a, &b) - naive).abs() < 1e-12);
-            assert!((sum(&a) - a.iter().sum::<f64>()).abs() < 1e-12);
-        }
+        assert!(fast_exp(f32::NAN).is_nan());
     }
 }

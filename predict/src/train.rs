@@ -15,7 +15,7 @@ use confmerge_env::EpisodeRng;
 use crate::dataset::{Dataset, Normalisation, Trajectory};
 use crate::error::PredictError;
 use crate::network::{forward_backward_chunk, forward_chunk, init_params, Chunk, Layout, Workspace};
-use crate::predictor::{build_chunk, training_chunk_lanes, LstmPredictor};
+use crate::predictor::{build_chunk, training_chunk_lanes, EncodedTrajectory, LstmPredictor};
 
 /// Training settings.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -122,27 +122,28 @@ impl Adam {
     }
 }
 
-/// Chunks of a batch: trajectories sorted by length (less padding), cut into lanes.
-fn make_chunks(norm: &Normalisation, l_count: usize, batch: &[&Trajectory], lanes: usize) -> Vec<Chunk<f32>> {
-    let mut sorted: Vec<&Trajectory> = batch.to_vec();
+/// Trajectories sorted by length (less padding in a chunk), longest first.
+fn by_length<'a>(items: &[&'a EncodedTrajectory]) -> Vec<&'a EncodedTrajectory> {
+    let mut sorted = items.to_vec();
     sorted.sort_by_key(|t| std::cmp::Reverse(t.steps()));
     sorted
+}
+
+/// Chunks of `lanes` trajectories each, sorted by length.
+fn make_chunks(l_count: usize, items: &[&EncodedTrajectory], lanes: usize) -> Vec<Chunk<f32>> {
+    by_length(items)
         .chunks(lanes)
         .map(|group| {
             let mut c = Chunk::default();
-            build_chunk(norm, l_count, group, &mut c);
+            build_chunk(l_count, group, &mut c);
             c
         })
         .collect()
 }
 
-fn count_targets(chunks: &[Chunk<f32>]) -> f64 {
-    chunks.iter().map(|c| c.mask.iter().sum::<f32>() as f64).sum()
-}
-
 /// Masked mean squared error (normalised units) of `params` on `chunks`.
 pub fn evaluate(params: &[f32], layout: &Layout, chunks: &[Chunk<f32>]) -> f64 {
-    let count = count_targets(chunks);
+    let count: f64 = chunks.iter().map(Chunk::num_targets).sum();
     let sse: f64 = chunks
         .par_iter()
         .map_init(Workspace::default, |ws, c| forward_chunk(params, layout, c, ws) as f64)
@@ -156,21 +157,35 @@ pub fn evaluate(params: &[f32], layout: &Layout, chunks: &[Chunk<f32>]) -> f64 {
     }
 }
 
-/// Gradient of the batch's masked MSE; chunks in parallel, summed in chunk order.
-pub fn batch_gradient(params: &[f32], layout: &Layout, chunks: &[Chunk<f32>], grad: &mut [f32]) -> f64 {
-    let count = count_targets(chunks);
+/// Gradient of the masked MSE of a batch, written into `grad`; returns the MSE. The batch is
+/// sorted by length and cut into chunks of `lanes` trajectories; each chunk is laid out and
+/// differentiated in parallel, and the chunk gradients are summed in chunk order.
+pub fn batch_gradient(
+    params: &[f32],
+    layout: &Layout,
+    batch: &[&EncodedTrajectory],
+    lanes: usize,
+    grad: &mut [f32],
+) -> f64 {
+    let l_count = layout.num_candidates;
+    let sorted = by_length(batch);
+    let count: f64 = sorted.iter().map(|t| t.num_targets()).sum();
     grad.fill(0.0);
     if count == 0.0 {
         return 0.0;
     }
     let scale = (1.0 / count) as f32;
-    let parts: Vec<(Vec<f32>, f64)> = chunks
-        .par_iter()
-        .map_init(Workspace::default, |ws, c| {
-            let mut g = vec![0.0f32; layout.total];
-            let sse = forward_backward_chunk(params, layout, c, ws, &mut g, scale);
-            (g, sse as f64)
-        })
+    let parts: Vec<(Vec<f32>, f64)> = sorted
+        .par_chunks(lanes)
+        .map_init(
+            || (Workspace::default(), Chunk::default()),
+            |(ws, chunk), group| {
+                build_chunk(l_count, group, chunk);
+                let mut g = vec![0.0f32; layout.total];
+                let sse = forward_backward_chunk(params, layout, chunk, ws, &mut g, scale);
+                (g, sse as f64)
+            },
+        )
         .collect();
     let mut sse = 0.0;
     for (g, s) in parts {
@@ -198,8 +213,10 @@ pub fn train(data: &Dataset, cfg: &TrainConfig) -> Result<(LstmPredictor, TrainR
     let train_set: Vec<&Trajectory> = train_idx.iter().map(|&i| &data.trajectories[i]).collect();
     let val_set: Vec<&Trajectory> = val_idx.iter().map(|&i| &data.trajectories[i]).collect();
     let norm = Normalisation::fit(&data.subset(train_idx))?;
+    let train_set = EncodedTrajectory::encode_all(&norm, l_count, &train_set);
+    let val_set = EncodedTrajectory::encode_all(&norm, l_count, &val_set);
     let lanes = training_chunk_lanes(cfg.batch_size);
-    let val_chunks = make_chunks(&norm, l_count, &val_set, lanes);
+    let val_chunks = make_chunks(l_count, &val_set.iter().collect::<Vec<_>>(), lanes);
 
     let mut params = init_params(&layout, || rng.uniform());
     let mut adam = Adam::new(layout.total, cfg.learning_rate);
@@ -220,10 +237,9 @@ pub fn train(data: &Dataset, cfg: &TrainConfig) -> Result<(LstmPredictor, TrainR
     for epoch in 0..cfg.max_epochs {
         let start = Instant::now();
         shuffle(&mut batch_order, &mut rng);
-        let ordered: Vec<&Trajectory> = batch_order.iter().map(|&i| train_set[i]).collect();
+        let ordered: Vec<&EncodedTrajectory> = batch_order.iter().map(|&i| &train_set[i]).collect();
         let step = EpochStep {
             layout: &layout,
-            norm: &norm,
             batch_size: cfg.batch_size,
             grad_clip: cfg.grad_clip,
         };
@@ -271,9 +287,10 @@ pub fn time_one_epoch(data: &Dataset, batch_size: usize) -> Result<f64, PredictE
     let mut adam = Adam::new(layout.total, 1e-3);
     let mut grad = vec![0.0f32; layout.total];
     let items: Vec<&Trajectory> = data.trajectories.iter().collect();
+    let encoded = EncodedTrajectory::encode_all(&norm, data.num_candidates(), &items);
+    let items: Vec<&EncodedTrajectory> = encoded.iter().collect();
     let step = EpochStep {
         layout: &layout,
-        norm: &norm,
         batch_size,
         grad_clip: TrainConfig::default().grad_clip,
     };
@@ -286,19 +303,17 @@ pub fn time_one_epoch(data: &Dataset, batch_size: usize) -> Result<f64, PredictE
 /// MSE, the norm clip and an Adam step. `train` and the benchmark both run exactly this.
 struct EpochStep<'a> {
     layout: &'a Layout,
-    norm: &'a Normalisation,
     batch_size: usize,
     grad_clip: f64,
 }
 
 impl EpochStep<'_> {
     /// Returns the mean of the batches' training losses.
-    fn run(&self, items: &[&Trajectory], params: &mut [f32], adam: &mut Adam, grad: &mut [f32]) -> f64 {
+    fn run(&self, items: &[&EncodedTrajectory], params: &mut [f32], adam: &mut Adam, grad: &mut [f32]) -> f64 {
         let lanes = training_chunk_lanes(self.batch_size);
         let (mut sse_sum, mut batches) = (0.0, 0usize);
         for batch in items.chunks(self.batch_size) {
-            let chunks = make_chunks(self.norm, self.layout.num_candidates, batch, lanes);
-            sse_sum += batch_gradient(params, self.layout, &chunks, grad);
+            sse_sum += batch_gradient(params, self.layout, batch, lanes, grad);
             clip(grad, self.grad_clip);
             adam.step(params, grad);
             batches += 1;

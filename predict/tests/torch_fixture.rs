@@ -42,14 +42,15 @@ fn forward_and_backward_match_pytorch() {
         }
         out
     };
-    let chunk = Chunk {
+    let chunk = Chunk::from_lane_major(
         lanes,
         steps,
-        x: to_ours(&flat3(&f["x"]), INPUT),
-        target: to_ours(&flat3(&f["target"]), l_count),
-        mask: to_ours(&flat3(&f["mask"]), l_count),
-    };
-    let count: f64 = chunk.mask.iter().sum();
+        l_count,
+        &to_ours(&flat3(&f["x"]), INPUT),
+        &to_ours(&flat3(&f["target"]), l_count),
+        &to_ours(&flat3(&f["mask"]), l_count),
+    );
+    let count = chunk.num_targets();
     let mut ws = Workspace::default();
     let mut grad = vec![0.0; layout.total];
     let sse = forward_backward_chunk(&params, &layout, &chunk, &mut ws, &mut grad, 1.0 / count);
@@ -58,13 +59,17 @@ fn forward_and_backward_match_pytorch() {
     assert!(rel(sse / count, loss) < 1e-10, "loss {} vs torch {loss}", sse / count);
     let outputs = to_ours(&flat3(&f["outputs"]), l_count);
     for t in 0..steps {
-        let ours = ws.outputs(t);
-        for e in 0..l_count * lanes {
-            let (a, b) = (ours[e].max(0.0), outputs[t * l_count * lanes + e]);
-            assert!(
-                (a - b).abs() < 1e-10 * (1.0 + b.abs()),
-                "output t {t} e {e}: {a} vs {b}"
-            );
+        for l in 0..l_count {
+            for lane in 0..lanes {
+                let (a, b) = (
+                    ws.output(lane, t, l).max(0.0),
+                    outputs[(t * l_count + l) * lanes + lane],
+                );
+                assert!(
+                    (a - b).abs() < 1e-10 * (1.0 + b.abs()),
+                    "output t {t} l {l} lane {lane}: {a} vs {b}"
+                );
+            }
         }
     }
     for spec in layout.tensors() {
