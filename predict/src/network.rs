@@ -17,7 +17,7 @@
 //! `torch.nn.Linear` and `torch.nn.LSTMCell`, both biases of the LSTM included, so that
 //! weights can be exchanged with PyTorch (see `predict/tests/fixtures/`).
 
-use crate::real::Real;
+use crate::real::{Real, Simd};
 
 pub const INPUT: usize = 8;
 pub const HIDDEN1: usize = 10;
@@ -27,11 +27,7 @@ pub const GATES: usize = 4 * STATE;
 pub const HEAD_HIDDEN: usize = 8;
 const HEAD_SIZE: usize = HEAD_HIDDEN * STATE + HEAD_HIDDEN + HEAD_HIDDEN + 1;
 
-/// Trajectories advanced together: eight `f32` fill one AVX register (two SSE registers).
-pub const BLOCK: usize = 8;
-
-/// One value per trajectory of a block.
-pub type Lanes<R> = [R; BLOCK];
+pub use crate::real::{Lanes, BLOCK};
 
 /// Offsets of every tensor in the flat parameter vector.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -230,61 +226,48 @@ fn zeros<R: Real, const N: usize>() -> [Lanes<R>; N] {
     [[R::ZERO; BLOCK]; N]
 }
 
-/// `acc += a x` lane by lane.
+/// Loads an array of stored lanes.
 #[inline(always)]
-fn mul_add<R: Real>(acc: &mut Lanes<R>, a: R, x: &Lanes<R>) {
-    // Whole-array loads and stores: the compiler then vectorises across the lanes.
-    let (mut sum, x) = (*acc, *x);
-    for k in 0..BLOCK {
-        sum[k] += a * x[k];
-    }
-    *acc = sum;
+fn load_all<R: Real, V: Simd<R>, const N: usize>(a: &[Lanes<R>; N]) -> [V; N] {
+    std::array::from_fn(|i| V::load(&a[i]))
 }
 
-/// `acc += x y` lane by lane.
+/// Stores an array of lanes.
 #[inline(always)]
-fn add_product<R: Real>(acc: &mut Lanes<R>, x: &Lanes<R>, y: &Lanes<R>) {
-    let (mut sum, x, y) = (*acc, *x, *y);
-    for k in 0..BLOCK {
-        sum[k] += x[k] * y[k];
-    }
-    *acc = sum;
-}
-
-#[inline(always)]
-fn add<R: Real>(acc: &mut Lanes<R>, x: &Lanes<R>) {
-    let (mut sum, x) = (*acc, *x);
-    for k in 0..BLOCK {
-        sum[k] += x[k];
-    }
-    *acc = sum;
-}
-
-/// `b + sum_i w[i] x[i]`, then ReLU.
-#[inline(always)]
-fn neuron_relu<R: Real, const N: usize>(w: &[R; N], b: R, x: &[Lanes<R>; N]) -> Lanes<R> {
-    let mut a = [b; BLOCK];
+fn store_all<R: Real, V: Simd<R>, const N: usize>(v: &[V; N], a: &mut [Lanes<R>; N]) {
     for i in 0..N {
-        mul_add(&mut a, w[i], &x[i]);
+        v[i].store(&mut a[i]);
     }
-    for v in &mut a {
-        *v = v.relu();
+}
+
+/// `acc += v` on stored lanes (a per-lane gradient sum).
+#[inline(always)]
+fn accumulate<R: Real, V: Simd<R>>(acc: &mut Lanes<R>, v: V) {
+    V::load(acc).add(v).store(acc);
+}
+
+/// `b + sum_i w[i] x[i]`.
+#[inline(always)]
+fn neuron<R: Real, V: Simd<R>, const N: usize>(w: &[R; N], b: R, x: &[V; N]) -> V {
+    let mut a = V::splat(b);
+    for i in 0..N {
+        a = a.mul_add_scalar(w[i], x[i]);
     }
     a
 }
 
-/// Zeroes the lanes of `d` where the ReLU output `a` is not positive (its derivative is 0).
-#[inline(always)]
-fn relu_mask<R: Real>(d: &mut Lanes<R>, a: &Lanes<R>) {
-    for k in 0..BLOCK {
-        d[k] = if a[k] > R::ZERO { d[k] } else { R::ZERO };
-    }
-}
-
-/// Sum of the lanes in a fixed order.
+/// Sum of the lanes in a fixed order (pairwise halving).
 #[inline(always)]
 fn lane_sum<R: Real>(v: &Lanes<R>) -> R {
-    ((v[0] + v[1]) + (v[2] + v[3])) + ((v[4] + v[5]) + (v[6] + v[7]))
+    let mut v = *v;
+    let mut width = BLOCK;
+    while width > 1 {
+        width /= 2;
+        for k in 0..width {
+            v[k] += v[k + width];
+        }
+    }
+    v[0]
 }
 
 /// Activations of one step of a block that the backward pass needs.
@@ -316,131 +299,45 @@ impl<R: Real> BlockStep<R> {
     }
 }
 
-/// Encoder and LSTM cell for one step of a block: normalised input `x`, previous state
-/// `h_prev`, `c_prev`.
+/// The recurrent state of a block, `h` and `c`.
+type State<V> = ([V; STATE], [V; STATE]);
+
+/// Encoder and LSTM cell for one step of a block: normalised input `x` and the previous state;
+/// stores the activations in `s` and returns the new state.
 #[inline(always)]
-fn cell_forward<R: Real>(
+fn cell_forward<R: Real, V: Simd<R>>(
     net: &Net<R>,
     x: &[Lanes<R>; INPUT],
-    h_prev: &[Lanes<R>; STATE],
-    c_prev: &[Lanes<R>; STATE],
+    (h_prev, c_prev): &State<V>,
     s: &mut BlockStep<R>,
-) {
-    for o in 0..HIDDEN1 {
-        s.z1[o] = neuron_relu(&net.w1[o], net.b1[o], x);
-    }
-    for o in 0..HIDDEN2 {
-        s.z2[o] = neuron_relu(&net.w2[o], net.b2[o], &s.z1);
-    }
+) -> State<V> {
+    let x: [V; INPUT] = load_all(x);
+    let z1: [V; HIDDEN1] = std::array::from_fn(|o| neuron(&net.w1[o], net.b1[o], &x).relu());
+    let z2: [V; HIDDEN2] = std::array::from_fn(|o| neuron(&net.w2[o], net.b2[o], &z1).relu());
+    store_all(&z1, &mut s.z1);
+    store_all(&z2, &mut s.z2);
+    let mut gates = [V::zero(); GATES];
     for k in 0..GATES {
-        let mut a = [net.b_ih[k] + net.b_hh[k]; BLOCK];
-        for j in 0..HIDDEN2 {
-            mul_add(&mut a, net.w_ih[k][j], &s.z2[j]);
-        }
-        for j in 0..STATE {
-            mul_add(&mut a, net.w_hh[k][j], &h_prev[j]);
-        }
-        if (2 * STATE..3 * STATE).contains(&k) {
-            for v in &mut a {
-                *v = v.tanh();
-            }
+        let a = neuron(&net.w_ih[k], net.b_ih[k] + net.b_hh[k], &z2);
+        let a = (0..STATE).fold(a, |a, j| a.mul_add_scalar(net.w_hh[k][j], h_prev[j]));
+        gates[k] = if (2 * STATE..3 * STATE).contains(&k) {
+            a.tanh()
         } else {
-            for v in &mut a {
-                *v = v.sigmoid();
-            }
-        }
-        s.gates[k] = a;
-    }
-    for j in 0..STATE {
-        let (gi, gf, gg, go) = (
-            &s.gates[j],
-            &s.gates[STATE + j],
-            &s.gates[2 * STATE + j],
-            &s.gates[3 * STATE + j],
-        );
-        for k in 0..BLOCK {
-            let c = gf[k] * c_prev[j][k] + gi[k] * gg[k];
-            let tc = c.tanh();
-            s.c[j][k] = c;
-            s.tanh_c[j][k] = tc;
-            s.h[j][k] = go[k] * tc;
-        }
-    }
-}
-
-/// Hidden layer of a head.
-#[inline(always)]
-fn head_hidden<R: Real>(head: &Head<R>, h: &[Lanes<R>; STATE]) -> [Lanes<R>; HEAD_HIDDEN] {
-    let mut a3 = zeros();
-    for m in 0..HEAD_HIDDEN {
-        a3[m] = neuron_relu(&head.w[m], head.b[m], h);
-    }
-    a3
-}
-
-/// Output of a head before the final ReLU.
-#[inline(always)]
-fn head_output<R: Real>(head: &Head<R>, a3: &[Lanes<R>; HEAD_HIDDEN]) -> Lanes<R> {
-    let mut z4 = [head.b2; BLOCK];
-    for m in 0..HEAD_HIDDEN {
-        mul_add(&mut z4, head.w2[m], &a3[m]);
-    }
-    z4
-}
-
-/// `sse += mask (relu(z4) - target)^2` lane by lane.
-#[inline(always)]
-fn add_squared_error<R: Real>(sse: &mut Lanes<R>, z4: &Lanes<R>, target: &Lanes<R>, mask: &Lanes<R>) {
-    for k in 0..BLOCK {
-        let d = z4[k].relu() - target[k];
-        sse[k] += mask[k] * d * d;
-    }
-}
-
-/// Every head at one step: writes the outputs before the final ReLU into `io.z4` and adds the
-/// squared errors to `sse`. With `grads = Some((g, scale))` it also adds the heads' weight
-/// gradients (scaled by `scale`) to `g` and sets `dh` to d(loss)/d(h).
-#[inline(always)]
-fn heads_step<R: Real>(
-    net: &Net<R>,
-    mut grads: Option<(&mut Net<Lanes<R>>, R)>,
-    h: &[Lanes<R>; STATE],
-    io: StepTargets<'_, R>,
-    sse: &mut Lanes<R>,
-    dh: &mut [Lanes<R>; STATE],
-) {
-    *dh = zeros();
-    for (l, head) in net.heads.iter().enumerate() {
-        let a3 = head_hidden(head, h);
-        let z4 = head_output(head, &a3);
-        io.z4[l] = z4;
-        add_squared_error(sse, &z4, &io.target[l], &io.mask[l]);
-        let Some((grads, scale)) = grads.as_mut() else {
-            continue;
+            a.sigmoid()
         };
-        let two_scale = R::from_f64(2.0) * *scale;
-        let mut dy = [R::ZERO; BLOCK];
-        for k in 0..BLOCK {
-            dy[k] = two_scale * (z4[k] - io.target[l][k]) * io.mask[l][k];
-        }
-        relu_mask(&mut dy, &z4);
-        if dy == [R::ZERO; BLOCK] {
-            continue;
-        }
-        let g = &mut grads.heads[l];
-        add(&mut g.b2, &dy);
-        for m in 0..HEAD_HIDDEN {
-            add_product(&mut g.w2[m], &dy, &a3[m]);
-            let mut dz3 = [R::ZERO; BLOCK];
-            mul_add(&mut dz3, head.w2[m], &dy);
-            relu_mask(&mut dz3, &a3[m]);
-            add(&mut g.b[m], &dz3);
-            for j in 0..STATE {
-                add_product(&mut g.w[m][j], &dz3, &h[j]);
-                mul_add(&mut dh[j], head.w[m][j], &dz3);
-            }
-        }
     }
+    store_all(&gates, &mut s.gates);
+    let (mut h, mut c) = ([V::zero(); STATE], [V::zero(); STATE]);
+    for j in 0..STATE {
+        let (gi, gf, gg, go) = (gates[j], gates[STATE + j], gates[2 * STATE + j], gates[3 * STATE + j]);
+        c[j] = gf.mul(c_prev[j]).add(gi.mul(gg));
+        let tc = c[j].tanh();
+        h[j] = go.mul(tc);
+        tc.store(&mut s.tanh_c[j]);
+    }
+    store_all(&c, &mut s.c);
+    store_all(&h, &mut s.h);
+    (h, c)
 }
 
 /// Targets, mask and output slots of one step of a block, `L` each.
@@ -450,71 +347,111 @@ struct StepTargets<'a, R> {
     z4: &'a mut [Lanes<R>],
 }
 
+/// Every head at one step: stores the outputs before the final ReLU into `io.z4` and adds the
+/// squared errors to `sse`. With `grads = Some((g, scale))` it also adds the heads' weight
+/// gradients (scaled by `scale`) to `g`, and returns d(loss)/d(h) (zero without).
+#[inline(always)]
+fn heads_step<R: Real, V: Simd<R>>(
+    net: &Net<R>,
+    mut grads: Option<(&mut Net<Lanes<R>>, R)>,
+    h: &[V; STATE],
+    io: StepTargets<'_, R>,
+    sse: &mut V,
+) -> [V; STATE] {
+    let mut dh = [V::zero(); STATE];
+    for (l, head) in net.heads.iter().enumerate() {
+        let a3: [V; HEAD_HIDDEN] = std::array::from_fn(|m| neuron(&head.w[m], head.b[m], h).relu());
+        let z4 = neuron(&head.w2, head.b2, &a3);
+        z4.store(&mut io.z4[l]);
+        let (target, mask) = (V::load(&io.target[l]), V::load(&io.mask[l]));
+        let d = z4.relu().sub(target);
+        *sse = sse.add(mask.mul(d).mul(d));
+        let Some((g, scale)) = grads.as_mut() else {
+            continue;
+        };
+        let dy = V::splat(R::from_f64(2.0) * *scale)
+            .mul(z4.sub(target))
+            .mul(mask)
+            .where_positive(z4);
+        if dy.is_zero() {
+            continue;
+        }
+        let g = &mut g.heads[l];
+        accumulate(&mut g.b2, dy);
+        for m in 0..HEAD_HIDDEN {
+            accumulate(&mut g.w2[m], dy.mul(a3[m]));
+            let dz3 = dy.mul(V::splat(head.w2[m])).where_positive(a3[m]);
+            accumulate(&mut g.b[m], dz3);
+            for j in 0..STATE {
+                accumulate(&mut g.w[m][j], dz3.mul(h[j]));
+                dh[j] = dh[j].mul_add_scalar(head.w[m][j], dz3);
+            }
+        }
+    }
+    dh
+}
+
 /// Backward of the LSTM cell and the encoder at one step. `dh` and `dc` come in as the
 /// gradients carried from step `t+1` and leave as those for step `t-1`.
 #[inline(always)]
-fn cell_backward<R: Real>(
+fn cell_backward<R: Real, V: Simd<R>>(
     net: &Net<R>,
     g: &mut Net<Lanes<R>>,
     x: &[Lanes<R>; INPUT],
     s: &BlockStep<R>,
-    h_prev: &[Lanes<R>; STATE],
-    c_prev: &[Lanes<R>; STATE],
-    dh: &mut [Lanes<R>; STATE],
-    dc: &mut [Lanes<R>; STATE],
+    (h_prev, c_prev): &State<V>,
+    dh: &mut [V; STATE],
+    dc: &mut [V; STATE],
 ) {
-    let mut dgates: [Lanes<R>; GATES] = zeros();
+    let one = V::splat(R::ONE);
+    let gates: [V; GATES] = load_all(&s.gates);
+    let dh_heads: [V; STATE] = load_all(&s.dh_heads);
+    let mut dgates = [V::zero(); GATES];
     for j in 0..STATE {
-        let (gi, gf, gg, go) = (
-            &s.gates[j],
-            &s.gates[STATE + j],
-            &s.gates[2 * STATE + j],
-            &s.gates[3 * STATE + j],
-        );
-        for k in 0..BLOCK {
-            let tc = s.tanh_c[j][k];
-            let dh_t = dh[j][k] + s.dh_heads[j][k];
-            let d_o = dh_t * tc;
-            let dc_t = dc[j][k] + dh_t * go[k] * (R::ONE - tc * tc);
-            dgates[j][k] = dc_t * gg[k] * gi[k] * (R::ONE - gi[k]);
-            dgates[STATE + j][k] = dc_t * c_prev[j][k] * gf[k] * (R::ONE - gf[k]);
-            dgates[2 * STATE + j][k] = dc_t * gi[k] * (R::ONE - gg[k] * gg[k]);
-            dgates[3 * STATE + j][k] = d_o * go[k] * (R::ONE - go[k]);
-            dc[j][k] = dc_t * gf[k];
-        }
+        let (gi, gf, gg, go) = (gates[j], gates[STATE + j], gates[2 * STATE + j], gates[3 * STATE + j]);
+        let tc = V::load(&s.tanh_c[j]);
+        let dh_t = dh[j].add(dh_heads[j]);
+        let d_o = dh_t.mul(tc);
+        let dc_t = dc[j].add(dh_t.mul(go).mul(one.sub(tc.mul(tc))));
+        dgates[j] = dc_t.mul(gg).mul(gi).mul(one.sub(gi));
+        dgates[STATE + j] = dc_t.mul(c_prev[j]).mul(gf).mul(one.sub(gf));
+        dgates[2 * STATE + j] = dc_t.mul(gi).mul(one.sub(gg.mul(gg)));
+        dgates[3 * STATE + j] = d_o.mul(go).mul(one.sub(go));
+        dc[j] = dc_t.mul(gf);
     }
-    let mut da2: [Lanes<R>; HIDDEN2] = zeros();
-    let mut dh_prev: [Lanes<R>; STATE] = zeros();
+    let z2: [V; HIDDEN2] = load_all(&s.z2);
+    let mut da2 = [V::zero(); HIDDEN2];
+    let mut dh_prev = [V::zero(); STATE];
     for k in 0..GATES {
-        let dg = &dgates[k];
-        add(&mut g.b_ih[k], dg);
-        add(&mut g.b_hh[k], dg);
+        let dg = dgates[k];
+        accumulate(&mut g.b_ih[k], dg);
+        accumulate(&mut g.b_hh[k], dg);
         for j in 0..HIDDEN2 {
-            add_product(&mut g.w_ih[k][j], dg, &s.z2[j]);
-            mul_add(&mut da2[j], net.w_ih[k][j], dg);
+            accumulate(&mut g.w_ih[k][j], dg.mul(z2[j]));
+            da2[j] = da2[j].mul_add_scalar(net.w_ih[k][j], dg);
         }
         for j in 0..STATE {
-            add_product(&mut g.w_hh[k][j], dg, &h_prev[j]);
-            mul_add(&mut dh_prev[j], net.w_hh[k][j], dg);
+            accumulate(&mut g.w_hh[k][j], dg.mul(h_prev[j]));
+            dh_prev[j] = dh_prev[j].mul_add_scalar(net.w_hh[k][j], dg);
         }
     }
     *dh = dh_prev;
-    let mut da1: [Lanes<R>; HIDDEN1] = zeros();
+    let z1: [V; HIDDEN1] = load_all(&s.z1);
+    let mut da1 = [V::zero(); HIDDEN1];
     for o in 0..HIDDEN2 {
-        let mut dz = da2[o];
-        relu_mask(&mut dz, &s.z2[o]);
-        add(&mut g.b2[o], &dz);
+        let dz = da2[o].where_positive(z2[o]);
+        accumulate(&mut g.b2[o], dz);
         for i in 0..HIDDEN1 {
-            add_product(&mut g.w2[o][i], &dz, &s.z1[i]);
-            mul_add(&mut da1[i], net.w2[o][i], &dz);
+            accumulate(&mut g.w2[o][i], dz.mul(z1[i]));
+            da1[i] = da1[i].mul_add_scalar(net.w2[o][i], dz);
         }
     }
+    let x: [V; INPUT] = load_all(x);
     for o in 0..HIDDEN1 {
-        let mut dz = da1[o];
-        relu_mask(&mut dz, &s.z1[o]);
-        add(&mut g.b1[o], &dz);
+        let dz = da1[o].where_positive(z1[o]);
+        accumulate(&mut g.b1[o], dz);
         for i in 0..INPUT {
-            add_product(&mut g.w1[o][i], &dz, &x[i]);
+            accumulate(&mut g.w1[o][i], dz.mul(x[i]));
         }
     }
 }
@@ -658,10 +595,10 @@ impl<R: Real> Workspace<R> {
 /// Forward (and, with `grad = Some((grad, scale))`, backward) over every block of a chunk;
 /// returns the masked SSE.
 ///
-/// On x86-64 CPUs with AVX2 the same code is compiled a second time with AVX2 enabled, where a
-/// [`Lanes`] of `f32` fills one register instead of two, and chosen at run time. No fused
-/// multiply-add is enabled, and lanes never mix, so both versions give bit-identical results
-/// (tested): a model trains the same on any x86-64 machine.
+/// Where the CPU has AVX2 (and `R` is `f32`) this runs [`Real::Fast`], AVX intrinsics in a
+/// function compiled for AVX2; elsewhere the portable [`Lanes`] arithmetic. Both do the same
+/// IEEE operations lane by lane (no fused multiply-add), so they give bit-identical results
+/// (tested): a model trains the same on any machine.
 fn chunk_pass<R: Real>(
     p: &[R],
     lay: &Layout,
@@ -670,12 +607,12 @@ fn chunk_pass<R: Real>(
     grad: Option<(&mut [R], R)>,
 ) -> R {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
+    if R::fast_available() {
         #[allow(unsafe_code)]
-        // SAFETY: `chunk_pass_avx2` only needs AVX2, which the CPU has (checked just above).
+        // SAFETY: `chunk_pass_avx2` needs AVX2, which `fast_available` has just checked.
         return unsafe { chunk_pass_avx2(p, lay, chunk, ws, grad) };
     }
-    chunk_pass_portable(p, lay, chunk, ws, grad)
+    chunk_pass_with::<R, Lanes<R>>(p, lay, chunk, ws, grad)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -687,10 +624,10 @@ fn chunk_pass_avx2<R: Real>(
     ws: &mut Workspace<R>,
     grad: Option<(&mut [R], R)>,
 ) -> R {
-    chunk_pass_portable(p, lay, chunk, ws, grad)
+    chunk_pass_with::<R, R::Fast>(p, lay, chunk, ws, grad)
 }
 
-/// [`forward_backward_chunk`] on the portable code path only (to test that the AVX2 path agrees).
+/// [`forward_backward_chunk`] on the portable code path only (to test that the fast path agrees).
 #[doc(hidden)]
 pub fn forward_backward_chunk_portable<R: Real>(
     p: &[R],
@@ -700,11 +637,11 @@ pub fn forward_backward_chunk_portable<R: Real>(
     grad: &mut [R],
     scale: R,
 ) -> R {
-    chunk_pass_portable(p, lay, chunk, ws, Some((grad, scale)))
+    chunk_pass_with::<R, Lanes<R>>(p, lay, chunk, ws, Some((grad, scale)))
 }
 
 #[inline(always)]
-fn chunk_pass_portable<R: Real>(
+fn chunk_pass_with<R: Real, V: Simd<R>>(
     p: &[R],
     lay: &Layout,
     chunk: &Chunk<R>,
@@ -724,8 +661,8 @@ fn chunk_pass_portable<R: Real>(
     ws.outputs.resize(chunk.target.len(), [R::ZERO; BLOCK]);
     ws.steps.resize(chunk.steps, BlockStep::zero());
     let scale = grad.as_ref().map(|g| g.1);
-    let mut sse: Lanes<R> = [R::ZERO; BLOCK];
-    let zero_state: [Lanes<R>; STATE] = zeros();
+    let mut sse = V::zero();
+    let zero_state: State<V> = ([V::zero(); STATE], [V::zero(); STATE]);
     for block in 0..chunk.lanes.div_ceil(BLOCK) {
         // Training stops after the block's last target; inference predicts every step.
         let steps = if scale.is_some() {
@@ -734,15 +671,11 @@ fn chunk_pass_portable<R: Real>(
             chunk.steps
         };
         let first_cell = block * chunk.steps;
+        let mut state = zero_state;
         for t in 0..steps {
-            let (before, after) = ws.steps.split_at_mut(t);
-            let (h_prev, c_prev) = match before.last() {
-                Some(prev) => (&prev.h, &prev.c),
-                None => (&zero_state, &zero_state),
-            };
-            let s = &mut after[0];
             let cell = first_cell + t;
-            cell_forward(&ws.net, &chunk.x[cell], h_prev, c_prev, s);
+            let s = &mut ws.steps[t];
+            state = cell_forward(&ws.net, &chunk.x[cell], &state, s);
             let rows = cell * l_count..(cell + 1) * l_count;
             let io = StepTargets {
                 target: &chunk.target[rows.clone()],
@@ -750,33 +683,27 @@ fn chunk_pass_portable<R: Real>(
                 z4: &mut ws.outputs[rows],
             };
             let grads = scale.map(|scale| (&mut ws.grads, scale));
-            heads_step(&ws.net, grads, &s.h, io, &mut sse, &mut s.dh_heads);
+            let dh = heads_step(&ws.net, grads, &state.0, io, &mut sse);
+            store_all(&dh, &mut s.dh_heads);
         }
         if scale.is_some() {
-            let (mut dh, mut dc) = (zeros(), zeros());
+            let (mut dh, mut dc) = ([V::zero(); STATE], [V::zero(); STATE]);
             for t in (0..steps).rev() {
-                let (h_prev, c_prev) = match t.checked_sub(1) {
-                    Some(prev) => (&ws.steps[prev].h, &ws.steps[prev].c),
-                    None => (&zero_state, &zero_state),
+                let prev = match t.checked_sub(1) {
+                    Some(prev) => (load_all(&ws.steps[prev].h), load_all(&ws.steps[prev].c)),
+                    None => zero_state,
                 };
                 let x = &chunk.x[first_cell + t];
-                cell_backward(
-                    &ws.net,
-                    &mut ws.grads,
-                    x,
-                    &ws.steps[t],
-                    h_prev,
-                    c_prev,
-                    &mut dh,
-                    &mut dc,
-                );
+                cell_backward(&ws.net, &mut ws.grads, x, &ws.steps[t], &prev, &mut dh, &mut dc);
             }
         }
     }
     if let Some((grad, _)) = grad {
         ws.grads.reduce_into(lay, grad);
     }
-    lane_sum(&sse)
+    let mut total = [R::ZERO; BLOCK];
+    sse.store(&mut total);
+    lane_sum(&total)
 }
 
 /// Forward over a whole chunk; returns the masked sum of squared errors. The head outputs are
@@ -809,7 +736,6 @@ pub struct BlockStream<R> {
     /// Per block: the next normalised input, and the step buffers holding the state `h`, `c`.
     x: Vec<[Lanes<R>; INPUT]>,
     state: Vec<BlockStep<R>>,
-    scratch: BlockStep<R>,
     /// Head outputs before the final ReLU, `[block][L]`.
     z4: Vec<Lanes<R>>,
     /// All-zero targets and mask for the heads (inference has no loss).
@@ -823,7 +749,6 @@ impl<R: Real> BlockStream<R> {
             lanes: 0,
             x: Vec::new(),
             state: Vec::new(),
-            scratch: BlockStep::zero(),
             z4: Vec::new(),
             no_target: vec![[R::ZERO; BLOCK]; lay.num_candidates],
         };
@@ -859,23 +784,16 @@ impl<R: Real> BlockStream<R> {
     /// Advances every trajectory by the inputs set since the last step.
     pub fn step(&mut self) {
         let l_count = self.net.num_candidates();
-        let mut sse = [R::ZERO; BLOCK];
+        let mut sse = <Lanes<R> as Simd<R>>::zero();
         for (block, (x, state)) in self.x.iter().zip(self.state.iter_mut()).enumerate() {
-            cell_forward(&self.net, x, &state.h, &state.c, &mut self.scratch);
+            let prev = (load_all(&state.h), load_all(&state.c));
+            cell_forward::<R, Lanes<R>>(&self.net, x, &prev, state);
             let io = StepTargets {
                 target: &self.no_target,
                 mask: &self.no_target,
                 z4: &mut self.z4[block * l_count..(block + 1) * l_count],
             };
-            heads_step(
-                &self.net,
-                None,
-                &self.scratch.h,
-                io,
-                &mut sse,
-                &mut self.scratch.dh_heads,
-            );
-            std::mem::swap(state, &mut self.scratch);
+            heads_step(&self.net, None, &load_all(&state.h), io, &mut sse);
         }
     }
 
