@@ -229,7 +229,14 @@ fn zeros<R: Real, const N: usize>() -> [Lanes<R>; N] {
 /// Loads an array of stored lanes.
 #[inline(always)]
 fn load_all<R: Real, V: Simd<R>, const N: usize>(a: &[Lanes<R>; N]) -> [V; N] {
-    std::array::from_fn(|i| V::load(&a[i]))
+    // Plain loops here and below: `std::array::from_fn` and iterator adapters are separate
+    // functions that need not be inlined into the AVX2-compiled caller, and the intrinsics
+    // inside them would then stay calls.
+    let mut v = [V::zero(); N];
+    for i in 0..N {
+        v[i] = V::load(&a[i]);
+    }
+    v
 }
 
 /// Stores an array of lanes.
@@ -312,14 +319,23 @@ fn cell_forward<R: Real, V: Simd<R>>(
     s: &mut BlockStep<R>,
 ) -> State<V> {
     let x: [V; INPUT] = load_all(x);
-    let z1: [V; HIDDEN1] = std::array::from_fn(|o| neuron(&net.w1[o], net.b1[o], &x).relu());
-    let z2: [V; HIDDEN2] = std::array::from_fn(|o| neuron(&net.w2[o], net.b2[o], &z1).relu());
+    let mut z1 = [V::zero(); HIDDEN1];
+    for o in 0..HIDDEN1 {
+        z1[o] = neuron(&net.w1[o], net.b1[o], &x).relu();
+    }
+    let mut z2 = [V::zero(); HIDDEN2];
+    for o in 0..HIDDEN2 {
+        z2[o] = neuron(&net.w2[o], net.b2[o], &z1).relu();
+    }
     store_all(&z1, &mut s.z1);
     store_all(&z2, &mut s.z2);
     let mut gates = [V::zero(); GATES];
     for k in 0..GATES {
         let a = neuron(&net.w_ih[k], net.b_ih[k] + net.b_hh[k], &z2);
-        let a = (0..STATE).fold(a, |a, j| a.mul_add_scalar(net.w_hh[k][j], h_prev[j]));
+        let mut a = a;
+        for j in 0..STATE {
+            a = a.mul_add_scalar(net.w_hh[k][j], h_prev[j]);
+        }
         gates[k] = if (2 * STATE..3 * STATE).contains(&k) {
             a.tanh()
         } else {
@@ -360,7 +376,10 @@ fn heads_step<R: Real, V: Simd<R>>(
 ) -> [V; STATE] {
     let mut dh = [V::zero(); STATE];
     for (l, head) in net.heads.iter().enumerate() {
-        let a3: [V; HEAD_HIDDEN] = std::array::from_fn(|m| neuron(&head.w[m], head.b[m], h).relu());
+        let mut a3 = [V::zero(); HEAD_HIDDEN];
+        for m in 0..HEAD_HIDDEN {
+            a3[m] = neuron(&head.w[m], head.b[m], h).relu();
+        }
         let z4 = neuron(&head.w2, head.b2, &a3);
         z4.store(&mut io.z4[l]);
         let (target, mask) = (V::load(&io.target[l]), V::load(&io.mask[l]));
@@ -781,19 +800,40 @@ impl<R: Real> BlockStream<R> {
         }
     }
 
-    /// Advances every trajectory by the inputs set since the last step.
+    /// Advances every trajectory by the inputs set since the last step (on the fast path where
+    /// the CPU allows, as [`forward_chunk`] does).
     pub fn step(&mut self) {
+        #[cfg(target_arch = "x86_64")]
+        if R::fast_available() {
+            #[allow(unsafe_code)]
+            // SAFETY: `step_avx2` needs AVX2, which `fast_available` has just checked.
+            unsafe {
+                self.step_avx2()
+            };
+            return;
+        }
+        self.step_with::<Lanes<R>>();
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn step_avx2(&mut self) {
+        self.step_with::<R::Fast>();
+    }
+
+    #[inline(always)]
+    fn step_with<V: Simd<R>>(&mut self) {
         let l_count = self.net.num_candidates();
-        let mut sse = <Lanes<R> as Simd<R>>::zero();
+        let mut sse = V::zero();
         for (block, (x, state)) in self.x.iter().zip(self.state.iter_mut()).enumerate() {
-            let prev = (load_all(&state.h), load_all(&state.c));
-            cell_forward::<R, Lanes<R>>(&self.net, x, &prev, state);
+            let prev: State<V> = (load_all(&state.h), load_all(&state.c));
+            let (h, _) = cell_forward(&self.net, x, &prev, state);
             let io = StepTargets {
                 target: &self.no_target,
                 mask: &self.no_target,
                 z4: &mut self.z4[block * l_count..(block + 1) * l_count],
             };
-            heads_step(&self.net, None, &load_all(&state.h), io, &mut sse);
+            heads_step(&self.net, None, &h, io, &mut sse);
         }
     }
 

@@ -158,35 +158,67 @@ impl<R: Real> Simd<R> for Lanes<R> {
     }
     #[inline(always)]
     fn add(self, o: Self) -> Self {
-        std::array::from_fn(|k| self[k] + o[k])
+        let mut out = self;
+        for k in 0..BLOCK {
+            out[k] = self[k] + o[k];
+        }
+        out
     }
     #[inline(always)]
     fn sub(self, o: Self) -> Self {
-        std::array::from_fn(|k| self[k] - o[k])
+        let mut out = self;
+        for k in 0..BLOCK {
+            out[k] = self[k] - o[k];
+        }
+        out
     }
     #[inline(always)]
     fn mul(self, o: Self) -> Self {
-        std::array::from_fn(|k| self[k] * o[k])
+        let mut out = self;
+        for k in 0..BLOCK {
+            out[k] = self[k] * o[k];
+        }
+        out
     }
     #[inline(always)]
     fn div(self, o: Self) -> Self {
-        std::array::from_fn(|k| self[k] / o[k])
+        let mut out = self;
+        for k in 0..BLOCK {
+            out[k] = self[k] / o[k];
+        }
+        out
     }
     #[inline(always)]
     fn relu(self) -> Self {
-        self.map(R::relu)
+        let mut out = self;
+        for k in 0..BLOCK {
+            out[k] = self[k].relu();
+        }
+        out
     }
     #[inline(always)]
     fn where_positive(self, a: Self) -> Self {
-        std::array::from_fn(|k| if a[k] > R::ZERO { self[k] } else { R::ZERO })
+        let mut out = self;
+        for k in 0..BLOCK {
+            out[k] = if a[k] > R::ZERO { self[k] } else { R::ZERO };
+        }
+        out
     }
     #[inline(always)]
     fn sigmoid(self) -> Self {
-        self.map(R::sigmoid)
+        let mut out = self;
+        for k in 0..BLOCK {
+            out[k] = self[k].sigmoid();
+        }
+        out
     }
     #[inline(always)]
     fn tanh(self) -> Self {
-        self.map(R::tanh)
+        let mut out = self;
+        for k in 0..BLOCK {
+            out[k] = self[k].tanh();
+        }
+        out
     }
     #[inline(always)]
     fn is_zero(self) -> bool {
