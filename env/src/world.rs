@@ -398,32 +398,33 @@ impl World {
         let cav_on_ramp = self.cav.lane == CavLane::Ramp;
         let cav_merged = self.cav.lane == CavLane::Highway;
 
+        // Local slices of exactly `n` (disjoint fields): the loops below then need no bounds
+        // checks and no reloads of the vectors through `self`.
+        let hdv_p = &mut self.hdv_p[..n];
+        let hdv_v = &mut self.hdv_v[..n];
+        let hdv_u = &mut self.hdv_u[..n];
+        let params = &self.params[..n];
+        let constants = &self.constants[..n];
+        let modes = &mut self.modes[..n];
+        let (cav, cav_slot, rng) = (&self.cav, self.cav_slot, &mut self.rng);
+
         // 1. Accelerations from the state at the start of the step (synchronous update).
         for i in 0..n {
-            let v = self.hdv_v[i];
-            let leader = if cav_merged && self.cav_slot == i {
-                Some((self.cav.p - self.hdv_p[i] - len, v - self.cav.v))
+            let v = hdv_v[i];
+            let leader = if cav_merged && cav_slot == i {
+                Some((cav.p - hdv_p[i] - len, v - cav.v))
             } else if i > 0 {
-                Some((self.hdv_p[i - 1] - self.hdv_p[i] - len, v - self.hdv_v[i - 1]))
+                Some((hdv_p[i - 1] - hdv_p[i] - len, v - hdv_v[i - 1]))
             } else {
                 None
             };
-            let dp = cav_on_ramp.then(|| self.hdv_p[i] - self.cav.p);
+            let dp = cav_on_ramp.then(|| hdv_p[i] - cav.p);
             // Fixed draws per vehicle and step: the noise does not depend on the policy.
-            let z = self.rng.normal();
-            let switch = self.rng.uniform();
-            let a = hdv_acceleration(
-                cfg,
-                &self.params[i],
-                &self.constants[i],
-                self.modes[i],
-                v,
-                leader,
-                dp,
-                z,
-            );
-            self.hdv_u[i] = a.max(-v / dt); // speeds never become negative
-            self.modes[i] = self.modes[i].next(cfg, switch);
+            let z = rng.normal();
+            let switch = rng.uniform();
+            let a = hdv_acceleration(cfg, &params[i], &constants[i], modes[i], v, leader, dp, z);
+            hdv_u[i] = a.max(-v / dt); // speeds never become negative
+            modes[i] = modes[i].next(cfg, switch);
         }
         let cav_u = match self.cav.lane {
             CavLane::Ramp => self.admissible_cav_accel(self.cav.v, u_cmd),
@@ -440,21 +441,26 @@ impl World {
 
         // 2. Integrate (paper eq. (1) for every vehicle) and record candidate crossings.
         let dt2 = 0.5 * dt * dt;
+        let candidates = &self.candidates[..];
+        let stride = candidates.len();
+        let next_candidate = &mut self.next_candidate[..n];
+        let arrivals = &mut self.arrivals[..n * stride];
+        let hdv_p = &mut self.hdv_p[..n];
+        let hdv_v = &mut self.hdv_v[..n];
+        let hdv_u = &self.hdv_u[..n];
         for i in 0..n {
-            let p_old = self.hdv_p[i];
-            let (v, a) = (self.hdv_v[i], self.hdv_u[i]);
+            let p_old = hdv_p[i];
+            let (v, a) = (hdv_v[i], hdv_u[i]);
             let p_new = p_old + v * dt + a * dt2;
-            self.hdv_p[i] = p_new;
-            self.hdv_v[i] = (v + a * dt).max(0.0);
-            let row = i * self.candidates.len();
-            while self.next_candidate[i] < self.candidates.len() {
-                let l = self.next_candidate[i];
-                let c = self.candidates[l];
+            hdv_p[i] = p_new;
+            hdv_v[i] = (v + a * dt).max(0.0);
+            // Candidates are in order: only the next one can be crossed first.
+            while let Some(&c) = candidates.get(next_candidate[i]) {
                 if p_new < c {
                     break;
                 }
-                self.arrivals[row + l] = t0 + dt * (c - p_old) / (p_new - p_old);
-                self.next_candidate[i] += 1;
+                arrivals[i * stride + next_candidate[i]] = t0 + dt * (c - p_old) / (p_new - p_old);
+                next_candidate[i] += 1;
             }
         }
         let cav_p_old = self.cav.p;
