@@ -272,17 +272,18 @@ impl MergeEnv {
     fn write_observation(&mut self) {
         let traffic = self.world.traffic();
         let cav = traffic.cav;
-        self.obs.fill(0.0);
+        let (hdv_p, hdv_v) = (traffic.hdv_p, traffic.hdv_v);
+        let n = hdv_p.len();
+        let k = traffic.cfg.obs_vehicles.min(n);
         let lane_of_cav = match cav.lane {
             CavLane::Ramp => 0.0,
             _ => 1.0,
         };
-        self.obs[..OBS_FEATURES].copy_from_slice(&[1.0, cav.p as f32, cav.v as f32, lane_of_cav]);
-        let n = traffic.num_hdvs();
-        let k = self.config().obs_vehicles.min(n);
+        let (cav_row, hdv_rows) = self.obs.split_at_mut(OBS_FEATURES);
+        cav_row.copy_from_slice(&[1.0, cav.p as f32, cav.v as f32, lane_of_cav]);
         // HDVs are stored front first, so the k nearest to the CAV form a contiguous window
         // around its position: grow it one vehicle at a time towards the closer side.
-        let behind = traffic.hdv_p.iter().take_while(|&&p| p > cav.p).count();
+        let behind = hdv_p.iter().take_while(|&&p| p > cav.p).count();
         let (mut lo, mut hi) = (behind, behind); // window [lo, hi)
         while hi - lo < k {
             let take_front = if lo == 0 {
@@ -290,7 +291,7 @@ impl MergeEnv {
             } else if hi == n {
                 true
             } else {
-                traffic.hdv_p[lo - 1] - cav.p <= cav.p - traffic.hdv_p[hi]
+                hdv_p[lo - 1] - cav.p <= cav.p - hdv_p[hi]
             };
             if take_front {
                 lo -= 1;
@@ -298,15 +299,12 @@ impl MergeEnv {
                 hi += 1;
             }
         }
-        let nearest = lo..hi;
-        for (row, i) in nearest.enumerate() {
-            let base = (row + 1) * OBS_FEATURES;
-            self.obs[base..base + OBS_FEATURES].copy_from_slice(&[
-                1.0,
-                (traffic.hdv_p[i] - cav.p) as f32,
-                traffic.hdv_v[i] as f32,
-                1.0,
-            ]);
+        let mut rows = hdv_rows.chunks_exact_mut(OBS_FEATURES);
+        for (row, (&p, &v)) in rows.by_ref().zip(hdv_p[lo..hi].iter().zip(&hdv_v[lo..hi])) {
+            row.copy_from_slice(&[1.0, (p - cav.p) as f32, v as f32, 1.0]);
+        }
+        for row in rows {
+            row.fill(0.0); // absent slot: presence flag 0
         }
     }
 }
