@@ -191,7 +191,13 @@ pub fn hdv_acceleration(
         DriverMode::Inattentive => cfg.inattentive_impulse_scale,
     };
     a += cfg.impulse_std * impulse_scale * standard_normal;
-    a.clamp(-cfg.hard_brake, cfg.hdv_accel_limit)
+    // `clamp` without its NaN handling and bounds assertion (the config is validated).
+    let a = if a < -cfg.hard_brake { -cfg.hard_brake } else { a };
+    if a > cfg.hdv_accel_limit {
+        cfg.hdv_accel_limit
+    } else {
+        a
+    }
 }
 
 #[cfg(test)]

@@ -65,35 +65,58 @@ impl EpisodeRng {
     /// exact rejection steps.
     #[inline]
     pub fn normal(&mut self) -> f64 {
+        let bits = self.inner.next_u64();
+        // Layer from bits 0-6, sign from bit 7, position from the top 53 bits.
+        self.ziggurat(
+            (bits & 0x7f) as usize,
+            bits & 0x80 != 0,
+            (bits >> 11) as f64 * TWO_POW_M53,
+        )
+    }
+
+    /// A standard normal and an independent uniform on `[0, 1)`, from one 64-bit draw in about
+    /// 99% of calls (the simulator's per-vehicle noise): the normal takes bits 0-39 (layer, sign
+    /// and a 32-bit position), the uniform the top 24 bits, a resolution of 6e-8, fine for the
+    /// per-step switching probabilities it is compared with.
+    #[inline]
+    pub fn normal_and_uniform(&mut self) -> (f64, f64) {
+        let bits = self.inner.next_u64();
+        let uniform = (bits >> 40) as f64 * (1.0 / (1u64 << 24) as f64);
+        let position = ((bits >> 8) & 0xffff_ffff) as f64 * (1.0 / (1u64 << 32) as f64);
+        let normal = self.ziggurat((bits & 0x7f) as usize, bits & 0x80 != 0, position);
+        (normal, uniform)
+    }
+
+    /// The ziggurat step for layer `i`, sign and uniform position `u`; a rejection starts over
+    /// with a fresh [`EpisodeRng::normal`], whose bits are independent of everything drawn so far.
+    #[inline]
+    fn ziggurat(&mut self, i: usize, negative: bool, u: f64) -> f64 {
         let z = ziggurat();
-        loop {
-            let bits = self.inner.next_u64();
-            let i = (bits & 0x7f) as usize;
-            let sign = if bits & 0x80 != 0 { -1.0 } else { 1.0 };
-            // 53 bits of the rest as a uniform in [0, 1).
-            let u = (bits >> 11) as f64 * (1.0 / (1u64 << 53) as f64);
-            let x = u * z.x[i];
-            if x < z.x[i + 1] {
-                return sign * x; // inside the rectangle under the next layer
-            }
-            if i == 0 {
-                // Tail beyond R: Marsaglia's exact tail method.
-                loop {
-                    let a = -(1.0 - self.uniform()).ln() / ZIGGURAT_R;
-                    let b = -(1.0 - self.uniform()).ln();
-                    if 2.0 * b > a * a {
-                        return sign * (ZIGGURAT_R + a);
-                    }
+        let sign = if negative { -1.0 } else { 1.0 };
+        let x = u * z.x[i];
+        if x < z.x[i + 1] {
+            return sign * x; // inside the rectangle under the next layer
+        }
+        if i == 0 {
+            // Tail beyond R: Marsaglia's exact tail method.
+            loop {
+                let a = -(1.0 - self.uniform()).ln() / ZIGGURAT_R;
+                let b = -(1.0 - self.uniform()).ln();
+                if 2.0 * b > a * a {
+                    return sign * (ZIGGURAT_R + a);
                 }
             }
-            // Wedge: accept with the density's height.
-            let y = z.f[i + 1] + self.uniform() * (z.f[i] - z.f[i + 1]);
-            if y < (-0.5 * x * x).exp() {
-                return sign * x;
-            }
         }
+        // Wedge: accept with the density's height.
+        let y = z.f[i + 1] + self.uniform() * (z.f[i] - z.f[i + 1]);
+        if y < (-0.5 * x * x).exp() {
+            return sign * x;
+        }
+        self.normal()
     }
 }
+
+const TWO_POW_M53: f64 = 1.0 / (1u64 << 53) as f64;
 
 /// Right edge of the base layer of the 128-layer ziggurat for the half-normal density.
 const ZIGGURAT_R: f64 = 3.442619855899;
@@ -166,7 +189,16 @@ mod tests {
     fn normal_matches_the_cdf_and_its_tails() {
         let mut rng = EpisodeRng::new(5, 0);
         let n = 400_000;
-        let draws: Vec<f64> = (0..n).map(|_| rng.normal()).collect();
+        // Both samplers: every other draw from each.
+        let draws: Vec<f64> = (0..n)
+            .map(|k| {
+                if k % 2 == 0 {
+                    rng.normal()
+                } else {
+                    rng.normal_and_uniform().0
+                }
+            })
+            .collect();
         for (x, cdf) in [
             (-2.0, 0.022750131948179),
             (-1.0, 0.158655253931457),
@@ -181,6 +213,32 @@ mod tests {
         // The tail beyond R = 3.44 is reached: P(|Z| > R) = 5.8e-4, about 230 of 400,000.
         let tail = draws.iter().filter(|z| z.abs() > 3.442619855899).count();
         assert!((170..300).contains(&tail), "tail count {tail}");
+    }
+
+    #[test]
+    fn the_uniform_beside_a_normal_is_uniform_and_independent() {
+        let mut rng = EpisodeRng::new(11, DYNAMICS_STREAM);
+        let n = 400_000;
+        let draws: Vec<(f64, f64)> = (0..n).map(|_| rng.normal_and_uniform()).collect();
+        let second: Vec<f64> = (0..n).map(|_| rng.normal_and_uniform().0).collect();
+        let nf = n as f64;
+        for p in [0.01, 0.05, 0.5, 0.9] {
+            let frac = draws.iter().filter(|d| d.1 < p).count() as f64 / nf;
+            let se = (p * (1.0 - p) / nf).sqrt();
+            assert!((frac - p).abs() < 5.0 * se, "P(U < {p}) = {frac}");
+        }
+        // Independent of the normal drawn with it: P(U < 0.05 | |Z| > 1) and the correlation.
+        let tails: Vec<&(f64, f64)> = draws.iter().filter(|d| d.0.abs() > 1.0).collect();
+        let frac = tails.iter().filter(|d| d.1 < 0.05).count() as f64 / tails.len() as f64;
+        assert!(
+            (frac - 0.05).abs() < 5.0 * (0.05 * 0.95 / tails.len() as f64).sqrt(),
+            "{frac}"
+        );
+        let corr = draws.iter().map(|d| d.0 * (d.1 - 0.5)).sum::<f64>() / nf / (1.0f64 / 12.0).sqrt();
+        assert!(corr.abs() < 0.01, "correlation {corr}");
+        // And the normals of consecutive draws are uncorrelated.
+        let lag = draws.iter().zip(&second).map(|(a, b)| a.0 * b).sum::<f64>() / nf;
+        assert!(lag.abs() < 0.01, "lag correlation {lag}");
     }
 
     #[test]

@@ -420,10 +420,10 @@ impl World {
             };
             let dp = cav_on_ramp.then(|| hdv_p[i] - cav.p);
             // Fixed draws per vehicle and step: the noise does not depend on the policy.
-            let z = rng.normal();
-            let switch = rng.uniform();
+            let (z, switch) = rng.normal_and_uniform();
             let a = hdv_acceleration(cfg, &params[i], &constants[i], modes[i], v, leader, dp, z);
-            hdv_u[i] = a.max(-v / dt); // speeds never become negative
+            let floor = -v / dt; // speeds never become negative
+            hdv_u[i] = if a < floor { floor } else { a };
             modes[i] = modes[i].next(cfg, switch);
         }
         let cav_u = match self.cav.lane {
