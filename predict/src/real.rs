@@ -71,7 +71,7 @@ impl Real for f32 {
         1.0 - 2.0 / (fast_exp(2.0 * self) + 1.0)
     }
     #[cfg(target_arch = "x86_64")]
-    type Fast = avx::Avx;
+    type Fast = simd::avx::Avx;
     #[cfg(not(target_arch = "x86_64"))]
     type Fast = Lanes<f32>;
     fn fast_available() -> bool {
@@ -107,229 +107,6 @@ impl Real for f64 {
     }
 }
 
-/// Arithmetic on the lanes of a block, lane by lane; every operation is the IEEE operation of
-/// [`Real`] on each lane, so that all implementations give the same bits. Two implementations:
-/// [`Lanes`] itself (portable, loops the compiler may vectorise) and, on x86-64, `Avx` (AVX
-/// intrinsics, chosen at run time).
-pub trait Simd<R: Real>: Copy {
-    fn splat(v: R) -> Self;
-    fn load(a: &Lanes<R>) -> Self;
-    fn store(self, a: &mut Lanes<R>);
-    fn add(self, o: Self) -> Self;
-    fn sub(self, o: Self) -> Self;
-    fn mul(self, o: Self) -> Self;
-    fn div(self, o: Self) -> Self;
-    /// [`Real::relu`].
-    fn relu(self) -> Self;
-    /// `self` where `a > 0`, else 0 (the ReLU derivative mask).
-    fn where_positive(self, a: Self) -> Self;
-    fn sigmoid(self) -> Self;
-    fn tanh(self) -> Self;
-    /// Every lane compares equal to 0.
-    fn is_zero(self) -> bool;
-    #[inline(always)]
-    fn zero() -> Self {
-        Self::splat(R::ZERO)
-    }
-    /// `self + a x`.
-    #[inline(always)]
-    fn mul_add_scalar(self, a: R, x: Self) -> Self {
-        self.add(Self::splat(a).mul(x))
-    }
-    /// `self + x y`.
-    #[inline(always)]
-    fn mul_add(self, x: Self, y: Self) -> Self {
-        self.add(x.mul(y))
-    }
-}
-
-impl<R: Real> Simd<R> for Lanes<R> {
-    #[inline(always)]
-    fn splat(v: R) -> Self {
-        [v; BLOCK]
-    }
-    #[inline(always)]
-    fn load(a: &Lanes<R>) -> Self {
-        *a
-    }
-    #[inline(always)]
-    fn store(self, a: &mut Lanes<R>) {
-        *a = self;
-    }
-    #[inline(always)]
-    fn add(self, o: Self) -> Self {
-        let mut out = self;
-        for k in 0..BLOCK {
-            out[k] = self[k] + o[k];
-        }
-        out
-    }
-    #[inline(always)]
-    fn sub(self, o: Self) -> Self {
-        let mut out = self;
-        for k in 0..BLOCK {
-            out[k] = self[k] - o[k];
-        }
-        out
-    }
-    #[inline(always)]
-    fn mul(self, o: Self) -> Self {
-        let mut out = self;
-        for k in 0..BLOCK {
-            out[k] = self[k] * o[k];
-        }
-        out
-    }
-    #[inline(always)]
-    fn div(self, o: Self) -> Self {
-        let mut out = self;
-        for k in 0..BLOCK {
-            out[k] = self[k] / o[k];
-        }
-        out
-    }
-    #[inline(always)]
-    fn relu(self) -> Self {
-        let mut out = self;
-        for k in 0..BLOCK {
-            out[k] = self[k].relu();
-        }
-        out
-    }
-    #[inline(always)]
-    fn where_positive(self, a: Self) -> Self {
-        let mut out = self;
-        for k in 0..BLOCK {
-            out[k] = if a[k] > R::ZERO { self[k] } else { R::ZERO };
-        }
-        out
-    }
-    #[inline(always)]
-    fn sigmoid(self) -> Self {
-        let mut out = self;
-        for k in 0..BLOCK {
-            out[k] = self[k].sigmoid();
-        }
-        out
-    }
-    #[inline(always)]
-    fn tanh(self) -> Self {
-        let mut out = self;
-        for k in 0..BLOCK {
-            out[k] = self[k].tanh();
-        }
-        out
-    }
-    #[inline(always)]
-    fn is_zero(self) -> bool {
-        self.iter().all(|&v| v == R::ZERO)
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[allow(unsafe_code)]
-mod avx {
-    //! Eight `f32` in an AVX register. The intrinsics need AVX and AVX2; this crate creates
-    //! `Avx` values only inside functions compiled with `#[target_feature(enable = "avx2")]`,
-    //! which it calls only after `is_x86_feature_detected!("avx2")` (see `network::chunk_pass`).
-    //! That invariant is what makes every `unsafe` block below sound.
-    use super::{Lanes, Simd, BLOCK};
-    use std::arch::x86_64::*;
-
-    #[derive(Clone, Copy, Debug)]
-    pub struct Avx(__m256);
-
-    const _: () = assert!(BLOCK == 8, "one AVX register holds eight f32");
-
-    impl Avx {
-        #[inline(always)]
-        fn bits(self) -> __m256i {
-            unsafe { _mm256_castps_si256(self.0) }
-        }
-
-        /// The vector form of [`super::fast_exp`], operation for operation.
-        #[inline(always)]
-        fn exp(self) -> Self {
-            const ROUND: f32 = 12_582_912.0;
-            const LN2_HI: f32 = 0.693_145_75;
-            const LN2_LO: f32 = 1.428_606_8e-6;
-            let s = Self::splat;
-            // max/min return their second operand for NaN, so NaN passes through as in the scalar.
-            let x = Self(unsafe { _mm256_min_ps(_mm256_set1_ps(88.0), _mm256_max_ps(_mm256_set1_ps(-87.0), self.0)) });
-            let shifted = x.mul(s(std::f32::consts::LOG2_E)).add(s(ROUND));
-            let k = shifted.sub(s(ROUND));
-            let r = x.sub(k.mul(s(LN2_HI))).sub(k.mul(s(LN2_LO)));
-            let mut p = s(1.0 / 720.0);
-            for c in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
-                p = s(c).add(r.mul(p));
-            }
-            let biased = unsafe {
-                _mm256_add_epi32(
-                    _mm256_sub_epi32(shifted.bits(), _mm256_set1_epi32(ROUND.to_bits() as i32)),
-                    _mm256_set1_epi32(127),
-                )
-            };
-            let scale = Self(unsafe { _mm256_castsi256_ps(_mm256_slli_epi32::<23>(biased)) });
-            p.mul(scale)
-        }
-    }
-
-    impl Simd<f32> for Avx {
-        #[inline(always)]
-        fn splat(v: f32) -> Self {
-            Self(unsafe { _mm256_set1_ps(v) })
-        }
-        #[inline(always)]
-        fn load(a: &Lanes<f32>) -> Self {
-            // SAFETY (and below): reads/writes exactly the eight floats of `a`.
-            Self(unsafe { _mm256_loadu_ps(a.as_ptr()) })
-        }
-        #[inline(always)]
-        fn store(self, a: &mut Lanes<f32>) {
-            unsafe { _mm256_storeu_ps(a.as_mut_ptr(), self.0) }
-        }
-        #[inline(always)]
-        fn add(self, o: Self) -> Self {
-            Self(unsafe { _mm256_add_ps(self.0, o.0) })
-        }
-        #[inline(always)]
-        fn sub(self, o: Self) -> Self {
-            Self(unsafe { _mm256_sub_ps(self.0, o.0) })
-        }
-        #[inline(always)]
-        fn mul(self, o: Self) -> Self {
-            Self(unsafe { _mm256_mul_ps(self.0, o.0) })
-        }
-        #[inline(always)]
-        fn div(self, o: Self) -> Self {
-            Self(unsafe { _mm256_div_ps(self.0, o.0) })
-        }
-        #[inline(always)]
-        fn relu(self) -> Self {
-            // x > 0 ? x : 0, NaN -> 0: maxps returns its second operand (0) when unordered.
-            Self(unsafe { _mm256_max_ps(self.0, _mm256_setzero_ps()) })
-        }
-        #[inline(always)]
-        fn where_positive(self, a: Self) -> Self {
-            Self(unsafe { _mm256_and_ps(self.0, _mm256_cmp_ps::<_CMP_GT_OQ>(a.0, _mm256_setzero_ps())) })
-        }
-        #[inline(always)]
-        fn sigmoid(self) -> Self {
-            let negated = Self(unsafe { _mm256_xor_ps(self.0, _mm256_set1_ps(-0.0)) });
-            Self::splat(1.0).div(Self::splat(1.0).add(negated.exp()))
-        }
-        #[inline(always)]
-        fn tanh(self) -> Self {
-            let e = Self::splat(2.0).mul(self).exp();
-            Self::splat(1.0).sub(Self::splat(2.0).div(e.add(Self::splat(1.0))))
-        }
-        #[inline(always)]
-        fn is_zero(self) -> bool {
-            unsafe { _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_EQ_OQ>(self.0, _mm256_setzero_ps())) == 0xff }
-        }
-    }
-}
-
 /// `e^x` for `f32` without a library call, so that loops over lanes vectorise: `x = k ln 2 + r`
 /// with `k` rounded by the 1.5·2^23 trick and `r` reduced with a two-part `ln 2` (Cody–Waite),
 /// `e^r` by its degree-6 Taylor polynomial (`|r| <= 0.35`; relative error below 3e-7 on the whole
@@ -351,6 +128,240 @@ pub fn fast_exp(x: f32) -> f32 {
     let biased = shifted.to_bits().wrapping_sub(ROUND.to_bits()).wrapping_add(127);
     p * f32::from_bits(biased << 23)
 }
+
+/// Lane arithmetic. The module is crate-private, so `Simd` cannot be named, and its methods not
+/// called, outside this crate: `Avx` values are only ever made inside the AVX2-compiled kernels
+/// (see `network::chunk_pass`), which is what makes the intrinsics sound.
+pub(crate) mod simd {
+    use super::{Lanes, Real, BLOCK};
+
+    /// Arithmetic on the lanes of a block, lane by lane; every operation is the IEEE operation of
+    /// [`Real`] on each lane, so that all implementations give the same bits. Two implementations:
+    /// [`Lanes`] itself (portable, loops the compiler may vectorise) and, on x86-64, `Avx` (AVX
+    /// intrinsics, chosen at run time).
+    pub trait Simd<R: Real>: Copy {
+        fn splat(v: R) -> Self;
+        fn load(a: &Lanes<R>) -> Self;
+        fn store(self, a: &mut Lanes<R>);
+        fn add(self, o: Self) -> Self;
+        fn sub(self, o: Self) -> Self;
+        fn mul(self, o: Self) -> Self;
+        fn div(self, o: Self) -> Self;
+        /// [`Real::relu`].
+        fn relu(self) -> Self;
+        /// `self` where `a > 0`, else 0 (the ReLU derivative mask).
+        fn where_positive(self, a: Self) -> Self;
+        fn sigmoid(self) -> Self;
+        fn tanh(self) -> Self;
+        /// Every lane compares equal to 0.
+        fn is_zero(self) -> bool;
+        #[inline(always)]
+        fn zero() -> Self {
+            Self::splat(R::ZERO)
+        }
+        /// `self + a x`.
+        #[inline(always)]
+        fn mul_add_scalar(self, a: R, x: Self) -> Self {
+            self.add(Self::splat(a).mul(x))
+        }
+        /// `self + x y`.
+        #[inline(always)]
+        fn mul_add(self, x: Self, y: Self) -> Self {
+            self.add(x.mul(y))
+        }
+    }
+
+    impl<R: Real> Simd<R> for Lanes<R> {
+        #[inline(always)]
+        fn splat(v: R) -> Self {
+            [v; BLOCK]
+        }
+        #[inline(always)]
+        fn load(a: &Lanes<R>) -> Self {
+            *a
+        }
+        #[inline(always)]
+        fn store(self, a: &mut Lanes<R>) {
+            *a = self;
+        }
+        #[inline(always)]
+        fn add(self, o: Self) -> Self {
+            let mut out = self;
+            for k in 0..BLOCK {
+                out[k] = self[k] + o[k];
+            }
+            out
+        }
+        #[inline(always)]
+        fn sub(self, o: Self) -> Self {
+            let mut out = self;
+            for k in 0..BLOCK {
+                out[k] = self[k] - o[k];
+            }
+            out
+        }
+        #[inline(always)]
+        fn mul(self, o: Self) -> Self {
+            let mut out = self;
+            for k in 0..BLOCK {
+                out[k] = self[k] * o[k];
+            }
+            out
+        }
+        #[inline(always)]
+        fn div(self, o: Self) -> Self {
+            let mut out = self;
+            for k in 0..BLOCK {
+                out[k] = self[k] / o[k];
+            }
+            out
+        }
+        #[inline(always)]
+        fn relu(self) -> Self {
+            let mut out = self;
+            for k in 0..BLOCK {
+                out[k] = self[k].relu();
+            }
+            out
+        }
+        #[inline(always)]
+        fn where_positive(self, a: Self) -> Self {
+            let mut out = self;
+            for k in 0..BLOCK {
+                out[k] = if a[k] > R::ZERO { self[k] } else { R::ZERO };
+            }
+            out
+        }
+        #[inline(always)]
+        fn sigmoid(self) -> Self {
+            let mut out = self;
+            for k in 0..BLOCK {
+                out[k] = self[k].sigmoid();
+            }
+            out
+        }
+        #[inline(always)]
+        fn tanh(self) -> Self {
+            let mut out = self;
+            for k in 0..BLOCK {
+                out[k] = self[k].tanh();
+            }
+            out
+        }
+        #[inline(always)]
+        fn is_zero(self) -> bool {
+            self.iter().all(|&v| v == R::ZERO)
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[allow(unsafe_code)]
+    pub mod avx {
+        //! Eight `f32` in an AVX register. The intrinsics need AVX and AVX2; this crate creates
+        //! `Avx` values only inside functions compiled with `#[target_feature(enable = "avx2")]`,
+        //! which it calls only after `is_x86_feature_detected!("avx2")` (see `network::chunk_pass`).
+        //! That invariant is what makes every `unsafe` block below sound.
+        use super::Simd;
+        use crate::real::{Lanes, BLOCK};
+        use std::arch::x86_64::*;
+
+        #[derive(Clone, Copy, Debug)]
+        pub struct Avx(__m256);
+
+        const _: () = assert!(BLOCK == 8, "one AVX register holds eight f32");
+
+        impl Avx {
+            #[inline(always)]
+            fn bits(self) -> __m256i {
+                unsafe { _mm256_castps_si256(self.0) }
+            }
+
+            /// The vector form of [`super::fast_exp`], operation for operation.
+            #[inline(always)]
+            fn exp(self) -> Self {
+                const ROUND: f32 = 12_582_912.0;
+                const LN2_HI: f32 = 0.693_145_75;
+                const LN2_LO: f32 = 1.428_606_8e-6;
+                let s = Self::splat;
+                // max/min return their second operand for NaN, so NaN passes through as in the scalar.
+                let x =
+                    Self(unsafe { _mm256_min_ps(_mm256_set1_ps(88.0), _mm256_max_ps(_mm256_set1_ps(-87.0), self.0)) });
+                let shifted = x.mul(s(std::f32::consts::LOG2_E)).add(s(ROUND));
+                let k = shifted.sub(s(ROUND));
+                let r = x.sub(k.mul(s(LN2_HI))).sub(k.mul(s(LN2_LO)));
+                let mut p = s(1.0 / 720.0);
+                for c in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+                    p = s(c).add(r.mul(p));
+                }
+                let biased = unsafe {
+                    _mm256_add_epi32(
+                        _mm256_sub_epi32(shifted.bits(), _mm256_set1_epi32(ROUND.to_bits() as i32)),
+                        _mm256_set1_epi32(127),
+                    )
+                };
+                let scale = Self(unsafe { _mm256_castsi256_ps(_mm256_slli_epi32::<23>(biased)) });
+                p.mul(scale)
+            }
+        }
+
+        impl Simd<f32> for Avx {
+            #[inline(always)]
+            fn splat(v: f32) -> Self {
+                Self(unsafe { _mm256_set1_ps(v) })
+            }
+            #[inline(always)]
+            fn load(a: &Lanes<f32>) -> Self {
+                // SAFETY (and below): reads/writes exactly the eight floats of `a`.
+                Self(unsafe { _mm256_loadu_ps(a.as_ptr()) })
+            }
+            #[inline(always)]
+            fn store(self, a: &mut Lanes<f32>) {
+                unsafe { _mm256_storeu_ps(a.as_mut_ptr(), self.0) }
+            }
+            #[inline(always)]
+            fn add(self, o: Self) -> Self {
+                Self(unsafe { _mm256_add_ps(self.0, o.0) })
+            }
+            #[inline(always)]
+            fn sub(self, o: Self) -> Self {
+                Self(unsafe { _mm256_sub_ps(self.0, o.0) })
+            }
+            #[inline(always)]
+            fn mul(self, o: Self) -> Self {
+                Self(unsafe { _mm256_mul_ps(self.0, o.0) })
+            }
+            #[inline(always)]
+            fn div(self, o: Self) -> Self {
+                Self(unsafe { _mm256_div_ps(self.0, o.0) })
+            }
+            #[inline(always)]
+            fn relu(self) -> Self {
+                // x > 0 ? x : 0, NaN -> 0: maxps returns its second operand (0) when unordered.
+                Self(unsafe { _mm256_max_ps(self.0, _mm256_setzero_ps()) })
+            }
+            #[inline(always)]
+            fn where_positive(self, a: Self) -> Self {
+                Self(unsafe { _mm256_and_ps(self.0, _mm256_cmp_ps::<_CMP_GT_OQ>(a.0, _mm256_setzero_ps())) })
+            }
+            #[inline(always)]
+            fn sigmoid(self) -> Self {
+                let negated = Self(unsafe { _mm256_xor_ps(self.0, _mm256_set1_ps(-0.0)) });
+                Self::splat(1.0).div(Self::splat(1.0).add(negated.exp()))
+            }
+            #[inline(always)]
+            fn tanh(self) -> Self {
+                let e = Self::splat(2.0).mul(self).exp();
+                Self::splat(1.0).sub(Self::splat(2.0).div(e.add(Self::splat(1.0))))
+            }
+            #[inline(always)]
+            fn is_zero(self) -> bool {
+                unsafe { _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_EQ_OQ>(self.0, _mm256_setzero_ps())) == 0xff }
+            }
+        }
+    }
+}
+
+pub(crate) use simd::Simd;
 
 #[cfg(test)]
 mod tests {
