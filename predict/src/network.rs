@@ -4,8 +4,9 @@
 //!
 //! The unit of work is a *block* of [`BLOCK`] trajectories advanced together: every activation is
 //! a [`Lanes`] array, one value per trajectory, and a whole step of the network runs on values
-//! the compiler keeps in vector registers, with the weights unpacked once into fixed-size arrays
-//! ([`Net`]). Two choices keep training fast:
+//! held in vector registers (AVX intrinsics where the CPU has AVX2, portable loops elsewhere,
+//! the same bits either way; see `chunk_pass`), with the weights unpacked once into fixed-size
+//! arrays ([`Net`]). Two choices keep training fast:
 //!
 //! * the heads are differentiated during the forward pass (their gradient at step `t` needs only
 //!   `h_t` and the targets of step `t`), so their activations are never stored; the backward pass
