@@ -300,7 +300,8 @@ impl MergeEnv {
             }
         }
         let mut rows = hdv_rows.chunks_exact_mut(OBS_FEATURES);
-        for (row, (&p, &v)) in rows.by_ref().zip(hdv_p[lo..hi].iter().zip(&hdv_v[lo..hi])) {
+        // The vehicles drive the zip (it stops on them first), so no row is skipped unwritten.
+        for ((&p, &v), row) in hdv_p[lo..hi].iter().zip(&hdv_v[lo..hi]).zip(rows.by_ref()) {
             row.copy_from_slice(&[1.0, (p - cav.p) as f32, v as f32, 1.0]);
         }
         for row in rows {

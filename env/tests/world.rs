@@ -207,6 +207,40 @@ fn same_seed_same_csv_different_seed_different_csv() {
 }
 
 #[test]
+fn an_episode_does_not_depend_on_the_one_before() {
+    // Reset and step with seed 123 in a fresh env and after episodes with other platoon sizes
+    // (3 to 8 HDVs): every observation, reward and flag must be the same.
+    let run = |env: &mut MergeEnv| {
+        env.reset(123);
+        let mut trace = env.observation().to_vec();
+        for _ in 0..50 {
+            let out = env.step(&[0.2, 0.5]).unwrap();
+            trace.extend_from_slice(env.observation());
+            trace.push(out.reward as f32);
+            if out.terminated || out.truncated {
+                break;
+            }
+        }
+        trace
+    };
+    let fresh = run(&mut MergeEnv::new(ScenarioConfig::default()).unwrap());
+    let mut env = MergeEnv::new(ScenarioConfig::default()).unwrap();
+    for seed in 0..40 {
+        env.reset(seed);
+        for _ in 0..30 {
+            if env.step(&[0.0, -1.0]).unwrap().terminated {
+                break;
+            }
+        }
+        let again = run(&mut env);
+        assert!(
+            fresh.iter().zip(&again).all(|(a, b)| a.to_bits() == b.to_bits()) && fresh.len() == again.len(),
+            "seed 123 after seed {seed} differs"
+        );
+    }
+}
+
+#[test]
 fn parallel_recording_is_identical_on_one_and_two_threads() {
     use rayon::prelude::*;
     let run = |threads: usize| {
