@@ -2,6 +2,7 @@
 //! a hidden two-state Markov mode and an i.i.d. impulse (paper §II-A and §V-A).
 
 use crate::config::ScenarioConfig;
+use crate::math::exp;
 use crate::rng::EpisodeRng;
 use serde::Serialize;
 
@@ -58,51 +59,29 @@ impl DriverParams {
         }
     }
 
-    /// The per-driver constants the IDM needs every step, computed once.
-    pub fn idm_constants(&self) -> IdmConstants {
-        IdmConstants {
+    /// The per-driver constants the simulator needs every step, computed once.
+    pub fn constants(&self) -> DriverConstants {
+        DriverConstants {
+            max_accel: self.max_accel,
+            time_headway: self.time_headway,
+            jam_distance: self.jam_distance,
+            exponent: self.exponent,
+            altruism: self.altruism,
             inv_desired_speed: 1.0 / self.desired_speed,
             inv_two_sqrt_ab: 1.0 / (2.0 * (self.max_accel * self.comfort_decel).sqrt()),
         }
     }
 
     /// IDM desired gap `s*(v, dv) = s0 + max(0, v T + v dv / (2 sqrt(a b)))`, m.
-    #[inline]
     pub fn desired_gap(&self, v: f64, dv: f64) -> f64 {
-        self.desired_gap_with(&self.idm_constants(), v, dv)
-    }
-
-    #[inline]
-    fn desired_gap_with(&self, k: &IdmConstants, v: f64, dv: f64) -> f64 {
-        let dynamic = v * self.time_headway + v * dv * k.inv_two_sqrt_ab;
-        self.jam_distance + dynamic.max(0.0)
+        self.constants().desired_gap(v, dv)
     }
 
     /// IDM acceleration at speed `v`; `leader` is `(gap, v - v_leader)` with `gap` the
     /// bumper-to-bumper distance, or `None` on a free road.
-    #[inline]
     pub fn idm_accel(&self, v: f64, leader: Option<(f64, f64)>) -> f64 {
-        self.idm_accel_with(&self.idm_constants(), v, leader)
-    }
-
-    /// [`Self::idm_accel`] with the constants precomputed (the simulator's hot loop).
-    #[inline]
-    pub fn idm_accel_with(&self, k: &IdmConstants, v: f64, leader: Option<(f64, f64)>) -> f64 {
-        let ratio = v * k.inv_desired_speed;
-        let free = if self.exponent == 4.0 {
-            let r2 = ratio * ratio;
-            r2 * r2
-        } else {
-            ratio.powf(self.exponent)
-        };
-        let interaction = match leader {
-            Some((gap, dv)) => {
-                let s = self.desired_gap_with(k, v, dv) / gap.max(0.01);
-                s * s
-            }
-            None => 0.0,
-        };
-        self.max_accel * (1.0 - free - interaction)
+        let (gap, dv) = leader.unwrap_or(FREE_ROAD);
+        self.constants().idm_accel(v, gap, dv)
     }
 
     /// The steady-state gap behind a leader at the same speed `v` (IDM equilibrium),
@@ -116,26 +95,65 @@ impl DriverParams {
     }
 
     /// The paper's yielding term `rho exp(-alpha dp²)`, m/s², to be subtracted.
-    #[inline]
     pub fn yielding(&self, alpha: f64, dp: f64) -> f64 {
-        if self.altruism == 0.0 {
-            return 0.0;
-        }
-        let e = alpha * dp * dp;
-        // exp(-40) is far below any resolution that matters; skip the call.
-        if e > 40.0 {
-            0.0
-        } else {
-            self.altruism * (-e).exp()
-        }
+        self.constants().yielding(alpha, dp)
     }
 }
 
-/// Constants of one driver's IDM, derived from its [`DriverParams`].
+/// `(gap, v - v_leader)` of a free road: a leader infinitely far ahead exerts no interaction
+/// (the desired gap over an infinite gap is 0), so the IDM needs no separate free-road branch.
+pub const FREE_ROAD: (f64, f64) = (f64::INFINITY, 0.0);
+
+/// One driver as the simulator's hot loop needs it: the [`DriverParams`] that enter the model
+/// every step, with the divisions and the square root done once per driver.
+/// [`DriverParams`] delegates its model functions here, so the IDM is written once.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct IdmConstants {
+pub struct DriverConstants {
+    pub max_accel: f64,
+    pub time_headway: f64,
+    pub jam_distance: f64,
+    pub exponent: f64,
+    pub altruism: f64,
+    /// `1 / v0`.
     pub inv_desired_speed: f64,
+    /// `1 / (2 sqrt(a b))`.
     pub inv_two_sqrt_ab: f64,
+}
+
+impl DriverConstants {
+    /// IDM desired gap `s*(v, dv)`, m.
+    #[inline]
+    pub fn desired_gap(&self, v: f64, dv: f64) -> f64 {
+        let dynamic = v * self.time_headway + v * dv * self.inv_two_sqrt_ab;
+        self.jam_distance + if dynamic > 0.0 { dynamic } else { 0.0 }
+    }
+
+    /// IDM acceleration at speed `v` behind a leader `gap` m ahead (bumper to bumper) whose
+    /// speed is `v - dv`; [`FREE_ROAD`] for no leader. Gaps below 1 cm count as 1 cm.
+    #[inline]
+    pub fn idm_accel(&self, v: f64, gap: f64, dv: f64) -> f64 {
+        let ratio = v * self.inv_desired_speed;
+        let free = if self.exponent == 4.0 {
+            let r2 = ratio * ratio;
+            r2 * r2
+        } else {
+            ratio.powf(self.exponent)
+        };
+        let s = self.desired_gap(v, dv) / if gap > 0.01 { gap } else { 0.01 };
+        self.max_accel * (1.0 - free - s * s)
+    }
+
+    /// The yielding term `rho exp(-alpha dp²)`, m/s².
+    #[inline]
+    pub fn yielding(&self, alpha: f64, dp: f64) -> f64 {
+        let e = alpha * dp * dp;
+        // exp(-40) is far below any resolution that matters (and selfish drivers have rho = 0).
+        if self.altruism == 0.0 || e > 40.0 {
+            0.0
+        } else {
+            self.altruism * exp(-e)
+        }
+    }
 }
 
 /// The driver's hidden internal state `s_n(t)` (paper eq. (4)): a two-state Markov chain.
@@ -151,10 +169,14 @@ impl DriverMode {
     /// One transition of the chain, drawn from `u ~ U[0,1)`.
     #[inline]
     pub fn next(self, cfg: &ScenarioConfig, u: f64) -> Self {
-        match self {
-            DriverMode::Attentive if u < cfg.p_become_inattentive => DriverMode::Inattentive,
-            DriverMode::Inattentive if u < cfg.p_become_attentive => DriverMode::Attentive,
-            mode => mode,
+        let (p_switch, other) = match self {
+            DriverMode::Attentive => (cfg.p_become_inattentive, DriverMode::Inattentive),
+            DriverMode::Inattentive => (cfg.p_become_attentive, DriverMode::Attentive),
+        };
+        if u < p_switch {
+            other
+        } else {
+            self
         }
     }
 
@@ -166,25 +188,26 @@ impl DriverMode {
     }
 }
 
-/// One HDV acceleration: IDM, minus the yielding term when attentive and the CAV is on the
-/// ramp, plus the impulse; clipped to the physical limits.
+/// One HDV acceleration: IDM behind a leader `gap` m ahead closing at `dv` ([`FREE_ROAD`] for
+/// none), minus the yielding term when attentive and the CAV is on the ramp `cav_on_ramp_dp` m
+/// behind, plus the impulse; clipped to the physical limits.
 #[inline]
 #[allow(clippy::too_many_arguments)]
 pub fn hdv_acceleration(
     cfg: &ScenarioConfig,
-    params: &DriverParams,
-    constants: &IdmConstants,
+    driver: &DriverConstants,
     mode: DriverMode,
     v: f64,
-    leader: Option<(f64, f64)>,
+    gap: f64,
+    dv: f64,
     cav_on_ramp_dp: Option<f64>,
     standard_normal: f64,
 ) -> f64 {
-    let mut a = params.idm_accel_with(constants, v, leader);
+    let mut a = driver.idm_accel(v, gap, dv);
     let impulse_scale = match mode {
         DriverMode::Attentive => {
             if let Some(dp) = cav_on_ramp_dp {
-                a -= params.yielding(cfg.altruism_sensitivity, dp);
+                a -= driver.yielding(cfg.altruism_sensitivity, dp);
             }
             1.0
         }

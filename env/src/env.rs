@@ -282,9 +282,14 @@ impl MergeEnv {
         let (cav_row, hdv_rows) = self.obs.split_at_mut(OBS_FEATURES);
         cav_row.copy_from_slice(&[1.0, cav.p as f32, cav.v as f32, lane_of_cav]);
         // HDVs are stored front first, so the k nearest to the CAV form a contiguous window
-        // around its position: grow it one vehicle at a time towards the closer side.
-        let behind = hdv_p.iter().take_while(|&&p| p > cav.p).count();
-        let (mut lo, mut hi) = (behind, behind); // window [lo, hi)
+        // around its position: all of them when they fit, otherwise grown one vehicle at a
+        // time towards the closer side.
+        let (mut lo, mut hi) = if k == n {
+            (0, n)
+        } else {
+            let behind = hdv_p.iter().take_while(|&&p| p > cav.p).count();
+            (behind, behind)
+        }; // window [lo, hi)
         while hi - lo < k {
             let take_front = if lo == 0 {
                 false

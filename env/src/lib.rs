@@ -11,6 +11,7 @@ pub mod driver;
 pub mod env;
 pub mod error;
 pub mod io;
+pub mod math;
 pub mod record;
 pub mod render;
 pub mod rng;

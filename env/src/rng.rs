@@ -16,9 +16,19 @@ pub const SCENARIO_STREAM: u64 = 0;
 pub const DYNAMICS_STREAM: u64 = 1;
 
 /// A seeded ChaCha8 stream with the few distributions the simulator needs.
-#[derive(Clone, Debug)]
+#[derive(Clone)]
 pub struct EpisodeRng {
     inner: ChaCha8Rng,
+    /// The ziggurat's tables, looked up once here rather than at every draw.
+    table: &'static Ziggurat,
+}
+
+impl std::fmt::Debug for EpisodeRng {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("EpisodeRng")
+            .field("inner", &self.inner)
+            .finish_non_exhaustive()
+    }
 }
 
 impl EpisodeRng {
@@ -26,7 +36,10 @@ impl EpisodeRng {
     pub fn new(seed: u64, stream: u64) -> Self {
         let mut inner = ChaCha8Rng::seed_from_u64(seed);
         inner.set_stream(stream);
-        Self { inner }
+        Self {
+            inner,
+            table: ziggurat(),
+        }
     }
 
     /// Uniform on `[0, 1)` with 53 random bits.
@@ -67,11 +80,7 @@ impl EpisodeRng {
     pub fn normal(&mut self) -> f64 {
         let bits = self.inner.next_u64();
         // Layer from bits 0-6, sign from bit 7, position from the top 53 bits.
-        self.ziggurat(
-            (bits & 0x7f) as usize,
-            bits & 0x80 != 0,
-            (bits >> 11) as f64 * TWO_POW_M53,
-        )
+        self.ziggurat(bits, (bits >> 11) as f64 * TWO_POW_M53)
     }
 
     /// A standard normal and an independent uniform on `[0, 1)`, from one 64-bit draw in about
@@ -83,36 +92,48 @@ impl EpisodeRng {
         let bits = self.inner.next_u64();
         let uniform = (bits >> 40) as f64 * (1.0 / (1u64 << 24) as f64);
         let position = ((bits >> 8) & 0xffff_ffff) as f64 * (1.0 / (1u64 << 32) as f64);
-        let normal = self.ziggurat((bits & 0x7f) as usize, bits & 0x80 != 0, position);
+        let normal = self.ziggurat(bits, position);
         (normal, uniform)
     }
 
-    /// The ziggurat step for layer `i`, sign and uniform position `u`; a rejection starts over
-    /// with a fresh [`EpisodeRng::normal`], whose bits are independent of everything drawn so far.
+    /// The ziggurat step for the layer in bits 0-6 of `bits`, the sign in bit 7 and the uniform
+    /// position `u`. The sign is set as a bit: a branch on it would be mispredicted half the time.
     #[inline]
-    fn ziggurat(&mut self, i: usize, negative: bool, u: f64) -> f64 {
-        let z = ziggurat();
-        let sign = if negative { -1.0 } else { 1.0 };
-        let x = u * z.x[i];
-        if x < z.x[i + 1] {
-            return sign * x; // inside the rectangle under the next layer
+    fn ziggurat(&mut self, bits: u64, u: f64) -> f64 {
+        let i = (bits & 0x7f) as usize;
+        let sign = (bits & 0x80) << 56;
+        let x = u * self.table.x[i];
+        if x < self.table.x[i + 1] {
+            // Inside the rectangle under the next layer (99% of draws); x >= 0, so the sign bit
+            // alone makes it negative.
+            return f64::from_bits(x.to_bits() | sign);
         }
+        f64::from_bits(self.ziggurat_edge(i, x).to_bits() | sign)
+    }
+
+    /// The rare rest of the ziggurat step for layer `i` and candidate `x >= 0`: the tail, the
+    /// wedge, or a fresh start with [`EpisodeRng::normal`], whose bits are independent of
+    /// everything drawn so far. Returns `|z|`. Out of line, so the hot loop stays small.
+    #[cold]
+    #[inline(never)]
+    fn ziggurat_edge(&mut self, i: usize, x: f64) -> f64 {
         if i == 0 {
             // Tail beyond R: Marsaglia's exact tail method.
             loop {
                 let a = -(1.0 - self.uniform()).ln() / ZIGGURAT_R;
                 let b = -(1.0 - self.uniform()).ln();
                 if 2.0 * b > a * a {
-                    return sign * (ZIGGURAT_R + a);
+                    return ZIGGURAT_R + a;
                 }
             }
         }
         // Wedge: accept with the density's height.
+        let z = self.table;
         let y = z.f[i + 1] + self.uniform() * (z.f[i] - z.f[i + 1]);
         if y < (-0.5 * x * x).exp() {
-            return sign * x;
+            return x;
         }
-        self.normal()
+        self.normal().abs()
     }
 }
 

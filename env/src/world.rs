@@ -8,7 +8,7 @@
 use serde::Serialize;
 
 use crate::config::ScenarioConfig;
-use crate::driver::{hdv_acceleration, DriverMode, DriverParams, IdmConstants};
+use crate::driver::{hdv_acceleration, DriverConstants, DriverMode, DriverParams, FREE_ROAD};
 use crate::error::ConfigError;
 use crate::rng::{EpisodeRng, DYNAMICS_STREAM, SCENARIO_STREAM};
 
@@ -152,6 +152,20 @@ pub struct StepEvents {
     pub settled: bool,
 }
 
+/// One HDV's driver as the step touches it.
+#[derive(Clone, Copy, Debug)]
+struct HdvDriver {
+    /// `DriverParams::constants` of its parameters.
+    constants: DriverConstants,
+    /// Hidden mode.
+    mode: DriverMode,
+    /// Position of the next candidate it has not reached (infinite once past them all): one
+    /// comparison per step.
+    next_crossing: f64,
+    /// Last applied acceleration, m/s².
+    accel: f64,
+}
+
 /// The simulator state. `Clone` copies everything, random streams included, so a copy rolls
 /// forward exactly as the original would (the oracle policy relies on this).
 #[derive(Clone, Debug)]
@@ -161,14 +175,17 @@ pub struct World {
     step: usize,
     cav: CavState,
     cav_slot: usize,
-    cav_params: DriverParams,
+    /// Index of the first candidate ahead of the CAV (`L` once it has passed them all).
+    cav_next_candidate: usize,
+    /// The IDM controller the CAV follows its leader with after the merge.
+    cav_driver: DriverConstants,
     hdv_p: Vec<f64>,
     hdv_v: Vec<f64>,
-    hdv_u: Vec<f64>,
     params: Vec<DriverParams>,
-    /// `params[n].idm_constants()`, kept beside them.
-    constants: Vec<IdmConstants>,
-    modes: Vec<DriverMode>,
+    /// What the step changes and reads of each HDV besides position and speed, one record per
+    /// HDV (one pointer for the hot loop).
+    drivers: Vec<HdvDriver>,
+    /// Index of the first candidate each HDV has not reached (`L` once past them all).
     next_candidate: Vec<usize>,
     arrivals: Vec<f64>,
     rng: EpisodeRng,
@@ -183,7 +200,7 @@ impl World {
     pub fn new(cfg: ScenarioConfig) -> Result<Self, ConfigError> {
         cfg.validate()?;
         let candidates = (0..cfg.num_candidates).map(|l| cfg.candidate_position(l)).collect();
-        let cav_params = DriverParams {
+        let cav_driver = DriverParams {
             desired_speed: cfg.cav_v_max.min(30.0).max(cfg.cav_v_min + 1.0),
             time_headway: 1.2,
             max_accel: cfg.cav_u_max,
@@ -191,7 +208,8 @@ impl World {
             jam_distance: cfg.idm_jam_distance,
             exponent: 4.0,
             altruism: 0.0,
-        };
+        }
+        .constants();
         let mut world = Self {
             candidates,
             step: 0,
@@ -202,13 +220,12 @@ impl World {
                 lane: CavLane::Ramp,
             },
             cav_slot: 0,
-            cav_params,
+            cav_next_candidate: 0,
+            cav_driver,
             hdv_p: Vec::with_capacity(crate::MAX_HDVS),
             hdv_v: Vec::with_capacity(crate::MAX_HDVS),
-            hdv_u: Vec::with_capacity(crate::MAX_HDVS),
             params: Vec::with_capacity(crate::MAX_HDVS),
-            constants: Vec::with_capacity(crate::MAX_HDVS),
-            modes: Vec::with_capacity(crate::MAX_HDVS),
+            drivers: Vec::with_capacity(crate::MAX_HDVS),
             next_candidate: Vec::with_capacity(crate::MAX_HDVS),
             arrivals: Vec::with_capacity(crate::MAX_HDVS * cfg.num_candidates),
             rng: EpisodeRng::new(0, DYNAMICS_STREAM),
@@ -247,12 +264,8 @@ impl World {
         let n = scenario.int_inclusive(cfg.hdv_count_min, cfg.hdv_count_max);
         self.hdv_p.clear();
         self.hdv_v.clear();
-        self.hdv_u.clear();
         self.params.clear();
-        self.constants.clear();
-        self.modes.clear();
-        self.next_candidate.clear();
-        self.arrivals.clear();
+        self.drivers.clear();
         let mut x = 0.0;
         let mut speed_sum = 0.0;
         for i in 0..n {
@@ -269,10 +282,13 @@ impl World {
             };
             self.hdv_p.push(x);
             self.hdv_v.push(v);
-            self.hdv_u.push(0.0);
             self.params.push(params);
-            self.constants.push(params.idm_constants());
-            self.modes.push(mode);
+            self.drivers.push(HdvDriver {
+                constants: params.constants(),
+                mode,
+                next_crossing: f64::INFINITY, // set with the candidates below
+                accel: 0.0,
+            });
             speed_sum += v;
         }
         let mean_speed = speed_sum / n as f64;
@@ -283,16 +299,30 @@ impl World {
         for p in &mut self.hdv_p {
             *p += offset;
         }
-        for i in 0..n {
-            let passed = self.candidates.iter().take_while(|&&c| c <= self.hdv_p[i]).count();
+        self.reset_candidate_bookkeeping();
+        self.rng = EpisodeRng::new(seed, DYNAMICS_STREAM);
+    }
+
+    /// Index of the first candidate ahead of position `p`.
+    fn first_candidate_after(&self, p: f64) -> usize {
+        self.candidates.iter().take_while(|&&c| c <= p).count()
+    }
+
+    /// Next candidates and arrival rows from the current positions: candidates already behind
+    /// a vehicle have no observed arrival (`-inf`), those ahead are not reached yet (`NaN`).
+    fn reset_candidate_bookkeeping(&mut self) {
+        self.cav_next_candidate = self.first_candidate_after(self.cav.p);
+        self.next_candidate.clear();
+        self.arrivals.clear();
+        for i in 0..self.hdv_p.len() {
+            let passed = self.first_candidate_after(self.hdv_p[i]);
             self.next_candidate.push(passed);
+            self.drivers[i].next_crossing = self.candidates.get(passed).copied().unwrap_or(f64::INFINITY);
             for l in 0..self.candidates.len() {
-                // Candidates already behind the HDV at the start have no observed arrival.
                 self.arrivals
                     .push(if l < passed { f64::NEG_INFINITY } else { f64::NAN });
             }
         }
-        self.rng = EpisodeRng::new(seed, DYNAMICS_STREAM);
     }
 
     pub fn config(&self) -> &ScenarioConfig {
@@ -343,12 +373,12 @@ impl World {
 
     /// Privileged: the hidden mode of HDV `n`.
     pub fn driver_mode(&self, n: usize) -> DriverMode {
-        self.modes[n]
+        self.drivers[n].mode
     }
 
     /// Last applied acceleration of HDV `n`.
     pub fn hdv_accel(&self, n: usize) -> f64 {
-        self.hdv_u[n]
+        self.drivers[n].accel
     }
 
     /// The coordinator's view.
@@ -390,100 +420,54 @@ impl World {
     /// Allocation-free.
     pub fn step(&mut self, u_cmd: f64, merge_request: bool) -> StepEvents {
         let mut events = StepEvents::default();
-        let cfg = &self.cfg;
-        let dt = cfg.dt;
-        let len = cfg.vehicle_length;
-        let n = self.hdv_p.len();
+        let dt = self.cfg.dt;
+        let len = self.cfg.vehicle_length;
         let t0 = self.time();
         let cav_on_ramp = self.cav.lane == CavLane::Ramp;
-        let cav_merged = self.cav.lane == CavLane::Highway;
 
-        // Local slices of exactly `n` (disjoint fields): the loops below then need no bounds
-        // checks and no reloads of the vectors through `self`.
-        let hdv_p = &mut self.hdv_p[..n];
-        let hdv_v = &mut self.hdv_v[..n];
-        let hdv_u = &mut self.hdv_u[..n];
-        let params = &self.params[..n];
-        let constants = &self.constants[..n];
-        let modes = &mut self.modes[..n];
-        let (cav, cav_slot, rng) = (&self.cav, self.cav_slot, &mut self.rng);
-
-        // 1. Accelerations from the state at the start of the step (synchronous update).
-        for i in 0..n {
-            let v = hdv_v[i];
-            let leader = if cav_merged && cav_slot == i {
-                Some((cav.p - hdv_p[i] - len, v - cav.v))
-            } else if i > 0 {
-                Some((hdv_p[i - 1] - hdv_p[i] - len, v - hdv_v[i - 1]))
-            } else {
-                None
-            };
-            let dp = cav_on_ramp.then(|| hdv_p[i] - cav.p);
-            // Fixed draws per vehicle and step: the noise does not depend on the policy.
-            let (z, switch) = rng.normal_and_uniform();
-            let a = hdv_acceleration(cfg, &params[i], &constants[i], modes[i], v, leader, dp, z);
-            let floor = -v / dt; // speeds never become negative
-            hdv_u[i] = if a < floor { floor } else { a };
-            modes[i] = modes[i].next(cfg, switch);
-        }
+        // 1. Accelerations from the state at the start of the step (synchronous update), and
+        // 2. integration (paper eq. (1) for every vehicle) with the candidate crossings.
         let cav_u = match self.cav.lane {
             CavLane::Ramp => self.admissible_cav_accel(self.cav.v, u_cmd),
             CavLane::Highway => {
-                let leader = (self.cav_slot > 0).then(|| {
-                    let j = self.cav_slot - 1;
-                    (self.hdv_p[j] - self.cav.p - len, self.cav.v - self.hdv_v[j])
-                });
-                let a = self.cav_params.idm_accel(self.cav.v, leader);
+                let (gap, dv) = match self.cav_slot {
+                    0 => FREE_ROAD,
+                    s => (self.hdv_p[s - 1] - self.cav.p - len, self.cav.v - self.hdv_v[s - 1]),
+                };
+                let a = self.cav_driver.idm_accel(self.cav.v, gap, dv);
                 self.admissible_cav_accel(self.cav.v, a)
             }
             CavLane::Exited => 0.0,
         };
-
-        // 2. Integrate (paper eq. (1) for every vehicle) and record candidate crossings.
-        let dt2 = 0.5 * dt * dt;
-        let candidates = &self.candidates[..];
-        let stride = candidates.len();
-        let next_candidate = &mut self.next_candidate[..n];
-        let arrivals = &mut self.arrivals[..n * stride];
-        let hdv_p = &mut self.hdv_p[..n];
-        let hdv_v = &mut self.hdv_v[..n];
-        let hdv_u = &self.hdv_u[..n];
-        for i in 0..n {
-            let p_old = hdv_p[i];
-            let (v, a) = (hdv_v[i], hdv_u[i]);
-            let p_new = p_old + v * dt + a * dt2;
-            hdv_p[i] = p_new;
-            hdv_v[i] = (v + a * dt).max(0.0);
-            // Candidates are in order: only the next one can be crossed first.
-            while let Some(&c) = candidates.get(next_candidate[i]) {
-                if p_new < c {
-                    break;
-                }
-                arrivals[i * stride + next_candidate[i]] = t0 + dt * (c - p_old) / (p_new - p_old);
-                next_candidate[i] += 1;
-            }
-        }
+        let hdvs_overlap = self.step_hdvs(t0);
         let cav_p_old = self.cav.p;
         if self.cav.lane != CavLane::Exited {
-            self.cav.p += self.cav.v * dt + cav_u * dt2;
+            self.cav.p += self.cav.v * dt + cav_u * (0.5 * dt * dt);
             self.cav.v += cav_u * dt;
             self.cav.u = cav_u;
         }
         self.step += 1;
         let t1 = self.time();
 
-        // 3. Lane change and failed merge.
+        // 3. Lane change and failed merge. The CAV merges at the first candidate it crossed.
         if cav_on_ramp {
             let p_new = self.cav.p;
-            let crossed = self.candidates.iter().position(|&c| cav_p_old < c && c <= p_new);
-            if let (true, Some(l)) = (merge_request, crossed) {
-                let c = self.candidates[l];
+            let crossed = self.cav_next_candidate;
+            while self
+                .candidates
+                .get(self.cav_next_candidate)
+                .is_some_and(|&c| c <= p_new)
+            {
+                self.cav_next_candidate += 1;
+            }
+            if merge_request && self.cav_next_candidate > crossed {
+                let c = self.candidates[crossed];
                 let time = t0 + dt * (c - cav_p_old) / (p_new - cav_p_old);
                 self.cav.lane = CavLane::Highway;
                 self.cav_slot = self.hdv_p.iter().filter(|&&p| p > p_new).count();
                 self.merge = Some(MergeRecord {
                     time,
-                    candidate: l,
+                    candidate: crossed,
                     min_headway: f64::NAN,
                     all_arrivals_known: false,
                     settled: false,
@@ -507,8 +491,9 @@ impl World {
             }
         }
 
-        // 4. Collisions in the highway lane (consecutive bodies in lane order).
-        if self.collision.is_none() {
+        // 4. Collisions in the highway lane (consecutive bodies in lane order); the HDV loop
+        // has already told whether two consecutive HDVs overlap.
+        if self.collision.is_none() && (hdvs_overlap || self.cav.lane == CavLane::Highway) {
             if let Some(c) = self.first_highway_overlap(t1) {
                 self.collision = Some(c);
                 events.collision = true;
@@ -522,7 +507,7 @@ impl World {
                 let stride = self.candidates.len();
                 let mut min_headway = f64::INFINITY;
                 let mut all_known = true;
-                for i in 0..n {
+                for i in 0..self.hdv_p.len() {
                     let tau = self.arrivals[i * stride + l];
                     if tau.is_nan() {
                         all_known = false;
@@ -531,7 +516,7 @@ impl World {
                     }
                 }
                 let waited = t1 - rec.time;
-                if all_known || waited >= cfg.settle_horizon {
+                if all_known || waited >= self.cfg.settle_horizon {
                     if !all_known {
                         min_headway = min_headway.min(waited);
                     }
@@ -543,6 +528,65 @@ impl World {
             }
         }
         events
+    }
+
+    /// Moves every HDV one step: acceleration from the state at the start of the step (each
+    /// driver sees its leader where the leader was then, carried through the loop in `leader`),
+    /// integration, mode switch and candidate crossings, in one pass over the platoon.
+    /// Returns whether two consecutive HDVs now overlap (then [`Self::first_highway_overlap`]
+    /// names them).
+    #[inline]
+    fn step_hdvs(&mut self, t0: f64) -> bool {
+        let cfg = &self.cfg;
+        let (dt, len) = (cfg.dt, cfg.vehicle_length);
+        let (dt2, inv_dt) = (0.5 * dt * dt, 1.0 / dt);
+        let cav = self.cav;
+        let cav_on_ramp = cav.lane == CavLane::Ramp;
+        // The HDV whose leader is the CAV (none before the merge).
+        let behind_cav = if cav.lane == CavLane::Highway {
+            self.cav_slot
+        } else {
+            usize::MAX
+        };
+        let n = self.hdv_p.len();
+        // Local slices of exactly `n` (disjoint fields): no bounds checks, no reloads through `self`.
+        let hdv_p = &mut self.hdv_p[..n];
+        let hdv_v = &mut self.hdv_v[..n];
+        let drivers = &mut self.drivers[..n];
+        let rng = &mut self.rng;
+        let mut leader = (f64::INFINITY, 0.0); // the front HDV's leader: none, see FREE_ROAD
+        let mut ahead_new_p = f64::INFINITY;
+        let mut overlap = false;
+        for i in 0..n {
+            let (p, v) = (hdv_p[i], hdv_v[i]);
+            let (leader_p, leader_v) = if i == behind_cav { (cav.p, cav.v) } else { leader };
+            leader = (p, v);
+            // Fixed draws per vehicle and step: the noise does not depend on the policy.
+            let (z, switch) = rng.normal_and_uniform();
+            let dp = cav_on_ramp.then_some(p - cav.p);
+            let d = &mut drivers[i];
+            let a = hdv_acceleration(cfg, &d.constants, d.mode, v, leader_p - p - len, v - leader_v, dp, z);
+            let floor = -v * inv_dt; // speeds never become negative
+            let a = if a < floor { floor } else { a };
+            d.mode = d.mode.next(cfg, switch);
+            let p_new = p + v * dt + a * dt2;
+            let v_new = v + a * dt;
+            hdv_p[i] = p_new;
+            hdv_v[i] = if v_new < 0.0 { 0.0 } else { v_new };
+            d.accel = a;
+            if p_new >= d.next_crossing {
+                d.next_crossing = record_crossings(
+                    &self.candidates,
+                    &mut self.next_candidate[i],
+                    &mut self.arrivals[i * self.candidates.len()..],
+                    (t0, dt),
+                    (p, p_new),
+                );
+            }
+            overlap |= (ahead_new_p - p_new < len) & (i != behind_cav);
+            ahead_new_p = p_new;
+        }
+        overlap
     }
 
     fn first_highway_overlap(&self, time: f64) -> Option<Collision> {
@@ -590,32 +634,47 @@ impl World {
         self.cav.p = cav.0;
         self.cav.v = cav.1;
         self.cav.lane = CavLane::Ramp;
-        let stride = self.candidates.len();
         self.hdv_p.truncate(hdvs.len());
         self.hdv_v.truncate(hdvs.len());
-        self.hdv_u.truncate(hdvs.len());
         self.params.truncate(hdvs.len());
-        self.constants.truncate(hdvs.len());
-        self.modes.truncate(hdvs.len());
-        self.next_candidate.truncate(hdvs.len());
-        self.arrivals.truncate(hdvs.len() * stride);
+        self.drivers.truncate(hdvs.len());
         for (i, &(p, v)) in hdvs.iter().enumerate() {
             self.hdv_p[i] = p;
             self.hdv_v[i] = v;
-            let passed = self.candidates.iter().take_while(|&&c| c <= p).count();
-            self.next_candidate[i] = passed;
-            for l in 0..stride {
-                self.arrivals[i * stride + l] = if l < passed { f64::NEG_INFINITY } else { f64::NAN };
-            }
         }
+        self.reset_candidate_bookkeeping();
     }
 
     /// Test and scenario-construction hook: overrides the drivers' parameters and modes.
     pub fn set_drivers(&mut self, params: &[DriverParams], mode: DriverMode) {
         assert_eq!(params.len(), self.params.len(), "set_drivers: one driver per HDV");
         self.params.copy_from_slice(params);
-        self.constants.clear();
-        self.constants.extend(params.iter().map(DriverParams::idm_constants));
-        self.modes.iter_mut().for_each(|m| *m = mode);
+        for (d, p) in self.drivers.iter_mut().zip(params) {
+            d.constants = p.constants();
+            d.mode = mode;
+        }
     }
+}
+
+/// Records the arrivals of an HDV that moved from `p_old` to `p_new` during the step starting at
+/// `t0` at the candidates it crossed (interpolated in the step), and returns the position of the
+/// next candidate ahead (infinite once past them all). Candidates are in order, so the crossed
+/// ones start at `*next`. Rare (a few times per HDV and episode), so kept out of the hot loop.
+#[cold]
+#[inline(never)]
+fn record_crossings(
+    candidates: &[f64],
+    next: &mut usize,
+    arrival_row: &mut [f64],
+    (t0, dt): (f64, f64),
+    (p_old, p_new): (f64, f64),
+) -> f64 {
+    while let Some(&c) = candidates.get(*next) {
+        if p_new < c {
+            return c;
+        }
+        arrival_row[*next] = t0 + dt * (c - p_old) / (p_new - p_old);
+        *next += 1;
+    }
+    f64::INFINITY
 }
