@@ -148,10 +148,10 @@ impl DriverConstants {
     pub fn yielding(&self, alpha: f64, dp: f64) -> f64 {
         let e = alpha * dp * dp;
         // exp(-40) is far below any resolution that matters (and selfish drivers have rho = 0).
-        if self.altruism == 0.0 || e > 40.0 {
-            0.0
-        } else {
+        if self.altruism > 0.0 && e <= 40.0 {
             self.altruism * exp(-e)
+        } else {
+            0.0
         }
     }
 }

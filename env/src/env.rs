@@ -66,11 +66,13 @@ pub fn decode_action(cfg: &ScenarioConfig, action: &[f64]) -> Result<(f64, bool)
         });
     }
     for (index, &value) in action.iter().enumerate() {
-        if !value.is_finite() {
-            return Err(ActionError::NotFinite { index, value });
-        }
+        // One comparison on the valid path: NaN and the infinities fail the range test too.
         if !(-1.0..=1.0).contains(&value) {
-            return Err(ActionError::OutOfRange { index, value });
+            return Err(if value.is_finite() {
+                ActionError::OutOfRange { index, value }
+            } else {
+                ActionError::NotFinite { index, value }
+            });
         }
     }
     let u = cfg.cav_u_min + 0.5 * (action[0] + 1.0) * (cfg.cav_u_max - cfg.cav_u_min);
@@ -127,22 +129,26 @@ pub fn encode_accel(cfg: &ScenarioConfig, u: f64) -> f64 {
 pub struct MergeEnv {
     world: World,
     obs: Vec<f32>,
+    /// HDV rows of `obs` with presence 1 (the others are all zero).
+    rows_present: usize,
     done: bool,
-    u_scale: f64,
+    /// `1 / max |u|`, for the acceleration penalty.
+    inv_u_scale: f64,
     max_steps: usize,
 }
 
 impl MergeEnv {
     pub fn new(cfg: ScenarioConfig) -> Result<Self, EnvError> {
         let rows = 1 + cfg.obs_vehicles;
-        let u_scale = cfg.cav_u_max.max(-cfg.cav_u_min);
+        let inv_u_scale = 1.0 / cfg.cav_u_max.max(-cfg.cav_u_min);
         let max_steps = cfg.max_steps();
         let world = World::new(cfg)?;
         let mut env = Self {
             world,
             obs: vec![0.0; rows * OBS_FEATURES],
+            rows_present: 0,
             done: true,
-            u_scale,
+            inv_u_scale,
             max_steps,
         };
         env.write_observation();
@@ -216,9 +222,11 @@ impl MergeEnv {
     }
 
     fn finish_step(&mut self, events: StepEvents) -> StepOutcome {
+        // First, so that nothing computed below has to be saved across it.
+        self.write_observation();
         let cfg = self.world.config();
         let dt = cfg.dt;
-        let u = self.world.cav().u / self.u_scale;
+        let u = self.world.cav().u * self.inv_u_scale;
         let mut reward = REWARD_TIME_PER_SECOND * dt + REWARD_ACCEL_PER_SECOND * u * u * dt;
         if events.merged && !events.collision {
             reward += REWARD_MERGE;
@@ -236,7 +244,6 @@ impl MergeEnv {
         let terminated = info.collision || info.failed_merge || info.settled;
         let truncated = !terminated && self.world.step_index() >= self.max_steps;
         self.done = terminated || truncated;
-        self.write_observation();
         StepOutcome {
             reward,
             terminated,
@@ -269,48 +276,82 @@ impl MergeEnv {
         }
     }
 
+    #[inline]
     fn write_observation(&mut self) {
         let traffic = self.world.traffic();
         let cav = traffic.cav;
         let (hdv_p, hdv_v) = (traffic.hdv_p, traffic.hdv_v);
-        let n = hdv_p.len();
-        let k = traffic.cfg.obs_vehicles.min(n);
+        let (lo, hi) = nearest_window(hdv_p, cav.p, traffic.cfg.obs_vehicles);
         let lane_of_cav = match cav.lane {
             CavLane::Ramp => 0.0,
             _ => 1.0,
         };
         let (cav_row, hdv_rows) = self.obs.split_at_mut(OBS_FEATURES);
         cav_row.copy_from_slice(&[1.0, cav.p as f32, cav.v as f32, lane_of_cav]);
-        // HDVs are stored front first, so the k nearest to the CAV form a contiguous window
-        // around its position: all of them when they fit, otherwise grown one vehicle at a
-        // time towards the closer side.
-        let (mut lo, mut hi) = if k == n {
-            (0, n)
-        } else {
-            let behind = hdv_p.iter().take_while(|&&p| p > cav.p).count();
-            (behind, behind)
-        }; // window [lo, hi)
-        while hi - lo < k {
-            let take_front = if lo == 0 {
-                false
-            } else if hi == n {
-                true
-            } else {
-                hdv_p[lo - 1] - cav.p <= cav.p - hdv_p[hi]
-            };
-            if take_front {
-                lo -= 1;
-            } else {
-                hi += 1;
-            }
-        }
-        let mut rows = hdv_rows.chunks_exact_mut(OBS_FEATURES);
-        // The vehicles drive the zip (it stops on them first), so no row is skipped unwritten.
-        for ((&p, &v), row) in hdv_p[lo..hi].iter().zip(&hdv_v[lo..hi]).zip(rows.by_ref()) {
+        let count = hi - lo;
+        let rows = hdv_rows[..count * OBS_FEATURES].chunks_exact_mut(OBS_FEATURES);
+        for ((row, &p), &v) in rows.zip(&hdv_p[lo..hi]).zip(&hdv_v[lo..hi]) {
             row.copy_from_slice(&[1.0, (p - cav.p) as f32, v as f32, 1.0]);
         }
-        for row in rows {
-            row.fill(0.0); // absent slot: presence flag 0
+        // Rows a larger window wrote before become absent: presence flag 0, all zero.
+        if count < self.rows_present {
+            hdv_rows[count * OBS_FEATURES..self.rows_present * OBS_FEATURES].fill(0.0);
+        }
+        self.rows_present = count;
+    }
+}
+
+/// The `[lo, hi)` range of the (at most) `k` HDVs nearest to position `x`, for HDV positions
+/// stored front first: they form a contiguous window around `x`, all of the platoon when it
+/// fits, otherwise grown one vehicle at a time towards the closer side.
+fn nearest_window(hdv_p: &[f64], x: f64, k: usize) -> (usize, usize) {
+    let n = hdv_p.len();
+    if k >= n {
+        return (0, n);
+    }
+    let ahead = hdv_p.iter().take_while(|&&p| p > x).count();
+    let (mut lo, mut hi) = (ahead, ahead);
+    while hi - lo < k {
+        let take_front = if lo == 0 {
+            false
+        } else if hi == n {
+            true
+        } else {
+            hdv_p[lo - 1] - x <= x - hdv_p[hi]
+        };
+        if take_front {
+            lo -= 1;
+        } else {
+            hi += 1;
+        }
+    }
+    (lo, hi)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::nearest_window;
+    use proptest::prelude::*;
+
+    proptest! {
+        /// The window holds `min(k, n)` vehicles and none outside it is nearer than one inside.
+        #[test]
+        fn nearest_window_holds_the_nearest(
+            gaps in prop::collection::vec(0.0f64..50.0, 0..12),
+            x in -300.0f64..50.0,
+            k in 0usize..14,
+        ) {
+            // Positions front first (non-increasing), from 0 backwards.
+            let hdv_p: Vec<f64> = gaps.iter().scan(0.0, |p, g| { *p -= g; Some(*p) }).collect();
+            let (lo, hi) = nearest_window(&hdv_p, x, k);
+            prop_assert!(lo <= hi && hi <= hdv_p.len());
+            prop_assert_eq!(hi - lo, k.min(hdv_p.len()));
+            let farthest_inside = hdv_p[lo..hi].iter().map(|p| (p - x).abs()).fold(0.0, f64::max);
+            for (i, p) in hdv_p.iter().enumerate() {
+                if i < lo || i >= hi {
+                    prop_assert!((p - x).abs() >= farthest_inside, "{i} nearer than the window");
+                }
+            }
         }
     }
 }

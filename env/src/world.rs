@@ -171,6 +171,8 @@ struct HdvDriver {
 #[derive(Clone, Debug)]
 pub struct World {
     cfg: ScenarioConfig,
+    /// `1 / dt`, for the per-step speed bounds.
+    inv_dt: f64,
     candidates: Vec<f64>,
     step: usize,
     cav: CavState,
@@ -211,6 +213,7 @@ impl World {
         }
         .constants();
         let mut world = Self {
+            inv_dt: 1.0 / cfg.dt,
             candidates,
             step: 0,
             cav: CavState {
@@ -402,15 +405,25 @@ impl World {
     }
 
     /// The acceleration the CAV would really get for command `u_cmd`: clipped to eq. (2) and so
-    /// that the speed stays within eq. (3) at the end of the step.
+    /// that the speed stays within eq. (3) at the end of the step. (Should `v` lie outside eq. (3),
+    /// the bound towards the admissible speeds wins.)
     #[inline]
     pub fn admissible_cav_accel(&self, v: f64, u_cmd: f64) -> f64 {
         let cfg = &self.cfg;
-        let u = u_cmd.clamp(cfg.cav_u_min, cfg.cav_u_max);
-        u.clamp(
-            ((cfg.cav_v_min - v) / cfg.dt).max(cfg.cav_u_min),
-            ((cfg.cav_v_max - v) / cfg.dt).min(cfg.cav_u_max),
-        )
+        let lowest = (cfg.cav_v_min - v) * self.inv_dt;
+        let lowest = if lowest > cfg.cav_u_min { lowest } else { cfg.cav_u_min };
+        let highest = (cfg.cav_v_max - v) * self.inv_dt;
+        let highest = if highest < cfg.cav_u_max {
+            highest
+        } else {
+            cfg.cav_u_max
+        };
+        let u = if u_cmd > lowest { u_cmd } else { lowest };
+        if u < highest {
+            u
+        } else {
+            highest
+        }
     }
 
     /// Advances the world by one step `dt`. `u_cmd` is the CAV's acceleration command (used
@@ -439,13 +452,14 @@ impl World {
             }
             CavLane::Exited => 0.0,
         };
-        let hdvs_overlap = self.step_hdvs(t0);
-        let cav_p_old = self.cav.p;
+        let cav_start = self.cav;
         if self.cav.lane != CavLane::Exited {
             self.cav.p += self.cav.v * dt + cav_u * (0.5 * dt * dt);
             self.cav.v += cav_u * dt;
             self.cav.u = cav_u;
         }
+        let min_gap = self.step_hdvs(t0, &cav_start);
+        let cav_p_old = cav_start.p;
         self.step += 1;
         let t1 = self.time();
 
@@ -491,9 +505,15 @@ impl World {
             }
         }
 
-        // 4. Collisions in the highway lane (consecutive bodies in lane order); the HDV loop
-        // has already told whether two consecutive HDVs overlap.
-        if self.collision.is_none() && (hdvs_overlap || self.cav.lane == CavLane::Highway) {
+        // 4. Collisions in the highway lane (consecutive bodies in lane order). The HDV loop
+        // measured every gap but the one in front of the CAV (or, if it merged in this step,
+        // the two around it); only when one of them is short is the overlap looked for.
+        let cav_front_gap = match (self.cav.lane, self.cav_slot) {
+            (CavLane::Highway, s) if s > 0 => self.hdv_p[s - 1] - self.cav.p,
+            _ => f64::INFINITY,
+        };
+        let possible_overlap = min_gap < len || cav_front_gap < len || events.merged;
+        if self.collision.is_none() && possible_overlap {
             if let Some(c) = self.first_highway_overlap(t1) {
                 self.collision = Some(c);
                 events.collision = true;
@@ -531,16 +551,18 @@ impl World {
     }
 
     /// Moves every HDV one step: acceleration from the state at the start of the step (each
-    /// driver sees its leader where the leader was then, carried through the loop in `leader`),
-    /// integration, mode switch and candidate crossings, in one pass over the platoon.
-    /// Returns whether two consecutive HDVs now overlap (then [`Self::first_highway_overlap`]
-    /// names them).
+    /// driver sees its leader where the leader was then, carried through the loop in `leader`;
+    /// the CAV's is `cav_start`), integration, mode switch and candidate crossings, in one pass
+    /// over the platoon. Returns the smallest bumper-to-front distance after the step between
+    /// an HDV and the vehicle ahead of it in the highway lane (the CAV, already moved, for the
+    /// HDV behind it once merged).
     #[inline]
-    fn step_hdvs(&mut self, t0: f64) -> bool {
+    fn step_hdvs(&mut self, t0: f64, cav_start: &CavState) -> f64 {
         let cfg = &self.cfg;
         let (dt, len) = (cfg.dt, cfg.vehicle_length);
-        let (dt2, inv_dt) = (0.5 * dt * dt, 1.0 / dt);
-        let cav = self.cav;
+        let (dt2, inv_dt) = (0.5 * dt * dt, self.inv_dt);
+        let cav = *cav_start;
+        let cav_new_p = self.cav.p;
         let cav_on_ramp = cav.lane == CavLane::Ramp;
         // The HDV whose leader is the CAV (none before the merge).
         let behind_cav = if cav.lane == CavLane::Highway {
@@ -554,13 +576,17 @@ impl World {
         let hdv_v = &mut self.hdv_v[..n];
         let drivers = &mut self.drivers[..n];
         let rng = &mut self.rng;
-        let mut leader = (f64::INFINITY, 0.0); // the front HDV's leader: none, see FREE_ROAD
-        let mut ahead_new_p = f64::INFINITY;
-        let mut overlap = false;
+        // The vehicle ahead: (position and speed at the start of the step, position after it);
+        // none for the front HDV (see FREE_ROAD).
+        let mut ahead = (f64::INFINITY, 0.0, f64::INFINITY);
+        let mut min_gap = f64::INFINITY;
         for i in 0..n {
             let (p, v) = (hdv_p[i], hdv_v[i]);
-            let (leader_p, leader_v) = if i == behind_cav { (cav.p, cav.v) } else { leader };
-            leader = (p, v);
+            let (leader_p, leader_v, leader_new_p) = if i == behind_cav {
+                (cav.p, cav.v, cav_new_p)
+            } else {
+                ahead
+            };
             // Fixed draws per vehicle and step: the noise does not depend on the policy.
             let (z, switch) = rng.normal_and_uniform();
             let dp = cav_on_ramp.then_some(p - cav.p);
@@ -583,10 +609,11 @@ impl World {
                     (p, p_new),
                 );
             }
-            overlap |= (ahead_new_p - p_new < len) & (i != behind_cav);
-            ahead_new_p = p_new;
+            let gap = leader_new_p - p_new;
+            min_gap = if gap < min_gap { gap } else { min_gap };
+            ahead = (p, v, p_new);
         }
-        overlap
+        min_gap
     }
 
     fn first_highway_overlap(&self, time: f64) -> Option<Collision> {
