@@ -341,7 +341,9 @@ impl World {
     }
 
     pub fn time(&self) -> f64 {
-        self.step as f64 * self.cfg.dt
+        // Through i64: the signed conversion is one instruction, the unsigned one six; a step
+        // count never reaches 2^63.
+        self.step as i64 as f64 * self.cfg.dt
     }
 
     pub fn cav(&self) -> CavState {
