@@ -166,17 +166,19 @@ pub enum DriverMode {
 }
 
 impl DriverMode {
-    /// One transition of the chain, drawn from `u ~ U[0,1)`.
-    #[inline]
-    pub fn next(self, cfg: &ScenarioConfig, u: f64) -> Self {
-        let (p_switch, other) = match self {
-            DriverMode::Attentive => (cfg.p_become_inattentive, DriverMode::Inattentive),
-            DriverMode::Inattentive => (cfg.p_become_attentive, DriverMode::Attentive),
-        };
-        if u < p_switch {
-            other
-        } else {
-            self
+    /// The probability per step of leaving this mode.
+    pub fn switch_probability(self, cfg: &ScenarioConfig) -> f64 {
+        match self {
+            DriverMode::Attentive => cfg.p_become_inattentive,
+            DriverMode::Inattentive => cfg.p_become_attentive,
+        }
+    }
+
+    /// The other mode.
+    pub fn other(self) -> Self {
+        match self {
+            DriverMode::Attentive => DriverMode::Inattentive,
+            DriverMode::Inattentive => DriverMode::Attentive,
         }
     }
 
@@ -272,11 +274,11 @@ mod tests {
     }
 
     #[test]
-    fn mode_chain_switches_with_its_probabilities() {
+    fn modes_know_their_switch_probability_and_the_other_mode() {
         let cfg = ScenarioConfig::default();
-        assert_eq!(DriverMode::Attentive.next(&cfg, 0.0), DriverMode::Inattentive);
-        assert_eq!(DriverMode::Attentive.next(&cfg, 0.5), DriverMode::Attentive);
-        assert_eq!(DriverMode::Inattentive.next(&cfg, 0.01), DriverMode::Attentive);
-        assert_eq!(DriverMode::Inattentive.next(&cfg, 0.9), DriverMode::Inattentive);
+        assert_eq!(DriverMode::Attentive.switch_probability(&cfg), 0.01);
+        assert_eq!(DriverMode::Inattentive.switch_probability(&cfg), 0.05);
+        assert_eq!(DriverMode::Attentive.other(), DriverMode::Inattentive);
+        assert_eq!(DriverMode::Inattentive.other(), DriverMode::Attentive);
     }
 }

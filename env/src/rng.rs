@@ -83,17 +83,31 @@ impl EpisodeRng {
         self.ziggurat(bits, (bits >> 11) as f64 * TWO_POW_M53)
     }
 
-    /// A standard normal and an independent uniform on `[0, 1)`, from one 64-bit draw in about
-    /// 99% of calls (the simulator's per-vehicle noise): the normal takes bits 0-39 (layer, sign
-    /// and a 32-bit position), the uniform the top 24 bits, a resolution of 6e-8, fine for the
-    /// per-step switching probabilities it is compared with.
+    /// A standard normal from one 32-bit draw in about 99% of calls (the simulator's impulse,
+    /// one per vehicle and step): layer from bits 0-6, sign from bit 7 and a 24-bit position,
+    /// so the values inside a layer are spaced `2^-24` of its width (below `3e-7`), far below
+    /// anything the dynamics can feel; the tail and the wedges are exact as in [`Self::normal`].
     #[inline]
-    pub fn normal_and_uniform(&mut self) -> (f64, f64) {
-        let bits = self.inner.next_u64();
-        let uniform = (bits >> 40) as f64 * (1.0 / (1u64 << 24) as f64);
-        let position = ((bits >> 8) & 0xffff_ffff) as f64 * (1.0 / (1u64 << 32) as f64);
-        let normal = self.ziggurat(bits, position);
-        (normal, uniform)
+    pub fn normal_from_u32(&mut self) -> f64 {
+        let bits = u64::from(self.inner.next_u32());
+        self.ziggurat(bits, (bits >> 8) as f64 * (1.0 / (1u64 << 24) as f64))
+    }
+
+    /// The number of failures before the first success in Bernoulli(`p`) trials (geometric on
+    /// `0, 1, 2, ...`, mean `(1 - p) / p`), by inversion; `u32::MAX` when `p = 0` (never).
+    /// A two-state chain that switches with probability `p` per step stays this many steps
+    /// before its next switch, so drawing it once per switch replaces a uniform per step.
+    pub fn failures_before_success(&mut self, p: f64) -> u32 {
+        if p <= 0.0 {
+            return u32::MAX;
+        }
+        if p >= 1.0 {
+            return 0;
+        }
+        // ln(1 - U) over ln(1 - p), U on [0, 1): P(K >= k) = (1 - p)^k exactly.
+        let k = (1.0 - self.uniform()).ln() / (1.0 - p).ln();
+        // `as` saturates, so a huge k becomes u32::MAX (never within any run).
+        k.floor() as u32
     }
 
     /// The ziggurat step for the layer in bits 0-6 of `bits`, the sign in bit 7 and the uniform
@@ -216,7 +230,7 @@ mod tests {
                 if k % 2 == 0 {
                     rng.normal()
                 } else {
-                    rng.normal_and_uniform().0
+                    rng.normal_from_u32()
                 }
             })
             .collect();
@@ -237,29 +251,48 @@ mod tests {
     }
 
     #[test]
-    fn the_uniform_beside_a_normal_is_uniform_and_independent() {
+    fn the_32_bit_normal_has_unit_moments_and_uncorrelated_draws() {
         let mut rng = EpisodeRng::new(11, DYNAMICS_STREAM);
         let n = 400_000;
-        let draws: Vec<(f64, f64)> = (0..n).map(|_| rng.normal_and_uniform()).collect();
-        let second: Vec<f64> = (0..n).map(|_| rng.normal_and_uniform().0).collect();
+        let draws: Vec<f64> = (0..n).map(|_| rng.normal_from_u32()).collect();
         let nf = n as f64;
-        for p in [0.01, 0.05, 0.5, 0.9] {
-            let frac = draws.iter().filter(|d| d.1 < p).count() as f64 / nf;
-            let se = (p * (1.0 - p) / nf).sqrt();
-            assert!((frac - p).abs() < 5.0 * se, "P(U < {p}) = {frac}");
+        let mean = draws.iter().sum::<f64>() / nf;
+        let var = draws.iter().map(|z| z * z).sum::<f64>() / nf;
+        let kurt = draws.iter().map(|z| z.powi(4)).sum::<f64>() / nf;
+        assert!(mean.abs() < 0.008, "mean {mean}");
+        assert!((var - 1.0).abs() < 0.015, "variance {var}");
+        assert!((kurt - 3.0).abs() < 0.08, "kurtosis {kurt}");
+        let lag = draws.windows(2).map(|w| w[0] * w[1]).sum::<f64>() / nf;
+        assert!(lag.abs() < 0.008, "lag correlation {lag}");
+    }
+
+    /// P(K = 0) = p, P(K >= k) = (1 - p)^k and the mean (1 - p) / p, within 5 standard errors.
+    #[test]
+    fn failures_before_success_is_geometric() {
+        let mut rng = EpisodeRng::new(13, DYNAMICS_STREAM);
+        for p in [0.01, 0.05, 0.5] {
+            let n = 200_000;
+            let draws: Vec<u32> = (0..n).map(|_| rng.failures_before_success(p)).collect();
+            let nf = n as f64;
+            for k in [0u32, 1, 10, 50] {
+                let expected = (1.0 - p).powi(k as i32);
+                let frac = draws.iter().filter(|&&d| d >= k).count() as f64 / nf;
+                let se = (expected * (1.0 - expected) / nf).sqrt().max(1e-9);
+                assert!(
+                    (frac - expected).abs() < 5.0 * se,
+                    "p {p}: P(K >= {k}) = {frac}, expected {expected}"
+                );
+            }
+            let mean = draws.iter().map(|&d| d as f64).sum::<f64>() / nf;
+            let expected = (1.0 - p) / p;
+            let se = ((1.0 - p) / (p * p) / nf).sqrt();
+            assert!(
+                (mean - expected).abs() < 5.0 * se,
+                "p {p}: mean {mean}, expected {expected}"
+            );
         }
-        // Independent of the normal drawn with it: P(U < 0.05 | |Z| > 1) and the correlation.
-        let tails: Vec<&(f64, f64)> = draws.iter().filter(|d| d.0.abs() > 1.0).collect();
-        let frac = tails.iter().filter(|d| d.1 < 0.05).count() as f64 / tails.len() as f64;
-        assert!(
-            (frac - 0.05).abs() < 5.0 * (0.05 * 0.95 / tails.len() as f64).sqrt(),
-            "{frac}"
-        );
-        let corr = draws.iter().map(|d| d.0 * (d.1 - 0.5)).sum::<f64>() / nf / (1.0f64 / 12.0).sqrt();
-        assert!(corr.abs() < 0.01, "correlation {corr}");
-        // And the normals of consecutive draws are uncorrelated.
-        let lag = draws.iter().zip(&second).map(|(a, b)| a.0 * b).sum::<f64>() / nf;
-        assert!(lag.abs() < 0.01, "lag correlation {lag}");
+        assert_eq!(rng.failures_before_success(0.0), u32::MAX);
+        assert_eq!(rng.failures_before_success(1.0), 0);
     }
 
     #[test]

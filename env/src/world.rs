@@ -159,6 +159,9 @@ struct HdvDriver {
     constants: DriverConstants,
     /// Hidden mode.
     mode: DriverMode,
+    /// Steps the mode stays as it is before it switches (drawn at each switch: the per-step
+    /// Markov chain of paper eq. (4) with its geometric sojourns drawn whole).
+    steps_to_switch: u32,
     /// Position of the next candidate it has not reached (infinite once past them all): one
     /// comparison per step.
     next_crossing: f64,
@@ -289,6 +292,7 @@ impl World {
             self.drivers.push(HdvDriver {
                 constants: params.constants(),
                 mode,
+                steps_to_switch: 0,           // drawn from the dynamics stream below
                 next_crossing: f64::INFINITY, // set with the candidates below
                 accel: 0.0,
             });
@@ -304,6 +308,14 @@ impl World {
         }
         self.reset_candidate_bookkeeping();
         self.rng = EpisodeRng::new(seed, DYNAMICS_STREAM);
+        self.draw_sojourns();
+    }
+
+    /// Draws every driver's steps until its mode switches, for the mode it is in now.
+    fn draw_sojourns(&mut self) {
+        for d in &mut self.drivers {
+            d.steps_to_switch = self.rng.failures_before_success(d.mode.switch_probability(&self.cfg));
+        }
     }
 
     /// Index of the first candidate ahead of position `p`.
@@ -589,14 +601,19 @@ impl World {
             } else {
                 ahead
             };
-            // Fixed draws per vehicle and step: the noise does not depend on the policy.
-            let (z, switch) = rng.normal_and_uniform();
+            // One draw per vehicle and step (and one per mode switch, which does not depend on
+            // the traffic): every policy sees the same noise.
+            let z = rng.normal_from_u32();
             let dp = cav_on_ramp.then_some(p - cav.p);
             let d = &mut drivers[i];
             let a = hdv_acceleration(cfg, &d.constants, d.mode, v, leader_p - p - len, v - leader_v, dp, z);
             let floor = -v * inv_dt; // speeds never become negative
             let a = if a < floor { floor } else { a };
-            d.mode = d.mode.next(cfg, switch);
+            if d.steps_to_switch == 0 {
+                switch_mode(cfg, d, rng);
+            } else {
+                d.steps_to_switch -= 1;
+            }
             let p_new = p + v * dt + a * dt2;
             let v_new = v + a * dt;
             hdv_p[i] = p_new;
@@ -682,6 +699,7 @@ impl World {
             d.constants = p.constants();
             d.mode = mode;
         }
+        self.draw_sojourns();
     }
 }
 
@@ -706,4 +724,15 @@ fn record_crossings(
         *next += 1;
     }
     f64::INFINITY
+}
+
+/// The driver's sojourn in its mode is over: it switches (unless the mode is absorbing, then
+/// the sojourn was `u32::MAX` steps and it stays) and draws the length of the next one.
+#[cold]
+#[inline(never)]
+fn switch_mode(cfg: &ScenarioConfig, driver: &mut HdvDriver, rng: &mut EpisodeRng) {
+    if driver.mode.switch_probability(cfg) > 0.0 {
+        driver.mode = driver.mode.other();
+    }
+    driver.steps_to_switch = rng.failures_before_success(driver.mode.switch_probability(cfg));
 }

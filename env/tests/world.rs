@@ -339,3 +339,41 @@ proptest! {
         }
     }
 }
+
+/// The hidden mode is the Markov chain of paper eq. (4): an attentive driver becomes
+/// inattentive with probability 0.01 per step and back with 0.05 (the defaults), whatever the
+/// traffic does. Counted over 40 episodes of 600 steps with 8 drivers, within 5 standard errors.
+#[test]
+fn hidden_modes_switch_with_the_configured_probabilities() {
+    let cfg = ScenarioConfig {
+        hdv_count_min: 8,
+        hdv_count_max: 8,
+        ..ScenarioConfig::default()
+    };
+    let mut w = World::new(cfg.clone()).unwrap();
+    // (steps spent in the mode, switches out of it) for attentive and inattentive.
+    let mut counts = [(0u64, 0u64); 2];
+    let index = |m: DriverMode| (m == DriverMode::Inattentive) as usize;
+    for seed in 0..40 {
+        w.reset(seed);
+        for _ in 0..600 {
+            let before: Vec<DriverMode> = (0..8).map(|n| w.driver_mode(n)).collect();
+            w.step(0.0, false);
+            for (n, &m) in before.iter().enumerate() {
+                counts[index(m)].0 += 1;
+                counts[index(m)].1 += (w.driver_mode(n) != m) as u64;
+            }
+        }
+    }
+    for ((steps, switches), p) in counts
+        .into_iter()
+        .zip([cfg.p_become_inattentive, cfg.p_become_attentive])
+    {
+        let rate = switches as f64 / steps as f64;
+        let se = (p * (1.0 - p) / steps as f64).sqrt();
+        assert!(
+            (rate - p).abs() < 5.0 * se,
+            "switch rate {rate} over {steps} steps, expected {p}"
+        );
+    }
+}
