@@ -221,6 +221,8 @@ impl MergeEnv {
         Ok(self.finish_step(events))
     }
 
+    // Always inlined (two callers): the step's reward, flags and observation in one frame.
+    #[inline(always)]
     fn finish_step(&mut self, events: StepEvents) -> StepOutcome {
         // First, so that nothing computed below has to be saved across it.
         self.write_observation();
@@ -276,7 +278,7 @@ impl MergeEnv {
         }
     }
 
-    #[inline]
+    #[inline(always)]
     fn write_observation(&mut self) {
         let traffic = self.world.traffic();
         let cav = traffic.cav;
