@@ -129,7 +129,7 @@ pub fn encode_accel(cfg: &ScenarioConfig, u: f64) -> f64 {
 pub struct MergeEnv {
     world: World,
     obs: Vec<f32>,
-    /// HDV rows of `obs` with presence 1 (the others are all zero).
+    /// HDV rows of `obs` with presence 1, the first ones (the others are all zero).
     rows_present: usize,
     done: bool,
     /// `1 / max |u|`, for the acceleration penalty.
@@ -291,15 +291,21 @@ impl MergeEnv {
         let (cav_row, hdv_rows) = self.obs.split_at_mut(OBS_FEATURES);
         cav_row.copy_from_slice(&[1.0, cav.p as f32, cav.v as f32, lane_of_cav]);
         let count = hi - lo;
-        let rows = hdv_rows[..count * OBS_FEATURES].chunks_exact_mut(OBS_FEATURES);
+        if count != self.rows_present {
+            // The present rows changed (a new episode, another platoon size): set the constant
+            // columns of every row, presence and lane 1 for an HDV row, all zero for an absent one.
+            for (j, row) in hdv_rows.chunks_exact_mut(OBS_FEATURES).enumerate() {
+                let flag = if j < count { 1.0 } else { 0.0 };
+                row.copy_from_slice(&[flag, 0.0, 0.0, flag]);
+            }
+            self.rows_present = count;
+        }
+        // In the present rows only position and speed change from step to step.
+        let rows = hdv_rows.chunks_exact_mut(OBS_FEATURES);
         for ((row, &p), &v) in rows.zip(&hdv_p[lo..hi]).zip(&hdv_v[lo..hi]) {
-            row.copy_from_slice(&[1.0, (p - cav.p) as f32, v as f32, 1.0]);
+            row[1] = (p - cav.p) as f32;
+            row[2] = v as f32;
         }
-        // Rows a larger window wrote before become absent: presence flag 0, all zero.
-        if count < self.rows_present {
-            hdv_rows[count * OBS_FEATURES..self.rows_present * OBS_FEATURES].fill(0.0);
-        }
-        self.rows_present = count;
     }
 }
 
