@@ -89,8 +89,19 @@ impl EpisodeRng {
     /// anything the dynamics can feel; the tail and the wedges are exact as in [`Self::normal`].
     #[inline]
     pub fn normal_from_u32(&mut self) -> f64 {
-        let bits = u64::from(self.inner.next_u32());
-        self.ziggurat(bits, (bits >> 8) as f64 * (1.0 / (1u64 << 24) as f64))
+        let bits = self.inner.next_u32();
+        let layer_and_sign = (bits & 0xff) as usize;
+        let layer = layer_and_sign & 0x7f;
+        let position = bits >> 8;
+        // Marsaglia and Tsang's integer test: the same acceptance as `position 2^-24 x[i] <
+        // x[i+1]` (the thresholds are found from that very expression), and the same value, as
+        // scaling by 2^-24 is exact.
+        if position < self.table.inside_u24[layer] {
+            return f64::from(position) * self.table.signed_width_u24[layer_and_sign];
+        }
+        let x = f64::from(position) * TWO_POW_M24 * self.table.x[layer];
+        let sign = u64::from(bits & 0x80) << 56;
+        f64::from_bits(self.ziggurat_edge(layer, x).to_bits() | sign)
     }
 
     /// The number of failures before the first success in Bernoulli(`p`) trials (geometric on
@@ -152,6 +163,7 @@ impl EpisodeRng {
 }
 
 const TWO_POW_M53: f64 = 1.0 / (1u64 << 53) as f64;
+const TWO_POW_M24: f64 = 1.0 / (1u64 << 24) as f64;
 
 /// Right edge of the base layer of the 128-layer ziggurat for the half-normal density.
 const ZIGGURAT_R: f64 = 3.442619855899;
@@ -164,6 +176,11 @@ struct Ziggurat {
     x: [f64; 129],
     /// Density `exp(-x²/2)` at the edges.
     f: [f64; 129],
+    /// For a 24-bit position `u` in layer `i`: `u < inside_u24[i]` exactly when
+    /// `u 2^-24 x[i] < x[i+1]` (inside the rectangle under the next layer).
+    inside_u24: [u32; 128],
+    /// `x[i] 2^-24` with the sign of bit 7: index `i | sign << 7`.
+    signed_width_u24: [f64; 256],
 }
 
 fn ziggurat() -> &'static Ziggurat {
@@ -182,7 +199,30 @@ fn ziggurat() -> &'static Ziggurat {
             f[i] = density(x[i]);
         }
         f[0] = density(ZIGGURAT_R).min(1.0);
-        Ziggurat { x, f }
+        let mut inside_u24 = [0u32; 128];
+        let mut signed_width_u24 = [0.0; 256];
+        for i in 0..128 {
+            // The smallest position outside the rectangle, by bisection on the float test itself.
+            let outside = |u: u32| f64::from(u) * TWO_POW_M24 * x[i] >= x[i + 1];
+            let (mut lo, mut hi) = (0u32, 1u32 << 24); // outside(hi) holds: hi 2^-24 = 1 >= x[i+1]/x[i]
+            while lo < hi {
+                let mid = lo + (hi - lo) / 2;
+                if outside(mid) {
+                    hi = mid;
+                } else {
+                    lo = mid + 1;
+                }
+            }
+            inside_u24[i] = lo;
+            signed_width_u24[i] = x[i] * TWO_POW_M24;
+            signed_width_u24[i | 0x80] = -x[i] * TWO_POW_M24;
+        }
+        Ziggurat {
+            x,
+            f,
+            inside_u24,
+            signed_width_u24,
+        }
     })
 }
 
@@ -248,6 +288,34 @@ mod tests {
         // The tail beyond R = 3.44 is reached: P(|Z| > R) = 5.8e-4, about 230 of 400,000.
         let tail = draws.iter().filter(|z| z.abs() > 3.442619855899).count();
         assert!((170..300).contains(&tail), "tail count {tail}");
+    }
+
+    /// The integer acceptance test and the signed widths give, bit for bit, what the float
+    /// ziggurat step gives for the same 32 bits.
+    #[test]
+    fn the_integer_ziggurat_test_is_the_float_one() {
+        let mut a = EpisodeRng::new(21, DYNAMICS_STREAM);
+        for _ in 0..200_000 {
+            // `b` reads the same 32 bits and then goes on like `a` (rejections draw more).
+            let mut b = a.clone();
+            let bits = u64::from(b.inner.next_u32());
+            let fast = a.normal_from_u32();
+            let slow = b.ziggurat(bits, (bits >> 8) as f64 * TWO_POW_M24);
+            assert_eq!(fast.to_bits(), slow.to_bits(), "bits {bits:#x}");
+        }
+        // Every threshold sits exactly at the float test's boundary.
+        let z = ziggurat();
+        for i in 0..128 {
+            let k = z.inside_u24[i];
+            assert!(
+                k == 0 || f64::from(k - 1) * TWO_POW_M24 * z.x[i] < z.x[i + 1],
+                "layer {i}"
+            );
+            assert!(
+                k == 1 << 24 || f64::from(k) * TWO_POW_M24 * z.x[i] >= z.x[i + 1],
+                "layer {i}"
+            );
+        }
     }
 
     #[test]
