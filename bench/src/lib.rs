@@ -6,6 +6,7 @@
 pub mod harness;
 pub mod plots;
 pub mod reproduce;
+pub mod speed;
 pub mod stats;
 
 pub use harness::*;

@@ -59,6 +59,21 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// The env step's speed beside highway-env's `merge-v0` measured in the same run: rounds
+    /// alternate our step loop (1 CAV + 5 HDVs, constant action, resets) and the Python peer,
+    /// and the medians are compared in simulated vehicle-seconds per second.
+    EnvSpeed {
+        #[arg(long, default_value_t = 5)]
+        rounds: usize,
+        /// Seconds per round.
+        #[arg(long, default_value_t = 3.0)]
+        seconds: f64,
+        /// A Python with highway-env installed; without it only our env is timed.
+        #[arg(long)]
+        python: Option<PathBuf>,
+        #[arg(long, default_value = "bench/peers/highway_env_merge.py")]
+        peer_script: PathBuf,
+    },
     /// The closed-loop sweep from a saved model and calibration.
     Sweep {
         #[arg(
@@ -128,6 +143,12 @@ fn run(cli: Cli) -> Result<(), String> {
             write_file(&plans, &rec.plans_to_csv().map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
             println!("{}", serde_json::to_string(&row).expect("serialises"));
         }
+        Command::EnvSpeed {
+            rounds,
+            seconds,
+            python,
+            peer_script,
+        } => env_speed(rounds.max(1), seconds, python.as_deref(), &peer_script)?,
         Command::Sweep {
             policies,
             eps,
@@ -144,6 +165,45 @@ fn run(cli: Cli) -> Result<(), String> {
             write_file(&out.join("summary.md"), summary_markdown(&summary).as_bytes()).map_err(|e| e.to_string())?;
             println!("{}", summary_markdown(&summary));
         }
+    }
+    Ok(())
+}
+
+fn env_speed(
+    rounds: usize,
+    seconds: f64,
+    python: Option<&std::path::Path>,
+    script: &std::path::Path,
+) -> Result<(), String> {
+    use confmerge_bench::speed::{env_round, median, peer_round, speed_scenario};
+    let mut env = confmerge_env::MergeEnv::new(speed_scenario()).map_err(|e| e.to_string())?;
+    let mut seed = 0;
+    let (mut ours, mut theirs) = (Vec::new(), Vec::new());
+    for round in 1..=rounds {
+        let r = env_round(&mut env, &mut seed, seconds);
+        print!(
+            "round {round}: confmerge {:.0} steps/s, {:.0} vehicle-s/s",
+            r.steps_per_s, r.vehicle_s_per_s
+        );
+        ours.push(r.vehicle_s_per_s);
+        if let Some(python) = python {
+            let p = peer_round(python, script, seconds)?;
+            print!(
+                "; highway-env {:.1} steps/s, {:.1} vehicle-s/s",
+                p.steps_per_s, p.vehicle_s_per_s
+            );
+            theirs.push(p.vehicle_s_per_s);
+        }
+        println!();
+    }
+    let ours = median(&ours);
+    println!("median confmerge: {ours:.0} simulated vehicle-seconds/s (1 CAV + 5 HDVs, one thread)");
+    if !theirs.is_empty() {
+        let theirs = median(&theirs);
+        println!(
+            "median highway-env merge-v0: {theirs:.1} vehicle-seconds/s; ratio {:.0}x",
+            ours / theirs
+        );
     }
     Ok(())
 }

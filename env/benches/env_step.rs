@@ -6,19 +6,12 @@ use confmerge_env::{MergeEnv, ScenarioConfig};
 use criterion::{black_box, criterion_group, criterion_main, Criterion, Throughput};
 
 const STEPS: u64 = 1000;
+/// Accelerate gently, never request the merge: every episode ends in a failed merge and a reset.
+const ACTION: [f64; 2] = [0.3, -1.0];
 
-/// Steps with a constant action; resets when an episode ends. Returns vehicle-steps done.
 fn run(env: &mut MergeEnv, seed: &mut u64, steps: u64) -> u64 {
-    let mut vehicle_steps = 0;
-    for _ in 0..steps {
-        let out = env.step(black_box(&[0.3, -1.0])).expect("valid action");
-        vehicle_steps += 1 + env.world().num_hdvs() as u64;
-        if out.terminated || out.truncated {
-            *seed += 1;
-            env.reset(*seed);
-        }
-    }
-    vehicle_steps
+    env.run_constant_action(black_box(&ACTION), seed, steps)
+        .expect("valid action")
 }
 
 fn bench(c: &mut Criterion) {
@@ -31,7 +24,6 @@ fn bench(c: &mut Criterion) {
     let dt = cfg.dt;
     let mut env = MergeEnv::new(cfg).unwrap();
     let mut seed = 0;
-    env.reset(seed);
     let mut g = c.benchmark_group("env");
     g.throughput(Throughput::Elements(STEPS));
     g.bench_function("step_x1000_constant_action_with_resets", |b| {

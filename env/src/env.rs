@@ -208,6 +208,25 @@ impl MergeEnv {
         Ok(self.finish_step(events))
     }
 
+    /// Throughput probe (the benchmarks' loop): `steps` steps with the constant `action`,
+    /// resetting with `*seed + 1` whenever an episode ends. Returns the vehicle-steps simulated
+    /// (each step moves the CAV and every HDV by `dt`).
+    pub fn run_constant_action(&mut self, action: &[f64], seed: &mut u64, steps: u64) -> Result<u64, ActionError> {
+        if self.done {
+            self.reset(*seed);
+        }
+        let mut vehicle_steps = 0;
+        for _ in 0..steps {
+            let out = self.step(action)?;
+            vehicle_steps += 1 + self.world.num_hdvs() as u64;
+            if out.terminated || out.truncated {
+                *seed += 1;
+                self.reset(*seed);
+            }
+        }
+        Ok(vehicle_steps)
+    }
+
     /// Steps with an already decoded command (for built-in policies, which need no clipping
     /// of the `[-1, 1]` encoding). The state must not be done.
     pub fn step_command(&mut self, u_cmd: f64, merge: bool) -> Result<StepOutcome, ActionError> {
