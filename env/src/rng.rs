@@ -3,9 +3,10 @@
 //! Every episode owns its generators, derived from one `u64` seed, so an episode is a pure
 //! function of `(config, seed, actions)` and results do not depend on the thread that ran it.
 //! The scenario (initial conditions, driver parameters) and the dynamics (impulses, mode
-//! switches) draw from two separate ChaCha8 streams of the same seed; the dynamics draw a fixed
-//! number of numbers per vehicle and step, so every policy evaluated on a seed faces the same
-//! noise realisation (common random numbers).
+//! switches) draw from two separate ChaCha8 streams of the same seed. The dynamics draw one
+//! number per vehicle and step for the impulse and one per switch of a driver's hidden mode,
+//! whose chain does not depend on the traffic, so every policy evaluated on a seed faces the
+//! same noise realisation (common random numbers).
 
 use rand_chacha::rand_core::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
