@@ -171,6 +171,27 @@ pub(crate) mod simd {
         }
     }
 
+    /// `f` on every lane: the portable implementation's one loop. (A closure is fine here; it is
+    /// only the AVX path that must avoid them, as they keep the intrinsics from inlining.)
+    #[inline(always)]
+    fn each<R: Real>(a: Lanes<R>, f: impl Fn(R) -> R) -> Lanes<R> {
+        let mut out = a;
+        for k in 0..BLOCK {
+            out[k] = f(a[k]);
+        }
+        out
+    }
+
+    /// `f` on every pair of lanes.
+    #[inline(always)]
+    fn each_pair<R: Real>(a: Lanes<R>, b: Lanes<R>, f: impl Fn(R, R) -> R) -> Lanes<R> {
+        let mut out = a;
+        for k in 0..BLOCK {
+            out[k] = f(a[k], b[k]);
+        }
+        out
+    }
+
     impl<R: Real> Simd<R> for Lanes<R> {
         #[inline(always)]
         fn splat(v: R) -> Self {
@@ -186,67 +207,35 @@ pub(crate) mod simd {
         }
         #[inline(always)]
         fn add(self, o: Self) -> Self {
-            let mut out = self;
-            for k in 0..BLOCK {
-                out[k] = self[k] + o[k];
-            }
-            out
+            each_pair(self, o, |x, y| x + y)
         }
         #[inline(always)]
         fn sub(self, o: Self) -> Self {
-            let mut out = self;
-            for k in 0..BLOCK {
-                out[k] = self[k] - o[k];
-            }
-            out
+            each_pair(self, o, |x, y| x - y)
         }
         #[inline(always)]
         fn mul(self, o: Self) -> Self {
-            let mut out = self;
-            for k in 0..BLOCK {
-                out[k] = self[k] * o[k];
-            }
-            out
+            each_pair(self, o, |x, y| x * y)
         }
         #[inline(always)]
         fn div(self, o: Self) -> Self {
-            let mut out = self;
-            for k in 0..BLOCK {
-                out[k] = self[k] / o[k];
-            }
-            out
+            each_pair(self, o, |x, y| x / y)
         }
         #[inline(always)]
         fn relu(self) -> Self {
-            let mut out = self;
-            for k in 0..BLOCK {
-                out[k] = self[k].relu();
-            }
-            out
+            each(self, R::relu)
         }
         #[inline(always)]
         fn where_positive(self, a: Self) -> Self {
-            let mut out = self;
-            for k in 0..BLOCK {
-                out[k] = if a[k] > R::ZERO { self[k] } else { R::ZERO };
-            }
-            out
+            each_pair(self, a, |x, a| if a > R::ZERO { x } else { R::ZERO })
         }
         #[inline(always)]
         fn sigmoid(self) -> Self {
-            let mut out = self;
-            for k in 0..BLOCK {
-                out[k] = self[k].sigmoid();
-            }
-            out
+            each(self, R::sigmoid)
         }
         #[inline(always)]
         fn tanh(self) -> Self {
-            let mut out = self;
-            for k in 0..BLOCK {
-                out[k] = self[k].tanh();
-            }
-            out
+            each(self, R::tanh)
         }
         #[inline(always)]
         fn is_zero(self) -> bool {
