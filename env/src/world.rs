@@ -420,24 +420,24 @@ impl World {
 
     /// The acceleration the CAV would really get for command `u_cmd`: clipped to eq. (2) and so
     /// that the speed stays within eq. (3) at the end of the step. (Should `v` lie outside eq. (3),
-    /// the bound towards the admissible speeds wins.)
+    /// eq. (2) still holds and the speed heads back as fast as it allows.)
     #[inline]
     pub fn admissible_cav_accel(&self, v: f64, u_cmd: f64) -> f64 {
         let cfg = &self.cfg;
-        let lowest = (cfg.cav_v_min - v) * self.inv_dt;
-        let lowest = if lowest > cfg.cav_u_min { lowest } else { cfg.cav_u_min };
-        let highest = (cfg.cav_v_max - v) * self.inv_dt;
-        let highest = if highest < cfg.cav_u_max {
-            highest
-        } else {
-            cfg.cav_u_max
+        // Plain comparisons: `clamp`'s NaN handling and bounds assertion cost in the hot path.
+        let within = |x: f64, lo: f64, hi: f64| {
+            let x = if x > lo { x } else { lo };
+            if x < hi {
+                x
+            } else {
+                hi
+            }
         };
-        let u = if u_cmd > lowest { u_cmd } else { lowest };
-        if u < highest {
-            u
-        } else {
-            highest
-        }
+        // Eq. (3) at the end of the step as acceleration bounds inside eq. (2); monotone in the
+        // speed limit, so `lowest <= highest` always.
+        let lowest = within((cfg.cav_v_min - v) * self.inv_dt, cfg.cav_u_min, cfg.cav_u_max);
+        let highest = within((cfg.cav_v_max - v) * self.inv_dt, cfg.cav_u_min, cfg.cav_u_max);
+        within(u_cmd, lowest, highest)
     }
 
     /// Advances the world by one step `dt`. `u_cmd` is the CAV's acceleration command (used

@@ -377,3 +377,29 @@ fn hidden_modes_switch_with_the_configured_probabilities() {
         );
     }
 }
+
+/// Eq. (2) holds for every command and speed, even a speed outside eq. (3) (set by hand), and
+/// within eq. (3) the speed stays there after the step.
+#[test]
+fn cav_acceleration_respects_both_limits_from_any_speed() {
+    let cfg = ScenarioConfig::default();
+    let w = World::new(cfg.clone()).unwrap();
+    for v in [0.0, 2.0, cfg.cav_v_min, 20.0, cfg.cav_v_max, 40.0, 80.0] {
+        for u_cmd in [-100.0, cfg.cav_u_min, -1.0, 0.0, 1.0, cfg.cav_u_max, 100.0] {
+            let u = w.admissible_cav_accel(v, u_cmd);
+            assert!(
+                (cfg.cav_u_min..=cfg.cav_u_max).contains(&u),
+                "v {v}, command {u_cmd}: {u}"
+            );
+            let v_next = v + u * cfg.dt;
+            if (cfg.cav_v_min..=cfg.cav_v_max).contains(&v) {
+                assert!(
+                    v_next >= cfg.cav_v_min - 1e-9 && v_next <= cfg.cav_v_max + 1e-9,
+                    "v {v} -> {v_next}"
+                );
+            } else {
+                assert!((v_next - v) * (20.0 - v) >= 0.0, "v {v} heads back: {v_next}");
+            }
+        }
+    }
+}
