@@ -175,8 +175,9 @@ fn env_speed(
     python: Option<&std::path::Path>,
     script: &std::path::Path,
 ) -> Result<(), String> {
-    use confmerge_bench::speed::{env_round, median, peer_round, speed_scenario};
-    let mut env = confmerge_env::MergeEnv::new(speed_scenario()).map_err(|e| e.to_string())?;
+    use confmerge_bench::speed::{env_round, peer_round};
+    use confmerge_bench::stats::median;
+    let mut env = confmerge_env::MergeEnv::new(confmerge_env::bench_scenario()).map_err(|e| e.to_string())?;
     let mut seed = 0;
     let (mut ours, mut theirs) = (Vec::new(), Vec::new());
     for round in 1..=rounds {

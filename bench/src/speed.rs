@@ -6,7 +6,7 @@ use std::path::Path;
 use std::process::Command;
 use std::time::Instant;
 
-use confmerge_env::{MergeEnv, ScenarioConfig};
+use confmerge_env::{MergeEnv, BENCH_ACTION};
 
 /// Throughput of one timed round.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -14,15 +14,6 @@ pub struct SpeedRound {
     pub steps_per_s: f64,
     /// Simulated vehicle-seconds per second: every vehicle moved `dt` per step.
     pub vehicle_s_per_s: f64,
-}
-
-/// The benchmark's scenario: 1 CAV + 5 HDVs (a fixed size, so the unit is exact).
-pub fn speed_scenario() -> ScenarioConfig {
-    ScenarioConfig {
-        hdv_count_min: 5,
-        hdv_count_max: 5,
-        ..ScenarioConfig::default()
-    }
 }
 
 /// Our env for about `seconds`: constant action, resets when an episode ends (the loop of
@@ -33,7 +24,7 @@ pub fn env_round(env: &mut MergeEnv, seed: &mut u64, seconds: f64) -> SpeedRound
     let start = Instant::now();
     while start.elapsed().as_secs_f64() < seconds {
         vehicle_steps += env
-            .run_constant_action(std::hint::black_box(&[0.3, -1.0]), seed, 1000)
+            .run_constant_action(std::hint::black_box(&BENCH_ACTION), seed, 1000)
             .expect("a valid constant action");
         steps += 1000;
     }
@@ -71,31 +62,13 @@ pub fn peer_round(python: &Path, script: &Path, seconds: f64) -> Result<SpeedRou
     }
 }
 
-/// The median of a non-empty list.
-pub fn median(values: &[f64]) -> f64 {
-    let mut v = values.to_vec();
-    v.sort_by(f64::total_cmp);
-    let m = v.len() / 2;
-    if v.len() % 2 == 1 {
-        v[m]
-    } else {
-        0.5 * (v[m - 1] + v[m])
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
-    fn median_of_odd_and_even_lists() {
-        assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
-        assert_eq!(median(&[4.0, 1.0, 3.0, 2.0]), 2.5);
-    }
-
-    #[test]
     fn a_round_of_our_env_counts_six_vehicles_per_step() {
-        let mut env = MergeEnv::new(speed_scenario()).unwrap();
+        let mut env = MergeEnv::new(confmerge_env::bench_scenario()).unwrap();
         let mut seed = 0;
         let r = env_round(&mut env, &mut seed, 0.05);
         assert!(r.steps_per_s > 0.0);

@@ -1,6 +1,18 @@
-//! Interval estimates.
+//! Interval estimates and the median.
 
 use confmerge_env::EpisodeRng;
+
+/// The median of a non-empty list (the mean of the middle two for an even length).
+pub fn median(values: &[f64]) -> f64 {
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    let m = v.len() / 2;
+    if v.len() % 2 == 1 {
+        v[m]
+    } else {
+        0.5 * (v[m - 1] + v[m])
+    }
+}
 
 /// Wilson score interval at 95% for `k` successes in `n` trials.
 pub fn wilson(k: usize, n: usize) -> (f64, f64) {
@@ -36,6 +48,12 @@ pub fn bootstrap_mean(values: &[f64], seed: u64) -> (f64, f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn median_of_odd_and_even_lists() {
+        assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&[4.0, 1.0, 3.0, 2.0]), 2.5);
+    }
 
     #[test]
     fn wilson_known_value() {

@@ -2,25 +2,19 @@
 //! (one step of `dt` seconds with `n` vehicles simulates `n dt` vehicle-seconds), the unit in
 //! which DESIGN.md §7 quotes highway-env (about 275 vehicle-s/s) and EnvPool (about 34,000).
 
-use confmerge_env::{MergeEnv, ScenarioConfig};
+use confmerge_env::{bench_scenario, MergeEnv, BENCH_ACTION};
 use criterion::{black_box, criterion_group, criterion_main, Criterion, Throughput};
 
 const STEPS: u64 = 1000;
-/// Accelerate gently, never request the merge: every episode ends in a failed merge and a reset.
-const ACTION: [f64; 2] = [0.3, -1.0];
 
 fn run(env: &mut MergeEnv, seed: &mut u64, steps: u64) -> u64 {
-    env.run_constant_action(black_box(&ACTION), seed, steps)
+    env.run_constant_action(black_box(&BENCH_ACTION), seed, steps)
         .expect("valid action")
 }
 
 fn bench(c: &mut Criterion) {
-    // Fix the platoon size so the throughput unit is exact: 1 CAV + 5 HDVs = 6 vehicles.
-    let cfg = ScenarioConfig {
-        hdv_count_min: 5,
-        hdv_count_max: 5,
-        ..ScenarioConfig::default()
-    };
+    // 1 CAV + 5 HDVs = 6 vehicles, so the throughput unit is exact.
+    let cfg = bench_scenario();
     let dt = cfg.dt;
     let mut env = MergeEnv::new(cfg).unwrap();
     let mut seed = 0;

@@ -13,6 +13,20 @@ pub const OBS_BOUND: f64 = 1e5;
 /// Components of the action: acceleration command and merge request.
 pub const ACTION_DIM: usize = 2;
 
+/// The throughput benchmarks' action (criterion's `env_step` and `confmerge env-speed`): accelerate
+/// gently, never request the merge, so every episode ends in a failed merge and a reset.
+pub const BENCH_ACTION: [f64; ACTION_DIM] = [0.3, -1.0];
+
+/// The throughput benchmarks' scenario: the defaults with exactly 5 HDVs, so that a step is
+/// exactly 6 vehicles times `dt` simulated (the unit of DESIGN.md §7).
+pub fn bench_scenario() -> ScenarioConfig {
+    ScenarioConfig {
+        hdv_count_min: 5,
+        hdv_count_max: 5,
+        ..ScenarioConfig::default()
+    }
+}
+
 /// Reward terms (see the environment's doc).
 pub const REWARD_TIME_PER_SECOND: f64 = -0.1;
 pub const REWARD_ACCEL_PER_SECOND: f64 = -0.05;

@@ -19,7 +19,10 @@ pub mod world;
 
 pub use config::{ScenarioConfig, MAX_CANDIDATES, MAX_HDVS};
 pub use driver::{DriverMode, DriverParams};
-pub use env::{decode_action, encode_accel, BoxSpace, Info, MergeEnv, StepOutcome, ACTION_DIM, OBS_FEATURES};
+pub use env::{
+    bench_scenario, decode_action, encode_accel, BoxSpace, Info, MergeEnv, StepOutcome, ACTION_DIM, BENCH_ACTION,
+    OBS_FEATURES,
+};
 pub use error::{ActionError, ConfigError, EnvError};
 pub use io::{fnv1a_hex, write_atomic};
 pub use record::{PlanEvent, RecordRow, Recording};
