@@ -109,18 +109,92 @@ pub fn normal_quantile(p: f64) -> f64 {
 }
 
 /// Sorted nonconformity scores `|tau - mu|` per cell `(t, l)` of the calibration data.
+///
+/// Cell `(t, l)` holds the calibration HDVs that are observed at step `t` and have not yet
+/// reached candidate `l`: conditioning on that event, which each trajectory's own data decide
+/// in the same way for every trajectory, keeps calibration and test HDVs exchangeable among
+/// those it selects, so the split-conformal guarantee holds per cell. Late cells hold few such
+/// HDVs (`K_t^l` falls as HDVs pass the candidate); [`CalibrationTable::pool_min`] pools them.
 #[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct CalibrationTable {
     pub steps: usize,
     pub num_candidates: usize,
+    /// `K_t^l` of cell `t * L + l`: how many scores it holds (written out for readers; equal
+    /// to the length of its score list).
+    pub counts: Vec<usize>,
+    /// Pooling threshold `K_min` (0: no pooling). A late cell with fewer than `K_min` scores
+    /// is calibrated on the pool of steps `[t0, t]`, `t0` the last step of its candidate with
+    /// at least `K_min` scores: per HDV observed and not yet arrived at `t0`, the largest score
+    /// over its steps in the pool. A test HDV's score at `t` is at most its own largest score
+    /// over the pool, so the bound covers it whenever the pooled bound covers that maximum,
+    /// which the conformal guarantee gives for the HDVs not yet arrived at `t0`.
+    pub pool_min: usize,
+    /// First step `t0` of each cell's pool (`t` itself for a cell that is not pooled).
+    pub pooled_from: Vec<usize>,
     /// Ascending scores of cell `t * L + l`.
     pub scores: Vec<Vec<f64>>,
+}
+
+/// The score lists of every cell `t * L + l` from per-trajectory scores (`NaN` where masked),
+/// late cells pooled as [`CalibrationTable::pool_min`] describes (`pool_min = 0`: none).
+/// Returns the (unsorted) lists and each cell's first pooled step.
+pub fn cell_scores(
+    trajectories: &[&[f64]],
+    steps: usize,
+    l_count: usize,
+    pool_min: usize,
+) -> (Vec<Vec<f64>>, Vec<usize>) {
+    let mut cells = vec![Vec::new(); steps * l_count];
+    for traj in trajectories {
+        for (cell, &r) in traj.iter().enumerate() {
+            if !r.is_nan() {
+                cells[cell].push(r);
+            }
+        }
+    }
+    let mut pooled_from: Vec<usize> = (0..steps * l_count).map(|cell| cell / l_count.max(1)).collect();
+    if pool_min == 0 {
+        return (cells, pooled_from);
+    }
+    for l in 0..l_count {
+        // K_t^l never grows with t (an arrival stays masked), so the pooled cells are a tail.
+        let Some(t0) = (0..steps).rev().find(|&t| cells[t * l_count + l].len() >= pool_min) else {
+            continue;
+        };
+        for t in t0 + 1..steps {
+            cells[t * l_count + l].clear();
+            pooled_from[t * l_count + l] = t0;
+        }
+        for traj in trajectories {
+            let score = |t: usize| traj.get(t * l_count + l).copied().filter(|r| !r.is_nan());
+            let Some(mut running) = score(t0) else {
+                continue;
+            };
+            for t in t0 + 1..steps {
+                if let Some(r) = score(t) {
+                    running = running.max(r);
+                }
+                cells[t * l_count + l].push(running);
+            }
+        }
+    }
+    (cells, pooled_from)
 }
 
 impl CalibrationTable {
     /// Scores of `predictions` (time to arrival, `steps x L` per trajectory) against the data's
     /// targets; masked targets are left out, so cell `(t, l)` holds `K_t^l` scores.
     pub fn from_predictions(data: &Dataset, predictions: &[Vec<f32>]) -> Result<Self, BoundError> {
+        Self::from_predictions_pooled(data, predictions, 0)
+    }
+
+    /// [`CalibrationTable::from_predictions`] with late cells pooled until they hold at least
+    /// `pool_min` scores (0: no pooling).
+    pub fn from_predictions_pooled(
+        data: &Dataset,
+        predictions: &[Vec<f32>],
+        pool_min: usize,
+    ) -> Result<Self, BoundError> {
         if predictions.len() != data.len() {
             return Err(BoundError::Shape(format!(
                 "{} predictions for {} trajectories",
@@ -128,9 +202,6 @@ impl CalibrationTable {
                 data.len()
             )));
         }
-        let l_count = data.num_candidates();
-        let steps = data.max_steps();
-        let mut scores = vec![Vec::new(); steps * l_count];
         for (traj, pred) in data.trajectories.iter().zip(predictions) {
             if pred.len() != traj.targets.len() {
                 return Err(BoundError::Shape(format!(
@@ -139,18 +210,21 @@ impl CalibrationTable {
                     traj.targets.len()
                 )));
             }
-            for (cell, (&y, &mu)) in traj.targets.iter().zip(pred).enumerate() {
-                if !y.is_nan() {
-                    scores[cell].push((y - mu).abs() as f64);
-                }
-            }
         }
+        let l_count = data.num_candidates();
+        let steps = data.max_steps();
+        let per_trajectory = nonconformity_scores(data, predictions);
+        let views: Vec<&[f64]> = per_trajectory.iter().map(|v| v.as_slice()).collect();
+        let (mut scores, pooled_from) = cell_scores(&views, steps, l_count, pool_min);
         for s in &mut scores {
             s.sort_by(f64::total_cmp);
         }
         Ok(Self {
             steps,
             num_candidates: l_count,
+            counts: scores.iter().map(Vec::len).collect(),
+            pool_min,
+            pooled_from,
             scores,
         })
     }
@@ -384,6 +458,24 @@ pub fn split_study(
     eps: f64,
     seed: u64,
 ) -> Result<SplitStudy, BoundError> {
+    // Without pooling the cells are independent, so their layout does not matter.
+    split_study_pooled(scores, 1, calibration, test, splits, eps, seed, 0)
+}
+
+/// [`split_study`] with each split's calibration cells pooled as [`cell_scores`] does
+/// (`pool_min = 0`: none); `l_count` candidates per step. Test scores stay per step: what is
+/// checked is the coverage of the score at `t` by the pooled bound.
+#[allow(clippy::too_many_arguments)]
+pub fn split_study_pooled(
+    scores: &[Vec<f64>],
+    l_count: usize,
+    calibration: usize,
+    test: usize,
+    splits: usize,
+    eps: f64,
+    seed: u64,
+    pool_min: usize,
+) -> Result<SplitStudy, BoundError> {
     check_eps(eps)?;
     if calibration + test > scores.len() {
         return Err(BoundError::Shape(format!(
@@ -392,6 +484,7 @@ pub fn split_study(
         )));
     }
     let cells = scores.iter().map(|s| s.len()).max().unwrap_or(0);
+    let steps = cells / l_count.max(1);
     let mut totals = vec![
         CellTotals {
             min_k: usize::MAX,
@@ -401,19 +494,17 @@ pub fn split_study(
     ];
     let mut rng = confmerge_env::EpisodeRng::new(seed, 3);
     let mut order: Vec<usize> = (0..scores.len()).collect();
-    let mut calib = Vec::with_capacity(calibration);
     let mut per_split = Vec::with_capacity(splits);
+    let mut views: Vec<&[f64]> = Vec::with_capacity(calibration);
     for _ in 0..splits {
         confmerge_predict::train::shuffle(&mut order, &mut rng);
         let (cal_idx, rest) = order.split_at(calibration);
+        views.clear();
+        views.extend(cal_idx.iter().map(|&i| scores[i].as_slice()));
+        let (mut calib_cells, _) = cell_scores(&views, steps, l_count, pool_min);
         let (mut covered, mut total) = (0.0f64, 0.0f64);
         for (cell, st) in totals.iter_mut().enumerate() {
-            calib.clear();
-            calib.extend(
-                cal_idx
-                    .iter()
-                    .filter_map(|&i| scores[i].get(cell).copied().filter(|s| !s.is_nan())),
-            );
+            let calib = &mut calib_cells[cell];
             let k = calib.len();
             let bound = match conformal_rank(k, eps)? {
                 None => f64::INFINITY,
@@ -499,6 +590,9 @@ mod tests {
         let table = CalibrationTable {
             steps: 1,
             num_candidates: 2,
+            counts: vec![0, 3],
+            pool_min: 0,
+            pooled_from: vec![0, 0],
             scores: vec![vec![], vec![1.0, 2.0, 3.0]],
         };
         let c = BoundTable::new(BoundKind::Conformal { eps: 0.5 }, &table).unwrap();

@@ -39,14 +39,22 @@ pub struct PlannerLimits {
     pub horizon: f64,
 }
 
+/// How far inside eq. (3) plans keep the speed, m/s. A plan is executed one constant
+/// acceleration per step ([`Plan::tracking_accel`]), whose speeds differ from the cubic's by
+/// `|a| dt²` on alternate steps (at most about 0.02 m/s for a merge 0.6 s or more ahead); a
+/// plan that touched `v_max` would have the world clip those steps and leave the CAV short of
+/// the candidate.
+pub const TRACKING_SPEED_MARGIN: f64 = 0.05;
+
 impl PlannerLimits {
+    /// The scenario's limits, the speed limits tightened by [`TRACKING_SPEED_MARGIN`].
     pub fn from_config(cfg: &ScenarioConfig) -> Self {
         Self {
             dt: cfg.dt,
             u_min: cfg.cav_u_min,
             u_max: cfg.cav_u_max,
-            v_min: cfg.cav_v_min,
-            v_max: cfg.cav_v_max,
+            v_min: cfg.cav_v_min + TRACKING_SPEED_MARGIN,
+            v_max: cfg.cav_v_max - TRACKING_SPEED_MARGIN,
             delta: cfg.delta,
             horizon: cfg.time_limit,
         }
@@ -57,6 +65,8 @@ impl PlannerLimits {
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct Plan {
     pub candidate: usize,
+    /// Position of the candidate, m (where the cubic ends).
+    pub merge_position: f64,
     /// Absolute merge time, s.
     pub merge_time: f64,
     /// Merge speed `v_m`, m/s.
@@ -85,6 +95,26 @@ impl Plan {
     pub fn position(&self, s: f64) -> f64 {
         let [a, b, c, d] = self.coefficients;
         ((a * s + b) * s + c) * s + d
+    }
+
+    /// The command that executes step `k` of the plan (local time `k dt` to `(k+1) dt`) from
+    /// the CAV's actual state `(p, v)`: the constant acceleration that lands on the cubic's
+    /// position at the end of the step, exactly on the candidate in the merge step.
+    ///
+    /// The world integrates a constant acceleration per step (eq. (1)); applying the cubic's
+    /// starting acceleration `u(k dt)` instead drops its `a dt³` term and leaves the CAV short
+    /// of the candidate when it slows into the merge. Landing on the position keeps the plan's
+    /// merge time and candidate; the speed it leaves differs from the cubic's by `a dt²`, which
+    /// the next re-plan absorbs. Eq. (2) holds for free: the landing acceleration is the
+    /// cubic's `u` at `(k + 1/3) dt`, between its values at the ends of the step.
+    #[inline]
+    pub fn tracking_accel(&self, k: usize, p: f64, v: f64, dt: f64) -> f64 {
+        let end = if k + 1 >= self.steps {
+            self.merge_position
+        } else {
+            self.position((k + 1) as f64 * dt)
+        };
+        2.0 * (end - p - v * dt) / (dt * dt)
     }
 }
 
@@ -230,6 +260,25 @@ fn latest_arrival(lim: &PlannerLimits, dist: f64, v0: f64) -> f64 {
     }
 }
 
+/// Whether the world can execute a one-step merge: the constant acceleration that covers
+/// `dist` in one step `dt` from speed `v` (what [`Plan::tracking_accel`] commands in the merge
+/// step) satisfies eq. (2) and ends the step within eq. (3). The cubic through the same end
+/// points may satisfy the limits while this step does not (its speed at the end differs by
+/// `a dt²`); the world would then clip the command and the CAV would end the step short of the
+/// candidate.
+fn last_step_admissible(lim: &PlannerLimits, dist: f64, v: f64) -> bool {
+    let dt = lim.dt;
+    let u = 2.0 * (dist - v * dt) / (dt * dt);
+    let v_end = v + u * dt;
+    // The world's clipping moves the end position by at most `0.5 |excess| dt²`; this slack
+    // keeps that below the crossing tolerance.
+    let slack = confmerge_env::CROSSING_TOLERANCE / (dt * dt);
+    u >= lim.u_min - slack
+        && u <= lim.u_max + slack
+        && v_end >= lim.v_min - slack * dt
+        && v_end <= lim.v_max + slack * dt
+}
+
 /// Checks a request; errors name the offending entry.
 pub fn check_request(req: &PlanRequest<'_>) -> Result<usize, PlanError> {
     let l_count = req.candidates.len();
@@ -296,13 +345,21 @@ fn windows(req: &PlanRequest<'_>, lim: &PlannerLimits, n: usize, l: usize, out: 
 /// Solves Problem 2 for one step. `Ok(None)` means no feasible plan exists.
 pub fn plan(req: &PlanRequest<'_>, lim: &PlannerLimits) -> Result<Option<Plan>, PlanError> {
     let n = check_request(req)?;
+    // The speed limits contain the current speed (which the margin of `from_config` may
+    // exclude): a plan cannot undo where the CAV already is.
+    let lim = &PlannerLimits {
+        v_min: lim.v_min.min(req.v),
+        v_max: lim.v_max.max(req.v),
+        ..*lim
+    };
     let dt = lim.dt;
     let max_steps = (lim.horizon / dt).floor() as usize;
     let mut best: Option<Plan> = None;
     let mut win = [(0.0, 0.0); MAX_HDVS];
     for (l, &c) in req.candidates.iter().enumerate() {
         let dist = c - req.p;
-        if dist <= 0.0 {
+        // A candidate within the crossing tolerance counts as reached (the world's rule).
+        if confmerge_env::reaches(req.p, c) {
             continue;
         }
         let k_lo = ((earliest_arrival(lim, dist, req.v) / dt) - 1e-9).ceil().max(1.0) as usize;
@@ -328,9 +385,14 @@ pub fn plan(req: &PlanRequest<'_>, lim: &PlannerLimits) -> Result<Option<Plan>, 
                 continue;
             }
             let t = k as f64 * dt;
+            if k == 1 && !last_step_admissible(lim, dist, req.v) {
+                k += 1;
+                continue;
+            }
             if let Some(w) = choose_terminal_speed(lim, t, dist, req.v) {
                 best = Some(Plan {
                     candidate: l,
+                    merge_position: c,
                     merge_time: t_abs,
                     merge_speed: req.v + w,
                     coefficients: cubic(req.p, req.v, dist, t, w),

@@ -4,7 +4,7 @@
 use serde::Serialize;
 use std::sync::Arc;
 
-use confmerge_env::{CavLane, PlanEvent, Traffic, World, HDV_OBS_DIM, MAX_CANDIDATES, MAX_HDVS};
+use confmerge_env::{reaches, CavLane, PlanEvent, Traffic, World, HDV_OBS_DIM, MAX_CANDIDATES, MAX_HDVS};
 use confmerge_predict::{ConstantVelocityPredictor, Predictor, PredictorStream};
 
 use crate::bounds::{BoundTable, UncertaintyBound};
@@ -15,18 +15,55 @@ use crate::planner::{plan, Plan, PlanRequest, PlannerLimits};
 pub struct Command {
     pub accel: f64,
     pub merge: bool,
+    /// The candidate the command heads for (the plan's or the accepted gap's), if any. A step
+    /// that crosses it without merging there is a missed candidate: the plan was not executed.
+    pub target: Option<usize>,
 }
 
-/// One prediction a policy used: HDV `hdv` at candidate `candidate`, made at `step`.
+impl Command {
+    /// No acceleration, no merge, no target (after the merge, or with nothing to do).
+    pub const IDLE: Command = Command {
+        accel: 0.0,
+        merge: false,
+        target: None,
+    };
+}
+
+/// Whether the step just taken missed the command's target: the CAV, on the ramp at `before`,
+/// crossed the candidate `cmd` headed for without merging there. `world` is the state after the
+/// step. A policy that executes its plans never misses; this is how the harness checks it.
+pub fn missed_target(cmd: &Command, before: &confmerge_env::CavState, world: &World) -> bool {
+    let Some(l) = cmd.target else {
+        return false;
+    };
+    let c = world.candidates()[l];
+    let merged_there = world.merge_record().is_some_and(|m| m.candidate == l);
+    before.lane == CavLane::Ramp && !reaches(before.p, c) && reaches(world.cav().p, c) && !merged_there
+}
+
+/// The arrival of one HDV next to the planned slot as the planner used it at one step.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
-pub struct UsedPrediction {
-    pub step: u32,
+pub struct SlotNeighbour {
     pub hdv: u8,
-    pub candidate: u8,
-    /// Predicted absolute arrival time, s.
+    /// Absolute arrival time at the planned candidate, s: predicted, or observed if `observed`.
     pub arrival: f64,
-    /// Margin used, s.
+    /// Margin `C` the planner kept around it, s (0 for an observed arrival).
     pub margin: f64,
+    /// The HDV had already reached the candidate (no prediction was involved).
+    pub observed: bool,
+}
+
+/// The predictions that decided one step's plan: the HDVs just ahead of and just behind the
+/// planned slot at the planned candidate.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Decision {
+    pub step: u32,
+    pub candidate: u8,
+    pub merge_time: f64,
+    /// The last HDV planned to pass the candidate before the CAV.
+    pub leader: Option<SlotNeighbour>,
+    /// The first HDV planned to pass it after the CAV.
+    pub follower: Option<SlotNeighbour>,
 }
 
 /// What a policy records during an episode.
@@ -34,7 +71,10 @@ pub struct UsedPrediction {
 pub struct Diagnostics {
     pub infeasible_steps: usize,
     pub plans: Vec<PlanEvent>,
-    pub predictions: Vec<UsedPrediction>,
+    /// One per feasible plan of a policy that predicts arrivals.
+    pub decisions: Vec<Decision>,
+    /// Whether the policy keeps an uncertainty margin (coverage means something only then).
+    pub bounded: bool,
     /// Whether every `C^l(t)` used was non-increasing in `t` (Proposition 2's condition).
     pub bounds_monotone: bool,
     /// Wall time spent planning, s (not deterministic).
@@ -44,9 +84,10 @@ pub struct Diagnostics {
 
 impl Diagnostics {
     /// Empty diagnostics for a new episode.
-    pub fn fresh() -> Self {
+    pub fn fresh(bounded: bool) -> Self {
         Self {
             bounds_monotone: true,
+            bounded,
             ..Self::default()
         }
     }
@@ -79,18 +120,23 @@ pub trait MergePolicy: Send {
 fn fallback(traffic: &Traffic<'_>) -> Command {
     let cfg = traffic.cfg;
     let u = (0.5 * cfg.cav_u_min).max((cfg.cav_v_min - traffic.cav.v) / cfg.dt);
-    Command { accel: u, merge: false }
+    Command {
+        accel: u,
+        merge: false,
+        target: None,
+    }
 }
 
-/// Follows a plan: its first control, and the merge request when the planned candidate is
-/// crossed in this step.
-fn follow(traffic: &Traffic<'_>, p: &Plan) -> Command {
-    let dt = traffic.cfg.dt;
-    let u = p.accel(0.0);
-    let cav = traffic.cav;
-    let next = cav.p + cav.v * dt + 0.5 * u * dt * dt;
-    let merge = next >= traffic.candidates[p.candidate] - 1e-6;
-    Command { accel: u, merge }
+/// The command for step `k` of plan `p` (made `k` steps ago): the acceleration that lands on
+/// the plan ([`Plan::tracking_accel`]) and the merge request, decided on the position the world
+/// will compute for that command.
+pub fn execute(traffic: &Traffic<'_>, p: &Plan, k: usize) -> Command {
+    let accel = p.tracking_accel(k, traffic.cav.p, traffic.cav.v, traffic.cfg.dt);
+    Command {
+        accel,
+        merge: reaches(traffic.cav_position_after(accel), traffic.candidates[p.candidate]),
+        target: Some(p.candidate),
+    }
 }
 
 fn plan_event(traffic: &Traffic<'_>, p: Option<&Plan>) -> PlanEvent {
@@ -153,7 +199,7 @@ impl MergePolicy for PlannerPolicy {
 
     fn reset(&mut self, traffic: &Traffic<'_>) {
         self.stream.reset(traffic.num_hdvs());
-        self.diag = Diagnostics::fresh();
+        self.diag = Diagnostics::fresh(!matches!(self.bound.kind, crate::bounds::BoundKind::None));
         self.last_margin = [f64::INFINITY; MAX_CANDIDATES];
     }
 
@@ -167,10 +213,7 @@ impl MergePolicy for PlannerPolicy {
         // The hidden state advances every step, also after the merge, like in training.
         self.stream.step(&self.obs, &mut self.mu[..n * l_count]);
         if traffic.cav.lane != CavLane::Ramp {
-            return Command {
-                accel: 0.0,
-                merge: false,
-            };
+            return Command::IDLE;
         }
         self.arrivals.clear();
         self.margins.clear();
@@ -189,17 +232,8 @@ impl MergePolicy for PlannerPolicy {
                         self.margins.push(0.0);
                     }
                     None => {
-                        let mu = traffic.time + self.mu[i * l_count + l];
-                        let c = self.bound.margin(traffic.step, l);
-                        self.arrivals.push(mu);
-                        self.margins.push(c);
-                        self.diag.predictions.push(UsedPrediction {
-                            step: traffic.step as u32,
-                            hdv: i as u8,
-                            candidate: l as u8,
-                            arrival: mu,
-                            margin: c,
-                        });
+                        self.arrivals.push(traffic.time + self.mu[i * l_count + l]);
+                        self.margins.push(self.bound.margin(traffic.step, l));
                     }
                 }
             }
@@ -218,13 +252,49 @@ impl MergePolicy for PlannerPolicy {
         let result = plan(&req, &self.limits).unwrap_or(None);
         self.diag.record_plan(traffic, result.as_ref(), start);
         match result {
-            Some(p) => follow(traffic, &p),
+            Some(p) => {
+                self.diag
+                    .decisions
+                    .push(decision(traffic, &p, &self.arrivals, &self.margins));
+                execute(traffic, &p, 0)
+            }
             None => fallback(traffic),
         }
     }
 
     fn diagnostics(&self) -> &Diagnostics {
         &self.diag
+    }
+}
+
+/// The HDVs on either side of plan `p`'s slot, from the arrivals and margins it was planned on
+/// (row `n` = HDV `n`).
+fn decision(traffic: &Traffic<'_>, p: &Plan, arrivals: &[f64], margins: &[f64]) -> Decision {
+    let l_count = traffic.candidates.len();
+    let neighbour = |i: usize| SlotNeighbour {
+        hdv: i as u8,
+        arrival: arrivals[i * l_count + p.candidate],
+        margin: margins[i * l_count + p.candidate],
+        observed: traffic.arrival(i, p.candidate).is_some(),
+    };
+    let mut leader: Option<SlotNeighbour> = None;
+    let mut follower: Option<SlotNeighbour> = None;
+    for i in 0..traffic.num_hdvs() {
+        let n = neighbour(i);
+        if n.arrival < p.merge_time {
+            if leader.is_none_or(|b| n.arrival > b.arrival) {
+                leader = Some(n);
+            }
+        } else if follower.is_none_or(|b| n.arrival < b.arrival) {
+            follower = Some(n);
+        }
+    }
+    Decision {
+        step: traffic.step as u32,
+        candidate: p.candidate as u8,
+        merge_time: p.merge_time,
+        leader,
+        follower,
     }
 }
 
@@ -235,7 +305,7 @@ impl MergePolicy for PlannerPolicy {
 #[derive(Debug)]
 pub struct OraclePolicy {
     limits: PlannerLimits,
-    committed: Vec<(f64, bool)>,
+    committed: Vec<Command>,
     cursor: usize,
     diag: Diagnostics,
 }
@@ -253,29 +323,21 @@ impl OraclePolicy {
         }
     }
 
-    /// Rolls `world` forward under the plan's controls (piecewise constant, the cubic's
-    /// acceleration at each step's midpoint, then the fallback) and returns the controls and
-    /// whether the merge was safe; `arrivals` receives the rollout's true arrival times.
-    fn rollout(&self, world: &World, p: Option<&Plan>, arrivals: &mut Vec<f64>) -> (Vec<(f64, bool)>, bool) {
+    /// Rolls `world` forward executing the plan step by step as [`execute`] does (then
+    /// holding the speed) and returns the commands and whether the merge was safe; `arrivals`
+    /// receives the rollout's true arrival times.
+    fn rollout(&self, world: &World, p: Option<&Plan>, arrivals: &mut Vec<f64>) -> (Vec<Command>, bool) {
         let mut w = world.clone();
         let mut controls = Vec::new();
-        let dt = self.limits.dt;
         let max = w.config().max_steps();
         let mut k = 0usize;
         while w.step_index() < max && !w.all_hdvs_cleared() {
-            let cav = w.cav();
-            let (u, merge) = match (p, cav.lane) {
-                (Some(p), CavLane::Ramp) if k < p.steps + 2 => {
-                    let s = (k.min(p.steps.saturating_sub(1)) as f64 + 0.5) * dt;
-                    let u = p.accel(s);
-                    let next = cav.p + cav.v * dt + 0.5 * u * dt * dt;
-                    (u, next >= w.candidates()[p.candidate] - 1e-6)
-                }
-                (_, CavLane::Ramp) => (0.0, false),
-                _ => (0.0, false),
+            let cmd = match (p, w.cav().lane) {
+                (Some(p), CavLane::Ramp) if k < p.steps => execute(&w.traffic(), p, k),
+                _ => Command::IDLE,
             };
-            controls.push((u, merge));
-            w.step(u, merge);
+            controls.push(cmd);
+            w.step(cmd.accel, cmd.merge);
             k += 1;
             if w.collision().is_some() {
                 break;
@@ -311,20 +373,16 @@ impl MergePolicy for OraclePolicy {
     fn reset(&mut self, _traffic: &Traffic<'_>) {
         self.committed.clear();
         self.cursor = 0;
-        self.diag = Diagnostics::fresh();
+        self.diag = Diagnostics::fresh(false);
     }
 
     fn act(&mut self, traffic: &Traffic<'_>, world: Option<&World>) -> Command {
         if traffic.cav.lane != CavLane::Ramp {
-            return Command {
-                accel: 0.0,
-                merge: false,
-            };
+            return Command::IDLE;
         }
         if self.cursor < self.committed.len() {
-            let (accel, merge) = self.committed[self.cursor];
             self.cursor += 1;
-            return Command { accel, merge };
+            return self.committed[self.cursor - 1];
         }
         let world = world.expect("the oracle needs the world");
         let start = std::time::Instant::now();
@@ -360,8 +418,7 @@ impl MergePolicy for OraclePolicy {
             Some((_, controls)) => {
                 self.committed = controls;
                 self.cursor = 1;
-                let (accel, merge) = self.committed[0];
-                Command { accel, merge }
+                self.committed[0]
             }
             None => fallback(traffic),
         }
@@ -399,22 +456,16 @@ impl MergePolicy for GapAcceptancePolicy {
     }
 
     fn reset(&mut self, _traffic: &Traffic<'_>) {
-        self.diag = Diagnostics::fresh();
+        self.diag = Diagnostics::fresh(false);
     }
 
     fn act(&mut self, traffic: &Traffic<'_>, _world: Option<&World>) -> Command {
         let cav = traffic.cav;
         if cav.lane != CavLane::Ramp {
-            return Command {
-                accel: 0.0,
-                merge: false,
-            };
+            return Command::IDLE;
         }
-        let Some(l) = traffic.candidates.iter().position(|&c| c > cav.p) else {
-            return Command {
-                accel: 0.0,
-                merge: false,
-            };
+        let Some(l) = traffic.candidates.iter().position(|&c| !reaches(cav.p, c)) else {
+            return Command::IDLE;
         };
         let c = self.cv.candidates[l];
         let t_cav = traffic.time + (c - cav.p) / cav.v.max(0.1);
@@ -425,10 +476,10 @@ impl MergePolicy for GapAcceptancePolicy {
             (tau - t_cav).abs() > self.critical_gap
         });
         if accepted {
-            let dt = traffic.cfg.dt;
             Command {
                 accel: 0.0,
-                merge: cav.p + cav.v * dt >= c,
+                merge: reaches(traffic.cav_position_after(0.0), c),
+                target: Some(l),
             }
         } else {
             self.diag.infeasible_steps += 1;

@@ -75,3 +75,166 @@ fn oracle_never_violates_the_headway() {
     }
     assert!(merged >= 55, "the oracle merged only {merged} of 60");
 }
+
+// ---- Plans executed as planned: the command integrated by the world follows the plan. ----
+
+use confmerge_baselines::planner::{plan, PlanRequest};
+use confmerge_predict::ConstantVelocityPredictor;
+use proptest::prelude::*;
+use std::sync::Arc;
+
+/// A world with no HDVs, the CAV at `(p, v)` on the ramp.
+fn empty_world(p: f64, v: f64) -> World {
+    let mut world = World::new(quiet_config()).unwrap();
+    world.reset(7);
+    world.set_state((p, v), &[]);
+    world
+}
+
+/// A calibration table whose every cell holds 200 copies of `score`.
+fn constant_table(cfg: &ScenarioConfig, score: f64) -> CalibrationTable {
+    let cells = cfg.max_steps() * cfg.num_candidates;
+    CalibrationTable {
+        steps: cfg.max_steps(),
+        num_candidates: cfg.num_candidates,
+        counts: vec![200; cells],
+        pool_min: 0,
+        pooled_from: (0..cells).map(|c| c / cfg.num_candidates).collect(),
+        scores: vec![vec![score; 200]; cells],
+    }
+}
+
+/// The planner policy with constant-velocity predictions and bound `kind` from constant scores.
+fn planner_policy(cfg: &ScenarioConfig, kind: BoundKind) -> PlannerPolicy {
+    let candidates = (0..cfg.num_candidates).map(|l| cfg.candidate_position(l)).collect();
+    let bound = BoundTable::new(kind, &constant_table(cfg, 0.3)).unwrap();
+    PlannerPolicy::new(
+        kind.label(),
+        &ConstantVelocityPredictor::new(candidates),
+        Arc::new(bound),
+        PlannerLimits::from_config(cfg),
+    )
+}
+
+/// Runs `policy` until the merge record settles or the CAV leaves the ramp; returns the merge
+/// record (if any) and the number of missed targets.
+fn run_counting_misses(world: &mut World, policy: &mut dyn MergePolicy) -> (Option<MergeRecord>, usize) {
+    policy.reset(&world.traffic());
+    let mut missed = 0;
+    for _ in 0..world.config().max_steps() {
+        let cmd = policy.act(&world.traffic(), policy.privileged().then_some(&*world));
+        let before = world.cav();
+        world.step(cmd.accel, cmd.merge);
+        missed += missed_target(&cmd, &before, world) as usize;
+        if world.merge_record().is_some_and(|r| r.settled) || world.cav().lane == CavLane::Exited {
+            break;
+        }
+    }
+    (world.merge_record(), missed)
+}
+
+#[test]
+fn empty_highway_merges_at_the_first_candidate_at_the_planned_time() {
+    let cfg = quiet_config();
+    for v0 in [8.0, 12.0, 16.0, 20.0, 25.0, 30.0] {
+        let mut world = empty_world(0.0, v0);
+        let mut policy = planner_policy(&cfg, BoundKind::None);
+        let (rec, missed) = run_counting_misses(&mut world, &mut policy);
+        let planned = policy.diagnostics().plans[0];
+        let rec = rec.unwrap_or_else(|| panic!("v0 {v0}: no merge"));
+        assert_eq!(planned.candidate, 0, "v0 {v0}");
+        assert_eq!(rec.candidate, 0, "v0 {v0}: merged at candidate {}", rec.candidate);
+        assert!(
+            (rec.time - planned.merge_time).abs() <= cfg.dt + 1e-9,
+            "v0 {v0}: planned {} merged {}",
+            planned.merge_time,
+            rec.time
+        );
+        assert_eq!(missed, 0, "v0 {v0}");
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(256))]
+    /// Any feasible plan (made against virtual HDVs that push it later, to any candidate),
+    /// executed step by step without re-planning, lands on the cubic at every step and merges
+    /// at its candidate at its time.
+    #[test]
+    fn any_feasible_plan_is_executed_as_planned(
+        p0 in 0.0f64..180.0,
+        v0 in 6.0f64..35.0,
+        virtual_hdvs in prop::collection::vec((0.0f64..30.0, 0.0f64..2.0), 0..5),
+    ) {
+        let cfg = quiet_config();
+        let lim = PlannerLimits::from_config(&cfg);
+        let mut world = empty_world(p0, v0.min(cfg.cav_v_max));
+        let candidates = world.candidates().to_vec();
+        let (mut arrivals, mut margins) = (Vec::new(), Vec::new());
+        for &(mu, c) in &virtual_hdvs {
+            for l in 0..candidates.len() {
+                arrivals.push(mu + 0.8 * l as f64);
+                margins.push(c);
+            }
+        }
+        let cav = world.cav();
+        let req = PlanRequest { now: 0.0, p: cav.p, v: cav.v, candidates: &candidates, arrivals: &arrivals, margins: &margins };
+        let Some(p) = plan(&req, &lim).unwrap() else { return Ok(()); };
+        for k in 0..p.steps {
+            prop_assert!(world.merge_record().is_none(), "merged early, at step {}", k);
+            let cmd = execute(&world.traffic(), &p, k);
+            let before = world.cav();
+            world.step(cmd.accel, cmd.merge);
+            prop_assert!(!missed_target(&cmd, &before, &world), "missed candidate {} at step {}", p.candidate, k);
+            // On the plan to the micrometre, but where the speed limit clips a step (the executed
+            // speed differs from the cubic's by a dt² on alternate steps): then to the millimetre,
+            // and the next step lands on the plan again.
+            if k + 1 < p.steps {
+                let drift = (world.cav().p - p.position((k + 1) as f64 * cfg.dt)).abs();
+                prop_assert!(drift < 1e-3, "step {}: {} m off the plan", k, drift);
+            }
+        }
+        let rec = world.merge_record();
+        prop_assert!(rec.is_some(), "no merge after the plan's {} steps (CAV at {}, candidate {} at {})",
+            p.steps, world.cav().p, p.candidate, candidates[p.candidate]);
+        let rec = rec.unwrap();
+        prop_assert_eq!(rec.candidate, p.candidate);
+        prop_assert!((rec.time - p.merge_time).abs() < 1e-6, "merged at {} planned {}", rec.time, p.merge_time);
+    }
+}
+
+/// The Fig. 4 world (noise-free, three attentive HDVs) for HDV 2's altruism.
+fn fig4_world(altruism: f64) -> World {
+    let mut world = World::new(quiet_config()).unwrap();
+    world.reset(1);
+    world.set_state((0.0, 20.0), &[(200.0, 28.0), (5.0, 28.0), (-120.0, 28.0)]);
+    world.set_drivers(
+        &[driver(28.0, 0.0), driver(28.0, altruism), driver(28.0, 0.0)],
+        DriverMode::Attentive,
+    );
+    world
+}
+
+#[test]
+fn every_policy_family_merges_as_planned_in_the_fig4_world() {
+    let cfg = quiet_config();
+    let lim = PlannerLimits::from_config(&cfg);
+    let candidates: Vec<f64> = (0..cfg.num_candidates).map(|l| cfg.candidate_position(l)).collect();
+    for altruism in [0.0, 4.0] {
+        let policies: Vec<Box<dyn MergePolicy>> = vec![
+            Box::new(planner_policy(&cfg, BoundKind::Conformal { eps: 0.1 })),
+            Box::new(planner_policy(&cfg, BoundKind::Gaussian { eps: 0.1 })),
+            Box::new(planner_policy(&cfg, BoundKind::None)),
+            Box::new(GapAcceptancePolicy::new(candidates.clone(), cfg.delta + 0.5)),
+            Box::new(OraclePolicy::new(lim)),
+        ];
+        for mut policy in policies {
+            let name = format!("{} (altruism {altruism})", policy.name());
+            let mut world = fig4_world(altruism);
+            let (rec, missed) = run_counting_misses(&mut world, policy.as_mut());
+            let rec = rec.unwrap_or_else(|| panic!("{name}: no merge"));
+            assert_eq!(missed, 0, "{name}: missed planned candidates");
+            assert!(world.collision().is_none(), "{name}: collision");
+            assert!(rec.min_headway > cfg.delta, "{name}: headway {}", rec.min_headway);
+        }
+    }
+}

@@ -83,10 +83,13 @@ proptest! {
 
     #[test]
     fn plans_are_feasible_minimal_and_infeasible_only_when_nothing_exists((p, v, arrivals, margins) in scenario()) {
-        let lim = limits();
+        let given = limits();
         let cands: Vec<f64> = (0..10).map(|l| 200.0 + 20.0 * l as f64).collect();
         let req = PlanRequest { now: 0.0, p, v, candidates: &cands, arrivals: &arrivals, margins: &margins };
-        let got = plan(&req, &lim).unwrap();
+        let got = plan(&req, &given).unwrap();
+        // The planner's speed limits contain the current speed (the tracking margin of
+        // `from_config` may exclude it); the brute force plans within the same limits.
+        let lim = PlannerLimits { v_min: given.v_min.min(v), v_max: given.v_max.max(v), ..given };
         let brute = brute_force(&req, &lim);
         match got {
             Some(pl) => {

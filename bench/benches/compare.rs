@@ -10,8 +10,8 @@ fn main() {
     let mut cfg = ReproduceConfig::quick(out.clone());
     cfg.seeds = 200;
     cfg.train.progress = false;
-    let (summary, _) = reproduce(&cfg, &ScenarioConfig::default()).expect("comparison run");
+    let output = reproduce(&cfg, &ScenarioConfig::default()).expect("comparison run");
     println!("\nPolicy comparison, 200 fixed seeds per cell (seeds 10000000..10000199), quick model:\n");
-    println!("{}", summary_markdown(&summary));
+    println!("{}", output.markdown);
     let _ = std::fs::remove_dir_all(out);
 }

@@ -30,6 +30,10 @@ enum Command {
         /// A small version for tests and CI.
         #[arg(long)]
         quick: bool,
+        /// Pool late calibration cells until each holds at least this many scores (0: the
+        /// paper's per-step table, no pooling).
+        #[arg(long, default_value_t = 0)]
+        pool_min: usize,
     },
     /// Open-loop coverage on real data (NGSIM US-101 format): train, calibrate and test on a
     /// seeded split of its vehicles, or test on the vehicles of `--test`.
@@ -103,14 +107,15 @@ fn run(cli: Cli) -> Result<(), String> {
         None => ScenarioConfig::default(),
     };
     match cli.command {
-        Command::Reproduce { out, quick } => {
-            let cfg = if quick {
+        Command::Reproduce { out, quick, pool_min } => {
+            let mut cfg = if quick {
                 ReproduceConfig::quick(out)
             } else {
                 ReproduceConfig::full(out)
             };
-            let (summary, _) = reproduce(&cfg, &scenario).map_err(|e| e.to_string())?;
-            println!("{}", summary_markdown(&summary));
+            cfg.pool_min = pool_min;
+            let output = reproduce(&cfg, &scenario).map_err(|e| e.to_string())?;
+            println!("{}", output.markdown);
         }
         Command::Coverage { ngsim, test, out, seed } => {
             let train = confmerge_predict::TrainConfig::default();
@@ -157,13 +162,10 @@ fn run(cli: Cli) -> Result<(), String> {
             out,
         } => {
             let tools = load_tools(scenario, &model_dir)?;
+            let ctx = SummaryContext::from_config(&tools.config);
             let (episodes, timings) = sweep(&tools, &policies, &eps, seeds, &out).map_err(|e| e.to_string())?;
-            let summary = summary_rows(&episodes);
-            write_csv(&out.join("episodes.csv"), &episodes).map_err(|e| e.to_string())?;
-            write_csv(&out.join("summary.csv"), &summary).map_err(|e| e.to_string())?;
-            write_csv(&out.join("timing_episodes.csv"), &timings).map_err(|e| e.to_string())?;
-            write_file(&out.join("summary.md"), summary_markdown(&summary).as_bytes()).map_err(|e| e.to_string())?;
-            println!("{}", summary_markdown(&summary));
+            let (_, markdown) = write_sweep_tables(&out, &episodes, &timings, &ctx).map_err(|e| e.to_string())?;
+            println!("{markdown}");
         }
     }
     Ok(())

@@ -87,24 +87,39 @@ pub fn coverage_vs_time(rows: &[CoverageStepRow], eps: f64, dt: f64, path: &Path
             None => series.push((key, vec![point])),
         }
     }
+    // Test cells per step (the same for every bound: one predictor's rows suffice).
+    let first = rows.iter().find(|r| r.eps == eps);
+    let cells: Vec<(f64, f64)> = rows
+        .iter()
+        .filter(|r| first.is_some_and(|f| r.eps == eps && r.predictor == f.predictor && r.bound == f.bound))
+        .map(|r| (r.step as f64 * dt, r.cells as f64))
+        .collect();
     let x_max = series
         .iter()
         .flat_map(|(_, v)| v.iter().map(|p| p.0))
         .fold(1.0, f64::max);
-    let y_min = (1.0 - 3.0 * eps).max(0.0);
-    save_png(path, 900, 540, |root| {
-        let mut chart = ChartBuilder::on(root)
+    let lowest = series
+        .iter()
+        .flat_map(|(_, v)| v.iter().map(|p| p.1))
+        .fold(1.0 - eps, f64::min);
+    let y_min = ((lowest - 0.02) * 20.0).floor() / 20.0;
+    let cells_max = cells.iter().map(|c| c.1).fold(1.0, f64::max) * 1.1;
+    save_png(path, 900, 680, |root| {
+        let (top, bottom) = root.split_vertically(500);
+        let mut chart = ChartBuilder::on(&top)
             .caption(
-                format!("Open-loop coverage per time step (nominal {:.2})", 1.0 - eps),
-                ("sans-serif", 22),
+                format!(
+                    "Open-loop coverage per time step, test trajectories (nominal {:.2}; steps with >= 20 test cells)",
+                    1.0 - eps
+                ),
+                ("sans-serif", 18),
             )
             .margin(12)
-            .x_label_area_size(44)
+            .x_label_area_size(30)
             .y_label_area_size(56)
-            .build_cartesian_2d(0.0..x_max, y_min..1.0)?;
+            .build_cartesian_2d(0.0..x_max, y_min.max(0.0)..1.0)?;
         chart
             .configure_mesh()
-            .x_desc("time since first observed (s)")
             .y_desc("coverage")
             .label_style(("sans-serif", 14))
             .draw()?;
@@ -118,14 +133,68 @@ pub fn coverage_vs_time(rows: &[CoverageStepRow], eps: f64, dt: f64, path: &Path
         for (i, (name, pts)) in series.iter().enumerate() {
             let c = PALETTE[i % PALETTE.len()];
             chart
-                .draw_series(LineSeries::new(
-                    pts.iter().map(|&(x, y)| (x, y.max(y_min))),
-                    c.stroke_width(2),
-                ))?
+                .draw_series(LineSeries::new(pts.iter().copied(), c.stroke_width(2)))?
                 .label(name.clone())
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
         }
         legend(&mut chart, SeriesLabelPosition::LowerLeft)?;
+        let mut counts = ChartBuilder::on(&bottom)
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(56)
+            .build_cartesian_2d(0.0..x_max, 0.0..cells_max)?;
+        counts
+            .configure_mesh()
+            .x_desc("time since first observed (s)")
+            .y_desc("test cells")
+            .label_style(("sans-serif", 12))
+            .draw()?;
+        counts.draw_series(LineSeries::new(cells, BLACK.stroke_width(1)))?;
+        Ok(())
+    })
+}
+
+/// Calibration scores per cell, `K_t^l`, against the time index, one line per candidate (the
+/// calibration HDVs that have not yet reached the candidate at `t`).
+pub fn calibration_counts(
+    counts: &[usize],
+    steps: usize,
+    candidates: usize,
+    dt: f64,
+    path: &Path,
+) -> Result<(), HarnessError> {
+    let k_max = counts.iter().copied().max().unwrap_or(1).max(1) as f64 * 1.05;
+    let x_max = (steps.max(1) as f64 * dt).max(dt);
+    save_png(path, 900, 540, |root| {
+        let mut chart = ChartBuilder::on(root)
+            .caption(
+                "Calibration scores per cell K(t, l): HDVs not yet at candidate l",
+                ("sans-serif", 20),
+            )
+            .margin(12)
+            .x_label_area_size(44)
+            .y_label_area_size(64)
+            .build_cartesian_2d(0.0..x_max, 0.0..k_max)?;
+        chart
+            .configure_mesh()
+            .x_desc("time since first observed (s)")
+            .y_desc("calibration scores K")
+            .label_style(("sans-serif", 14))
+            .draw()?;
+        for l in 0..candidates {
+            let c = PALETTE[l % PALETTE.len()];
+            let pts = (0..steps).map(|t| (t as f64 * dt, counts[t * candidates + l] as f64));
+            let series = chart.draw_series(LineSeries::new(
+                pts,
+                c.stroke_width(if l < PALETTE.len() { 2 } else { 1 }),
+            ))?;
+            if l == 0 || l + 1 == candidates {
+                series
+                    .label(format!("candidate {}", l + 1))
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+            }
+        }
+        legend(&mut chart, SeriesLabelPosition::UpperRight)?;
         Ok(())
     })
 }
@@ -209,56 +278,121 @@ pub fn prediction_band(series: &[BandSeries], eps: f64, path: &Path) -> Result<(
     })
 }
 
-/// Violation rate against mean merge time per policy and eps (with the Wilson interval).
+/// Violation rate (with its Wilson interval) against the mean merge time over every episode
+/// (failed merges at the time limit), one point per policy and eps; the marker says the eps,
+/// the legend each point's failure rate, so no label overlaps a point.
 pub fn violation_vs_merge_time(rows: &[SummaryRow], path: &Path) -> Result<(), HarnessError> {
-    let x_max = rows.iter().map(|r| r.mean_merge_time).fold(1.0, f64::max) * 1.1;
+    let x_max = rows.iter().map(|r| r.mean_merge_time_all).fold(1.0, f64::max) * 1.1;
     let y_max = rows.iter().map(|r| r.violation_hi).fold(0.01, f64::max) * 1.1;
-    save_png(path, 900, 540, |root| {
+    let mut eps_values: Vec<f64> = Vec::new();
+    for e in rows.iter().filter_map(|r| r.eps) {
+        if !eps_values.contains(&e) {
+            eps_values.push(e);
+        }
+    }
+    let mut names: Vec<&str> = Vec::new();
+    for r in rows {
+        if !names.contains(&r.policy.as_str()) {
+            names.push(&r.policy);
+        }
+    }
+    save_png(path, 1000, 600, |root| {
         let mut chart = ChartBuilder::on(root)
-            .caption("Safety against efficiency (closed loop)", ("sans-serif", 22))
+            .caption(
+                "Closed loop: violation or collision rate against mean merge time (failures at the time limit)",
+                ("sans-serif", 18),
+            )
             .margin(12)
             .x_label_area_size(44)
             .y_label_area_size(64)
             .build_cartesian_2d(0.0..x_max, 0.0..y_max)?;
         chart
             .configure_mesh()
-            .x_desc("mean merge time (s)")
+            .x_desc("mean merge time over all episodes (s)")
             .y_desc("violation or collision rate")
             .label_style(("sans-serif", 14))
             .draw()?;
-        let mut names: Vec<&str> = Vec::new();
         for r in rows {
-            if !names.contains(&r.policy.as_str()) {
-                names.push(&r.policy);
+            let c = PALETTE[names.iter().position(|n| *n == r.policy).unwrap_or(0) % PALETTE.len()];
+            let shape = r.eps.and_then(|e| eps_values.iter().position(|&x| x == e));
+            let (x, y) = (r.mean_merge_time_all, r.violation_rate);
+            chart.draw_series(std::iter::once(PathElement::new(
+                vec![(x, r.violation_lo), (x, r.violation_hi)],
+                c,
+            )))?;
+            let label = format!(
+                "{}{}: failed {:.1}%",
+                r.policy,
+                r.eps.map_or(String::new(), |e| format!(" eps {e}")),
+                100.0 * (1.0 - r.success_rate)
+            );
+            // One marker shape per eps, in the plot and in its legend entry.
+            macro_rules! point {
+                ($shape:expr) => {
+                    chart
+                        .draw_series(std::iter::once($shape((x, y), 6)))?
+                        .label(label)
+                        .legend(move |(lx, ly)| $shape((lx + 10, ly), 5))
+                };
             }
-        }
-        for (i, name) in names.iter().enumerate() {
-            let c = PALETTE[i % PALETTE.len()];
-            let mine: Vec<&SummaryRow> = rows.iter().filter(|r| r.policy == *name).collect();
-            chart.draw_series(mine.iter().map(|r| {
-                PathElement::new(
-                    vec![(r.mean_merge_time, r.violation_lo), (r.mean_merge_time, r.violation_hi)],
-                    c,
-                )
-            }))?;
-            chart
-                .draw_series(
-                    mine.iter()
-                        .map(|r| Circle::new((r.mean_merge_time, r.violation_rate), 6, c.filled())),
-                )?
-                .label(name.to_string())
-                .legend(move |(x, y)| Circle::new((x + 10, y), 6, c.filled()));
-            for r in &mine {
-                if !r.eps.is_nan() {
-                    chart.draw_series(std::iter::once(Text::new(
-                        format!("eps {}", r.eps),
-                        (r.mean_merge_time, r.violation_rate),
-                        ("sans-serif", 13),
-                    )))?;
-                }
-            }
+            match shape {
+                Some(0) | None => point!(|at, size| Circle::new(at, size, c.filled())),
+                Some(1) => point!(|at, size| TriangleMarker::new(at, size + 1, c.filled())),
+                Some(2) => point!(|at, size| Cross::new(at, size, c.stroke_width(3))),
+                _ => point!(|at, size| Circle::new(at, size, c.stroke_width(2))),
+            };
         }
         legend(&mut chart, SeriesLabelPosition::UpperRight)?;
+        Ok(())
+    })
+}
+
+/// Histogram of the realised minimum merge headway per policy and eps (a collision counts as
+/// 0), with the `delta` threshold of eq. (5).
+pub fn headway_histograms(cells: &[(String, Vec<f64>)], delta: f64, path: &Path) -> Result<(), HarnessError> {
+    const BIN: f64 = 0.25;
+    const X_MAX: f64 = 8.0;
+    let panels = cells.len().max(1);
+    let cols = panels.min(3);
+    let rows_n = panels.div_ceil(cols);
+    save_png(path, 420 * cols as u32, 300 * rows_n as u32 + 40, |root| {
+        let (title, body) = root.split_vertically(40);
+        title.draw(&Text::new(
+            format!(
+                "Realised minimum merge headway per policy (s; red line: delta = {delta} s; last bin: >= {X_MAX} s)"
+            ),
+            (12, 10),
+            ("sans-serif", 18),
+        ))?;
+        let areas = body.split_evenly((rows_n, cols));
+        for (i, ((name, headways), area)) in cells.iter().zip(areas.iter()).enumerate() {
+            let bins = (X_MAX / BIN) as usize + 1;
+            let mut counts = vec![0usize; bins];
+            for &h in headways {
+                counts[((h.max(0.0) / BIN) as usize).min(bins - 1)] += 1;
+            }
+            let y_max = counts.iter().copied().max().unwrap_or(1).max(1) as f64 * 1.1;
+            let mut chart = ChartBuilder::on(area)
+                .caption(format!("{name} ({} merges)", headways.len()), ("sans-serif", 15))
+                .margin(8)
+                .x_label_area_size(30)
+                .y_label_area_size(44)
+                .build_cartesian_2d(0.0..X_MAX + BIN, 0.0..y_max)?;
+            chart
+                .configure_mesh()
+                .x_desc("headway (s)")
+                .label_style(("sans-serif", 11))
+                .draw()?;
+            let c = PALETTE[i % PALETTE.len()];
+            chart.draw_series(counts.iter().enumerate().map(|(b, &n)| {
+                let x0 = b as f64 * BIN;
+                Rectangle::new([(x0, 0.0), (x0 + BIN * 0.9, n as f64)], c.filled())
+            }))?;
+            chart.draw_series(std::iter::once(PathElement::new(
+                vec![(delta, 0.0), (delta, y_max)],
+                RED.stroke_width(2),
+            )))?;
+        }
         Ok(())
     })
 }

@@ -24,6 +24,9 @@ pub struct ReproduceConfig {
     pub seeds: usize,
     /// The NGSIM file for the real-data study (skipped when absent).
     pub ngsim: Option<PathBuf>,
+    /// Pool late calibration cells until they hold this many scores (0: no pooling, the paper's
+    /// per-step table); see [`CalibrationTable::pool_min`].
+    pub pool_min: usize,
 }
 
 impl ReproduceConfig {
@@ -37,6 +40,7 @@ impl ReproduceConfig {
             eps: vec![0.1, 0.05, 0.01],
             seeds: 1000,
             ngsim: Some(PathBuf::from(DEFAULT_NGSIM)),
+            pool_min: 0,
         }
     }
 
@@ -92,11 +96,13 @@ pub fn open_loop_study(
     calibration: &Dataset,
     test: &Dataset,
     eps_list: &[f64],
+    pool_min: usize,
 ) -> Result<(Vec<CoverageRow>, Vec<CoverageStepRow>), HarnessError> {
     let mut rows = Vec::new();
     let mut steps = Vec::new();
     for predictor in predictors {
-        let table = CalibrationTable::from_predictions(calibration, &predictor.predict_dataset(calibration)?)?;
+        let table =
+            CalibrationTable::from_predictions_pooled(calibration, &predictor.predict_dataset(calibration)?, pool_min)?;
         let test_pred = predictor.predict_dataset(test)?;
         for &eps in eps_list {
             for kind in [
@@ -269,8 +275,20 @@ pub struct StageTimes {
     pub seconds: f64,
 }
 
-/// Runs the closed-loop sweep, resuming from finished cells in `out/cells/<fingerprint>/` (the
-/// fingerprint of the model, calibration and scenario, so stale cells are never reused).
+/// The file a finished sweep cell is cached in: under the toolbox's fingerprint (model,
+/// calibration, scenario, code), named by the policy, eps, first seed and seed count, so a
+/// cell is reused only for exactly the episodes it holds.
+pub fn cell_path(out: &Path, fingerprint: &str, cell: &Cell, seeds: &[u64]) -> PathBuf {
+    out.join("cells").join(fingerprint).join(format!(
+        "{}_eps{}_s{}_n{}.csv",
+        cell.policy,
+        cell.eps,
+        seeds.first().copied().unwrap_or(0),
+        seeds.len()
+    ))
+}
+
+/// Runs the closed-loop sweep, resuming from finished cells cached by [`cell_path`].
 pub fn sweep(
     tools: &Toolbox,
     policies: &[String],
@@ -286,8 +304,8 @@ pub fn sweep(
     for &e in eps {
         check_eps(e)?;
     }
-    let cell_dir = out.join("cells").join(tools.fingerprint());
-    create_dir(&cell_dir)?;
+    let fingerprint = tools.fingerprint();
+    create_dir(&out.join("cells").join(&fingerprint))?;
     let seed_list: Vec<u64> = (0..seeds as u64).map(|s| SWEEP_SEED_BASE + s).collect();
     let mut episodes = Vec::new();
     let mut timings = Vec::new();
@@ -299,7 +317,7 @@ pub fn sweep(
     );
     for cell in all {
         bar.set_message(format!("{} eps {}", cell.policy, cell.eps));
-        let path = cell_dir.join(format!("{}_eps{}_n{}.csv", cell.policy, cell.eps, seeds));
+        let path = cell_path(out, &fingerprint, &cell, &seed_list);
         if let Some(rows) = read_cell(&path) {
             episodes.extend(rows);
             bar.inc(seeds as u64);
@@ -321,8 +339,8 @@ fn read_cell(path: &Path) -> Option<Vec<EpisodeRow>> {
     r.deserialize().collect::<Result<Vec<EpisodeRow>, _>>().ok()
 }
 
-/// Summary rows per (policy, eps) in sweep order.
-pub fn summary_rows(episodes: &[EpisodeRow]) -> Vec<SummaryRow> {
+/// The episodes of each (policy, eps) cell, in sweep order.
+pub fn cell_groups(episodes: &[EpisodeRow]) -> Vec<Vec<EpisodeRow>> {
     let mut keys: Vec<(String, u64)> = Vec::new();
     for e in episodes {
         let k = (e.policy.clone(), e.eps.to_bits());
@@ -332,46 +350,130 @@ pub fn summary_rows(episodes: &[EpisodeRow]) -> Vec<SummaryRow> {
     }
     keys.iter()
         .map(|(p, e)| {
-            let rows: Vec<EpisodeRow> = episodes
+            episodes
                 .iter()
                 .filter(|r| &r.policy == p && r.eps.to_bits() == *e)
                 .cloned()
-                .collect();
-            summarise(&rows)
+                .collect()
         })
         .collect()
 }
 
-/// The summary as a Markdown table.
-pub fn summary_markdown(rows: &[SummaryRow]) -> String {
+/// Summary rows per (policy, eps) in sweep order.
+pub fn summary_rows(episodes: &[EpisodeRow], ctx: &SummaryContext) -> Vec<SummaryRow> {
+    cell_groups(episodes).iter().map(|rows| summarise(rows, ctx)).collect()
+}
+
+/// Policies every cell is compared with on the same seeds, where the sweep ran them.
+pub const PAIRED_REFERENCES: [&str; 2] = ["naive", "oracle"];
+
+/// Every cell against each reference in [`PAIRED_REFERENCES`] (but itself).
+pub fn paired_rows(episodes: &[EpisodeRow]) -> Vec<PairedRow> {
+    let groups = cell_groups(episodes);
+    let mut out = Vec::new();
+    for reference in PAIRED_REFERENCES {
+        let Some(base) = groups.iter().find(|g| g[0].policy == reference) else {
+            continue;
+        };
+        for g in groups.iter().filter(|g| g[0].policy != reference) {
+            out.push(paired(g, base));
+        }
+    }
+    out
+}
+
+/// A number for a reader: `-` where there is none, `inf` for an unbounded one.
+fn cell_text(x: Option<f64>, decimals: usize) -> String {
+    match x {
+        None => "-".into(),
+        Some(v) if v.is_nan() => "-".into(),
+        Some(v) if v.is_infinite() => if v > 0.0 { "inf" } else { "-inf" }.into(),
+        Some(v) => format!("{v:.decimals$}"),
+    }
+}
+
+fn eps_text(eps: Option<f64>) -> String {
+    eps.map_or("-".into(), |e| format!("{e}"))
+}
+
+/// The summary as Markdown: the closed-loop table, then the paired comparisons.
+pub fn summary_markdown(rows: &[SummaryRow], paired: &[PairedRow]) -> String {
     let mut s = String::from(
-        "| policy | eps | episodes | success | violation (95% CI) | collision | merge time s (95% CI) | energy | closed-loop coverage | infeasible steps |\n|---|---|---|---|---|---|---|---|---|---|\n",
+        "| policy | eps | success | violation (95% CI) | headway < delta/2 | collision | headway p01 / p05 / p50 s | min TTC p05 s | merge time s, successful (95% CI) | merge time s, all (95% CI) | coverage at decision | infeasible steps | missed candidates |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in rows {
-        let eps = if r.eps.is_nan() {
-            "-".to_string()
-        } else {
-            format!("{}", r.eps)
-        };
         s.push_str(&format!(
-            "| {} | {} | {} | {:.3} | {:.3} [{:.3}, {:.3}] | {:.3} | {:.2} [{:.2}, {:.2}] | {:.1} | {:.3} | {:.1} |\n",
+            "| {} | {} | {:.3} | {:.3} [{:.3}, {:.3}] | {:.3} | {:.3} | {} / {} / {} | {} | {} [{}, {}] | {:.2} [{:.2}, {:.2}] | {} | {:.1} | {} |\n",
             r.policy,
-            eps,
-            r.episodes,
+            eps_text(r.eps),
             r.success_rate,
             r.violation_rate,
             r.violation_lo,
             r.violation_hi,
+            r.headway_below_half_delta_rate,
             r.collision_rate,
-            r.mean_merge_time,
-            r.merge_time_lo,
-            r.merge_time_hi,
-            r.mean_energy,
-            r.closed_loop_coverage,
-            r.mean_infeasible_steps
+            cell_text(r.headway_p01, 2),
+            cell_text(r.headway_p05, 2),
+            cell_text(r.headway_p50, 2),
+            cell_text(r.min_ttc_p05, 2),
+            cell_text(r.mean_merge_time, 2),
+            cell_text(r.merge_time_lo, 2),
+            cell_text(r.merge_time_hi, 2),
+            r.mean_merge_time_all,
+            r.merge_time_all_lo,
+            r.merge_time_all_hi,
+            cell_text(r.decision_coverage, 3),
+            r.mean_infeasible_steps,
+            r.missed_candidates,
         ));
     }
+    if !paired.is_empty() {
+        s.push_str(
+            "\n| policy | eps | against | seeds both merged | merge time difference s (95% CI) | violation difference (95% CI) | only this / only reference violated | McNemar p |\n|---|---|---|---|---|---|---|---|\n",
+        );
+        for r in paired {
+            s.push_str(&format!(
+                "| {} | {} | {} | {} | {} [{}, {}] | {:+.3} [{:+.3}, {:+.3}] | {} / {} | {} |\n",
+                r.policy,
+                eps_text(r.eps),
+                r.reference,
+                r.both_merged,
+                cell_text(r.merge_time_diff, 2),
+                cell_text(r.merge_time_diff_lo, 2),
+                cell_text(r.merge_time_diff_hi, 2),
+                r.violation_diff,
+                r.violation_diff_lo,
+                r.violation_diff_hi,
+                r.only_policy_violated,
+                r.only_reference_violated,
+                if r.mcnemar_p < 1e-3 {
+                    format!("{:.1e}", r.mcnemar_p)
+                } else {
+                    format!("{:.3}", r.mcnemar_p)
+                },
+            ));
+        }
+    }
     s
+}
+
+/// Writes a sweep's tables into `out`: `episodes.csv`, `summary.csv`, `paired.csv`,
+/// `summary.md` and `timing_episodes.csv`. Returns the summary rows and their Markdown.
+pub fn write_sweep_tables(
+    out: &Path,
+    episodes: &[EpisodeRow],
+    timings: &[TimingRow],
+    ctx: &SummaryContext,
+) -> Result<(Vec<SummaryRow>, String), HarnessError> {
+    let summary = summary_rows(episodes, ctx);
+    let paired = paired_rows(episodes);
+    let markdown = summary_markdown(&summary, &paired);
+    write_csv(&out.join("episodes.csv"), episodes)?;
+    write_csv(&out.join("summary.csv"), &summary)?;
+    write_csv(&out.join("paired.csv"), &paired)?;
+    write_file(&out.join("summary.md"), markdown.as_bytes())?;
+    write_csv(&out.join("timing_episodes.csv"), timings)?;
+    Ok((summary, markdown))
 }
 
 /// Where the NGSIM US-101 sample lives relative to the repository (the shared data folder).
@@ -420,7 +522,7 @@ pub fn ngsim_study(
     let (model, _) = train(&train_set, train_cfg)?;
     model.save(&out.join("ngsim_model.json"))?;
     let cv = ConstantVelocityPredictor::new(data.candidates.clone());
-    let (rows, steps) = open_loop_study("ngsim", &[&model, &cv], &calibration, &test, eps)?;
+    let (rows, steps) = open_loop_study("ngsim", &[&model, &cv], &calibration, &test, eps, 0)?;
     write_csv(&out.join("ngsim_coverage.csv"), &rows)?;
     write_csv(&out.join("ngsim_coverage_per_step.csv"), &steps)?;
     write_csv(
@@ -526,11 +628,17 @@ fn run_info(out: &Path) -> String {
     )
 }
 
-/// The whole reproduction. Returns the summary rows and the stage times.
-pub fn reproduce(
-    cfg: &ReproduceConfig,
-    scenario: &ScenarioConfig,
-) -> Result<(Vec<SummaryRow>, Vec<StageTimes>), HarnessError> {
+/// What a reproduction returns besides its files.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ReproduceOutput {
+    pub summary: Vec<SummaryRow>,
+    /// `summary.md`'s text.
+    pub markdown: String,
+    pub times: Vec<StageTimes>,
+}
+
+/// The whole reproduction.
+pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<ReproduceOutput, HarnessError> {
     let out = &cfg.out;
     create_dir(out)?;
     let mut times = Vec::new();
@@ -556,15 +664,31 @@ pub fn reproduce(
     stage("train", t);
 
     let t = Instant::now();
-    let calibration =
-        CalibrationTable::from_predictions(&splits.calibration, &model.predict_dataset(&splits.calibration)?)?;
+    let calibration = CalibrationTable::from_predictions_pooled(
+        &splits.calibration,
+        &model.predict_dataset(&splits.calibration)?,
+        cfg.pool_min,
+    )?;
     write_file(
         &out.join("calibration.json"),
         serde_json::to_string(&calibration).expect("serialises").as_bytes(),
     )?;
+    crate::plots::calibration_counts(
+        &calibration.counts,
+        calibration.steps,
+        calibration.num_candidates,
+        scenario.dt,
+        &out.join("calibration_counts.png"),
+    )?;
     let cv = ConstantVelocityPredictor::new(splits.test.candidates.clone());
-    let (cov_rows, step_rows) =
-        open_loop_study("simulated", &[&model, &cv], &splits.calibration, &splits.test, &cfg.eps)?;
+    let (cov_rows, step_rows) = open_loop_study(
+        "simulated",
+        &[&model, &cv],
+        &splits.calibration,
+        &splits.test,
+        &cfg.eps,
+        cfg.pool_min,
+    )?;
     write_csv(&out.join("coverage.csv"), &cov_rows)?;
     write_csv(&out.join("coverage_per_step.csv"), &step_rows)?;
     write_csv(
@@ -592,11 +716,12 @@ pub fn reproduce(
         calibration: Arc::new(calibration),
     };
     let (episodes, timings) = sweep(&tools, &cfg.policies, &cfg.eps, cfg.seeds, out)?;
-    let summary = summary_rows(&episodes);
-    write_csv(&out.join("episodes.csv"), &episodes)?;
-    write_csv(&out.join("summary.csv"), &summary)?;
-    write_file(&out.join("summary.md"), summary_markdown(&summary).as_bytes())?;
-    write_csv(&out.join("timing_episodes.csv"), &timings)?;
+    let (summary, markdown) = write_sweep_tables(out, &episodes, &timings, &SummaryContext::from_config(scenario))?;
+    let missed: usize = summary.iter().map(|r| r.missed_candidates).sum();
+    eprintln!(
+        "sweep: {missed} planned candidates missed in {} episodes",
+        episodes.len()
+    );
     let sweep_seconds = t.elapsed().as_secs_f64();
     stage("sweep", t);
     eprintln!(
@@ -606,6 +731,17 @@ pub fn reproduce(
     );
     let t = Instant::now();
     crate::plots::violation_vs_merge_time(&summary, &out.join("violation_vs_merge_time.png"))?;
+    let headways: Vec<(String, Vec<f64>)> = cell_groups(&episodes)
+        .iter()
+        .map(|g| {
+            let label = match g[0].eps {
+                e if e.is_nan() => g[0].policy.clone(),
+                e => format!("{} eps {e}", g[0].policy),
+            };
+            (label, g.iter().filter_map(realised_headway).collect())
+        })
+        .collect();
+    crate::plots::headway_histograms(&headways, scenario.delta, &out.join("headway_histogram.png"))?;
     let mut recordings = Vec::new();
     for name in &cfg.policies {
         let mut policy = tools.policy(name, cfg.eps[0])?;
@@ -644,5 +780,9 @@ pub fn reproduce(
             r.predictor, r.bound, r.eps, r.coverage, r.nominal, r.mean_width
         );
     }
-    Ok((summary, times))
+    Ok(ReproduceOutput {
+        summary,
+        markdown,
+        times,
+    })
 }

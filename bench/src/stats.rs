@@ -1,17 +1,43 @@
-//! Interval estimates and the median.
+//! Interval estimates, quantiles and the exact McNemar test.
 
 use confmerge_env::EpisodeRng;
 
-/// The median of a non-empty list (the mean of the middle two for an even length).
-pub fn median(values: &[f64]) -> f64 {
+/// The `q`-quantile of a non-empty list, interpolated linearly between order statistics
+/// (Hyndman and Fan's type 7, numpy's default), so readers can check it with `np.quantile`.
+/// Infinite values sort last and are returned as they are.
+pub fn quantile(values: &[f64], q: f64) -> f64 {
     let mut v = values.to_vec();
     v.sort_by(f64::total_cmp);
-    let m = v.len() / 2;
-    if v.len() % 2 == 1 {
-        v[m]
+    let h = (v.len() - 1) as f64 * q.clamp(0.0, 1.0);
+    let (lo, hi) = (h.floor() as usize, h.ceil() as usize);
+    if lo == hi || v[lo] == v[hi] {
+        v[lo]
     } else {
-        0.5 * (v[m - 1] + v[m])
+        v[lo] + (h - lo as f64) * (v[hi] - v[lo])
     }
+}
+
+/// The median of a non-empty list (the mean of the middle two for an even length).
+pub fn median(values: &[f64]) -> f64 {
+    quantile(values, 0.5)
+}
+
+/// Two-sided exact McNemar p-value for paired binary outcomes: `b` pairs where only the first
+/// is positive, `c` where only the second is. Under the null each discordant pair goes either
+/// way with probability 1/2, so the p-value is `min(1, 2 P(X <= min(b, c)))`, `X ~ Bin(b + c, 1/2)`.
+pub fn mcnemar_exact(b: usize, c: usize) -> f64 {
+    let n = b + c;
+    if n == 0 {
+        return 1.0;
+    }
+    // pmf(k) in logs, summed from k = 0: exact enough and free of over- and underflow.
+    let mut log_pmf = -(n as f64) * std::f64::consts::LN_2;
+    let mut tail = 0.0;
+    for k in 0..=b.min(c) {
+        tail += log_pmf.exp();
+        log_pmf += ((n - k) as f64).ln() - ((k + 1) as f64).ln();
+    }
+    (2.0 * tail).min(1.0)
 }
 
 /// Wilson score interval at 95% for `k` successes in `n` trials.
@@ -53,6 +79,39 @@ mod tests {
     fn median_of_odd_and_even_lists() {
         assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
         assert_eq!(median(&[4.0, 1.0, 3.0, 2.0]), 2.5);
+    }
+
+    #[test]
+    fn quantiles_match_numpy() {
+        // np.quantile([1, 2, 3, 4, 10], [0, 0.01, 0.05, 0.5, 0.9, 1]) = 1, 1.04, 1.2, 3, 7.6, 10
+        let v = [10.0, 2.0, 4.0, 1.0, 3.0];
+        for (q, want) in [
+            (0.0, 1.0),
+            (0.01, 1.04),
+            (0.05, 1.2),
+            (0.5, 3.0),
+            (0.9, 7.6),
+            (1.0, 10.0),
+        ] {
+            assert!((quantile(&v, q) - want).abs() < 1e-12, "q {q}: {}", quantile(&v, q));
+        }
+        assert_eq!(quantile(&[1.0, f64::INFINITY], 1.0), f64::INFINITY);
+        assert_eq!(quantile(&[f64::INFINITY, f64::INFINITY], 0.5), f64::INFINITY);
+    }
+
+    #[test]
+    fn mcnemar_known_values() {
+        // scipy.stats.binomtest(1, 10, 0.5).pvalue = 0.021484375 (= 22 / 1024)
+        assert!((mcnemar_exact(1, 9) - 22.0 / 1024.0).abs() < 1e-12);
+        assert!((mcnemar_exact(9, 1) - 22.0 / 1024.0).abs() < 1e-12);
+        // b = c: no evidence either way.
+        assert_eq!(mcnemar_exact(5, 5), 1.0);
+        assert_eq!(mcnemar_exact(0, 0), 1.0);
+        // 0 vs 6: 2 / 64.
+        assert!((mcnemar_exact(0, 6) - 2.0 / 64.0).abs() < 1e-12);
+        // Large counts stay finite: binomtest(400, 1000).pvalue = 2.7e-10.
+        let p = mcnemar_exact(400, 600);
+        assert!(p > 1e-10 && p < 5e-10, "{p}");
     }
 
     #[test]

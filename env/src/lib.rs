@@ -29,5 +29,6 @@ pub use record::{PlanEvent, RecordRow, Recording};
 pub use render::render_rgb;
 pub use rng::EpisodeRng;
 pub use world::{
-    CavLane, CavState, Collision, MergeRecord, StepEvents, Traffic, World, HDV_OBS_DIM, MISSING_NEIGHBOUR_GAP,
+    admissible_cav_accel, cav_position_after, reaches, CavLane, CavState, Collision, MergeRecord, StepEvents, Traffic,
+    World, CROSSING_TOLERANCE, HDV_OBS_DIM, MISSING_NEIGHBOUR_GAP,
 };

@@ -72,6 +72,47 @@ pub struct Collision {
 /// which exerts no influence in any car-following sense.
 pub const MISSING_NEIGHBOUR_GAP: f64 = 250.0;
 
+/// How far short of a candidate a vehicle may end a step and still count as having reached it,
+/// m. One micrometre: far below anything physical, far above the rounding of a controller that
+/// aims exactly at the candidate (`p + v dt + u dt²/2` rounds to either side of it).
+pub const CROSSING_TOLERANCE: f64 = 1e-6;
+
+/// Whether a CAV at `p` has reached candidate position `candidate` (within
+/// [`CROSSING_TOLERANCE`]). The world's lane-change test and every policy's merge request use
+/// this one rule.
+#[inline]
+pub fn reaches(p: f64, candidate: f64) -> bool {
+    p >= candidate - CROSSING_TOLERANCE
+}
+
+/// Paper eq. (1): the position after one step `dt` at constant acceleration `u`.
+#[inline]
+pub fn cav_position_after(p: f64, v: f64, u: f64, dt: f64) -> f64 {
+    p + (v * dt + u * (0.5 * dt * dt))
+}
+
+/// The acceleration the CAV really gets for command `u_cmd` at speed `v`: clipped to eq. (2)
+/// and so that the speed stays within eq. (3) at the end of the step (`inv_dt = 1 / dt`).
+/// Should `v` lie outside eq. (3), eq. (2) still holds and the speed heads back as fast as it
+/// allows.
+#[inline]
+pub fn admissible_cav_accel(cfg: &ScenarioConfig, inv_dt: f64, v: f64, u_cmd: f64) -> f64 {
+    // Plain comparisons: `clamp`'s NaN handling and bounds assertion cost in the hot path.
+    let within = |x: f64, lo: f64, hi: f64| {
+        let x = if x > lo { x } else { lo };
+        if x < hi {
+            x
+        } else {
+            hi
+        }
+    };
+    // Eq. (3) at the end of the step as acceleration bounds inside eq. (2); monotone in the
+    // speed limit, so `lowest <= highest` always.
+    let lowest = within((cfg.cav_v_min - v) * inv_dt, cfg.cav_u_min, cfg.cav_u_max);
+    let highest = within((cfg.cav_v_max - v) * inv_dt, cfg.cav_u_min, cfg.cav_u_max);
+    within(u_cmd, lowest, highest)
+}
+
 /// Width of an HDV observation `o_n(t)`: (leader p, v, own p, v, follower p, v, CAV p, v).
 pub const HDV_OBS_DIM: usize = 8;
 
@@ -106,6 +147,49 @@ impl Traffic<'_> {
     pub fn arrival(&self, n: usize, l: usize) -> Option<f64> {
         let t = self.hdv_arrivals[n * self.candidates.len() + l];
         (!t.is_nan()).then_some(t)
+    }
+
+    /// The acceleration the world applies to the CAV for command `u_cmd` in this state (see
+    /// [`admissible_cav_accel`]).
+    #[inline]
+    pub fn cav_accel_for(&self, u_cmd: f64) -> f64 {
+        admissible_cav_accel(self.cfg, 1.0 / self.cfg.dt, self.cav.v, u_cmd)
+    }
+
+    /// Where the CAV will be after one step under command `u_cmd`: the world's own arithmetic
+    /// (the same bits), so a policy decides its merge request on the state the world computes.
+    #[inline]
+    pub fn cav_position_after(&self, u_cmd: f64) -> f64 {
+        cav_position_after(self.cav.p, self.cav.v, self.cav_accel_for(u_cmd), self.cfg.dt)
+    }
+
+    /// Time to collision of the merged CAV with its leader or its follower, whichever is
+    /// smaller, s: the bumper-to-bumper gap over the closing speed, `+inf` when neither closes
+    /// in, 0 when bodies overlap. `None` while the CAV is not in the highway lane.
+    pub fn cav_time_to_collision(&self) -> Option<f64> {
+        if self.cav.lane != CavLane::Highway {
+            return None;
+        }
+        let len = self.cfg.vehicle_length;
+        let ttc = |gap: f64, closing: f64| {
+            if gap <= 0.0 {
+                0.0
+            } else if closing > 0.0 {
+                gap / closing
+            } else {
+                f64::INFINITY
+            }
+        };
+        let slot = self.cav_slot;
+        let ahead = (slot > 0).then(|| {
+            ttc(
+                self.hdv_p[slot - 1] - self.cav.p - len,
+                self.cav.v - self.hdv_v[slot - 1],
+            )
+        });
+        let behind =
+            (slot < self.hdv_p.len()).then(|| ttc(self.cav.p - self.hdv_p[slot] - len, self.hdv_v[slot] - self.cav.v));
+        Some(ahead.unwrap_or(f64::INFINITY).min(behind.unwrap_or(f64::INFINITY)))
     }
 
     /// The paper's observation `o_n(t) = (x_{n-1}, x_n, x_{n+1}, x_c)` of HDV `n`, with `x = (p, v)`,
@@ -418,26 +502,11 @@ impl World {
         self.next_candidate.iter().all(|&c| c >= self.candidates.len())
     }
 
-    /// The acceleration the CAV would really get for command `u_cmd`: clipped to eq. (2) and so
-    /// that the speed stays within eq. (3) at the end of the step. (Should `v` lie outside eq. (3),
-    /// eq. (2) still holds and the speed heads back as fast as it allows.)
+    /// The acceleration the CAV would really get for command `u_cmd` at speed `v` (see
+    /// [`admissible_cav_accel`]).
     #[inline]
     pub fn admissible_cav_accel(&self, v: f64, u_cmd: f64) -> f64 {
-        let cfg = &self.cfg;
-        // Plain comparisons: `clamp`'s NaN handling and bounds assertion cost in the hot path.
-        let within = |x: f64, lo: f64, hi: f64| {
-            let x = if x > lo { x } else { lo };
-            if x < hi {
-                x
-            } else {
-                hi
-            }
-        };
-        // Eq. (3) at the end of the step as acceleration bounds inside eq. (2); monotone in the
-        // speed limit, so `lowest <= highest` always.
-        let lowest = within((cfg.cav_v_min - v) * self.inv_dt, cfg.cav_u_min, cfg.cav_u_max);
-        let highest = within((cfg.cav_v_max - v) * self.inv_dt, cfg.cav_u_min, cfg.cav_u_max);
-        within(u_cmd, lowest, highest)
+        admissible_cav_accel(&self.cfg, self.inv_dt, v, u_cmd)
     }
 
     /// Advances the world by one step `dt`. `u_cmd` is the CAV's acceleration command (used
@@ -468,7 +537,7 @@ impl World {
         };
         let cav_start = self.cav;
         if self.cav.lane != CavLane::Exited {
-            self.cav.p += self.cav.v * dt + cav_u * (0.5 * dt * dt);
+            self.cav.p = cav_position_after(self.cav.p, self.cav.v, cav_u, dt);
             self.cav.v += cav_u * dt;
             self.cav.u = cav_u;
         }
@@ -484,13 +553,15 @@ impl World {
             while self
                 .candidates
                 .get(self.cav_next_candidate)
-                .is_some_and(|&c| c <= p_new)
+                .is_some_and(|&c| reaches(p_new, c))
             {
                 self.cav_next_candidate += 1;
             }
             if merge_request && self.cav_next_candidate > crossed {
                 let c = self.candidates[crossed];
-                let time = t0 + dt * (c - cav_p_old) / (p_new - cav_p_old);
+                // Within the crossing tolerance the CAV may stop a hair short of `c`: the
+                // merge then happens at the end of the step.
+                let time = t0 + dt * ((c - cav_p_old) / (p_new - cav_p_old)).min(1.0);
                 self.cav.lane = CavLane::Highway;
                 self.cav_slot = self.hdv_p.iter().filter(|&&p| p > p_new).count();
                 self.merge = Some(MergeRecord {

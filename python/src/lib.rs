@@ -356,11 +356,18 @@ impl Tools {
             collision,
             failed_merge,
             truncated,
+            min_ttc,
             energy,
-            coverage,
             bounds_monotone
         );
-        column!(infeasible_steps, predictions, covered);
+        column!(
+            missed_candidates,
+            infeasible_steps,
+            decision_predictions,
+            decision_covered,
+            decision_unobserved,
+            decision_infinite
+        );
         Ok(d)
     }
 }
