@@ -586,6 +586,43 @@ mod tests {
     }
 
     #[test]
+    fn late_cells_pool_the_largest_score_since_the_last_full_step() {
+        let nan = f64::NAN;
+        let a = [1.0, 2.0, nan, nan];
+        let b = [3.0, 1.0, 5.0, nan];
+        let c = [2.0, 4.0, 0.5, 6.0];
+        let trajectories: Vec<&[f64]> = vec![&a, &b, &c];
+        // K_t = 3, 3, 2, 1. With K_min = 3 the cells after step 1 pool steps [1, t] over the
+        // HDVs observed at step 1 (all three), each contributing its largest score there.
+        let (cells, from) = cell_scores(&trajectories, 4, 1, 3);
+        let sorted = |mut v: Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            v
+        };
+        assert_eq!(sorted(cells[0].clone()), vec![1.0, 2.0, 3.0]);
+        assert_eq!(sorted(cells[1].clone()), vec![1.0, 2.0, 4.0]);
+        assert_eq!(sorted(cells[2].clone()), vec![2.0, 4.0, 5.0]);
+        assert_eq!(sorted(cells[3].clone()), vec![2.0, 5.0, 6.0]);
+        assert_eq!(from, vec![0, 1, 1, 1]);
+        // Without pooling each cell keeps its own scores.
+        let (cells, from) = cell_scores(&trajectories, 4, 1, 0);
+        assert_eq!(sorted(cells[2].clone()), vec![0.5, 5.0]);
+        assert_eq!(cells[3], vec![6.0]);
+        assert_eq!(from, vec![0, 1, 2, 3]);
+        // Two candidates interleaved: candidate 1 needs no pooling at K_min = 2.
+        let a2 = [1.0, 7.0, 2.0, 7.0, nan, 7.0];
+        let b2 = [3.0, 8.0, 1.0, 8.0, nan, 8.0];
+        let (cells, from) = cell_scores(&[&a2[..], &b2[..]], 3, 2, 2);
+        assert_eq!(
+            sorted(cells[4].clone()),
+            vec![1.0, 2.0],
+            "candidate 0 at step 2: step 1 scores"
+        );
+        assert_eq!(sorted(cells[5].clone()), vec![7.0, 8.0]);
+        assert_eq!(from, vec![0, 0, 1, 1, 1, 2]);
+    }
+
+    #[test]
     fn all_masked_cells_give_infinite_bounds() {
         let table = CalibrationTable {
             steps: 1,

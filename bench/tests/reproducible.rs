@@ -68,6 +68,17 @@ fn one_and_two_threads_write_identical_files() {
         assert!(names.contains(&expected), "{expected} missing from {names:?}");
     }
     assert_eq!(one.len(), two.len());
+    // Every plan executed as planned: no episode crossed its target without merging.
+    let episodes = &one.iter().find(|(n, _)| n == "episodes.csv").unwrap().1;
+    let mut reader = csv::Reader::from_reader(episodes.as_slice());
+    let rows: Vec<EpisodeRow> = reader.deserialize().map(|r| r.unwrap()).collect();
+    assert!(!rows.is_empty());
+    let missed: Vec<(String, u64)> = rows
+        .iter()
+        .filter(|r| r.missed_candidates > 0)
+        .map(|r| (r.policy.clone(), r.seed))
+        .collect();
+    assert!(missed.is_empty(), "missed planned candidates in {missed:?}");
     for ((n1, b1), (n2, b2)) in one.iter().zip(&two) {
         assert_eq!(n1, n2);
         assert!(b1 == b2, "{n1} differs between 1 and 2 threads");
@@ -103,5 +114,27 @@ fn an_interrupted_sweep_resumes_from_finished_cells_of_the_same_inputs_only() {
     };
     let (_, timings) = sweep(&other, &policies, &[0.1], 6, &sweep_dir).unwrap();
     assert_eq!(timings.len(), 12);
+    // Other seeds (one more) are other cells.
+    let (_, timings) = sweep(&tools, &policies, &[0.1], 7, &sweep_dir).unwrap();
+    assert_eq!(timings.len(), 14);
+    // The cache key covers the code: other code, another folder of cells.
+    assert_ne!(
+        tools.fingerprint(),
+        tools.fingerprint_with_code("0.1.0+0000000000000000")
+    );
+    assert_eq!(tools.fingerprint(), tools.fingerprint_with_code(CODE_VERSION));
+    let cell = &cells(&policies, &[0.1])[0];
+    let seeds: Vec<u64> = (0..6).map(|s| SWEEP_SEED_BASE + s).collect();
+    let path = |fp: &str, seeds: &[u64]| cell_path(&sweep_dir, fp, cell, seeds);
+    assert_ne!(
+        path(&tools.fingerprint(), &seeds),
+        path(&tools.fingerprint_with_code("old"), &seeds)
+    );
+    let shifted: Vec<u64> = seeds.iter().map(|s| s + 1).collect();
+    assert_ne!(
+        path(&tools.fingerprint(), &seeds),
+        path(&tools.fingerprint(), &shifted),
+        "seed base in the key"
+    );
     std::fs::remove_dir_all(&out).unwrap();
 }

@@ -403,3 +403,88 @@ fn cav_acceleration_respects_both_limits_from_any_speed() {
         }
     }
 }
+
+#[test]
+fn a_merge_record_settles_after_the_settle_horizon_when_an_hdv_never_arrives() {
+    let cfg = quiet_config();
+    let mut w = World::new(cfg.clone()).unwrap();
+    w.reset(2);
+    // One HDV 700 m behind the first candidate: it needs 35 s to get there.
+    w.set_state((195.0, 20.0), &[(-500.0, 20.0)]);
+    w.set_drivers(&[driver(20.0, 0.0)], DriverMode::Attentive);
+    // 195 -> 197 -> 199 -> 201: the CAV crosses candidate 0 (200 m) half way through step 3.
+    let mut settled_at = None;
+    for k in 0..200 {
+        let ev = w.step(0.0, true);
+        if ev.settled {
+            settled_at = Some(k + 1);
+            break;
+        }
+    }
+    let rec = w.merge_record().expect("merged");
+    assert!((rec.time - 0.25).abs() < 1e-9, "merge at {}", rec.time);
+    // The first step whose end is at least settle_horizon (5 s) after the merge: 5.3 s.
+    assert_eq!(settled_at, Some(53));
+    assert!(rec.settled && !rec.all_arrivals_known);
+    // No arrival known: the headway is the time waited, 5.3 - 0.25.
+    assert!((rec.min_headway - 5.05).abs() < 1e-9, "{}", rec.min_headway);
+}
+
+#[test]
+fn rewards_are_the_documented_terms() {
+    let cfg = ScenarioConfig::default();
+    let mut env = MergeEnv::new(cfg.clone()).unwrap();
+    env.reset(5);
+    // a[0] = 0 is u = (u_min + u_max) / 2 = -0.75 m/s^2; max |u| = 4, so per step
+    // -0.1 dt - 0.05 (0.75 / 4)^2 dt.
+    let per_step = -0.1 * 0.1 - 0.05 * (0.75f64 / 4.0).powi(2) * 0.1;
+    let mut merged_seen = false;
+    loop {
+        let speed_before = env.world().cav().v;
+        let out = env.step(&[0.0, 1.0]).unwrap();
+        let info = out.info;
+        let mut expected = if speed_before + -0.75 * cfg.dt >= cfg.cav_v_min && !merged_seen {
+            per_step
+        } else {
+            let u = info.cav_accel / 4.0;
+            -0.1 * 0.1 - 0.05 * u * u * 0.1
+        };
+        if info.merged && !merged_seen {
+            expected += 10.0;
+            merged_seen = true;
+        }
+        if info.settled && info.violation {
+            expected -= 10.0;
+        }
+        if info.collision {
+            expected -= 100.0;
+        }
+        if info.failed_merge {
+            expected -= 20.0;
+        }
+        assert!(
+            (out.reward - expected).abs() < 1e-12,
+            "step {}: {} vs {expected}",
+            info.step,
+            out.reward
+        );
+        if out.terminated || out.truncated {
+            break;
+        }
+    }
+    assert!(
+        merged_seen,
+        "merge requested at every step: merged at the first candidate"
+    );
+    // A failed merge: never request it.
+    env.reset(5);
+    let last = loop {
+        let out = env.step(&[1.0, -1.0]).unwrap();
+        if out.terminated || out.truncated {
+            break out;
+        }
+    };
+    assert!(last.info.failed_merge);
+    let u = last.info.cav_accel / 4.0;
+    assert!((last.reward - (-0.1 * 0.1 - 0.05 * u * u * 0.1 - 20.0)).abs() < 1e-12);
+}

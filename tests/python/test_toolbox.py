@@ -10,19 +10,23 @@ import confmerge
 RESULTS = pathlib.Path(__file__).resolve().parents[2] / "results"
 
 
-def test_conformal_policy_drives_an_episode():
+@pytest.mark.parametrize("name", ["conformal", "naive", "gaussian", "gap-acceptance"])
+def test_policies_driven_from_python_merge_where_they_plan(name):
     env = confmerge.RampMergeEnv()
-    policy = confmerge.make_policy("conformal", eps=0.1, model_dir=RESULTS)
-    env.reset(seed=4)
-    policy.reset(env)
-    for _ in range(600):
-        action = policy.act(env)
-        assert action.shape == (2,) and np.all(np.abs(action) <= 1.0)
-        _, _, term, trunc, info = env.step(action)
-        if term or trunc:
-            break
-    assert term or trunc
-    assert not info["collision"]
+    policy = confmerge.make_policy(name, eps=0.1, model_dir=RESULTS)
+    for seed in range(4):
+        env.reset(seed=seed)
+        policy.reset(env)
+        for _ in range(600):
+            action = policy.act(env)
+            assert action.shape == (2,) and np.all(np.abs(action) <= 1.0)
+            _, _, term, trunc, info = env.step(action)
+            if term or trunc:
+                break
+        assert term or trunc
+        # The plan is executed through the [-1, 1] action encoding: the CAV merges.
+        assert info["merged"] and not info["failed_merge"], (name, seed, info)
+        assert not info["collision"]
 
 
 def test_oracle_never_violates_from_python():
