@@ -119,7 +119,7 @@ fn run(cli: Cli) -> Result<(), String> {
         }
         Command::Coverage { ngsim, test, out, seed } => {
             let train = confmerge_predict::TrainConfig::default();
-            let rows = ngsim_study(&ngsim, test.as_deref(), &out, seed, &train, &[0.1, 0.05, 0.01])
+            let (rows, _) = ngsim_study(&ngsim, test.as_deref(), &out, seed, &train, &[0.1, 0.05, 0.01])
                 .map_err(|e| e.to_string())?;
             println!("| predictor | bound | 1-eps | coverage | mean width (s) |\n|---|---|---|---|---|");
             for r in rows {

@@ -489,7 +489,7 @@ pub fn ngsim_study(
     seed: u64,
     train_cfg: &TrainConfig,
     eps: &[f64],
-) -> Result<Vec<CoverageRow>, HarnessError> {
+) -> Result<(Vec<CoverageRow>, Vec<ResampledRow>), HarnessError> {
     create_dir(out)?;
     let data = confmerge_predict::ngsim::load_ngsim(path)?;
     let mut order: Vec<usize> = (0..data.len()).collect();
@@ -531,8 +531,9 @@ pub fn ngsim_study(
     )?;
     crate::plots::coverage_vs_time(&steps, eps[0], data.dt, &out.join("ngsim_coverage_vs_t.png"))?;
     let mse = test_mse(&test, &[&model, &cv], &out.join("ngsim_test_mse.json"))?;
+    let mut resampled = Vec::new();
     if test_path.is_none() {
-        let resampled = resampled_coverage("ngsim", &[&model, &cv], &calibration, &test, eps)?;
+        resampled = resampled_coverage("ngsim", &[&model, &cv], &calibration, &test, eps)?;
         write_csv(&out.join("ngsim_coverage_resampled.csv"), &resampled)?;
     }
     for r in rows.iter().filter(|r| r.eps == eps[0]) {
@@ -544,7 +545,38 @@ pub fn ngsim_study(
     for (p, m) in mse {
         eprintln!("ngsim test MSE {p}: {m:.3} s^2");
     }
-    Ok(rows)
+    Ok((rows, resampled))
+}
+
+/// The open-loop table at one `eps` as Markdown (`open_loop.md`, quoted by the README): per data
+/// set, predictor and bound, the coverage of the split used, for conformal bounds the mean over
+/// the random re-splits with its 5% and 95% quantiles, and the mean width.
+pub fn open_loop_markdown(rows: &[CoverageRow], resampled: &[ResampledRow], eps: f64) -> String {
+    let mut s = format!(
+        "Open-loop coverage at `1 - eps = {}`:\n\n| data | predictor | bound | calibration / test trajectories | coverage of this split | mean over {RESPLITS} re-splits [5%, 95%] | mean width (s) | infinite cells |\n|---|---|---|---|---|---|---|---|\n",
+        1.0 - eps
+    );
+    for r in rows.iter().filter(|r| r.eps == eps && r.bound != "none") {
+        let re = resampled
+            .iter()
+            .find(|x| x.data == r.data && x.predictor == r.predictor && x.eps == eps && r.bound == "conformal");
+        let sizes = resampled
+            .iter()
+            .find(|x| x.data == r.data)
+            .map_or("-".to_string(), |x| format!("{} / {}", x.calibration, x.test));
+        s.push_str(&format!(
+            "| {} | {} | {} | {} | {:.3} | {} | {:.2} | {} |\n",
+            r.data,
+            r.predictor,
+            r.bound,
+            sizes,
+            r.coverage,
+            re.map_or("-".to_string(), |x| format!("{:.3} [{:.3}, {:.3}]", x.mean_coverage, x.q05, x.q95)),
+            r.mean_width,
+            r.infinite_cells
+        ));
+    }
+    s
 }
 
 /// The sweep's seeds are `SWEEP_SEED_BASE + i`, far from the data-collection episodes' seeds.
@@ -707,6 +739,8 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
     let mse = test_mse(&splits.test, &[&model, &cv], &out.join("test_mse.json"))?;
     let resampled = resampled_coverage("simulated", &[&model, &cv], &splits.calibration, &splits.test, &cfg.eps)?;
     write_csv(&out.join("coverage_resampled.csv"), &resampled)?;
+    let mut open_loop_rows = cov_rows.clone();
+    let mut open_loop_resampled = resampled.clone();
     stage("calibrate+coverage", t);
 
     let t = Instant::now();
@@ -754,7 +788,9 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
     if let Some(path) = &cfg.ngsim {
         let t = Instant::now();
         if path.exists() {
-            ngsim_study(path, None, out, cfg.splits.seed, &cfg.train, &cfg.eps)?;
+            let (rows, resampled) = ngsim_study(path, None, out, cfg.splits.seed, &cfg.train, &cfg.eps)?;
+            open_loop_rows.extend(rows);
+            open_loop_resampled.extend(resampled);
             stage("ngsim", t);
         } else {
             eprintln!(
@@ -763,6 +799,10 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
             );
         }
     }
+    write_file(
+        &out.join("open_loop.md"),
+        open_loop_markdown(&open_loop_rows, &open_loop_resampled, cfg.eps[0]).as_bytes(),
+    )?;
     write_csv(&out.join("timing_stages.csv"), &times)?;
     write_file(&out.join("RUN.md"), run_info(out).as_bytes())?;
     for (p, m) in mse {

@@ -1,18 +1,32 @@
-//! The README quotes the closed-loop tables verbatim from `results/summary.md`, between markers,
-//! so that no number there drifts from the committed results.
+//! The README quotes its result tables verbatim from files in `results/`, each between
+//! `<!-- results/NAME -->` and `<!-- end results/NAME -->`, so that no number there drifts from
+//! the committed results.
 
 #[test]
-fn readme_closed_loop_tables_are_results_summary_md() {
+fn readme_tables_are_the_committed_results() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
     let readme = std::fs::read_to_string(root.join("README.md")).unwrap();
-    let summary = std::fs::read_to_string(root.join("results/summary.md")).unwrap();
-    let begin = "<!-- results/summary.md -->\n";
-    let end = "<!-- end results/summary.md -->";
-    let start = readme.find(begin).expect("README marks the summary block") + begin.len();
-    let stop = readme[start..].find(end).expect("README closes the summary block") + start;
-    assert_eq!(
-        &readme[start..stop],
-        summary,
-        "README's closed-loop tables differ from results/summary.md: paste the file between the markers"
-    );
+    let mut checked = Vec::new();
+    let mut rest = readme.as_str();
+    while let Some(at) = rest.find("<!-- results/") {
+        let open_end = rest[at..].find(" -->\n").expect("marker closes") + at;
+        let name = &rest[at + "<!-- ".len()..open_end];
+        let body_start = open_end + " -->\n".len();
+        let close = format!("<!-- end {name} -->");
+        let body_end = rest[body_start..]
+            .find(&close)
+            .unwrap_or_else(|| panic!("README does not close the block of {name}"))
+            + body_start;
+        let file = std::fs::read_to_string(root.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert_eq!(
+            &rest[body_start..body_end],
+            file,
+            "README's block differs from {name}: paste the file between the markers"
+        );
+        checked.push(name.to_string());
+        rest = &rest[body_end + close.len()..];
+    }
+    for expected in ["results/summary.md", "results/open_loop.md"] {
+        assert!(checked.iter().any(|c| c == expected), "README quotes no {expected}");
+    }
 }
