@@ -571,7 +571,10 @@ pub fn open_loop_markdown(rows: &[CoverageRow], resampled: &[ResampledRow], eps:
             r.bound,
             sizes,
             r.coverage,
-            re.map_or("-".to_string(), |x| format!("{:.3} [{:.3}, {:.3}]", x.mean_coverage, x.q05, x.q95)),
+            re.map_or("-".to_string(), |x| format!(
+                "{:.3} [{:.3}, {:.3}]",
+                x.mean_coverage, x.q05, x.q95
+            )),
             r.mean_width,
             r.infinite_cells
         ));
