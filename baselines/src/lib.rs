@@ -4,12 +4,14 @@
 //! paper's Problem 2, and the merge policies built from them.
 
 pub mod bounds;
+pub mod evaluation;
 pub mod planner;
 pub mod policies;
 
 pub use bounds::{
-    check_eps, conformal_bound, conformal_rank, coverage, BoundError, BoundKind, BoundTable, CalibrationTable,
-    Coverage, UncertaintyBound,
+    bound_spec, check_eps, conformal_bound, conformal_rank, BoundError, BoundKind, BoundSpec, BoundTable,
+    CalibrationTable, Label, UncertaintyBound, BOUNDS,
 };
+pub use evaluation::{coverage, Coverage};
 pub use planner::{plan, Plan, PlanError, PlanRequest, PlannerLimits};
 pub use policies::*;

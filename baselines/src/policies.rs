@@ -2,12 +2,11 @@
 //! view ([`Traffic`]); the oracle's type ([`OraclePolicy`]) says that it reads the world.
 
 use serde::Serialize;
-use std::sync::Arc;
 
 use confmerge_env::{reaches, CavLane, PlanEvent, Traffic, World, HDV_OBS_DIM, MAX_CANDIDATES, MAX_HDVS};
 use confmerge_predict::{ConstantVelocityPredictor, Predictor, PredictorStream};
 
-use crate::bounds::{BoundTable, UncertaintyBound};
+use crate::bounds::{Label, UncertaintyBound};
 use crate::planner::{plan, Plan, PlanRequest, PlannerLimits};
 
 /// What a policy asks the CAV to do.
@@ -154,7 +153,14 @@ fn plan_event(traffic: &Traffic<'_>, p: Option<&Plan>) -> PlanEvent {
 pub struct PlannerPolicy {
     label: String,
     stream: Box<dyn PredictorStream>,
-    bound: Arc<BoundTable>,
+    bound: Box<dyn UncertaintyBound>,
+    /// Whether the bound keeps a nonzero margin (recorded in the diagnostics).
+    keeps_margin: bool,
+    /// For a bound that learns: the predictions `(t, arrival)` of every (HDV, candidate) whose
+    /// arrival is not yet known (row `n * L + l`), reported as labels when it becomes known.
+    pending: Vec<Vec<(usize, f64)>>,
+    /// Whether the arrival of (HDV, candidate) `n * L + l` was already reported.
+    reported: Vec<bool>,
     limits: PlannerLimits,
     obs: Vec<[f64; HDV_OBS_DIM]>,
     mu: Vec<f64>,
@@ -171,16 +177,22 @@ impl std::fmt::Debug for PlannerPolicy {
 }
 
 impl PlannerPolicy {
+    /// The planner with `predictor`'s arrivals and `bound`'s margins (`keeps_margin`: whether
+    /// they are ever nonzero, as [`crate::BoundSpec::keeps_margin`] says).
     pub fn new(
         label: impl Into<String>,
         predictor: &dyn Predictor,
-        bound: Arc<BoundTable>,
+        bound: Box<dyn UncertaintyBound>,
+        keeps_margin: bool,
         limits: PlannerLimits,
     ) -> Self {
         Self {
             label: label.into(),
             stream: predictor.stream(),
             bound,
+            keeps_margin,
+            pending: Vec::new(),
+            reported: Vec::new(),
             limits,
             obs: Vec::with_capacity(MAX_HDVS),
             mu: vec![0.0; MAX_HDVS * MAX_CANDIDATES],
@@ -192,6 +204,37 @@ impl PlannerPolicy {
     }
 }
 
+impl PlannerPolicy {
+    /// Tells the bound of every arrival that became known since the last step (with each
+    /// prediction made of it, if it learns), and records this step's predictions for it.
+    fn report_labels(&mut self, traffic: &Traffic<'_>) {
+        let l_count = traffic.candidates.len();
+        let learns = self.bound.learns();
+        for cell in 0..traffic.num_hdvs() * l_count {
+            let (hdv, candidate) = (cell / l_count, cell % l_count);
+            match traffic.arrival(hdv, candidate) {
+                Some(truth) if !self.reported[cell] => {
+                    self.reported[cell] = true;
+                    if learns {
+                        for &(t, predicted) in &self.pending[cell] {
+                            self.bound.observe(&Label {
+                                t,
+                                candidate,
+                                hdv,
+                                predicted,
+                                truth,
+                            });
+                        }
+                        self.pending[cell].clear();
+                    }
+                }
+                None if learns => self.pending[cell].push((traffic.step, traffic.time + self.mu[cell])),
+                _ => {}
+            }
+        }
+    }
+}
+
 impl MergePolicy for PlannerPolicy {
     fn name(&self) -> String {
         self.label.clone()
@@ -199,8 +242,21 @@ impl MergePolicy for PlannerPolicy {
 
     fn reset(&mut self, traffic: &Traffic<'_>) {
         self.stream.reset(traffic.num_hdvs());
-        self.diag = Diagnostics::fresh(!matches!(self.bound.kind, crate::bounds::BoundKind::None));
+        self.diag = Diagnostics::fresh(self.keeps_margin);
         self.last_margin = [f64::INFINITY; MAX_CANDIDATES];
+        self.bound.start_episode();
+        let cells = traffic.num_hdvs() * traffic.candidates.len();
+        self.reported.clear();
+        self.reported.resize(cells, false);
+        if self.bound.learns() {
+            // Room for a prediction per step, so that `act` does not allocate.
+            let steps = traffic.cfg.max_steps();
+            self.pending.resize_with(cells, Vec::new);
+            for p in &mut self.pending {
+                p.clear();
+                p.reserve(steps);
+            }
+        }
     }
 
     fn act(&mut self, traffic: &Traffic<'_>, _world: Option<&World>) -> Command {
@@ -212,6 +268,7 @@ impl MergePolicy for PlannerPolicy {
         }
         // The hidden state advances every step, also after the merge, like in training.
         self.stream.step(&self.obs, &mut self.mu[..n * l_count]);
+        self.report_labels(traffic);
         if traffic.cav.lane != CavLane::Ramp {
             return Command::IDLE;
         }
@@ -489,5 +546,192 @@ impl MergePolicy for GapAcceptancePolicy {
 
     fn diagnostics(&self) -> &Diagnostics {
         &self.diag
+    }
+}
+
+// ---- The policy registry: one entry per policy, read by the harness, the CLI and Python. ----
+
+/// A numeric parameter of a policy.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct ParamSpec {
+    pub name: &'static str,
+    pub default: f64,
+    pub description: &'static str,
+}
+
+/// What a policy is built from.
+#[derive(Clone, Copy)]
+pub struct PolicyInputs<'a> {
+    pub config: &'a confmerge_env::ScenarioConfig,
+    /// The trained arrival-time predictor.
+    pub predictor: &'a dyn Predictor,
+    pub calibration: &'a crate::bounds::CalibrationTable,
+    /// Miscoverage, given exactly to the policies whose spec `uses_eps`.
+    pub eps: Option<f64>,
+    /// Values of the spec's `params`, in its order (defaults filled in).
+    pub params: &'a [f64],
+}
+
+impl std::fmt::Debug for PolicyInputs<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PolicyInputs")
+            .field("eps", &self.eps)
+            .field("params", &self.params)
+            .finish()
+    }
+}
+
+/// Why a policy cannot be built.
+#[derive(Clone, Debug, thiserror::Error, PartialEq)]
+pub enum PolicyError {
+    #[error("unknown policy `{0}` (known: {known})", known = policy_names().join(", "))]
+    Unknown(String),
+    #[error("policy `{policy}` has no parameter `{param}` (its parameters: {known})")]
+    UnknownParam { policy: String, param: String, known: String },
+    #[error("parameter `{param}` of `{policy}` must be finite, got {value}")]
+    BadParam { policy: String, param: String, value: f64 },
+    #[error("policy `{0}` takes eps; none given")]
+    MissingEps(String),
+    #[error(transparent)]
+    Bound(#[from] crate::bounds::BoundError),
+}
+
+/// One policy in the registry.
+#[derive(Clone, Copy)]
+pub struct PolicySpec {
+    pub name: &'static str,
+    pub description: &'static str,
+    /// Whether it takes a miscoverage `eps` (the sweep runs it once per eps).
+    pub uses_eps: bool,
+    /// Whether it keeps an uncertainty margin (its coverage at the decision means something).
+    pub keeps_margin: bool,
+    /// Whether it reads the simulator's state (an upper bound, not a deployable policy).
+    pub privileged: bool,
+    pub params: &'static [ParamSpec],
+    pub build: fn(&PolicyInputs<'_>) -> Result<Box<dyn MergePolicy>, PolicyError>,
+}
+
+impl std::fmt::Debug for PolicySpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PolicySpec").field("name", &self.name).finish()
+    }
+}
+
+/// The planner policy named `name` with the bound kind `bound` of the bound registry.
+fn planner_from_registry(name: &str, bound: &str, inputs: &PolicyInputs<'_>) -> Result<Box<dyn MergePolicy>, PolicyError> {
+    let spec = crate::bounds::bound_spec(bound)?;
+    let eps = if spec.uses_eps {
+        Some(inputs.eps.ok_or_else(|| PolicyError::MissingEps(name.to_string()))?)
+    } else {
+        None
+    };
+    Ok(Box::new(PlannerPolicy::new(
+        name,
+        inputs.predictor,
+        (spec.build)(eps, inputs.calibration)?,
+        spec.keeps_margin,
+        PlannerLimits::from_config(inputs.config),
+    )))
+}
+
+fn candidate_positions(cfg: &confmerge_env::ScenarioConfig) -> Vec<f64> {
+    (0..cfg.num_candidates).map(|l| cfg.candidate_position(l)).collect()
+}
+
+/// Every policy, in the order sweeps run and tables list them. Adding one: its type above and
+/// an entry here.
+pub const POLICIES: &[PolicySpec] = &[
+    PolicySpec {
+        name: "conformal",
+        description: "the paper's planner (Problem 2) with split-conformal margins: the reference",
+        uses_eps: true,
+        keeps_margin: true,
+        privileged: false,
+        params: &[],
+        build: |inputs| planner_from_registry("conformal", "conformal", inputs),
+    },
+    PolicySpec {
+        name: "naive",
+        description: "the same planner trusting the predictions (C = 0)",
+        uses_eps: false,
+        keeps_margin: false,
+        privileged: false,
+        params: &[],
+        build: |inputs| planner_from_registry("naive", "none", inputs),
+    },
+    PolicySpec {
+        name: "gaussian",
+        description: "the same planner with Gaussian margins z_{1-eps/2} sigma",
+        uses_eps: true,
+        keeps_margin: true,
+        privileged: false,
+        params: &[],
+        build: |inputs| planner_from_registry("gaussian", "gaussian", inputs),
+    },
+    PolicySpec {
+        name: "oracle",
+        description: "plans on the true arrivals from rollouts of the simulator (privileged)",
+        uses_eps: false,
+        keeps_margin: false,
+        privileged: true,
+        params: &[],
+        build: |inputs| Ok(Box::new(OraclePolicy::new(PlannerLimits::from_config(inputs.config)))),
+    },
+    PolicySpec {
+        name: "gap-acceptance",
+        description: "constant-velocity predictions; merges where every headway exceeds delta + margin",
+        uses_eps: false,
+        keeps_margin: false,
+        privileged: false,
+        params: &[ParamSpec {
+            name: "margin",
+            default: 0.5,
+            description: "accepted headway above delta, s",
+        }],
+        build: |inputs| {
+            Ok(Box::new(GapAcceptancePolicy::new(
+                candidate_positions(inputs.config),
+                inputs.config.delta + inputs.params[0],
+            )))
+        },
+    },
+];
+
+/// The registry entry of policy `name`.
+pub fn policy_spec(name: &str) -> Result<&'static PolicySpec, PolicyError> {
+    POLICIES
+        .iter()
+        .find(|p| p.name == name)
+        .ok_or_else(|| PolicyError::Unknown(name.to_string()))
+}
+
+/// Every policy's name, in registry order.
+pub fn policy_names() -> Vec<&'static str> {
+    POLICIES.iter().map(|p| p.name).collect()
+}
+
+impl PolicySpec {
+    /// The values of this policy's parameters: the defaults, overridden by `given`
+    /// (`name = value` pairs); an unknown name or a non-finite value is an error.
+    pub fn param_values(&self, given: &[(String, f64)]) -> Result<Vec<f64>, PolicyError> {
+        let mut values: Vec<f64> = self.params.iter().map(|p| p.default).collect();
+        for (name, value) in given {
+            let Some(i) = self.params.iter().position(|p| p.name == name) else {
+                return Err(PolicyError::UnknownParam {
+                    policy: self.name.into(),
+                    param: name.clone(),
+                    known: self.params.iter().map(|p| p.name).collect::<Vec<_>>().join(", "),
+                });
+            };
+            if !value.is_finite() {
+                return Err(PolicyError::BadParam {
+                    policy: self.name.into(),
+                    param: name.clone(),
+                    value: *value,
+                });
+            }
+            values[i] = *value;
+        }
+        Ok(values)
     }
 }

@@ -81,7 +81,6 @@ fn oracle_never_violates_the_headway() {
 use confmerge_baselines::planner::{plan, PlanRequest};
 use confmerge_predict::ConstantVelocityPredictor;
 use proptest::prelude::*;
-use std::sync::Arc;
 
 /// A world with no HDVs, the CAV at `(p, v)` on the ramp.
 fn empty_world(p: f64, v: f64) -> World {
@@ -111,7 +110,8 @@ fn planner_policy(cfg: &ScenarioConfig, kind: BoundKind) -> PlannerPolicy {
     PlannerPolicy::new(
         kind.label(),
         &ConstantVelocityPredictor::new(candidates),
-        Arc::new(bound),
+        Box::new(bound),
+        !matches!(kind, BoundKind::None),
         PlannerLimits::from_config(cfg),
     )
 }
@@ -235,6 +235,74 @@ fn every_policy_family_merges_as_planned_in_the_fig4_world() {
             assert_eq!(missed, 0, "{name}: missed planned candidates");
             assert!(world.collision().is_none(), "{name}: collision");
             assert!(rec.min_headway > cfg.delta, "{name}: headway {}", rec.min_headway);
+        }
+    }
+}
+
+// ---- A bound that learns fits the planner unchanged. ----
+
+/// An online bound for the test: margin `base + 0.1 * misses` learnt from delayed labels,
+/// recording every label it is told.
+struct LearningBound {
+    base: f64,
+    misses: usize,
+    labels: std::sync::Arc<std::sync::Mutex<Vec<Label>>>,
+}
+
+impl UncertaintyBound for LearningBound {
+    fn margin(&self, _t: usize, _l: usize) -> f64 {
+        self.base + 0.1 * self.misses as f64
+    }
+    fn learns(&self) -> bool {
+        true
+    }
+    fn observe(&mut self, label: &Label) {
+        if (label.truth - label.predicted).abs() > self.margin(label.t, label.candidate) {
+            self.misses += 1;
+        }
+        self.labels.lock().unwrap().push(*label);
+    }
+}
+
+#[test]
+fn a_learning_bound_is_told_every_arrival_with_its_predictions() {
+    let cfg = quiet_config();
+    let labels = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let bound = LearningBound {
+        base: 0.2,
+        misses: 0,
+        labels: labels.clone(),
+    };
+    let candidates: Vec<f64> = (0..cfg.num_candidates).map(|l| cfg.candidate_position(l)).collect();
+    let mut policy = PlannerPolicy::new(
+        "learning",
+        &ConstantVelocityPredictor::new(candidates),
+        Box::new(bound),
+        true,
+        PlannerLimits::from_config(&cfg),
+    );
+    let mut world = fig4_world(0.0);
+    policy.reset(&world.traffic());
+    for _ in 0..cfg.max_steps() {
+        let cmd = policy.act(&world.traffic(), None);
+        world.step(cmd.accel, cmd.merge);
+        if world.all_hdvs_cleared() {
+            break;
+        }
+    }
+    // One more step reports the arrivals of the last step.
+    policy.act(&world.traffic(), None);
+    let labels = labels.lock().unwrap();
+    let traffic = world.traffic();
+    let dt = cfg.dt;
+    for hdv in 0..traffic.num_hdvs() {
+        for l in 0..cfg.num_candidates {
+            let truth = traffic.arrival(hdv, l).expect("every HDV passed every candidate");
+            let mine: Vec<&Label> = labels.iter().filter(|x| x.hdv == hdv && x.candidate == l).collect();
+            // One label per step before the arrival was known: steps 0 ..= the arrival's step.
+            let known_at = (truth / dt).ceil() as usize;
+            assert_eq!(mine.len(), known_at, "HDV {hdv} candidate {l}");
+            assert!(mine.iter().enumerate().all(|(k, x)| x.t == k && x.truth == truth));
         }
     }
 }

@@ -3,7 +3,8 @@
 //! `[1 - eps, 1 - eps + 1/(K+1)]` up to Monte-Carlo error, for the LSTM and for the
 //! constant-velocity predictor.
 
-use confmerge_baselines::bounds::{cell_scores, conformal_rank, nonconformity_scores, split_study, split_study_pooled};
+use confmerge_baselines::bounds::{cell_scores, conformal_rank};
+use confmerge_baselines::evaluation::{nonconformity_scores, split_study, split_study_pooled};
 use confmerge_env::ScenarioConfig;
 use confmerge_predict::*;
 

@@ -6,7 +6,8 @@ use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use std::sync::Arc;
 
 use confmerge_baselines::CalibrationTable;
-use confmerge_bench::{run_episode, Toolbox, POLICY_NAMES};
+use confmerge_baselines::policy_names;
+use confmerge_bench::{run_episode, Toolbox};
 use confmerge_env::ScenarioConfig;
 use confmerge_predict::*;
 
@@ -100,7 +101,7 @@ fn bench(c: &mut Criterion) {
 
     let mut g = c.benchmark_group("closed_loop_episode");
     g.sample_size(20);
-    for name in POLICY_NAMES {
+    for name in policy_names() {
         let mut policy = tools.policy(name, 0.1).unwrap();
         let mut seed = 0u64;
         g.bench_function(name, |b| {

@@ -13,16 +13,34 @@ use crate::stats::{bootstrap_mean, mcnemar_exact, quantile, wilson};
 /// Errors of the harness.
 #[derive(Debug, thiserror::Error)]
 pub enum HarnessError {
-    #[error("unknown policy `{0}` (known: conformal, naive, gaussian, oracle, gap-acceptance)")]
-    UnknownPolicy(String),
+    #[error(transparent)]
+    Policy(#[from] PolicyError),
     #[error(transparent)]
     Bound(#[from] BoundError),
     #[error(transparent)]
     Env(#[from] confmerge_env::EnvError),
     #[error(transparent)]
     Predict(#[from] confmerge_predict::PredictError),
-    #[error("cannot write {path}: {reason}")]
-    Write { path: String, reason: String },
+    #[error("cannot write {path}: {source}")]
+    Write {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("cannot make {path}: {reason}")]
+    Render { path: String, reason: String },
+    #[error("cannot read the calibration {path}: {source}")]
+    CalibrationRead {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path} is not a valid calibration file: {source}")]
+    CalibrationParse {
+        path: String,
+        #[source]
+        source: serde_json::Error,
+    },
     #[error("{path}: {reason}")]
     Calibration { path: String, reason: String },
 }
@@ -31,8 +49,6 @@ pub enum HarnessError {
 /// every crate of the pipeline and of `Cargo.lock` (made by `build.rs`).
 pub const CODE_VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), "+", env!("CONFMERGE_CODE_HASH"));
 
-/// Policy names the harness can build.
-pub const POLICY_NAMES: [&str; 5] = ["conformal", "naive", "gaussian", "oracle", "gap-acceptance"];
 
 /// What policies are built from: the trained model and its calibration scores.
 #[derive(Clone, Debug)]
@@ -51,9 +67,15 @@ impl Toolbox {
             path: path.display().to_string(),
             reason,
         };
-        let text = std::fs::read_to_string(&path).map_err(|e| bad(e.to_string()))?;
+        let text = std::fs::read_to_string(&path).map_err(|source| HarnessError::CalibrationRead {
+            path: path.display().to_string(),
+            source,
+        })?;
         let calibration: CalibrationTable =
-            serde_json::from_str(&text).map_err(|e| bad(format!("not a valid calibration file: {e}")))?;
+            serde_json::from_str(&text).map_err(|source| HarnessError::CalibrationParse {
+                path: path.display().to_string(),
+                source,
+            })?;
         if calibration.scores.len() != calibration.steps * calibration.num_candidates
             || calibration.counts.len() != calibration.scores.len()
             || calibration.pooled_from.len() != calibration.scores.len()
@@ -84,33 +106,35 @@ impl Toolbox {
         })
     }
 
-    /// Builds policy `name` at miscoverage `eps` (ignored by policies without a bound).
+    /// Builds policy `name` of the registry ([`POLICIES`]) at miscoverage `eps` (given only to
+    /// policies that use it; ignored by the others), with its default parameters.
     pub fn policy(&self, name: &str, eps: f64) -> Result<Box<dyn MergePolicy>, HarnessError> {
-        let limits = PlannerLimits::from_config(&self.config);
-        let bound = |kind| BoundTable::new(kind, &self.calibration).map(Arc::new);
-        Ok(match name {
-            "conformal" => Box::new(PlannerPolicy::new(
-                name,
-                &*self.model,
-                bound(BoundKind::Conformal { eps })?,
-                limits,
-            )),
-            "gaussian" => Box::new(PlannerPolicy::new(
-                name,
-                &*self.model,
-                bound(BoundKind::Gaussian { eps })?,
-                limits,
-            )),
-            "naive" => Box::new(PlannerPolicy::new(name, &*self.model, bound(BoundKind::None)?, limits)),
-            "oracle" => Box::new(OraclePolicy::new(limits)),
-            "gap-acceptance" => {
-                let cands = (0..self.config.num_candidates)
-                    .map(|l| self.config.candidate_position(l))
-                    .collect();
-                Box::new(GapAcceptancePolicy::new(cands, self.config.delta + 0.5))
-            }
-            other => return Err(HarnessError::UnknownPolicy(other.to_string())),
-        })
+        self.policy_with(name, Some(eps), &[])
+    }
+
+    /// Builds policy `name` with `eps` (`None` for policies without one) and parameters
+    /// `params` (`name = value` pairs over the defaults of its [`PolicySpec`]).
+    pub fn policy_with(
+        &self,
+        name: &str,
+        eps: Option<f64>,
+        params: &[(String, f64)],
+    ) -> Result<Box<dyn MergePolicy>, HarnessError> {
+        let spec = policy_spec(name)?;
+        let eps = if spec.uses_eps {
+            Some(check_eps(eps.ok_or_else(|| PolicyError::MissingEps(name.into()))?)?)
+        } else {
+            None
+        };
+        let values = spec.param_values(params)?;
+        let inputs = PolicyInputs {
+            config: &self.config,
+            predictor: &*self.model,
+            calibration: &self.calibration,
+            eps,
+            params: &values,
+        };
+        Ok((spec.build)(&inputs)?)
     }
 
     /// A fingerprint of everything a sweep cell depends on besides its policy and seeds: the
@@ -131,9 +155,9 @@ impl Toolbox {
         confmerge_env::fnv1a_hex(text.into_bytes())
     }
 
-    /// Whether a policy uses `eps` (the others are run once).
+    /// Whether a policy uses `eps` (the others are run once); unknown names do not.
     pub fn uses_eps(name: &str) -> bool {
-        matches!(name, "conformal" | "gaussian")
+        policy_spec(name).is_ok_and(|s| s.uses_eps)
     }
 }
 
@@ -338,12 +362,12 @@ pub fn cells(policies: &[String], eps: &[f64]) -> Vec<Cell> {
 
 /// Runs `seeds` episodes of one cell in parallel (same seeds for every policy).
 pub fn run_cell(tools: &Toolbox, cell: &Cell, seeds: &[u64]) -> Result<Vec<(EpisodeRow, TimingRow)>, HarnessError> {
-    let eps = if cell.eps.is_nan() { 0.1 } else { cell.eps };
-    tools.policy(&cell.policy, eps)?; // fail fast on a bad name or eps
+    let eps = (!cell.eps.is_nan()).then_some(cell.eps);
+    tools.policy_with(&cell.policy, eps, &[])?; // fail fast on a bad name or eps
     seeds
         .par_iter()
         .map_init(
-            || tools.policy(&cell.policy, eps).expect("checked above"),
+            || tools.policy_with(&cell.policy, eps, &[]).expect("checked above"),
             |policy, &seed| run_episode(&tools.config, policy.as_mut(), cell.eps, seed, None),
         )
         .collect()
@@ -469,7 +493,9 @@ pub fn summarise(rows: &[EpisodeRow], ctx: &SummaryContext) -> SummaryRow {
     let (all_lo, all_hi) = bootstrap_mean(&all_times, BOOTSTRAP_SEED);
     let total = |f: fn(&EpisodeRow) -> usize| rows.iter().map(f).sum::<usize>();
     let decisions = total(|r| r.decision_predictions);
-    let bounded = rows.first().is_some_and(|r| Toolbox::uses_eps(&r.policy));
+    let bounded = rows
+        .first()
+        .is_some_and(|r| policy_spec(&r.policy).is_ok_and(|s| s.keeps_margin));
     let (s_lo, s_hi) = wilson(successes, n);
     let (v_lo, v_hi) = wilson(violations, n);
     let (c_lo, c_hi) = wilson(collisions, n);
@@ -592,22 +618,22 @@ pub fn to_csv<T: Serialize>(rows: &[T]) -> Result<Vec<u8>, csv::Error> {
 pub fn write_csv<T: Serialize>(path: &std::path::Path, rows: &[T]) -> Result<(), HarnessError> {
     let bytes = to_csv(rows).map_err(|e| HarnessError::Write {
         path: path.display().to_string(),
-        reason: e.to_string(),
+        source: e.into(),
     })?;
     write_file(path, &bytes)
 }
 
 /// Creates an output folder (and its parents).
 pub fn create_dir(path: &std::path::Path) -> Result<(), HarnessError> {
-    std::fs::create_dir_all(path).map_err(|e| HarnessError::Write {
+    std::fs::create_dir_all(path).map_err(|source| HarnessError::Write {
         path: path.display().to_string(),
-        reason: e.to_string(),
+        source,
     })
 }
 
 pub fn write_file(path: &std::path::Path, bytes: &[u8]) -> Result<(), HarnessError> {
-    confmerge_env::write_atomic(path, bytes).map_err(|e| HarnessError::Write {
+    confmerge_env::write_atomic(path, bytes).map_err(|source| HarnessError::Write {
         path: path.display().to_string(),
-        reason: e.to_string(),
+        source,
     })
 }

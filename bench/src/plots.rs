@@ -36,7 +36,7 @@ fn save_png(
             .map_err(|_| ())
             .expect("bundled font is valid");
     });
-    let err = |e: String| HarnessError::Write {
+    let err = |e: String| HarnessError::Render {
         path: path.display().to_string(),
         reason: e,
     };

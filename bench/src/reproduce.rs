@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-use confmerge_baselines::bounds::{nonconformity_scores, split_study};
+use confmerge_baselines::evaluation::{nonconformity_scores, split_study};
 use confmerge_baselines::*;
 use confmerge_env::ScenarioConfig;
 use confmerge_predict::*;
@@ -36,7 +36,7 @@ impl ReproduceConfig {
             out,
             splits: SplitSizes::default(),
             train: TrainConfig::default(),
-            policies: POLICY_NAMES.iter().map(|s| s.to_string()).collect(),
+            policies: policy_names().iter().map(|s| s.to_string()).collect(),
             eps: vec![0.1, 0.05, 0.01],
             seeds: 1000,
             ngsim: Some(PathBuf::from(DEFAULT_NGSIM)),
@@ -297,9 +297,7 @@ pub fn sweep(
     out: &Path,
 ) -> Result<(Vec<EpisodeRow>, Vec<TimingRow>), HarnessError> {
     for p in policies {
-        if !POLICY_NAMES.contains(&p.as_str()) {
-            return Err(HarnessError::UnknownPolicy(p.clone()));
-        }
+        policy_spec(p)?;
     }
     for &e in eps {
         check_eps(e)?;

@@ -20,7 +20,7 @@ fn harness_error(e: HarnessError) -> PyErr {
         HarnessError::Predict(confmerge_predict::PredictError::Io { source, .. }) => {
             source.kind() == std::io::ErrorKind::NotFound
         }
-        HarnessError::Calibration { reason, .. } => reason.contains("No such file"),
+        HarnessError::CalibrationRead { source, .. } => source.kind() == std::io::ErrorKind::NotFound,
         _ => false,
     };
     if missing {

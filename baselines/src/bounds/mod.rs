@@ -1,0 +1,172 @@
+//! Uncertainty bounds `C^l(t)` per time index and candidate (paper §IV): split conformal,
+//! Gaussian and none, all from the same calibration scores; the [`UncertaintyBound`] interface
+//! the planner takes them through; and the registry of bound kinds ([`BOUNDS`]).
+
+use serde::Serialize;
+use thiserror::Error;
+
+pub mod conformal;
+pub mod gaussian;
+pub mod table;
+
+pub use conformal::{conformal_bound, conformal_rank};
+pub use gaussian::normal_quantile;
+pub use table::{cell_scores, BoundTable, CalibrationTable};
+
+/// Why a bound cannot be built.
+#[derive(Clone, Debug, Error, PartialEq)]
+pub enum BoundError {
+    #[error("eps must lie in (0, 1), got {0}")]
+    InvalidEps(f64),
+    #[error("calibration predictions do not match the data set: {0}")]
+    Shape(String),
+    #[error("unknown bound `{0}` (known: {known})", known = bound_names())]
+    UnknownBound(String),
+    #[error("bound `{0}` needs eps")]
+    MissingEps(String),
+}
+
+/// Checks `eps` and returns it.
+pub fn check_eps(eps: f64) -> Result<f64, BoundError> {
+    if eps.is_finite() && eps > 0.0 && eps < 1.0 {
+        Ok(eps)
+    } else {
+        Err(BoundError::InvalidEps(eps))
+    }
+}
+
+/// Which bound.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub enum BoundKind {
+    /// Split conformal at miscoverage `eps`.
+    Conformal { eps: f64 },
+    /// `z_{1-eps/2}` times the root-mean-square residual of the cell.
+    Gaussian { eps: f64 },
+    /// `C = 0`.
+    None,
+}
+
+impl BoundKind {
+    pub fn label(&self) -> String {
+        match self {
+            BoundKind::Conformal { .. } => "conformal".into(),
+            BoundKind::Gaussian { .. } => "gaussian".into(),
+            BoundKind::None => "none".into(),
+        }
+    }
+
+    pub fn eps(&self) -> Option<f64> {
+        match self {
+            BoundKind::Conformal { eps } | BoundKind::Gaussian { eps } => Some(*eps),
+            BoundKind::None => None,
+        }
+    }
+}
+
+/// A prediction whose truth became known: HDV `hdv`'s arrival at candidate `candidate`,
+/// predicted at time index `t` (steps since the HDV was first observed) as `predicted`
+/// (absolute time, s), happened at `truth`.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Label {
+    pub t: usize,
+    pub candidate: usize,
+    pub hdv: usize,
+    pub predicted: f64,
+    pub truth: f64,
+}
+
+/// The margin `C^l(t)` a planner keeps around a predicted arrival, and what a bound may learn.
+///
+/// A bound calibrated once implements [`UncertaintyBound::margin`] only. An online bound
+/// (adaptive conformal inference, say) also answers [`UncertaintyBound::learns`] with `true`;
+/// the policy then keeps every prediction it makes and, when an HDV's arrival at a candidate
+/// becomes known, reports each prediction of that arrival through
+/// [`UncertaintyBound::observe`] (labels arrive late: an arrival is known only when it
+/// happens). Neither the planner nor the harness changes for such a bound.
+pub trait UncertaintyBound: Send {
+    /// `C^l(t)`, s: `>= 0`, `+inf` where no finite margin is justified.
+    fn margin(&self, t: usize, l: usize) -> f64;
+    /// Whether the bound learns from labels (the policy records predictions only then).
+    fn learns(&self) -> bool {
+        false
+    }
+    /// A new episode starts (an online bound may keep what it learnt across episodes).
+    fn start_episode(&mut self) {}
+    /// A prediction's truth became known.
+    fn observe(&mut self, _label: &Label) {}
+}
+
+/// A shared bound that learns nothing (a calibrated table shared by every policy of a sweep).
+impl<T: UncertaintyBound + Sync> UncertaintyBound for std::sync::Arc<T> {
+    #[inline]
+    fn margin(&self, t: usize, l: usize) -> f64 {
+        (**self).margin(t, l)
+    }
+}
+
+/// One kind of bound in the registry: its name (on the command line, in tables and in Python),
+/// whether it takes `eps`, and how it is built from calibration scores.
+#[derive(Clone, Copy)]
+pub struct BoundSpec {
+    pub name: &'static str,
+    pub description: &'static str,
+    pub uses_eps: bool,
+    /// Whether its margins are ever nonzero (coverage means something only then).
+    pub keeps_margin: bool,
+    /// Builds the bound at `eps` (`None` for kinds without it).
+    pub build: fn(eps: Option<f64>, table: &CalibrationTable) -> Result<Box<dyn UncertaintyBound>, BoundError>,
+}
+
+impl std::fmt::Debug for BoundSpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("BoundSpec").field("name", &self.name).finish()
+    }
+}
+
+fn needs_eps(name: &str, eps: Option<f64>) -> Result<f64, BoundError> {
+    eps.ok_or_else(|| BoundError::MissingEps(name.to_string()))
+}
+
+/// Every bound kind, in the order tables list them. Adding one: an entry here.
+pub const BOUNDS: &[BoundSpec] = &[
+    BoundSpec {
+        name: "conformal",
+        description: "split conformal per time index and candidate (paper eq. (12))",
+        uses_eps: true,
+        keeps_margin: true,
+        build: |eps, table| {
+            let eps = needs_eps("conformal", eps)?;
+            Ok(Box::new(BoundTable::new(BoundKind::Conformal { eps }, table)?))
+        },
+    },
+    BoundSpec {
+        name: "gaussian",
+        description: "z_{1-eps/2} times the cell's root-mean-square residual",
+        uses_eps: true,
+        keeps_margin: true,
+        build: |eps, table| {
+            let eps = needs_eps("gaussian", eps)?;
+            Ok(Box::new(BoundTable::new(BoundKind::Gaussian { eps }, table)?))
+        },
+    },
+    BoundSpec {
+        name: "none",
+        description: "no margin (C = 0): the naive planner",
+        uses_eps: false,
+        keeps_margin: false,
+        build: |_, table| Ok(Box::new(BoundTable::new(BoundKind::None, table)?)),
+    },
+];
+
+/// The registry entry of bound `name`.
+pub fn bound_spec(name: &str) -> Result<&'static BoundSpec, BoundError> {
+    BOUNDS
+        .iter()
+        .find(|b| b.name == name)
+        .ok_or_else(|| BoundError::UnknownBound(name.to_string()))
+}
+
+/// The names of every bound kind, comma separated (for help texts and errors).
+pub fn bound_names() -> String {
+    BOUNDS.iter().map(|b| b.name).collect::<Vec<_>>().join(", ")
+}

@@ -1,0 +1,268 @@
+//! Calibration scores per cell `(t, l)` and the bound of every cell evaluated from them.
+
+use serde::Serialize;
+
+use confmerge_predict::Dataset;
+
+use super::conformal::conformal_rank;
+use super::gaussian::normal_quantile;
+use super::{check_eps, BoundError, BoundKind, UncertaintyBound};
+use crate::evaluation::nonconformity_scores;
+
+/// Sorted nonconformity scores `|tau - mu|` per cell `(t, l)` of the calibration data.
+///
+/// Cell `(t, l)` holds the calibration HDVs that are observed at step `t` and have not yet
+/// reached candidate `l`: conditioning on that event, which each trajectory's own data decide
+/// in the same way for every trajectory, keeps calibration and test HDVs exchangeable among
+/// those it selects, so the split-conformal guarantee holds per cell. Late cells hold few such
+/// HDVs (`K_t^l` falls as HDVs pass the candidate); [`CalibrationTable::pool_min`] pools them.
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
+pub struct CalibrationTable {
+    pub steps: usize,
+    pub num_candidates: usize,
+    /// `K_t^l` of cell `t * L + l`: how many scores it holds (written out for readers; equal
+    /// to the length of its score list).
+    pub counts: Vec<usize>,
+    /// Pooling threshold `K_min` (0: no pooling). A late cell with fewer than `K_min` scores
+    /// is calibrated on the pool of steps `[t0, t]`, `t0` the last step of its candidate with
+    /// at least `K_min` scores: per HDV observed and not yet arrived at `t0`, the largest score
+    /// over its steps in the pool. A test HDV's score at `t` is at most its own largest score
+    /// over the pool, so the bound covers it whenever the pooled bound covers that maximum,
+    /// which the conformal guarantee gives for the HDVs not yet arrived at `t0`.
+    pub pool_min: usize,
+    /// First step `t0` of each cell's pool (`t` itself for a cell that is not pooled).
+    pub pooled_from: Vec<usize>,
+    /// Ascending scores of cell `t * L + l`.
+    pub scores: Vec<Vec<f64>>,
+}
+
+/// The score lists of every cell `t * L + l` from per-trajectory scores (`NaN` where masked),
+/// late cells pooled as [`CalibrationTable::pool_min`] describes (`pool_min = 0`: none).
+/// Returns the (unsorted) lists and each cell's first pooled step.
+pub fn cell_scores(
+    trajectories: &[&[f64]],
+    steps: usize,
+    l_count: usize,
+    pool_min: usize,
+) -> (Vec<Vec<f64>>, Vec<usize>) {
+    let mut cells = vec![Vec::new(); steps * l_count];
+    for traj in trajectories {
+        for (cell, &r) in traj.iter().enumerate() {
+            if !r.is_nan() {
+                cells[cell].push(r);
+            }
+        }
+    }
+    let mut pooled_from: Vec<usize> = (0..steps * l_count).map(|cell| cell / l_count.max(1)).collect();
+    if pool_min == 0 {
+        return (cells, pooled_from);
+    }
+    for l in 0..l_count {
+        // K_t^l never grows with t (an arrival stays masked), so the pooled cells are a tail.
+        let Some(t0) = (0..steps).rev().find(|&t| cells[t * l_count + l].len() >= pool_min) else {
+            continue;
+        };
+        for t in t0 + 1..steps {
+            cells[t * l_count + l].clear();
+            pooled_from[t * l_count + l] = t0;
+        }
+        for traj in trajectories {
+            let score = |t: usize| traj.get(t * l_count + l).copied().filter(|r| !r.is_nan());
+            let Some(mut running) = score(t0) else {
+                continue;
+            };
+            for t in t0 + 1..steps {
+                if let Some(r) = score(t) {
+                    running = running.max(r);
+                }
+                cells[t * l_count + l].push(running);
+            }
+        }
+    }
+    (cells, pooled_from)
+}
+
+impl CalibrationTable {
+    /// Scores of `predictions` (time to arrival, `steps x L` per trajectory) against the data's
+    /// targets; masked targets are left out, so cell `(t, l)` holds `K_t^l` scores.
+    pub fn from_predictions(data: &Dataset, predictions: &[Vec<f32>]) -> Result<Self, BoundError> {
+        Self::from_predictions_pooled(data, predictions, 0)
+    }
+
+    /// [`CalibrationTable::from_predictions`] with late cells pooled until they hold at least
+    /// `pool_min` scores (0: no pooling).
+    pub fn from_predictions_pooled(
+        data: &Dataset,
+        predictions: &[Vec<f32>],
+        pool_min: usize,
+    ) -> Result<Self, BoundError> {
+        if predictions.len() != data.len() {
+            return Err(BoundError::Shape(format!(
+                "{} predictions for {} trajectories",
+                predictions.len(),
+                data.len()
+            )));
+        }
+        for (traj, pred) in data.trajectories.iter().zip(predictions) {
+            if pred.len() != traj.targets.len() {
+                return Err(BoundError::Shape(format!(
+                    "prediction of {} values for {} targets",
+                    pred.len(),
+                    traj.targets.len()
+                )));
+            }
+        }
+        let l_count = data.num_candidates();
+        let steps = data.max_steps();
+        let per_trajectory = nonconformity_scores(data, predictions);
+        let views: Vec<&[f64]> = per_trajectory.iter().map(|v| v.as_slice()).collect();
+        let (mut scores, pooled_from) = cell_scores(&views, steps, l_count, pool_min);
+        for s in &mut scores {
+            s.sort_by(f64::total_cmp);
+        }
+        Ok(Self {
+            steps,
+            num_candidates: l_count,
+            counts: scores.iter().map(Vec::len).collect(),
+            pool_min,
+            pooled_from,
+            scores,
+        })
+    }
+
+    /// `K_t^l`; 0 beyond the table.
+    pub fn count(&self, t: usize, l: usize) -> usize {
+        if t < self.steps {
+            self.scores[t * self.num_candidates + l].len()
+        } else {
+            0
+        }
+    }
+}
+
+/// A bound evaluated for every cell of a calibration table: a lookup at run time.
+///
+/// Conservative edges: a time index beyond the table, or a cell with fewer scores than the
+/// bound needs (`q > K` for conformal, `K < 2` for Gaussian), gives `+inf`: the planner then
+/// keeps clear of the HDV altogether. `None` is 0 everywhere.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct BoundTable {
+    pub kind: BoundKind,
+    pub steps: usize,
+    pub num_candidates: usize,
+    pub values: Vec<f64>,
+}
+
+impl BoundTable {
+    pub fn new(kind: BoundKind, table: &CalibrationTable) -> Result<Self, BoundError> {
+        let values = match kind {
+            BoundKind::Conformal { eps } => {
+                check_eps(eps)?;
+                table
+                    .scores
+                    .iter()
+                    .map(|s| conformal_rank(s.len(), eps).map(|q| q.map_or(f64::INFINITY, |q| s[q - 1])))
+                    .collect::<Result<Vec<_>, _>>()?
+            }
+            BoundKind::Gaussian { eps } => {
+                check_eps(eps)?;
+                let z = normal_quantile(1.0 - eps / 2.0);
+                table
+                    .scores
+                    .iter()
+                    .map(|s| {
+                        if s.len() < 2 {
+                            f64::INFINITY
+                        } else {
+                            z * (s.iter().map(|r| r * r).sum::<f64>() / s.len() as f64).sqrt()
+                        }
+                    })
+                    .collect()
+            }
+            BoundKind::None => vec![0.0; table.scores.len()],
+        };
+        Ok(Self {
+            kind,
+            steps: table.steps,
+            num_candidates: table.num_candidates,
+            values,
+        })
+    }
+}
+
+impl UncertaintyBound for BoundTable {
+    #[inline]
+    fn margin(&self, t: usize, l: usize) -> f64 {
+        if matches!(self.kind, BoundKind::None) {
+            0.0
+        } else if t < self.steps {
+            self.values[t * self.num_candidates + l]
+        } else {
+            f64::INFINITY
+        }
+    }
+}
+
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn late_cells_pool_the_largest_score_since_the_last_full_step() {
+        let nan = f64::NAN;
+        let a = [1.0, 2.0, nan, nan];
+        let b = [3.0, 1.0, 5.0, nan];
+        let c = [2.0, 4.0, 0.5, 6.0];
+        let trajectories: Vec<&[f64]> = vec![&a, &b, &c];
+        // K_t = 3, 3, 2, 1. With K_min = 3 the cells after step 1 pool steps [1, t] over the
+        // HDVs observed at step 1 (all three), each contributing its largest score there.
+        let (cells, from) = cell_scores(&trajectories, 4, 1, 3);
+        let sorted = |mut v: Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            v
+        };
+        assert_eq!(sorted(cells[0].clone()), vec![1.0, 2.0, 3.0]);
+        assert_eq!(sorted(cells[1].clone()), vec![1.0, 2.0, 4.0]);
+        assert_eq!(sorted(cells[2].clone()), vec![2.0, 4.0, 5.0]);
+        assert_eq!(sorted(cells[3].clone()), vec![2.0, 5.0, 6.0]);
+        assert_eq!(from, vec![0, 1, 1, 1]);
+        // Without pooling each cell keeps its own scores.
+        let (cells, from) = cell_scores(&trajectories, 4, 1, 0);
+        assert_eq!(sorted(cells[2].clone()), vec![0.5, 5.0]);
+        assert_eq!(cells[3], vec![6.0]);
+        assert_eq!(from, vec![0, 1, 2, 3]);
+        // Two candidates interleaved: candidate 1 needs no pooling at K_min = 2.
+        let a2 = [1.0, 7.0, 2.0, 7.0, nan, 7.0];
+        let b2 = [3.0, 8.0, 1.0, 8.0, nan, 8.0];
+        let (cells, from) = cell_scores(&[&a2[..], &b2[..]], 3, 2, 2);
+        assert_eq!(
+            sorted(cells[4].clone()),
+            vec![1.0, 2.0],
+            "candidate 0 at step 2: step 1 scores"
+        );
+        assert_eq!(sorted(cells[5].clone()), vec![7.0, 8.0]);
+        assert_eq!(from, vec![0, 0, 1, 1, 1, 2]);
+    }
+
+    #[test]
+    fn all_masked_cells_give_infinite_bounds() {
+        let table = CalibrationTable {
+            steps: 1,
+            num_candidates: 2,
+            counts: vec![0, 3],
+            pool_min: 0,
+            pooled_from: vec![0, 0],
+            scores: vec![vec![], vec![1.0, 2.0, 3.0]],
+        };
+        let c = BoundTable::new(BoundKind::Conformal { eps: 0.5 }, &table).unwrap();
+        assert_eq!(c.margin(0, 0), f64::INFINITY);
+        assert_eq!(c.margin(0, 1), 2.0);
+        assert_eq!(c.margin(5, 1), f64::INFINITY, "beyond the table is conservative");
+        let g = BoundTable::new(BoundKind::Gaussian { eps: 0.1 }, &table).unwrap();
+        assert_eq!(g.margin(0, 0), f64::INFINITY);
+        assert!((g.margin(0, 1) - 1.6448536269514722 * (14.0f64 / 3.0).sqrt()).abs() < 1e-7);
+        let n = BoundTable::new(BoundKind::None, &table).unwrap();
+        assert_eq!(n.margin(9, 0), 0.0);
+    }
+}
