@@ -549,6 +549,73 @@ impl MergePolicy for GapAcceptancePolicy {
     }
 }
 
+/// The rule of a driver in dense traffic: merge into the gap alongside once its *observed* time
+/// headways, the CAV's behind the leader and the follower's behind the CAV (a bumper-to-bumper
+/// gap over the rear vehicle's speed), both reach `min_gap / 2`; until then slow down to let HDVs
+/// pass, or speed up when the follower is the tight side. No predictions: it only looks.
+#[derive(Debug)]
+pub struct HeadwayPolicy {
+    /// Smallest accepted gap: the two time headways together, s.
+    pub min_gap: f64,
+    diag: Diagnostics,
+}
+
+impl HeadwayPolicy {
+    pub fn new(min_gap: f64) -> Self {
+        Self {
+            min_gap,
+            diag: Diagnostics::default(),
+        }
+    }
+}
+
+impl MergePolicy for HeadwayPolicy {
+    fn name(&self) -> String {
+        "headway".into()
+    }
+
+    fn reset(&mut self, _traffic: &Traffic<'_>) {
+        self.diag = Diagnostics::fresh(false);
+    }
+
+    fn act(&mut self, traffic: &Traffic<'_>, _world: Option<&World>) -> Command {
+        let cav = traffic.cav;
+        if cav.lane != CavLane::Ramp {
+            return Command::IDLE;
+        }
+        let Some(l) = traffic.candidates.iter().position(|&c| !reaches(cav.p, c)) else {
+            return Command::IDLE;
+        };
+        let len = traffic.cfg.vehicle_length;
+        let ahead = (0..traffic.num_hdvs()).rev().find(|&i| traffic.hdv_p[i] >= cav.p);
+        let behind = (0..traffic.num_hdvs()).find(|&i| traffic.hdv_p[i] < cav.p);
+        let headway = |gap: f64, speed: f64| if gap <= 0.0 { 0.0 } else { gap / speed.max(0.1) };
+        let to_leader = ahead.map_or(f64::INFINITY, |i| headway(traffic.hdv_p[i] - cav.p - len, cav.v));
+        let to_follower = behind.map_or(f64::INFINITY, |i| headway(cav.p - traffic.hdv_p[i] - len, traffic.hdv_v[i]));
+        if to_leader >= 0.5 * self.min_gap && to_follower >= 0.5 * self.min_gap {
+            return Command {
+                accel: 0.0,
+                merge: reaches(traffic.cav_position_after(0.0), traffic.candidates[l]),
+                target: Some(l),
+            };
+        }
+        self.diag.infeasible_steps += 1;
+        if to_follower < to_leader {
+            Command {
+                accel: 0.5 * traffic.cfg.cav_u_max,
+                merge: false,
+                target: None,
+            }
+        } else {
+            fallback(traffic)
+        }
+    }
+
+    fn diagnostics(&self) -> &Diagnostics {
+        &self.diag
+    }
+}
+
 // ---- The policy registry: one entry per policy, read by the harness, the CLI and Python. ----
 
 /// A numeric parameter of a policy.
@@ -694,6 +761,19 @@ pub const POLICIES: &[PolicySpec] = &[
                 inputs.config.delta + inputs.params[0],
             )))
         },
+    },
+    PolicySpec {
+        name: "headway",
+        description: "no predictions; merges into the gap alongside once both observed time headways reach min_gap / 2",
+        uses_eps: false,
+        keeps_margin: false,
+        privileged: false,
+        params: &[ParamSpec {
+            name: "min_gap",
+            default: 3.0,
+            description: "smallest accepted gap (both time headways together), s",
+        }],
+        build: |inputs| Ok(Box::new(HeadwayPolicy::new(inputs.params[0]))),
     },
 ];
 
