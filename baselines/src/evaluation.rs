@@ -201,4 +201,3 @@ pub fn split_study_pooled(
         cells: totals,
     })
 }
-

@@ -14,4 +14,8 @@ pub use bounds::{
 };
 pub use evaluation::{coverage, Coverage};
 pub use planner::{plan, Plan, PlanError, PlanRequest, PlannerLimits};
-pub use policies::*;
+pub use policies::{
+    execute, missed_target, policy_names, policy_spec, Command, Decision, Diagnostics, GapAcceptancePolicy,
+    HeadwayPolicy, MergePolicy, OraclePolicy, ParamSpec, PlannerPolicy, PolicyError, PolicyInputs, PolicySpec,
+    SlotNeighbour, POLICIES,
+};

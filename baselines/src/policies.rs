@@ -551,8 +551,9 @@ impl MergePolicy for GapAcceptancePolicy {
 
 /// The rule of a driver in dense traffic: merge into the gap alongside once its *observed* time
 /// headways, the CAV's behind the leader and the follower's behind the CAV (a bumper-to-bumper
-/// gap over the rear vehicle's speed), both reach `min_gap / 2`; until then slow down to let HDVs
-/// pass, or speed up when the follower is the tight side. No predictions: it only looks.
+/// gap over the rear vehicle's speed), both reach `min_gap / 2`; until then slow down and let
+/// HDVs pass (speeding up to race a follower ran the CAV off the ramp in traces). No
+/// predictions: it only looks.
 #[derive(Debug)]
 pub struct HeadwayPolicy {
     /// Smallest accepted gap: the two time headways together, s.
@@ -591,7 +592,9 @@ impl MergePolicy for HeadwayPolicy {
         let behind = (0..traffic.num_hdvs()).find(|&i| traffic.hdv_p[i] < cav.p);
         let headway = |gap: f64, speed: f64| if gap <= 0.0 { 0.0 } else { gap / speed.max(0.1) };
         let to_leader = ahead.map_or(f64::INFINITY, |i| headway(traffic.hdv_p[i] - cav.p - len, cav.v));
-        let to_follower = behind.map_or(f64::INFINITY, |i| headway(cav.p - traffic.hdv_p[i] - len, traffic.hdv_v[i]));
+        let to_follower = behind.map_or(f64::INFINITY, |i| {
+            headway(cav.p - traffic.hdv_p[i] - len, traffic.hdv_v[i])
+        });
         if to_leader >= 0.5 * self.min_gap && to_follower >= 0.5 * self.min_gap {
             return Command {
                 accel: 0.0,
@@ -600,15 +603,7 @@ impl MergePolicy for HeadwayPolicy {
             };
         }
         self.diag.infeasible_steps += 1;
-        if to_follower < to_leader {
-            Command {
-                accel: 0.5 * traffic.cfg.cav_u_max,
-                merge: false,
-                target: None,
-            }
-        } else {
-            fallback(traffic)
-        }
+        fallback(traffic)
     }
 
     fn diagnostics(&self) -> &Diagnostics {
@@ -654,7 +649,11 @@ pub enum PolicyError {
     #[error("unknown policy `{0}` (known: {known})", known = policy_names().join(", "))]
     Unknown(String),
     #[error("policy `{policy}` has no parameter `{param}` (its parameters: {known})")]
-    UnknownParam { policy: String, param: String, known: String },
+    UnknownParam {
+        policy: String,
+        param: String,
+        known: String,
+    },
     #[error("parameter `{param}` of `{policy}` must be finite, got {value}")]
     BadParam { policy: String, param: String, value: f64 },
     #[error("policy `{0}` takes eps; none given")]
@@ -685,7 +684,11 @@ impl std::fmt::Debug for PolicySpec {
 }
 
 /// The planner policy named `name` with the bound kind `bound` of the bound registry.
-fn planner_from_registry(name: &str, bound: &str, inputs: &PolicyInputs<'_>) -> Result<Box<dyn MergePolicy>, PolicyError> {
+fn planner_from_registry(
+    name: &str,
+    bound: &str,
+    inputs: &PolicyInputs<'_>,
+) -> Result<Box<dyn MergePolicy>, PolicyError> {
     let spec = crate::bounds::bound_spec(bound)?;
     let eps = if spec.uses_eps {
         Some(inputs.eps.ok_or_else(|| PolicyError::MissingEps(name.to_string()))?)

@@ -81,6 +81,10 @@ fn waits_for_a_gap_and_keeps_its_headways_in_the_fig4_world() {
         let rec = rec.unwrap_or_else(|| panic!("altruism {altruism}: no merge"));
         assert_eq!(missed, 0);
         assert!(world.collision().is_none());
-        assert!(rec.min_headway > cfg.delta, "altruism {altruism}: headway {}", rec.min_headway);
+        assert!(
+            rec.min_headway > cfg.delta,
+            "altruism {altruism}: headway {}",
+            rec.min_headway
+        );
     }
 }

@@ -5,8 +5,8 @@
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use std::sync::Arc;
 
-use confmerge_baselines::CalibrationTable;
 use confmerge_baselines::policy_names;
+use confmerge_baselines::CalibrationTable;
 use confmerge_bench::{run_episode, Toolbox};
 use confmerge_env::ScenarioConfig;
 use confmerge_predict::*;

@@ -4,6 +4,7 @@ use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use confmerge_baselines::policy_names;
 use confmerge_bench::*;
 use confmerge_env::{Recording, ScenarioConfig};
 
@@ -53,8 +54,11 @@ enum Command {
     Simulate {
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        #[arg(long, default_value = "conformal")]
+        #[arg(long, default_value = "conformal", help = format!("Policy, one of: {}", policy_names().join(", ")))]
         policy: String,
+        /// A policy parameter over its default, as NAME=VALUE (repeatable).
+        #[arg(long = "param", value_parser = parse_param)]
+        params: Vec<(String, f64)>,
         #[arg(long, default_value_t = 0.1)]
         eps: f64,
         /// Folder with model.json and calibration.json (from `reproduce`).
@@ -83,7 +87,7 @@ enum Command {
         #[arg(
             long,
             value_delimiter = ',',
-            default_value = "conformal,naive,gaussian,oracle,gap-acceptance"
+            help = format!("Policies, comma separated [default: all: {}]", policy_names().join(","))
         )]
         policies: Vec<String>,
         #[arg(long, value_delimiter = ',', default_value = "0.1,0.05,0.01")]
@@ -95,6 +99,15 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+}
+
+/// `NAME=VALUE` of `--param`.
+fn parse_param(text: &str) -> Result<(String, f64), String> {
+    let (name, value) = text
+        .split_once('=')
+        .ok_or_else(|| format!("expected NAME=VALUE, got `{text}`"))?;
+    let value: f64 = value.parse().map_err(|e| format!("`{value}` is not a number: {e}"))?;
+    Ok((name.trim().to_string(), value))
 }
 
 fn load_tools(scenario: ScenarioConfig, dir: &std::path::Path) -> Result<Toolbox, String> {
@@ -132,12 +145,15 @@ fn run(cli: Cli) -> Result<(), String> {
         Command::Simulate {
             seed,
             policy,
+            params,
             eps,
             model_dir,
             out,
         } => {
             let tools = load_tools(scenario.clone(), &model_dir)?;
-            let mut p = tools.policy(&policy, eps).map_err(|e| e.to_string())?;
+            let mut p = tools
+                .policy_with(&policy, Some(eps), &params)
+                .map_err(|e| e.to_string())?;
             let mut rec = Recording::new(seed);
             let (row, _) = run_episode(&scenario, p.as_mut(), eps, seed, Some(&mut rec)).map_err(|e| e.to_string())?;
             write_file(&out, &rec.to_csv().map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
@@ -162,6 +178,11 @@ fn run(cli: Cli) -> Result<(), String> {
             out,
         } => {
             let tools = load_tools(scenario, &model_dir)?;
+            let policies = if policies.is_empty() {
+                policy_names().iter().map(|s| s.to_string()).collect()
+            } else {
+                policies
+            };
             let ctx = SummaryContext::from_config(&tools.config);
             let (episodes, timings) = sweep(&tools, &policies, &eps, seeds, &out).map_err(|e| e.to_string())?;
             let (_, markdown) = write_sweep_tables(&out, &episodes, &timings, &ctx).map_err(|e| e.to_string())?;

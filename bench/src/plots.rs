@@ -8,8 +8,10 @@ use std::sync::Once;
 
 use confmerge_env::Recording;
 
-use crate::harness::{write_file, HarnessError, SummaryRow};
-use crate::reproduce::CoverageStepRow;
+use crate::error::HarnessError;
+use crate::output::write_file;
+use crate::summary::SummaryRow;
+use crate::tables::CoverageStepRow;
 
 static FONT: Once = Once::new();
 const FONT_BYTES: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");

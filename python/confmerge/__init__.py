@@ -24,11 +24,22 @@ __all__ = [
     "conformal_bound",
     "default_config",
     "make_policy",
+    "policies",
     "sweep",
 ]
 
-#: Policy names (see the README): the reference conformal planner and its baselines.
-POLICIES = ("conformal", "naive", "gaussian", "oracle", "gap-acceptance")
+#: Policy names, from the Rust registry (``confmerge_baselines::POLICIES``): the reference
+#: conformal planner and its baselines. ``policies()`` gives their descriptions and parameters.
+POLICIES = tuple(name for name, *_ in _confmerge.policies())
+
+
+def policies() -> list[dict[str, Any]]:
+    """Every policy of the Rust registry: ``name``, ``description``, ``uses_eps`` and
+    ``params`` (a dict of parameter name to ``(default, description)``)."""
+    return [
+        {"name": name, "description": text, "uses_eps": uses_eps, "params": {p: (d, t) for p, d, t in params}}
+        for name, text, uses_eps, params in _confmerge.policies()
+    ]
 
 
 def default_config() -> dict[str, Any]:
@@ -182,12 +193,21 @@ def _tools(model_dir: str, config: dict[str, Any]) -> Any:
     return _confmerge.Tools(str(model_dir), _config_json(config))
 
 
-def make_policy(name: str, eps: float = 0.1, model_dir: str = "results", **config: Any) -> Policy:
-    """Builds policy ``name`` (one of ``POLICIES``) at miscoverage ``eps`` from the trained model
-    and calibration in ``model_dir`` (``model.json`` and ``calibration.json``, as written by
-    ``confmerge reproduce``). Unknown names and invalid ``eps`` raise ``ValueError``; a missing
-    model raises ``FileNotFoundError``."""
-    return Policy(_tools(model_dir, config).policy(name, float(eps)))
+def make_policy(
+    name: str,
+    eps: float = 0.1,
+    model_dir: str = "results",
+    params: dict[str, float] | None = None,
+    **config: Any,
+) -> Policy:
+    """Builds policy ``name`` (one of ``POLICIES``) at miscoverage ``eps`` (used by the policies
+    whose ``uses_eps``) from the trained model and calibration in ``model_dir`` (``model.json``
+    and ``calibration.json``, as written by ``confmerge reproduce``), with ``params`` over the
+    defaults of its parameters (see ``policies()``). Keyword arguments are scenario config
+    fields. Unknown names, parameters and invalid ``eps`` raise ``ValueError``; a missing model
+    raises ``FileNotFoundError``."""
+    pairs = [(str(k), float(v)) for k, v in (params or {}).items()]
+    return Policy(_tools(model_dir, config).policy(name, float(eps), pairs))
 
 
 def sweep(

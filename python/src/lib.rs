@@ -6,7 +6,7 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use rayon::prelude::*;
 
-use confmerge_bench::{HarnessError, Toolbox};
+use confmerge_bench::{Column, HarnessError, Toolbox};
 use confmerge_env::{render_rgb, Info, MergeEnv, ScenarioConfig};
 
 fn value_error(e: impl std::fmt::Display) -> PyErr {
@@ -306,15 +306,20 @@ impl Tools {
         })
     }
 
-    /// Builds policy `name` at miscoverage `eps`.
-    fn policy(&self, name: &str, eps: f64) -> PyResult<Policy> {
+    /// Builds policy `name` at miscoverage `eps` with parameters `params` over its defaults.
+    #[pyo3(signature = (name, eps, params=Vec::new()))]
+    fn policy(&self, name: &str, eps: f64, params: Vec<(String, f64)>) -> PyResult<Policy> {
         Ok(Policy {
-            inner: std::sync::Mutex::new(self.inner.policy(name, eps).map_err(harness_error)?),
+            inner: std::sync::Mutex::new(
+                self.inner
+                    .policy_with(name, Some(eps), &params)
+                    .map_err(harness_error)?,
+            ),
         })
     }
 
     /// Closed-loop sweep: every policy x eps x `seeds` episodes (rayon, GIL released); the
-    /// episode table as a dict of columns.
+    /// episode table as a dict of columns, one per field of the Rust `EpisodeRow`.
     fn sweep<'py>(
         &self,
         py: Python<'py>,
@@ -322,54 +327,42 @@ impl Tools {
         eps: Vec<f64>,
         seeds: Vec<u64>,
     ) -> PyResult<Bound<'py, PyDict>> {
-        for e in &eps {
-            confmerge_baselines::check_eps(*e).map_err(value_error)?;
-        }
         let tools = &self.inner;
-        let rows = py.detach(|| -> Result<Vec<confmerge_bench::EpisodeRow>, HarnessError> {
-            let mut rows = Vec::new();
-            for cell in confmerge_bench::cells(&policies, &eps) {
-                rows.extend(
-                    confmerge_bench::run_cell(tools, &cell, &seeds)?
-                        .into_iter()
-                        .map(|(r, _)| r),
-                );
-            }
-            Ok(rows)
-        });
-        let rows = rows.map_err(harness_error)?;
+        let rows = py
+            .detach(|| confmerge_bench::sweep_episodes(tools, &policies, &eps, &seeds))
+            .map_err(harness_error)?;
         let d = PyDict::new(py);
-        d.set_item("policy", rows.iter().map(|r| r.policy.clone()).collect::<Vec<_>>())?;
-        macro_rules! column {
-            ($($field:ident),*) => {
-                $(d.set_item(stringify!($field), PyArray1::from_vec(py, rows.iter().map(|r| r.$field).collect()))?;)*
-            };
+        for (name, column) in confmerge_bench::columns(&rows).map_err(value_error)? {
+            match column {
+                Column::Bool(v) => d.set_item(name, PyArray1::from_vec(py, v))?,
+                Column::Int(v) => d.set_item(name, PyArray1::from_vec(py, v))?,
+                Column::Float(v) => d.set_item(name, PyArray1::from_vec(py, v))?,
+                Column::Text(v) => d.set_item(name, v)?,
+            }
         }
-        column!(
-            eps,
-            seed,
-            merged,
-            merge_time,
-            candidate,
-            min_headway,
-            violation,
-            collision,
-            failed_merge,
-            truncated,
-            min_ttc,
-            energy,
-            bounds_monotone
-        );
-        column!(
-            missed_candidates,
-            infeasible_steps,
-            decision_predictions,
-            decision_covered,
-            decision_unobserved,
-            decision_infinite
-        );
         Ok(d)
     }
+}
+
+/// The registry of policies: name, description, whether it takes eps, and its parameters
+/// (name, default, description).
+#[pyfunction]
+#[allow(clippy::type_complexity)]
+fn policies() -> Vec<(String, String, bool, Vec<(String, f64, String)>)> {
+    confmerge_baselines::POLICIES
+        .iter()
+        .map(|p| {
+            (
+                p.name.to_string(),
+                p.description.to_string(),
+                p.uses_eps,
+                p.params
+                    .iter()
+                    .map(|q| (q.name.to_string(), q.default, q.description.to_string()))
+                    .collect(),
+            )
+        })
+        .collect()
 }
 
 /// A merge policy; `act(env)` reads the coordinator's view of `env` (every vehicle's position
@@ -438,6 +431,7 @@ fn _confmerge(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Tools>()?;
     m.add_class::<Policy>()?;
     m.add_function(wrap_pyfunction!(conformal_bound, m)?)?;
+    m.add_function(wrap_pyfunction!(policies, m)?)?;
     m.add_function(wrap_pyfunction!(default_config_json, m)?)?;
     Ok(())
 }

@@ -50,6 +50,21 @@ def test_sweep_returns_numpy_columns():
     np.testing.assert_array_equal(table["min_headway"], again["min_headway"])
 
 
+def test_registry_reaches_python_and_every_episode_field_is_a_column():
+    names = [p["name"] for p in confmerge.policies()]
+    assert tuple(names) == confmerge.POLICIES and "headway" in names
+    gap = next(p for p in confmerge.policies() if p["name"] == "gap-acceptance")
+    assert gap["params"]["margin"][0] == 0.5 and not gap["uses_eps"]
+    policy = confmerge.make_policy("gap-acceptance", model_dir=RESULTS, params={"margin": 1.0})
+    assert policy.name == "gap-acceptance"
+    with pytest.raises(ValueError, match="no parameter"):
+        confmerge.make_policy("gap-acceptance", model_dir=RESULTS, params={"gap": 1.0})
+    table = confmerge.sweep(["naive"], eps=[0.1], seeds=3, model_dir=RESULTS)
+    header = (RESULTS / "episodes.csv").read_text().splitlines()[0].split(",")
+    assert list(table) == header, "one column per field of the Rust EpisodeRow, in its order"
+    assert table["missed_candidates"].dtype == np.int64 and table["min_ttc"].dtype == np.float64
+
+
 def test_bad_toolbox_input_raises_the_expected_exceptions():
     with pytest.raises(ValueError, match="unknown policy"):
         confmerge.make_policy("telepathy", model_dir=RESULTS)

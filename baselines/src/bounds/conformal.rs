@@ -40,7 +40,6 @@ pub fn conformal_bound(scores: &[f64], eps: f64) -> Result<f64, BoundError> {
     }
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -48,7 +48,6 @@ pub fn normal_quantile(p: f64) -> f64 {
     }
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;

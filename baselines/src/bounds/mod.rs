@@ -104,6 +104,10 @@ impl<T: UncertaintyBound + Sync> UncertaintyBound for std::sync::Arc<T> {
     }
 }
 
+/// How a [`BoundSpec`] builds its bound: from `eps` (`None` for kinds without it) and the
+/// calibration scores.
+pub type BuildBound = fn(eps: Option<f64>, table: &CalibrationTable) -> Result<Box<dyn UncertaintyBound>, BoundError>;
+
 /// One kind of bound in the registry: its name (on the command line, in tables and in Python),
 /// whether it takes `eps`, and how it is built from calibration scores.
 #[derive(Clone, Copy)]
@@ -114,7 +118,7 @@ pub struct BoundSpec {
     /// Whether its margins are ever nonzero (coverage means something only then).
     pub keeps_margin: bool,
     /// Builds the bound at `eps` (`None` for kinds without it).
-    pub build: fn(eps: Option<f64>, table: &CalibrationTable) -> Result<Box<dyn UncertaintyBound>, BoundError>,
+    pub build: BuildBound,
 }
 
 impl std::fmt::Debug for BoundSpec {

@@ -203,7 +203,6 @@ impl UncertaintyBound for BoundTable {
     }
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;

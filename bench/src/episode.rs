@@ -1,0 +1,179 @@
+//! One closed-loop episode and what it measures.
+
+use serde::Serialize;
+
+use confmerge_baselines::{missed_target, Decision, MergePolicy};
+use confmerge_env::{CavLane, MergeEnv, Recording, ScenarioConfig};
+
+use crate::error::HarnessError;
+
+/// One closed-loop episode's row (deterministic).
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
+pub struct EpisodeRow {
+    pub policy: String,
+    pub eps: f64,
+    pub seed: u64,
+    pub merged: bool,
+    pub merge_time: f64,
+    pub candidate: i64,
+    /// Realised smallest `|T_m - tau_n|` at the merge candidate, s (`NaN` without a settled merge).
+    pub min_headway: f64,
+    pub violation: bool,
+    pub collision: bool,
+    pub failed_merge: bool,
+    pub truncated: bool,
+    /// Steps that crossed the candidate the command headed for without merging there (a plan
+    /// not executed as planned).
+    pub missed_candidates: usize,
+    /// Smallest time to collision between the merged CAV and its neighbours until the merge
+    /// record settled, s (`inf` if they never closed in, `NaN` without a merge).
+    pub min_ttc: f64,
+    pub energy: f64,
+    pub infeasible_steps: usize,
+    /// Predictions of the two HDVs next to the slot over the steps of the final plan, with a
+    /// finite margin and an observed truth; `decision_covered` of them held the truth.
+    pub decision_predictions: usize,
+    pub decision_covered: usize,
+    /// Such predictions whose truth was never observed (the HDV had not reached the candidate
+    /// when the episode ended).
+    pub decision_unobserved: usize,
+    /// Such predictions with an infinite margin (always "covered"; counted apart).
+    pub decision_infinite: usize,
+    pub bounds_monotone: bool,
+}
+
+/// Timing of one episode (not deterministic; kept apart).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct TimingRow {
+    pub policy: String,
+    pub eps: f64,
+    pub seed: u64,
+    pub planner_calls: usize,
+    pub planner_us_per_call: f64,
+    pub episode_ms: f64,
+}
+
+/// Coverage of the predictions that decided the merge (see [`EpisodeRow`]'s `decision_*`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct DecisionCoverage {
+    pub predictions: usize,
+    pub covered: usize,
+    pub unobserved: usize,
+    pub infinite: usize,
+}
+
+/// Coverage at the decision: over the final plan (the trailing run of decisions at the merge
+/// candidate with the same two neighbours), each neighbour's predicted arrival against the
+/// truth in `arrival(hdv, candidate)` (`None` when never observed). Observed arrivals were no
+/// predictions and are left out.
+pub fn decision_coverage(
+    decisions: &[Decision],
+    merge_candidate: Option<usize>,
+    arrival: impl Fn(usize, usize) -> Option<f64>,
+) -> DecisionCoverage {
+    let mut out = DecisionCoverage::default();
+    let (Some(l), Some(last)) = (merge_candidate, decisions.last()) else {
+        return out;
+    };
+    let slot = |d: &Decision| (d.candidate, d.leader.map(|n| n.hdv), d.follower.map(|n| n.hdv));
+    if last.candidate as usize != l {
+        return out;
+    }
+    for d in decisions.iter().rev().take_while(|d| slot(d) == slot(last)) {
+        for n in [d.leader, d.follower].into_iter().flatten().filter(|n| !n.observed) {
+            if n.margin.is_infinite() {
+                out.infinite += 1;
+            } else if let Some(tau) = arrival(n.hdv as usize, l) {
+                out.predictions += 1;
+                out.covered += ((tau - n.arrival).abs() <= n.margin) as usize;
+            } else {
+                out.unobserved += 1;
+            }
+        }
+    }
+    out
+}
+
+/// Runs one episode of `policy` on `seed`; with `recording`, records every step.
+pub fn run_episode(
+    cfg: &ScenarioConfig,
+    policy: &mut dyn MergePolicy,
+    eps: f64,
+    seed: u64,
+    mut recording: Option<&mut Recording>,
+) -> Result<(EpisodeRow, TimingRow), HarnessError> {
+    let start = std::time::Instant::now();
+    let mut env = MergeEnv::new(cfg.clone())?;
+    env.reset(seed);
+    policy.reset(&env.world().traffic());
+    if let Some(r) = recording.as_deref_mut() {
+        r.capture(env.world());
+    }
+    let mut energy = 0.0;
+    let mut missed_candidates = 0;
+    let mut min_ttc = f64::NAN;
+    let out = loop {
+        let world = env.world();
+        let traffic = world.traffic();
+        let cmd = policy.act(&traffic, policy.privileged().then_some(world));
+        let before = world.cav();
+        let out = env.step_command(cmd.accel, cmd.merge).expect("episode not done");
+        let world = env.world();
+        if before.lane == CavLane::Ramp {
+            energy += world.cav().u.powi(2) * cfg.dt;
+        }
+        missed_candidates += missed_target(&cmd, &before, world) as usize;
+        // After the merge until the record settles (the episode ends there).
+        if let Some(ttc) = world.traffic().cav_time_to_collision() {
+            min_ttc = if min_ttc.is_nan() { ttc } else { min_ttc.min(ttc) };
+        }
+        if let Some(r) = recording.as_deref_mut() {
+            r.capture(world);
+        }
+        if out.terminated || out.truncated {
+            break out;
+        }
+    };
+    let diag = policy.diagnostics();
+    if let Some(r) = recording {
+        r.plans = diag.plans.clone();
+    }
+    let traffic = env.world().traffic();
+    let info = out.info;
+    let decisions = decision_coverage(
+        &diag.decisions,
+        info.merged.then_some(info.merge_candidate as usize),
+        |n, l| traffic.arrival(n, l),
+    );
+    let row = EpisodeRow {
+        policy: policy.name(),
+        eps,
+        seed,
+        merged: info.merged,
+        merge_time: info.merge_time,
+        candidate: info.merge_candidate,
+        min_headway: info.min_headway,
+        violation: info.violation,
+        collision: info.collision,
+        failed_merge: info.failed_merge,
+        truncated: out.truncated,
+        missed_candidates,
+        min_ttc,
+        energy,
+        infeasible_steps: diag.infeasible_steps,
+        decision_predictions: decisions.predictions,
+        decision_covered: decisions.covered,
+        decision_unobserved: decisions.unobserved,
+        decision_infinite: decisions.infinite,
+        bounds_monotone: diag.bounds_monotone,
+    };
+    let timing = TimingRow {
+        policy: policy.name(),
+        eps,
+        seed,
+        planner_calls: diag.planner_calls,
+        planner_us_per_call: 1e6 * diag.planner_seconds / diag.planner_calls.max(1) as f64,
+        episode_ms: 1e3 * start.elapsed().as_secs_f64(),
+    };
+    Ok((row, timing))
+}

@@ -1,0 +1,75 @@
+//! Tables as CSV and as typed columns, and files written atomically.
+
+use serde::Serialize;
+
+use crate::error::HarnessError;
+
+/// One column of a table, typed from its CSV text: what Python receives as a numpy array (or
+/// a list of strings).
+#[derive(Clone, Debug, PartialEq)]
+pub enum Column {
+    Bool(Vec<bool>),
+    Int(Vec<i64>),
+    Float(Vec<f64>),
+    Text(Vec<String>),
+}
+
+/// The columns of `rows` as their CSV serialisation names and types them (every value `true`
+/// or `false`: booleans; integers: integers; numbers, `NaN` and `inf` included: floats; else
+/// text), so every field of a row type reaches Python without a list to keep in step.
+pub fn columns<T: Serialize>(rows: &[T]) -> Result<Vec<(String, Column)>, csv::Error> {
+    let bytes = to_csv(rows)?;
+    let mut reader = csv::Reader::from_reader(bytes.as_slice());
+    let header: Vec<String> = reader.headers()?.iter().map(str::to_string).collect();
+    let records: Vec<csv::StringRecord> = reader.records().collect::<Result<_, _>>()?;
+    let field = |i: usize| records.iter().map(move |r| &r[i]);
+    Ok(header
+        .into_iter()
+        .enumerate()
+        .map(|(i, name)| {
+            let column = if field(i).all(|v| v == "true" || v == "false") && !records.is_empty() {
+                Column::Bool(field(i).map(|v| v == "true").collect())
+            } else if let Ok(v) = field(i).map(str::parse::<i64>).collect::<Result<Vec<_>, _>>() {
+                Column::Int(v)
+            } else if let Ok(v) = field(i).map(str::parse::<f64>).collect::<Result<Vec<_>, _>>() {
+                Column::Float(v)
+            } else {
+                Column::Text(field(i).map(str::to_string).collect())
+            };
+            (name, column)
+        })
+        .collect())
+}
+
+/// Rows as CSV with a header row.
+pub fn to_csv<T: Serialize>(rows: &[T]) -> Result<Vec<u8>, csv::Error> {
+    let mut w = csv::Writer::from_writer(Vec::new());
+    for r in rows {
+        w.serialize(r)?;
+    }
+    w.into_inner().map_err(|e| e.into_error().into())
+}
+
+/// Writes CSV rows atomically.
+pub fn write_csv<T: Serialize>(path: &std::path::Path, rows: &[T]) -> Result<(), HarnessError> {
+    let bytes = to_csv(rows).map_err(|e| HarnessError::Write {
+        path: path.display().to_string(),
+        source: e.into(),
+    })?;
+    write_file(path, &bytes)
+}
+
+/// Creates an output folder (and its parents).
+pub fn create_dir(path: &std::path::Path) -> Result<(), HarnessError> {
+    std::fs::create_dir_all(path).map_err(|source| HarnessError::Write {
+        path: path.display().to_string(),
+        source,
+    })
+}
+
+pub fn write_file(path: &std::path::Path, bytes: &[u8]) -> Result<(), HarnessError> {
+    confmerge_env::write_atomic(path, bytes).map_err(|source| HarnessError::Write {
+        path: path.display().to_string(),
+        source,
+    })
+}

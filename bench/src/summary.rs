@@ -1,0 +1,284 @@
+//! Summaries of sweep cells and paired comparisons between policies on the same seeds.
+
+use serde::Serialize;
+
+use confmerge_baselines::policy_spec;
+use confmerge_env::ScenarioConfig;
+
+use crate::episode::EpisodeRow;
+use crate::stats::{bootstrap_mean, mcnemar_exact, quantile, wilson};
+
+/// What a summary needs of the scenario.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SummaryContext {
+    /// Headway threshold of eq. (5), s.
+    pub delta: f64,
+    /// Episode length, s: a failed merge counts as merging at this time in `mean_merge_time_all`.
+    pub time_limit: f64,
+}
+
+impl SummaryContext {
+    pub fn from_config(cfg: &ScenarioConfig) -> Self {
+        Self {
+            delta: cfg.delta,
+            time_limit: cfg.time_limit,
+        }
+    }
+}
+
+/// Summary of one cell. Empty (`None`) where a statistic has no data or no meaning (coverage
+/// for a policy without a bound, headways without a merge).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct SummaryRow {
+    pub policy: String,
+    pub eps: Option<f64>,
+    pub episodes: usize,
+    /// Merged without collision.
+    pub success_rate: f64,
+    pub success_lo: f64,
+    pub success_hi: f64,
+    /// Headway `<= delta` or a collision (eq. (5) broken).
+    pub violation_rate: f64,
+    pub violation_lo: f64,
+    pub violation_hi: f64,
+    /// Settled headway `<= delta`, collisions aside.
+    pub headway_below_delta_rate: f64,
+    /// Settled headway `< delta / 2`, collisions aside.
+    pub headway_below_half_delta_rate: f64,
+    pub collision_rate: f64,
+    pub collision_lo: f64,
+    pub collision_hi: f64,
+    /// Percentiles of the realised minimum merge headway over merged episodes (a collision
+    /// counts as 0), s.
+    pub headway_p01: Option<f64>,
+    pub headway_p05: Option<f64>,
+    pub headway_p50: Option<f64>,
+    /// Percentiles of the minimum time to collision after the merge, s.
+    pub min_ttc_p05: Option<f64>,
+    pub min_ttc_p50: Option<f64>,
+    /// Mean merge time over successful merges, s, with its bootstrap 95% interval.
+    pub mean_merge_time: Option<f64>,
+    pub merge_time_lo: Option<f64>,
+    pub merge_time_hi: Option<f64>,
+    /// Mean merge time over every episode, an episode without a successful merge counted at
+    /// the time limit, s: the figure failures cannot flatter.
+    pub mean_merge_time_all: f64,
+    pub merge_time_all_lo: f64,
+    pub merge_time_all_hi: f64,
+    pub mean_energy: f64,
+    pub missed_candidates: usize,
+    pub mean_infeasible_steps: f64,
+    pub monotone_fraction: f64,
+    /// Coverage of the predictions that decided the merge (finite margins, observed truths).
+    pub decision_coverage: Option<f64>,
+    pub decision_predictions: usize,
+    pub decision_unobserved: usize,
+    pub decision_infinite: usize,
+}
+
+/// Seed of the bootstrap resampling of every summary (fixed, so summaries are deterministic).
+const BOOTSTRAP_SEED: u64 = 11;
+
+/// The realised headway an episode counts in the percentiles: 0 for a collision, the settled
+/// headway otherwise, `None` without a merge (or a merge that never settled).
+pub fn realised_headway(r: &EpisodeRow) -> Option<f64> {
+    if r.collision && r.merged {
+        Some(0.0)
+    } else if r.merged && !r.min_headway.is_nan() {
+        Some(r.min_headway)
+    } else {
+        None
+    }
+}
+
+fn success(r: &EpisodeRow) -> bool {
+    r.merged && !r.collision
+}
+
+fn violated(r: &EpisodeRow) -> bool {
+    r.violation || r.collision
+}
+
+/// Merge time with failures counted at the time limit.
+fn merge_time_or_limit(r: &EpisodeRow, ctx: &SummaryContext) -> f64 {
+    if success(r) {
+        r.merge_time
+    } else {
+        ctx.time_limit
+    }
+}
+
+pub fn summarise(rows: &[EpisodeRow], ctx: &SummaryContext) -> SummaryRow {
+    let n = rows.len();
+    let rate = |k: usize| k as f64 / n.max(1) as f64;
+    let count = |f: &dyn Fn(&EpisodeRow) -> bool| rows.iter().filter(|r| f(r)).count();
+    let successes = count(&success);
+    let violations = count(&violated);
+    let collisions = count(&|r| r.collision);
+    let settled_headway = |r: &EpisodeRow| (!r.collision && r.merged).then_some(r.min_headway);
+    let below_delta = count(&|r| settled_headway(r).is_some_and(|h| h <= ctx.delta));
+    let below_half = count(&|r| settled_headway(r).is_some_and(|h| h < 0.5 * ctx.delta));
+    let merge_times: Vec<f64> = rows.iter().filter(|r| success(r)).map(|r| r.merge_time).collect();
+    let all_times: Vec<f64> = rows.iter().map(|r| merge_time_or_limit(r, ctx)).collect();
+    let headways: Vec<f64> = rows.iter().filter_map(realised_headway).collect();
+    let ttcs: Vec<f64> = rows.iter().map(|r| r.min_ttc).filter(|t| !t.is_nan()).collect();
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let percentile = |v: &[f64], q: f64| (!v.is_empty()).then(|| quantile(v, q));
+    let (mt_lo, mt_hi) = bootstrap_mean(&merge_times, BOOTSTRAP_SEED);
+    let (all_lo, all_hi) = bootstrap_mean(&all_times, BOOTSTRAP_SEED);
+    let total = |f: fn(&EpisodeRow) -> usize| rows.iter().map(f).sum::<usize>();
+    let decisions = total(|r| r.decision_predictions);
+    let bounded = rows
+        .first()
+        .is_some_and(|r| policy_spec(&r.policy).is_ok_and(|s| s.keeps_margin));
+    let (s_lo, s_hi) = wilson(successes, n);
+    let (v_lo, v_hi) = wilson(violations, n);
+    let (c_lo, c_hi) = wilson(collisions, n);
+    let some_if = |ok: bool, x: f64| ok.then_some(x);
+    SummaryRow {
+        policy: rows.first().map_or(String::new(), |r| r.policy.clone()),
+        eps: rows.first().map(|r| r.eps).filter(|e| !e.is_nan()),
+        episodes: n,
+        success_rate: rate(successes),
+        success_lo: s_lo,
+        success_hi: s_hi,
+        violation_rate: rate(violations),
+        violation_lo: v_lo,
+        violation_hi: v_hi,
+        headway_below_delta_rate: rate(below_delta),
+        headway_below_half_delta_rate: rate(below_half),
+        collision_rate: rate(collisions),
+        collision_lo: c_lo,
+        collision_hi: c_hi,
+        headway_p01: percentile(&headways, 0.01),
+        headway_p05: percentile(&headways, 0.05),
+        headway_p50: percentile(&headways, 0.5),
+        min_ttc_p05: percentile(&ttcs, 0.05),
+        min_ttc_p50: percentile(&ttcs, 0.5),
+        mean_merge_time: some_if(!merge_times.is_empty(), mean(&merge_times)),
+        merge_time_lo: some_if(!merge_times.is_empty(), mt_lo),
+        merge_time_hi: some_if(!merge_times.is_empty(), mt_hi),
+        mean_merge_time_all: mean(&all_times),
+        merge_time_all_lo: all_lo,
+        merge_time_all_hi: all_hi,
+        mean_energy: mean(&rows.iter().map(|r| r.energy).collect::<Vec<_>>()),
+        missed_candidates: total(|r| r.missed_candidates),
+        mean_infeasible_steps: mean(&rows.iter().map(|r| r.infeasible_steps as f64).collect::<Vec<_>>()),
+        monotone_fraction: rate(count(&|r| r.bounds_monotone)),
+        decision_coverage: some_if(
+            bounded && decisions > 0,
+            total(|r| r.decision_covered) as f64 / decisions.max(1) as f64,
+        ),
+        decision_predictions: decisions,
+        decision_unobserved: total(|r| r.decision_unobserved),
+        decision_infinite: total(|r| r.decision_infinite),
+    }
+}
+
+/// One policy against a reference policy on the same seeds.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct PairedRow {
+    pub policy: String,
+    pub eps: Option<f64>,
+    pub reference: String,
+    /// Seeds both ran.
+    pub seeds: usize,
+    /// Seeds on which both merged successfully.
+    pub both_merged: usize,
+    /// Mean of (policy - reference) merge time over `both_merged`, s, with its bootstrap 95%
+    /// interval.
+    pub merge_time_diff: Option<f64>,
+    pub merge_time_diff_lo: Option<f64>,
+    pub merge_time_diff_hi: Option<f64>,
+    /// Violation rate of the policy minus the reference's, with its paired bootstrap 95% interval.
+    pub violation_diff: f64,
+    pub violation_diff_lo: f64,
+    pub violation_diff_hi: f64,
+    /// Discordant seeds: only the policy violated / only the reference did.
+    pub only_policy_violated: usize,
+    pub only_reference_violated: usize,
+    /// Exact McNemar two-sided p-value of equal violation rates.
+    pub mcnemar_p: f64,
+}
+
+/// `policy` against `reference` on the seeds they share.
+pub fn paired(policy: &[EpisodeRow], reference: &[EpisodeRow]) -> PairedRow {
+    let by_seed: std::collections::HashMap<u64, &EpisodeRow> = reference.iter().map(|r| (r.seed, r)).collect();
+    let pairs: Vec<(&EpisodeRow, &EpisodeRow)> = policy
+        .iter()
+        .filter_map(|p| by_seed.get(&p.seed).map(|r| (p, *r)))
+        .collect();
+    let time_diffs: Vec<f64> = pairs
+        .iter()
+        .filter(|(p, r)| success(p) && success(r))
+        .map(|(p, r)| p.merge_time - r.merge_time)
+        .collect();
+    let viol_diffs: Vec<f64> = pairs
+        .iter()
+        .map(|(p, r)| violated(p) as u8 as f64 - violated(r) as u8 as f64)
+        .collect();
+    let only_policy = viol_diffs.iter().filter(|&&d| d > 0.0).count();
+    let only_reference = viol_diffs.iter().filter(|&&d| d < 0.0).count();
+    let (t_lo, t_hi) = bootstrap_mean(&time_diffs, BOOTSTRAP_SEED);
+    let (v_lo, v_hi) = bootstrap_mean(&viol_diffs, BOOTSTRAP_SEED);
+    let has_times = !time_diffs.is_empty();
+    PairedRow {
+        policy: policy.first().map_or(String::new(), |r| r.policy.clone()),
+        eps: policy.first().map(|r| r.eps).filter(|e| !e.is_nan()),
+        reference: reference.first().map_or(String::new(), |r| r.policy.clone()),
+        seeds: pairs.len(),
+        both_merged: time_diffs.len(),
+        merge_time_diff: has_times.then(|| time_diffs.iter().sum::<f64>() / time_diffs.len() as f64),
+        merge_time_diff_lo: has_times.then_some(t_lo),
+        merge_time_diff_hi: has_times.then_some(t_hi),
+        violation_diff: viol_diffs.iter().sum::<f64>() / viol_diffs.len().max(1) as f64,
+        violation_diff_lo: if pairs.is_empty() { 0.0 } else { v_lo },
+        violation_diff_hi: if pairs.is_empty() { 0.0 } else { v_hi },
+        only_policy_violated: only_policy,
+        only_reference_violated: only_reference,
+        mcnemar_p: mcnemar_exact(only_policy, only_reference),
+    }
+}
+
+/// The episodes of each (policy, eps) cell, in sweep order.
+pub fn cell_groups(episodes: &[EpisodeRow]) -> Vec<Vec<EpisodeRow>> {
+    let mut keys: Vec<(String, u64)> = Vec::new();
+    for e in episodes {
+        let k = (e.policy.clone(), e.eps.to_bits());
+        if !keys.contains(&k) {
+            keys.push(k);
+        }
+    }
+    keys.iter()
+        .map(|(p, e)| {
+            episodes
+                .iter()
+                .filter(|r| &r.policy == p && r.eps.to_bits() == *e)
+                .cloned()
+                .collect()
+        })
+        .collect()
+}
+
+/// Summary rows per (policy, eps) in sweep order.
+pub fn summary_rows(episodes: &[EpisodeRow], ctx: &SummaryContext) -> Vec<SummaryRow> {
+    cell_groups(episodes).iter().map(|rows| summarise(rows, ctx)).collect()
+}
+
+/// Policies every cell is compared with on the same seeds, where the sweep ran them.
+pub const PAIRED_REFERENCES: [&str; 2] = ["naive", "oracle"];
+
+/// Every cell against each reference in [`PAIRED_REFERENCES`] (but itself).
+pub fn paired_rows(episodes: &[EpisodeRow]) -> Vec<PairedRow> {
+    let groups = cell_groups(episodes);
+    let mut out = Vec::new();
+    for reference in PAIRED_REFERENCES {
+        let Some(base) = groups.iter().find(|g| g[0].policy == reference) else {
+            continue;
+        };
+        for g in groups.iter().filter(|g| g[0].policy != reference) {
+            out.push(paired(g, base));
+        }
+    }
+    out
+}

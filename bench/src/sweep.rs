@@ -1,0 +1,136 @@
+//! Sweeps: the cells of policies x eps, run in parallel over seeds, cached on disk by a key that covers everything an episode depends on.
+
+use rayon::prelude::*;
+use std::path::{Path, PathBuf};
+
+use confmerge_baselines::{check_eps, policy_spec};
+
+use crate::episode::{run_episode, EpisodeRow, TimingRow};
+use crate::error::HarnessError;
+use crate::output::{create_dir, write_csv};
+use crate::toolbox::Toolbox;
+
+/// One cell of a sweep.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Cell {
+    pub policy: String,
+    pub eps: f64,
+}
+
+/// The cells for `policies x eps` (policies without a bound once, with `eps = NaN`).
+pub fn cells(policies: &[String], eps: &[f64]) -> Vec<Cell> {
+    let mut out = Vec::new();
+    for p in policies {
+        if Toolbox::uses_eps(p) {
+            for &e in eps {
+                out.push(Cell {
+                    policy: p.clone(),
+                    eps: e,
+                });
+            }
+        } else {
+            out.push(Cell {
+                policy: p.clone(),
+                eps: f64::NAN,
+            });
+        }
+    }
+    out
+}
+
+/// Runs `seeds` episodes of one cell in parallel (same seeds for every policy).
+pub fn run_cell(tools: &Toolbox, cell: &Cell, seeds: &[u64]) -> Result<Vec<(EpisodeRow, TimingRow)>, HarnessError> {
+    let eps = (!cell.eps.is_nan()).then_some(cell.eps);
+    tools.policy_with(&cell.policy, eps, &[])?; // fail fast on a bad name or eps
+    seeds
+        .par_iter()
+        .map_init(
+            || tools.policy_with(&cell.policy, eps, &[]).expect("checked above"),
+            |policy, &seed| run_episode(&tools.config, policy.as_mut(), cell.eps, seed, None),
+        )
+        .collect()
+}
+
+/// Runs every cell of `policies x eps` on `seeds` (no cache), checking every name and eps
+/// before running anything: the sweep behind `confmerge.sweep` in Python.
+pub fn sweep_episodes(
+    tools: &Toolbox,
+    policies: &[String],
+    eps: &[f64],
+    seeds: &[u64],
+) -> Result<Vec<EpisodeRow>, HarnessError> {
+    let all = cells(policies, eps);
+    for cell in &all {
+        tools.policy_with(&cell.policy, (!cell.eps.is_nan()).then_some(cell.eps), &[])?;
+    }
+    let mut rows = Vec::new();
+    for cell in &all {
+        rows.extend(run_cell(tools, cell, seeds)?.into_iter().map(|(r, _)| r));
+    }
+    Ok(rows)
+}
+
+/// The file a finished sweep cell is cached in: under the toolbox's fingerprint (model,
+/// calibration, scenario, code), named by the policy, eps, first seed and seed count, so a
+/// cell is reused only for exactly the episodes it holds.
+pub fn cell_path(out: &Path, fingerprint: &str, cell: &Cell, seeds: &[u64]) -> PathBuf {
+    out.join("cells").join(fingerprint).join(format!(
+        "{}_eps{}_s{}_n{}.csv",
+        cell.policy,
+        cell.eps,
+        seeds.first().copied().unwrap_or(0),
+        seeds.len()
+    ))
+}
+
+/// Runs the closed-loop sweep, resuming from finished cells cached by [`cell_path`].
+pub fn sweep(
+    tools: &Toolbox,
+    policies: &[String],
+    eps: &[f64],
+    seeds: usize,
+    out: &Path,
+) -> Result<(Vec<EpisodeRow>, Vec<TimingRow>), HarnessError> {
+    for p in policies {
+        policy_spec(p)?;
+    }
+    for &e in eps {
+        check_eps(e)?;
+    }
+    let fingerprint = tools.fingerprint();
+    create_dir(&out.join("cells").join(&fingerprint))?;
+    let seed_list: Vec<u64> = (0..seeds as u64).map(|s| SWEEP_SEED_BASE + s).collect();
+    let mut episodes = Vec::new();
+    let mut timings = Vec::new();
+    let all = cells(policies, eps);
+    let bar = indicatif::ProgressBar::new((all.len() * seeds) as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("sweep {bar:30} {pos}/{len} episodes {msg} [{elapsed}]")
+            .expect("valid template"),
+    );
+    for cell in all {
+        bar.set_message(format!("{} eps {}", cell.policy, cell.eps));
+        let path = cell_path(out, &fingerprint, &cell, &seed_list);
+        if let Some(rows) = read_cell(&path) {
+            episodes.extend(rows);
+            bar.inc(seeds as u64);
+            continue;
+        }
+        let results = run_cell(tools, &cell, &seed_list)?;
+        let (rows, times): (Vec<_>, Vec<_>) = results.into_iter().unzip();
+        write_csv(&path, &rows)?;
+        episodes.extend(rows);
+        timings.extend(times);
+        bar.inc(seeds as u64);
+    }
+    bar.finish_and_clear();
+    Ok((episodes, timings))
+}
+
+fn read_cell(path: &Path) -> Option<Vec<EpisodeRow>> {
+    let mut r = csv::Reader::from_path(path).ok()?;
+    r.deserialize().collect::<Result<Vec<EpisodeRow>, _>>().ok()
+}
+
+/// The sweep's seeds are `SWEEP_SEED_BASE + i`, far from the data-collection episodes' seeds.
+pub const SWEEP_SEED_BASE: u64 = 10_000_000;

@@ -1,0 +1,124 @@
+//! What policies are built from: the trained model, its calibration and the scenario.
+
+use std::sync::Arc;
+
+use confmerge_baselines::{check_eps, policy_spec, CalibrationTable, MergePolicy, PolicyError, PolicyInputs};
+use confmerge_env::ScenarioConfig;
+use confmerge_predict::LstmPredictor;
+
+use crate::error::HarnessError;
+
+/// The code an episode's result depends on: the crate version and a hash of the source of
+/// every crate of the pipeline and of `Cargo.lock` (made by `build.rs`).
+pub const CODE_VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), "+", env!("CONFMERGE_CODE_HASH"));
+
+/// What policies are built from: the trained model and its calibration scores.
+#[derive(Clone, Debug)]
+pub struct Toolbox {
+    pub config: ScenarioConfig,
+    pub model: Arc<LstmPredictor>,
+    pub calibration: Arc<CalibrationTable>,
+}
+
+impl Toolbox {
+    /// Loads `model.json` and `calibration.json` from `dir` (as written by `reproduce`).
+    pub fn load(config: ScenarioConfig, dir: &std::path::Path) -> Result<Self, HarnessError> {
+        let model = LstmPredictor::load(&dir.join("model.json"))?;
+        let path = dir.join("calibration.json");
+        let bad = |reason: String| HarnessError::Calibration {
+            path: path.display().to_string(),
+            reason,
+        };
+        let text = std::fs::read_to_string(&path).map_err(|source| HarnessError::CalibrationRead {
+            path: path.display().to_string(),
+            source,
+        })?;
+        let calibration: CalibrationTable =
+            serde_json::from_str(&text).map_err(|source| HarnessError::CalibrationParse {
+                path: path.display().to_string(),
+                source,
+            })?;
+        if calibration.scores.len() != calibration.steps * calibration.num_candidates
+            || calibration.counts.len() != calibration.scores.len()
+            || calibration.pooled_from.len() != calibration.scores.len()
+            || calibration
+                .counts
+                .iter()
+                .zip(&calibration.scores)
+                .any(|(&k, s)| k != s.len())
+            || calibration
+                .scores
+                .iter()
+                .any(|s| s.iter().any(|v| !v.is_finite() || *v < 0.0) || s.windows(2).any(|w| w[0] > w[1]))
+        {
+            return Err(bad("calibration table is inconsistent or holds invalid scores".into()));
+        }
+        if calibration.num_candidates != model.layout.num_candidates
+            || calibration.num_candidates != config.num_candidates
+        {
+            return Err(bad(format!(
+                "calibration has {} candidates, the model {} and the scenario {}",
+                calibration.num_candidates, model.layout.num_candidates, config.num_candidates
+            )));
+        }
+        Ok(Self {
+            config,
+            model: Arc::new(model),
+            calibration: Arc::new(calibration),
+        })
+    }
+
+    /// Builds policy `name` of the registry ([`POLICIES`]) at miscoverage `eps` (given only to
+    /// policies that use it; ignored by the others), with its default parameters.
+    pub fn policy(&self, name: &str, eps: f64) -> Result<Box<dyn MergePolicy>, HarnessError> {
+        self.policy_with(name, Some(eps), &[])
+    }
+
+    /// Builds policy `name` with `eps` (`None` for policies without one) and parameters
+    /// `params` (`name = value` pairs over the defaults of its [`PolicySpec`]).
+    pub fn policy_with(
+        &self,
+        name: &str,
+        eps: Option<f64>,
+        params: &[(String, f64)],
+    ) -> Result<Box<dyn MergePolicy>, HarnessError> {
+        let spec = policy_spec(name)?;
+        let eps = if spec.uses_eps {
+            Some(check_eps(eps.ok_or_else(|| PolicyError::MissingEps(name.into()))?)?)
+        } else {
+            None
+        };
+        let values = spec.param_values(params)?;
+        let inputs = PolicyInputs {
+            config: &self.config,
+            predictor: &*self.model,
+            calibration: &self.calibration,
+            eps,
+            params: &values,
+        };
+        Ok((spec.build)(&inputs)?)
+    }
+
+    /// A fingerprint of everything a sweep cell depends on besides its policy and seeds: the
+    /// model, the calibration, the scenario and the code ([`CODE_VERSION`]), so that cached
+    /// cells are reused only for exactly these inputs.
+    pub fn fingerprint(&self) -> String {
+        self.fingerprint_with_code(CODE_VERSION)
+    }
+
+    /// [`Toolbox::fingerprint`] for code version `code`.
+    pub fn fingerprint_with_code(&self, code: &str) -> String {
+        let text = format!(
+            "{}{}{}{code}",
+            self.model.to_json(),
+            serde_json::to_string(&*self.calibration).expect("serialises"),
+            serde_json::to_string(&self.config).expect("serialises")
+        );
+        confmerge_env::fnv1a_hex(text.into_bytes())
+    }
+
+    /// Whether a policy uses `eps` (the others are run once); unknown names do not.
+    pub fn uses_eps(name: &str) -> bool {
+        policy_spec(name).is_ok_and(|s| s.uses_eps)
+    }
+}
