@@ -3,14 +3,21 @@
 //! The evaluation harness: closed-loop episodes per policy, rayon-parallel seed sweeps,
 //! metrics with Wilson and bootstrap intervals, CSV tables, and the whole reproduction.
 
+//! Without the default feature `cli` the crate is the harness alone (episodes, sweeps,
+//! summaries, tables): what the Python binding needs, without clap, plotters, png or indicatif.
+//! With it: figures, the open-loop studies, the whole reproduction and the `confmerge` command.
+
 pub mod episode;
 pub mod error;
 pub mod output;
+#[cfg(feature = "cli")]
 pub mod plots;
+#[cfg(feature = "cli")]
 pub mod reproduce;
 pub mod run_info;
 pub mod speed;
 pub mod stats;
+#[cfg(feature = "cli")]
 pub mod studies;
 pub mod summary;
 pub mod sweep;
@@ -20,15 +27,17 @@ pub mod toolbox;
 pub use episode::{decision_coverage, run_episode, DecisionCoverage, EpisodeRow, TimingRow};
 pub use error::HarnessError;
 pub use output::{columns, create_dir, to_csv, write_csv, write_file, Column};
-pub use reproduce::{reproduce, ReproduceConfig, ReproduceOutput, FIGURE_SEED};
-pub use studies::{ngsim_study, open_loop_study, resampled_coverage, test_mse, DEFAULT_NGSIM, RESPLITS};
+#[cfg(feature = "cli")]
+pub use reproduce::{reproduce, sweep_with_bar, ReproduceConfig, ReproduceOutput, FIGURE_SEED};
+#[cfg(feature = "cli")]
+pub use studies::{ngsim_study, open_loop_study, resampled_coverage, test_mse, DEFAULT_NGSIM};
 pub use summary::{
     cell_groups, paired, paired_rows, realised_headway, summarise, summary_rows, PairedRow, SummaryContext, SummaryRow,
     PAIRED_REFERENCES,
 };
-pub use sweep::{cell_path, cells, run_cell, sweep, sweep_episodes, Cell, SWEEP_SEED_BASE};
+pub use sweep::{cell_path, cells, run_cell, sweep, sweep_episodes, sweep_reporting, Cell, SWEEP_SEED_BASE};
 pub use tables::{
     coverage_bins, open_loop_markdown, summary_markdown, write_sweep_tables, CoverageBinRow, CoverageRow,
-    CoverageStepRow, ResampledRow, StageTimes,
+    CoverageStepRow, ResampledRow, StageTimes, RESPLITS,
 };
 pub use toolbox::{Toolbox, CODE_VERSION};

@@ -184,7 +184,8 @@ fn run(cli: Cli) -> Result<(), String> {
                 policies
             };
             let ctx = SummaryContext::from_config(&tools.config);
-            let (episodes, timings) = sweep(&tools, &policies, &eps, seeds, &out).map_err(|e| e.to_string())?;
+            let (episodes, timings) =
+                sweep_with_bar(&tools, &policies, &eps, seeds, &out).map_err(|e| e.to_string())?;
             let (_, markdown) = write_sweep_tables(&out, &episodes, &timings, &ctx).map_err(|e| e.to_string())?;
             println!("{markdown}");
         }

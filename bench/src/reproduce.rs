@@ -11,12 +11,13 @@ use confmerge_predict::Predictor;
 use confmerge_predict::{collect_splits, train, ConstantVelocityPredictor, SplitSizes, TrainConfig};
 
 use crate::episode::run_episode;
+use crate::episode::{EpisodeRow, TimingRow};
 use crate::error::HarnessError;
 use crate::output::{create_dir, write_csv, write_file};
 use crate::run_info::run_info;
 use crate::studies::{band_figure, ngsim_study, open_loop_study, resampled_coverage, test_mse, DEFAULT_NGSIM};
 use crate::summary::{cell_groups, realised_headway, SummaryContext, SummaryRow};
-use crate::sweep::{sweep, SWEEP_SEED_BASE};
+use crate::sweep::{sweep_reporting, Cell, SWEEP_SEED_BASE};
 use crate::tables::{coverage_bins, open_loop_markdown, write_sweep_tables, StageTimes};
 use crate::toolbox::Toolbox;
 
@@ -72,6 +73,31 @@ impl ReproduceConfig {
 
 /// Seed of the episode drawn in `trajectories.png` (the first seed of the sweep).
 pub const FIGURE_SEED: u64 = SWEEP_SEED_BASE;
+
+/// [`crate::sweep::sweep`] with a progress bar on the terminal.
+pub fn sweep_with_bar(
+    tools: &Toolbox,
+    policies: &[String],
+    eps: &[f64],
+    seeds: usize,
+    out: &std::path::Path,
+) -> Result<(Vec<EpisodeRow>, Vec<TimingRow>), HarnessError> {
+    let total = crate::sweep::cells(policies, eps).len() * seeds;
+    let bar = indicatif::ProgressBar::new(total as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("sweep {bar:30} {pos}/{len} episodes {msg} [{elapsed}]")
+            .expect("valid template"),
+    );
+    let result = sweep_reporting(tools, policies, eps, seeds, out, &mut |cell: &Cell, done| {
+        if done == 0 {
+            bar.set_message(format!("{} eps {}", cell.policy, cell.eps));
+        } else {
+            bar.inc(done as u64);
+        }
+    });
+    bar.finish_and_clear();
+    result
+}
 
 /// What a reproduction returns besides its files.
 #[derive(Clone, Debug, PartialEq)]
@@ -162,7 +188,7 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
         model: Arc::new(model),
         calibration: Arc::new(calibration),
     };
-    let (episodes, timings) = sweep(&tools, &cfg.policies, &cfg.eps, cfg.seeds, out)?;
+    let (episodes, timings) = sweep_with_bar(&tools, &cfg.policies, &cfg.eps, cfg.seeds, out)?;
     let (summary, markdown) = write_sweep_tables(out, &episodes, &timings, &SummaryContext::from_config(scenario))?;
     let missed: usize = summary.iter().map(|r| r.missed_candidates).sum();
     eprintln!(

@@ -8,7 +8,7 @@ use confmerge_predict::{masked_mse, train, ConstantVelocityPredictor, Dataset, L
 
 use crate::error::HarnessError;
 use crate::output::{create_dir, write_csv, write_file};
-use crate::tables::{coverage_bins, CoverageRow, CoverageStepRow, ResampledRow};
+use crate::tables::{coverage_bins, CoverageRow, CoverageStepRow, ResampledRow, RESPLITS};
 
 /// Open-loop coverage of every (predictor, bound, eps) on `test`, calibrated on `calibration`.
 pub fn open_loop_study(
@@ -66,9 +66,6 @@ pub fn open_loop_study(
     }
     Ok((rows, steps))
 }
-
-/// Number of random re-splits in [`resampled_coverage`].
-pub const RESPLITS: usize = 200;
 
 /// The conformal coverage of the split sizes used, over [`RESPLITS`] random re-splits of the
 /// calibration and test trajectories pooled: the spread that one split's number comes from.

@@ -91,6 +91,19 @@ pub fn sweep(
     seeds: usize,
     out: &Path,
 ) -> Result<(Vec<EpisodeRow>, Vec<TimingRow>), HarnessError> {
+    sweep_reporting(tools, policies, eps, seeds, out, &mut |_, _| {})
+}
+
+/// [`sweep`], calling `progress(cell, episodes)` as each cell starts (0) and finishes (its
+/// episode count), for a progress bar.
+pub fn sweep_reporting(
+    tools: &Toolbox,
+    policies: &[String],
+    eps: &[f64],
+    seeds: usize,
+    out: &Path,
+    progress: &mut dyn FnMut(&Cell, usize),
+) -> Result<(Vec<EpisodeRow>, Vec<TimingRow>), HarnessError> {
     for p in policies {
         policy_spec(p)?;
     }
@@ -102,18 +115,12 @@ pub fn sweep(
     let seed_list: Vec<u64> = (0..seeds as u64).map(|s| SWEEP_SEED_BASE + s).collect();
     let mut episodes = Vec::new();
     let mut timings = Vec::new();
-    let all = cells(policies, eps);
-    let bar = indicatif::ProgressBar::new((all.len() * seeds) as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("sweep {bar:30} {pos}/{len} episodes {msg} [{elapsed}]")
-            .expect("valid template"),
-    );
-    for cell in all {
-        bar.set_message(format!("{} eps {}", cell.policy, cell.eps));
+    for cell in cells(policies, eps) {
+        progress(&cell, 0);
         let path = cell_path(out, &fingerprint, &cell, &seed_list);
-        if let Some(rows) = read_cell(&path) {
+        if let Some(rows) = read_cell(&path, &cell, &seed_list) {
             episodes.extend(rows);
-            bar.inc(seeds as u64);
+            progress(&cell, seeds);
             continue;
         }
         let results = run_cell(tools, &cell, &seed_list)?;
@@ -121,15 +128,21 @@ pub fn sweep(
         write_csv(&path, &rows)?;
         episodes.extend(rows);
         timings.extend(times);
-        bar.inc(seeds as u64);
+        progress(&cell, seeds);
     }
-    bar.finish_and_clear();
     Ok((episodes, timings))
 }
 
-fn read_cell(path: &Path) -> Option<Vec<EpisodeRow>> {
+/// A cached cell's rows, if the file holds exactly the episodes of `cell` on `seeds`, in
+/// order (a cut, edited or foreign file is recomputed, not trusted).
+fn read_cell(path: &Path, cell: &Cell, seeds: &[u64]) -> Option<Vec<EpisodeRow>> {
     let mut r = csv::Reader::from_path(path).ok()?;
-    r.deserialize().collect::<Result<Vec<EpisodeRow>, _>>().ok()
+    let rows = r.deserialize().collect::<Result<Vec<EpisodeRow>, _>>().ok()?;
+    let matches = rows.len() == seeds.len()
+        && rows.iter().zip(seeds).all(|(row, &seed)| {
+            row.seed == seed && row.policy == cell.policy && row.eps.to_bits() == cell.eps.to_bits()
+        });
+    matches.then_some(rows)
 }
 
 /// The sweep's seeds are `SWEEP_SEED_BASE + i`, far from the data-collection episodes' seeds.

@@ -6,8 +6,10 @@ use std::path::Path;
 use crate::episode::{EpisodeRow, TimingRow};
 use crate::error::HarnessError;
 use crate::output::{write_csv, write_file};
-use crate::studies::RESPLITS;
 use crate::summary::{paired_rows, summary_rows, PairedRow, SummaryContext, SummaryRow};
+
+/// Number of random re-splits of the open-loop study (`resampled_coverage`).
+pub const RESPLITS: usize = 200;
 
 /// One row of the open-loop coverage table.
 #[derive(Clone, Debug, PartialEq, Serialize)]

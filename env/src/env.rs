@@ -99,6 +99,16 @@ pub fn encode_accel(cfg: &ScenarioConfig, u: f64) -> f64 {
     a.clamp(-1.0, 1.0)
 }
 
+/// The action that asks the world for command `(u_cmd, merge)` in its current state: the
+/// acceleration the world would apply ([`World::admissible_cav_accel`]) encoded in `[-1, 1]`,
+/// and the merge request as `+1` / `-1`. Stepping with it equals [`MergeEnv::step_command`] up
+/// to the rounding of the encoding (tested), so a policy driven through actions (from Python)
+/// does what it does in the harness.
+pub fn command_action(world: &World, u_cmd: f64, merge: bool) -> [f64; ACTION_DIM] {
+    let u = world.admissible_cav_accel(world.cav().v, u_cmd);
+    [encode_accel(world.config(), u), if merge { 1.0 } else { -1.0 }]
+}
+
 /// # RampMerge
 ///
 /// ## Description

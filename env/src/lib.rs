@@ -15,19 +15,21 @@ pub mod math;
 pub mod record;
 pub mod render;
 pub mod rng;
+pub mod vector;
 pub mod world;
 
 pub use config::{ScenarioConfig, MAX_CANDIDATES, MAX_HDVS};
 pub use driver::{DriverMode, DriverParams};
 pub use env::{
-    bench_scenario, decode_action, encode_accel, BoxSpace, Info, MergeEnv, StepOutcome, ACTION_DIM, BENCH_ACTION,
-    OBS_FEATURES,
+    bench_scenario, command_action, decode_action, encode_accel, BoxSpace, Info, MergeEnv, StepOutcome, ACTION_DIM,
+    BENCH_ACTION, OBS_FEATURES,
 };
 pub use error::{ActionError, ConfigError, EnvError};
 pub use io::{fnv1a_hex, write_atomic};
 pub use record::{PlanEvent, RecordRow, Recording};
 pub use render::render_rgb;
 pub use rng::EpisodeRng;
+pub use vector::{VecEnvError, VecMergeEnv};
 pub use world::{
     admissible_cav_accel, cav_position_after, reaches, CavLane, CavState, Collision, MergeRecord, StepEvents, Traffic,
     World, CROSSING_TOLERANCE, HDV_OBS_DIM, MISSING_NEIGHBOUR_GAP,

@@ -5,7 +5,6 @@
 //! chunks of [`training_chunk_lanes`] trajectories whose gradients are computed in parallel and summed in
 //! chunk order.
 
-use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
@@ -224,15 +223,7 @@ pub fn train(data: &Dataset, cfg: &TrainConfig) -> Result<(LstmPredictor, TrainR
     let mut best = (f64::INFINITY, 0usize, params.clone());
     let mut epochs = Vec::new();
     let mut epoch_seconds = Vec::new();
-    let bar = if cfg.progress {
-        let b = ProgressBar::new(cfg.max_epochs as u64);
-        b.set_style(
-            ProgressStyle::with_template("train {bar:30} epoch {pos}/{len} {msg} [{elapsed}]").expect("valid template"),
-        );
-        b
-    } else {
-        ProgressBar::hidden()
-    };
+    let bar = EpochBar::new(cfg.progress, cfg.max_epochs);
     let mut batch_order: Vec<usize> = (0..train_set.len()).collect();
     for epoch in 0..cfg.max_epochs {
         let start = Instant::now();
@@ -254,13 +245,12 @@ pub fn train(data: &Dataset, cfg: &TrainConfig) -> Result<(LstmPredictor, TrainR
         if val_loss < best.0 {
             best = (val_loss, epoch, params.clone());
         }
-        bar.set_message(format!("train {train_loss:.4} val {val_loss:.4} best {:.4}", best.0));
-        bar.inc(1);
+        bar.epoch(format!("train {train_loss:.4} val {val_loss:.4} best {:.4}", best.0));
         if epoch - best.1 >= cfg.patience {
             break;
         }
     }
-    bar.finish_and_clear();
+    bar.finish();
     epoch_seconds.sort_by(f64::total_cmp);
     let report = TrainReport {
         best_epoch: best.1,
@@ -338,5 +328,48 @@ pub fn shuffle<T>(items: &mut [T], rng: &mut EpisodeRng) {
     for i in (1..items.len()).rev() {
         let j = rng.int_inclusive(0, i);
         items.swap(i, j);
+    }
+}
+
+/// The training progress bar on stderr, one tick per epoch; without the `progress` feature (the
+/// Python wheel) it shows nothing.
+struct EpochBar {
+    #[cfg(feature = "progress")]
+    bar: indicatif::ProgressBar,
+}
+
+impl EpochBar {
+    #[cfg_attr(not(feature = "progress"), allow(unused_variables))]
+    fn new(show: bool, epochs: usize) -> Self {
+        #[cfg(feature = "progress")]
+        {
+            let bar = if show {
+                let b = indicatif::ProgressBar::new(epochs as u64);
+                b.set_style(
+                    indicatif::ProgressStyle::with_template("train {bar:30} epoch {pos}/{len} {msg} [{elapsed}]")
+                        .expect("valid template"),
+                );
+                b
+            } else {
+                indicatif::ProgressBar::hidden()
+            };
+            Self { bar }
+        }
+        #[cfg(not(feature = "progress"))]
+        Self {}
+    }
+
+    #[cfg_attr(not(feature = "progress"), allow(unused_variables))]
+    fn epoch(&self, message: String) {
+        #[cfg(feature = "progress")]
+        {
+            self.bar.set_message(message);
+            self.bar.inc(1);
+        }
+    }
+
+    fn finish(&self) {
+        #[cfg(feature = "progress")]
+        self.bar.finish_and_clear();
     }
 }

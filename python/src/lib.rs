@@ -4,7 +4,6 @@ use numpy::{PyArray1, PyArray2, PyArray3, PyArrayMethods, PyReadonlyArray1, PyRe
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
-use rayon::prelude::*;
 
 use confmerge_bench::{Column, HarnessError, Toolbox};
 use confmerge_env::{render_rgb, Info, MergeEnv, ScenarioConfig};
@@ -128,56 +127,37 @@ impl Env {
     }
 }
 
-/// `num_envs` environments stepped together in Rust (rayon, GIL released), autoreset on the
-/// step after an episode ends (Gymnasium's NEXT_STEP mode).
+/// `num_envs` environments stepped together in Rust (`confmerge_env::VecMergeEnv`: rayon, GIL
+/// released, NEXT_STEP autoreset).
 #[pyclass(module = "confmerge._confmerge")]
 struct VecEnv {
-    envs: Vec<MergeEnv>,
-    needs_reset: Vec<bool>,
-    seeds: Vec<u64>,
-    infos: Vec<Info>,
-    rewards: Vec<f64>,
-    terminated: Vec<bool>,
-    truncated: Vec<bool>,
+    inner: confmerge_env::VecMergeEnv,
+}
+
+fn vec_error(e: confmerge_env::VecEnvError) -> PyErr {
+    match e {
+        confmerge_env::VecEnvError::NotReset => PyRuntimeError::new_err(e.to_string()),
+        other => value_error(other),
+    }
 }
 
 #[pymethods]
 impl VecEnv {
     #[new]
     fn new(config_json: &str, num_envs: usize) -> PyResult<Self> {
-        if num_envs == 0 {
-            return Err(PyValueError::new_err("num_envs must be >= 1"));
-        }
-        let env = MergeEnv::new(config_from_json(config_json)?).map_err(value_error)?;
         Ok(Self {
-            envs: vec![env; num_envs],
-            needs_reset: vec![false; num_envs],
-            seeds: vec![0; num_envs],
-            infos: Vec::with_capacity(num_envs),
-            rewards: vec![0.0; num_envs],
-            terminated: vec![false; num_envs],
-            truncated: vec![false; num_envs],
+            inner: confmerge_env::VecMergeEnv::new(config_from_json(config_json)?, num_envs).map_err(vec_error)?,
         })
     }
 
     /// Resets env `i` with `seeds[i]`; returns the stacked observations.
     fn reset<'py>(&mut self, py: Python<'py>, seeds: Vec<u64>) -> PyResult<Bound<'py, PyArray3<f32>>> {
-        if seeds.len() != self.envs.len() {
-            return Err(PyValueError::new_err(format!(
-                "need {} seeds, got {}",
-                self.envs.len(),
-                seeds.len()
-            )));
-        }
-        self.infos.clear();
-        for (i, env) in self.envs.iter_mut().enumerate() {
-            self.infos.push(env.reset(seeds[i]));
-            self.needs_reset[i] = false;
-        }
+        self.inner.reset(&seeds).map_err(vec_error)?;
         self.observations(py)
     }
 
-    /// Steps every env with `actions[i]` (shape `(num_envs, 2)`). Returns observations,
+    /// Steps every env with `actions[i]` (shape `(num_envs, 2)`), resetting with
+    /// `reset_seeds[i]` those whose episode ended on the last step. Returns observations,
     /// rewards, terminated, truncated; `info()` gives the infos.
     #[allow(clippy::type_complexity)]
     #[pyo3(signature = (actions, reset_seeds=None))]
@@ -192,76 +172,38 @@ impl VecEnv {
         Bound<'py, PyArray1<bool>>,
         Bound<'py, PyArray1<bool>>,
     )> {
-        let n = self.envs.len();
-        if let Some(s) = reset_seeds {
-            if s.len() != n {
-                return Err(PyValueError::new_err(format!("need {n} reset seeds, got {}", s.len())));
-            }
-            self.seeds = s;
-        }
         let shape = actions.shape();
+        let n = self.inner.num_envs();
         if shape != [n, confmerge_env::ACTION_DIM] {
             return Err(PyValueError::new_err(format!(
                 "actions must have shape ({n}, 2), got {shape:?}"
             )));
         }
-        let a = actions.as_slice().map_err(value_error)?.to_vec();
-        // Validate everything before stepping anything, so an error changes no state.
-        for (i, row) in a.chunks_exact(2).enumerate() {
-            if !self.needs_reset[i] {
-                confmerge_env::decode_action(self.envs[i].config(), row)
-                    .map_err(|e| value_error(format!("env {i}: {e}")))?;
-            }
-        }
-        let envs = &mut self.envs;
-        let needs_reset = &mut self.needs_reset;
-        let seeds = &mut self.seeds;
-        let results: Vec<(Info, f64, bool, bool)> = py.detach(|| {
-            envs.par_iter_mut()
-                .zip(needs_reset.par_iter_mut())
-                .zip(seeds.par_iter_mut())
-                .zip(a.par_chunks_exact(2))
-                .map(|(((env, reset), seed), row)| {
-                    if *reset {
-                        *reset = false;
-                        let info = env.reset(*seed);
-                        (info, 0.0, false, false)
-                    } else {
-                        let out = env.step(row).expect("validated");
-                        *reset = out.terminated || out.truncated;
-                        (out.info, out.reward, out.terminated, out.truncated)
-                    }
-                })
-                .collect()
-        });
-        self.infos.clear();
-        for (i, (info, r, te, tr)) in results.into_iter().enumerate() {
-            self.infos.push(info);
-            self.rewards[i] = r;
-            self.terminated[i] = te;
-            self.truncated[i] = tr;
-        }
+        let a = actions.as_slice().map_err(value_error)?;
+        let inner = &mut self.inner;
+        py.detach(|| inner.step(a, reset_seeds.as_deref())).map_err(vec_error)?;
         Ok((
             self.observations(py)?,
-            PyArray1::from_slice(py, &self.rewards),
-            PyArray1::from_slice(py, &self.terminated),
-            PyArray1::from_slice(py, &self.truncated),
+            PyArray1::from_slice(py, self.inner.rewards()),
+            PyArray1::from_slice(py, self.inner.terminated()),
+            PyArray1::from_slice(py, self.inner.truncated()),
         ))
     }
 
     /// Which envs reset on the next step.
     fn pending_resets(&self) -> Vec<bool> {
-        self.needs_reset.clone()
+        self.inner.pending_resets().to_vec()
     }
 
     /// Infos as a dict of arrays.
     fn info<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let d = PyDict::new(py);
+        let infos = self.inner.infos();
         macro_rules! column {
             ($name:literal, $field:ident) => {
                 d.set_item(
                     $name,
-                    PyArray1::from_vec(py, self.infos.iter().map(|i| i.$field).collect()),
+                    PyArray1::from_vec(py, infos.iter().map(|i| i.$field).collect()),
                 )?;
             };
         }
@@ -281,12 +223,8 @@ impl VecEnv {
     }
 
     fn observations<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray3<f32>>> {
-        let s = self.envs[0].observation_space().shape;
-        let mut flat = Vec::with_capacity(self.envs.len() * s[0] * s[1]);
-        for e in &self.envs {
-            flat.extend_from_slice(e.observation());
-        }
-        PyArray1::from_vec(py, flat).reshape([self.envs.len(), s[0], s[1]])
+        let s = self.inner.single().observation_space().shape;
+        PyArray1::from_slice(py, self.inner.observations()).reshape([self.inner.num_envs(), s[0], s[1]])
     }
 }
 
@@ -397,8 +335,7 @@ impl Policy {
         let mut policy = self.lock();
         let privileged = policy.privileged();
         let cmd = policy.act(&world.traffic(), privileged.then_some(world));
-        let a = confmerge_env::encode_accel(world.config(), world.admissible_cav_accel(world.cav().v, cmd.accel));
-        PyArray1::from_vec(py, vec![a, if cmd.merge { 1.0 } else { -1.0 }])
+        PyArray1::from_slice(py, &confmerge_env::command_action(world, cmd.accel, cmd.merge))
     }
 
     /// Steps where no plan existed so far this episode.

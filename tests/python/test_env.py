@@ -96,6 +96,15 @@ def test_bad_input_raises_clear_exceptions():
         env.reset(options={"config": {"hdv_count_max": 1000}})
 
 
+def test_vector_env_before_reset_raises_runtime_error():
+    vec = gymnasium.make_vec("confmerge/RampMerge-v0", num_envs=2)
+    with pytest.raises(RuntimeError, match="reset"):
+        vec.step(np.zeros((2, 2)))
+    vec.reset(seed=1)
+    with pytest.raises(ValueError, match="env 1"):
+        vec.step(np.array([[0.0, 0.0], [np.nan, 0.0]]))
+
+
 def test_config_kwargs_and_reset_options():
     env = confmerge.RampMergeEnv(obs_vehicles=4)
     obs, _ = env.reset(seed=0)

@@ -29,6 +29,31 @@ def test_policies_driven_from_python_merge_where_they_plan(name):
         assert not info["collision"]
 
 
+@pytest.mark.parametrize("name", ["conformal", "naive", "gap-acceptance", "headway", "oracle"])
+def test_an_episode_driven_from_python_equals_the_rust_harness(name):
+    # The harness's episode row (confmerge.sweep runs run_episode) against the same episode
+    # driven from Python through actions: the same merge, to the rounding of the action encoding.
+    seeds = [10_000_000, 10_000_001, 10_000_002]
+    rows = confmerge.sweep([name], eps=[0.1], seeds=seeds, model_dir=RESULTS)
+    env = confmerge.RampMergeEnv()
+    policy = confmerge.make_policy(name, eps=0.1, model_dir=RESULTS)
+    for k, seed in enumerate(seeds):
+        env.reset()
+        env.unwrapped._env.reset(seed)  # the raw episode seed, as the harness uses it
+        policy.reset(env)
+        while True:
+            _, _, term, trunc, info = env.step(policy.act(env))
+            if term or trunc:
+                break
+        assert info["merged"] == rows["merged"][k], (name, seed)
+        assert info["collision"] == rows["collision"][k] and info["failed_merge"] == rows["failed_merge"][k]
+        if info["merged"]:
+            assert info["merge_candidate"] == rows["candidate"][k]
+            assert info["merge_time"] == pytest.approx(rows["merge_time"][k], abs=1e-9)
+        if info["settled"]:
+            assert info["min_headway"] == pytest.approx(rows["min_headway"][k], abs=1e-9)
+
+
 def test_oracle_never_violates_from_python():
     env = confmerge.RampMergeEnv()
     policy = confmerge.make_policy("oracle", model_dir=RESULTS)

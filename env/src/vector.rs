@@ -1,0 +1,187 @@
+//! Several merge environments stepped together, in parallel (rayon), with Gymnasium's
+//! `NEXT_STEP` autoreset: the step after an episode ends resets that environment with the seed
+//! given for it instead of stepping it (its reward is 0 and its flags false on that step).
+//! `gymnasium.make_vec("confmerge/RampMerge-v0")` is this type behind a thin binding.
+
+use rayon::prelude::*;
+use thiserror::Error;
+
+use crate::config::ScenarioConfig;
+use crate::env::{decode_action, Info, MergeEnv, ACTION_DIM};
+use crate::error::{ActionError, EnvError};
+
+/// What a vector step cannot do; nothing is stepped when it fails.
+#[derive(Clone, Debug, Error, PartialEq)]
+pub enum VecEnvError {
+    #[error("num_envs must be >= 1")]
+    NoEnvs,
+    #[error("need {expected} seeds, got {got}")]
+    Seeds { expected: usize, got: usize },
+    #[error("actions must have shape ({envs}, {ACTION_DIM}), got {got} values")]
+    Actions { envs: usize, got: usize },
+    #[error("env {env}: {source}")]
+    Action {
+        env: usize,
+        #[source]
+        source: ActionError,
+    },
+    #[error("step() called before reset(); call reset() first")]
+    NotReset,
+    #[error(transparent)]
+    Env(#[from] EnvError),
+}
+
+/// `n` environments of one scenario, stepped together.
+#[derive(Clone, Debug)]
+pub struct VecMergeEnv {
+    envs: Vec<MergeEnv>,
+    needs_reset: Vec<bool>,
+    started: bool,
+    infos: Vec<Info>,
+    rewards: Vec<f64>,
+    terminated: Vec<bool>,
+    truncated: Vec<bool>,
+    observations: Vec<f32>,
+}
+
+impl VecMergeEnv {
+    /// `num_envs` environments of scenario `cfg` (validated).
+    pub fn new(cfg: ScenarioConfig, num_envs: usize) -> Result<Self, VecEnvError> {
+        if num_envs == 0 {
+            return Err(VecEnvError::NoEnvs);
+        }
+        let env = MergeEnv::new(cfg)?;
+        let obs_len = env.observation().len();
+        let info = env.info();
+        Ok(Self {
+            envs: vec![env; num_envs],
+            needs_reset: vec![false; num_envs],
+            started: false,
+            infos: vec![info; num_envs],
+            rewards: vec![0.0; num_envs],
+            terminated: vec![false; num_envs],
+            truncated: vec![false; num_envs],
+            observations: vec![0.0; num_envs * obs_len],
+        })
+    }
+
+    pub fn num_envs(&self) -> usize {
+        self.envs.len()
+    }
+
+    /// The first environment (every one has the same scenario and spaces).
+    pub fn single(&self) -> &MergeEnv {
+        &self.envs[0]
+    }
+
+    /// Resets environment `i` with `seeds[i]`.
+    pub fn reset(&mut self, seeds: &[u64]) -> Result<(), VecEnvError> {
+        self.check_seeds(seeds)?;
+        for (i, env) in self.envs.iter_mut().enumerate() {
+            self.infos[i] = env.reset(seeds[i]);
+            self.needs_reset[i] = false;
+            self.rewards[i] = 0.0;
+            self.terminated[i] = false;
+            self.truncated[i] = false;
+        }
+        self.started = true;
+        self.gather_observations();
+        Ok(())
+    }
+
+    /// Which environments the next step resets (their episode ended on the last step).
+    pub fn pending_resets(&self) -> &[bool] {
+        &self.needs_reset
+    }
+
+    /// Steps environment `i` with row `i` of `actions` (row-major `(n, 2)`), or resets it with
+    /// `reset_seeds[i]` if its episode ended on the last step (`reset_seeds` is needed then).
+    /// Every action is checked before anything moves, so an error changes no state.
+    pub fn step(&mut self, actions: &[f64], reset_seeds: Option<&[u64]>) -> Result<(), VecEnvError> {
+        let n = self.envs.len();
+        if !self.started {
+            return Err(VecEnvError::NotReset);
+        }
+        if actions.len() != n * ACTION_DIM {
+            return Err(VecEnvError::Actions {
+                envs: n,
+                got: actions.len(),
+            });
+        }
+        let any_reset = self.needs_reset.iter().any(|&r| r);
+        let seeds = match reset_seeds {
+            Some(s) => {
+                self.check_seeds(s)?;
+                s
+            }
+            None if any_reset => return Err(VecEnvError::Seeds { expected: n, got: 0 }),
+            None => &[],
+        };
+        for (i, row) in actions.chunks_exact(ACTION_DIM).enumerate() {
+            if !self.needs_reset[i] {
+                decode_action(self.envs[i].config(), row).map_err(|source| VecEnvError::Action { env: i, source })?;
+            }
+        }
+        self.envs
+            .par_iter_mut()
+            .zip(self.needs_reset.par_iter_mut())
+            .zip(actions.par_chunks_exact(ACTION_DIM))
+            .zip(self.infos.par_iter_mut())
+            .zip(self.rewards.par_iter_mut())
+            .zip(self.terminated.par_iter_mut().zip(self.truncated.par_iter_mut()))
+            .enumerate()
+            .for_each(|(i, (((((env, reset), row), info), reward), (term, trunc)))| {
+                if *reset {
+                    *reset = false;
+                    *info = env.reset(seeds[i]);
+                    (*reward, *term, *trunc) = (0.0, false, false);
+                } else {
+                    let out = env.step(row).expect("actions were checked and no env is done");
+                    *reset = out.terminated || out.truncated;
+                    (*info, *reward, *term, *trunc) = (out.info, out.reward, out.terminated, out.truncated);
+                }
+            });
+        self.gather_observations();
+        Ok(())
+    }
+
+    /// Stacked observations, row-major `(n, 1 + obs_vehicles, 4)`.
+    pub fn observations(&self) -> &[f32] {
+        &self.observations
+    }
+
+    pub fn rewards(&self) -> &[f64] {
+        &self.rewards
+    }
+
+    pub fn terminated(&self) -> &[bool] {
+        &self.terminated
+    }
+
+    pub fn truncated(&self) -> &[bool] {
+        &self.truncated
+    }
+
+    /// The info of every environment after the last reset or step.
+    pub fn infos(&self) -> &[Info] {
+        &self.infos
+    }
+
+    fn check_seeds(&self, seeds: &[u64]) -> Result<(), VecEnvError> {
+        if seeds.len() == self.envs.len() {
+            Ok(())
+        } else {
+            Err(VecEnvError::Seeds {
+                expected: self.envs.len(),
+                got: seeds.len(),
+            })
+        }
+    }
+
+    fn gather_observations(&mut self) {
+        let len = self.envs[0].observation().len();
+        for (env, out) in self.envs.iter().zip(self.observations.chunks_exact_mut(len)) {
+            out.copy_from_slice(env.observation());
+        }
+    }
+}
