@@ -99,6 +99,11 @@ pub fn encode_accel(cfg: &ScenarioConfig, u: f64) -> f64 {
     a.clamp(-1.0, 1.0)
 }
 
+/// The environment's documentation (Description, Action Space, Observation Space, Rewards,
+/// Starting State, Episode End, Info, Arguments, Version History): the rustdoc of
+/// [`MergeEnv`] and the docstring of the Python `RampMergeEnv`, from one file.
+pub const ENV_DOC: &str = include_str!("ramp_merge.md");
+
 /// The action that asks the world for command `(u_cmd, merge)` in its current state: the
 /// acceleration the world would apply ([`World::admissible_cav_accel`]) encoded in `[-1, 1]`,
 /// and the merge request as `+1` / `-1`. Stepping with it equals [`MergeEnv::step_command`] up
@@ -109,46 +114,7 @@ pub fn command_action(world: &World, u_cmd: f64, merge: bool) -> [f64; ACTION_DI
     [encode_accel(world.config(), u), if merge { 1.0 } else { -1.0 }]
 }
 
-/// # RampMerge
-///
-/// ## Description
-/// A connected automated vehicle (CAV) enters a highway on-ramp and must merge into a platoon
-/// of human-driven vehicles (HDVs) at one of `L` merge candidates (default 10, 20 m apart from
-/// 200 m). The HDVs follow the Intelligent Driver Model with per-driver parameters, an altruism
-/// term `-rho exp(-alpha dp²)` (half of the drivers never yield), a hidden Markov
-/// attentive/inattentive mode and a Gaussian impulse (Bang, Dave and Malikopoulos, *Safe
-/// Merging in Mixed Traffic with Confidence*). A merge at time `T_m` is safe when every HDV
-/// reaches the merge point more than `delta` (1 s) before or after the CAV.
-///
-/// ## Action Space
-/// `Box(-1, 1, (2,), float64)`: `a[0]` maps affinely to the acceleration
-/// `u = u_min + (a[0]+1)/2 (u_max - u_min)` (default `[-4, 2.5]` m/s², then clipped so the speed
-/// stays in `[v_min, v_max]`); `a[1] > 0` requests a merge, executed at the candidate the CAV
-/// crosses during the step. After the merge the CAV follows its new leader with an IDM
-/// controller and the action is ignored. NaN, infinite or out-of-range components are errors.
-///
-/// ## Observation Space
-/// `Box(-1e5, 1e5, (1 + obs_vehicles, 4), float32)`, rows of `(presence, x, v, lane)`: row 0 is
-/// the CAV with its absolute position along the road; rows 1.. are the `obs_vehicles` HDVs
-/// nearest to the CAV (front first) with `x` relative to the CAV; `lane` is 0 for the ramp,
-/// 1 for the highway; absent rows are all zero. Units m and m/s.
-///
-/// ## Rewards
-/// Per step `-0.1 dt - 0.05 (u/max|u|)² dt`; `+10` when the merge executes; `-10` when the
-/// merge record settles with a headway `<= delta` (a safety violation); `-100` on collision;
-/// `-20` on a failed merge.
-///
-/// ## Starting State
-/// The CAV at `x = 0` on the ramp at 15–25 m/s; 3–8 HDVs at 22–30 m/s with 1–3 s gaps, placed so
-/// that their arrivals at the merging section overlap the CAV's (see [`World::reset`]).
-///
-/// ## Episode End
-/// Terminated on a collision, a failed merge (the CAV passes the last candidate without
-/// merging), or when the merge record settles (every HDV has reached the merge point, or
-/// `settle_horizon` has passed since the merge). Truncated at the time limit (60 s).
-///
-/// ## Arguments
-/// Every field of [`ScenarioConfig`], validated; see its documentation for the defaults.
+#[doc = include_str!("ramp_merge.md")]
 #[derive(Clone, Debug)]
 pub struct MergeEnv {
     world: World,

@@ -22,7 +22,7 @@ pub use config::{ScenarioConfig, MAX_CANDIDATES, MAX_HDVS};
 pub use driver::{DriverMode, DriverParams};
 pub use env::{
     bench_scenario, command_action, decode_action, encode_accel, BoxSpace, Info, MergeEnv, StepOutcome, ACTION_DIM,
-    BENCH_ACTION, OBS_FEATURES,
+    BENCH_ACTION, ENV_DOC, OBS_FEATURES,
 };
 pub use error::{ActionError, ConfigError, EnvError};
 pub use io::{fnv1a_hex, write_atomic};

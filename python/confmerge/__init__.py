@@ -64,12 +64,8 @@ def _spaces(env: Any) -> tuple[spaces.Box, spaces.Box]:
 
 
 class RampMergeEnv(gymnasium.Env):
-    """On-ramp merge of one CAV among human drivers (see the Rust ``MergeEnv`` docs).
-
-    Action: ``Box(-1, 1, (2,))``, acceleration (affine to ``[u_min, u_max]``) and merge request
-    (``> 0``). Observation: ``(1 + obs_vehicles, 4)`` rows of presence, x, v, lane. Keyword
-    arguments are scenario config fields; ``reset(options={"config": {...}})`` changes them.
-    """
+    # The docstring is the Rust environment's documentation (one source: env/src/ramp_merge.md),
+    # set below the class.
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
@@ -104,6 +100,17 @@ class RampMergeEnv(gymnasium.Env):
 
     def close(self) -> None:
         pass
+
+
+RampMergeEnv.__doc__ = (
+    _confmerge.ENV_DOC
+    + """
+## Python
+Keyword arguments of ``RampMergeEnv(...)`` / ``gymnasium.make(...)`` are scenario config fields
+(``default_config()`` lists them); ``reset(options={"config": {...}})`` changes them.
+``render_mode="rgb_array"`` renders a 600x200 frame.
+"""
+)
 
 
 class RampMergeVecEnv(VectorEnv):

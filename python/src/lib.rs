@@ -120,7 +120,9 @@ impl Env {
         let img = render_rgb(self.inner.world(), width, height);
         PyArray1::from_vec(py, img).reshape([height, width, 3])
     }
+}
 
+impl Env {
     fn obs<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f32>>> {
         let (r, c) = self.observation_shape();
         PyArray1::from_slice(py, self.inner.observation()).reshape([r, c])
@@ -221,7 +223,9 @@ impl VecEnv {
         column!("cav_accel", cav_accel);
         Ok(d)
     }
+}
 
+impl VecEnv {
     fn observations<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray3<f32>>> {
         let s = self.inner.single().observation_space().shape;
         PyArray1::from_slice(py, self.inner.observations()).reshape([self.inner.num_envs(), s[0], s[1]])
@@ -369,6 +373,7 @@ fn _confmerge(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Policy>()?;
     m.add_function(wrap_pyfunction!(conformal_bound, m)?)?;
     m.add_function(wrap_pyfunction!(policies, m)?)?;
+    m.add("ENV_DOC", confmerge_env::ENV_DOC)?;
     m.add_function(wrap_pyfunction!(default_config_json, m)?)?;
     Ok(())
 }
