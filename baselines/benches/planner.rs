@@ -1,5 +1,8 @@
 //! One planner solve with 8 HDVs and 10 candidates (target: at most 5 µs median).
 
+// criterion_group! and criterion_main! generate undocumented public functions.
+#![allow(missing_docs)]
+
 use confmerge_baselines::planner::{plan, PlanRequest, PlannerLimits};
 use confmerge_env::ScenarioConfig;
 use criterion::{black_box, criterion_group, criterion_main, Criterion};

@@ -11,19 +11,22 @@ use crate::bounds::{check_eps, conformal_rank, BoundError, UncertaintyBound};
 /// Open-loop coverage of a bound on test trajectories.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Coverage {
-    /// Covered and total `(trajectory, t, l)` cells.
+    /// Covered `(trajectory, t, l)` cells: true time to arrival within `C` of the prediction.
     pub covered: usize,
+    /// Evaluated `(trajectory, t, l)` cells (masked targets, already arrived, are left out).
     pub total: usize,
     /// Per time index: (covered, total).
     pub per_step: Vec<(usize, usize)>,
     /// Per candidate: (covered, total).
     pub per_candidate: Vec<(usize, usize)>,
-    /// Mean width `2C` over the finite cells, s, and the number of infinite ones.
+    /// Mean width `2C` over the finite cells, s (`+inf` when no cell is finite).
     pub mean_width: f64,
+    /// Cells whose margin is `+inf` (always covered; left out of `mean_width`).
     pub infinite_cells: usize,
 }
 
 impl Coverage {
+    /// Fraction of evaluated cells covered (0 when there are none).
     pub fn rate(&self) -> f64 {
         self.covered as f64 / self.total.max(1) as f64
     }
@@ -92,7 +95,9 @@ pub fn nonconformity_scores(data: &Dataset, predictions: &[Vec<f32>]) -> Vec<Vec
 /// Per-cell totals of a split study.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
 pub struct CellTotals {
+    /// Test scores of the cell covered by its calibrated bound, summed over the splits.
     pub covered: f64,
+    /// Unmasked test scores of the cell, summed over the splits.
     pub total: f64,
     /// Smallest calibration count `K` the cell had over the splits.
     pub min_k: usize,
@@ -108,6 +113,7 @@ pub struct SplitStudy {
 }
 
 impl SplitStudy {
+    /// Mean test coverage over the splits (0 without splits).
     pub fn mean(&self) -> f64 {
         self.per_split.iter().sum::<f64>() / self.per_split.len().max(1) as f64
     }

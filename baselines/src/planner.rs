@@ -10,30 +10,67 @@ use thiserror::Error;
 
 use confmerge_env::{ScenarioConfig, MAX_CANDIDATES, MAX_HDVS};
 
+/// Why the planner rejects a [`PlanRequest`] ([`check_request`] checks it before planning).
 #[derive(Clone, Debug, Error, PartialEq)]
 pub enum PlanError {
+    /// The request lists no candidate positions.
     #[error("no merge candidates given")]
     NoCandidates,
+    /// More HDVs than [`MAX_HDVS`] or more candidates than [`MAX_CANDIDATES`] (the sizes of the
+    /// planner's stack buffers); holds the number of HDVs.
     #[error("too many HDVs ({0}; at most {MAX_HDVS}) or candidates (at most {MAX_CANDIDATES})")]
     TooLarge(usize),
+    /// An arrival time `mu_n^l` is NaN.
     #[error("arrival time of HDV {hdv} at candidate {candidate} is NaN")]
-    NanArrival { hdv: usize, candidate: usize },
+    NanArrival {
+        /// Row `n` of the entry: the HDV, front of the platoon first.
+        hdv: usize,
+        /// Column `l` of the entry: the candidate.
+        candidate: usize,
+    },
+    /// A margin `C_n^l` is negative or NaN.
     #[error("margin of HDV {hdv} at candidate {candidate} is {value}; margins must be >= 0 (or +inf)")]
-    BadMargin { hdv: usize, candidate: usize, value: f64 },
+    BadMargin {
+        /// Row `n` of the entry: the HDV, front of the platoon first.
+        hdv: usize,
+        /// Column `l` of the entry: the candidate.
+        candidate: usize,
+        /// The margin given, s.
+        value: f64,
+    },
+    /// The CAV's position or speed is NaN or infinite.
     #[error("CAV state is not finite: p = {p}, v = {v}")]
-    BadState { p: f64, v: f64 },
+    BadState {
+        /// Position given, m.
+        p: f64,
+        /// Speed given, m/s.
+        v: f64,
+    },
+    /// `arrivals` and `margins` differ in length, or their length is not a multiple of the
+    /// number of candidates.
     #[error("arrays have {got} entries, expected {expected} (HDVs x candidates)")]
-    Shape { expected: usize, got: usize },
+    Shape {
+        /// Length of `margins`.
+        expected: usize,
+        /// Length of `arrivals`.
+        got: usize,
+    },
 }
 
 /// Limits the planner works within (from the scenario).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct PlannerLimits {
+    /// Control step, s: merge times lie on this grid from `now`.
     pub dt: f64,
+    /// Acceleration lower limit `u_min < 0` of eq. (2), m/s².
     pub u_min: f64,
+    /// Acceleration upper limit `u_max > 0` of eq. (2), m/s².
     pub u_max: f64,
+    /// Speed lower limit of eq. (3), m/s (kept over the whole plan).
     pub v_min: f64,
+    /// Speed upper limit of eq. (3), m/s (kept over the whole plan).
     pub v_max: f64,
+    /// Required time headway `delta` of constraint (13), s.
     pub delta: f64,
     /// Longest look-ahead, s.
     pub horizon: f64,
@@ -64,6 +101,7 @@ impl PlannerLimits {
 /// A merge plan: `p(s) = p0 + v0 s + b s² + a s³` for `s` in `[0, T_m - now]`.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct Plan {
+    /// Index `l` of the candidate the plan merges at.
     pub candidate: usize,
     /// Position of the candidate, m (where the cubic ends).
     pub merge_position: f64,
@@ -85,12 +123,14 @@ impl Plan {
         6.0 * self.coefficients[0] * s + 2.0 * self.coefficients[1]
     }
 
+    /// Speed at local time `s`, m/s.
     #[inline]
     pub fn speed(&self, s: f64) -> f64 {
         let [a, b, c, _] = self.coefficients;
         3.0 * a * s * s + 2.0 * b * s + c
     }
 
+    /// Position at local time `s`, m.
     #[inline]
     pub fn position(&self, s: f64) -> f64 {
         let [a, b, c, d] = self.coefficients;
@@ -121,9 +161,13 @@ impl Plan {
 /// What the planner is given at one step.
 #[derive(Clone, Copy, Debug)]
 pub struct PlanRequest<'a> {
+    /// Current absolute time, s (local time `s = 0` of the plan).
     pub now: f64,
+    /// CAV position along the road, m.
     pub p: f64,
+    /// CAV speed, m/s.
     pub v: f64,
+    /// Candidate positions `l = 0..L`, m (candidates already reached are skipped).
     pub candidates: &'a [f64],
     /// Absolute arrival times `mu_n^l` (row `n` = HDV `n`, front first); observed arrivals for
     /// candidates an HDV has passed.

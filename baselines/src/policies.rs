@@ -12,7 +12,9 @@ use crate::planner::{plan, Plan, PlanRequest, PlannerLimits};
 /// What a policy asks the CAV to do.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct Command {
+    /// Acceleration over the step while on the ramp, m/s² (the world clips it to eqs. (2)–(3)).
     pub accel: f64,
+    /// Merge at the candidate the CAV crosses during this step (no effect if it crosses none).
     pub merge: bool,
     /// The candidate the command heads for (the plan's or the accepted gap's), if any. A step
     /// that crosses it without merging there is a missed candidate: the plan was not executed.
@@ -43,6 +45,7 @@ pub fn missed_target(cmd: &Command, before: &confmerge_env::CavState, world: &Wo
 /// The arrival of one HDV next to the planned slot as the planner used it at one step.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct SlotNeighbour {
+    /// Index of the HDV in the platoon, front first.
     pub hdv: u8,
     /// Absolute arrival time at the planned candidate, s: predicted, or observed if `observed`.
     pub arrival: f64,
@@ -56,8 +59,11 @@ pub struct SlotNeighbour {
 /// planned slot at the planned candidate.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct Decision {
+    /// Step index the plan was made at.
     pub step: u32,
+    /// Index of the planned candidate.
     pub candidate: u8,
+    /// Planned absolute merge time, s.
     pub merge_time: f64,
     /// The last HDV planned to pass the candidate before the CAV.
     pub leader: Option<SlotNeighbour>,
@@ -68,7 +74,9 @@ pub struct Decision {
 /// What a policy records during an episode.
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct Diagnostics {
+    /// Steps with no feasible plan (or no accepted gap) on which the CAV fell back to slowing down.
     pub infeasible_steps: usize,
+    /// One event per planning step of a planning policy, feasible or not.
     pub plans: Vec<PlanEvent>,
     /// One per feasible plan of a policy that predicts arrivals.
     pub decisions: Vec<Decision>,
@@ -78,6 +86,7 @@ pub struct Diagnostics {
     pub bounds_monotone: bool,
     /// Wall time spent planning, s (not deterministic).
     pub planner_seconds: f64,
+    /// Planning steps timed in `planner_seconds`.
     pub planner_calls: usize,
 }
 
@@ -102,13 +111,18 @@ impl Diagnostics {
 
 /// A merge policy.
 pub trait MergePolicy: Send {
+    /// The name result rows record for the policy (its registry name, or the planner's label).
     fn name(&self) -> String;
-    /// Starts an episode (the traffic at its first step).
+    /// Starts an episode (the traffic at its first step): called before the first
+    /// [`MergePolicy::act`]; clears the diagnostics and any per-episode state.
     fn reset(&mut self, traffic: &Traffic<'_>);
-    /// The command for the current state. `world` is given only to privileged policies
-    /// (those whose [`MergePolicy::privileged`] is true).
+    /// The command for the current state, called once per step until the episode ends.
+    /// `world` is given only to privileged policies (those whose [`MergePolicy::privileged`] is true).
     fn act(&mut self, traffic: &Traffic<'_>, world: Option<&World>) -> Command;
+    /// What the policy recorded since the last reset; the harness reads it after the episode.
     fn diagnostics(&self) -> &Diagnostics;
+    /// Whether the policy reads the simulator's state: the harness then passes the world to
+    /// [`MergePolicy::act`]. False unless a policy says otherwise (only the oracle does).
     fn privileged(&self) -> bool {
         false
     }
@@ -371,6 +385,7 @@ pub struct OraclePolicy {
 const ORACLE_ITERATIONS: usize = 8;
 
 impl OraclePolicy {
+    /// The oracle planning within `limits`.
     pub fn new(limits: PlannerLimits) -> Self {
         Self {
             limits,
@@ -498,6 +513,7 @@ pub struct GapAcceptancePolicy {
 }
 
 impl GapAcceptancePolicy {
+    /// The rule for candidates at `candidates`, m, accepting time headways above `critical_gap`, s.
     pub fn new(candidates: Vec<f64>, critical_gap: f64) -> Self {
         Self {
             cv: ConstantVelocityPredictor::new(candidates),
@@ -562,6 +578,7 @@ pub struct HeadwayPolicy {
 }
 
 impl HeadwayPolicy {
+    /// The rule accepting a gap once both observed time headways reach `min_gap / 2`, s.
     pub fn new(min_gap: f64) -> Self {
         Self {
             min_gap,
@@ -616,17 +633,22 @@ impl MergePolicy for HeadwayPolicy {
 /// A numeric parameter of a policy.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct ParamSpec {
+    /// Name used in `name = value` overrides (command line, Python).
     pub name: &'static str,
+    /// Value used when no override is given.
     pub default: f64,
+    /// Meaning and unit, for help texts.
     pub description: &'static str,
 }
 
 /// What a policy is built from.
 #[derive(Clone, Copy)]
 pub struct PolicyInputs<'a> {
+    /// The scenario: planner limits, candidate positions, `delta`.
     pub config: &'a confmerge_env::ScenarioConfig,
     /// The trained arrival-time predictor.
     pub predictor: &'a dyn Predictor,
+    /// Calibration scores the planner policies build their bounds from.
     pub calibration: &'a crate::bounds::CalibrationTable,
     /// Miscoverage, given exactly to the policies whose spec `uses_eps`.
     pub eps: Option<f64>,
@@ -646,18 +668,33 @@ impl std::fmt::Debug for PolicyInputs<'_> {
 /// Why a policy cannot be built.
 #[derive(Clone, Debug, thiserror::Error, PartialEq)]
 pub enum PolicyError {
+    /// No policy of this name is in [`POLICIES`]; holds the name asked for.
     #[error("unknown policy `{0}` (known: {known})", known = policy_names().join(", "))]
     Unknown(String),
+    /// A parameter override names a parameter the policy does not have.
     #[error("policy `{policy}` has no parameter `{param}` (its parameters: {known})")]
     UnknownParam {
+        /// The policy's name.
         policy: String,
+        /// The parameter name given.
         param: String,
+        /// The policy's parameter names, comma separated.
         known: String,
     },
+    /// A parameter override's value is NaN or infinite.
     #[error("parameter `{param}` of `{policy}` must be finite, got {value}")]
-    BadParam { policy: String, param: String, value: f64 },
+    BadParam {
+        /// The policy's name.
+        policy: String,
+        /// The parameter's name.
+        param: String,
+        /// The value given.
+        value: f64,
+    },
+    /// A policy that takes `eps` was built without one; holds its name.
     #[error("policy `{0}` takes eps; none given")]
     MissingEps(String),
+    /// The policy's uncertainty bound could not be built (an invalid `eps`, say).
     #[error(transparent)]
     Bound(#[from] crate::bounds::BoundError),
 }
@@ -665,7 +702,9 @@ pub enum PolicyError {
 /// One policy in the registry.
 #[derive(Clone, Copy)]
 pub struct PolicySpec {
+    /// Registry name, as written on the command line, in result tables and in Python.
     pub name: &'static str,
+    /// One-line summary of the policy, for help texts and Python's registry listing.
     pub description: &'static str,
     /// Whether it takes a miscoverage `eps` (the sweep runs it once per eps).
     pub uses_eps: bool,
@@ -673,7 +712,9 @@ pub struct PolicySpec {
     pub keeps_margin: bool,
     /// Whether it reads the simulator's state (an upper bound, not a deployable policy).
     pub privileged: bool,
+    /// Its numeric parameters, in the order [`PolicyInputs::params`] holds their values.
     pub params: &'static [ParamSpec],
+    /// Builds the policy from `inputs` (parameter values filled in by [`PolicySpec::param_values`]).
     pub build: fn(&PolicyInputs<'_>) -> Result<Box<dyn MergePolicy>, PolicyError>,
 }
 

@@ -2,6 +2,9 @@
 //! epoch on the paper's 3000 x 150 shape, a planner solve is in `baselines`, the env step in `env`,
 //! and one whole closed-loop episode per policy.
 
+// criterion_group! and criterion_main! generate undocumented public functions.
+#![allow(missing_docs)]
+
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use std::sync::Arc;
 

@@ -10,17 +10,27 @@ use crate::error::HarnessError;
 /// One closed-loop episode's row (deterministic).
 #[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct EpisodeRow {
+    /// Registry name of the policy.
     pub policy: String,
+    /// Miscoverage of the policy's bound (`NaN` for policies without one).
     pub eps: f64,
+    /// Episode seed (the world's random streams).
     pub seed: u64,
+    /// The CAV changed into the highway lane.
     pub merged: bool,
+    /// Merge time `T_m`, s (interpolated within the step; `NaN` without a merge).
     pub merge_time: f64,
+    /// Merge candidate, 0-based (`-1` without a merge).
     pub candidate: i64,
     /// Realised smallest `|T_m - tau_n|` at the merge candidate, s (`NaN` without a settled merge).
     pub min_headway: f64,
+    /// The settled headway was `<= delta` (eq. (5) broken).
     pub violation: bool,
+    /// Two bodies overlapped in the highway lane.
     pub collision: bool,
+    /// The CAV passed the last candidate without merging.
     pub failed_merge: bool,
+    /// The episode hit the time limit.
     pub truncated: bool,
     /// Steps that crossed the candidate the command headed for without merging there (a plan
     /// not executed as planned).
@@ -28,37 +38,51 @@ pub struct EpisodeRow {
     /// Smallest time to collision between the merged CAV and its neighbours until the merge
     /// record settled, s (`inf` if they never closed in, `NaN` without a merge).
     pub min_ttc: f64,
+    /// `sum u² dt` of the CAV while on the ramp, m²/s³.
     pub energy: f64,
+    /// Steps at which the policy found no plan (or no gap) and fell back.
     pub infeasible_steps: usize,
     /// Predictions of the two HDVs next to the slot over the steps of the final plan, with a
     /// finite margin and an observed truth; `decision_covered` of them held the truth.
     pub decision_predictions: usize,
+    /// Of `decision_predictions`, those whose interval held the true arrival.
     pub decision_covered: usize,
     /// Such predictions whose truth was never observed (the HDV had not reached the candidate
     /// when the episode ended).
     pub decision_unobserved: usize,
     /// Such predictions with an infinite margin (always "covered"; counted apart).
     pub decision_infinite: usize,
+    /// Whether every margin used was non-increasing in `t` (Proposition 2's condition).
     pub bounds_monotone: bool,
 }
 
 /// Timing of one episode (not deterministic; kept apart).
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct TimingRow {
+    /// Registry name of the policy.
     pub policy: String,
+    /// Miscoverage (`NaN` for policies without one).
     pub eps: f64,
+    /// Episode seed.
     pub seed: u64,
+    /// Calls of the planner (or of the oracle's search) in the episode.
     pub planner_calls: usize,
+    /// Mean wall time per planner call, µs.
     pub planner_us_per_call: f64,
+    /// Wall time of the whole episode, ms.
     pub episode_ms: f64,
 }
 
 /// Coverage of the predictions that decided the merge (see [`EpisodeRow`]'s `decision_*`).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct DecisionCoverage {
+    /// Predictions with a finite margin whose truth was observed.
     pub predictions: usize,
+    /// Of those, the ones whose interval held the truth.
     pub covered: usize,
+    /// Predictions whose truth was never observed.
     pub unobserved: usize,
+    /// Predictions with an infinite margin.
     pub infinite: usize,
 }
 

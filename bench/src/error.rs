@@ -6,33 +6,58 @@ use confmerge_baselines::{BoundError, PolicyError};
 #[derive(Debug, thiserror::Error)]
 pub enum HarnessError {
     #[error(transparent)]
+    /// A policy cannot be built (unknown name or parameter, missing eps).
     Policy(#[from] PolicyError),
     #[error(transparent)]
+    /// A bound cannot be built (invalid eps, mismatched calibration data).
     Bound(#[from] BoundError),
     #[error(transparent)]
+    /// The scenario is invalid.
     Env(#[from] confmerge_env::EnvError),
     #[error(transparent)]
+    /// A model or data file cannot be read, or training failed.
     Predict(#[from] confmerge_predict::PredictError),
     #[error("cannot write {path}: {source}")]
+    /// An output file or folder cannot be written.
     Write {
+        /// The file or folder.
         path: String,
         #[source]
+        /// Why the write failed.
         source: std::io::Error,
     },
     #[error("cannot make {path}: {reason}")]
-    Render { path: String, reason: String },
+    /// A figure cannot be drawn.
+    Render {
+        /// The PNG file.
+        path: String,
+        /// The plotting library's message.
+        reason: String,
+    },
     #[error("cannot read the calibration {path}: {source}")]
+    /// The calibration file cannot be read (missing, unreadable).
     CalibrationRead {
+        /// The calibration file.
         path: String,
         #[source]
+        /// Why it cannot be read.
         source: std::io::Error,
     },
     #[error("{path} is not a valid calibration file: {source}")]
+    /// The calibration file is not the JSON of a calibration table.
     CalibrationParse {
+        /// The calibration file.
         path: String,
         #[source]
+        /// The parser's error.
         source: serde_json::Error,
     },
     #[error("{path}: {reason}")]
-    Calibration { path: String, reason: String },
+    /// The calibration table is inconsistent or does not fit the model or scenario.
+    Calibration {
+        /// The calibration file.
+        path: String,
+        /// How it is inconsistent.
+        reason: String,
+    },
 }

@@ -32,12 +32,12 @@ pub use reproduce::{reproduce, sweep_with_bar, ReproduceConfig, ReproduceOutput,
 #[cfg(feature = "cli")]
 pub use studies::{ngsim_study, open_loop_study, resampled_coverage, test_mse, DEFAULT_NGSIM};
 pub use summary::{
-    cell_groups, paired, paired_rows, realised_headway, summarise, summary_rows, PairedRow, SummaryContext, SummaryRow,
-    PAIRED_REFERENCES,
+    cell_groups, paired, paired_rows, realised_headway, summarise, summary_markdown, summary_rows, PairedRow,
+    SummaryContext, SummaryRow, PAIRED_REFERENCES,
 };
 pub use sweep::{cell_path, cells, run_cell, sweep, sweep_episodes, sweep_reporting, Cell, SWEEP_SEED_BASE};
 pub use tables::{
-    coverage_bins, open_loop_markdown, summary_markdown, write_sweep_tables, CoverageBinRow, CoverageRow,
-    CoverageStepRow, ResampledRow, StageTimes, RESPLITS,
+    coverage_bins, open_loop_markdown, write_sweep_tables, CoverageBinRow, CoverageRow, CoverageStepRow, ResampledRow,
+    StageTimes, RESPLITS,
 };
 pub use toolbox::{Toolbox, CODE_VERSION};

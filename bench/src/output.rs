@@ -8,9 +8,13 @@ use crate::error::HarnessError;
 /// a list of strings).
 #[derive(Clone, Debug, PartialEq)]
 pub enum Column {
+    /// Every value `true` or `false`.
     Bool(Vec<bool>),
+    /// Every value an integer.
     Int(Vec<i64>),
+    /// Every value a number (`NaN` and `inf` included).
     Float(Vec<f64>),
+    /// Anything else.
     Text(Vec<String>),
 }
 
@@ -67,6 +71,7 @@ pub fn create_dir(path: &std::path::Path) -> Result<(), HarnessError> {
     })
 }
 
+/// Writes `bytes` to `path` atomically (a temporary file, then a rename).
 pub fn write_file(path: &std::path::Path, bytes: &[u8]) -> Result<(), HarnessError> {
     confmerge_env::write_atomic(path, bytes).map_err(|source| HarnessError::Write {
         path: path.display().to_string(),

@@ -205,12 +205,15 @@ pub fn calibration_counts(
 /// its conformal band and the true arrival.
 #[derive(Clone, Debug)]
 pub struct BandSeries {
+    /// Candidate index (0-based).
     pub candidate: usize,
     /// (time, predicted arrival, margin)
     pub points: Vec<(f64, f64, f64)>,
+    /// The HDV's true arrival at the candidate, s.
     pub true_arrival: f64,
 }
 
+/// Draws the band figure of `series` at miscoverage `eps` into `path`.
 pub fn prediction_band(series: &[BandSeries], eps: f64, path: &Path) -> Result<(), HarnessError> {
     let x_max = series
         .iter()

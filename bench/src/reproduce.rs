@@ -24,11 +24,17 @@ use crate::toolbox::Toolbox;
 /// Sizes of a reproduction.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct ReproduceConfig {
+    /// Output folder.
     pub out: PathBuf,
+    /// Trajectories simulated for training, calibration and test.
     pub splits: SplitSizes,
+    /// Training settings.
     pub train: TrainConfig,
+    /// Policies of the closed-loop sweep (registry names).
     pub policies: Vec<String>,
+    /// Miscoverages of the sweep and the open-loop study (the first one for the figures).
     pub eps: Vec<f64>,
+    /// Seeds per sweep cell.
     pub seeds: usize,
     /// The NGSIM file for the real-data study (skipped when absent).
     pub ngsim: Option<PathBuf>,
@@ -102,9 +108,11 @@ pub fn sweep_with_bar(
 /// What a reproduction returns besides its files.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ReproduceOutput {
+    /// Summary rows of the sweep.
     pub summary: Vec<SummaryRow>,
     /// `summary.md`'s text.
     pub markdown: String,
+    /// Wall time of each stage.
     pub times: Vec<StageTimes>,
 }
 

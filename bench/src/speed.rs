@@ -11,6 +11,7 @@ use confmerge_env::{MergeEnv, BENCH_ACTION};
 /// Throughput of one timed round.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SpeedRound {
+    /// Environment steps per second.
     pub steps_per_s: f64,
     /// Simulated vehicle-seconds per second: every vehicle moved `dt` per step.
     pub vehicle_s_per_s: f64,

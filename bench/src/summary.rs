@@ -18,6 +18,7 @@ pub struct SummaryContext {
 }
 
 impl SummaryContext {
+    /// The scenario's `delta` and `time_limit`.
     pub fn from_config(cfg: &ScenarioConfig) -> Self {
         Self {
             delta: cfg.delta,
@@ -30,49 +31,73 @@ impl SummaryContext {
 /// for a policy without a bound, headways without a merge).
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct SummaryRow {
+    /// Registry name of the policy.
     pub policy: String,
+    /// Miscoverage (empty for policies without one).
     pub eps: Option<f64>,
+    /// Episodes in the cell.
     pub episodes: usize,
     /// Merged without collision.
     pub success_rate: f64,
+    /// Wilson 95% interval of `success_rate`, lower end.
     pub success_lo: f64,
+    /// Upper end.
     pub success_hi: f64,
     /// Headway `<= delta` or a collision (eq. (5) broken).
     pub violation_rate: f64,
+    /// Wilson 95% interval of `violation_rate`, lower end.
     pub violation_lo: f64,
+    /// Upper end.
     pub violation_hi: f64,
     /// Settled headway `<= delta`, collisions aside.
     pub headway_below_delta_rate: f64,
     /// Settled headway `< delta / 2`, collisions aside.
     pub headway_below_half_delta_rate: f64,
+    /// Episodes with a collision.
     pub collision_rate: f64,
+    /// Wilson 95% interval of `collision_rate`, lower end.
     pub collision_lo: f64,
+    /// Upper end.
     pub collision_hi: f64,
     /// Percentiles of the realised minimum merge headway over merged episodes (a collision
     /// counts as 0), s.
     pub headway_p01: Option<f64>,
+    /// 5th percentile, s.
     pub headway_p05: Option<f64>,
+    /// Median, s.
     pub headway_p50: Option<f64>,
     /// Percentiles of the minimum time to collision after the merge, s.
     pub min_ttc_p05: Option<f64>,
+    /// Median, s.
     pub min_ttc_p50: Option<f64>,
     /// Mean merge time over successful merges, s, with its bootstrap 95% interval.
     pub mean_merge_time: Option<f64>,
+    /// Bootstrap 95% interval of `mean_merge_time`, lower end, s.
     pub merge_time_lo: Option<f64>,
+    /// Upper end, s.
     pub merge_time_hi: Option<f64>,
     /// Mean merge time over every episode, an episode without a successful merge counted at
     /// the time limit, s: the figure failures cannot flatter.
     pub mean_merge_time_all: f64,
+    /// Bootstrap 95% interval of `mean_merge_time_all`, lower end, s.
     pub merge_time_all_lo: f64,
+    /// Upper end, s.
     pub merge_time_all_hi: f64,
+    /// Mean `sum u² dt` of the CAV on the ramp, m²/s³.
     pub mean_energy: f64,
+    /// Planned candidates crossed without merging, summed over the episodes.
     pub missed_candidates: usize,
+    /// Mean number of steps without a plan per episode.
     pub mean_infeasible_steps: f64,
+    /// Episodes whose margins were non-increasing in `t` throughout.
     pub monotone_fraction: f64,
     /// Coverage of the predictions that decided the merge (finite margins, observed truths).
     pub decision_coverage: Option<f64>,
+    /// The predictions that coverage counts (finite margin, observed truth).
     pub decision_predictions: usize,
+    /// Predictions at the decision whose truth was never observed.
     pub decision_unobserved: usize,
+    /// Predictions at the decision with an infinite margin.
     pub decision_infinite: usize,
 }
 
@@ -108,6 +133,7 @@ fn merge_time_or_limit(r: &EpisodeRow, ctx: &SummaryContext) -> f64 {
     }
 }
 
+/// The summary of one cell's episodes (all of one policy and eps).
 pub fn summarise(rows: &[EpisodeRow], ctx: &SummaryContext) -> SummaryRow {
     let n = rows.len();
     let rate = |k: usize| k as f64 / n.max(1) as f64;
@@ -178,8 +204,11 @@ pub fn summarise(rows: &[EpisodeRow], ctx: &SummaryContext) -> SummaryRow {
 /// One policy against a reference policy on the same seeds.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct PairedRow {
+    /// Registry name of the policy.
     pub policy: String,
+    /// Its miscoverage (empty for policies without one).
     pub eps: Option<f64>,
+    /// The policy it is compared with.
     pub reference: String,
     /// Seeds both ran.
     pub seeds: usize,
@@ -188,14 +217,19 @@ pub struct PairedRow {
     /// Mean of (policy - reference) merge time over `both_merged`, s, with its bootstrap 95%
     /// interval.
     pub merge_time_diff: Option<f64>,
+    /// Lower end of the interval, s.
     pub merge_time_diff_lo: Option<f64>,
+    /// Upper end, s.
     pub merge_time_diff_hi: Option<f64>,
     /// Violation rate of the policy minus the reference's, with its paired bootstrap 95% interval.
     pub violation_diff: f64,
+    /// Lower end of the interval.
     pub violation_diff_lo: f64,
+    /// Upper end.
     pub violation_diff_hi: f64,
     /// Discordant seeds: only the policy violated / only the reference did.
     pub only_policy_violated: usize,
+    /// Seeds on which only the reference violated.
     pub only_reference_violated: usize,
     /// Exact McNemar two-sided p-value of equal violation rates.
     pub mcnemar_p: f64,
@@ -281,4 +315,79 @@ pub fn paired_rows(episodes: &[EpisodeRow]) -> Vec<PairedRow> {
         }
     }
     out
+}
+
+/// A number for a reader: `-` where there is none, `inf` for an unbounded one.
+fn cell_text(x: Option<f64>, decimals: usize) -> String {
+    match x {
+        None => "-".into(),
+        Some(v) if v.is_nan() => "-".into(),
+        Some(v) if v.is_infinite() => if v > 0.0 { "inf" } else { "-inf" }.into(),
+        Some(v) => format!("{v:.decimals$}"),
+    }
+}
+
+fn eps_text(eps: Option<f64>) -> String {
+    eps.map_or("-".into(), |e| format!("{e}"))
+}
+
+/// The summary as Markdown: the closed-loop table, then the paired comparisons.
+pub fn summary_markdown(rows: &[SummaryRow], paired: &[PairedRow]) -> String {
+    let mut s = String::from(
+        "| policy | eps | success | violation (95% CI) | headway < delta/2 | collision | headway p01 / p05 / p50 s | min TTC p05 s | merge time s, successful (95% CI) | merge time s, all (95% CI) | coverage at decision | infeasible steps | missed candidates |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    for r in rows {
+        s.push_str(&format!(
+            "| {} | {} | {:.3} | {:.3} [{:.3}, {:.3}] | {:.3} | {:.3} | {} / {} / {} | {} | {} [{}, {}] | {:.2} [{:.2}, {:.2}] | {} | {:.1} | {} |\n",
+            r.policy,
+            eps_text(r.eps),
+            r.success_rate,
+            r.violation_rate,
+            r.violation_lo,
+            r.violation_hi,
+            r.headway_below_half_delta_rate,
+            r.collision_rate,
+            cell_text(r.headway_p01, 2),
+            cell_text(r.headway_p05, 2),
+            cell_text(r.headway_p50, 2),
+            cell_text(r.min_ttc_p05, 2),
+            cell_text(r.mean_merge_time, 2),
+            cell_text(r.merge_time_lo, 2),
+            cell_text(r.merge_time_hi, 2),
+            r.mean_merge_time_all,
+            r.merge_time_all_lo,
+            r.merge_time_all_hi,
+            cell_text(r.decision_coverage, 3),
+            r.mean_infeasible_steps,
+            r.missed_candidates,
+        ));
+    }
+    if !paired.is_empty() {
+        s.push_str(
+            "\n| policy | eps | against | seeds both merged | merge time difference s (95% CI) | violation difference (95% CI) | only this / only reference violated | McNemar p |\n|---|---|---|---|---|---|---|---|\n",
+        );
+        for r in paired {
+            s.push_str(&format!(
+                "| {} | {} | {} | {} | {} [{}, {}] | {:+.3} [{:+.3}, {:+.3}] | {} / {} | {} |\n",
+                r.policy,
+                eps_text(r.eps),
+                r.reference,
+                r.both_merged,
+                cell_text(r.merge_time_diff, 2),
+                cell_text(r.merge_time_diff_lo, 2),
+                cell_text(r.merge_time_diff_hi, 2),
+                r.violation_diff,
+                r.violation_diff_lo,
+                r.violation_diff_hi,
+                r.only_policy_violated,
+                r.only_reference_violated,
+                if r.mcnemar_p < 1e-3 {
+                    format!("{:.1e}", r.mcnemar_p)
+                } else {
+                    format!("{:.3}", r.mcnemar_p)
+                },
+            ));
+        }
+    }
+    s
 }

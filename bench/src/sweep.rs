@@ -13,7 +13,9 @@ use crate::toolbox::Toolbox;
 /// One cell of a sweep.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Cell {
+    /// Registry name of the policy.
     pub policy: String,
+    /// Miscoverage (`NaN` for policies without one).
     pub eps: f64,
 }
 

@@ -6,7 +6,7 @@ use std::path::Path;
 use crate::episode::{EpisodeRow, TimingRow};
 use crate::error::HarnessError;
 use crate::output::{write_csv, write_file};
-use crate::summary::{paired_rows, summary_rows, PairedRow, SummaryContext, SummaryRow};
+use crate::summary::{paired_rows, summary_markdown, summary_rows, SummaryContext, SummaryRow};
 
 /// Number of random re-splits of the open-loop study (`resampled_coverage`).
 pub const RESPLITS: usize = 200;
@@ -14,43 +14,70 @@ pub const RESPLITS: usize = 200;
 /// One row of the open-loop coverage table.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct CoverageRow {
+    /// Data set: `simulated` or `ngsim`.
     pub data: String,
+    /// Predictor: `lstm` or `constant-velocity`.
     pub predictor: String,
+    /// Bound kind (registry name).
     pub bound: String,
+    /// Miscoverage (`NaN` for the bound without one).
     pub eps: f64,
+    /// `1 - eps`.
     pub nominal: f64,
+    /// Fraction of test cells `(trajectory, t, l)` whose true arrival lies in `[mu - C, mu + C]`.
     pub coverage: f64,
+    /// Test cells counted.
     pub cells: usize,
+    /// Mean width `2C` over the finite cells, s.
     pub mean_width: f64,
+    /// Test cells whose bound is `+inf`.
     pub infinite_cells: usize,
 }
 
 /// One row of the per-time-index coverage table.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct CoverageStepRow {
+    /// Data set: `simulated` or `ngsim`.
     pub data: String,
+    /// Predictor: `lstm` or `constant-velocity`.
     pub predictor: String,
+    /// Bound kind.
     pub bound: String,
+    /// Miscoverage (`NaN` for the bound without one).
     pub eps: f64,
+    /// Time index `t` (steps since the HDV was first observed).
     pub step: usize,
+    /// Test cells at `t` whose interval held the truth.
     pub covered: usize,
+    /// Test cells at `t`.
     pub cells: usize,
 }
 
 /// Coverage aggregated over 5-second bins of the time index (where a bound falls below nominal).
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct CoverageBinRow {
+    /// Data set: `simulated` or `ngsim`.
     pub data: String,
+    /// Predictor: `lstm` or `constant-velocity`.
     pub predictor: String,
+    /// Bound kind.
     pub bound: String,
+    /// Miscoverage.
     pub eps: f64,
+    /// Start of the bin, s since first observed.
     pub from_s: f64,
+    /// End of the bin, s.
     pub to_s: f64,
+    /// Coverage of the test cells in the bin.
     pub coverage: f64,
+    /// Test cells in the bin.
     pub cells: usize,
+    /// Coverage more than two binomial standard errors below `1 - eps`.
     pub below_nominal: bool,
 }
 
+/// Per-step coverage rows pooled into bins of `bin_s` seconds (time step `dt`), per predictor,
+/// bound and eps; the bound without a margin is left out.
 pub fn coverage_bins(steps: &[CoverageStepRow], dt: f64, bin_s: f64) -> Vec<CoverageBinRow> {
     let mut out: Vec<CoverageBinRow> = Vec::new();
     let mut acc: Vec<(usize, usize)> = Vec::new();
@@ -90,98 +117,35 @@ pub fn coverage_bins(steps: &[CoverageStepRow], dt: f64, bin_s: f64) -> Vec<Cove
 /// Coverage over random re-splits of the calibration and test trajectories together.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct ResampledRow {
+    /// Data set: `simulated` or `ngsim`.
     pub data: String,
+    /// Predictor: `lstm` or `constant-velocity`.
     pub predictor: String,
+    /// Miscoverage.
     pub eps: f64,
+    /// `1 - eps`.
     pub nominal: f64,
+    /// Calibration trajectories per split.
     pub calibration: usize,
+    /// Test trajectories per split.
     pub test: usize,
+    /// Random re-splits.
     pub splits: usize,
+    /// Mean coverage over the splits.
     pub mean_coverage: f64,
+    /// 5% quantile of the per-split coverage.
     pub q05: f64,
+    /// 95% quantile.
     pub q95: f64,
 }
 
 /// Wall time of each stage, s (reported, not part of the deterministic output).
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct StageTimes {
+    /// Stage name (`simulate`, `train`, ...).
     pub stage: String,
+    /// Wall time, s.
     pub seconds: f64,
-}
-
-/// A number for a reader: `-` where there is none, `inf` for an unbounded one.
-fn cell_text(x: Option<f64>, decimals: usize) -> String {
-    match x {
-        None => "-".into(),
-        Some(v) if v.is_nan() => "-".into(),
-        Some(v) if v.is_infinite() => if v > 0.0 { "inf" } else { "-inf" }.into(),
-        Some(v) => format!("{v:.decimals$}"),
-    }
-}
-
-fn eps_text(eps: Option<f64>) -> String {
-    eps.map_or("-".into(), |e| format!("{e}"))
-}
-
-/// The summary as Markdown: the closed-loop table, then the paired comparisons.
-pub fn summary_markdown(rows: &[SummaryRow], paired: &[PairedRow]) -> String {
-    let mut s = String::from(
-        "| policy | eps | success | violation (95% CI) | headway < delta/2 | collision | headway p01 / p05 / p50 s | min TTC p05 s | merge time s, successful (95% CI) | merge time s, all (95% CI) | coverage at decision | infeasible steps | missed candidates |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
-    );
-    for r in rows {
-        s.push_str(&format!(
-            "| {} | {} | {:.3} | {:.3} [{:.3}, {:.3}] | {:.3} | {:.3} | {} / {} / {} | {} | {} [{}, {}] | {:.2} [{:.2}, {:.2}] | {} | {:.1} | {} |\n",
-            r.policy,
-            eps_text(r.eps),
-            r.success_rate,
-            r.violation_rate,
-            r.violation_lo,
-            r.violation_hi,
-            r.headway_below_half_delta_rate,
-            r.collision_rate,
-            cell_text(r.headway_p01, 2),
-            cell_text(r.headway_p05, 2),
-            cell_text(r.headway_p50, 2),
-            cell_text(r.min_ttc_p05, 2),
-            cell_text(r.mean_merge_time, 2),
-            cell_text(r.merge_time_lo, 2),
-            cell_text(r.merge_time_hi, 2),
-            r.mean_merge_time_all,
-            r.merge_time_all_lo,
-            r.merge_time_all_hi,
-            cell_text(r.decision_coverage, 3),
-            r.mean_infeasible_steps,
-            r.missed_candidates,
-        ));
-    }
-    if !paired.is_empty() {
-        s.push_str(
-            "\n| policy | eps | against | seeds both merged | merge time difference s (95% CI) | violation difference (95% CI) | only this / only reference violated | McNemar p |\n|---|---|---|---|---|---|---|---|\n",
-        );
-        for r in paired {
-            s.push_str(&format!(
-                "| {} | {} | {} | {} | {} [{}, {}] | {:+.3} [{:+.3}, {:+.3}] | {} / {} | {} |\n",
-                r.policy,
-                eps_text(r.eps),
-                r.reference,
-                r.both_merged,
-                cell_text(r.merge_time_diff, 2),
-                cell_text(r.merge_time_diff_lo, 2),
-                cell_text(r.merge_time_diff_hi, 2),
-                r.violation_diff,
-                r.violation_diff_lo,
-                r.violation_diff_hi,
-                r.only_policy_violated,
-                r.only_reference_violated,
-                if r.mcnemar_p < 1e-3 {
-                    format!("{:.1e}", r.mcnemar_p)
-                } else {
-                    format!("{:.3}", r.mcnemar_p)
-                },
-            ));
-        }
-    }
-    s
 }
 
 /// Writes a sweep's tables into `out`: `episodes.csv`, `summary.csv`, `paired.csv`,

@@ -15,8 +15,11 @@ pub const CODE_VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), "+", env!("CON
 /// What policies are built from: the trained model and its calibration scores.
 #[derive(Clone, Debug)]
 pub struct Toolbox {
+    /// The scenario the policies run in.
     pub config: ScenarioConfig,
+    /// The trained arrival-time predictor.
     pub model: Arc<LstmPredictor>,
+    /// Its calibration scores per cell.
     pub calibration: Arc<CalibrationTable>,
 }
 

@@ -2,6 +2,9 @@
 //! (one step of `dt` seconds with `n` vehicles simulates `n dt` vehicle-seconds), the unit in
 //! which DESIGN.md §7 quotes highway-env (about 275 vehicle-s/s) and EnvPool (about 34,000).
 
+// criterion_group! and criterion_main! generate undocumented public functions.
+#![allow(missing_docs)]
+
 use confmerge_env::{bench_scenario, MergeEnv, BENCH_ACTION};
 use criterion::{black_box, criterion_group, criterion_main, Criterion, Throughput};
 

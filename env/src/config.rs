@@ -37,22 +37,30 @@ pub struct ScenarioConfig {
 
     /// CAV acceleration limits `u_min < 0 < u_max` of eq. (2), m/s².
     pub cav_u_min: f64,
+    /// Upper CAV acceleration limit `u_max > 0` of eq. (2), m/s².
     pub cav_u_max: f64,
     /// CAV speed limits `0 < v_min < v_max` of eq. (3), m/s.
     pub cav_v_min: f64,
+    /// Upper CAV speed limit `v_max > v_min` of eq. (3), m/s.
     pub cav_v_max: f64,
     /// Range of the CAV's entry speed, m/s.
     pub cav_entry_speed_min: f64,
+    /// Upper end of the entry speed range, m/s; the entry speed is drawn uniformly at reset and
+    /// the range must lie within `[cav_v_min, cav_v_max]`.
     pub cav_entry_speed_max: f64,
 
     /// Range of the platoon size.
     pub hdv_count_min: usize,
+    /// Largest platoon size, at most [`MAX_HDVS`]; the size is drawn uniformly in
+    /// `hdv_count_min..=hdv_count_max` at reset.
     pub hdv_count_max: usize,
     /// Range of the HDVs' initial speeds, m/s.
     pub hdv_speed_min: f64,
+    /// Upper end of the HDVs' initial speed range, m/s (each speed drawn uniformly).
     pub hdv_speed_max: f64,
     /// Range of the initial time gaps between consecutive HDVs, s.
     pub hdv_gap_min: f64,
+    /// Upper end of the initial time gap range, s (each gap drawn uniformly).
     pub hdv_gap_max: f64,
     /// Spread of the platoon's placement: the point of the platoon drawn to meet the CAV arrives
     /// at the middle of the merging section within this many seconds of the CAV's nominal
@@ -61,12 +69,15 @@ pub struct ScenarioConfig {
 
     /// IDM desired speed range, m/s.
     pub idm_desired_speed_min: f64,
+    /// Upper end of the IDM desired speed range `v0`, m/s (drawn uniformly per driver).
     pub idm_desired_speed_max: f64,
     /// IDM desired time headway range, s.
     pub idm_time_headway_min: f64,
+    /// Upper end of the IDM desired time headway range `T`, s (drawn uniformly per driver).
     pub idm_time_headway_max: f64,
     /// IDM maximum acceleration range, m/s².
     pub idm_max_accel_min: f64,
+    /// Upper end of the IDM maximum acceleration range `a`, m/s² (drawn uniformly per driver).
     pub idm_max_accel_max: f64,
     /// IDM comfortable deceleration, m/s².
     pub idm_comfort_decel: f64,
@@ -79,6 +90,7 @@ pub struct ScenarioConfig {
     pub selfish_fraction: f64,
     /// Altruism level range of the yielding drivers, m/s².
     pub altruism_min: f64,
+    /// Upper end of the yielding drivers' altruism range `rho`, m/s² (drawn uniformly).
     pub altruism_max: f64,
     /// Sensitivity `alpha` of the yielding term `rho exp(-alpha dp²)`, 1/m².
     pub altruism_sensitivity: f64,

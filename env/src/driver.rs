@@ -109,10 +109,15 @@ pub const FREE_ROAD: (f64, f64) = (f64::INFINITY, 0.0);
 /// [`DriverParams`] delegates its model functions here, so the IDM is written once.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct DriverConstants {
+    /// IDM maximum acceleration `a`, m/s².
     pub max_accel: f64,
+    /// IDM desired time headway `T`, s.
     pub time_headway: f64,
+    /// IDM jam distance `s0`, m.
     pub jam_distance: f64,
+    /// IDM free-road exponent `δ`; exactly 4 takes a fast path without `powf`.
     pub exponent: f64,
+    /// Altruism level `rho`, m/s²; 0 switches the yielding term off.
     pub altruism: f64,
     /// `1 / v0`.
     pub inv_desired_speed: f64,
@@ -182,6 +187,7 @@ impl DriverMode {
         }
     }
 
+    /// The mode's name in recordings: `attentive` or `inattentive`.
     pub fn as_str(self) -> &'static str {
         match self {
             DriverMode::Attentive => "attentive",

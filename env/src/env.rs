@@ -27,47 +27,75 @@ pub fn bench_scenario() -> ScenarioConfig {
     }
 }
 
-/// Reward terms (see the environment's doc).
+/// Reward terms (see the environment's doc). Time penalty per simulated second, charged as
+/// `dt` times this every step, so that a later merge costs more.
 pub const REWARD_TIME_PER_SECOND: f64 = -0.1;
+/// Acceleration penalty per second at the largest acceleration magnitude: every step adds
+/// `dt (u / max|u|)²` times this.
 pub const REWARD_ACCEL_PER_SECOND: f64 = -0.05;
+/// Bonus in the step the merge executes, unless a collision happens in that step.
 pub const REWARD_MERGE: f64 = 10.0;
+/// Penalty when the merge record settles with `min_headway <= delta` (eq. (5) broken).
 pub const REWARD_VIOLATION: f64 = -10.0;
+/// Penalty in the step of the episode's first collision (which terminates it).
 pub const REWARD_COLLISION: f64 = -100.0;
+/// Penalty when the CAV passes the last candidate without merging (which terminates the episode).
 pub const REWARD_FAILED_MERGE: f64 = -20.0;
 
 /// A box space descriptor that the Python layer turns into `gymnasium.spaces.Box`.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct BoxSpace {
+    /// Dimensions of one sample, e.g. `[1 + obs_vehicles, OBS_FEATURES]` for the observation.
     pub shape: Vec<usize>,
+    /// Lower bound of every component.
     pub low: f64,
+    /// Upper bound of every component.
     pub high: f64,
+    /// NumPy dtype name of the components: `float32` or `float64`.
     pub dtype: &'static str,
 }
 
 /// Everything `info` reports; `NaN` / `-1` where a value does not exist yet.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct Info {
+    /// Simulated time since reset, s.
     pub time: f64,
+    /// Steps taken since reset.
     pub step: usize,
+    /// Whether the CAV has merged into the highway lane.
     pub merged: bool,
+    /// Merge time `T_m`, s (interpolated within the step); `NaN` before the merge.
     pub merge_time: f64,
+    /// Candidate the CAV merged at (0-based); -1 before the merge.
     pub merge_candidate: i64,
+    /// Smallest `|T_m - tau_n|` at the merge candidate, s; `NaN` until the merge record settles.
     pub min_headway: f64,
+    /// Whether the settled merge record breaks eq. (5) (`min_headway <= delta`); false until settled.
     pub violation: bool,
+    /// Whether a collision has happened in this episode.
     pub collision: bool,
+    /// Whether the CAV passed the last candidate without merging.
     pub failed_merge: bool,
+    /// Whether the merge record is final (then `min_headway` and `violation` are set).
     pub settled: bool,
+    /// CAV position along the road, m (0 at the ramp entry).
     pub cav_position: f64,
+    /// CAV speed, m/s.
     pub cav_speed: f64,
+    /// Acceleration applied to the CAV in the last step, after clipping, m/s².
     pub cav_accel: f64,
 }
 
 /// Result of one `step`.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct StepOutcome {
+    /// Reward of this step (see the Rewards section of [`MergeEnv`]).
     pub reward: f64,
+    /// The episode ended on a collision, a failed merge or the settling of the merge record.
     pub terminated: bool,
+    /// The episode reached the time limit without terminating.
     pub truncated: bool,
+    /// The info of the state after the step.
     pub info: Info,
 }
 
@@ -128,6 +156,7 @@ pub struct MergeEnv {
 }
 
 impl MergeEnv {
+    /// An environment for scenario `cfg` (validated); call [`Self::reset`] before the first step.
     pub fn new(cfg: ScenarioConfig) -> Result<Self, EnvError> {
         let rows = 1 + cfg.obs_vehicles;
         let inv_u_scale = 1.0 / cfg.cav_u_max.max(-cfg.cav_u_min);
@@ -145,14 +174,17 @@ impl MergeEnv {
         Ok(env)
     }
 
+    /// The scenario the environment runs.
     pub fn config(&self) -> &ScenarioConfig {
         self.world.config()
     }
 
+    /// The simulator underneath, read-only (for policies, recording and the oracle).
     pub fn world(&self) -> &World {
         &self.world
     }
 
+    /// The observation space: `Box(-OBS_BOUND, OBS_BOUND, (1 + obs_vehicles, OBS_FEATURES), float32)`.
     pub fn observation_space(&self) -> BoxSpace {
         BoxSpace {
             shape: vec![1 + self.config().obs_vehicles, OBS_FEATURES],
@@ -162,6 +194,7 @@ impl MergeEnv {
         }
     }
 
+    /// The action space: `Box(-1, 1, (ACTION_DIM,), float64)`, acceleration command and merge request.
     pub fn action_space(&self) -> BoxSpace {
         BoxSpace {
             shape: vec![ACTION_DIM],
@@ -184,6 +217,8 @@ impl MergeEnv {
         &self.obs
     }
 
+    /// Whether no episode is running (none started yet, or the last one ended): `step` then
+    /// fails with [`ActionError::NeedsReset`].
     pub fn is_done(&self) -> bool {
         self.done
     }

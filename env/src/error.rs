@@ -5,19 +5,44 @@ use thiserror::Error;
 /// A configuration field breaks its rule.
 #[derive(Clone, Debug, Error, PartialEq)]
 pub enum ConfigError {
+    /// Field `field` breaks `rule` (reported by [`ScenarioConfig::validate`](crate::ScenarioConfig::validate)).
     #[error("invalid config: `{field}` {rule}")]
-    Invalid { field: &'static str, rule: String },
+    Invalid {
+        /// Name of the offending field, as spelled in a config file.
+        field: &'static str,
+        /// The rule it breaks, e.g. `must be > 0`.
+        rule: String,
+    },
 }
 
 /// An action the environment cannot apply.
 #[derive(Clone, Debug, Error, PartialEq)]
 pub enum ActionError {
+    /// The action does not have [`ACTION_DIM`](crate::ACTION_DIM) components.
     #[error("action must have {expected} components, got {got}")]
-    WrongLength { expected: usize, got: usize },
+    WrongLength {
+        /// Number of components required.
+        expected: usize,
+        /// Number of components given.
+        got: usize,
+    },
+    /// A component is NaN or infinite (for a decoded command, index 0 is the acceleration).
     #[error("action component {index} is not a finite number ({value})")]
-    NotFinite { index: usize, value: f64 },
+    NotFinite {
+        /// Index of the offending component.
+        index: usize,
+        /// Its value.
+        value: f64,
+    },
+    /// A finite component lies outside `[-1, 1]`.
     #[error("action component {index} = {value} lies outside [-1, 1]")]
-    OutOfRange { index: usize, value: f64 },
+    OutOfRange {
+        /// Index of the offending component.
+        index: usize,
+        /// Its value.
+        value: f64,
+    },
+    /// A step was asked for while no episode runs: before the first reset or after the episode ended.
     #[error("step() called before reset() or after the episode ended; call reset()")]
     NeedsReset,
 }
@@ -25,12 +50,17 @@ pub enum ActionError {
 /// Any error of the merge world.
 #[derive(Clone, Debug, Error, PartialEq)]
 pub enum EnvError {
+    /// The scenario configuration is invalid.
     #[error(transparent)]
     Config(#[from] ConfigError),
+    /// An action was rejected.
     #[error(transparent)]
     Action(#[from] ActionError),
+    /// A config text cannot be parsed (bad syntax, unknown key, wrong type) or a config file has
+    /// neither a `.toml` nor a `.json` extension; holds the message.
     #[error("cannot parse config: {0}")]
     Parse(String),
+    /// A config file cannot be read; holds the path and the system's message.
     #[error("I/O error: {0}")]
     Io(String),
 }

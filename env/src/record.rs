@@ -13,42 +13,60 @@ use crate::world::{MergeRecord, World};
 /// `attentive`/`inattentive`; empty for the CAV), `altruism` (HDV `rho`, m/s²; empty for the CAV).
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct RecordRow {
+    /// Step index since reset.
     pub step: usize,
+    /// Simulated time, s.
     pub time: f64,
+    /// Vehicle id: 0 is the CAV, `1 + n` is HDV `n` (front of the platoon first).
     pub vehicle: usize,
+    /// `cav` or `hdv`.
     pub kind: &'static str,
+    /// `ramp`, `highway` or `exited` (always `highway` for an HDV).
     pub lane: &'static str,
+    /// Position along the road, m (0 at the CAV's ramp entry).
     pub position: f64,
+    /// Speed, m/s.
     pub speed: f64,
+    /// Acceleration applied in the step that led here, m/s² (0 at reset).
     pub accel: f64,
+    /// HDV hidden mode, `attentive`/`inattentive`; empty for the CAV.
     pub mode: &'static str,
+    /// HDV altruism level `rho`, m/s²; empty for the CAV.
     pub altruism: Option<f64>,
 }
 
 /// A plan the CAV's policy made at one step.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct PlanEvent {
+    /// Step index at which the plan was made.
     pub step: usize,
+    /// Simulated time of the plan, s.
     pub time: f64,
+    /// Whether the policy found a feasible merge plan.
     pub feasible: bool,
     /// Planned candidate, -1 when infeasible.
     pub candidate: i64,
-    /// Planned merge time (absolute), `NaN` when infeasible.
+    /// Planned merge time (absolute), s, `NaN` when infeasible.
     pub merge_time: f64,
-    /// Planned merge speed, `NaN` when infeasible.
+    /// Planned merge speed, m/s, `NaN` when infeasible.
     pub merge_speed: f64,
 }
 
 /// A whole episode.
 #[derive(Clone, Debug, Default)]
 pub struct Recording {
+    /// Seed the episode was reset with.
     pub seed: u64,
+    /// Every vehicle at every captured step, in capture order (the CAV first at each step).
     pub rows: Vec<RecordRow>,
+    /// The policy's plans, appended by the caller, one per planning step.
     pub plans: Vec<PlanEvent>,
+    /// The merge record as of the last capture; `None` while the CAV has not merged.
     pub merge: Option<MergeRecord>,
 }
 
 impl Recording {
+    /// An empty recording of the episode with seed `seed`.
     pub fn new(seed: u64) -> Self {
         Self {
             seed,

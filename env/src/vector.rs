@@ -13,20 +13,39 @@ use crate::error::{ActionError, EnvError};
 /// What a vector step cannot do; nothing is stepped when it fails.
 #[derive(Clone, Debug, Error, PartialEq)]
 pub enum VecEnvError {
+    /// [`VecMergeEnv::new`] was asked for zero environments.
     #[error("num_envs must be >= 1")]
     NoEnvs,
+    /// The seeds are not one per environment (`got` is 0 when a step must reset an environment
+    /// and no reset seeds were given).
     #[error("need {expected} seeds, got {got}")]
-    Seeds { expected: usize, got: usize },
+    Seeds {
+        /// Number of environments.
+        expected: usize,
+        /// Number of seeds given.
+        got: usize,
+    },
+    /// The actions are not [`ACTION_DIM`] values per environment.
     #[error("actions must have shape ({envs}, {ACTION_DIM}), got {got} values")]
-    Actions { envs: usize, got: usize },
+    Actions {
+        /// Number of environments.
+        envs: usize,
+        /// Number of values given (`envs * ACTION_DIM` expected).
+        got: usize,
+    },
+    /// The action of one environment is invalid.
     #[error("env {env}: {source}")]
     Action {
+        /// Index of that environment.
         env: usize,
+        /// What is wrong with its action.
         #[source]
         source: ActionError,
     },
+    /// [`VecMergeEnv::step`] was called before the first [`VecMergeEnv::reset`].
     #[error("step() called before reset(); call reset() first")]
     NotReset,
+    /// The environments cannot be built (invalid scenario).
     #[error(transparent)]
     Env(#[from] EnvError),
 }
@@ -65,6 +84,7 @@ impl VecMergeEnv {
         })
     }
 
+    /// Number of environments `n`.
     pub fn num_envs(&self) -> usize {
         self.envs.len()
     }
@@ -150,14 +170,19 @@ impl VecMergeEnv {
         &self.observations
     }
 
+    /// Reward of each environment in the last step (0 for one that was reset in it).
     pub fn rewards(&self) -> &[f64] {
         &self.rewards
     }
 
+    /// Whether each environment's episode terminated in the last step (false for one that was
+    /// reset in it).
     pub fn terminated(&self) -> &[bool] {
         &self.terminated
     }
 
+    /// Whether each environment's episode hit the time limit in the last step (false for one
+    /// that was reset in it).
     pub fn truncated(&self) -> &[bool] {
         &self.truncated
     }

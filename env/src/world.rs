@@ -24,6 +24,7 @@ pub enum CavLane {
 }
 
 impl CavLane {
+    /// The lane's name in recordings: `ramp`, `highway` or `exited`.
     pub fn as_str(self) -> &'static str {
         match self {
             CavLane::Ramp => "ramp",
@@ -36,9 +37,13 @@ impl CavLane {
 /// Position, speed and last applied acceleration of the CAV.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct CavState {
+    /// Position along the road, m (0 at the ramp entry; the axis the candidates and HDVs share).
     pub p: f64,
+    /// Speed, m/s.
     pub v: f64,
+    /// Acceleration applied in the last step, m/s² (0 after reset).
     pub u: f64,
+    /// The lane the CAV is in.
     pub lane: CavLane,
 }
 
@@ -61,9 +66,12 @@ pub struct MergeRecord {
 /// Two bodies overlapped in the same lane.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct Collision {
+    /// Time at the end of the step in which the overlap was found, s.
     pub time: f64,
     /// Vehicle ids: 0 is the CAV, `1 + n` is HDV `n`.
     pub first: usize,
+    /// Id of the other vehicle: `first` is the one ahead in a highway-lane overlap, the CAV in an
+    /// overlap at the lane change.
     pub second: usize,
 }
 
@@ -119,11 +127,13 @@ pub const HDV_OBS_DIM: usize = 8;
 /// The coordinator's view of the traffic: everything the paper's CAV may observe.
 #[derive(Clone, Copy, Debug)]
 pub struct Traffic<'a> {
+    /// The scenario being simulated.
     pub cfg: &'a ScenarioConfig,
     /// Current time, s.
     pub time: f64,
     /// Current step index.
     pub step: usize,
+    /// The CAV's state.
     pub cav: CavState,
     /// Number of HDVs ahead of the CAV in the highway lane (meaningful once merged).
     pub cav_slot: usize,
@@ -138,6 +148,7 @@ pub struct Traffic<'a> {
 }
 
 impl Traffic<'_> {
+    /// Number of HDVs in the platoon.
     pub fn num_hdvs(&self) -> usize {
         self.hdv_p.len()
     }
@@ -424,44 +435,54 @@ impl World {
         }
     }
 
+    /// The scenario the world simulates.
     pub fn config(&self) -> &ScenarioConfig {
         &self.cfg
     }
 
+    /// Seed of the current episode (the last [`Self::reset`]).
     pub fn seed(&self) -> u64 {
         self.seed
     }
 
+    /// Steps taken since the last reset.
     pub fn step_index(&self) -> usize {
         self.step
     }
 
+    /// Simulated time since the last reset, s: the step index times `dt`.
     pub fn time(&self) -> f64 {
         // Through i64: the signed conversion is one instruction, the unsigned one six; a step
         // count never reaches 2^63.
         self.step as i64 as f64 * self.cfg.dt
     }
 
+    /// The CAV's current state.
     pub fn cav(&self) -> CavState {
         self.cav
     }
 
+    /// Number of HDVs in this episode's platoon.
     pub fn num_hdvs(&self) -> usize {
         self.hdv_p.len()
     }
 
+    /// Candidate positions `p_l`, m, in increasing order.
     pub fn candidates(&self) -> &[f64] {
         &self.candidates
     }
 
+    /// The merge and its safety record; `None` until the CAV merges.
     pub fn merge_record(&self) -> Option<MergeRecord> {
         self.merge
     }
 
+    /// The episode's first collision, if one has happened.
     pub fn collision(&self) -> Option<Collision> {
         self.collision
     }
 
+    /// Whether the CAV has passed the last candidate without merging.
     pub fn failed_merge(&self) -> bool {
         self.failed_merge
     }

@@ -19,12 +19,16 @@ pub struct Trajectory {
     pub obs: Vec<[f32; HDV_OBS_DIM]>,
     /// Time to arrival at each candidate, s, `steps x L` row-major; `NaN` where masked.
     pub targets: Vec<f32>,
-    /// Where it came from: episode seed (or recording id) and vehicle index.
+    /// Where it came from: the episode seed (0 in real recordings and from
+    /// [`Trajectory::from_flat`]).
     pub source: u64,
+    /// Index of the HDV in its episode, or the track id in a real recording (0 from
+    /// [`Trajectory::from_flat`]).
     pub vehicle: u64,
 }
 
 impl Trajectory {
+    /// Number of observed steps, the length of `obs`.
     pub fn steps(&self) -> usize {
         self.obs.len()
     }
@@ -78,24 +82,33 @@ impl Trajectory {
 /// A set of trajectories over the same candidates.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Dataset {
+    /// Positions of the candidate merge points (the arrival points in real data), m along the
+    /// road; `L` is their number.
     pub candidates: Vec<f64>,
+    /// Time between two steps of a trajectory, s.
     pub dt: f64,
+    /// The trajectories, each with `L` targets per step.
     pub trajectories: Vec<Trajectory>,
 }
 
 impl Dataset {
+    /// Number of candidates `L`.
     pub fn num_candidates(&self) -> usize {
         self.candidates.len()
     }
 
+    /// Number of trajectories.
     pub fn len(&self) -> usize {
         self.trajectories.len()
     }
 
+    /// Whether there are no trajectories.
     pub fn is_empty(&self) -> bool {
         self.trajectories.is_empty()
     }
 
+    /// Checks that there is at least one trajectory and that every one passes
+    /// [`Trajectory::validate`].
     pub fn validate(&self) -> Result<(), PredictError> {
         if self.trajectories.is_empty() {
             return Err(PredictError::EmptyDataset("no trajectories".into()));
@@ -193,6 +206,8 @@ pub struct BehaviourPolicy {
 }
 
 impl BehaviourPolicy {
+    /// The policy of the episode with `seed`: mean acceleration and target candidate are drawn
+    /// from its own stream [`BEHAVIOUR_STREAM`], so the world's draws are unaffected.
     pub fn new(seed: u64, num_candidates: usize) -> Self {
         let mut rng = EpisodeRng::new(seed, BEHAVIOUR_STREAM);
         let mean_accel = rng.range(-1.5, 1.0);
@@ -262,9 +277,14 @@ pub fn collect_episode(cfg: &ScenarioConfig, seed: u64) -> Result<Vec<Trajectory
 /// Sizes of the three splits (in HDV trajectories) and the seed of the split.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SplitSizes {
+    /// Training trajectories: every HDV of as many episodes as it takes.
     pub train: usize,
+    /// Calibration episodes, one HDV each (an episode without a usable HDV gives none).
     pub calibration: usize,
+    /// Test episodes, one HDV each, as for calibration.
     pub test: usize,
+    /// Base episode seed: split episodes are seeded `seed + offset + e`, with a distinct offset
+    /// per split.
     pub seed: u64,
 }
 
@@ -282,8 +302,11 @@ impl Default for SplitSizes {
 /// Train, calibration and test data from disjoint episodes.
 #[derive(Clone, Debug)]
 pub struct SimulatedSplits {
+    /// Trajectories to fit the predictor on.
     pub train: Dataset,
+    /// Held-out trajectories for the conformal scores.
     pub calibration: Dataset,
+    /// Held-out trajectories to measure coverage and error on.
     pub test: Dataset,
 }
 
@@ -356,13 +379,16 @@ pub fn relative_features(o: &[f32; HDV_OBS_DIM]) -> [f32; HDV_OBS_DIM] {
 /// ([`relative_features`]), fitted on training data.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Normalisation {
+    /// Mean of each encoded feature: m for positions and gaps, m/s for speeds.
     pub input_mean: [f32; HDV_OBS_DIM],
+    /// Standard deviation of each encoded feature, same units; 1 for a constant feature.
     pub input_std: [f32; HDV_OBS_DIM],
     /// Targets are divided by this (s) for training; the root mean square of the targets.
     pub target_scale: f32,
 }
 
 impl Normalisation {
+    /// Fits on every observation and unmasked target of `data`; an error if it has none.
     pub fn fit(data: &Dataset) -> Result<Self, PredictError> {
         let mut sum = [0.0f64; HDV_OBS_DIM];
         let mut sq = [0.0f64; HDV_OBS_DIM];

@@ -20,11 +20,17 @@
 
 use crate::real::{Real, Simd};
 
+/// Width of the network input: the encoded observation `o_n(t)` ([`confmerge_env::HDV_OBS_DIM`]).
 pub const INPUT: usize = 8;
+/// Width of the first encoder layer.
 pub const HIDDEN1: usize = 10;
+/// Width of the second encoder layer, the LSTM's input size.
 pub const HIDDEN2: usize = 6;
+/// Size of the LSTM hidden state `h` and cell state `c`.
 pub const STATE: usize = 6;
+/// Rows of the LSTM gate tensors: four gates (input, forget, cell, output) of [`STATE`] each.
 pub const GATES: usize = 4 * STATE;
+/// Width of the hidden layer of each head.
 pub const HEAD_HIDDEN: usize = 8;
 const HEAD_SIZE: usize = HEAD_HIDDEN * STATE + HEAD_HIDDEN + HEAD_HIDDEN + 1;
 
@@ -33,29 +39,46 @@ pub use crate::real::{Lanes, BLOCK};
 /// Offsets of every tensor in the flat parameter vector.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Layout {
+    /// Number of candidates `L`, one head each.
     pub num_candidates: usize,
+    /// Offset of the first encoder layer's weight, `HIDDEN1 x INPUT` row-major.
     pub w1: usize,
+    /// Offset of the first encoder layer's bias, [`HIDDEN1`] values.
     pub b1: usize,
+    /// Offset of the second encoder layer's weight, `HIDDEN2 x HIDDEN1`.
     pub w2: usize,
+    /// Offset of the second encoder layer's bias, [`HIDDEN2`] values.
     pub b2: usize,
+    /// Offset of the LSTM input-to-gates weight, `GATES x HIDDEN2`.
     pub w_ih: usize,
+    /// Offset of the LSTM input-to-gates bias, [`GATES`] values.
     pub b_ih: usize,
+    /// Offset of the LSTM hidden-to-gates weight, `GATES x STATE`.
     pub w_hh: usize,
+    /// Offset of the LSTM hidden-to-gates bias, [`GATES`] values (added to `b_ih`, as in PyTorch).
     pub b_hh: usize,
+    /// Offset of the first head; the heads follow one another, [`Layout::head`] gives head `l`'s.
     pub heads: usize,
+    /// Number of parameters, the length of the flat vector.
     pub total: usize,
 }
 
 /// Name, offset and shape `(rows, cols)` of a tensor, for checks and fixtures.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct TensorSpec {
+    /// PyTorch-style name, e.g. `enc1.weight` or `heads.0.2.bias`.
     pub name: String,
+    /// Index of the tensor's first element in the flat parameter vector.
     pub offset: usize,
+    /// Rows: output features of a weight, the length of a bias.
     pub rows: usize,
+    /// Columns: input features of a weight, 1 for a bias.
     pub cols: usize,
 }
 
 impl Layout {
+    /// The layout for `num_candidates` heads: encoder, LSTM, then the heads, in the order of
+    /// [`Layout::tensors`].
     pub fn new(num_candidates: usize) -> Self {
         let w1 = 0;
         let b1 = w1 + HIDDEN1 * INPUT;
@@ -168,6 +191,7 @@ impl<T: Copy> Net<T> {
         }
     }
 
+    /// Number of heads, `L`.
     pub fn num_candidates(&self) -> usize {
         self.heads.len()
     }
@@ -548,10 +572,12 @@ impl<R: Real> Chunk<R> {
         c
     }
 
+    /// Number of trajectories, one lane each (the last block is padded to [`BLOCK`] lanes).
     pub fn lanes(&self) -> usize {
         self.lanes
     }
 
+    /// Steps per lane, room for the longest trajectory; shorter ones are padded with zero mask.
     pub fn steps(&self) -> usize {
         self.steps
     }
@@ -763,6 +789,8 @@ pub struct BlockStream<R> {
 }
 
 impl<R: Real> BlockStream<R> {
+    /// A stream running the network with flat parameters `params` laid out by `lay`; it holds
+    /// no trajectories until [`BlockStream::reset`].
     pub fn new(params: &[R], lay: &Layout) -> Self {
         let mut s = Self {
             net: Net::from_flat(params, lay),
@@ -788,6 +816,7 @@ impl<R: Real> BlockStream<R> {
         self.z4.resize(blocks * self.net.num_candidates(), [R::ZERO; BLOCK]);
     }
 
+    /// Number of trajectories since the last [`BlockStream::reset`].
     pub fn lanes(&self) -> usize {
         self.lanes
     }

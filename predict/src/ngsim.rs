@@ -34,9 +34,13 @@ pub const LEADER_JUMP: f64 = 3.0;
 /// One vehicle's raw track.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Track {
+    /// The vehicle's `Vehicle_ID`.
     pub id: u64,
+    /// `Frame_ID` of each sample, strictly increasing (one frame is [`NGSIM_DT`]).
     pub frames: Vec<i64>,
+    /// Longitudinal position `local_y(m)` of each sample, m.
     pub position: Vec<f64>,
+    /// Speed `v_Vel(m)` of each sample, m/s.
     pub speed: Vec<f64>,
     /// Leader position, `NaN` when there is no leader.
     pub leader: Vec<f64>,

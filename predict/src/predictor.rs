@@ -12,7 +12,9 @@ use crate::network::{forward_chunk, BlockStream, Chunk, Layout, Workspace, INPUT
 
 /// Predicts, for every HDV and candidate, the time until the HDV reaches the candidate (s).
 pub trait Predictor: Send + Sync {
+    /// Short identifier in reports and result tables, e.g. `lstm`.
     fn name(&self) -> &str;
+    /// Number of candidates `L` it predicts for, per HDV and step.
     fn num_candidates(&self) -> usize;
     /// Time-to-arrival predictions for every step of a recorded trajectory, `steps x L`.
     fn predict(&self, trajectory: &Trajectory) -> Vec<f32>;
@@ -50,8 +52,11 @@ pub trait PredictorStream: Send {
 /// The paper's LSTM encoder–decoder with its input normalisation.
 #[derive(Clone, Debug, PartialEq)]
 pub struct LstmPredictor {
+    /// Where each tensor sits in `params`; fixes `L`.
     pub layout: Layout,
+    /// Flat parameter vector, [`Layout::total`] values in PyTorch order.
     pub params: Vec<f32>,
+    /// Input standardisation and target scale, fitted on the training data.
     pub norm: Normalisation,
 }
 
@@ -75,6 +80,7 @@ pub struct EncodedTrajectory {
 }
 
 impl EncodedTrajectory {
+    /// Encodes `traj` with `norm` for `l_count` candidates.
     pub fn new(norm: &Normalisation, l_count: usize, traj: &Trajectory) -> Self {
         let x = traj.obs.iter().map(|o| norm.encode(o)).collect();
         let target = traj
@@ -96,6 +102,7 @@ impl EncodedTrajectory {
         items.par_iter().map(|t| Self::new(norm, l_count, t)).collect()
     }
 
+    /// Number of steps of the trajectory.
     pub fn steps(&self) -> usize {
         self.x.len()
     }
@@ -119,6 +126,7 @@ pub fn build_chunk(l_count: usize, items: &[&EncodedTrajectory], chunk: &mut Chu
 }
 
 impl LstmPredictor {
+    /// Number of trainable parameters ([`Layout::total`]).
     pub fn num_params(&self) -> usize {
         self.layout.total
     }
@@ -186,6 +194,7 @@ pub struct LstmStream {
 }
 
 impl LstmStream {
+    /// A stream over a shared `model`, holding no HDVs until `reset`.
     pub fn new(model: std::sync::Arc<LstmPredictor>) -> Self {
         let net = BlockStream::new(&model.params, &model.layout);
         Self { model, net }
@@ -219,6 +228,7 @@ impl PredictorStream for LstmStream {
 /// `(p_l - p) / max(v, 0.1 m/s)` (0 once passed).
 #[derive(Clone, Debug, PartialEq)]
 pub struct ConstantVelocityPredictor {
+    /// Positions of the candidates, m, on the same axis as the HDV's own position in `o_n(t)`.
     pub candidates: Vec<f64>,
 }
 
@@ -226,6 +236,7 @@ pub struct ConstantVelocityPredictor {
 pub const CV_MIN_SPEED: f64 = 0.1;
 
 impl ConstantVelocityPredictor {
+    /// The baseline for candidates at `candidates`, m.
     pub fn new(candidates: Vec<f64>) -> Self {
         Self { candidates }
     }
@@ -396,6 +407,7 @@ impl LstmPredictor {
         })
     }
 
+    /// Reads and checks a model file written by [`LstmPredictor::save`].
     pub fn load(path: &Path) -> Result<Self, PredictError> {
         let text = std::fs::read_to_string(path).map_err(|source| PredictError::Io {
             path: path.display().to_string(),

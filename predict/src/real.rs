@@ -26,13 +26,20 @@ pub trait Real:
     + Sync
     + 'static
 {
+    /// Additive identity, 0.
     const ZERO: Self;
+    /// Multiplicative identity, 1.
     const ONE: Self;
+    /// Conversion from `f64` (rounded to nearest for `f32`).
     fn from_f64(x: f64) -> Self;
+    /// Exact conversion to `f64`.
     fn to_f64(self) -> f64;
+    /// `e^x`; for `f32` the vectorisable [`fast_exp`].
     fn exp(self) -> Self;
+    /// Hyperbolic tangent; for `f32` `1 - 2 / (e^{2x} + 1)` with [`fast_exp`].
     fn tanh(self) -> Self;
     #[inline(always)]
+    /// `x` where `x > 0`, else 0 (NaN gives 0).
     fn relu(self) -> Self {
         if self > Self::ZERO {
             self
@@ -41,6 +48,7 @@ pub trait Real:
         }
     }
     #[inline(always)]
+    /// Logistic function `1 / (1 + e^{-x})`.
     fn sigmoid(self) -> Self {
         Self::ONE / (Self::ONE + (-self).exp())
     }

@@ -20,8 +20,12 @@ use crate::predictor::{build_chunk, training_chunk_lanes, EncodedTrajectory, Lst
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainConfig {
+    /// Upper bound on the number of passes over the training trajectories.
     pub max_epochs: usize,
+    /// Trajectories per mini-batch, one Adam step each; also fixes the chunk size
+    /// ([`training_chunk_lanes`]).
     pub batch_size: usize,
+    /// Adam step size.
     pub learning_rate: f64,
     /// Stop after this many epochs without a better validation loss.
     pub patience: usize,
@@ -29,6 +33,7 @@ pub struct TrainConfig {
     pub validation_fraction: f64,
     /// Global gradient-norm clip (0 disables).
     pub grad_clip: f64,
+    /// Seed of the validation split, the initial weights and the batch order.
     pub seed: u64,
     /// Show a progress bar on stderr.
     pub progress: bool,
@@ -50,6 +55,7 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
+    /// Checks every setting against its rule; the error names the first that breaks one.
     pub fn validate(&self) -> Result<(), PredictError> {
         let bad = |field, rule: &str| {
             Err(PredictError::InvalidTrainConfig {
@@ -81,7 +87,10 @@ impl TrainConfig {
 pub struct TrainReport {
     /// Per epoch: (training MSE, validation MSE), in normalised units.
     pub epochs: Vec<(f64, f64)>,
+    /// Epoch (from 0) with the lowest validation MSE; the returned model has its parameters.
     pub best_epoch: usize,
+    /// That epoch's validation MSE, normalised units (the training MSE without a validation
+    /// split).
     pub best_validation_mse: f64,
     /// Median wall time of one epoch, s (not deterministic; for reports only).
     pub median_epoch_seconds: f64,
@@ -97,6 +106,7 @@ pub struct Adam {
 }
 
 impl Adam {
+    /// An optimiser for `n` parameters with step size `lr`, moments at zero.
     pub fn new(n: usize, lr: f64) -> Self {
         Self {
             lr,
@@ -106,6 +116,7 @@ impl Adam {
         }
     }
 
+    /// One bias-corrected Adam update of `params` against the gradient `grad`.
     pub fn step(&mut self, params: &mut [f32], grad: &[f32]) {
         let (b1, b2, eps): (f64, f64, f64) = (0.9, 0.999, 1e-8);
         self.t += 1;

@@ -16,12 +16,17 @@ pub use table::{cell_scores, BoundTable, CalibrationTable};
 /// Why a bound cannot be built.
 #[derive(Clone, Debug, Error, PartialEq)]
 pub enum BoundError {
+    /// `eps` is not a finite number strictly between 0 and 1; holds the value given.
     #[error("eps must lie in (0, 1), got {0}")]
     InvalidEps(f64),
+    /// Calibration predictions do not match the data set (trajectory count or values per
+    /// trajectory), or a split study asks for more trajectories than the pool holds; holds which.
     #[error("calibration predictions do not match the data set: {0}")]
     Shape(String),
+    /// No bound of this name is in [`BOUNDS`]; holds the name asked for.
     #[error("unknown bound `{0}` (known: {known})", known = bound_names())]
     UnknownBound(String),
+    /// A bound kind that takes `eps` was built without one; holds its name.
     #[error("bound `{0}` needs eps")]
     MissingEps(String),
 }
@@ -39,14 +44,21 @@ pub fn check_eps(eps: f64) -> Result<f64, BoundError> {
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub enum BoundKind {
     /// Split conformal at miscoverage `eps`.
-    Conformal { eps: f64 },
+    Conformal {
+        /// Miscoverage in (0, 1): each cell's margin covers with probability at least `1 - eps`.
+        eps: f64,
+    },
     /// `z_{1-eps/2}` times the root-mean-square residual of the cell.
-    Gaussian { eps: f64 },
+    Gaussian {
+        /// Miscoverage in (0, 1): the margin uses the normal quantile `z_{1-eps/2}`.
+        eps: f64,
+    },
     /// `C = 0`.
     None,
 }
 
 impl BoundKind {
+    /// The kind's name, as the bound registry ([`BOUNDS`]) and result tables spell it.
     pub fn label(&self) -> String {
         match self {
             BoundKind::Conformal { .. } => "conformal".into(),
@@ -55,6 +67,7 @@ impl BoundKind {
         }
     }
 
+    /// The miscoverage `eps`; `None` for [`BoundKind::None`].
     pub fn eps(&self) -> Option<f64> {
         match self {
             BoundKind::Conformal { eps } | BoundKind::Gaussian { eps } => Some(*eps),
@@ -68,10 +81,15 @@ impl BoundKind {
 /// (absolute time, s), happened at `truth`.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct Label {
+    /// Time index `t` the prediction was made at (the row of `C^l(t)` it was planned with).
     pub t: usize,
+    /// Candidate `l` whose arrival was predicted.
     pub candidate: usize,
+    /// Index `n` of the HDV in the platoon, front first.
     pub hdv: usize,
+    /// Predicted absolute arrival time `mu_n^l`, s.
     pub predicted: f64,
+    /// Observed absolute arrival time `tau_n^l`, s.
     pub truth: f64,
 }
 
@@ -112,8 +130,12 @@ pub type BuildBound = fn(eps: Option<f64>, table: &CalibrationTable) -> Result<B
 /// whether it takes `eps`, and how it is built from calibration scores.
 #[derive(Clone, Copy)]
 pub struct BoundSpec {
+    /// Registry name, as written on the command line, in tables and in Python.
     pub name: &'static str,
+    /// One-line summary of the bound, for help texts.
     pub description: &'static str,
+    /// Whether the bound takes a miscoverage `eps` (`build` fails with
+    /// [`BoundError::MissingEps`] without one).
     pub uses_eps: bool,
     /// Whether its margins are ever nonzero (coverage means something only then).
     pub keeps_margin: bool,

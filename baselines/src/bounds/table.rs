@@ -18,7 +18,9 @@ use crate::evaluation::nonconformity_scores;
 /// HDVs (`K_t^l` falls as HDVs pass the candidate); [`CalibrationTable::pool_min`] pools them.
 #[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct CalibrationTable {
+    /// Time indices `t` covered: the longest calibration trajectory, in steps.
     pub steps: usize,
+    /// Number of merge candidates `L` (cells are laid out `t * L + l`).
     pub num_candidates: usize,
     /// `K_t^l` of cell `t * L + l`: how many scores it holds (written out for readers; equal
     /// to the length of its score list).
@@ -147,13 +149,18 @@ impl CalibrationTable {
 /// keeps clear of the HDV altogether. `None` is 0 everywhere.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct BoundTable {
+    /// Which bound the values hold ([`BoundKind::None`] gives 0 everywhere, even beyond the table).
     pub kind: BoundKind,
+    /// Time indices covered, as in the calibration table; later ones give `+inf`.
     pub steps: usize,
+    /// Number of merge candidates `L` (cells are laid out `t * L + l`).
     pub num_candidates: usize,
+    /// Margin `C^l(t)` of cell `t * L + l`, s (`+inf` where the cell has too few scores).
     pub values: Vec<f64>,
 }
 
 impl BoundTable {
+    /// Evaluates bound `kind` on every cell of `table`; fails only when `eps` is invalid.
     pub fn new(kind: BoundKind, table: &CalibrationTable) -> Result<Self, BoundError> {
         let values = match kind {
             BoundKind::Conformal { eps } => {
