@@ -15,9 +15,11 @@ use confmerge_env::{Recording, ScenarioConfig};
     about = "Safe merging in mixed traffic with confidence: simulate, train, calibrate, evaluate"
 )]
 struct Cli {
-    /// Scenario config (.toml or .json); defaults to the built-in scenario.
+    /// Scenario config (.toml or .json): its keys override those of `--scenario`.
     #[arg(long, global = true)]
     config: Option<PathBuf>,
+    #[arg(long, global = true, help = format!("Named scenario, one of: {} [default: paper]", confmerge_env::preset_names().join(", ")))]
+    scenario: Option<String>,
     #[command(subcommand)]
     command: Command,
 }
@@ -115,9 +117,13 @@ fn load_tools(scenario: ScenarioConfig, dir: &std::path::Path) -> Result<Toolbox
 }
 
 fn run(cli: Cli) -> Result<(), String> {
-    let scenario = match &cli.config {
-        Some(p) => ScenarioConfig::from_path(p).map_err(|e| e.to_string())?,
+    let base = match &cli.scenario {
+        Some(name) => (confmerge_env::preset(name).map_err(|e| e.to_string())?.build)(),
         None => ScenarioConfig::default(),
+    };
+    let scenario = match &cli.config {
+        Some(p) => ScenarioConfig::from_path_over(&base, p).map_err(|e| e.to_string())?,
+        None => base,
     };
     match cli.command {
         Command::Reproduce { out, quick, pool_min } => {

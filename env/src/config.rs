@@ -326,29 +326,55 @@ impl ScenarioConfig {
 
     /// Parses a config from TOML text (missing keys take their defaults) and validates it.
     pub fn from_toml_str(text: &str) -> Result<Self, EnvError> {
-        let cfg: Self = toml::from_str(text).map_err(|e| EnvError::Parse(e.to_string()))?;
-        cfg.validate()?;
-        Ok(cfg)
+        Self::from_toml_str_over(&Self::default(), text)
     }
 
     /// Parses a config from JSON text (missing keys take their defaults) and validates it.
     pub fn from_json_str(text: &str) -> Result<Self, EnvError> {
-        let cfg: Self = serde_json::from_str(text).map_err(|e| EnvError::Parse(e.to_string()))?;
-        cfg.validate()?;
-        Ok(cfg)
+        Self::from_json_str_over(&Self::default(), text)
     }
 
-    /// Reads a `.toml` or `.json` file, chosen by its extension.
+    /// Reads a `.toml` or `.json` file, chosen by its extension (missing keys take their
+    /// defaults).
     pub fn from_path(path: &Path) -> Result<Self, EnvError> {
+        Self::from_path_over(&Self::default(), path)
+    }
+
+    /// `base` with the keys of TOML text over it (a file given with a preset overrides just
+    /// the keys it names), validated; unknown keys are errors.
+    pub fn from_toml_str_over(base: &Self, text: &str) -> Result<Self, EnvError> {
+        let over: serde_json::Value = toml::from_str(text).map_err(|e| EnvError::Parse(e.to_string()))?;
+        Self::overlay(base, over)
+    }
+
+    /// `base` with the keys of JSON text over it, validated; unknown keys are errors.
+    pub fn from_json_str_over(base: &Self, text: &str) -> Result<Self, EnvError> {
+        let over: serde_json::Value = serde_json::from_str(text).map_err(|e| EnvError::Parse(e.to_string()))?;
+        Self::overlay(base, over)
+    }
+
+    /// `base` with the keys of a `.toml` or `.json` file over it (chosen by the extension).
+    pub fn from_path_over(base: &Self, path: &Path) -> Result<Self, EnvError> {
         let text = std::fs::read_to_string(path).map_err(|e| EnvError::Io(format!("{}: {e}", path.display())))?;
         match path.extension().and_then(|e| e.to_str()) {
-            Some("json") => Self::from_json_str(&text),
-            Some("toml") => Self::from_toml_str(&text),
+            Some("json") => Self::from_json_str_over(base, &text),
+            Some("toml") => Self::from_toml_str_over(base, &text),
             _ => Err(EnvError::Parse(format!(
                 "{}: config files must end in .toml or .json",
                 path.display()
             ))),
         }
+    }
+
+    fn overlay(base: &Self, over: serde_json::Value) -> Result<Self, EnvError> {
+        let serde_json::Value::Object(over) = over else {
+            return Err(EnvError::Parse("a config is a table of keys and values".into()));
+        };
+        let mut merged = serde_json::to_value(base).expect("a config serialises");
+        merged.as_object_mut().expect("a config is an object").extend(over);
+        let cfg: Self = serde_json::from_value(merged).map_err(|e| EnvError::Parse(e.to_string()))?;
+        cfg.validate()?;
+        Ok(cfg)
     }
 
     /// The default scenario without randomness in the drivers' behaviour (no impulse, always
@@ -442,6 +468,23 @@ mod tests {
                 Ok(()) => panic!("{field}: broken config accepted"),
             }
         }
+    }
+
+    #[test]
+    fn a_file_over_a_preset_overrides_only_its_keys() {
+        let peak = (crate::preset("peak").unwrap().build)();
+        let cfg = ScenarioConfig::from_toml_str_over(&peak, "delta = 1.5\n").unwrap();
+        assert_eq!(cfg.delta, 1.5);
+        assert_eq!(
+            cfg.idm_time_headway_max, peak.idm_time_headway_max,
+            "the preset's value stays"
+        );
+        assert!(ScenarioConfig::from_json_str_over(&peak, r#"{"deltaa": 1.0}"#).is_err());
+        assert!(ScenarioConfig::from_json_str_over(&peak, "[1, 2]").is_err());
+        assert!(
+            ScenarioConfig::from_json_str_over(&peak, r#"{"dt": -1.0}"#).is_err(),
+            "validated"
+        );
     }
 
     #[test]

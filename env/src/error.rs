@@ -63,4 +63,12 @@ pub enum EnvError {
     /// A config file cannot be read; holds the path and the system's message.
     #[error("I/O error: {0}")]
     Io(String),
+    /// No preset has this name.
+    #[error("unknown scenario `{name}` (known: {known})")]
+    UnknownPreset {
+        /// The name given.
+        name: String,
+        /// The presets there are.
+        known: String,
+    },
 }

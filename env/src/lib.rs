@@ -12,6 +12,7 @@ pub mod env;
 pub mod error;
 pub mod io;
 pub mod math;
+pub mod presets;
 pub mod record;
 pub mod render;
 pub mod rng;
@@ -26,6 +27,7 @@ pub use env::{
 };
 pub use error::{ActionError, ConfigError, EnvError};
 pub use io::{fnv1a_hex, write_atomic};
+pub use presets::{preset, preset_names, Preset, PRESETS};
 pub use record::{PlanEvent, RecordRow, Recording};
 pub use render::render_rgb;
 pub use rng::EpisodeRng;

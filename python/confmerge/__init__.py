@@ -25,6 +25,7 @@ __all__ = [
     "default_config",
     "make_policy",
     "policies",
+    "scenarios",
     "sweep",
 ]
 
@@ -42,17 +43,24 @@ def policies() -> list[dict[str, Any]]:
     ]
 
 
-def default_config() -> dict[str, Any]:
-    """The built-in scenario configuration (every field of the Rust ``ScenarioConfig``)."""
-    return json.loads(_confmerge.default_config_json())
+def default_config(scenario: str | None = None) -> dict[str, Any]:
+    """The configuration of ``scenario`` (a name from ``scenarios()``; default ``"paper"``, the
+    built-in defaults): every field of the Rust ``ScenarioConfig``."""
+    return json.loads(_confmerge.scenario_config_json(scenario, "{}"))
 
 
-def _config_json(config: dict[str, Any]) -> str:
-    known = default_config()
-    unknown = sorted(set(config) - set(known))
-    if unknown:
-        raise ValueError(f"unknown config key(s) {unknown}; known keys: {sorted(known)}")
-    return json.dumps(config)
+def scenarios() -> list[dict[str, str]]:
+    """The named scenarios of the Rust registry (``confmerge_env::PRESETS``): ``name``,
+    ``gym_id``, ``description`` and ``sources``."""
+    return [
+        {"name": name, "gym_id": f"confmerge/RampMerge-{gym}-v0", "description": text, "sources": sources}
+        for name, gym, text, sources in _confmerge.scenarios()
+    ]
+
+
+def _config_json(config: dict[str, Any], scenario: str | None = None) -> str:
+    # The preset and the overrides are merged and validated in Rust; unknown keys raise ValueError.
+    return _confmerge.scenario_config_json(scenario, json.dumps(config))
 
 
 def _spaces(env: Any) -> tuple[spaces.Box, spaces.Box]:
@@ -69,19 +77,20 @@ class RampMergeEnv(gymnasium.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(self, render_mode: str | None = None, **config: Any) -> None:
+    def __init__(self, render_mode: str | None = None, scenario: str | None = None, **config: Any) -> None:
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
+        self._scenario = scenario
         self._config = dict(config)
-        self._env = _confmerge.Env(_config_json(self._config))
+        self._env = _confmerge.Env(_config_json(self._config, scenario))
         self.observation_space, self.action_space = _spaces(self._env)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         if options and "config" in options:
             self._config.update(options["config"])
-            self._env = _confmerge.Env(_config_json(self._config))
+            self._env = _confmerge.Env(_config_json(self._config, self._scenario))
             self.observation_space, self.action_space = _spaces(self._env)
         episode_seed = int(self.np_random.integers(0, 2**63 - 1))  # same draw as RampMergeVecEnv
         obs, info = self._env.reset(episode_seed)
@@ -118,13 +127,16 @@ class RampMergeVecEnv(VectorEnv):
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
 
-    def __init__(self, num_envs: int = 1, max_episode_steps: int | None = None, **config: Any) -> None:
+    def __init__(
+        self, num_envs: int = 1, max_episode_steps: int | None = None, scenario: str | None = None, **config: Any
+    ) -> None:
         # The time limit is the scenario's `time_limit`; `max_episode_steps` (passed by
         # gymnasium.make_vec from the registration) must agree with it.
         self.num_envs = int(num_envs)
         self._config = dict(config)
-        self._vec = _confmerge.VecEnv(_config_json(self._config), self.num_envs)
-        single = _confmerge.Env(_config_json(self._config))
+        config_json = _config_json(self._config, scenario)
+        self._vec = _confmerge.VecEnv(config_json, self.num_envs)
+        single = _confmerge.Env(config_json)
         if max_episode_steps is not None and max_episode_steps < single.max_steps:
             raise ValueError(f"max_episode_steps={max_episode_steps} is below the scenario's time limit of {single.max_steps} steps")
         self.single_observation_space, self.single_action_space = _spaces(single)
@@ -196,8 +208,8 @@ def _rust_env(env: gymnasium.Env) -> Any:
     return base._env
 
 
-def _tools(model_dir: str, config: dict[str, Any]) -> Any:
-    return _confmerge.Tools(str(model_dir), _config_json(config))
+def _tools(model_dir: str, config: dict[str, Any], scenario: str | None = None) -> Any:
+    return _confmerge.Tools(str(model_dir), _config_json(config, scenario))
 
 
 def make_policy(
@@ -205,16 +217,17 @@ def make_policy(
     eps: float = 0.1,
     model_dir: str = "results",
     params: dict[str, float] | None = None,
+    scenario: str | None = None,
     **config: Any,
 ) -> Policy:
     """Builds policy ``name`` (one of ``POLICIES``) at miscoverage ``eps`` (used by the policies
     whose ``uses_eps``) from the trained model and calibration in ``model_dir`` (``model.json``
     and ``calibration.json``, as written by ``confmerge reproduce``), with ``params`` over the
-    defaults of its parameters (see ``policies()``). Keyword arguments are scenario config
-    fields. Unknown names, parameters and invalid ``eps`` raise ``ValueError``; a missing model
+    defaults of its parameters (see ``policies()``), in ``scenario`` (see ``scenarios()``) with
+    keyword arguments as config fields over it. Unknown names, parameters and invalid ``eps`` raise ``ValueError``; a missing model
     raises ``FileNotFoundError``."""
     pairs = [(str(k), float(v)) for k, v in (params or {}).items()]
-    return Policy(_tools(model_dir, config).policy(name, float(eps), pairs))
+    return Policy(_tools(model_dir, config, scenario).policy(name, float(eps), pairs))
 
 
 def sweep(
@@ -222,13 +235,14 @@ def sweep(
     eps: list[float] = (0.1, 0.05, 0.01),
     seeds: Any = 100,
     model_dir: str = "results",
+    scenario: str | None = None,
     **config: Any,
 ) -> dict[str, np.ndarray]:
     """The closed-loop sweep (rayon-parallel in Rust, GIL released): every policy x eps x seed;
     returns the episode table as a dict of numpy columns. ``seeds`` is a count (seeds
     ``0..seeds``) or an iterable of seeds."""
     seed_list = list(range(seeds)) if isinstance(seeds, int) else [int(s) for s in seeds]
-    return _tools(model_dir, config).sweep(list(policies), [float(e) for e in eps], seed_list)
+    return _tools(model_dir, config, scenario).sweep(list(policies), [float(e) for e in eps], seed_list)
 
 
 gymnasium.register(
@@ -237,3 +251,12 @@ gymnasium.register(
     vector_entry_point="confmerge:RampMergeVecEnv",
     max_episode_steps=600,
 )
+# One id per named scenario: confmerge/RampMerge-Paper-v0 (the same as RampMerge-v0), -Peak-, ...
+for _name, _gym, _text, _sources in _confmerge.scenarios():
+    gymnasium.register(
+        id=f"confmerge/RampMerge-{_gym}-v0",
+        entry_point="confmerge:RampMergeEnv",
+        vector_entry_point="confmerge:RampMergeVecEnv",
+        max_episode_steps=600,
+        kwargs={"scenario": _name},
+    )

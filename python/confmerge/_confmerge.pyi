@@ -14,6 +14,8 @@ __all__ = [
     "conformal_bound",
     "default_config_json",
     "policies",
+    "scenario_config_json",
+    "scenarios",
 ]
 
 ENV_DOC: str
@@ -42,6 +44,8 @@ class VecEnv:
 def conformal_bound(scores: npt.NDArray[np.float64], eps: float) -> float: ...
 def default_config_json() -> str: ...
 def policies() -> list[tuple[str, str, bool, list[tuple[str, float, str]]]]: ...
+def scenarios() -> list[tuple[str, str, str, str]]: ...
+def scenario_config_json(name: str | None, overrides_json: str) -> str: ...
 
 @final
 class Tools:

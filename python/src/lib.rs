@@ -359,6 +359,35 @@ fn conformal_bound(scores: PyReadonlyArray1<'_, f64>, eps: f64) -> PyResult<f64>
     confmerge_baselines::conformal_bound(s, eps).map_err(value_error)
 }
 
+/// The named scenarios: (name, Gymnasium name, description, sources).
+#[pyfunction]
+fn scenarios() -> Vec<(String, String, String, String)> {
+    confmerge_env::PRESETS
+        .iter()
+        .map(|p| {
+            (
+                p.name.to_string(),
+                p.gym_name.to_string(),
+                p.description.to_string(),
+                p.sources.to_string(),
+            )
+        })
+        .collect()
+}
+
+/// The config of scenario `name` (`None`: the default) with the keys of `overrides_json` over
+/// it, validated, as JSON.
+#[pyfunction]
+#[pyo3(signature = (name, overrides_json))]
+fn scenario_config_json(name: Option<&str>, overrides_json: &str) -> PyResult<String> {
+    let base = match name {
+        Some(n) => (confmerge_env::preset(n).map_err(value_error)?.build)(),
+        None => ScenarioConfig::default(),
+    };
+    let cfg = ScenarioConfig::from_json_str_over(&base, overrides_json).map_err(value_error)?;
+    Ok(serde_json::to_string(&cfg).expect("serialises"))
+}
+
 /// The default scenario config as JSON.
 #[pyfunction]
 fn default_config_json() -> String {
@@ -373,6 +402,8 @@ fn _confmerge(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Policy>()?;
     m.add_function(wrap_pyfunction!(conformal_bound, m)?)?;
     m.add_function(wrap_pyfunction!(policies, m)?)?;
+    m.add_function(wrap_pyfunction!(scenarios, m)?)?;
+    m.add_function(wrap_pyfunction!(scenario_config_json, m)?)?;
     m.add("ENV_DOC", confmerge_env::ENV_DOC)?;
     m.add_function(wrap_pyfunction!(default_config_json, m)?)?;
     Ok(())

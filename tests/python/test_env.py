@@ -1,3 +1,4 @@
+import json
 import warnings
 
 import gymnasium
@@ -88,7 +89,7 @@ def test_bad_input_raises_clear_exceptions():
         env.step(np.zeros(3))
     with pytest.raises(ValueError, match="outside"):
         env.step(np.array([2.0, 0.0]))
-    with pytest.raises(ValueError, match="unknown config key"):
+    with pytest.raises(ValueError, match="unknown field"):
         confmerge.RampMergeEnv(dtt=0.1)
     with pytest.raises(ValueError, match="cav_v_min"):
         confmerge.RampMergeEnv(cav_v_min=-1.0)
@@ -103,6 +104,26 @@ def test_vector_env_before_reset_raises_runtime_error():
     vec.reset(seed=1)
     with pytest.raises(ValueError, match="env 1"):
         vec.step(np.array([[0.0, 0.0], [np.nan, 0.0]]))
+
+
+def test_named_scenarios_have_gymnasium_ids_and_kwargs_override_them():
+    names = [s["name"] for s in confmerge.scenarios()]
+    assert names[0] == "paper" and {"peak", "dense", "distracted"} <= set(names)
+    peak = gymnasium.make("confmerge/RampMerge-Peak-v0")
+    assert peak.unwrapped._scenario == "peak"
+    assert confmerge.default_config("peak")["idm_time_headway_max"] == 1.0
+    assert confmerge.default_config() == confmerge.default_config("paper")
+    env = gymnasium.make("confmerge/RampMerge-Dense-v0", delta=1.5)
+    cfg = json.loads(_confmerge_config(env))
+    assert cfg["delta"] == 1.5 and cfg["hdv_count_max"] == 12, "the preset's values stay"
+    with pytest.raises(ValueError, match="unknown scenario"):
+        confmerge.RampMergeEnv(scenario="rush")
+    vec = gymnasium.make_vec("confmerge/RampMerge-Distracted-v0", num_envs=2)
+    vec.reset(seed=0)
+
+
+def _confmerge_config(env):
+    return confmerge._config_json(env.unwrapped._config, env.unwrapped._scenario)
 
 
 def test_config_kwargs_and_reset_options():
