@@ -100,6 +100,8 @@ fn constant_table(cfg: &ScenarioConfig, score: f64) -> CalibrationTable {
         pool_min: 0,
         pooled_from: (0..cells).map(|c| c / cfg.num_candidates).collect(),
         scores: vec![vec![score; 200]; cells],
+        scenario: None,
+        model: None,
     }
 }
 

@@ -15,6 +15,8 @@ fn build(cfg: &ScenarioConfig, params: &[(String, f64)]) -> Box<dyn MergePolicy>
         pool_min: 0,
         pooled_from: vec![0; cfg.num_candidates],
         scores: vec![Vec::new(); cfg.num_candidates],
+        scenario: None,
+        model: None,
     };
     let predictor = ConstantVelocityPredictor::new(vec![200.0; cfg.num_candidates]);
     (spec.build)(&PolicyInputs {

@@ -46,6 +46,7 @@ fn toolbox() -> (Toolbox, SimulatedSplits) {
             config: cfg,
             model: Arc::new(model),
             calibration: Arc::new(calibration),
+            shift: None,
         },
         splits,
     )

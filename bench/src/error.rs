@@ -60,4 +60,14 @@ pub enum HarnessError {
         /// How it is inconsistent.
         reason: String,
     },
+    /// A model or calibration file was made for another scenario than the one of this run.
+    #[error("{file} was made for scenario {made_for}, but this run's scenario is {running}; pass --shift (Python: shift=True) to deploy it there as a shift study")]
+    ScenarioMismatch {
+        /// The file.
+        file: String,
+        /// The scenario it was made for.
+        made_for: confmerge_env::ScenarioStamp,
+        /// The scenario of this run.
+        running: confmerge_env::ScenarioStamp,
+    },
 }

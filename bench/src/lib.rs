@@ -28,7 +28,10 @@ pub use episode::{decision_coverage, run_episode, DecisionCoverage, EpisodeRow, 
 pub use error::HarnessError;
 pub use output::{columns, create_dir, to_csv, write_csv, write_file, Column};
 #[cfg(feature = "cli")]
-pub use reproduce::{reproduce, sweep_with_bar, ReproduceConfig, ReproduceOutput, FIGURE_SEED};
+pub use reproduce::{
+    reproduce, reproduce_suite, scenario_dir, sweep_with_bar, ReproduceConfig, ReproduceOutput, FIGURE_SEED,
+    SHIFT_CASES,
+};
 #[cfg(feature = "cli")]
 pub use studies::{ngsim_study, open_loop_study, resampled_coverage, test_mse, DEFAULT_NGSIM};
 pub use summary::{

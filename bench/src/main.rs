@@ -66,6 +66,9 @@ enum Command {
         /// Folder with model.json and calibration.json (from `reproduce`).
         #[arg(long, default_value = "results")]
         model_dir: PathBuf,
+        /// Accept a model and calibration made for another scenario (a shift study).
+        #[arg(long)]
+        shift: bool,
         #[arg(long)]
         out: PathBuf,
     },
@@ -98,6 +101,10 @@ enum Command {
         seeds: usize,
         #[arg(long, default_value = "results")]
         model_dir: PathBuf,
+        /// Accept a model and calibration made for another scenario (a shift study; the summary
+        /// says so).
+        #[arg(long)]
+        shift: bool,
         #[arg(long)]
         out: PathBuf,
     },
@@ -112,8 +119,12 @@ fn parse_param(text: &str) -> Result<(String, f64), String> {
     Ok((name.trim().to_string(), value))
 }
 
-fn load_tools(scenario: ScenarioConfig, dir: &std::path::Path) -> Result<Toolbox, String> {
-    Toolbox::load(scenario, dir).map_err(|e| e.to_string())
+fn load_tools(scenario: ScenarioConfig, dir: &std::path::Path, shift: bool) -> Result<Toolbox, String> {
+    let tools = Toolbox::load_for(scenario, dir, shift).map_err(|e| e.to_string())?;
+    if let Some(note) = &tools.shift {
+        eprintln!("{note}");
+    }
+    Ok(tools)
 }
 
 fn run(cli: Cli) -> Result<(), String> {
@@ -133,7 +144,13 @@ fn run(cli: Cli) -> Result<(), String> {
                 ReproduceConfig::full(out)
             };
             cfg.pool_min = pool_min;
-            let output = reproduce(&cfg, &scenario).map_err(|e| e.to_string())?;
+            // Every preset unless a scenario is chosen (then that one alone, into `--out`).
+            let output = if cli.scenario.is_none() && cli.config.is_none() {
+                reproduce_suite(&cfg)
+            } else {
+                reproduce(&cfg, &scenario)
+            }
+            .map_err(|e| e.to_string())?;
             println!("{}", output.markdown);
         }
         Command::Coverage { ngsim, test, out, seed } => {
@@ -154,9 +171,10 @@ fn run(cli: Cli) -> Result<(), String> {
             params,
             eps,
             model_dir,
+            shift,
             out,
         } => {
-            let tools = load_tools(scenario.clone(), &model_dir)?;
+            let tools = load_tools(scenario.clone(), &model_dir, shift)?;
             let mut p = tools
                 .policy_with(&policy, Some(eps), &params)
                 .map_err(|e| e.to_string())?;
@@ -181,9 +199,10 @@ fn run(cli: Cli) -> Result<(), String> {
             eps,
             seeds,
             model_dir,
+            shift,
             out,
         } => {
-            let tools = load_tools(scenario, &model_dir)?;
+            let tools = load_tools(scenario, &model_dir, shift)?;
             let policies = if policies.is_empty() {
                 policy_names().iter().map(|s| s.to_string()).collect()
             } else {
@@ -192,7 +211,8 @@ fn run(cli: Cli) -> Result<(), String> {
             let ctx = SummaryContext::from_config(&tools.config);
             let (episodes, timings) =
                 sweep_with_bar(&tools, &policies, &eps, seeds, &out).map_err(|e| e.to_string())?;
-            let (_, markdown) = write_sweep_tables(&out, &episodes, &timings, &ctx).map_err(|e| e.to_string())?;
+            let (_, markdown) = write_sweep_tables(&out, &episodes, &timings, &ctx, tools.shift.as_deref())
+                .map_err(|e| e.to_string())?;
             println!("{markdown}");
         }
     }

@@ -6,7 +6,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use confmerge_baselines::{policy_names, CalibrationTable};
-use confmerge_env::ScenarioConfig;
+use confmerge_env::{ScenarioConfig, ScenarioStamp};
 use confmerge_predict::Predictor;
 use confmerge_predict::{collect_splits, train, ConstantVelocityPredictor, SplitSizes, TrainConfig};
 
@@ -18,7 +18,9 @@ use crate::run_info::run_info;
 use crate::studies::{band_figure, ngsim_study, open_loop_study, resampled_coverage, test_mse, DEFAULT_NGSIM};
 use crate::summary::{cell_groups, realised_headway, SummaryContext, SummaryRow};
 use crate::sweep::{sweep_reporting, Cell, SWEEP_SEED_BASE};
-use crate::tables::{coverage_bins, open_loop_markdown, write_sweep_tables, StageTimes};
+use crate::tables::{
+    coverage_bins, open_loop_markdown, scenarios_markdown, write_sweep_tables, ScenarioRow, StageTimes,
+};
 use crate::toolbox::Toolbox;
 
 /// Sizes of a reproduction.
@@ -134,7 +136,8 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
     stage("simulate", t);
 
     let t = Instant::now();
-    let (model, report) = train(&splits.train, &cfg.train)?;
+    let (mut model, report) = train(&splits.train, &cfg.train)?;
+    model.scenario = Some(ScenarioStamp::of(scenario));
     model.save(&out.join("model.json"))?;
     write_file(
         &out.join("train_report.json"),
@@ -143,11 +146,13 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
     stage("train", t);
 
     let t = Instant::now();
-    let calibration = CalibrationTable::from_predictions_pooled(
+    let mut calibration = CalibrationTable::from_predictions_pooled(
         &splits.calibration,
         &model.predict_dataset(&splits.calibration)?,
         cfg.pool_min,
     )?;
+    calibration.scenario = Some(ScenarioStamp::of(scenario));
+    calibration.model = Some(model.fingerprint());
     write_file(
         &out.join("calibration.json"),
         serde_json::to_string(&calibration).expect("serialises").as_bytes(),
@@ -195,9 +200,11 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
         config: scenario.clone(),
         model: Arc::new(model),
         calibration: Arc::new(calibration),
+        shift: None,
     };
     let (episodes, timings) = sweep_with_bar(&tools, &cfg.policies, &cfg.eps, cfg.seeds, out)?;
-    let (summary, markdown) = write_sweep_tables(out, &episodes, &timings, &SummaryContext::from_config(scenario))?;
+    let (summary, markdown) =
+        write_sweep_tables(out, &episodes, &timings, &SummaryContext::from_config(scenario), None)?;
     let missed: usize = summary.iter().map(|r| r.missed_candidates).sum();
     eprintln!(
         "sweep: {missed} planned candidates missed in {} episodes",
@@ -272,4 +279,85 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
         markdown,
         times,
     })
+}
+
+/// Where the suite writes the runs of the other scenarios: `OUT/scenarios/<name>/`.
+pub fn scenario_dir(out: &std::path::Path, name: &str) -> PathBuf {
+    out.join("scenarios").join(name)
+}
+
+/// The shift cases of the suite: (scenario the model and calibration are made for, scenario
+/// they are deployed in).
+pub const SHIFT_CASES: [(&str, &str); 1] = [("paper", "peak")];
+
+/// The whole benchmark: [`reproduce`] of `paper` into `cfg.out` (the NGSIM study included), of
+/// every other preset into `OUT/scenarios/<name>/` (each with its own model and calibration,
+/// the same seeds for every policy), the [`SHIFT_CASES`] (a preset's model and calibration
+/// deployed in another, into `OUT/scenarios/<from>-in-<to>/`), and the table of them all
+/// (`scenarios.csv`, `scenarios.md`).
+pub fn reproduce_suite(cfg: &ReproduceConfig) -> Result<ReproduceOutput, HarnessError> {
+    let mut rows = Vec::new();
+    let mut times = Vec::new();
+    let mut main = None;
+    for preset in confmerge_env::PRESETS {
+        let scenario = (preset.build)();
+        eprintln!("== scenario {}: {}", preset.name, preset.description);
+        let output = if preset.name == "paper" {
+            reproduce(cfg, &scenario)?
+        } else {
+            let sub = ReproduceConfig {
+                out: scenario_dir(&cfg.out, preset.name),
+                ngsim: None,
+                ..cfg.clone()
+            };
+            reproduce(&sub, &scenario)?
+        };
+        rows.extend(
+            output
+                .summary
+                .iter()
+                .map(|r| ScenarioRow::of(preset.name, preset.name, r)),
+        );
+        times.extend(output.times.iter().map(|t| StageTimes {
+            stage: format!("{}: {}", preset.name, t.stage),
+            seconds: t.seconds,
+        }));
+        if preset.name == "paper" {
+            main = Some(output);
+        }
+    }
+    for (from, to) in SHIFT_CASES {
+        let start = Instant::now();
+        eprintln!("== shift: {from}'s model and calibration in {to}");
+        let model_dir = if from == "paper" {
+            cfg.out.clone()
+        } else {
+            scenario_dir(&cfg.out, from)
+        };
+        let deployed = (confmerge_env::preset(to)?.build)();
+        let tools = Toolbox::load_for(deployed.clone(), &model_dir, true)?;
+        let out = scenario_dir(&cfg.out, &format!("{from}-in-{to}"));
+        create_dir(&out)?;
+        let (episodes, timings) = sweep_with_bar(&tools, &cfg.policies, &cfg.eps, cfg.seeds, &out)?;
+        let (summary, _) = write_sweep_tables(
+            &out,
+            &episodes,
+            &timings,
+            &SummaryContext::from_config(&deployed),
+            tools.shift.as_deref(),
+        )?;
+        rows.extend(summary.iter().map(|r| ScenarioRow::of(to, from, r)));
+        times.push(StageTimes {
+            stage: format!("{from}-in-{to}: sweep"),
+            seconds: start.elapsed().as_secs_f64(),
+        });
+    }
+    write_csv(&cfg.out.join("scenarios.csv"), &rows)?;
+    write_file(&cfg.out.join("scenarios.md"), scenarios_markdown(&rows).as_bytes())?;
+    write_csv(&cfg.out.join("timing_suite.csv"), &times)?;
+    let total: f64 = times.iter().map(|t| t.seconds).sum();
+    eprintln!("suite: {total:.1} s of stages");
+    let mut main = main.expect("paper is a preset");
+    main.markdown = format!("{}\n{}", main.markdown, scenarios_markdown(&rows));
+    Ok(main)
 }

@@ -150,15 +150,20 @@ pub struct StageTimes {
 
 /// Writes a sweep's tables into `out`: `episodes.csv`, `summary.csv`, `paired.csv`,
 /// `summary.md` and `timing_episodes.csv`. Returns the summary rows and their Markdown.
+/// A `note` (a shift study's label) heads `summary.md`.
 pub fn write_sweep_tables(
     out: &Path,
     episodes: &[EpisodeRow],
     timings: &[TimingRow],
     ctx: &SummaryContext,
+    note: Option<&str>,
 ) -> Result<(Vec<SummaryRow>, String), HarnessError> {
     let summary = summary_rows(episodes, ctx);
     let paired = paired_rows(episodes);
-    let markdown = summary_markdown(&summary, &paired);
+    let mut markdown = summary_markdown(&summary, &paired);
+    if let Some(note) = note {
+        markdown = format!("**{note}**\n\n{markdown}");
+    }
     write_csv(&out.join("episodes.csv"), episodes)?;
     write_csv(&out.join("summary.csv"), &summary)?;
     write_csv(&out.join("paired.csv"), &paired)?;
@@ -196,6 +201,80 @@ pub fn open_loop_markdown(rows: &[CoverageRow], resampled: &[ResampledRow], eps:
             )),
             r.mean_width,
             r.infinite_cells
+        ));
+    }
+    s
+}
+
+/// One row of the table of every scenario: a policy's headline figures in one scenario (or a
+/// shift case: a scenario's model and calibration deployed in another).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ScenarioRow {
+    /// The scenario the episodes ran in.
+    pub scenario: String,
+    /// The scenario the model and calibration were made for (differs in a shift case).
+    pub calibrated_on: String,
+    /// Registry name of the policy.
+    pub policy: String,
+    /// Miscoverage (empty for policies without one).
+    pub eps: Option<f64>,
+    /// Episodes in the cell.
+    pub episodes: usize,
+    /// Merged without collision.
+    pub success_rate: f64,
+    /// Headway `<= delta` or a collision.
+    pub violation_rate: f64,
+    /// Wilson 95% interval of `violation_rate`, lower end.
+    pub violation_lo: f64,
+    /// Upper end.
+    pub violation_hi: f64,
+    /// Episodes with a collision.
+    pub collision_rate: f64,
+    /// Mean merge time over successful merges, s.
+    pub mean_merge_time: Option<f64>,
+    /// Mean merge time with failures at the time limit, s.
+    pub mean_merge_time_all: f64,
+}
+
+impl ScenarioRow {
+    /// The headline of `row` in `scenario`, calibrated on `calibrated_on`.
+    pub fn of(scenario: &str, calibrated_on: &str, row: &SummaryRow) -> Self {
+        Self {
+            scenario: scenario.into(),
+            calibrated_on: calibrated_on.into(),
+            policy: row.policy.clone(),
+            eps: row.eps,
+            episodes: row.episodes,
+            success_rate: row.success_rate,
+            violation_rate: row.violation_rate,
+            violation_lo: row.violation_lo,
+            violation_hi: row.violation_hi,
+            collision_rate: row.collision_rate,
+            mean_merge_time: row.mean_merge_time,
+            mean_merge_time_all: row.mean_merge_time_all,
+        }
+    }
+}
+
+/// The table of every scenario as Markdown (`scenarios.md`, quoted by the README).
+pub fn scenarios_markdown(rows: &[ScenarioRow]) -> String {
+    let mut s = String::from(
+        "| scenario | calibrated on | policy | eps | success | violation (95% CI) | collision | merge time s, successful | merge time s, all |\n|---|---|---|---|---|---|---|---|---|\n",
+    );
+    for r in rows {
+        s.push_str(&format!(
+            "| {} | {} | {} | {} | {:.3} | {:.3} [{:.3}, {:.3}] | {:.3} | {} | {:.2} |\n",
+            r.scenario,
+            r.calibrated_on,
+            r.policy,
+            r.eps.map_or("-".to_string(), |e| format!("{e}")),
+            r.success_rate,
+            r.violation_rate,
+            r.violation_lo,
+            r.violation_hi,
+            r.collision_rate,
+            r.mean_merge_time.map_or("-".to_string(), |t| format!("{t:.2}")),
+            r.mean_merge_time_all,
         ));
     }
     s

@@ -3,7 +3,7 @@
 use std::sync::Arc;
 
 use confmerge_baselines::{check_eps, policy_spec, CalibrationTable, MergePolicy, PolicyError, PolicyInputs};
-use confmerge_env::ScenarioConfig;
+use confmerge_env::{ScenarioConfig, ScenarioStamp};
 use confmerge_predict::LstmPredictor;
 
 use crate::error::HarnessError;
@@ -21,11 +21,22 @@ pub struct Toolbox {
     pub model: Arc<LstmPredictor>,
     /// Its calibration scores per cell.
     pub calibration: Arc<CalibrationTable>,
+    /// Set when the model and calibration were made for another scenario than `config` and
+    /// the caller asked for that (a shift study): says which, for the outputs to label.
+    pub shift: Option<String>,
 }
 
 impl Toolbox {
-    /// Loads `model.json` and `calibration.json` from `dir` (as written by `reproduce`).
+    /// Loads `model.json` and `calibration.json` from `dir` (as written by `reproduce`), which
+    /// must have been made for scenario `config` and for each other.
     pub fn load(config: ScenarioConfig, dir: &std::path::Path) -> Result<Self, HarnessError> {
+        Self::load_for(config, dir, false)
+    }
+
+    /// [`Toolbox::load`]; with `allow_shift`, a model and calibration made for another scenario
+    /// are accepted and the toolbox says so in [`Toolbox::shift`] (a shift study). A
+    /// calibration of another model is an error either way.
+    pub fn load_for(config: ScenarioConfig, dir: &std::path::Path, allow_shift: bool) -> Result<Self, HarnessError> {
         let model = LstmPredictor::load(&dir.join("model.json"))?;
         let path = dir.join("calibration.json");
         let bad = |reason: String| HarnessError::Calibration {
@@ -64,10 +75,38 @@ impl Toolbox {
                 calibration.num_candidates, model.layout.num_candidates, config.num_candidates
             )));
         }
+        if let Some(made_with) = &calibration.model {
+            if *made_with != model.fingerprint() {
+                return Err(bad(format!(
+                    "it scores the predictions of model {made_with}, but model.json is {}",
+                    model.fingerprint()
+                )));
+            }
+        }
+        let running = ScenarioStamp::of(&config);
+        let mut shift = None;
+        for (file, stamp) in [
+            ("model.json", &model.scenario),
+            ("calibration.json", &calibration.scenario),
+        ] {
+            if let Some(made_for) = stamp.as_ref().filter(|s| s.fingerprint != running.fingerprint) {
+                if !allow_shift {
+                    return Err(HarnessError::ScenarioMismatch {
+                        file: dir.join(file).display().to_string(),
+                        made_for: made_for.clone(),
+                        running: running.clone(),
+                    });
+                }
+                shift = Some(format!(
+                    "shift study: model and calibration made for scenario {made_for}, deployed in scenario {running}"
+                ));
+            }
+        }
         Ok(Self {
             config,
             model: Arc::new(model),
             calibration: Arc::new(calibration),
+            shift,
         })
     }
 

@@ -82,6 +82,7 @@ fn hot_loops_do_not_allocate() {
             input_std: [1.0; 8],
             target_scale: 10.0,
         },
+        scenario: None,
     };
     let mut stream = model.stream();
     stream.reset(8);

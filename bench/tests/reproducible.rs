@@ -93,6 +93,27 @@ fn an_interrupted_sweep_resumes_from_finished_cells_of_the_same_inputs_only() {
     pool.install(|| reproduce(&tiny(&out), &ScenarioConfig::default()))
         .unwrap();
     let tools = Toolbox::load(ScenarioConfig::default(), &out).unwrap();
+    assert_eq!(tools.shift, None);
+    // A model knows its scenario: another one is an error naming both, unless asked for.
+    let peak = (confmerge_env::preset("peak").unwrap().build)();
+    let err = Toolbox::load(peak.clone(), &out).unwrap_err().to_string();
+    assert!(err.contains("made for scenario paper") && err.contains("peak"), "{err}");
+    let shifted = Toolbox::load_for(peak, &out, true).unwrap();
+    assert!(shifted
+        .shift
+        .as_deref()
+        .is_some_and(|s| s.contains("deployed in scenario peak")));
+    // A calibration of another model is refused even in a shift study.
+    let other = out.join("other-model");
+    std::fs::create_dir_all(&other).unwrap();
+    std::fs::copy(out.join("calibration.json"), other.join("calibration.json")).unwrap();
+    let mut model = confmerge_predict::LstmPredictor::load(&out.join("model.json")).unwrap();
+    model.params[0] += 1.0;
+    model.save(&other.join("model.json")).unwrap();
+    let err = Toolbox::load_for(ScenarioConfig::default(), &other, true)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("scores the predictions of model"), "{err}");
     let policies = vec!["naive".to_string(), "conformal".to_string()];
     let sweep_dir = out.join("sweep");
     let (first, timings) = sweep(&tools, &policies, &[0.1], 6, &sweep_dir).unwrap();

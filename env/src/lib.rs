@@ -27,7 +27,7 @@ pub use env::{
 };
 pub use error::{ActionError, ConfigError, EnvError};
 pub use io::{fnv1a_hex, write_atomic};
-pub use presets::{preset, preset_names, Preset, PRESETS};
+pub use presets::{preset, preset_names, Preset, ScenarioStamp, PRESETS};
 pub use record::{PlanEvent, RecordRow, Recording};
 pub use render::render_rgb;
 pub use rng::EpisodeRng;

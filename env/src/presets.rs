@@ -85,6 +85,39 @@ pub const PRESETS: &[Preset] = &[
     },
 ];
 
+/// Which scenario a model or a calibration was made for: the preset it equals (or `custom`) and
+/// the fingerprint of the whole config, so that a model is never used in another scenario by
+/// mistake.
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct ScenarioStamp {
+    /// The preset the config equals, or `custom`.
+    pub name: String,
+    /// FNV-1a hash of the config's JSON (every field).
+    pub fingerprint: String,
+}
+
+impl ScenarioStamp {
+    /// The stamp of `cfg`.
+    pub fn of(cfg: &ScenarioConfig) -> Self {
+        let name = PRESETS
+            .iter()
+            .find(|p| (p.build)() == *cfg)
+            .map_or("custom", |p| p.name)
+            .to_string();
+        let json = serde_json::to_string(cfg).expect("a config serialises");
+        Self {
+            name,
+            fingerprint: crate::io::fnv1a_hex(json.into_bytes()),
+        }
+    }
+}
+
+impl std::fmt::Display for ScenarioStamp {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} ({})", self.name, self.fingerprint)
+    }
+}
+
 /// The preset called `name`.
 pub fn preset(name: &str) -> Result<&'static Preset, EnvError> {
     PRESETS
@@ -116,5 +149,11 @@ mod tests {
         }
         assert_eq!((PRESETS[0].build)(), ScenarioConfig::default(), "paper is the default");
         assert!(matches!(preset("rush"), Err(EnvError::UnknownPreset { .. })));
+        let peak = (preset("peak").unwrap().build)();
+        assert_eq!(ScenarioStamp::of(&peak).name, "peak");
+        let custom = ScenarioConfig { delta: 1.3, ..peak };
+        let stamp = ScenarioStamp::of(&custom);
+        assert_eq!(stamp.name, "custom");
+        assert_ne!(stamp.fingerprint, ScenarioStamp::of(&peak).fingerprint);
     }
 }

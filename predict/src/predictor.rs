@@ -58,6 +58,8 @@ pub struct LstmPredictor {
     pub params: Vec<f32>,
     /// Input standardisation and target scale, fitted on the training data.
     pub norm: Normalisation,
+    /// The simulated scenario it was trained on (`None` for real data or unknown).
+    pub scenario: Option<confmerge_env::ScenarioStamp>,
 }
 
 /// Lanes per chunk of the batch-contiguous layout for inference.
@@ -326,6 +328,9 @@ struct ModelFile {
     num_params: usize,
     params: Vec<f32>,
     checksum: String,
+    /// The scenario the model was trained on (absent in real-data models and older files).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    scenario: Option<confmerge_env::ScenarioStamp>,
 }
 
 const ARCHITECTURE: &str = "Linear(8,10)+ReLU,Linear(10,6)+ReLU,LSTMCell(6,6),L x [Linear(6,8)+ReLU,Linear(8,1)+ReLU]";
@@ -346,6 +351,7 @@ impl LstmPredictor {
             num_params: self.params.len(),
             checksum: fnv1a(&self.params),
             params: self.params.clone(),
+            scenario: self.scenario.clone(),
         };
         serde_json::to_string(&file).expect("model serialises")
     }
@@ -396,7 +402,13 @@ impl LstmPredictor {
             layout,
             params: file.params,
             norm: file.normalisation,
+            scenario: file.scenario,
         })
+    }
+
+    /// The model's identity: FNV-1a of its file's text (parameters, normalisation, scenario).
+    pub fn fingerprint(&self) -> String {
+        confmerge_env::fnv1a_hex(self.to_json().into_bytes())
     }
 
     /// Writes the model atomically (temporary file, then rename).

@@ -274,6 +274,7 @@ pub fn train(data: &Dataset, cfg: &TrainConfig) -> Result<(LstmPredictor, TrainR
             layout,
             params: best.2,
             norm,
+            scenario: None,
         },
         report,
     ))

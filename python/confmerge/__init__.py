@@ -208,8 +208,8 @@ def _rust_env(env: gymnasium.Env) -> Any:
     return base._env
 
 
-def _tools(model_dir: str, config: dict[str, Any], scenario: str | None = None) -> Any:
-    return _confmerge.Tools(str(model_dir), _config_json(config, scenario))
+def _tools(model_dir: str, config: dict[str, Any], scenario: str | None = None, shift: bool = False) -> Any:
+    return _confmerge.Tools(str(model_dir), _config_json(config, scenario), bool(shift))
 
 
 def make_policy(
@@ -218,16 +218,18 @@ def make_policy(
     model_dir: str = "results",
     params: dict[str, float] | None = None,
     scenario: str | None = None,
+    shift: bool = False,
     **config: Any,
 ) -> Policy:
     """Builds policy ``name`` (one of ``POLICIES``) at miscoverage ``eps`` (used by the policies
     whose ``uses_eps``) from the trained model and calibration in ``model_dir`` (``model.json``
     and ``calibration.json``, as written by ``confmerge reproduce``), with ``params`` over the
     defaults of its parameters (see ``policies()``), in ``scenario`` (see ``scenarios()``) with
-    keyword arguments as config fields over it. Unknown names, parameters and invalid ``eps`` raise ``ValueError``; a missing model
+    keyword arguments as config fields over it. A model made for another scenario raises
+    ``ValueError`` unless ``shift=True`` (a shift study). Unknown names, parameters and invalid ``eps`` raise ``ValueError``; a missing model
     raises ``FileNotFoundError``."""
     pairs = [(str(k), float(v)) for k, v in (params or {}).items()]
-    return Policy(_tools(model_dir, config, scenario).policy(name, float(eps), pairs))
+    return Policy(_tools(model_dir, config, scenario, shift).policy(name, float(eps), pairs))
 
 
 def sweep(
@@ -236,13 +238,14 @@ def sweep(
     seeds: Any = 100,
     model_dir: str = "results",
     scenario: str | None = None,
+    shift: bool = False,
     **config: Any,
 ) -> dict[str, np.ndarray]:
     """The closed-loop sweep (rayon-parallel in Rust, GIL released): every policy x eps x seed;
     returns the episode table as a dict of numpy columns. ``seeds`` is a count (seeds
     ``0..seeds``) or an iterable of seeds."""
     seed_list = list(range(seeds)) if isinstance(seeds, int) else [int(s) for s in seeds]
-    return _tools(model_dir, config, scenario).sweep(list(policies), [float(e) for e in eps], seed_list)
+    return _tools(model_dir, config, scenario, shift).sweep(list(policies), [float(e) for e in eps], seed_list)
 
 
 gymnasium.register(

@@ -241,11 +241,18 @@ struct Tools {
 #[pymethods]
 impl Tools {
     #[new]
-    fn new(model_dir: &str, config_json: &str) -> PyResult<Self> {
+    #[pyo3(signature = (model_dir, config_json, shift=false))]
+    fn new(model_dir: &str, config_json: &str, shift: bool) -> PyResult<Self> {
         let cfg = config_from_json(config_json)?;
         Ok(Self {
-            inner: Toolbox::load(cfg, std::path::Path::new(model_dir)).map_err(harness_error)?,
+            inner: Toolbox::load_for(cfg, std::path::Path::new(model_dir), shift).map_err(harness_error)?,
         })
+    }
+
+    /// Set for a shift study: which scenario the model was made for and where it is deployed.
+    #[getter]
+    fn shift(&self) -> Option<String> {
+        self.inner.shift.clone()
     }
 
     /// Builds policy `name` at miscoverage `eps` with parameters `params` over its defaults.

@@ -90,6 +90,15 @@ def test_registry_reaches_python_and_every_episode_field_is_a_column():
     assert table["missed_candidates"].dtype == np.int64 and table["min_ttc"].dtype == np.float64
 
 
+def test_a_model_knows_its_scenario():
+    with pytest.raises(ValueError, match="was made for scenario paper"):
+        confmerge.make_policy("conformal", model_dir=RESULTS, scenario="peak")
+    policy = confmerge.make_policy("conformal", model_dir=RESULTS, scenario="peak", shift=True)
+    assert policy.name == "conformal"
+    with pytest.raises(ValueError, match="made for scenario"):
+        confmerge.sweep(["naive"], eps=[0.1], seeds=2, model_dir=RESULTS, delta=1.5)
+
+
 def test_bad_toolbox_input_raises_the_expected_exceptions():
     with pytest.raises(ValueError, match="unknown policy"):
         confmerge.make_policy("telepathy", model_dir=RESULTS)

@@ -36,6 +36,12 @@ pub struct CalibrationTable {
     pub pooled_from: Vec<usize>,
     /// Ascending scores of cell `t * L + l`.
     pub scores: Vec<Vec<f64>>,
+    /// The scenario the calibration trajectories come from (`None`: unknown or real data).
+    #[serde(default)]
+    pub scenario: Option<confmerge_env::ScenarioStamp>,
+    /// The checksum of the model whose predictions were scored (`None`: unknown).
+    #[serde(default)]
+    pub model: Option<String>,
 }
 
 /// The score lists of every cell `t * L + l` from per-trajectory scores (`NaN` where masked),
@@ -129,6 +135,8 @@ impl CalibrationTable {
             pool_min,
             pooled_from,
             scores,
+            scenario: None,
+            model: None,
         })
     }
 
@@ -260,6 +268,8 @@ mod tests {
             pool_min: 0,
             pooled_from: vec![0, 0],
             scores: vec![vec![], vec![1.0, 2.0, 3.0]],
+            scenario: None,
+            model: None,
         };
         let c = BoundTable::new(BoundKind::Conformal { eps: 0.5 }, &table).unwrap();
         assert_eq!(c.margin(0, 0), f64::INFINITY);
