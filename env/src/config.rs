@@ -105,6 +105,16 @@ pub struct ScenarioConfig {
     pub p_start_inattentive: f64,
     /// Inattentive drivers do not yield and their impulse is this many times larger.
     pub inattentive_impulse_scale: f64,
+    /// Observation-dependent mode switching (paper eq. (4), `P(s(t+1) | s(t), o(t+1))`): per
+    /// step, the extra probability that an inattentive driver becomes attentive while it is
+    /// alerted, that is while the CAV is on the ramp within `alert_distance` of it or its gap to
+    /// its leader closes faster than `alert_closing_speed`. 0 (the default): modes follow the
+    /// traffic-independent chain alone.
+    pub alert_switch_probability: f64,
+    /// Longitudinal distance to the CAV on the ramp that alerts a driver, m.
+    pub alert_distance: f64,
+    /// Closing speed on its leader that alerts a driver, m/s.
+    pub alert_closing_speed: f64,
     /// Hardest braking any HDV can do, m/s² (positive).
     pub hard_brake: f64,
     /// Largest acceleration any HDV can do, m/s².
@@ -156,6 +166,9 @@ impl Default for ScenarioConfig {
             p_become_attentive: 0.05,
             p_start_inattentive: 0.15,
             inattentive_impulse_scale: 2.0,
+            alert_switch_probability: 0.0,
+            alert_distance: 30.0,
+            alert_closing_speed: 5.0,
             hard_brake: 8.0,
             hdv_accel_limit: 3.0,
             obs_vehicles: 8,
@@ -313,6 +326,9 @@ impl ScenarioConfig {
         probability("p_become_attentive", self.p_become_attentive)?;
         probability("p_start_inattentive", self.p_start_inattentive)?;
         non_negative("inattentive_impulse_scale", self.inattentive_impulse_scale)?;
+        probability("alert_switch_probability", self.alert_switch_probability)?;
+        positive("alert_distance", self.alert_distance)?;
+        positive("alert_closing_speed", self.alert_closing_speed)?;
         positive("hard_brake", self.hard_brake)?;
         positive("hdv_accel_limit", self.hdv_accel_limit)?;
         if self.obs_vehicles == 0 || self.obs_vehicles > MAX_HDVS {
@@ -452,6 +468,9 @@ mod tests {
             ("p_become_inattentive", |c| c.p_become_inattentive = -0.1),
             ("p_become_attentive", |c| c.p_become_attentive = 2.0),
             ("p_start_inattentive", |c| c.p_start_inattentive = f64::NAN),
+            ("alert_switch_probability", |c| c.alert_switch_probability = 1.5),
+            ("alert_distance", |c| c.alert_distance = 0.0),
+            ("alert_closing_speed", |c| c.alert_closing_speed = -1.0),
             ("hard_brake", |c| c.hard_brake = 0.0),
             ("hdv_accel_limit", |c| c.hdv_accel_limit = 0.0),
             ("obs_vehicles", |c| c.obs_vehicles = 0),

@@ -32,6 +32,36 @@ impl std::fmt::Debug for EpisodeRng {
     }
 }
 
+/// A uniform on `[0, 1)` that is a pure function of `(seed, a, b, c)` (SplitMix64 of their
+/// mix): randomness for events whose occurrence depends on the traffic (an alerted driver's
+/// mode switch), drawn without touching the episode's streams, so every other draw of the
+/// episode stays the same whatever the policy does.
+#[inline]
+pub fn counter_uniform(seed: u64, a: u64, b: u64, c: u64) -> f64 {
+    let mut z =
+        seed ^ a.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ b.wrapping_mul(0xd1b5_4a32_d192_ed03) ^ c.rotate_left(47);
+    for _ in 0..2 {
+        z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^= z >> 31;
+    }
+    (z >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+}
+
+/// Failures before the first success of a Bernoulli(`p`) sequence from one uniform `u` (see
+/// [`EpisodeRng::failures_before_success`]).
+#[inline]
+pub fn geometric_from_uniform(p: f64, u: f64) -> u32 {
+    if p <= 0.0 {
+        return u32::MAX;
+    }
+    if p >= 1.0 {
+        return 0;
+    }
+    ((1.0 - u).ln() / (1.0 - p).ln()).floor() as u32
+}
+
 impl EpisodeRng {
     /// Stream `stream` of episode `seed`.
     pub fn new(seed: u64, stream: u64) -> Self {
@@ -116,10 +146,9 @@ impl EpisodeRng {
         if p >= 1.0 {
             return 0;
         }
-        // ln(1 - U) over ln(1 - p), U on [0, 1): P(K >= k) = (1 - p)^k exactly.
-        let k = (1.0 - self.uniform()).ln() / (1.0 - p).ln();
-        // `as` saturates, so a huge k becomes u32::MAX (never within any run).
-        k.floor() as u32
+        // ln(1 - U) over ln(1 - p), U on [0, 1): P(K >= k) = (1 - p)^k exactly; `as`
+        // saturates, so a huge k becomes u32::MAX (never within any run).
+        geometric_from_uniform(p, self.uniform())
     }
 
     /// The ziggurat step for the layer in bits 0-6 of `bits`, the sign in bit 7 and the uniform
@@ -374,5 +403,37 @@ mod tests {
         for c in counts {
             assert!((9_400..10_600).contains(&c), "{counts:?}");
         }
+    }
+
+    #[test]
+    fn counter_uniforms_are_uniform_and_differ_by_every_input() {
+        // 100,000 draws over a grid of (hdv, step, k): ten bins within 5 standard errors.
+        let mut bins = [0usize; 10];
+        let mut n = 0;
+        for hdv in 0..10u64 {
+            for step in 0..5000u64 {
+                for k in 0..2u64 {
+                    let u = counter_uniform(42, hdv, step, k);
+                    assert!((0.0..1.0).contains(&u));
+                    bins[(u * 10.0) as usize] += 1;
+                    n += 1;
+                }
+            }
+        }
+        let expected = n as f64 / 10.0;
+        let se = (expected * 0.9).sqrt();
+        for b in bins {
+            assert!((b as f64 - expected).abs() < 5.0 * se, "{bins:?}");
+        }
+        let u = counter_uniform(1, 2, 3, 4);
+        for other in [
+            counter_uniform(0, 2, 3, 4),
+            counter_uniform(1, 3, 3, 4),
+            counter_uniform(1, 2, 4, 4),
+            counter_uniform(1, 2, 3, 5),
+        ] {
+            assert_ne!(u, other);
+        }
+        assert_eq!(u, counter_uniform(1, 2, 3, 4), "a pure function");
     }
 }

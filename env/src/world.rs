@@ -10,7 +10,7 @@ use serde::Serialize;
 use crate::config::ScenarioConfig;
 use crate::driver::{hdv_acceleration, DriverConstants, DriverMode, DriverParams, FREE_ROAD};
 use crate::error::ConfigError;
-use crate::rng::{EpisodeRng, DYNAMICS_STREAM, SCENARIO_STREAM};
+use crate::rng::{counter_uniform, geometric_from_uniform, EpisodeRng, DYNAMICS_STREAM, SCENARIO_STREAM};
 
 /// Where the CAV is.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
@@ -677,6 +677,8 @@ impl World {
             usize::MAX
         };
         let n = self.hdv_p.len();
+        let alerting = cfg.alert_switch_probability > 0.0;
+        let step = self.step as u64;
         // Local slices of exactly `n` (disjoint fields): no bounds checks, no reloads through `self`.
         let hdv_p = &mut self.hdv_p[..n];
         let hdv_v = &mut self.hdv_v[..n];
@@ -705,6 +707,13 @@ impl World {
                 switch_mode(cfg, d, rng);
             } else {
                 d.steps_to_switch -= 1;
+            }
+            if alerting && d.mode == DriverMode::Inattentive {
+                let close = dp.is_some_and(|dp| dp.abs() < cfg.alert_distance);
+                let closing = leader_p.is_finite() && v - leader_v > cfg.alert_closing_speed;
+                if close || closing {
+                    alert(cfg, d, (self.seed, i as u64, step));
+                }
             }
             let p_new = p + v * dt + a * dt2;
             let v_new = v + a * dt;
@@ -816,6 +825,21 @@ fn record_crossings(
         *next += 1;
     }
     f64::INFINITY
+}
+
+/// An alerted inattentive driver becomes attentive with probability `alert_switch_probability`
+/// this step; its next sojourn is drawn then. Both draws are counter-based on
+/// `(seed, driver, step)`, so the episode's streams (impulses, other switches) do not depend on
+/// whether, or how often, the traffic alerted anybody.
+#[cold]
+fn alert(cfg: &ScenarioConfig, driver: &mut HdvDriver, (seed, hdv, step): (u64, u64, u64)) {
+    if counter_uniform(seed, hdv, step, 0) < cfg.alert_switch_probability {
+        driver.mode = DriverMode::Attentive;
+        driver.steps_to_switch = geometric_from_uniform(
+            DriverMode::Attentive.switch_probability(cfg),
+            counter_uniform(seed, hdv, step, 1),
+        );
+    }
 }
 
 /// The driver's sojourn in its mode is over: it switches (unless the mode is absorbing, then

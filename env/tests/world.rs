@@ -488,3 +488,55 @@ fn rewards_are_the_documented_terms() {
     let u = last.info.cav_accel / 4.0;
     assert!((last.reward - (-0.1 * 0.1 - 0.05 * u * u * 0.1 - 20.0)).abs() < 1e-12);
 }
+
+/// Observation-dependent modes (eq. (4) with `o(t+1)`): an inattentive driver alerted by the CAV
+/// alongside or a closing gap becomes attentive at `1 - (1 - p_attentive)(1 - p_alert)` per
+/// step; unalerted ones at `p_attentive`; attentive ones still at `p_inattentive`. Each regime's
+/// rate within 5 standard errors, counted from the state at the start of each step.
+#[test]
+fn alerted_drivers_become_attentive_at_the_configured_rate() {
+    let cfg = ScenarioConfig {
+        hdv_count_min: 8,
+        hdv_count_max: 8,
+        alert_switch_probability: 0.2,
+        alert_distance: 40.0,
+        p_start_inattentive: 0.6,
+        ..ScenarioConfig::default()
+    };
+    let mut w = World::new(cfg.clone()).unwrap();
+    // (steps, switches) for attentive, inattentive unalerted, inattentive alerted.
+    let mut counts = [(0u64, 0u64); 3];
+    for seed in 0..200 {
+        w.reset(seed);
+        for _ in 0..400 {
+            let t = w.traffic();
+            let (p, v, cav) = (t.hdv_p.to_vec(), t.hdv_v.to_vec(), t.cav);
+            let before: Vec<DriverMode> = (0..8).map(|n| w.driver_mode(n)).collect();
+            w.step(0.0, false);
+            for (n, &m) in before.iter().enumerate() {
+                let close = cav.lane == CavLane::Ramp && (p[n] - cav.p).abs() < cfg.alert_distance;
+                let closing = n > 0 && v[n] - v[n - 1] > cfg.alert_closing_speed;
+                let k = match m {
+                    DriverMode::Attentive => 0,
+                    DriverMode::Inattentive if close || closing => 2,
+                    DriverMode::Inattentive => 1,
+                };
+                counts[k].0 += 1;
+                counts[k].1 += (w.driver_mode(n) != m) as u64;
+            }
+        }
+    }
+    let alerted = 1.0 - (1.0 - cfg.p_become_attentive) * (1.0 - cfg.alert_switch_probability);
+    for ((steps, switches), p) in counts
+        .into_iter()
+        .zip([cfg.p_become_inattentive, cfg.p_become_attentive, alerted])
+    {
+        assert!(steps > 2000, "too few steps ({steps}) in a regime");
+        let rate = switches as f64 / steps as f64;
+        let se = (p * (1.0 - p) / steps as f64).sqrt();
+        assert!(
+            (rate - p).abs() < 5.0 * se,
+            "switch rate {rate} over {steps} steps, expected {p}"
+        );
+    }
+}
