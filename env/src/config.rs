@@ -9,6 +9,16 @@ use crate::error::{ConfigError, EnvError};
 pub const MAX_HDVS: usize = 32;
 /// Largest number of merge candidates.
 pub const MAX_CANDIDATES: usize = 32;
+/// Smallest time step, s.
+pub const MIN_DT: f64 = 1e-3;
+/// Longest episode, s.
+pub const MAX_TIME_LIMIT: f64 = 600.0;
+/// Most steps in an episode (`time_limit / dt`).
+pub const MAX_STEPS: usize = 100_000;
+/// Ceiling of every speed, m/s (360 km/h).
+pub const MAX_SPEED: f64 = 100.0;
+/// Ceiling of every acceleration, m/s².
+pub const MAX_ACCEL: f64 = 20.0;
 
 /// Every parameter of the merge world. Units are SI (m, s, m/s, m/s²).
 ///
@@ -337,6 +347,68 @@ impl ScenarioConfig {
                 rule: format!("must be in 1..={MAX_HDVS}"),
             });
         }
+        self.validate_ranges()
+    }
+
+    /// Finite values can still be far outside anything physical (`hdv_speed_max = 1e300` gave
+    /// NaN states, `dt = 1e-300` an endless planner loop): every field has a physical ceiling,
+    /// and the limits below keep every position inside the observation box (`1e5` m).
+    fn validate_ranges(&self) -> Result<(), ConfigError> {
+        if self.dt < MIN_DT || self.dt > 1.0 {
+            return Err(rule("dt", &format!("must lie in [{MIN_DT}, 1] s")));
+        }
+        if self.time_limit > MAX_TIME_LIMIT {
+            return Err(rule("time_limit", &format!("must be <= {MAX_TIME_LIMIT} s")));
+        }
+        if self.max_steps() > MAX_STEPS {
+            return Err(rule(
+                "time_limit",
+                &format!("time_limit / dt must be <= {MAX_STEPS} steps"),
+            ));
+        }
+        if self.settle_horizon <= self.delta {
+            return Err(rule(
+                "settle_horizon",
+                "must exceed delta (a merge record settled earlier would count every merge as a violation)",
+            ));
+        }
+        let ceilings: [(&'static str, f64, f64); 24] = [
+            ("first_candidate", self.first_candidate, 5_000.0),
+            ("candidate_spacing", self.candidate_spacing, 1_000.0),
+            ("vehicle_length", self.vehicle_length, 30.0),
+            ("delta", self.delta, 60.0),
+            ("settle_horizon", self.settle_horizon, 600.0),
+            ("cav_u_min", -self.cav_u_min, MAX_ACCEL),
+            ("cav_u_max", self.cav_u_max, MAX_ACCEL),
+            ("cav_v_max", self.cav_v_max, MAX_SPEED),
+            ("hdv_speed_max", self.hdv_speed_max, MAX_SPEED),
+            ("hdv_gap_max", self.hdv_gap_max, 60.0),
+            ("arrival_jitter", self.arrival_jitter, 60.0),
+            ("idm_desired_speed_max", self.idm_desired_speed_max, MAX_SPEED),
+            ("idm_time_headway_max", self.idm_time_headway_max, 10.0),
+            ("idm_max_accel_max", self.idm_max_accel_max, MAX_ACCEL),
+            ("idm_comfort_decel", self.idm_comfort_decel, MAX_ACCEL),
+            ("idm_jam_distance", self.idm_jam_distance, 30.0),
+            ("idm_exponent", self.idm_exponent, 10.0),
+            ("altruism_max", self.altruism_max, MAX_ACCEL),
+            ("altruism_sensitivity", self.altruism_sensitivity, 10.0),
+            ("impulse_std", self.impulse_std, MAX_ACCEL),
+            ("inattentive_impulse_scale", self.inattentive_impulse_scale, 10.0),
+            ("hard_brake", self.hard_brake, MAX_ACCEL),
+            ("hdv_accel_limit", self.hdv_accel_limit, MAX_ACCEL),
+            ("alert_distance", self.alert_distance, 1_000.0),
+        ];
+        for (field, value, ceiling) in ceilings {
+            if value > ceiling {
+                return Err(rule(field, &format!("must be at most {ceiling} in magnitude (got {value})")));
+            }
+        }
+        if self.merge_section_end() > 10_000.0 {
+            return Err(rule(
+                "candidate_spacing",
+                "the merging section must end within 10 km (first_candidate + (L-1) candidate_spacing)",
+            ));
+        }
         Ok(())
     }
 
@@ -475,6 +547,17 @@ mod tests {
             ("hdv_accel_limit", |c| c.hdv_accel_limit = 0.0),
             ("obs_vehicles", |c| c.obs_vehicles = 0),
             ("settle_horizon", |c| c.settle_horizon = 0.0),
+            ("dt", |c| c.dt = 1e-300),
+            ("time_limit", |c| c.time_limit = 1e6),
+            ("settle_horizon", |c| c.settle_horizon = 0.5),
+            ("hdv_speed_max", |c| c.hdv_speed_max = 1e300),
+            ("first_candidate", |c| c.first_candidate = 1e300),
+            ("first_candidate", |c| c.first_candidate = 2e5),
+            ("cav_u_min", |c| c.cav_u_min = -1e9),
+            ("candidate_spacing", |c| {
+                c.first_candidate = 5_000.0;
+                c.candidate_spacing = 999.0;
+            }),
         ];
         for (field, breaker) in cases {
             let mut cfg = ScenarioConfig::default();

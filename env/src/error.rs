@@ -71,4 +71,12 @@ pub enum EnvError {
         /// The presets there are.
         known: String,
     },
+    /// A frame size outside `1..=MAX_RENDER_SIDE` per side.
+    #[error("render size {width} x {height} is outside 1..={max} pixels per side", max = crate::render::MAX_RENDER_SIDE)]
+    RenderSize {
+        /// Width asked for.
+        width: usize,
+        /// Height asked for.
+        height: usize,
+    },
 }

@@ -19,7 +19,7 @@ pub mod rng;
 pub mod vector;
 pub mod world;
 
-pub use config::{ScenarioConfig, MAX_CANDIDATES, MAX_HDVS};
+pub use config::{ScenarioConfig, MAX_ACCEL, MAX_CANDIDATES, MAX_HDVS, MAX_SPEED, MAX_STEPS, MAX_TIME_LIMIT, MIN_DT};
 pub use driver::{DriverMode, DriverParams};
 pub use env::{
     bench_scenario, command_action, decode_action, encode_accel, BoxSpace, Info, MergeEnv, StepOutcome, ACTION_DIM,
@@ -29,7 +29,7 @@ pub use error::{ActionError, ConfigError, EnvError};
 pub use io::{fnv1a_hex, write_atomic};
 pub use presets::{preset, preset_names, Preset, ScenarioStamp, PRESETS};
 pub use record::{PlanEvent, RecordRow, Recording};
-pub use render::render_rgb;
+pub use render::{render_rgb, MAX_RENDER_SIDE};
 pub use rng::EpisodeRng;
 pub use vector::{VecEnvError, VecMergeEnv};
 pub use world::{

@@ -1,5 +1,6 @@
 //! A headless top-down picture of the world (no display, no fonts): RGB bytes, row-major.
 
+use crate::error::EnvError;
 use crate::world::{CavLane, World};
 
 const ROAD: [u8; 3] = [60, 60, 60];
@@ -11,7 +12,20 @@ const CANDIDATE: [u8; 3] = [250, 140, 40];
 
 /// Draws the highway lane (top), the ramp (bottom), the merge candidates and every vehicle,
 /// over a window of the road that follows the CAV, into `width x height x 3` bytes.
-pub fn render_rgb(world: &World, width: usize, height: usize) -> Vec<u8> {
+///
+/// Each side must lie in `1..=MAX_RENDER_SIDE` (a size from an input never allocates
+/// gigabytes).
+pub fn render_rgb(world: &World, width: usize, height: usize) -> Result<Vec<u8>, EnvError> {
+    if !(1..=MAX_RENDER_SIDE).contains(&width) || !(1..=MAX_RENDER_SIDE).contains(&height) {
+        return Err(EnvError::RenderSize { width, height });
+    }
+    Ok(render_checked(world, width, height))
+}
+
+/// Largest width or height of a rendered frame, pixels.
+pub const MAX_RENDER_SIDE: usize = 4096;
+
+fn render_checked(world: &World, width: usize, height: usize) -> Vec<u8> {
     let mut img = vec![0u8; width * height * 3];
     let cfg = world.config();
     let cav = world.cav();

@@ -311,12 +311,14 @@ pub fn masked_mse(data: &Dataset, predictions: &[Vec<f32>]) -> f64 {
 
 /// Identifies the model file format.
 pub const MODEL_FORMAT: &str = "confmerge-lstm";
-/// Version of the model file format; bumped on any incompatible change.
-pub const MODEL_FORMAT_VERSION: u32 = 1;
+/// Version of the model file format; bumped on any incompatible change (2: the checksum covers
+/// the whole content, not the parameters alone).
+pub const MODEL_FORMAT_VERSION: u32 = 2;
 
 /// The model file: UTF-8 JSON with these fields. `checksum` is the FNV-1a 64-bit hash (hex) of
-/// the little-endian bytes of `params`, so that a corrupted number is caught even when the
-/// JSON still parses.
+/// everything else in it (the parameters' little-endian bytes, the normalisation's, the layout
+/// and the scenario), so that a corrupted number is caught even when the JSON still parses: one
+/// changed digit of `target_scale` used to pass and give 45% violations.
 #[derive(Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct ModelFile {
@@ -335,8 +337,26 @@ struct ModelFile {
 
 const ARCHITECTURE: &str = "Linear(8,10)+ReLU,Linear(10,6)+ReLU,LSTMCell(6,6),L x [Linear(6,8)+ReLU,Linear(8,1)+ReLU]";
 
-fn fnv1a(params: &[f32]) -> String {
-    confmerge_env::fnv1a_hex(params.iter().flat_map(|p| p.to_le_bytes()))
+/// The checksum of a model file's content (every field but the checksum itself).
+fn content_checksum(
+    num_candidates: usize,
+    norm: &Normalisation,
+    params: &[f32],
+    scenario: Option<&confmerge_env::ScenarioStamp>,
+) -> String {
+    let floats = norm
+        .input_mean
+        .iter()
+        .chain(&norm.input_std)
+        .chain(std::iter::once(&norm.target_scale))
+        .chain(params);
+    let scenario = scenario.map_or(String::new(), |s| format!("{}:{}", s.name, s.fingerprint));
+    let bytes = (num_candidates as u64)
+        .to_le_bytes()
+        .into_iter()
+        .chain(floats.flat_map(|p| p.to_le_bytes()))
+        .chain(scenario.into_bytes());
+    confmerge_env::fnv1a_hex(bytes)
 }
 
 impl LstmPredictor {
@@ -349,7 +369,7 @@ impl LstmPredictor {
             architecture: ARCHITECTURE.into(),
             normalisation: self.norm.clone(),
             num_params: self.params.len(),
-            checksum: fnv1a(&self.params),
+            checksum: content_checksum(self.layout.num_candidates, &self.norm, &self.params, self.scenario.as_ref()),
             params: self.params.clone(),
             scenario: self.scenario.clone(),
         };
@@ -385,8 +405,8 @@ impl LstmPredictor {
                 file.params.len()
             )));
         }
-        if fnv1a(&file.params) != file.checksum {
-            return Err(bad("checksum mismatch: the parameters are corrupted".into()));
+        if content_checksum(file.num_candidates, &file.normalisation, &file.params, file.scenario.as_ref()) != file.checksum {
+            return Err(bad("checksum mismatch: the file is corrupted".into()));
         }
         let n = &file.normalisation;
         let finite = file
@@ -395,7 +415,8 @@ impl LstmPredictor {
             .chain(&n.input_mean)
             .chain(&n.input_std)
             .all(|v| v.is_finite());
-        if !finite || n.input_std.iter().any(|&s| s <= 0.0) || n.target_scale.is_nan() || n.target_scale <= 0.0 {
+        // Out-of-range numbers parse as infinities (`1e39` for an f32): finite, or an error.
+        if !finite || n.input_std.iter().any(|&s| s <= 0.0) || !n.target_scale.is_finite() || n.target_scale <= 0.0 {
             return Err(bad("non-finite parameters or invalid normalisation".into()));
         }
         Ok(Self {

@@ -131,6 +131,23 @@ fn save_load_roundtrip_and_corruption_errors() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("checksum"), "{err}");
+    // The checksum covers the normalisation too: one changed digit of target_scale is caught,
+    // and an out-of-range number (parsed as an f32 infinity) is refused even with a matching
+    // checksum.
+    let text = model.to_json();
+    let at = text.find("\"target_scale\":").unwrap() + "\"target_scale\":".len();
+    let mut bytes = text.clone().into_bytes();
+    bytes[at] = if bytes[at] == b'9' { b'8' } else { b'9' };
+    let err = LstmPredictor::from_json(std::str::from_utf8(&bytes).unwrap(), "n")
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("checksum"), "{err}");
+    let mut huge = model.clone();
+    huge.norm.target_scale = f32::INFINITY;
+    assert!(LstmPredictor::from_json(&huge.to_json(), "h").is_err(), "an infinite scale is refused");
+    let end = text[at..].find([',', '}']).unwrap() + at;
+    let spliced = format!("{}1e39{}", &text[..at], &text[end..]);
+    assert!(LstmPredictor::from_json(&spliced, "s").is_err(), "1e39 is refused");
     let err = LstmPredictor::load(&dir.join("missing.json")).unwrap_err();
     assert!(matches!(err, PredictError::Io { .. }));
     std::fs::remove_dir_all(&dir).unwrap();

@@ -117,7 +117,7 @@ impl Env {
     }
 
     fn render<'py>(&self, py: Python<'py>, width: usize, height: usize) -> PyResult<Bound<'py, PyArray3<u8>>> {
-        let img = render_rgb(self.inner.world(), width, height);
+        let img = render_rgb(self.inner.world(), width, height).map_err(value_error)?;
         PyArray1::from_vec(py, img).reshape([height, width, 3])
     }
 }

@@ -3,29 +3,32 @@
 
 use super::{check_eps, BoundError};
 
-/// `eps` as the exact decimal fraction `num / 10^digits` a user wrote (the shortest decimal that
-/// round-trips to the same `f64`), so that `0.1` means one tenth, not `0.1000000000000000055…`.
-fn decimal_fraction(eps: f64) -> (u128, u128) {
+/// `floor(n * eps)` in exact decimal arithmetic on the decimal `eps` a user wrote (the shortest
+/// decimal that round-trips to the same `f64`, so that `0.1` means one tenth, not
+/// `0.1000000000000000055…`). `eps` is in `(0, 1)`.
+fn floor_times(n: u128, eps: f64) -> u128 {
+    // Display of an f64 never uses an exponent: "0.000…0ddd".
     let text = format!("{eps}");
-    let (int_part, frac_part) = text.split_once('.').unwrap_or((&text, ""));
-    debug_assert_eq!(int_part, "0");
-    let digits = frac_part.len() as u32;
-    let num: u128 = if frac_part.is_empty() {
-        0
-    } else {
-        frac_part.parse().expect("digits")
-    };
-    (num, 10u128.pow(digits))
+    let frac = text.split_once('.').map_or("", |(_, f)| f);
+    let zeros = frac.bytes().take_while(|&b| b == b'0').count();
+    // eps < 10^-zeros; n <= 2^64 < 10^20, so n * eps < 1 when zeros >= 20.
+    if zeros >= 20 {
+        return 0;
+    }
+    // At most 17 significant digits after at most 19 zeros: 10^36 and n * digits fit in u128.
+    let digits = frac.len() as u32;
+    let num: u128 = frac.parse().expect("decimal digits");
+    n * num / 10u128.pow(digits)
 }
 
-/// The conformal rank `q = ceil((K + 1)(1 - eps))`, computed in exact integer arithmetic.
-/// `None` when `q > K` (the bound is `+inf`; it is never clamped to the largest score).
+/// The conformal rank `q = ceil((K + 1)(1 - eps)) = (K + 1) - floor((K + 1) eps)`, computed in
+/// exact integer arithmetic for any `eps` in `(0, 1)`, however many digits it has. `None` when
+/// `q > K` (the bound is `+inf`; it is never clamped to the largest score).
 pub fn conformal_rank(k: usize, eps: f64) -> Result<Option<usize>, BoundError> {
     let eps = check_eps(eps)?;
-    let (num, den) = decimal_fraction(eps);
-    let total = (k as u128 + 1) * (den - num);
-    let q = total.div_ceil(den) as usize;
-    Ok((q <= k).then_some(q))
+    let n = k as u128 + 1;
+    let q = n - floor_times(n, eps);
+    Ok((q <= k as u128).then_some(q as usize))
 }
 
 /// The split-conformal bound from nonconformity scores: the `q`-th smallest, or `+inf`.
@@ -70,6 +73,22 @@ mod tests {
             assert_eq!(conformal_rank(k, eps).unwrap(), Some(q), "K {k} eps {eps}");
         }
         assert_eq!(conformal_rank(500, 0.1).unwrap(), Some(451));
+    }
+
+    #[test]
+    fn eps_with_many_digits_keeps_the_exact_rank() {
+        // (K+1) eps < 1: q = K + 1 > K, the bound is +inf (it used to overflow the decimal).
+        for eps in [1e-40, 5e-324, 1e-20, 1.0e-17] {
+            assert_eq!(conformal_rank(1000, eps).unwrap(), None, "eps {eps}");
+            assert_eq!(conformal_bound(&[1.0, 2.0, 3.0], eps).unwrap(), f64::INFINITY);
+        }
+        // (K+1) eps = 1 exactly: q = K.
+        assert_eq!(conformal_rank(999_999, 1e-6).unwrap(), Some(999_999));
+        assert_eq!(conformal_rank(999_998, 1e-6).unwrap(), None);
+        // Seventeen significant digits.
+        assert_eq!(conformal_rank(99, 0.12345678901234567).unwrap(), Some(88));
+        // The largest K.
+        assert_eq!(conformal_rank(usize::MAX - 1, 0.5).unwrap(), Some(usize::MAX / 2 + 1));
     }
 
     #[test]

@@ -1,5 +1,18 @@
 //! The Gaussian bound's quantile: `z_{1-eps/2}` of the standard normal.
 
+/// The standard normal quantile exceeded with probability `tail`: `z` with `P(Z > z) = tail`,
+/// accurate for tails far below `f64::EPSILON` (where `normal_quantile(1 - tail)` cannot be
+/// asked: `1 - tail` rounds to 1); `+inf` for `tail = 0`.
+pub fn normal_upper_quantile(tail: f64) -> f64 {
+    if tail <= 0.0 {
+        f64::INFINITY
+    } else if tail < 0.5 {
+        -normal_quantile(tail)
+    } else {
+        normal_quantile(1.0 - tail)
+    }
+}
+
 /// Standard normal quantile (Acklam's rational approximation; relative error below 1.2e-9).
 pub fn normal_quantile(p: f64) -> f64 {
     assert!(p > 0.0 && p < 1.0, "normal_quantile needs p in (0, 1)");
@@ -51,6 +64,16 @@ pub fn normal_quantile(p: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn upper_quantile_for_tiny_tails() {
+        assert!((normal_upper_quantile(0.025) - 1.959963984540054).abs() < 1e-8);
+        // P(Z > z) = erfc(z / sqrt 2) / 2 solved by bisection: 8.5739441 and 37.0657879.
+        assert!((normal_upper_quantile(5e-18) - 8.573_944_1).abs() < 1e-4, "{}", normal_upper_quantile(5e-18));
+        assert!((normal_upper_quantile(5e-301) - 37.065_788).abs() < 1e-3, "{}", normal_upper_quantile(5e-301));
+        assert_eq!(normal_upper_quantile(0.0), f64::INFINITY);
+        assert!(normal_upper_quantile(5e-324).is_finite(), "the smallest tail still has a quantile");
+    }
 
     #[test]
     fn normal_quantile_known_values() {

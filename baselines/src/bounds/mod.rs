@@ -10,7 +10,7 @@ pub mod gaussian;
 pub mod table;
 
 pub use conformal::{conformal_bound, conformal_rank};
-pub use gaussian::normal_quantile;
+pub use gaussian::{normal_quantile, normal_upper_quantile};
 pub use table::{cell_scores, BoundTable, CalibrationTable};
 
 /// Why a bound cannot be built.

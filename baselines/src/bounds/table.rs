@@ -5,7 +5,7 @@ use serde::Serialize;
 use confmerge_predict::Dataset;
 
 use super::conformal::conformal_rank;
-use super::gaussian::normal_quantile;
+use super::gaussian::normal_upper_quantile;
 use super::{check_eps, BoundError, BoundKind, UncertaintyBound};
 use crate::evaluation::nonconformity_scores;
 
@@ -181,7 +181,7 @@ impl BoundTable {
             }
             BoundKind::Gaussian { eps } => {
                 check_eps(eps)?;
-                let z = normal_quantile(1.0 - eps / 2.0);
+                let z = normal_upper_quantile(eps / 2.0);
                 table
                     .scores
                     .iter()
