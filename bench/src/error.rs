@@ -70,4 +70,23 @@ pub enum HarnessError {
         /// The scenario of this run.
         running: confmerge_env::ScenarioStamp,
     },
+    /// The same policy or eps given twice.
+    #[error("{0} is given twice")]
+    Duplicate(String),
+    /// More seeds than a sweep cell may have.
+    #[error("{seeds} seeds per cell exceed the limit of {limit}")]
+    TooManySeeds {
+        /// Seeds asked for.
+        seeds: usize,
+        /// The limit.
+        limit: usize,
+    },
+    /// More worker threads than the harness starts.
+    #[error("RAYON_NUM_THREADS = {threads} exceeds the limit of {limit} threads")]
+    TooManyThreads {
+        /// Threads asked for.
+        threads: usize,
+        /// The limit.
+        limit: usize,
+    },
 }

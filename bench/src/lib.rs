@@ -38,7 +38,10 @@ pub use summary::{
     cell_groups, paired, paired_rows, realised_headway, summarise, summary_markdown, summary_rows, PairedRow,
     SummaryContext, SummaryRow, PAIRED_REFERENCES,
 };
-pub use sweep::{cell_path, cells, run_cell, sweep, sweep_episodes, sweep_reporting, Cell, SWEEP_SEED_BASE};
+pub use sweep::{
+    cell_path, cells, check_sweep, check_threads, run_cell, sweep, sweep_episodes, sweep_reporting, Cell, MAX_SEEDS,
+    MAX_THREADS, SWEEP_SEED_BASE,
+};
 pub use tables::{
     coverage_bins, open_loop_markdown, write_sweep_tables, CoverageBinRow, CoverageRow, CoverageStepRow, ResampledRow,
     StageTimes, RESPLITS,

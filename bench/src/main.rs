@@ -128,6 +128,7 @@ fn load_tools(scenario: ScenarioConfig, dir: &std::path::Path, shift: bool) -> R
 }
 
 fn run(cli: Cli) -> Result<(), String> {
+    check_threads().map_err(|e| e.to_string())?;
     let base = match &cli.scenario {
         Some(name) => (confmerge_env::preset(name).map_err(|e| e.to_string())?.build)(),
         None => ScenarioConfig::default(),

@@ -90,6 +90,7 @@ pub fn sweep_with_bar(
     seeds: usize,
     out: &std::path::Path,
 ) -> Result<(Vec<EpisodeRow>, Vec<TimingRow>), HarnessError> {
+    crate::sweep::check_sweep(policies, eps, seeds)?;
     let total = crate::sweep::cells(policies, eps).len() * seeds;
     let bar = indicatif::ProgressBar::new(total as u64);
     bar.set_style(

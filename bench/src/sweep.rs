@@ -53,6 +53,53 @@ pub fn run_cell(tools: &Toolbox, cell: &Cell, seeds: &[u64]) -> Result<Vec<(Epis
         .collect()
 }
 
+/// Most worker threads the harness starts (`RAYON_NUM_THREADS`).
+pub const MAX_THREADS: usize = 1024;
+
+/// Checks `RAYON_NUM_THREADS` before rayon's pool starts: 20,000 threads used to exhaust the
+/// stacks and hang. An unparsable value is left to rayon (which ignores it).
+pub fn check_threads() -> Result<(), HarnessError> {
+    if let Some(threads) = std::env::var("RAYON_NUM_THREADS")
+        .ok()
+        .and_then(|v| v.trim().parse::<usize>().ok())
+    {
+        if threads > MAX_THREADS {
+            return Err(HarnessError::TooManyThreads {
+                threads,
+                limit: MAX_THREADS,
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Most seeds per sweep cell (a count from an input never allocates terabytes).
+pub const MAX_SEEDS: usize = 10_000_000;
+
+/// Checks a sweep's inputs before anything runs: known policy names, valid eps, no duplicate
+/// (a repeated cell would count its episodes twice), and at most [`MAX_SEEDS`] seeds.
+pub fn check_sweep(policies: &[String], eps: &[f64], seeds: usize) -> Result<(), HarnessError> {
+    for (i, p) in policies.iter().enumerate() {
+        policy_spec(p)?;
+        if policies[..i].contains(p) {
+            return Err(HarnessError::Duplicate(format!("policy `{p}`")));
+        }
+    }
+    for (i, &e) in eps.iter().enumerate() {
+        check_eps(e)?;
+        if eps[..i].contains(&e) {
+            return Err(HarnessError::Duplicate(format!("eps {e}")));
+        }
+    }
+    if seeds > MAX_SEEDS {
+        return Err(HarnessError::TooManySeeds {
+            seeds,
+            limit: MAX_SEEDS,
+        });
+    }
+    Ok(())
+}
+
 /// Runs every cell of `policies x eps` on `seeds` (no cache), checking every name and eps
 /// before running anything: the sweep behind `confmerge.sweep` in Python.
 pub fn sweep_episodes(
@@ -61,6 +108,7 @@ pub fn sweep_episodes(
     eps: &[f64],
     seeds: &[u64],
 ) -> Result<Vec<EpisodeRow>, HarnessError> {
+    check_sweep(policies, eps, seeds.len())?;
     let all = cells(policies, eps);
     for cell in &all {
         tools.policy_with(&cell.policy, (!cell.eps.is_nan()).then_some(cell.eps), &[])?;
@@ -106,12 +154,7 @@ pub fn sweep_reporting(
     out: &Path,
     progress: &mut dyn FnMut(&Cell, usize),
 ) -> Result<(Vec<EpisodeRow>, Vec<TimingRow>), HarnessError> {
-    for p in policies {
-        policy_spec(p)?;
-    }
-    for &e in eps {
-        check_eps(e)?;
-    }
+    check_sweep(policies, eps, seeds)?;
     let fingerprint = tools.fingerprint();
     create_dir(&out.join("cells").join(&fingerprint))?;
     let seed_list: Vec<u64> = (0..seeds as u64).map(|s| SWEEP_SEED_BASE + s).collect();

@@ -16,7 +16,14 @@ fn model_dir() -> std::path::PathBuf {
     static MADE: std::sync::Once = std::sync::Once::new();
     let dir = std::env::temp_dir().join(format!("confmerge-cli-{}", std::process::id()));
     MADE.call_once(|| {
-        let (ok, err) = confmerge(&["reproduce", "--quick", "--out", dir.to_str().unwrap()]);
+        let (ok, err) = confmerge(&[
+            "reproduce",
+            "--quick",
+            "--scenario",
+            "paper",
+            "--out",
+            dir.to_str().unwrap(),
+        ]);
         assert!(ok, "{err}");
     });
     dir
@@ -95,6 +102,45 @@ fn bad_input_is_a_clear_error_with_nonzero_exit() {
 
     let (ok, err) = confmerge(&["--config", "/nonexistent.toml", "sweep", "--model-dir", d, "--out", o]);
     assert!(!ok && err.contains("nonexistent.toml"), "{err}");
+
+    // Inputs that used to count a cell twice, abort on an allocation or hang.
+    let (ok, err) = confmerge(&[
+        "sweep",
+        "--eps",
+        "0.1,0.1",
+        "--seeds",
+        "2",
+        "--model-dir",
+        d,
+        "--out",
+        o,
+    ]);
+    assert!(!ok && err.contains("eps 0.1 is given twice"), "{err}");
+    for seeds in ["99999999999999", "18446744073709551615"] {
+        let (ok, err) = confmerge(&["sweep", "--seeds", seeds, "--model-dir", d, "--out", o]);
+        assert!(!ok && err.contains("exceed the limit of 10000000"), "{seeds}: {err}");
+    }
+    let out = Command::new(env!("CARGO_BIN_EXE_confmerge"))
+        .args(["sweep", "--seeds", "2", "--model-dir", d, "--out", o])
+        .env("RAYON_NUM_THREADS", "20000")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("limit of 1024 threads"), "{err}");
+    let (ok, err) = confmerge(&["sweep", "--scenario", "rush", "--model-dir", d, "--out", o]);
+    assert!(!ok && err.contains("unknown scenario `rush`"), "{err}");
+    let (ok, err) = confmerge(&[
+        "sweep",
+        "--scenario",
+        "peak",
+        "--seeds",
+        "2",
+        "--model-dir",
+        d,
+        "--out",
+        o,
+    ]);
+    assert!(!ok && err.contains("pass --shift"), "{err}");
     no_temporary_files(&dir);
 }
 

@@ -382,7 +382,7 @@ impl ScenarioConfig {
             ("cav_u_max", self.cav_u_max, MAX_ACCEL),
             ("cav_v_max", self.cav_v_max, MAX_SPEED),
             ("hdv_speed_max", self.hdv_speed_max, MAX_SPEED),
-            ("hdv_gap_max", self.hdv_gap_max, 60.0),
+            ("hdv_gap_max", self.hdv_gap_max, 10.0),
             ("arrival_jitter", self.arrival_jitter, 60.0),
             ("idm_desired_speed_max", self.idm_desired_speed_max, MAX_SPEED),
             ("idm_time_headway_max", self.idm_time_headway_max, 10.0),
@@ -400,7 +400,10 @@ impl ScenarioConfig {
         ];
         for (field, value, ceiling) in ceilings {
             if value > ceiling {
-                return Err(rule(field, &format!("must be at most {ceiling} in magnitude (got {value})")));
+                return Err(rule(
+                    field,
+                    &format!("must be at most {ceiling} in magnitude (got {value})"),
+                ));
             }
         }
         if self.merge_section_end() > 10_000.0 {

@@ -369,7 +369,12 @@ impl LstmPredictor {
             architecture: ARCHITECTURE.into(),
             normalisation: self.norm.clone(),
             num_params: self.params.len(),
-            checksum: content_checksum(self.layout.num_candidates, &self.norm, &self.params, self.scenario.as_ref()),
+            checksum: content_checksum(
+                self.layout.num_candidates,
+                &self.norm,
+                &self.params,
+                self.scenario.as_ref(),
+            ),
             params: self.params.clone(),
             scenario: self.scenario.clone(),
         };
@@ -405,7 +410,13 @@ impl LstmPredictor {
                 file.params.len()
             )));
         }
-        if content_checksum(file.num_candidates, &file.normalisation, &file.params, file.scenario.as_ref()) != file.checksum {
+        if content_checksum(
+            file.num_candidates,
+            &file.normalisation,
+            &file.params,
+            file.scenario.as_ref(),
+        ) != file.checksum
+        {
             return Err(bad("checksum mismatch: the file is corrupted".into()));
         }
         let n = &file.normalisation;

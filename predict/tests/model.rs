@@ -144,7 +144,10 @@ fn save_load_roundtrip_and_corruption_errors() {
     assert!(err.contains("checksum"), "{err}");
     let mut huge = model.clone();
     huge.norm.target_scale = f32::INFINITY;
-    assert!(LstmPredictor::from_json(&huge.to_json(), "h").is_err(), "an infinite scale is refused");
+    assert!(
+        LstmPredictor::from_json(&huge.to_json(), "h").is_err(),
+        "an infinite scale is refused"
+    );
     let end = text[at..].find([',', '}']).unwrap() + at;
     let spliced = format!("{}1e39{}", &text[..at], &text[end..]);
     assert!(LstmPredictor::from_json(&spliced, "s").is_err(), "1e39 is refused");

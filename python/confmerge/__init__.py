@@ -15,7 +15,6 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from . import _confmerge
-from ._confmerge import conformal_bound
 
 __all__ = [
     "Policy",
@@ -41,6 +40,13 @@ def policies() -> list[dict[str, Any]]:
         {"name": name, "description": text, "uses_eps": uses_eps, "params": {p: (d, t) for p, d, t in params}}
         for name, text, uses_eps, params in _confmerge.policies()
     ]
+
+
+def conformal_bound(scores: Any, eps: float) -> float:
+    """The split-conformal bound of ``scores`` (any sequence of numbers) at miscoverage ``eps``:
+    the ``ceil((K+1)(1-eps))``-th smallest, ``inf`` when that rank exceeds ``K``. NaN scores
+    and ``eps`` outside ``(0, 1)`` raise ``ValueError``."""
+    return _confmerge.conformal_bound(np.ascontiguousarray(scores, dtype=np.float64), float(eps))
 
 
 def default_config(scenario: str | None = None) -> dict[str, Any]:
@@ -252,14 +258,14 @@ gymnasium.register(
     id="confmerge/RampMerge-v0",
     entry_point="confmerge:RampMergeEnv",
     vector_entry_point="confmerge:RampMergeVecEnv",
-    max_episode_steps=600,
 )
+# No max_episode_steps: the env truncates itself at its scenario's `time_limit`, so
+# `make(..., time_limit=100)` runs 100 s (a TimeLimit wrapper of 600 steps cut it at 60 s).
 # One id per named scenario: confmerge/RampMerge-Paper-v0 (the same as RampMerge-v0), -Peak-, ...
 for _name, _gym, _text, _sources in _confmerge.scenarios():
     gymnasium.register(
         id=f"confmerge/RampMerge-{_gym}-v0",
         entry_point="confmerge:RampMergeEnv",
         vector_entry_point="confmerge:RampMergeVecEnv",
-        max_episode_steps=600,
         kwargs={"scenario": _name},
     )

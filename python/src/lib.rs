@@ -243,6 +243,7 @@ impl Tools {
     #[new]
     #[pyo3(signature = (model_dir, config_json, shift=false))]
     fn new(model_dir: &str, config_json: &str, shift: bool) -> PyResult<Self> {
+        confmerge_bench::check_threads().map_err(harness_error)?;
         let cfg = config_from_json(config_json)?;
         Ok(Self {
             inner: Toolbox::load_for(cfg, std::path::Path::new(model_dir), shift).map_err(harness_error)?,

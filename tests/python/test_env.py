@@ -140,9 +140,32 @@ def test_conformal_bound_function():
     assert confmerge.conformal_bound(scores[:8], 0.1) == float("inf")
     with pytest.raises(ValueError):
         confmerge.conformal_bound(scores, 1.5)
+    # Lists work, and eps with many digits keeps the exact rank (it used to return 2.0).
+    assert confmerge.conformal_bound([1.0, 2.0, 3.0], 1e-40) == float("inf")
+    assert confmerge.conformal_bound([1, 2, 3, 4, 5, 6, 7, 8, 9], 0.1) == 9.0
+    with pytest.raises(ValueError, match="NaN"):
+        confmerge.conformal_bound([1.0, float("nan")], 0.1)
+
+
+def test_render_size_is_limited():
+    env = confmerge.RampMergeEnv(render_mode="rgb_array")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="render size"):
+        env.unwrapped._env.render(100000, 100000)
+    assert env.render().shape == (200, 600, 3)
 
 
 def test_make_with_module_prefix_and_time_limit():
     env = gymnasium.make("confmerge:confmerge/RampMerge-v0")
-    assert env.spec.max_episode_steps == 600 == int(confmerge.default_config()["time_limit"] / confmerge.default_config()["dt"])
     assert isinstance(env.unwrapped, confmerge.RampMergeEnv)
+    # The env truncates itself at the scenario's time limit, whatever it is.
+    long = gymnasium.make("confmerge/RampMerge-v0", time_limit=100.0)
+    long.reset(seed=1)
+    steps = 0
+    while True:
+        steps += 1
+        # Slow down and never merge: the episode runs until the time limit or a failed merge.
+        _, _, term, trunc, info = long.step(np.array([-0.7, -1.0]))
+        if term or trunc:
+            break
+    assert trunc and steps == 1000 or (term and info["failed_merge"]), (steps, info)

@@ -69,10 +69,21 @@ mod tests {
     fn upper_quantile_for_tiny_tails() {
         assert!((normal_upper_quantile(0.025) - 1.959963984540054).abs() < 1e-8);
         // P(Z > z) = erfc(z / sqrt 2) / 2 solved by bisection: 8.5739441 and 37.0657879.
-        assert!((normal_upper_quantile(5e-18) - 8.573_944_1).abs() < 1e-4, "{}", normal_upper_quantile(5e-18));
-        assert!((normal_upper_quantile(5e-301) - 37.065_788).abs() < 1e-3, "{}", normal_upper_quantile(5e-301));
+        assert!(
+            (normal_upper_quantile(5e-18) - 8.573_944_1).abs() < 1e-4,
+            "{}",
+            normal_upper_quantile(5e-18)
+        );
+        assert!(
+            (normal_upper_quantile(5e-301) - 37.065_788).abs() < 1e-3,
+            "{}",
+            normal_upper_quantile(5e-301)
+        );
         assert_eq!(normal_upper_quantile(0.0), f64::INFINITY);
-        assert!(normal_upper_quantile(5e-324).is_finite(), "the smallest tail still has a quantile");
+        assert!(
+            normal_upper_quantile(5e-324).is_finite(),
+            "the smallest tail still has a quantile"
+        );
     }
 
     #[test]
