@@ -154,10 +154,7 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
     )?;
     calibration.scenario = Some(ScenarioStamp::of(scenario));
     calibration.model = Some(model.fingerprint());
-    write_file(
-        &out.join("calibration.json"),
-        serde_json::to_string(&calibration).expect("serialises").as_bytes(),
-    )?;
+    write_file(&out.join("calibration.json"), calibration.to_json().as_bytes())?;
     crate::plots::calibration_counts(
         &calibration.counts,
         calibration.steps,

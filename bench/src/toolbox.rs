@@ -47,11 +47,12 @@ impl Toolbox {
             path: path.display().to_string(),
             source,
         })?;
-        let calibration: CalibrationTable =
-            serde_json::from_str(&text).map_err(|source| HarnessError::CalibrationParse {
+        let calibration = CalibrationTable::from_json(&text)
+            .map_err(|source| HarnessError::CalibrationParse {
                 path: path.display().to_string(),
                 source,
-            })?;
+            })?
+            .map_err(bad)?;
         if calibration.scores.len() != calibration.steps * calibration.num_candidates
             || calibration.counts.len() != calibration.scores.len()
             || calibration.pooled_from.len() != calibration.scores.len()

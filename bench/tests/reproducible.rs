@@ -103,6 +103,31 @@ fn an_interrupted_sweep_resumes_from_finished_cells_of_the_same_inputs_only() {
         .shift
         .as_deref()
         .is_some_and(|s| s.contains("deployed in scenario peak")));
+    // Every changed digit of the calibration is caught (13 of 25 random flips used to pass).
+    let text = std::fs::read_to_string(out.join("calibration.json")).unwrap();
+    let digits: Vec<usize> = text
+        .bytes()
+        .enumerate()
+        .filter(|(_, b)| b.is_ascii_digit())
+        .map(|(i, _)| i)
+        .collect();
+    let flipped = out.join("flipped");
+    std::fs::create_dir_all(&flipped).unwrap();
+    std::fs::copy(out.join("model.json"), flipped.join("model.json")).unwrap();
+    let mut state = 12345u64;
+    for _ in 0..25 {
+        state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        let at = digits[(state >> 33) as usize % digits.len()];
+        let mut bytes = text.clone().into_bytes();
+        bytes[at] = if bytes[at] == b'9' { b'0' } else { bytes[at] + 1 };
+        std::fs::write(flipped.join("calibration.json"), &bytes).unwrap();
+        assert!(
+            Toolbox::load(ScenarioConfig::default(), &flipped).is_err(),
+            "a changed digit at byte {at} was accepted"
+        );
+    }
     // A calibration of another model is refused even in a shift study.
     let other = out.join("other-model");
     std::fs::create_dir_all(&other).unwrap();
@@ -117,6 +142,25 @@ fn an_interrupted_sweep_resumes_from_finished_cells_of_the_same_inputs_only() {
     let policies = vec!["naive".to_string(), "conformal".to_string()];
     let sweep_dir = out.join("sweep");
     let (first, timings) = sweep(&tools, &policies, &[0.1], 6, &sweep_dir).unwrap();
+    // The model and calibration read back from their files give the episodes reproduce ran
+    // with them in memory, bit for bit (JSON floats parse exactly: serde_json float_roundtrip).
+    let mut reader = csv::Reader::from_path(out.join("episodes.csv")).unwrap();
+    let in_memory: Vec<EpisodeRow> = reader
+        .deserialize()
+        .map(|r| r.unwrap())
+        .filter(|r: &EpisodeRow| {
+            policies.contains(&r.policy) && (r.eps == 0.1 || r.eps.is_nan()) && r.seed < SWEEP_SEED_BASE + 6
+        })
+        .collect();
+    let sorted = |rows: &[EpisodeRow]| {
+        let mut v = rows.to_vec();
+        v.sort_by(|a, b| (&a.policy, a.seed).cmp(&(&b.policy, b.seed)));
+        String::from_utf8(to_csv(&v).unwrap()).unwrap()
+    };
+    assert!(
+        sorted(&in_memory) == sorted(&first),
+        "files read back give the episodes run from memory"
+    );
     assert_eq!(timings.len(), 12, "everything computed the first time");
     let (again, timings) = sweep(&tools, &policies, &[0.1], 6, &sweep_dir).unwrap();
     assert!(timings.is_empty(), "finished cells are read back, not recomputed");

@@ -81,6 +81,8 @@ pub fn read_ngsim(path: &Path) -> Result<Vec<Track>, PredictError> {
     let c_v = column(&headers, "v_Vel(m)", &shown)?;
     let c_gap = column(&headers, "Space_Headway(m)", &shown)?;
     let mut tracks: Vec<Track> = Vec::new();
+    /// Largest id or frame number accepted: exact in an f64 and far beyond any recording.
+    const MAX_WHOLE: f64 = 9.007_199_254_740_992e15;
     let mut seen: HashMap<u64, ()> = HashMap::new();
     for (i, record) in reader.records().enumerate() {
         let line = i as u64 + 2;
@@ -101,8 +103,19 @@ pub fn read_ngsim(path: &Path) -> Result<Vec<Track>, PredictError> {
                 Err(bad(format!("`{name}` is not finite")))
             }
         };
-        let id = field(c_id, "Vehicle_ID")? as u64;
-        let frame = field(c_frame, "Frame_ID")? as i64;
+        // Ids and frames are whole numbers in range, never cast blindly: ids -1 and -2 used to
+        // merge into one track, and Frame_ID -1e19 wrapped.
+        let whole = |c: usize, name: &str| -> Result<i64, PredictError> {
+            let v = field(c, name)?;
+            if v.fract() != 0.0 || !(0.0..=MAX_WHOLE).contains(&v) {
+                return Err(bad(format!(
+                    "`{name}` must be a whole number in 0..={MAX_WHOLE}, got {v}"
+                )));
+            }
+            Ok(v as i64)
+        };
+        let id = whole(c_id, "Vehicle_ID")? as u64;
+        let frame = whole(c_frame, "Frame_ID")?;
         let (y, v, gap) = (
             field(c_y, "local_y(m)")?,
             field(c_v, "v_Vel(m)")?,

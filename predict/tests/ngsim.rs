@@ -97,6 +97,22 @@ fn malformed_files_name_file_and_line() {
         load_ngsim(&write("trunc.csv", truncated)),
         Err(PredictError::DataFormat { .. })
     ));
+    // Ids and frames are whole numbers in range: -1 and -2 used to merge into one track, and a
+    // Frame_ID of -1e19 wrapped.
+    for (from, to, what) in [
+        ("2,300,", "-1,300,", "Vehicle_ID"),
+        ("1,100,", "1.5,100,", "Vehicle_ID"),
+        ("1,100,", "1,-1e19,", "Frame_ID"),
+        ("1,100,", "1,1e300,", "Frame_ID"),
+    ] {
+        let text = synthetic().replacen(from, to, 1);
+        match load_ngsim(&write("ids.csv", &text)) {
+            Err(PredictError::DataFormat { reason, .. }) => {
+                assert!(reason.contains(what) && reason.contains("whole number"), "{reason}")
+            }
+            other => panic!("{to}: {other:?}"),
+        }
+    }
     let regrouped = format!("{}\n{}", synthetic().trim_end(), "1,999,60,0,5.0,300,20,0,,,0,0");
     match load_ngsim(&write("regroup.csv", &regrouped)) {
         Err(PredictError::DataFormat { reason, .. }) => assert!(reason.contains("grouped"), "{reason}"),

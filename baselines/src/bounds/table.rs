@@ -44,6 +44,56 @@ pub struct CalibrationTable {
     pub model: Option<String>,
 }
 
+/// `calibration.json`: the table and a checksum over all of it (FNV-1a of its layout, counts,
+/// pools, every score's bytes, the scenario and the model), so that a changed digit is caught
+/// even where the JSON still parses and the table stays consistent.
+#[derive(Serialize, serde::Deserialize)]
+struct CalibrationFile {
+    #[serde(flatten)]
+    table: CalibrationTable,
+    checksum: String,
+}
+
+impl CalibrationTable {
+    /// The checksum of the table's content.
+    pub fn checksum(&self) -> String {
+        let sizes = [self.steps, self.num_candidates, self.pool_min]
+            .into_iter()
+            .chain(self.counts.iter().copied())
+            .chain(self.pooled_from.iter().copied())
+            .flat_map(|n| (n as u64).to_le_bytes());
+        let scores = self.scores.iter().flatten().flat_map(|s| s.to_le_bytes());
+        let stamps = format!(
+            "{}|{}",
+            self.scenario
+                .as_ref()
+                .map_or(String::new(), |s| format!("{}:{}", s.name, s.fingerprint)),
+            self.model.as_deref().unwrap_or("")
+        );
+        confmerge_env::fnv1a_hex(sizes.chain(scores).chain(stamps.into_bytes()))
+    }
+
+    /// The table as the text of `calibration.json`, with its checksum.
+    pub fn to_json(&self) -> String {
+        serde_json::to_string(&CalibrationFile {
+            table: self.clone(),
+            checksum: self.checksum(),
+        })
+        .expect("a calibration table serialises")
+    }
+
+    /// Parses `calibration.json`: a JSON error, or `Ok(Err(reason))` when it parses but its
+    /// checksum does not match (the file is corrupted).
+    pub fn from_json(text: &str) -> Result<Result<Self, String>, serde_json::Error> {
+        let file: CalibrationFile = serde_json::from_str(text)?;
+        Ok(if file.table.checksum() == file.checksum {
+            Ok(file.table)
+        } else {
+            Err("checksum mismatch: the calibration file is corrupted".to_string())
+        })
+    }
+}
+
 /// The score lists of every cell `t * L + l` from per-trajectory scores (`NaN` where masked),
 /// late cells pooled as [`CalibrationTable::pool_min`] describes (`pool_min = 0`: none).
 /// Returns the (unsorted) lists and each cell's first pooled step.
