@@ -7,7 +7,7 @@ use confmerge_baselines::{check_eps, policy_spec};
 
 use crate::episode::{run_episode, EpisodeRow, TimingRow};
 use crate::error::HarnessError;
-use crate::output::{create_dir, write_csv};
+use crate::output::{create_dir, to_csv, write_file};
 use crate::toolbox::Toolbox;
 
 /// One cell of a sweep.
@@ -170,7 +170,7 @@ pub fn sweep_reporting(
         }
         let results = run_cell(tools, &cell, &seed_list)?;
         let (rows, times): (Vec<_>, Vec<_>) = results.into_iter().unzip();
-        write_csv(&path, &rows)?;
+        write_cell(&path, &rows)?;
         episodes.extend(rows);
         timings.extend(times);
         progress(&cell, seeds);
@@ -178,10 +178,32 @@ pub fn sweep_reporting(
     Ok((episodes, timings))
 }
 
-/// A cached cell's rows, if the file holds exactly the episodes of `cell` on `seeds`, in
-/// order (a cut, edited or foreign file is recomputed, not trusted).
+/// The checksum file beside a cached cell (`<cell>.csv.fnv`): FNV-1a of the cell's bytes.
+fn checksum_path(path: &Path) -> std::path::PathBuf {
+    let mut name = path.as_os_str().to_owned();
+    name.push(".fnv");
+    name.into()
+}
+
+/// Writes a finished cell and then its checksum (a cell without one is recomputed).
+fn write_cell(path: &Path, rows: &[EpisodeRow]) -> Result<(), HarnessError> {
+    let bytes = to_csv(rows).map_err(|e| HarnessError::Write {
+        path: path.display().to_string(),
+        source: e.into(),
+    })?;
+    write_file(path, &bytes)?;
+    write_file(&checksum_path(path), confmerge_env::fnv1a_hex(bytes).as_bytes())
+}
+
+/// A cached cell's rows, if its checksum matches and it holds exactly the episodes of `cell` on
+/// `seeds`, in order (a cut, edited or foreign file is recomputed, not trusted).
 fn read_cell(path: &Path, cell: &Cell, seeds: &[u64]) -> Option<Vec<EpisodeRow>> {
-    let mut r = csv::Reader::from_path(path).ok()?;
+    let bytes = std::fs::read(path).ok()?;
+    let sum = std::fs::read_to_string(checksum_path(path)).ok()?;
+    if confmerge_env::fnv1a_hex(bytes.iter().copied()) != sum.trim() {
+        return None;
+    }
+    let mut r = csv::Reader::from_reader(bytes.as_slice());
     let rows = r.deserialize().collect::<Result<Vec<EpisodeRow>, _>>().ok()?;
     let matches = rows.len() == seeds.len()
         && rows.iter().zip(seeds).all(|(row, &seed)| {

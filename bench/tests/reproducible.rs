@@ -169,6 +169,17 @@ fn an_interrupted_sweep_resumes_from_finished_cells_of_the_same_inputs_only() {
         to_csv(&again).unwrap(),
         "the same rows (compared as CSV: NaN equals NaN)"
     );
+    // A cached cell with an edited value (same rows, still valid CSV) is recomputed, not trusted.
+    let naive = cells(&policies, &[0.1])[0].clone();
+    let seeds6: Vec<u64> = (0..6).map(|s| SWEEP_SEED_BASE + s).collect();
+    let cached = cell_path(&sweep_dir, &tools.fingerprint(), &naive, &seeds6);
+    let text = std::fs::read_to_string(&cached).unwrap();
+    let edited = text.replacen(",true,", ",false,", 1);
+    assert_ne!(edited, text);
+    std::fs::write(&cached, edited).unwrap();
+    let (third, timings) = sweep(&tools, &policies, &[0.1], 6, &sweep_dir).unwrap();
+    assert_eq!(timings.len(), 6, "the edited cell alone is recomputed");
+    assert_eq!(to_csv(&first).unwrap(), to_csv(&third).unwrap());
     // Other inputs (a different scenario) never reuse those cells.
     let other = Toolbox {
         config: ScenarioConfig {
