@@ -57,7 +57,7 @@ pub struct EpisodeRow {
 }
 
 /// Timing of one episode (not deterministic; kept apart).
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct TimingRow {
     /// Registry name of the policy.
     pub policy: String,
@@ -71,6 +71,9 @@ pub struct TimingRow {
     pub planner_us_per_call: f64,
     /// Wall time of the whole episode, ms.
     pub episode_ms: f64,
+    /// Read back with a cached cell (measured by the run that computed it).
+    #[serde(default)]
+    pub from_cache: bool,
 }
 
 /// Coverage of the predictions that decided the merge (see [`EpisodeRow`]'s `decision_*`).
@@ -198,6 +201,7 @@ pub fn run_episode(
         planner_calls: diag.planner_calls,
         planner_us_per_call: 1e6 * diag.planner_seconds / diag.planner_calls.max(1) as f64,
         episode_ms: 1e3 * start.elapsed().as_secs_f64(),
+        from_cache: false,
     };
     Ok((row, timing))
 }

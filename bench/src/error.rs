@@ -89,4 +89,22 @@ pub enum HarnessError {
         /// The limit.
         limit: usize,
     },
+    /// Another sweep is writing into the same folder.
+    #[error("{out} is being written by another sweep (process {owner}); wait for it or use another --out")]
+    Locked {
+        /// The output folder.
+        out: String,
+        /// The process that holds the lock.
+        owner: String,
+    },
+    /// The folder holds a sweep with other settings, whose tables this one would overwrite.
+    #[error("{out} holds a sweep with other settings ({theirs}); this one has {mine}: use another --out")]
+    OtherSweep {
+        /// The output folder.
+        out: String,
+        /// The settings recorded there.
+        theirs: String,
+        /// This sweep's settings.
+        mine: String,
+    },
 }

@@ -7,7 +7,7 @@ use confmerge_baselines::{check_eps, policy_spec};
 
 use crate::episode::{run_episode, EpisodeRow, TimingRow};
 use crate::error::HarnessError;
-use crate::output::{create_dir, to_csv, write_file};
+use crate::output::{create_dir, to_csv, write_csv, write_file};
 use crate::toolbox::Toolbox;
 
 /// One cell of a sweep.
@@ -157,6 +157,8 @@ pub fn sweep_reporting(
     check_sweep(policies, eps, seeds)?;
     let fingerprint = tools.fingerprint();
     create_dir(&out.join("cells").join(&fingerprint))?;
+    let _lock = OutputLock::take(out)?;
+    check_settings(out, policies, eps, seeds)?;
     let seed_list: Vec<u64> = (0..seeds as u64).map(|s| SWEEP_SEED_BASE + s).collect();
     let mut episodes = Vec::new();
     let mut timings = Vec::new();
@@ -165,17 +167,129 @@ pub fn sweep_reporting(
         let path = cell_path(out, &fingerprint, &cell, &seed_list);
         if let Some(rows) = read_cell(&path, &cell, &seed_list) {
             episodes.extend(rows);
+            // The timing of a cached cell is the one measured when it ran (kept beside it).
+            timings.extend(read_timing(&path));
             progress(&cell, seeds);
             continue;
         }
         let results = run_cell(tools, &cell, &seed_list)?;
         let (rows, times): (Vec<_>, Vec<_>) = results.into_iter().unzip();
+        write_csv(&timing_path(&path), &times)?;
         write_cell(&path, &rows)?;
         episodes.extend(rows);
-        timings.extend(times);
+        timings.extend(times.into_iter().map(|t| TimingRow { from_cache: false, ..t }));
         progress(&cell, seeds);
     }
     Ok((episodes, timings))
+}
+
+/// `<cell>.timing.csv`: the timing rows of a cell, measured when it ran.
+fn timing_path(path: &Path) -> std::path::PathBuf {
+    path.with_extension("timing.csv")
+}
+
+fn read_timing(path: &Path) -> Vec<TimingRow> {
+    csv::Reader::from_path(timing_path(path))
+        .ok()
+        .map(|mut r| r.deserialize::<TimingRow>().filter_map(Result::ok).collect::<Vec<_>>())
+        .unwrap_or_default()
+        .into_iter()
+        .map(|t| TimingRow { from_cache: true, ..t })
+        .collect()
+}
+
+/// A sweep's settings, kept in `OUT/cells/sweep.json`: a later sweep into the same folder with
+/// other settings would overwrite its tables, so it is refused. (New inputs with the same
+/// settings, a retrained model say, are the same study made again and go ahead; their cells are
+/// keyed apart.)
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+struct SweepSettings {
+    policies: Vec<String>,
+    eps: Vec<f64>,
+    seeds: usize,
+}
+
+fn check_settings(out: &Path, policies: &[String], eps: &[f64], seeds: usize) -> Result<(), HarnessError> {
+    let path = out.join("cells").join("sweep.json");
+    let mine = SweepSettings {
+        policies: policies.to_vec(),
+        eps: eps.to_vec(),
+        seeds,
+    };
+    if let Ok(text) = std::fs::read_to_string(&path) {
+        match serde_json::from_str::<SweepSettings>(&text) {
+            Ok(theirs) if theirs == mine => return Ok(()),
+            Ok(theirs) => {
+                return Err(HarnessError::OtherSweep {
+                    out: out.display().to_string(),
+                    theirs: format!(
+                        "policies {:?}, eps {:?}, {} seeds",
+                        theirs.policies, theirs.eps, theirs.seeds
+                    ),
+                    mine: format!("policies {:?}, eps {:?}, {} seeds", mine.policies, mine.eps, mine.seeds),
+                })
+            }
+            // An unreadable record is replaced (the cells themselves are checked one by one).
+            Err(_) => {}
+        }
+    }
+    write_file(
+        &path,
+        serde_json::to_string_pretty(&mine).expect("serialises").as_bytes(),
+    )
+}
+
+/// `OUT/cells/.sweep.lock` while a sweep writes into `OUT`: a second sweep into the same folder is
+/// refused while the first runs. The file names the owner's process; a lock whose process is
+/// gone (a killed sweep) is taken over, so an interrupted sweep still resumes.
+#[derive(Debug)]
+struct OutputLock {
+    path: std::path::PathBuf,
+}
+
+impl OutputLock {
+    fn take(out: &Path) -> Result<Self, HarnessError> {
+        let path = out.join("cells").join(".sweep.lock");
+        for _ in 0..2 {
+            match std::fs::OpenOptions::new().write(true).create_new(true).open(&path) {
+                Ok(mut f) => {
+                    use std::io::Write;
+                    let _ = write!(f, "{}", std::process::id());
+                    return Ok(Self { path });
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                    let owner = std::fs::read_to_string(&path).unwrap_or_default();
+                    let alive = owner
+                        .trim()
+                        .parse::<u32>()
+                        .is_ok_and(|pid| pid != std::process::id() && Path::new(&format!("/proc/{pid}")).exists());
+                    if alive {
+                        return Err(HarnessError::Locked {
+                            out: out.display().to_string(),
+                            owner: owner.trim().to_string(),
+                        });
+                    }
+                    let _ = std::fs::remove_file(&path);
+                }
+                Err(source) => {
+                    return Err(HarnessError::Write {
+                        path: path.display().to_string(),
+                        source,
+                    })
+                }
+            }
+        }
+        Err(HarnessError::Locked {
+            out: out.display().to_string(),
+            owner: "unknown".into(),
+        })
+    }
+}
+
+impl Drop for OutputLock {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.path);
+    }
 }
 
 /// The checksum file beside a cached cell (`<cell>.csv.fnv`): FNV-1a of the cell's bytes.

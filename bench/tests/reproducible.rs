@@ -163,7 +163,13 @@ fn an_interrupted_sweep_resumes_from_finished_cells_of_the_same_inputs_only() {
     );
     assert_eq!(timings.len(), 12, "everything computed the first time");
     let (again, timings) = sweep(&tools, &policies, &[0.1], 6, &sweep_dir).unwrap();
-    assert!(timings.is_empty(), "finished cells are read back, not recomputed");
+    let computed = |t: &[TimingRow]| t.iter().filter(|r| !r.from_cache).count();
+    assert_eq!(computed(&timings), 0, "finished cells are read back, not recomputed");
+    assert_eq!(
+        timings.len(),
+        12,
+        "and their timings with them (timing files accumulate)"
+    );
     assert_eq!(
         to_csv(&first).unwrap(),
         to_csv(&again).unwrap(),
@@ -178,7 +184,7 @@ fn an_interrupted_sweep_resumes_from_finished_cells_of_the_same_inputs_only() {
     assert_ne!(edited, text);
     std::fs::write(&cached, edited).unwrap();
     let (third, timings) = sweep(&tools, &policies, &[0.1], 6, &sweep_dir).unwrap();
-    assert_eq!(timings.len(), 6, "the edited cell alone is recomputed");
+    assert_eq!(computed(&timings), 6, "the edited cell alone is recomputed");
     assert_eq!(to_csv(&first).unwrap(), to_csv(&third).unwrap());
     // Other inputs (a different scenario) never reuse those cells.
     let other = Toolbox {
@@ -189,10 +195,24 @@ fn an_interrupted_sweep_resumes_from_finished_cells_of_the_same_inputs_only() {
         ..tools.clone()
     };
     let (_, timings) = sweep(&other, &policies, &[0.1], 6, &sweep_dir).unwrap();
-    assert_eq!(timings.len(), 12);
-    // Other seeds (one more) are other cells.
-    let (_, timings) = sweep(&tools, &policies, &[0.1], 7, &sweep_dir).unwrap();
-    assert_eq!(timings.len(), 14);
+    assert_eq!(computed(&timings), 12);
+    // Other settings into the same folder would overwrite its tables: refused with a message;
+    // in their own folder, other seeds (one more) are other cells.
+    let err = sweep(&tools, &policies, &[0.1], 7, &sweep_dir).unwrap_err().to_string();
+    assert!(err.contains("holds a sweep with other settings"), "{err}");
+    let (_, timings) = sweep(&tools, &policies, &[0.1], 7, &out.join("sweep7")).unwrap();
+    assert_eq!(computed(&timings), 14);
+    // While a sweep writes a folder, another is refused (a live process holds the lock);
+    // the lock of a process that is gone is taken over.
+    std::fs::write(sweep_dir.join("cells/.sweep.lock"), "1").unwrap();
+    let err = sweep(&tools, &policies, &[0.1], 6, &sweep_dir).unwrap_err().to_string();
+    assert!(err.contains("being written by another sweep"), "{err}");
+    std::fs::write(sweep_dir.join("cells/.sweep.lock"), "4294967295").unwrap();
+    assert!(
+        sweep(&tools, &policies, &[0.1], 6, &sweep_dir).is_ok(),
+        "a stale lock is taken over"
+    );
+    assert!(!sweep_dir.join("cells/.sweep.lock").exists(), "released at the end");
     // The cache key covers the code: other code, another folder of cells.
     assert_ne!(
         tools.fingerprint(),
