@@ -473,7 +473,15 @@ mod tests {
         let plan = plan(&req, &lim).unwrap().unwrap();
         assert_eq!(plan.candidate, 0);
         assert!((plan.position(plan.steps as f64 * lim.dt) - 200.0).abs() < 1e-9);
-        assert!(plan.merge_time < 10.0);
+        // Earliest: no cubic reaches the candidate one step sooner, and none can beat the
+        // bang-bang lower bound (full acceleration to v_max).
+        let t = plan.steps as f64 * lim.dt;
+        assert!(
+            choose_terminal_speed(&lim, t - lim.dt, 200.0, 20.0).is_none(),
+            "one step earlier is feasible"
+        );
+        assert!(t >= earliest_arrival(&lim, 200.0, 20.0));
+        assert_eq!(plan.merge_time, t);
     }
 
     #[test]

@@ -540,3 +540,48 @@ fn alerted_drivers_become_attentive_at_the_configured_rate() {
         );
     }
 }
+
+/// The hidden mode's sojourns have the chain's length, `1 / p` steps on average in each mode:
+/// drawing a sojourn one step too long (or short) moves the mean by 1, 100 standard errors.
+#[test]
+fn hidden_mode_sojourns_last_one_over_p_steps() {
+    let cfg = ScenarioConfig {
+        hdv_count_min: 8,
+        hdv_count_max: 8,
+        p_become_inattentive: 0.2,
+        p_become_attentive: 0.25,
+        p_start_inattentive: 0.5,
+        ..ScenarioConfig::default()
+    };
+    let mut w = World::new(cfg.clone()).unwrap();
+    // Per mode: (sum of completed sojourn lengths, number of them).
+    let mut sums = [(0u64, 0u64); 2];
+    let index = |m: DriverMode| (m == DriverMode::Inattentive) as usize;
+    for seed in 0..100 {
+        w.reset(seed);
+        let mut since: Vec<Option<u64>> = vec![None; 8];
+        for step in 0..600u64 {
+            let before: Vec<DriverMode> = (0..8).map(|n| w.driver_mode(n)).collect();
+            w.step(0.0, false);
+            for (n, &m) in before.iter().enumerate() {
+                if w.driver_mode(n) != m {
+                    // Only sojourns whose start was seen (not the one running at reset).
+                    if let Some(start) = since[n] {
+                        sums[index(m)].0 += step + 1 - start;
+                        sums[index(m)].1 += 1;
+                    }
+                    since[n] = Some(step + 1);
+                }
+            }
+        }
+    }
+    for ((total, count), p) in sums.into_iter().zip([cfg.p_become_inattentive, cfg.p_become_attentive]) {
+        let mean = total as f64 / count as f64;
+        let se = ((1.0 - p).sqrt() / p) / (count as f64).sqrt();
+        assert!(
+            (mean - 1.0 / p).abs() < 5.0 * se,
+            "mean sojourn {mean} over {count}, expected {}",
+            1.0 / p
+        );
+    }
+}

@@ -80,6 +80,9 @@ pub fn read_ngsim(path: &Path) -> Result<Vec<Track>, PredictError> {
     let c_y = column(&headers, "local_y(m)", &shown)?;
     let c_v = column(&headers, "v_Vel(m)", &shown)?;
     let c_gap = column(&headers, "Space_Headway(m)", &shown)?;
+    // Optional: when present, it must advance NGSIM_DT per frame (the loader's time base).
+    let c_time = headers.iter().position(|h| h.trim() == "Global_Time");
+    let mut last_time: Option<(u64, i64, f64)> = None;
     let mut tracks: Vec<Track> = Vec::new();
     /// Largest id or frame number accepted: exact in an f64 and far beyond any recording.
     const MAX_WHOLE: f64 = 9.007_199_254_740_992e15;
@@ -140,6 +143,21 @@ pub fn read_ngsim(path: &Path) -> Result<Vec<Track>, PredictError> {
                     "Frame_ID {frame} does not increase (previous {last}) for vehicle {id}"
                 )));
             }
+        }
+        if let Some(c) = c_time {
+            let time_ms = field(c, "Global_Time")?;
+            if let Some((last_id, last_frame, last_ms)) = last_time.filter(|(i, _, _)| *i == id) {
+                let expected = (frame - last_frame) as f64 * NGSIM_DT * 1000.0;
+                if ((time_ms - last_ms) - expected).abs() > 1.0 {
+                    return Err(bad(format!(
+                        "Global_Time advances {} ms over {} frames of vehicle {last_id}; the loader assumes {} s per frame",
+                        time_ms - last_ms,
+                        frame - last_frame,
+                        NGSIM_DT
+                    )));
+                }
+            }
+            last_time = Some((id, frame, time_ms));
         }
         t.frames.push(frame);
         t.position.push(y);

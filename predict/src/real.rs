@@ -382,10 +382,18 @@ mod tests {
         assert!(fast_exp(1000.0).is_finite());
         assert_eq!(<f32 as Real>::tanh(50.0), 1.0);
         assert_eq!(<f32 as Real>::tanh(-50.0), -1.0);
-        assert_eq!(
-            <f32 as Real>::sigmoid(-100.0),
-            0.0_f32.max(<f32 as Real>::sigmoid(-100.0))
-        );
+        // The sigmoid against 1 / (1 + e^-x) in f64 over [-30, 30], and its saturation.
+        let mut worst_sigmoid = 0.0f64;
+        for i in -3000..=3000 {
+            let x = i as f32 * 0.01;
+            let exact = 1.0 / (1.0 + (-(x as f64)).exp());
+            worst_sigmoid = worst_sigmoid.max((<f32 as Real>::sigmoid(x) as f64 - exact).abs());
+        }
+        assert!(worst_sigmoid < 3e-7, "sigmoid absolute error {worst_sigmoid:e}");
+        assert_eq!(<f32 as Real>::sigmoid(0.0), 0.5);
+        let low = <f32 as Real>::sigmoid(-100.0);
+        assert!((0.0..1e-30).contains(&low), "{low}");
+        assert_eq!(<f32 as Real>::sigmoid(100.0), 1.0);
         assert!(fast_exp(f32::NAN).is_nan());
     }
 }

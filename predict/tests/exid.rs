@@ -99,3 +99,55 @@ fn missing_columns_and_malformed_rows_are_errors() {
         "missing files"
     );
 }
+
+/// The same recording rotated by 35°: positions are projected on the road direction (given, or
+/// estimated from the headings), so the data set equals the unrotated one.
+#[test]
+fn a_rotated_road_projects_to_the_same_data() {
+    // A folder of its own (the row index past the end corrupts nothing): the file is rewritten.
+    let prefix = write_recording(TRACKS_HEADER, Some(usize::MAX - 1));
+    let straight = load_exid(&prefix, &opts()).unwrap();
+    let path = prefix.with_file_name("00_tracks.csv");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let (cx, cy, ch, cvx, cvy) = (
+        col("xCenter"),
+        col("yCenter"),
+        col("heading"),
+        col("xVelocity"),
+        col("yVelocity"),
+    );
+    let theta = 35.0f64.to_radians();
+    let rotate = |x: f64, y: f64| (x * theta.cos() - y * theta.sin(), x * theta.sin() + y * theta.cos());
+    let mut out = format!("{}\n", header.join(","));
+    for line in lines {
+        let mut f: Vec<String> = line.split(',').map(str::to_string).collect();
+        let num = |s: &str| s.parse::<f64>().unwrap();
+        let (x, y) = rotate(num(&f[cx]), num(&f[cy]));
+        let (vx, vy) = rotate(num(&f[cvx]), num(&f[cvy]));
+        f[cx] = format!("{x}");
+        f[cy] = format!("{y}");
+        f[cvx] = format!("{vx}");
+        f[cvy] = format!("{vy}");
+        f[ch] = format!("{}", num(&f[ch]) + 35.0);
+        out.push_str(&f.join(","));
+        out.push('\n');
+    }
+    std::fs::write(&path, out).unwrap();
+    for heading_deg in [None, Some(35.0)] {
+        let rotated = load_exid(&prefix, &ExidOptions { heading_deg, ..opts() }).unwrap();
+        assert_eq!(rotated.trajectories.len(), straight.trajectories.len());
+        for (a, b) in rotated.trajectories.iter().zip(&straight.trajectories) {
+            for (oa, ob) in a.obs.iter().zip(&b.obs) {
+                for (x, y) in oa.iter().zip(ob) {
+                    assert!((x - y).abs() < 1e-3, "heading {heading_deg:?}: {x} vs {y}");
+                }
+            }
+            for (x, y) in a.targets.iter().zip(&b.targets) {
+                assert!((x.is_nan() && y.is_nan()) || (x - y).abs() < 1e-3, "{x} vs {y}");
+            }
+        }
+    }
+}

@@ -139,7 +139,16 @@ fn chunk_gradient_is_the_sum_of_lane_gradients() {
 #[test]
 fn every_code_path_gives_the_same_bits() {
     // The run-time dispatched path (AVX2 where the CPU has it) and the portable path do the same
-    // IEEE operations lane by lane, so a model trains identically on any x86-64 machine.
+    // IEEE operations lane by lane, so a model trains identically on any x86-64 machine. Without
+    // AVX2 both are the portable path and the comparison proves nothing: say so.
+    #[cfg(target_arch = "x86_64")]
+    let fast = std::arch::is_x86_feature_detected!("avx2");
+    #[cfg(not(target_arch = "x86_64"))]
+    let fast = false;
+    if !fast {
+        eprintln!("skipped: this CPU has no AVX2, so the dispatched path is the portable one");
+        return;
+    }
     let l_count = 10;
     let layout = Layout::new(l_count);
     let mut rng = confmerge_env::EpisodeRng::new(4, 0);

@@ -21,11 +21,11 @@ fn synthetic() -> String {
     s.push('\n');
     for k in 0..50 {
         let y = 90.0 + 2.0 * k as f64;
-        s.push_str(&format!("1,{},60,0,5.0,{y},20.0,0.0,,,30.0,1.5\n", 100 + k));
+        s.push_str(&format!("1,{},60,{},5.0,{y},20.0,0.0,,,30.0,1.5\n", 100 + k, 100 * k));
     }
     for k in 0..10 {
         let y = 95.0 + 1.0 * k as f64;
-        s.push_str(&format!("2,{},10,0,5.0,{y},10.0,0.0,,,0.0,0.0\n", 300 + k));
+        s.push_str(&format!("2,{},10,{},5.0,{y},10.0,0.0,,,0.0,0.0\n", 300 + k, 100 * k));
     }
     s
 }
@@ -80,7 +80,7 @@ fn malformed_files_name_file_and_line() {
         other => panic!("{other:?}"),
     }
     let mut bad = synthetic();
-    bad = bad.replacen("1,105,60,0,5.0,100", "1,105,60,0,5.0,abc", 1);
+    bad = bad.replacen("1,105,60,500,5.0,100", "1,105,60,500,5.0,abc", 1);
     match load_ngsim(&write("bad.csv", &bad)) {
         Err(PredictError::DataFormat { line: 7, reason, .. }) => assert!(reason.contains("local_y(m)"), "{reason}"),
         other => panic!("{other:?}"),
@@ -113,6 +113,12 @@ fn malformed_files_name_file_and_line() {
             other => panic!("{to}: {other:?}"),
         }
     }
+    // Global_Time must advance 100 ms per frame: a recording at another rate is refused.
+    let slow = synthetic().replacen("1,101,60,100,", "1,101,60,200,", 1);
+    match load_ngsim(&write("time.csv", &slow)) {
+        Err(PredictError::DataFormat { reason, .. }) => assert!(reason.contains("Global_Time"), "{reason}"),
+        other => panic!("{other:?}"),
+    }
     let regrouped = format!("{}\n{}", synthetic().trim_end(), "1,999,60,0,5.0,300,20,0,,,0,0");
     match load_ngsim(&write("regroup.csv", &regrouped)) {
         Err(PredictError::DataFormat { reason, .. }) => assert!(reason.contains("grouped"), "{reason}"),
@@ -123,6 +129,13 @@ fn malformed_files_name_file_and_line() {
 #[test]
 fn the_shared_us101_sample_loads() {
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/ngsim-us101/ngsim-us101-sample.csv");
+    if !path.exists() {
+        eprintln!(
+            "skipped: {} is not there (the shared data folder sits beside the checkout)",
+            path.display()
+        );
+        return;
+    }
     let data = load_ngsim(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     assert_eq!(data.trajectories.len(), 300);
     data.validate().unwrap();
@@ -135,4 +148,27 @@ fn the_shared_us101_sample_loads() {
     }
     let first = &data.trajectories[0];
     assert!(first.obs[0][2] >= 0.0 && first.obs[0][2] <= 640.0);
+}
+
+/// A leader change (the headway drops from 30 m to 10 m when another vehicle cuts in) is not a
+/// speed: the leader's speed stays at its true 20 m/s on both sides of the change.
+#[test]
+fn a_leader_change_keeps_plausible_leader_speeds() {
+    let mut s = String::from(HEADER);
+    s.push('\n');
+    for k in 0..50 {
+        let y = 90.0 + 2.0 * k as f64;
+        let gap = if k < 25 { 30.0 } else { 10.0 };
+        s.push_str(&format!("1,{},50,{},5.0,{y},20.0,0.0,,,{gap},1.5\n", 100 + k, 100 * k));
+    }
+    let data = load_ngsim(&write("leader-change.csv", &s)).unwrap();
+    let t = &data.trajectories[0];
+    for (k, o) in t.obs.iter().enumerate() {
+        assert!((o[1] - 20.0).abs() < 0.5, "step {k}: leader speed {}", o[1]);
+    }
+    assert!(t.obs.len() > 27, "the trajectory runs past the change");
+    assert!(
+        (t.obs[27][0] - t.obs[27][2] - 10.0).abs() < 1e-4,
+        "the new leader's gap"
+    );
 }
