@@ -42,6 +42,23 @@ pub fn missed_target(cmd: &Command, before: &confmerge_env::CavState, world: &Wo
     before.lane == CavLane::Ramp && !reaches(before.p, c) && reaches(world.cav().p, c) && !merged_there
 }
 
+/// Notices a new episode from the step indices `act` sees: within an episode they increase, so
+/// a step that does not follow the last one starts another episode (a caller that forgot
+/// `reset`). `reset` itself is still the way to start one.
+#[derive(Clone, Copy, Debug, Default)]
+struct EpisodeClock {
+    last: Option<usize>,
+}
+
+impl EpisodeClock {
+    /// Records `step`; true when it cannot belong to the episode of the last one.
+    fn new_episode(&mut self, step: usize) -> bool {
+        let fresh = self.last.is_some_and(|last| step <= last);
+        self.last = Some(step);
+        fresh
+    }
+}
+
 /// The arrival of one HDV next to the planned slot as the planner used it at one step.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct SlotNeighbour {
@@ -175,6 +192,7 @@ pub struct PlannerPolicy {
     pending: Vec<Vec<(usize, f64)>>,
     /// Whether the arrival of (HDV, candidate) `n * L + l` was already reported.
     reported: Vec<bool>,
+    clock: EpisodeClock,
     limits: PlannerLimits,
     obs: Vec<[f64; HDV_OBS_DIM]>,
     mu: Vec<f64>,
@@ -207,6 +225,7 @@ impl PlannerPolicy {
             keeps_margin,
             pending: Vec::new(),
             reported: Vec::new(),
+            clock: EpisodeClock::default(),
             limits,
             obs: Vec::with_capacity(MAX_HDVS),
             mu: vec![0.0; MAX_HDVS * MAX_CANDIDATES],
@@ -255,6 +274,7 @@ impl MergePolicy for PlannerPolicy {
     }
 
     fn reset(&mut self, traffic: &Traffic<'_>) {
+        self.clock = EpisodeClock::default();
         self.stream.reset(traffic.num_hdvs());
         self.diag = Diagnostics::fresh(self.keeps_margin);
         self.last_margin = [f64::INFINITY; MAX_CANDIDATES];
@@ -276,6 +296,11 @@ impl MergePolicy for PlannerPolicy {
     fn act(&mut self, traffic: &Traffic<'_>, _world: Option<&World>) -> Command {
         let n = traffic.num_hdvs();
         let l_count = traffic.candidates.len();
+        // Called without `reset` for this episode (a caller's mistake, from Python say): start
+        // the episode here rather than index state sized for, or left by, another one.
+        if self.clock.new_episode(traffic.step) || self.reported.len() != n * l_count {
+            self.reset(traffic);
+        }
         self.obs.clear();
         for i in 0..n {
             self.obs.push(traffic.hdv_observation(i));
@@ -376,6 +401,7 @@ fn decision(traffic: &Traffic<'_>, p: &Plan, arrivals: &[f64], margins: &[f64]) 
 #[derive(Debug)]
 pub struct OraclePolicy {
     limits: PlannerLimits,
+    clock: EpisodeClock,
     committed: Vec<Command>,
     cursor: usize,
     diag: Diagnostics,
@@ -389,6 +415,7 @@ impl OraclePolicy {
     pub fn new(limits: PlannerLimits) -> Self {
         Self {
             limits,
+            clock: EpisodeClock::default(),
             committed: Vec::new(),
             cursor: 0,
             diag: Diagnostics::default(),
@@ -443,12 +470,16 @@ impl MergePolicy for OraclePolicy {
     }
 
     fn reset(&mut self, _traffic: &Traffic<'_>) {
+        self.clock = EpisodeClock::default();
         self.committed.clear();
         self.cursor = 0;
         self.diag = Diagnostics::fresh(false);
     }
 
     fn act(&mut self, traffic: &Traffic<'_>, world: Option<&World>) -> Command {
+        if self.clock.new_episode(traffic.step) {
+            self.reset(traffic); // a plan committed in another episode is not replayed
+        }
         if traffic.cav.lane != CavLane::Ramp {
             return Command::IDLE;
         }

@@ -99,6 +99,28 @@ def test_a_model_knows_its_scenario():
         confmerge.sweep(["naive"], eps=[0.1], seeds=2, model_dir=RESULTS, delta=1.5)
 
 
+@pytest.mark.parametrize("name", ["conformal", "oracle"])
+def test_a_policy_used_without_reset_starts_the_episode_itself(name):
+    # Forgetting policy.reset(env) used to raise PanicException (state sized for no episode) or
+    # replay a plan of the last episode; the policy now notices the new episode.
+    env = confmerge.RampMergeEnv()
+    policy = confmerge.make_policy(name, model_dir=RESULTS)
+    for seed in (3, 4):
+        env.reset(seed=seed)
+        while True:
+            _, _, term, trunc, info = env.step(policy.act(env))
+            if term or trunc:
+                break
+        reference = confmerge.make_policy(name, model_dir=RESULTS)
+        env.reset(seed=seed)
+        reference.reset(env)
+        while True:
+            _, _, term2, trunc2, info2 = env.step(reference.act(env))
+            if term2 or trunc2:
+                break
+        assert info == info2, (name, seed)
+
+
 def test_bad_toolbox_input_raises_the_expected_exceptions():
     with pytest.raises(ValueError, match="unknown policy"):
         confmerge.make_policy("telepathy", model_dir=RESULTS)
