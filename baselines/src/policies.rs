@@ -532,6 +532,26 @@ impl MergePolicy for OraclePolicy {
     }
 }
 
+/// The first candidate the CAV has not reached while it is on the ramp (`None` after the merge
+/// or past the last candidate): what the rule-based policies decide about.
+fn next_candidate_on_ramp(traffic: &Traffic<'_>) -> Option<usize> {
+    let cav = traffic.cav;
+    if cav.lane != CavLane::Ramp {
+        return None;
+    }
+    traffic.candidates.iter().position(|&c| !reaches(cav.p, c))
+}
+
+/// Keep the speed and merge at candidate `l` in the step that reaches it (on the position the
+/// world will compute): a rule-based policy that has accepted the gap at `l`.
+fn coast_into(traffic: &Traffic<'_>, l: usize) -> Command {
+    Command {
+        accel: 0.0,
+        merge: reaches(traffic.cav_position_after(0.0), traffic.candidates[l]),
+        target: Some(l),
+    }
+}
+
 /// The rule a traffic engineer would write: constant-velocity predictions; approaching each
 /// candidate, merge there if the predicted time headways to every HDV exceed `critical_gap`,
 /// otherwise keep the speed when the gap may still open or slow down to let HDVs pass.
@@ -564,13 +584,10 @@ impl MergePolicy for GapAcceptancePolicy {
     }
 
     fn act(&mut self, traffic: &Traffic<'_>, _world: Option<&World>) -> Command {
-        let cav = traffic.cav;
-        if cav.lane != CavLane::Ramp {
-            return Command::IDLE;
-        }
-        let Some(l) = traffic.candidates.iter().position(|&c| !reaches(cav.p, c)) else {
+        let Some(l) = next_candidate_on_ramp(traffic) else {
             return Command::IDLE;
         };
+        let cav = traffic.cav;
         let c = self.cv.candidates[l];
         let t_cav = traffic.time + (c - cav.p) / cav.v.max(0.1);
         let accepted = (0..traffic.num_hdvs()).all(|i| {
@@ -580,11 +597,7 @@ impl MergePolicy for GapAcceptancePolicy {
             (tau - t_cav).abs() > self.critical_gap
         });
         if accepted {
-            Command {
-                accel: 0.0,
-                merge: reaches(traffic.cav_position_after(0.0), c),
-                target: Some(l),
-            }
+            coast_into(traffic, l)
         } else {
             self.diag.infeasible_steps += 1;
             fallback(traffic)
@@ -628,13 +641,10 @@ impl MergePolicy for HeadwayPolicy {
     }
 
     fn act(&mut self, traffic: &Traffic<'_>, _world: Option<&World>) -> Command {
-        let cav = traffic.cav;
-        if cav.lane != CavLane::Ramp {
-            return Command::IDLE;
-        }
-        let Some(l) = traffic.candidates.iter().position(|&c| !reaches(cav.p, c)) else {
+        let Some(l) = next_candidate_on_ramp(traffic) else {
             return Command::IDLE;
         };
+        let cav = traffic.cav;
         let len = traffic.cfg.vehicle_length;
         let ahead = (0..traffic.num_hdvs()).rev().find(|&i| traffic.hdv_p[i] >= cav.p);
         let behind = (0..traffic.num_hdvs()).find(|&i| traffic.hdv_p[i] < cav.p);
@@ -644,11 +654,7 @@ impl MergePolicy for HeadwayPolicy {
             headway(cav.p - traffic.hdv_p[i] - len, traffic.hdv_v[i])
         });
         if to_leader >= 0.5 * self.min_gap && to_follower >= 0.5 * self.min_gap {
-            return Command {
-                accel: 0.0,
-                merge: reaches(traffic.cav_position_after(0.0), traffic.candidates[l]),
-                target: Some(l),
-            };
+            return coast_into(traffic, l);
         }
         self.diag.infeasible_steps += 1;
         fallback(traffic)

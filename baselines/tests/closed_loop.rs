@@ -1,5 +1,8 @@
 //! Closed-loop smoke tests: the two behaviours of the paper's Fig. 4, and the oracle's safety.
 
+mod common;
+use common::run_counting_misses;
+
 use confmerge_baselines::*;
 use confmerge_env::{CavLane, DriverMode, DriverParams, MergeEnv, ScenarioConfig, World};
 
@@ -116,23 +119,6 @@ fn planner_policy(cfg: &ScenarioConfig, kind: BoundKind) -> PlannerPolicy {
         !matches!(kind, BoundKind::None),
         PlannerLimits::from_config(cfg),
     )
-}
-
-/// Runs `policy` until the merge record settles or the CAV leaves the ramp; returns the merge
-/// record (if any) and the number of missed targets.
-fn run_counting_misses(world: &mut World, policy: &mut dyn MergePolicy) -> (Option<MergeRecord>, usize) {
-    policy.reset(&world.traffic());
-    let mut missed = 0;
-    for _ in 0..world.config().max_steps() {
-        let cmd = policy.act(&world.traffic(), policy.privileged().then_some(&*world));
-        let before = world.cav();
-        world.step(cmd.accel, cmd.merge);
-        missed += missed_target(&cmd, &before, world) as usize;
-        if world.merge_record().is_some_and(|r| r.settled) || world.cav().lane == CavLane::Exited {
-            break;
-        }
-    }
-    (world.merge_record(), missed)
 }
 
 #[test]

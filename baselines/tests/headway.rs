@@ -2,8 +2,11 @@
 //! first candidate, waits for a gap in the Fig. 4 world and keeps its headways.
 
 use confmerge_baselines::*;
-use confmerge_env::{CavLane, DriverMode, DriverParams, ScenarioConfig, World};
+use confmerge_env::{DriverMode, DriverParams, ScenarioConfig, World};
 use confmerge_predict::ConstantVelocityPredictor;
+
+mod common;
+use common::run_counting_misses;
 
 fn build(cfg: &ScenarioConfig, params: &[(String, f64)]) -> Box<dyn MergePolicy> {
     let spec = policy_spec("headway").unwrap();
@@ -29,23 +32,6 @@ fn build(cfg: &ScenarioConfig, params: &[(String, f64)]) -> Box<dyn MergePolicy>
     .unwrap()
 }
 
-fn run(world: &mut World, policy: &mut dyn MergePolicy) -> (Option<MergeRecord>, usize) {
-    policy.reset(&world.traffic());
-    let mut missed = 0;
-    for _ in 0..world.config().max_steps() {
-        let cmd = policy.act(&world.traffic(), None);
-        let before = world.cav();
-        world.step(cmd.accel, cmd.merge);
-        missed += missed_target(&cmd, &before, world) as usize;
-        if world.merge_record().is_some_and(|r| r.settled) || world.cav().lane == CavLane::Exited {
-            break;
-        }
-    }
-    (world.merge_record(), missed)
-}
-
-use confmerge_env::MergeRecord;
-
 #[test]
 fn registry_entry_with_its_parameter() {
     let spec = policy_spec("headway").unwrap();
@@ -65,7 +51,7 @@ fn merges_at_the_first_candidate_on_an_empty_road() {
     let mut world = World::new(cfg.clone()).unwrap();
     world.reset(3);
     world.set_state((0.0, 20.0), &[]);
-    let (rec, missed) = run(&mut world, build(&cfg, &[]).as_mut());
+    let (rec, missed) = run_counting_misses(&mut world, build(&cfg, &[]).as_mut());
     assert_eq!(rec.expect("merged").candidate, 0);
     assert_eq!(missed, 0);
 }
@@ -79,7 +65,7 @@ fn waits_for_a_gap_and_keeps_its_headways_in_the_fig4_world() {
         world.set_state((0.0, 20.0), &[(200.0, 28.0), (5.0, 28.0), (-120.0, 28.0)]);
         let driver = |a| DriverParams::typical(28.0, a);
         world.set_drivers(&[driver(0.0), driver(altruism), driver(0.0)], DriverMode::Attentive);
-        let (rec, missed) = run(&mut world, build(&cfg, &[]).as_mut());
+        let (rec, missed) = run_counting_misses(&mut world, build(&cfg, &[]).as_mut());
         let rec = rec.unwrap_or_else(|| panic!("altruism {altruism}: no merge"));
         assert_eq!(missed, 0);
         assert!(world.collision().is_none());

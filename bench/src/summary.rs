@@ -318,7 +318,7 @@ pub fn paired_rows(episodes: &[EpisodeRow]) -> Vec<PairedRow> {
 }
 
 /// A number for a reader: `-` where there is none, `inf` for an unbounded one.
-fn cell_text(x: Option<f64>, decimals: usize) -> String {
+pub(crate) fn cell_text(x: Option<f64>, decimals: usize) -> String {
     match x {
         None => "-".into(),
         Some(v) if v.is_nan() => "-".into(),
@@ -327,7 +327,7 @@ fn cell_text(x: Option<f64>, decimals: usize) -> String {
     }
 }
 
-fn eps_text(eps: Option<f64>) -> String {
+pub(crate) fn eps_text(eps: Option<f64>) -> String {
     eps.map_or("-".into(), |e| format!("{e}"))
 }
 

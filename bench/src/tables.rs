@@ -6,7 +6,7 @@ use std::path::Path;
 use crate::episode::{EpisodeRow, TimingRow};
 use crate::error::HarnessError;
 use crate::output::{write_csv, write_file};
-use crate::summary::{paired_rows, summary_markdown, summary_rows, SummaryContext, SummaryRow};
+use crate::summary::{cell_text, eps_text, paired_rows, summary_markdown, summary_rows, SummaryContext, SummaryRow};
 
 /// Number of random re-splits of the open-loop study (`resampled_coverage`).
 pub const RESPLITS: usize = 200;
@@ -267,13 +267,13 @@ pub fn scenarios_markdown(rows: &[ScenarioRow]) -> String {
             r.scenario,
             r.calibrated_on,
             r.policy,
-            r.eps.map_or("-".to_string(), |e| format!("{e}")),
+            eps_text(r.eps),
             r.success_rate,
             r.violation_rate,
             r.violation_lo,
             r.violation_hi,
             r.collision_rate,
-            r.mean_merge_time.map_or("-".to_string(), |t| format!("{t:.2}")),
+            cell_text(r.mean_merge_time, 2),
             r.mean_merge_time_all,
         ));
     }
