@@ -361,27 +361,35 @@ pub fn check_request(req: &PlanRequest<'_>) -> Result<usize, PlanError> {
 /// Forbidden open windows `(lo, hi)` of merge times at candidate `l`, one per HDV.
 fn windows(req: &PlanRequest<'_>, lim: &PlannerLimits, n: usize, l: usize, out: &mut [(f64, f64); MAX_HDVS]) {
     let l_count = req.candidates.len();
+    // An HDV that was past the candidate before the episode began (arrival `-inf`) forbids
+    // nothing; an HDV with an infinite margin is unbounded.
+    let mut unbounded = [false; MAX_HDVS];
     for i in 0..n {
         let (mu, c) = (req.arrivals[i * l_count + l], req.margins[i * l_count + l]);
-        out[i] = (mu - lim.delta - c, mu + lim.delta + c);
+        out[i] = if mu == f64::NEG_INFINITY {
+            (f64::NEG_INFINITY, f64::NEG_INFINITY)
+        } else {
+            (mu - lim.delta - c, mu + lim.delta + c)
+        };
+        unbounded[i] = c.is_infinite() && mu.is_finite();
     }
     // An unbounded HDV arrives somewhere between its leader and its follower (no overtaking in
-    // one lane): forbid everything from the leader's window to the follower's.
+    // one lane): forbid everything from the leader's window to the follower's. (Only the
+    // unbounded ones: an empty window of a passed HDV used to be taken for one and forbid the
+    // gap in front of the first HDV behind it.)
     for i in 0..n {
-        if out[i].0.is_infinite() {
-            let lo = (0..i)
+        if unbounded[i] {
+            out[i].0 = (0..i)
                 .rev()
-                .find(|&j| out[j].0.is_finite())
+                .find(|&j| !unbounded[j] && out[j].0.is_finite())
                 .map_or(f64::NEG_INFINITY, |j| out[j].0);
-            out[i].0 = lo;
         }
     }
     for i in (0..n).rev() {
-        if out[i].1.is_infinite() {
-            let hi = (i + 1..n)
-                .find(|&j| out[j].1.is_finite())
+        if unbounded[i] {
+            out[i].1 = (i + 1..n)
+                .find(|&j| !unbounded[j] && out[j].1.is_finite())
                 .map_or(f64::INFINITY, |j| out[j].1);
-            out[i].1 = hi;
         }
     }
 }
@@ -482,6 +490,30 @@ mod tests {
         );
         assert!(t >= earliest_arrival(&lim, 200.0, 20.0));
         assert_eq!(plan.merge_time, t);
+    }
+
+    #[test]
+    fn an_hdv_past_the_candidate_before_the_episode_forbids_nothing() {
+        // HDV 0 passed candidate 0 before the episode (arrival -inf); HDV 1 arrives at 20 s. The
+        // gap in front of HDV 1 is open: the earliest merge is the empty-road one.
+        let lim = limits();
+        let cands = [200.0];
+        let empty = PlanRequest {
+            now: 0.0,
+            p: 0.0,
+            v: 20.0,
+            candidates: &cands,
+            arrivals: &[],
+            margins: &[],
+        };
+        let earliest = plan(&empty, &lim).unwrap().unwrap().merge_time;
+        let req = PlanRequest {
+            arrivals: &[f64::NEG_INFINITY, 20.0],
+            margins: &[0.0, 0.5],
+            ..empty
+        };
+        assert_eq!(plan(&req, &lim).unwrap().unwrap().merge_time, earliest);
+        // (The unbounded rule itself: planner_props.rs, unbounded_hdv_rules_out_the_slots_next_to_it.)
     }
 
     #[test]

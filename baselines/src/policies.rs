@@ -430,7 +430,9 @@ impl OraclePolicy {
         let mut controls = Vec::new();
         let max = w.config().max_steps();
         let mut k = 0usize;
-        while w.step_index() < max && !w.all_hdvs_cleared() {
+        // Until every HDV has passed every candidate and the CAV has left the ramp (a platoon
+        // that cleared before the merge leaves the rollout a free road to merge on).
+        while w.step_index() < max && !(w.all_hdvs_cleared() && w.cav().lane != CavLane::Ramp) {
             let cmd = match (p, w.cav().lane) {
                 (Some(p), CavLane::Ramp) if k < p.steps => execute(&w.traffic(), p, k),
                 _ => Command::IDLE,

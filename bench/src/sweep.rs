@@ -124,10 +124,16 @@ pub fn sweep_episodes(
 /// calibration, scenario, code), named by the policy, eps, first seed and seed count, so a
 /// cell is reused only for exactly the episodes it holds.
 pub fn cell_path(out: &Path, fingerprint: &str, cell: &Cell, seeds: &[u64]) -> PathBuf {
+    // An eps with many digits (5e-324 prints 325 of them) takes its exponent form, so the
+    // name stays within file-name limits.
+    let eps = match format!("{}", cell.eps) {
+        short if short.len() <= 24 => short,
+        _ => format!("{:e}", cell.eps),
+    };
     out.join("cells").join(fingerprint).join(format!(
         "{}_eps{}_s{}_n{}.csv",
         cell.policy,
-        cell.eps,
+        eps,
         seeds.first().copied().unwrap_or(0),
         seeds.len()
     ))
@@ -250,45 +256,63 @@ struct OutputLock {
 impl OutputLock {
     fn take(out: &Path) -> Result<Self, HarnessError> {
         let path = out.join("cells").join(".sweep.lock");
-        for _ in 0..2 {
-            match std::fs::OpenOptions::new().write(true).create_new(true).open(&path) {
-                Ok(mut f) => {
-                    use std::io::Write;
-                    let _ = write!(f, "{}", std::process::id());
-                    return Ok(Self { path });
-                }
-                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
-                    let owner = std::fs::read_to_string(&path).unwrap_or_default();
-                    let alive = owner
-                        .trim()
-                        .parse::<u32>()
-                        .is_ok_and(|pid| pid != std::process::id() && Path::new(&format!("/proc/{pid}")).exists());
-                    if alive {
-                        return Err(HarnessError::Locked {
-                            out: out.display().to_string(),
-                            owner: owner.trim().to_string(),
-                        });
+        let me = std::process::id().to_string();
+        let write_err = |source| HarnessError::Write {
+            path: path.display().to_string(),
+            source,
+        };
+        // The lock appears with its owner already written: a file with the PID, then a hard
+        // link to the lock's name (which fails if the lock exists).
+        let mine = out.join("cells").join(format!(".sweep.lock.{me}"));
+        std::fs::write(&mine, &me).map_err(write_err)?;
+        let result = (|| {
+            for _ in 0..2 {
+                match std::fs::hard_link(&mine, &path) {
+                    Ok(()) => return Ok(Self { path: path.clone() }),
+                    Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                        let owner = std::fs::read_to_string(&path).unwrap_or_default();
+                        if owner_alive(owner.trim()) {
+                            return Err(HarnessError::Locked {
+                                out: out.display().to_string(),
+                                owner: owner.trim().to_string(),
+                            });
+                        }
+                        // A lock left by a process that is gone (a killed sweep): taken over.
+                        let _ = std::fs::remove_file(&path);
                     }
-                    let _ = std::fs::remove_file(&path);
-                }
-                Err(source) => {
-                    return Err(HarnessError::Write {
-                        path: path.display().to_string(),
-                        source,
-                    })
+                    Err(source) => return Err(write_err(source)),
                 }
             }
-        }
-        Err(HarnessError::Locked {
-            out: out.display().to_string(),
-            owner: "unknown".into(),
-        })
+            Err(HarnessError::Locked {
+                out: out.display().to_string(),
+                owner: "unknown".into(),
+            })
+        })();
+        let _ = std::fs::remove_file(&mine);
+        result
     }
+}
+
+/// Whether the process that wrote a lock still runs. Our own process counts as running (a
+/// second sweep into the same folder from another thread waits its turn); where processes
+/// cannot be looked up (no `/proc`), every owner counts as running and the message says which
+/// file to remove.
+fn owner_alive(owner: &str) -> bool {
+    let Ok(pid) = owner.parse::<u32>() else {
+        return true; // not written by a sweep: leave it alone
+    };
+    if pid == std::process::id() || !Path::new("/proc/self").exists() {
+        return true;
+    }
+    Path::new(&format!("/proc/{pid}")).exists()
 }
 
 impl Drop for OutputLock {
     fn drop(&mut self) {
-        let _ = std::fs::remove_file(&self.path);
+        // Only our own lock.
+        if std::fs::read_to_string(&self.path).is_ok_and(|o| o.trim() == std::process::id().to_string()) {
+            let _ = std::fs::remove_file(&self.path);
+        }
     }
 }
 

@@ -53,7 +53,9 @@ impl Toolbox {
                 source,
             })?
             .map_err(bad)?;
-        if calibration.scores.len() != calibration.steps * calibration.num_candidates
+        let cells = calibration.steps.checked_mul(calibration.num_candidates);
+        if cells != Some(calibration.scores.len())
+            || calibration.steps > confmerge_env::MAX_STEPS
             || calibration.counts.len() != calibration.scores.len()
             || calibration.pooled_from.len() != calibration.scores.len()
             || calibration

@@ -704,7 +704,13 @@ impl World {
             let floor = -v * inv_dt; // speeds never become negative
             let a = if a < floor { floor } else { a };
             if d.steps_to_switch == 0 {
-                switch_mode(cfg, d, rng);
+                if alerting {
+                    // With alerts the switch times depend on the traffic: their sojourns come from
+                    // counters too, so the stream (impulses) stays the same for every policy.
+                    switch_mode_by_counter(cfg, d, (self.seed, i as u64, step));
+                } else {
+                    switch_mode(cfg, d, rng);
+                }
             } else {
                 d.steps_to_switch -= 1;
             }
@@ -840,6 +846,17 @@ fn alert(cfg: &ScenarioConfig, driver: &mut HdvDriver, (seed, hdv, step): (u64, 
             counter_uniform(seed, hdv, step, 1),
         );
     }
+}
+
+/// [`switch_mode`] with the next sojourn drawn from a counter (alerts are on).
+#[cold]
+#[inline(never)]
+fn switch_mode_by_counter(cfg: &ScenarioConfig, driver: &mut HdvDriver, (seed, hdv, step): (u64, u64, u64)) {
+    if driver.mode.switch_probability(cfg) > 0.0 {
+        driver.mode = driver.mode.other();
+    }
+    driver.steps_to_switch =
+        geometric_from_uniform(driver.mode.switch_probability(cfg), counter_uniform(seed, hdv, step, 2));
 }
 
 /// The driver's sojourn in its mode is over: it switches (unless the mode is absorbing, then

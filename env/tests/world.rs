@@ -585,3 +585,32 @@ fn hidden_mode_sojourns_last_one_over_p_steps() {
         );
     }
 }
+
+/// With alerts on, the dynamics stream (every impulse) does not depend on when drivers were
+/// alerted: two worlds whose CAV drives differently (so different drivers are alerted at
+/// different times) draw the same impulses. Checked on drivers that never yield (altruism 0),
+/// whose accelerations then differ only through the leader and the mode.
+#[test]
+fn alerts_leave_the_impulse_stream_alone() {
+    let cfg = ScenarioConfig {
+        alert_switch_probability: 0.3,
+        p_start_inattentive: 0.6,
+        selfish_fraction: 1.0,
+        inattentive_impulse_scale: 1.0,
+        hdv_count_min: 1,
+        hdv_count_max: 1,
+        ..ScenarioConfig::default()
+    };
+    // One HDV: its acceleration is IDM on a free road plus its impulse, the same in either mode
+    // (no yielding, the same impulse scale), so its trajectory is its impulse stream.
+    for seed in 0..20 {
+        let (mut a, mut b) = (World::new(cfg.clone()).unwrap(), World::new(cfg.clone()).unwrap());
+        a.reset(seed);
+        b.reset(seed);
+        for _ in 0..300 {
+            a.step(2.5, false); // races alongside: alerts
+            b.step(-4.0, false); // falls behind: other alerts
+            assert_eq!(a.traffic().hdv_p, b.traffic().hdv_p, "seed {seed}");
+        }
+    }
+}
