@@ -406,6 +406,12 @@ impl ScenarioConfig {
                 ));
             }
         }
+        if self.candidate_spacing <= self.cav_v_max * self.dt {
+            return Err(rule(
+                "candidate_spacing",
+                "must exceed cav_v_max * dt (a step must not cross two candidates: the world merges at the first one crossed)",
+            ));
+        }
         if self.merge_section_end() > 10_000.0 {
             return Err(rule(
                 "candidate_spacing",
@@ -561,6 +567,7 @@ mod tests {
                 c.first_candidate = 5_000.0;
                 c.candidate_spacing = 999.0;
             }),
+            ("candidate_spacing", |c| c.candidate_spacing = 3.0),
         ];
         for (field, breaker) in cases {
             let mut cfg = ScenarioConfig::default();
