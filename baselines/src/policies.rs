@@ -560,6 +560,7 @@ fn coast_into(traffic: &Traffic<'_>, l: usize) -> Command {
 #[derive(Debug)]
 pub struct GapAcceptancePolicy {
     cv: ConstantVelocityPredictor,
+    clock: EpisodeClock,
     /// Smallest accepted time headway, s.
     pub critical_gap: f64,
     diag: Diagnostics,
@@ -570,6 +571,7 @@ impl GapAcceptancePolicy {
     pub fn new(candidates: Vec<f64>, critical_gap: f64) -> Self {
         Self {
             cv: ConstantVelocityPredictor::new(candidates),
+            clock: EpisodeClock::default(),
             critical_gap,
             diag: Diagnostics::default(),
         }
@@ -582,10 +584,14 @@ impl MergePolicy for GapAcceptancePolicy {
     }
 
     fn reset(&mut self, _traffic: &Traffic<'_>) {
+        self.clock = EpisodeClock::default();
         self.diag = Diagnostics::fresh(false);
     }
 
     fn act(&mut self, traffic: &Traffic<'_>, _world: Option<&World>) -> Command {
+        if self.clock.new_episode(traffic.step) {
+            self.reset(traffic); // diagnostics of one episode at a time, even without `reset`
+        }
         let Some(l) = next_candidate_on_ramp(traffic) else {
             return Command::IDLE;
         };
@@ -620,6 +626,7 @@ impl MergePolicy for GapAcceptancePolicy {
 pub struct HeadwayPolicy {
     /// Smallest accepted gap: the two time headways together, s.
     pub min_gap: f64,
+    clock: EpisodeClock,
     diag: Diagnostics,
 }
 
@@ -628,6 +635,7 @@ impl HeadwayPolicy {
     pub fn new(min_gap: f64) -> Self {
         Self {
             min_gap,
+            clock: EpisodeClock::default(),
             diag: Diagnostics::default(),
         }
     }
@@ -639,10 +647,14 @@ impl MergePolicy for HeadwayPolicy {
     }
 
     fn reset(&mut self, _traffic: &Traffic<'_>) {
+        self.clock = EpisodeClock::default();
         self.diag = Diagnostics::fresh(false);
     }
 
     fn act(&mut self, traffic: &Traffic<'_>, _world: Option<&World>) -> Command {
+        if self.clock.new_episode(traffic.step) {
+            self.reset(traffic); // diagnostics of one episode at a time, even without `reset`
+        }
         let Some(l) = next_candidate_on_ramp(traffic) else {
             return Command::IDLE;
         };

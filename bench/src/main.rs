@@ -41,13 +41,17 @@ enum Command {
     /// Open-loop coverage on real data (NGSIM US-101 format): train, calibrate and test on a
     /// seeded split of its vehicles, or test on the vehicles of `--test`.
     Coverage {
+        /// The NGSIM US-101 recording (CSV with the columns Vehicle_ID, Frame_ID, Global_Time,
+        /// local_y(m), v_Vel(m), Space_Headway(m), in metres and m/s).
         #[arg(long)]
         ngsim: PathBuf,
         /// A separate test file in the same format (vehicles never seen in training).
         #[arg(long)]
         test: Option<PathBuf>,
-        #[arg(long, default_value = "results")]
+        /// Output folder (required: a default would overwrite the reference files in results/).
+        #[arg(long)]
         out: PathBuf,
+        /// Seed of the train / calibration / test split of the vehicles.
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },

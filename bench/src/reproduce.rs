@@ -246,7 +246,7 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
             stage("ngsim", t);
         } else {
             eprintln!(
-                "ngsim: {} not found; the real-data study is skipped (confmerge coverage --ngsim PATH runs it)",
+                "ngsim: {} not found; the real-data study is skipped (confmerge coverage --ngsim PATH --out DIR runs it)",
                 path.display()
             );
         }
@@ -266,7 +266,8 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
             r.splits, r.calibration, r.test, r.predictor, r.eps, r.mean_coverage, r.q05, r.q95
         );
     }
-    for r in cov_rows.iter().filter(|r| r.eps == 0.1 || r.bound == "none") {
+    // The bound without a margin has no eps and no nominal coverage: not a line to read.
+    for r in cov_rows.iter().filter(|r| r.eps == cfg.eps[0] && r.bound != "none") {
         eprintln!(
             "open-loop coverage {} {} eps {}: {:.4} (nominal {:.2}), mean width {:.3} s",
             r.predictor, r.bound, r.eps, r.coverage, r.nominal, r.mean_width
