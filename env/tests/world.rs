@@ -353,22 +353,59 @@ fn hidden_modes_switch_with_the_configured_probabilities() {
     let mut w = World::new(cfg.clone()).unwrap();
     // (steps spent in the mode, switches out of it) for attentive and inattentive.
     let mut counts = [(0u64, 0u64); 2];
-    let index = |m: DriverMode| (m == DriverMode::Inattentive) as usize;
-    for seed in 0..40 {
+    for_each_mode_step(&mut w, 0..40, 600, |s| {
+        let k = (s.before == DriverMode::Inattentive) as usize;
+        counts[k].0 += 1;
+        counts[k].1 += (s.after != s.before) as u64;
+    });
+    assert_switch_rates(&counts, &[cfg.p_become_inattentive, cfg.p_become_attentive]);
+}
+
+/// One driver in one step, as the mode tests see it: the state at the start of the step and
+/// the mode before and after it.
+struct ModeStep {
+    step: u64,
+    hdv: usize,
+    p: f64,
+    v: f64,
+    /// The leader's speed at the start of the step (none for the front HDV).
+    leader_v: Option<f64>,
+    cav: CavState,
+    before: DriverMode,
+    after: DriverMode,
+}
+
+/// Runs `w` (no CAV command) for `steps` steps of each seed and shows `visit` every driver's
+/// every step.
+fn for_each_mode_step(w: &mut World, seeds: std::ops::Range<u64>, steps: u64, mut visit: impl FnMut(&ModeStep)) {
+    for seed in seeds {
         w.reset(seed);
-        for _ in 0..600 {
-            let before: Vec<DriverMode> = (0..8).map(|n| w.driver_mode(n)).collect();
+        for step in 0..steps {
+            let t = w.traffic();
+            let (p, v, cav) = (t.hdv_p.to_vec(), t.hdv_v.to_vec(), t.cav);
+            let before: Vec<DriverMode> = (0..p.len()).map(|n| w.driver_mode(n)).collect();
             w.step(0.0, false);
-            for (n, &m) in before.iter().enumerate() {
-                counts[index(m)].0 += 1;
-                counts[index(m)].1 += (w.driver_mode(n) != m) as u64;
+            for (hdv, &m) in before.iter().enumerate() {
+                visit(&ModeStep {
+                    step,
+                    hdv,
+                    p: p[hdv],
+                    v: v[hdv],
+                    leader_v: (hdv > 0).then(|| v[hdv - 1]),
+                    cav,
+                    before: m,
+                    after: w.driver_mode(hdv),
+                });
             }
         }
     }
-    for ((steps, switches), p) in counts
-        .into_iter()
-        .zip([cfg.p_become_inattentive, cfg.p_become_attentive])
-    {
+}
+
+/// Each regime's `(steps, switches)` against its expected per-step switch probability, within
+/// 5 standard errors.
+fn assert_switch_rates(counts: &[(u64, u64)], expected: &[f64]) {
+    for (&(steps, switches), &p) in counts.iter().zip(expected) {
+        assert!(steps > 2000, "too few steps ({steps}) in a regime");
         let rate = switches as f64 / steps as f64;
         let se = (p * (1.0 - p) / steps as f64).sqrt();
         assert!(
@@ -506,39 +543,19 @@ fn alerted_drivers_become_attentive_at_the_configured_rate() {
     let mut w = World::new(cfg.clone()).unwrap();
     // (steps, switches) for attentive, inattentive unalerted, inattentive alerted.
     let mut counts = [(0u64, 0u64); 3];
-    for seed in 0..200 {
-        w.reset(seed);
-        for _ in 0..400 {
-            let t = w.traffic();
-            let (p, v, cav) = (t.hdv_p.to_vec(), t.hdv_v.to_vec(), t.cav);
-            let before: Vec<DriverMode> = (0..8).map(|n| w.driver_mode(n)).collect();
-            w.step(0.0, false);
-            for (n, &m) in before.iter().enumerate() {
-                let close = cav.lane == CavLane::Ramp && (p[n] - cav.p).abs() < cfg.alert_distance;
-                let closing = n > 0 && v[n] - v[n - 1] > cfg.alert_closing_speed;
-                let k = match m {
-                    DriverMode::Attentive => 0,
-                    DriverMode::Inattentive if close || closing => 2,
-                    DriverMode::Inattentive => 1,
-                };
-                counts[k].0 += 1;
-                counts[k].1 += (w.driver_mode(n) != m) as u64;
-            }
-        }
-    }
+    for_each_mode_step(&mut w, 0..200, 400, |s| {
+        let close = s.cav.lane == CavLane::Ramp && (s.p - s.cav.p).abs() < cfg.alert_distance;
+        let closing = s.leader_v.is_some_and(|lv| s.v - lv > cfg.alert_closing_speed);
+        let k = match s.before {
+            DriverMode::Attentive => 0,
+            DriverMode::Inattentive if close || closing => 2,
+            DriverMode::Inattentive => 1,
+        };
+        counts[k].0 += 1;
+        counts[k].1 += (s.after != s.before) as u64;
+    });
     let alerted = 1.0 - (1.0 - cfg.p_become_attentive) * (1.0 - cfg.alert_switch_probability);
-    for ((steps, switches), p) in counts
-        .into_iter()
-        .zip([cfg.p_become_inattentive, cfg.p_become_attentive, alerted])
-    {
-        assert!(steps > 2000, "too few steps ({steps}) in a regime");
-        let rate = switches as f64 / steps as f64;
-        let se = (p * (1.0 - p) / steps as f64).sqrt();
-        assert!(
-            (rate - p).abs() < 5.0 * se,
-            "switch rate {rate} over {steps} steps, expected {p}"
-        );
-    }
+    assert_switch_rates(&counts, &[cfg.p_become_inattentive, cfg.p_become_attentive, alerted]);
 }
 
 /// The hidden mode's sojourns have the chain's length, `1 / p` steps on average in each mode:
@@ -556,25 +573,21 @@ fn hidden_mode_sojourns_last_one_over_p_steps() {
     let mut w = World::new(cfg.clone()).unwrap();
     // Per mode: (sum of completed sojourn lengths, number of them).
     let mut sums = [(0u64, 0u64); 2];
-    let index = |m: DriverMode| (m == DriverMode::Inattentive) as usize;
-    for seed in 0..100 {
-        w.reset(seed);
-        let mut since: Vec<Option<u64>> = vec![None; 8];
-        for step in 0..600u64 {
-            let before: Vec<DriverMode> = (0..8).map(|n| w.driver_mode(n)).collect();
-            w.step(0.0, false);
-            for (n, &m) in before.iter().enumerate() {
-                if w.driver_mode(n) != m {
-                    // Only sojourns whose start was seen (not the one running at reset).
-                    if let Some(start) = since[n] {
-                        sums[index(m)].0 += step + 1 - start;
-                        sums[index(m)].1 += 1;
-                    }
-                    since[n] = Some(step + 1);
-                }
-            }
+    let mut since: Vec<Option<u64>> = vec![None; 8];
+    for_each_mode_step(&mut w, 0..100, 600, |s| {
+        if s.step == 0 {
+            since[s.hdv] = None; // a new episode
         }
-    }
+        if s.after != s.before {
+            // Only sojourns whose start was seen (not the one running at reset).
+            if let Some(start) = since[s.hdv] {
+                let k = (s.before == DriverMode::Inattentive) as usize;
+                sums[k].0 += s.step + 1 - start;
+                sums[k].1 += 1;
+            }
+            since[s.hdv] = Some(s.step + 1);
+        }
+    });
     for ((total, count), p) in sums.into_iter().zip([cfg.p_become_inattentive, cfg.p_become_attentive]) {
         let mean = total as f64 / count as f64;
         let se = ((1.0 - p).sqrt() / p) / (count as f64).sqrt();
