@@ -238,6 +238,18 @@ impl PlannerPolicy {
 }
 
 impl PlannerPolicy {
+    /// Sizes the per-(HDV, candidate) bookkeeping for every HDV in view: at reset, and when an
+    /// inflow vehicle has come into view (rows are appended; the others keep theirs).
+    fn make_room(&mut self, traffic: &Traffic<'_>) {
+        let cells = traffic.num_hdvs() * traffic.candidates.len();
+        self.reported.resize(cells, false);
+        if self.bound.learns() && self.pending.len() < cells {
+            // Room for a prediction per step, so that `act` does not allocate between entries.
+            let steps = traffic.cfg.max_steps();
+            self.pending.resize_with(cells, || Vec::with_capacity(steps));
+        }
+    }
+
     /// Tells the bound of every arrival that became known since the last step (with each
     /// prediction made of it, if it learns), and records this step's predictions for it.
     fn report_labels(&mut self, traffic: &Traffic<'_>) {
@@ -261,7 +273,7 @@ impl PlannerPolicy {
                         self.pending[cell].clear();
                     }
                 }
-                None if learns => self.pending[cell].push((traffic.step, traffic.time + self.mu[cell])),
+                None if learns => self.pending[cell].push((traffic.observed_steps(hdv), traffic.time + self.mu[cell])),
                 _ => {}
             }
         }
@@ -279,18 +291,11 @@ impl MergePolicy for PlannerPolicy {
         self.diag = Diagnostics::fresh(self.keeps_margin);
         self.last_margin = [f64::INFINITY; MAX_CANDIDATES];
         self.bound.start_episode();
-        let cells = traffic.num_hdvs() * traffic.candidates.len();
         self.reported.clear();
-        self.reported.resize(cells, false);
-        if self.bound.learns() {
-            // Room for a prediction per step, so that `act` does not allocate.
-            let steps = traffic.cfg.max_steps();
-            self.pending.resize_with(cells, Vec::new);
-            for p in &mut self.pending {
-                p.clear();
-                p.reserve(steps);
-            }
+        for p in &mut self.pending {
+            p.clear();
         }
+        self.make_room(traffic);
     }
 
     fn act(&mut self, traffic: &Traffic<'_>, _world: Option<&World>) -> Command {
@@ -298,13 +303,20 @@ impl MergePolicy for PlannerPolicy {
         let l_count = traffic.candidates.len();
         // Called without `reset` for this episode (a caller's mistake, from Python say): start
         // the episode here rather than index state sized for, or left by, another one.
-        if self.clock.new_episode(traffic.step) || self.reported.len() != n * l_count {
+        if self.clock.new_episode(traffic.step) || self.reported.len() > n * l_count {
             self.reset(traffic);
+        } else if self.reported.len() < n * l_count {
+            self.make_room(traffic);
         }
         self.obs.clear();
         for i in 0..n {
             self.obs.push(traffic.hdv_observation(i));
         }
+        // HDVs in front that have passed every candidate need no more predictions.
+        let cleared = (0..n)
+            .take_while(|&i| traffic.arrival(i, l_count - 1).is_some())
+            .count();
+        self.stream.retire(cleared);
         // The hidden state advances every step, also after the merge, like in training.
         self.stream.step(&self.obs, &mut self.mu[..n * l_count]);
         self.report_labels(traffic);
@@ -329,7 +341,8 @@ impl MergePolicy for PlannerPolicy {
                     }
                     None => {
                         self.arrivals.push(traffic.time + self.mu[i * l_count + l]);
-                        self.margins.push(self.bound.margin(traffic.step, l));
+                        // Indexed like the calibration data: steps since the HDV came into view.
+                        self.margins.push(self.bound.margin(traffic.observed_steps(i), l));
                     }
                 }
             }
@@ -430,9 +443,11 @@ impl OraclePolicy {
         let mut controls = Vec::new();
         let max = w.config().max_steps();
         let mut k = 0usize;
-        // Until every HDV has passed every candidate and the CAV has left the ramp (a platoon
-        // that cleared before the merge leaves the rollout a free road to merge on).
-        while w.step_index() < max && !(w.all_hdvs_cleared() && w.cav().lane != CavLane::Ramp) {
+        // Until every HDV in view now has passed every candidate and the CAV has left the ramp
+        // (a platoon that cleared before the merge leaves the rollout a free road to merge on;
+        // inflow vehicles that enter during the rollout are simulated, not waited for).
+        let in_view = w.num_hdvs();
+        while w.step_index() < max && !(w.hdvs_cleared(in_view) && w.cav().lane != CavLane::Ramp) {
             let cmd = match (p, w.cav().lane) {
                 (Some(p), CavLane::Ramp) if k < p.steps => execute(&w.traffic(), p, k),
                 _ => Command::IDLE,

@@ -51,6 +51,19 @@ fn hot_loops_do_not_allocate() {
     });
     assert_eq!(n, 0, "MergeEnv::step allocated {n} times");
 
+    // With inflow, vehicles entering mid-episode fit the buffers sized at construction.
+    let inflow = confmerge_env::preset("inflow").map(|p| (p.build)()).unwrap();
+    let mut env = MergeEnv::new(inflow).unwrap();
+    env.reset(4);
+    let before = env.world().num_hdvs();
+    let n = allocations_during(|| {
+        while !env.is_done() {
+            env.step(&[-0.5, -1.0]).unwrap();
+        }
+    });
+    assert!(env.world().num_hdvs() > before + 5, "inflow vehicles entered");
+    assert_eq!(n, 0, "MergeEnv::step with inflow allocated {n} times");
+
     let lim = PlannerLimits::from_config(&cfg);
     let cands: Vec<f64> = (0..10).map(|l| 200.0 + 20.0 * l as f64).collect();
     let arrivals: Vec<f64> = (0..80)

@@ -5,8 +5,11 @@ use std::path::Path;
 
 use crate::error::{ConfigError, EnvError};
 
-/// Largest platoon the fixed-size buffers hold.
-pub const MAX_HDVS: usize = 32;
+/// Most HDVs in one episode, the initial platoon and every vehicle that entered upstream
+/// (the size of the fixed buffers).
+pub const MAX_HDVS: usize = 64;
+/// Largest initial platoon.
+pub const MAX_PLATOON: usize = 32;
 /// Largest number of merge candidates.
 pub const MAX_CANDIDATES: usize = 32;
 /// Smallest time step, s.
@@ -61,7 +64,7 @@ pub struct ScenarioConfig {
 
     /// Range of the platoon size.
     pub hdv_count_min: usize,
-    /// Largest platoon size, at most [`MAX_HDVS`]; the size is drawn uniformly in
+    /// Largest platoon size, at most [`MAX_PLATOON`]; the size is drawn uniformly in
     /// `hdv_count_min..=hdv_count_max` at reset.
     pub hdv_count_max: usize,
     /// Range of the HDVs' initial speeds, m/s.
@@ -125,6 +128,15 @@ pub struct ScenarioConfig {
     pub alert_distance: f64,
     /// Closing speed on its leader that alerts a driver, m/s.
     pub alert_closing_speed: f64,
+    /// Upstream inflow: mean rate of the Poisson process of HDVs arriving at `inflow_entry`
+    /// during the episode, vehicles per second (0, the default: the platoon drawn at reset is
+    /// all the traffic). An arrival enters once the vehicle ahead in the highway lane is a safe
+    /// gap in front of the entry point (its own speed times a time gap drawn like the initial
+    /// gaps, plus a body and the jam distance), one per step; until then it waits.
+    pub inflow_rate: f64,
+    /// Where inflow vehicles enter the highway lane (and come into the coordinator's view), m
+    /// on the road's axis; upstream of the first candidate.
+    pub inflow_entry: f64,
     /// Hardest braking any HDV can do, m/s² (positive).
     pub hard_brake: f64,
     /// Largest acceleration any HDV can do, m/s².
@@ -179,6 +191,8 @@ impl Default for ScenarioConfig {
             alert_switch_probability: 0.0,
             alert_distance: 30.0,
             alert_closing_speed: 5.0,
+            inflow_rate: 0.0,
+            inflow_entry: -200.0,
             hard_brake: 8.0,
             hdv_accel_limit: 3.0,
             obs_vehicles: 8,
@@ -287,10 +301,10 @@ impl ScenarioConfig {
         if self.hdv_count_min == 0 {
             return Err(rule("hdv_count_min", "must be >= 1"));
         }
-        if self.hdv_count_max > MAX_HDVS {
+        if self.hdv_count_max > MAX_PLATOON {
             return Err(ConfigError::Invalid {
                 field: "hdv_count_max",
-                rule: format!("must be <= {MAX_HDVS}"),
+                rule: format!("must be <= {MAX_PLATOON}"),
             });
         }
         if self.hdv_count_min > self.hdv_count_max {
@@ -341,6 +355,8 @@ impl ScenarioConfig {
         positive("alert_closing_speed", self.alert_closing_speed)?;
         positive("hard_brake", self.hard_brake)?;
         positive("hdv_accel_limit", self.hdv_accel_limit)?;
+        non_negative("inflow_rate", self.inflow_rate)?;
+        finite("inflow_entry", self.inflow_entry)?;
         if self.obs_vehicles == 0 || self.obs_vehicles > MAX_HDVS {
             return Err(ConfigError::Invalid {
                 field: "obs_vehicles",
@@ -412,10 +428,40 @@ impl ScenarioConfig {
                 "must exceed cav_v_max * dt (a step must not cross two candidates: the world merges at the first one crossed)",
             ));
         }
+        self.validate_inflow()?;
         if self.merge_section_end() > 10_000.0 {
             return Err(rule(
                 "candidate_spacing",
                 "the merging section must end within 10 km (first_candidate + (L-1) candidate_spacing)",
+            ));
+        }
+        Ok(())
+    }
+
+    /// The inflow must fit the buffers: the platoon plus the arrivals of an episode stay within
+    /// [`MAX_HDVS`] but with negligible probability (the Poisson count's mean plus six standard
+    /// deviations; should it happen, later arrivals wait), and the entry lies upstream of the
+    /// candidates, within the observation box.
+    fn validate_inflow(&self) -> Result<(), ConfigError> {
+        if self.inflow_rate > 2.0 {
+            return Err(rule(
+                "inflow_rate",
+                "must be at most 2 vehicles/s (7,200 veh/h, three times a lane's capacity)",
+            ));
+        }
+        let expected = self.inflow_rate * self.time_limit;
+        if self.inflow_rate > 0.0 && self.hdv_count_max as f64 + expected + 6.0 * expected.sqrt() > MAX_HDVS as f64 {
+            return Err(rule(
+                "inflow_rate",
+                &format!(
+                    "hdv_count_max + inflow_rate * time_limit (+ 6 standard deviations) must stay within {MAX_HDVS} HDVs per episode"
+                ),
+            ));
+        }
+        if self.inflow_entry > self.first_candidate - self.vehicle_length || self.inflow_entry < -10_000.0 {
+            return Err(rule(
+                "inflow_entry",
+                "must lie upstream of the first candidate by a body length, and within 10 km of the ramp entry",
             ));
         }
         Ok(())

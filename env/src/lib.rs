@@ -19,7 +19,9 @@ pub mod rng;
 pub mod vector;
 pub mod world;
 
-pub use config::{ScenarioConfig, MAX_ACCEL, MAX_CANDIDATES, MAX_HDVS, MAX_SPEED, MAX_STEPS, MAX_TIME_LIMIT, MIN_DT};
+pub use config::{
+    ScenarioConfig, MAX_ACCEL, MAX_CANDIDATES, MAX_HDVS, MAX_PLATOON, MAX_SPEED, MAX_STEPS, MAX_TIME_LIMIT, MIN_DT,
+};
 pub use driver::{DriverMode, DriverParams};
 pub use env::{
     bench_scenario, command_action, decode_action, encode_accel, BoxSpace, Info, MergeEnv, StepOutcome, ACTION_DIM,

@@ -83,6 +83,21 @@ pub const PRESETS: &[Preset] = &[
             ..ScenarioConfig::default()
         },
     },
+    Preset {
+        name: "inflow",
+        gym_name: "Inflow",
+        description: "the paper's traffic with more HDVs entering 200 m upstream of the ramp entry: Poisson arrivals \
+                      at 0.4 veh/s (1,440 veh/h), so the CAV cannot wait for the platoon to pass",
+        sources: "a flow of 1,440 veh/h/lane at the paper's speeds (about 26 m/s, 58 mi/h) is a density of about 25 \
+                  veh/mi/lane, the boundary of levels of service C and D in the Highway Capacity Manual's freeway \
+                  density thresholds (TRB 2010, ch. 11: C up to 26, D up to 35 pc/mi/ln; base capacity 2,400 \
+                  pc/h/ln); Poisson arrivals are the textbook model of uncongested freeway arrivals (May 1990, \
+                  Traffic Flow Fundamentals, Prentice Hall, ch. 2)",
+        build: || ScenarioConfig {
+            inflow_rate: 0.4,
+            ..ScenarioConfig::default()
+        },
+    },
 ];
 
 /// Which scenario a model or a calibration was made for: the preset it equals (or `custom`) and

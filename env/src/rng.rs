@@ -6,7 +6,8 @@
 //! switches) draw from two separate ChaCha8 streams of the same seed. The dynamics draw one
 //! number per vehicle and step for the impulse and one per switch of a driver's hidden mode,
 //! whose chain does not depend on the traffic, so every policy evaluated on a seed faces the
-//! same noise realisation (common random numbers).
+//! same noise realisation (common random numbers). Vehicles entering upstream during the
+//! episode (inflow) draw from streams of their own ([`ENTRANT_STREAM_BASE`]).
 
 use rand_chacha::rand_core::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -15,6 +16,14 @@ use rand_chacha::ChaCha8Rng;
 pub const SCENARIO_STREAM: u64 = 0;
 /// Stream id of the draws made while the episode runs.
 pub const DYNAMICS_STREAM: u64 = 1;
+/// Stream id of the upstream inflow's arrival times (streams 2 and 3 belong to data
+/// collection).
+pub const INFLOW_STREAM: u64 = 4;
+/// Stream id of the `j`-th inflow vehicle's own draws is `ENTRANT_STREAM_BASE + j`: its
+/// speed, gap and driver when it arrives, then its impulses and mode switches. Its noise is a
+/// function of its own life, not of when it entered, so the HDVs of the platoon drawn at reset
+/// keep the dynamics stream to themselves whatever the inflow does.
+pub const ENTRANT_STREAM_BASE: u64 = 1 << 32;
 
 /// A seeded ChaCha8 stream with the few distributions the simulator needs.
 #[derive(Clone)]

@@ -10,7 +10,10 @@ use serde::Serialize;
 use crate::config::ScenarioConfig;
 use crate::driver::{hdv_acceleration, DriverConstants, DriverMode, DriverParams, FREE_ROAD};
 use crate::error::ConfigError;
-use crate::rng::{counter_uniform, geometric_from_uniform, EpisodeRng, DYNAMICS_STREAM, SCENARIO_STREAM};
+use crate::rng::{
+    counter_uniform, geometric_from_uniform, EpisodeRng, DYNAMICS_STREAM, ENTRANT_STREAM_BASE, INFLOW_STREAM,
+    SCENARIO_STREAM,
+};
 
 /// Where the CAV is.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
@@ -143,6 +146,10 @@ pub struct Traffic<'a> {
     pub hdv_v: &'a [f64],
     /// Observed arrival times `tau_n^l` (row `n`, column `l`), `NaN` while not yet reached.
     pub hdv_arrivals: &'a [f64],
+    /// Step at which each HDV came into view: 0 for the platoon drawn at reset, the step of
+    /// its entry for an inflow vehicle. HDV indices never change within an episode (inflow
+    /// vehicles are appended behind the platoon), so they identify vehicles.
+    pub hdv_entry: &'a [u32],
     /// Candidate positions, m.
     pub candidates: &'a [f64],
 }
@@ -151,6 +158,13 @@ impl Traffic<'_> {
     /// Number of HDVs in the platoon.
     pub fn num_hdvs(&self) -> usize {
         self.hdv_p.len()
+    }
+
+    /// Steps HDV `n` has been observed for: the time index of its predictions and of the
+    /// conformal table (the trajectories of the data sets start where the HDV came into view).
+    #[inline]
+    pub fn observed_steps(&self, n: usize) -> usize {
+        self.step - self.hdv_entry[n] as usize
     }
 
     /// Observed arrival of HDV `n` at candidate `l`, if it has reached it.
@@ -264,6 +278,81 @@ struct HdvDriver {
     accel: f64,
 }
 
+/// An inflow vehicle that has arrived upstream and waits for its entry gap: drawn from its own
+/// stream in the platoon's order (speed, time gap, driver, mode).
+#[derive(Clone, Debug)]
+struct Entrant {
+    rng: EpisodeRng,
+    speed: f64,
+    gap: f64,
+    params: DriverParams,
+    mode: DriverMode,
+}
+
+impl Entrant {
+    /// The `index`-th inflow vehicle of episode `seed`.
+    fn draw(cfg: &ScenarioConfig, seed: u64, index: usize) -> Self {
+        let mut rng = EpisodeRng::new(seed, ENTRANT_STREAM_BASE + index as u64);
+        let speed = rng.range(cfg.hdv_speed_min, cfg.hdv_speed_max);
+        let gap = rng.range(cfg.hdv_gap_min, cfg.hdv_gap_max);
+        let params = DriverParams::sample(cfg, &mut rng);
+        let mode = if rng.bernoulli(cfg.p_start_inattentive) {
+            DriverMode::Inattentive
+        } else {
+            DriverMode::Attentive
+        };
+        Self {
+            rng,
+            speed,
+            gap,
+            params,
+            mode,
+        }
+    }
+
+    /// Front-to-front distance it needs to the vehicle ahead to enter: the initial platoon's
+    /// spacing rule.
+    fn spacing(&self, cfg: &ScenarioConfig) -> f64 {
+        self.speed * self.gap + cfg.vehicle_length + cfg.idm_jam_distance
+    }
+}
+
+/// The upstream inflow: a Poisson process of arrivals at `inflow_entry`, queued until each has
+/// its entry gap.
+#[derive(Clone, Debug)]
+struct Inflow {
+    /// Draws the inter-arrival times ([`INFLOW_STREAM`]).
+    rng: EpisodeRng,
+    /// Time of the next arrival, s (infinite without inflow).
+    next_arrival: f64,
+    /// Arrivals that have not entered yet.
+    waiting: u32,
+    /// The first of them, once drawn.
+    head: Option<Entrant>,
+}
+
+impl Inflow {
+    fn start(cfg: &ScenarioConfig, seed: u64) -> Self {
+        let mut rng = EpisodeRng::new(seed, INFLOW_STREAM);
+        let next_arrival = Self::interval(cfg, &mut rng);
+        Self {
+            rng,
+            next_arrival,
+            waiting: 0,
+            head: None,
+        }
+    }
+
+    /// An exponential inter-arrival time at rate `inflow_rate` (infinite at rate 0).
+    fn interval(cfg: &ScenarioConfig, rng: &mut EpisodeRng) -> f64 {
+        if cfg.inflow_rate > 0.0 {
+            -(1.0 - rng.uniform()).ln() / cfg.inflow_rate
+        } else {
+            f64::INFINITY
+        }
+    }
+}
+
 /// The simulator state. `Clone` copies everything, random streams included, so a copy rolls
 /// forward exactly as the original would (the oracle policy relies on this).
 #[derive(Clone, Debug)]
@@ -288,6 +377,14 @@ pub struct World {
     /// Index of the first candidate each HDV has not reached (`L` once past them all).
     next_candidate: Vec<usize>,
     arrivals: Vec<f64>,
+    /// Step at which each HDV entered (see [`Traffic::hdv_entry`]).
+    entry_step: Vec<u32>,
+    /// Size of the platoon drawn at reset: HDVs `0..initial_hdvs` draw their impulses and mode
+    /// switches from the dynamics stream, inflow vehicle `n` from `entrant_rngs[n -
+    /// initial_hdvs]`.
+    initial_hdvs: usize,
+    entrant_rngs: Vec<EpisodeRng>,
+    inflow: Inflow,
     rng: EpisodeRng,
     seed: u64,
     merge: Option<MergeRecord>,
@@ -329,6 +426,10 @@ impl World {
             drivers: Vec::with_capacity(crate::MAX_HDVS),
             next_candidate: Vec::with_capacity(crate::MAX_HDVS),
             arrivals: Vec::with_capacity(crate::MAX_HDVS * cfg.num_candidates),
+            entry_step: Vec::with_capacity(crate::MAX_HDVS),
+            initial_hdvs: 0,
+            entrant_rngs: Vec::with_capacity(crate::MAX_HDVS),
+            inflow: Inflow::start(&cfg, 0),
             rng: EpisodeRng::new(0, DYNAMICS_STREAM),
             seed: 0,
             merge: None,
@@ -346,6 +447,8 @@ impl World {
     /// platoon of HDVs (size uniform in the configured range) with i.i.d. drivers, initial
     /// speeds and time gaps, placed so that a uniformly chosen point of the platoon reaches the
     /// middle of the merging section within `arrival_jitter` of the CAV's nominal arrival there.
+    /// With inflow, more HDVs enter upstream as the episode runs (see
+    /// [`ScenarioConfig::inflow_rate`]).
     pub fn reset(&mut self, seed: u64) {
         let cfg = &self.cfg;
         let mut scenario = EpisodeRng::new(seed, SCENARIO_STREAM);
@@ -402,6 +505,11 @@ impl World {
             *p += offset;
         }
         self.reset_candidate_bookkeeping();
+        self.initial_hdvs = n;
+        self.entry_step.clear();
+        self.entry_step.resize(n, 0);
+        self.entrant_rngs.clear();
+        self.inflow = Inflow::start(&self.cfg, seed);
         self.rng = EpisodeRng::new(seed, DYNAMICS_STREAM);
         self.draw_sojourns();
     }
@@ -514,13 +622,25 @@ impl World {
             hdv_p: &self.hdv_p,
             hdv_v: &self.hdv_v,
             hdv_arrivals: &self.arrivals,
+            hdv_entry: &self.entry_step,
             candidates: &self.candidates,
         }
     }
 
-    /// Whether every HDV has passed every candidate (nothing left to observe).
+    /// Whether every HDV in view has passed every candidate (nothing left to observe until
+    /// the inflow brings another).
     pub fn all_hdvs_cleared(&self) -> bool {
-        self.next_candidate.iter().all(|&c| c >= self.candidates.len())
+        self.hdvs_cleared(self.num_hdvs())
+    }
+
+    /// Whether HDVs `0..count` have passed every candidate.
+    pub fn hdvs_cleared(&self, count: usize) -> bool {
+        self.next_candidate[..count].iter().all(|&c| c >= self.candidates.len())
+    }
+
+    /// Inflow vehicles that have arrived upstream and wait for their entry gap.
+    pub fn inflow_waiting(&self) -> u32 {
+        self.inflow.waiting
     }
 
     /// The acceleration the CAV would really get for command `u_cmd` at speed `v` (see
@@ -653,7 +773,64 @@ impl World {
                 }
             }
         }
+
+        // 6. Upstream inflow.
+        if self.inflow.next_arrival <= t1 || self.inflow.waiting > 0 {
+            self.admit_inflow(t1);
+        }
         events
+    }
+
+    /// Counts the arrivals up to `t1` and lets the first waiting vehicle enter if the vehicle
+    /// ahead of the entry (the last HDV, or the CAV merged behind them all) leaves it its
+    /// spacing; at most one per step. Allocation-free: the buffers hold [`crate::MAX_HDVS`].
+    #[cold]
+    #[inline(never)]
+    fn admit_inflow(&mut self, t1: f64) {
+        while self.inflow.next_arrival <= t1 {
+            self.inflow.waiting += 1;
+            self.inflow.next_arrival += Inflow::interval(&self.cfg, &mut self.inflow.rng);
+        }
+        let n = self.hdv_p.len();
+        if self.inflow.waiting == 0 || n >= crate::MAX_HDVS {
+            return;
+        }
+        let (cfg, seed, initial) = (&self.cfg, self.seed, self.initial_hdvs);
+        let head = self
+            .inflow
+            .head
+            .get_or_insert_with(|| Entrant::draw(cfg, seed, n - initial));
+        let tail = if self.cav.lane == CavLane::Highway && self.cav_slot == n {
+            self.cav.p
+        } else {
+            self.hdv_p.last().copied().unwrap_or(f64::INFINITY)
+        };
+        let entry = cfg.inflow_entry;
+        if tail - entry < head.spacing(cfg) {
+            return;
+        }
+        let e = self.inflow.head.take().expect("drawn above");
+        self.inflow.waiting -= 1;
+        self.hdv_p.push(entry);
+        self.hdv_v.push(e.speed);
+        self.params.push(e.params);
+        let mut rng = e.rng;
+        self.drivers.push(HdvDriver {
+            constants: e.params.constants(),
+            mode: e.mode,
+            steps_to_switch: rng.failures_before_success(e.mode.switch_probability(&self.cfg)),
+            next_crossing: f64::INFINITY,
+            accel: 0.0,
+        });
+        let passed = self.first_candidate_after(entry);
+        self.next_candidate.push(passed);
+        self.drivers[n].next_crossing = self.candidates.get(passed).copied().unwrap_or(f64::INFINITY);
+        for l in 0..self.candidates.len() {
+            self.arrivals
+                .push(if l < passed { f64::NEG_INFINITY } else { f64::NAN });
+        }
+        self.entry_step.push(self.step as u32);
+        self.entrant_rngs.push(rng);
     }
 
     /// Moves every HDV one step: acceleration from the state at the start of the step (each
@@ -684,6 +861,9 @@ impl World {
         let hdv_v = &mut self.hdv_v[..n];
         let drivers = &mut self.drivers[..n];
         let rng = &mut self.rng;
+        // Inflow vehicles (indices from `initial_hdvs` on) draw from their own streams.
+        let initial = self.initial_hdvs;
+        let entrant_rngs = &mut self.entrant_rngs[..];
         // The vehicle ahead: (position and speed at the start of the step, position after it);
         // none for the front HDV (see FREE_ROAD).
         let mut ahead = (f64::INFINITY, 0.0, f64::INFINITY);
@@ -697,6 +877,11 @@ impl World {
             };
             // One draw per vehicle and step (and one per mode switch, which does not depend on
             // the traffic): every policy sees the same noise.
+            let rng = if i < initial {
+                &mut *rng
+            } else {
+                &mut entrant_rngs[i - initial]
+            };
             let z = rng.normal_from_u32();
             let dp = cav_on_ramp.then_some(p - cav.p);
             let d = &mut drivers[i];
@@ -787,10 +972,16 @@ impl World {
         self.cav.p = cav.0;
         self.cav.v = cav.1;
         self.cav.lane = CavLane::Ramp;
+        assert!(
+            self.hdv_p.len() == self.initial_hdvs,
+            "set_state: call it right after reset, before any inflow vehicle entered"
+        );
         self.hdv_p.truncate(hdvs.len());
         self.hdv_v.truncate(hdvs.len());
         self.params.truncate(hdvs.len());
         self.drivers.truncate(hdvs.len());
+        self.entry_step.truncate(hdvs.len());
+        self.initial_hdvs = hdvs.len();
         for (i, &(p, v)) in hdvs.iter().enumerate() {
             self.hdv_p[i] = p;
             self.hdv_v[i] = v;

@@ -242,17 +242,18 @@ impl BehaviourPolicy {
     }
 }
 
-/// Runs one data-collection episode under the behaviour policy until every HDV has passed the
-/// last candidate (or the time limit) and returns one trajectory per HDV.
+/// Runs one data-collection episode under the behaviour policy until every HDV in view has
+/// passed the last candidate (or the time limit) and returns one trajectory per HDV, each from
+/// the step it came into view (inflow vehicles later than the platoon).
 pub fn collect_episode(cfg: &ScenarioConfig, seed: u64) -> Result<Vec<Trajectory>, PredictError> {
     let mut world = World::new(cfg.clone()).map_err(confmerge_env::EnvError::from)?;
     world.reset(seed);
     let mut policy = BehaviourPolicy::new(seed, cfg.num_candidates);
-    let n = world.num_hdvs();
-    let mut obs: Vec<Vec<[f32; HDV_OBS_DIM]>> = vec![Vec::new(); n];
+    let mut obs: Vec<Vec<[f32; HDV_OBS_DIM]>> = Vec::new();
     let max_steps = cfg.max_steps();
     while world.step_index() < max_steps && !world.all_hdvs_cleared() {
         let traffic = world.traffic();
+        obs.resize(traffic.num_hdvs(), Vec::new());
         for (i, o) in obs.iter_mut().enumerate() {
             o.push(traffic.hdv_observation(i).map(|x| x as f32));
         }
@@ -268,7 +269,8 @@ pub fn collect_episode(cfg: &ScenarioConfig, seed: u64) -> Result<Vec<Trajectory
             let arrivals: Vec<f64> = (0..cfg.num_candidates)
                 .map(|l| traffic.arrival(i, l).filter(|t| t.is_finite()).unwrap_or(f64::NAN))
                 .collect();
-            trajectory_from_arrivals(o, |k| k as f64 * cfg.dt, &arrivals, seed, i as u64)
+            let entry = traffic.hdv_entry[i] as f64;
+            trajectory_from_arrivals(o, |k| (entry + k as f64) * cfg.dt, &arrivals, seed, i as u64)
         })
         .collect();
     Ok(out)

@@ -779,6 +779,8 @@ pub fn forward_backward_chunk<R: Real>(
 pub struct BlockStream<R> {
     net: Net<R>,
     lanes: usize,
+    /// Blocks before this one are retired: no longer advanced (see [`BlockStream::retire`]).
+    first_block: usize,
     /// Per block: the next normalised input, and the step buffers holding the state `h`, `c`.
     x: Vec<[Lanes<R>; INPUT]>,
     state: Vec<BlockStep<R>>,
@@ -795,6 +797,7 @@ impl<R: Real> BlockStream<R> {
         let mut s = Self {
             net: Net::from_flat(params, lay),
             lanes: 0,
+            first_block: 0,
             x: Vec::new(),
             state: Vec::new(),
             z4: Vec::new(),
@@ -806,14 +809,55 @@ impl<R: Real> BlockStream<R> {
 
     /// Starts over with `lanes` trajectories, every state zero.
     pub fn reset(&mut self, lanes: usize) {
+        self.lanes = 0;
+        self.first_block = 0;
+        self.x.clear();
+        self.state.clear();
+        self.z4.clear();
+        self.grow(lanes);
+    }
+
+    /// Makes room for `lanes` trajectories in all (with [`BlockStream::grow`]) without
+    /// allocating later.
+    pub fn reserve(&mut self, lanes: usize) {
+        let blocks = lanes.div_ceil(BLOCK);
+        self.x.reserve(blocks);
+        self.state.reserve(blocks);
+        self.z4.reserve(blocks * self.net.num_candidates());
+    }
+
+    /// Adds trajectories up to `lanes` in all, each new one starting from the zero state (a
+    /// vehicle that has just come into view); the others keep theirs. Allocates nothing within
+    /// the [`BlockStream::reserve`]d room.
+    pub fn grow(&mut self, lanes: usize) {
+        if lanes <= self.lanes {
+            return;
+        }
+        // Lanes of the last block beyond the old count have been stepped on zero inputs: zero
+        // their state so that they start afresh.
+        for lane in self.lanes..lanes.min(self.x.len() * BLOCK) {
+            let (block, k) = (lane / BLOCK, lane % BLOCK);
+            let st = &mut self.state[block];
+            for i in 0..STATE {
+                st.h[i][k] = R::ZERO;
+                st.c[i][k] = R::ZERO;
+            }
+            for i in 0..INPUT {
+                self.x[block][i][k] = R::ZERO;
+            }
+        }
         let blocks = lanes.div_ceil(BLOCK);
         self.lanes = lanes;
-        self.x.clear();
         self.x.resize(blocks, zeros());
-        self.state.clear();
         self.state.resize(blocks, BlockStep::zero());
-        self.z4.clear();
         self.z4.resize(blocks * self.net.num_candidates(), [R::ZERO; BLOCK]);
+    }
+
+    /// Trajectories `0..lanes` need no more steps (their vehicles have passed every
+    /// candidate): whole blocks of them are skipped from now on, their outputs left as they
+    /// were.
+    pub fn retire(&mut self, lanes: usize) {
+        self.first_block = self.first_block.max(lanes / BLOCK);
     }
 
     /// Number of trajectories since the last [`BlockStream::reset`].
@@ -855,7 +899,8 @@ impl<R: Real> BlockStream<R> {
     fn step_with<V: Simd<R>>(&mut self) {
         let l_count = self.net.num_candidates();
         let mut sse = V::zero();
-        for (block, (x, state)) in self.x.iter().zip(self.state.iter_mut()).enumerate() {
+        let skip = self.first_block;
+        for (block, (x, state)) in self.x.iter().zip(self.state.iter_mut()).enumerate().skip(skip) {
             let prev: State<V> = (load_all(&state.h), load_all(&state.c));
             let (h, _) = cell_forward(&self.net, x, &prev, state);
             let io = StepTargets {

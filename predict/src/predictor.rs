@@ -45,8 +45,13 @@ pub trait PredictorStream: Send {
     /// Starts an episode with `num_hdvs` HDVs (at most [`MAX_HDVS`]).
     fn reset(&mut self, num_hdvs: usize);
     /// Advances every HDV by one observation (`obs[n] = o_n(t)`) and writes the predicted time
-    /// to arrival of HDV `n` at candidate `l` into `out[n * L + l]`. Allocation-free.
+    /// to arrival of HDV `n` at candidate `l` into `out[n * L + l]`. `obs` may hold more HDVs
+    /// than the last step (inflow vehicles that have just come into view, appended at the
+    /// end): they start from the state of a fresh trajectory. Allocation-free.
     fn step(&mut self, obs: &[[f64; HDV_OBS_DIM]], out: &mut [f64]);
+    /// HDVs `0..count` have passed every candidate: their predictions are not needed any more,
+    /// and a stream may stop advancing them (their outputs are then stale).
+    fn retire(&mut self, _count: usize) {}
 }
 
 /// The paper's LSTM encoder–decoder with its input normalisation.
@@ -198,7 +203,8 @@ pub struct LstmStream {
 impl LstmStream {
     /// A stream over a shared `model`, holding no HDVs until `reset`.
     pub fn new(model: std::sync::Arc<LstmPredictor>) -> Self {
-        let net = BlockStream::new(&model.params, &model.layout);
+        let mut net = BlockStream::new(&model.params, &model.layout);
+        net.reserve(MAX_HDVS);
         Self { model, net }
     }
 }
@@ -210,6 +216,8 @@ impl PredictorStream for LstmStream {
     }
 
     fn step(&mut self, obs: &[[f64; HDV_OBS_DIM]], out: &mut [f64]) {
+        assert!(obs.len() <= MAX_HDVS, "at most {MAX_HDVS} HDVs");
+        self.net.grow(obs.len());
         debug_assert_eq!(obs.len(), self.net.lanes());
         let norm = &self.model.norm;
         for (lane, o) in obs.iter().enumerate() {
@@ -223,6 +231,10 @@ impl PredictorStream for LstmStream {
                 out[lane * l_count + l] = (y * norm.target_scale) as f64;
             }
         }
+    }
+
+    fn retire(&mut self, count: usize) {
+        self.net.retire(count);
     }
 }
 

@@ -97,6 +97,79 @@ fn streaming_matches_batch_prediction() {
     }
 }
 
+/// A network with random weights: the streaming arithmetic does not care whether it learnt.
+fn random_model() -> LstmPredictor {
+    let layout = network::Layout::new(10);
+    let mut rng = confmerge_env::EpisodeRng::new(7, 0);
+    LstmPredictor {
+        layout,
+        params: network::init_params(&layout, || rng.uniform()),
+        norm: Normalisation {
+            input_mean: [0.0; 8],
+            input_std: [30.0; 8],
+            target_scale: 10.0,
+        },
+        scenario: None,
+    }
+}
+
+#[test]
+fn a_stream_takes_hdvs_that_come_into_view_and_retires_cleared_ones() {
+    // HDV k observes `obs(k, t)`; HDVs 9 and 10 come into view at steps 5 and 12. Each one's
+    // predictions must be those of a stream that saw only it, from its first observation on
+    // (bit for bit: the lanes of a block are independent), whether or not the first block of
+    // eight was retired meanwhile.
+    let model = random_model();
+    let obs = |k: usize, t: usize| -> [f64; 8] {
+        let x = (k * 31 + t * 7) as f64;
+        [x.sin() * 50.0, 25.0, x.cos() * 40.0, 24.0, -30.0, 23.0, 10.0, 20.0]
+    };
+    let entry = |k: usize| match k {
+        9 => 5,
+        10 => 12,
+        _ => 0,
+    };
+    let steps = 20;
+    let run_shared = |retire_at: Option<usize>| {
+        let mut stream = model.stream();
+        stream.reset(9);
+        let mut out = vec![0.0; 11 * 10];
+        let mut per_step = Vec::new();
+        for t in 0..steps {
+            let n = (0..11).filter(|&k| entry(k) <= t).count();
+            let rows: Vec<[f64; 8]> = (0..n).map(|k| obs(k, t - entry(k))).collect();
+            if retire_at == Some(t) {
+                stream.retire(8);
+            }
+            stream.step(&rows, &mut out[..n * 10]);
+            per_step.push(out[..n * 10].to_vec());
+        }
+        per_step
+    };
+    let alone = |k: usize| {
+        let mut stream = model.stream();
+        stream.reset(1);
+        let mut out = vec![0.0; 10];
+        (entry(k)..steps)
+            .map(|t| {
+                stream.step(&[obs(k, t - entry(k))], &mut out);
+                out.clone()
+            })
+            .collect::<Vec<_>>()
+    };
+    for (shared, retired) in [(run_shared(None), false), (run_shared(Some(14)), true)] {
+        for k in [0, 7, 8, 9, 10] {
+            for (i, want) in alone(k).iter().enumerate() {
+                let t = entry(k) + i;
+                if retired && k < 8 && t >= 14 {
+                    continue; // retired: stale by design
+                }
+                assert_eq!(&shared[t][k * 10..(k + 1) * 10], &want[..], "hdv {k} step {t}");
+            }
+        }
+    }
+}
+
 #[test]
 fn constant_velocity_predicts_distance_over_speed() {
     let cv = ConstantVelocityPredictor::new(vec![100.0, 120.0]);
