@@ -85,7 +85,8 @@ enum Command {
         /// Seconds per round.
         #[arg(long, default_value_t = 3.0)]
         seconds: f64,
-        /// A Python with highway-env installed; without it only our env is timed.
+        /// A Python with highway-env installed (default: `CONFMERGE_PEER_PYTHON`, else the one
+        /// `scripts/peer-venv` installs); without one only our env is timed.
         #[arg(long)]
         python: Option<PathBuf>,
         #[arg(long, default_value = "bench/peers/highway_env_merge.py")]
@@ -198,7 +199,10 @@ fn run(cli: Cli) -> Result<(), String> {
             seconds,
             python,
             peer_script,
-        } => env_speed(rounds.max(1), seconds, python.as_deref(), &peer_script)?,
+        } => {
+            let python = python.or_else(|| confmerge_bench::speed::peer_python(std::path::Path::new(".")));
+            env_speed(rounds.max(1), seconds, python.as_deref(), &peer_script)?
+        }
         Command::Sweep {
             policies,
             eps,
@@ -230,41 +234,42 @@ fn env_speed(
     python: Option<&std::path::Path>,
     script: &std::path::Path,
 ) -> Result<(), String> {
-    use confmerge_bench::speed::{env_round, peer_round};
-    use confmerge_bench::stats::median;
-    let mut env = confmerge_env::MergeEnv::new(confmerge_env::bench_scenario()).map_err(|e| e.to_string())?;
-    let mut seed = 0;
-    let (mut ours, mut theirs) = (Vec::new(), Vec::new());
-    for round in 1..=rounds {
-        let r = env_round(&mut env, &mut seed, seconds);
-        print!(
-            "round {round}: confmerge {:.0} steps/s, {:.0} vehicle-s/s",
-            r.steps_per_s, r.vehicle_s_per_s
-        );
-        ours.push(r.vehicle_s_per_s);
-        if let Some(python) = python {
-            let p = peer_round(python, script, seconds)?;
-            print!(
-                "; highway-env {:.1} steps/s, {:.1} vehicle-s/s",
-                p.steps_per_s, p.vehicle_s_per_s
-            );
-            theirs.push(p.vehicle_s_per_s);
-        }
-        println!();
-    }
-    let ours = median(&ours);
-    println!("median confmerge: {ours:.0} simulated vehicle-seconds/s (1 CAV + 5 HDVs, one thread)");
-    if !theirs.is_empty() {
-        let theirs = median(&theirs);
-        println!(
-            "median highway-env merge-v0: {theirs:.1} vehicle-seconds/s; ratio {:.0}x",
-            ours / theirs
-        );
+    let cmp = confmerge_bench::speed::compare_with_peer(rounds, seconds, python.map(|p| (p, script)))?;
+    println!(
+        "median confmerge: {:.0} simulated vehicle-seconds/s (inflow, merging episodes, one thread)",
+        cmp.our_median()
+    );
+    if let (Some(theirs), Some(ratio)) = (cmp.their_median(), cmp.ratio()) {
+        println!("median highway-env merge-v0: {theirs:.1} vehicle-seconds/s; median ratio of side-by-side rounds {ratio:.0}x");
     }
     Ok(())
 }
 
+/// glibc gives each thread that allocates an arena of its own and keeps freed memory there: after
+/// the parallel stages of five scenarios `reproduce` peaked at about 240 MB resident, against
+/// about 165 MB with the arenas capped at two, one per core of the machines this runs on
+/// (measured with `MALLOC_ARENA_MAX`, which this sets unless the environment already does).
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn cap_malloc_arenas() {
+    extern "C" {
+        fn mallopt(param: i32, value: i32) -> i32;
+    }
+    const M_ARENA_MAX: i32 = -8;
+    if std::env::var_os("MALLOC_ARENA_MAX").is_none() {
+        #[allow(unsafe_code)]
+        // SAFETY: `mallopt` sets an allocator tunable and is called before any other thread
+        // exists; a failure (return 0) only leaves the default.
+        unsafe {
+            mallopt(M_ARENA_MAX, 2);
+        }
+    }
+}
+
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+fn cap_malloc_arenas() {}
+
 fn main() -> ExitCode {
+    cap_malloc_arenas();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -126,10 +126,15 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
     let mut times = Vec::new();
     let mut stage = |name: &str, start: Instant| {
         let seconds = start.elapsed().as_secs_f64();
-        eprintln!("[{name}] {seconds:.2} s");
+        let peak_rss_mb = crate::run_info::peak_rss_mb();
+        eprintln!(
+            "[{name}] {seconds:.2} s, peak RSS {:.0} MB",
+            peak_rss_mb.unwrap_or(f64::NAN)
+        );
         times.push(StageTimes {
             stage: name.into(),
             seconds,
+            peak_rss_mb,
         });
     };
     let t = Instant::now();
@@ -138,6 +143,9 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
 
     let t = Instant::now();
     let (mut model, report) = train(&splits.train, &cfg.train)?;
+    // Held no longer than needed: the peak memory of the later stages is what is left.
+    let (calibration_data, test_data) = (splits.calibration, splits.test);
+    drop(splits.train);
     model.scenario = Some(ScenarioStamp::of(scenario));
     model.save(&out.join("model.json"))?;
     write_file(
@@ -148,8 +156,8 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
 
     let t = Instant::now();
     let mut calibration = CalibrationTable::from_predictions_pooled(
-        &splits.calibration,
-        &model.predict_dataset(&splits.calibration)?,
+        &calibration_data,
+        &model.predict_dataset(&calibration_data)?,
         cfg.pool_min,
     )?;
     calibration.scenario = Some(ScenarioStamp::of(scenario));
@@ -162,12 +170,12 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
         scenario.dt,
         &out.join("calibration_counts.png"),
     )?;
-    let cv = ConstantVelocityPredictor::new(splits.test.candidates.clone());
+    let cv = ConstantVelocityPredictor::new(test_data.candidates.clone());
     let (cov_rows, step_rows) = open_loop_study(
         "simulated",
         &[&model, &cv],
-        &splits.calibration,
-        &splits.test,
+        &calibration_data,
+        &test_data,
         &cfg.eps,
         cfg.pool_min,
     )?;
@@ -180,15 +188,16 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
     crate::plots::coverage_vs_time(&step_rows, cfg.eps[0], scenario.dt, &out.join("coverage_vs_t.png"))?;
     band_figure(
         &model,
-        &splits.calibration,
-        &splits.test,
+        &calibration_data,
+        &test_data,
         cfg.eps[0],
         scenario.dt,
         &out.join("prediction_band.png"),
     )?;
-    let mse = test_mse(&splits.test, &[&model, &cv], &out.join("test_mse.json"))?;
-    let resampled = resampled_coverage("simulated", &[&model, &cv], &splits.calibration, &splits.test, &cfg.eps)?;
+    let mse = test_mse(&test_data, &[&model, &cv], &out.join("test_mse.json"))?;
+    let resampled = resampled_coverage("simulated", &[&model, &cv], &calibration_data, &test_data, &cfg.eps)?;
     write_csv(&out.join("coverage_resampled.csv"), &resampled)?;
+    drop((calibration_data, test_data));
     let mut open_loop_rows = cov_rows.clone();
     let mut open_loop_resampled = resampled.clone();
     stage("calibrate+coverage", t);
@@ -287,7 +296,7 @@ pub fn scenario_dir(out: &std::path::Path, name: &str) -> PathBuf {
 
 /// The shift cases of the suite: (scenario the model and calibration are made for, scenario
 /// they are deployed in).
-pub const SHIFT_CASES: [(&str, &str); 1] = [("paper", "peak")];
+pub const SHIFT_CASES: [(&str, &str); 2] = [("paper", "peak"), ("paper", "inflow")];
 
 /// The whole benchmark: [`reproduce`] of `paper` into `cfg.out` (the NGSIM study included), of
 /// every other preset into `OUT/scenarios/<name>/` (each with its own model and calibration,
@@ -319,7 +328,7 @@ pub fn reproduce_suite(cfg: &ReproduceConfig) -> Result<ReproduceOutput, Harness
         );
         times.extend(output.times.iter().map(|t| StageTimes {
             stage: format!("{}: {}", preset.name, t.stage),
-            seconds: t.seconds,
+            ..t.clone()
         }));
         if preset.name == "paper" {
             main = Some(output);
@@ -349,6 +358,7 @@ pub fn reproduce_suite(cfg: &ReproduceConfig) -> Result<ReproduceOutput, Harness
         times.push(StageTimes {
             stage: format!("{from}-in-{to}: sweep"),
             seconds: start.elapsed().as_secs_f64(),
+            peak_rss_mb: crate::run_info::peak_rss_mb(),
         });
     }
     write_csv(&cfg.out.join("scenarios.csv"), &rows)?;

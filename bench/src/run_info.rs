@@ -38,3 +38,11 @@ pub fn run_info(out: &Path) -> String {
         std::env::consts::ARCH
     )
 }
+
+/// The process's peak resident memory so far, MB (Linux's `VmHWM`; `None` elsewhere).
+pub fn peak_rss_mb() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}

@@ -63,19 +63,104 @@ pub fn peer_round(python: &Path, script: &Path, seconds: f64) -> Result<SpeedRou
     }
 }
 
+/// Medians of a side-by-side comparison.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Comparison {
+    /// Our rounds.
+    pub ours: Vec<SpeedRound>,
+    /// The peer's rounds, one after each of ours (empty without a peer).
+    pub theirs: Vec<SpeedRound>,
+}
+
+impl Comparison {
+    /// Median of our vehicle-seconds per second.
+    pub fn our_median(&self) -> f64 {
+        crate::stats::median(&self.ours.iter().map(|r| r.vehicle_s_per_s).collect::<Vec<_>>())
+    }
+
+    /// Median of the peer's vehicle-seconds per second, if it ran.
+    pub fn their_median(&self) -> Option<f64> {
+        (!self.theirs.is_empty())
+            .then(|| crate::stats::median(&self.theirs.iter().map(|r| r.vehicle_s_per_s).collect::<Vec<_>>()))
+    }
+
+    /// The median of the per-round ratios (each of ours over the peer's round after it), if
+    /// the peer ran: rounds side by side see the same phase of a noisy machine.
+    pub fn ratio(&self) -> Option<f64> {
+        (!self.theirs.is_empty()).then(|| {
+            let ratios: Vec<f64> = self
+                .ours
+                .iter()
+                .zip(&self.theirs)
+                .map(|(a, b)| a.vehicle_s_per_s / b.vehicle_s_per_s)
+                .collect();
+            crate::stats::median(&ratios)
+        })
+    }
+}
+
+/// Alternates `rounds` rounds of our env on [`confmerge_env::bench_scenario`] (inflow on,
+/// merging episodes) with rounds of the peer (when `peer` names a Python and the script),
+/// `seconds` each, printing each round as it ends.
+pub fn compare_with_peer(rounds: usize, seconds: f64, peer: Option<(&Path, &Path)>) -> Result<Comparison, String> {
+    let mut env = MergeEnv::new(confmerge_env::bench_scenario()).map_err(|e| e.to_string())?;
+    let mut seed = 0;
+    let mut cmp = Comparison {
+        ours: Vec::new(),
+        theirs: Vec::new(),
+    };
+    for round in 1..=rounds.max(1) {
+        let r = env_round(&mut env, &mut seed, seconds);
+        print!(
+            "round {round}: confmerge {:.0} steps/s, {:.0} vehicle-s/s ({:.2} vehicles per step)",
+            r.steps_per_s,
+            r.vehicle_s_per_s,
+            r.vehicle_s_per_s / r.steps_per_s / env.config().dt
+        );
+        cmp.ours.push(r);
+        if let Some((python, script)) = peer {
+            let p = peer_round(python, script, seconds)?;
+            print!(
+                "; highway-env {:.1} steps/s, {:.1} vehicle-s/s",
+                p.steps_per_s, p.vehicle_s_per_s
+            );
+            cmp.theirs.push(p);
+        }
+        println!();
+    }
+    Ok(cmp)
+}
+
+/// The Python to run the highway-env peer with: `CONFMERGE_PEER_PYTHON`, else the one
+/// `scripts/peer-venv` makes (`.peer-venv/bin/python` under `root`) if it exists.
+pub fn peer_python(root: &Path) -> Option<std::path::PathBuf> {
+    if let Some(p) = std::env::var_os("CONFMERGE_PEER_PYTHON") {
+        return Some(p.into());
+    }
+    let venv = root.join(".peer-venv/bin/python");
+    venv.exists().then_some(venv)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
-    fn a_round_of_our_env_counts_six_vehicles_per_step() {
+    fn a_round_of_our_env_counts_every_vehicle_and_merges() {
         let mut env = MergeEnv::new(confmerge_env::bench_scenario()).unwrap();
         let mut seed = 0;
         let r = env_round(&mut env, &mut seed, 0.05);
         assert!(r.steps_per_s > 0.0);
-        let per_step = r.vehicle_s_per_s / r.steps_per_s;
-        assert!((per_step - 0.6).abs() < 1e-9, "{per_step} vehicle-seconds per step");
+        // 1 CAV + 5 HDVs at reset, more as the inflow brings them.
+        let per_step = r.vehicle_s_per_s / r.steps_per_s / 0.1;
+        assert!(per_step > 6.0 && per_step < 20.0, "{per_step} vehicles per step");
         assert!(seed > 0, "episodes ended and reset");
+        // The benchmark's episodes merge.
+        env.reset(1);
+        while !env.is_done() {
+            env.step(&BENCH_ACTION).unwrap();
+        }
+        assert!(env.world().merge_record().is_some());
     }
 
     #[test]

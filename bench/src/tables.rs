@@ -146,6 +146,9 @@ pub struct StageTimes {
     pub stage: String,
     /// Wall time, s.
     pub seconds: f64,
+    /// Peak resident memory of the process at the end of the stage, MB (`None` where the
+    /// system does not say).
+    pub peak_rss_mb: Option<f64>,
 }
 
 /// Writes a sweep's tables into `out`: `episodes.csv`, `summary.csv`, `paired.csv`,

@@ -1,6 +1,8 @@
-//! Speed of the merge world. Throughput is reported per simulated vehicle-second
-//! (one step of `dt` seconds with `n` vehicles simulates `n dt` vehicle-seconds), the unit in
-//! which DESIGN.md §7 quotes highway-env (about 275 vehicle-s/s) and EnvPool (about 34,000).
+//! Speed of the merge world, per simulated vehicle-second (one step of `dt` seconds with `n`
+//! vehicles simulates `n dt` vehicle-seconds), on the benchmark scenario (inflow on, every
+//! episode merging). The ratio against highway-env is only meaningful measured side by side in
+//! the same run: `cargo bench -p confmerge-bench --bench env_vs_highway` (bench profile) and
+//! `confmerge env-speed --python PY` (release profile) alternate rounds of both.
 
 // criterion_group! and criterion_main! generate undocumented public functions.
 #![allow(missing_docs)]
@@ -16,7 +18,6 @@ fn run(env: &mut MergeEnv, seed: &mut u64, steps: u64) -> u64 {
 }
 
 fn bench(c: &mut Criterion) {
-    // 1 CAV + 5 HDVs = 6 vehicles, so the throughput unit is exact.
     let cfg = bench_scenario();
     let dt = cfg.dt;
     let mut env = MergeEnv::new(cfg).unwrap();
@@ -39,11 +40,9 @@ fn bench(c: &mut Criterion) {
     let steps_per_s = (reps as u64 * STEPS) as f64 / secs;
     let vehicle_seconds_per_s = vs as f64 * dt / secs;
     println!(
-        "env summary: {:.0} env steps/s, {:.0} simulated vehicle-seconds/s = {:.0}x highway-env merge-v0 (275 veh-s/s), {:.1}x EnvPool (34,000 veh-s/s)",
-        steps_per_s,
-        vehicle_seconds_per_s,
-        vehicle_seconds_per_s / 275.0,
-        vehicle_seconds_per_s / 34_000.0
+        "env summary: {steps_per_s:.0} env steps/s, {vehicle_seconds_per_s:.0} simulated vehicle-seconds/s \
+         ({:.1} vehicles per step; the ratio to highway-env: cargo bench -p confmerge-bench --bench env_vs_highway)",
+        vs as f64 / (reps as u64 * STEPS) as f64
     );
 }
 

@@ -13,17 +13,19 @@ pub const OBS_BOUND: f64 = 1e5;
 /// Components of the action: acceleration command and merge request.
 pub const ACTION_DIM: usize = 2;
 
-/// The throughput benchmarks' action (criterion's `env_step` and `confmerge env-speed`): accelerate
-/// gently, never request the merge, so every episode ends in a failed merge and a reset.
-pub const BENCH_ACTION: [f64; ACTION_DIM] = [0.3, -1.0];
+/// The throughput benchmarks' action (criterion's `env_step` and `confmerge env-speed`):
+/// accelerate gently and request the merge throughout, so that every episode merges at the
+/// first candidate (the lane change, the collision test and the settling of the merge record
+/// are timed, not only the failed exit) and ends when the record settles or a collision ends it.
+pub const BENCH_ACTION: [f64; ACTION_DIM] = [0.3, 1.0];
 
-/// The throughput benchmarks' scenario: the defaults with exactly 5 HDVs, so that a step is
-/// exactly 6 vehicles times `dt` simulated (the unit of DESIGN.md §7).
+/// The throughput benchmarks' scenario: the `inflow` preset with a platoon of exactly 5 HDVs at
+/// reset and more entering upstream; the benchmarks count the vehicles of every step.
 pub fn bench_scenario() -> ScenarioConfig {
     ScenarioConfig {
         hdv_count_min: 5,
         hdv_count_max: 5,
-        ..ScenarioConfig::default()
+        ..(crate::preset("inflow").expect("the inflow preset exists").build)()
     }
 }
 
@@ -84,6 +86,8 @@ pub struct Info {
     pub cav_speed: f64,
     /// Acceleration applied to the CAV in the last step, after clipping, m/s².
     pub cav_accel: f64,
+    /// HDVs in the world: the platoon drawn at reset and the inflow vehicles that have entered.
+    pub num_hdvs: usize,
 }
 
 /// Result of one `step`.
@@ -319,6 +323,7 @@ impl MergeEnv {
             cav_position: cav.p,
             cav_speed: cav.v,
             cav_accel: cav.u,
+            num_hdvs: self.world.num_hdvs(),
         }
     }
 

@@ -251,11 +251,16 @@ pub fn collect_episode(cfg: &ScenarioConfig, seed: u64) -> Result<Vec<Trajectory
     let mut policy = BehaviourPolicy::new(seed, cfg.num_candidates);
     let mut obs: Vec<Vec<[f32; HDV_OBS_DIM]>> = Vec::new();
     let max_steps = cfg.max_steps();
+    let last = cfg.num_candidates - 1;
     while world.step_index() < max_steps && !world.all_hdvs_cleared() {
         let traffic = world.traffic();
         obs.resize(traffic.num_hdvs(), Vec::new());
         for (i, o) in obs.iter_mut().enumerate() {
-            o.push(traffic.hdv_observation(i).map(|x| x as f32));
+            // Past every candidate nothing is left to predict (the steps would be cut below):
+            // not recording them keeps a long episode's memory to what is learnt from it.
+            if traffic.arrival(i, last).is_none() {
+                o.push(traffic.hdv_observation(i).map(|x| x as f32));
+            }
         }
         let (u, merge) = policy.act(&world);
         world.step(u, merge);
@@ -334,7 +339,15 @@ pub fn collect_splits(cfg: &ScenarioConfig, sizes: &SplitSizes) -> Result<Simula
     let mut next_episode = 0u64;
     while train.len() < sizes.train {
         let need = sizes.train - train.len();
-        let batch = (need / 4).max(16) as u64;
+        // A first batch of 16 episodes, then enough for what is missing at the rate seen so
+        // far, not many more: a batch's trajectories are held at once (inflow episodes hold
+        // dozens each). Which trajectories are kept does not depend on the batches.
+        let batch = if next_episode == 0 {
+            16
+        } else {
+            let per_episode = (train.len() as f64 / next_episode as f64).max(0.5);
+            ((need as f64 / per_episode).ceil() as u64).max(16)
+        };
         let seeds: Vec<u64> = (next_episode..next_episode + batch)
             .map(|e| sizes.seed.wrapping_add(e))
             .collect();
@@ -392,11 +405,17 @@ pub struct Normalisation {
 impl Normalisation {
     /// Fits on every observation and unmasked target of `data`; an error if it has none.
     pub fn fit(data: &Dataset) -> Result<Self, PredictError> {
+        Self::fit_on(data.trajectories.iter())
+    }
+
+    /// Fits on the observations and unmasked targets of `trajectories` (a subset of a data set
+    /// without copying it).
+    pub fn fit_on<'a>(trajectories: impl Iterator<Item = &'a Trajectory>) -> Result<Self, PredictError> {
         let mut sum = [0.0f64; HDV_OBS_DIM];
         let mut sq = [0.0f64; HDV_OBS_DIM];
         let mut count = 0usize;
         let (mut tsq, mut tcount) = (0.0f64, 0usize);
-        for t in &data.trajectories {
+        for t in trajectories {
             for o in &t.obs {
                 let o = relative_features(o);
                 for k in 0..HDV_OBS_DIM {

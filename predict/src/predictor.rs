@@ -4,7 +4,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
-use confmerge_env::{HDV_OBS_DIM, MAX_HDVS};
+use confmerge_env::{HDV_OBS_DIM, MAX_CANDIDATES, MAX_HDVS};
 
 use crate::dataset::{Dataset, Normalisation, Trajectory};
 use crate::error::PredictError;
@@ -77,31 +77,22 @@ pub fn training_chunk_lanes(batch_size: usize) -> usize {
     batch_size.div_ceil(2).next_multiple_of(8).clamp(8, 128)
 }
 
-/// A trajectory encoded for the network once: normalised inputs `[t]`, targets divided by the
-/// target scale and the mask `[t][L]` (0 where the target is undefined, with target 0).
+/// A trajectory encoded for the network once: normalised inputs `[t]` and targets divided by
+/// the target scale `[t][L]`, `NaN` where undefined (the mask is made from them when a chunk is
+/// built, so the training set is held once, not with a mask beside it).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct EncodedTrajectory {
     x: Vec<[f32; INPUT]>,
     target: Vec<f32>,
-    mask: Vec<f32>,
 }
 
 impl EncodedTrajectory {
     /// Encodes `traj` with `norm` for `l_count` candidates.
     pub fn new(norm: &Normalisation, l_count: usize, traj: &Trajectory) -> Self {
         let x = traj.obs.iter().map(|o| norm.encode(o)).collect();
-        let target = traj
-            .targets
-            .iter()
-            .map(|&y| if y.is_nan() { 0.0 } else { y / norm.target_scale })
-            .collect();
-        let mask = traj
-            .targets
-            .iter()
-            .map(|y| if y.is_nan() { 0.0 } else { 1.0 })
-            .collect();
+        let target = traj.targets.iter().map(|&y| y / norm.target_scale).collect();
         debug_assert_eq!(traj.targets.len(), traj.steps() * l_count);
-        Self { x, target, mask }
+        Self { x, target }
     }
 
     /// Encodes every trajectory (in parallel).
@@ -116,7 +107,7 @@ impl EncodedTrajectory {
 
     /// Number of targets that count.
     pub fn num_targets(&self) -> f64 {
-        self.mask.iter().map(|&m| m as f64).sum()
+        self.target.iter().filter(|y| !y.is_nan()).count() as f64
     }
 }
 
@@ -127,7 +118,13 @@ pub fn build_chunk(l_count: usize, items: &[&EncodedTrajectory], chunk: &mut Chu
     for (lane, e) in items.iter().enumerate() {
         for t in 0..e.steps() {
             let rows = t * l_count..(t + 1) * l_count;
-            chunk.set_step(lane, t, &e.x[t], &e.target[rows.clone()], &e.mask[rows]);
+            let (mut target, mut mask) = ([0.0f32; MAX_CANDIDATES], [0.0f32; MAX_CANDIDATES]);
+            for (l, &y) in e.target[rows].iter().enumerate() {
+                if !y.is_nan() {
+                    (target[l], mask[l]) = (y, 1.0);
+                }
+            }
+            chunk.set_step(lane, t, &e.x[t], &target[..l_count], &mask[..l_count]);
         }
     }
 }

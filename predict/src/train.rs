@@ -222,11 +222,12 @@ pub fn train(data: &Dataset, cfg: &TrainConfig) -> Result<(LstmPredictor, TrainR
     let (val_idx, train_idx) = order.split_at(n_val);
     let train_set: Vec<&Trajectory> = train_idx.iter().map(|&i| &data.trajectories[i]).collect();
     let val_set: Vec<&Trajectory> = val_idx.iter().map(|&i| &data.trajectories[i]).collect();
-    let norm = Normalisation::fit(&data.subset(train_idx))?;
+    let norm = Normalisation::fit_on(train_set.iter().copied())?;
     let train_set = EncodedTrajectory::encode_all(&norm, l_count, &train_set);
     let val_set = EncodedTrajectory::encode_all(&norm, l_count, &val_set);
     let lanes = training_chunk_lanes(cfg.batch_size);
     let val_chunks = make_chunks(l_count, &val_set.iter().collect::<Vec<_>>(), lanes);
+    drop(val_set); // laid out in the chunks
 
     let mut params = init_params(&layout, || rng.uniform());
     let mut adam = Adam::new(layout.total, cfg.learning_rate);

@@ -55,6 +55,7 @@ fn info_dict<'py>(py: Python<'py>, info: &Info) -> PyResult<Bound<'py, PyDict>> 
     d.set_item("cav_position", info.cav_position)?;
     d.set_item("cav_speed", info.cav_speed)?;
     d.set_item("cav_accel", info.cav_accel)?;
+    d.set_item("num_hdvs", info.num_hdvs)?;
     Ok(d)
 }
 
@@ -221,6 +222,7 @@ impl VecEnv {
         column!("cav_position", cav_position);
         column!("cav_speed", cav_speed);
         column!("cav_accel", cav_accel);
+        column!("num_hdvs", num_hdvs);
         Ok(d)
     }
 }

@@ -122,6 +122,22 @@ def test_named_scenarios_have_gymnasium_ids_and_kwargs_override_them():
     vec.reset(seed=0)
 
 
+def test_inflow_scenario_brings_vehicles_during_the_episode():
+    assert "inflow" in [s["name"] for s in confmerge.scenarios()]
+    env = gymnasium.make("confmerge/RampMerge-Inflow-v0")
+    _, info = env.reset(seed=3)
+    start = info["num_hdvs"]
+    done = False
+    while not done:
+        _, _, terminated, truncated, info = env.step(np.array([-0.6, -1.0]))
+        done = terminated or truncated
+    assert info["num_hdvs"] > start, "inflow vehicles entered"
+    plain = gymnasium.make("confmerge/RampMerge-v0")
+    _, info = plain.reset(seed=3)
+    assert confmerge.default_config("inflow")["inflow_rate"] > 0
+    assert confmerge.default_config()["inflow_rate"] == 0
+
+
 def _confmerge_config(env):
     return confmerge._config_json(env.unwrapped._config, env.unwrapped._scenario)
 
