@@ -77,8 +77,9 @@ enum Command {
         out: PathBuf,
     },
     /// The env step's speed beside highway-env's `merge-v0` measured in the same run: rounds
-    /// alternate our step loop (1 CAV + 5 HDVs, constant action, resets) and the Python peer,
-    /// and the medians are compared in simulated vehicle-seconds per second.
+    /// alternate our step loop (the benchmark scenario: inflow on, 5 HDVs at reset, the constant
+    /// action that merges, resets) and the Python peer, compared in simulated vehicle-seconds
+    /// per second.
     EnvSpeed {
         #[arg(long, default_value_t = 5)]
         rounds: usize,
@@ -201,7 +202,7 @@ fn run(cli: Cli) -> Result<(), String> {
             peer_script,
         } => {
             let python = python.or_else(|| confmerge_bench::speed::peer_python(std::path::Path::new(".")));
-            env_speed(rounds.max(1), seconds, python.as_deref(), &peer_script)?
+            env_speed(rounds, seconds, python.as_deref(), &peer_script)?
         }
         Command::Sweep {
             policies,

@@ -63,6 +63,11 @@ pub fn peer_round(python: &Path, script: &Path, seconds: f64) -> Result<SpeedRou
     }
 }
 
+/// Most rounds of a comparison.
+pub const MAX_ROUNDS: usize = 1000;
+/// Longest round, s.
+pub const MAX_ROUND_SECONDS: f64 = 600.0;
+
 /// Medians of a side-by-side comparison.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Comparison {
@@ -103,13 +108,21 @@ impl Comparison {
 /// merging episodes) with rounds of the peer (when `peer` names a Python and the script),
 /// `seconds` each, printing each round as it ends.
 pub fn compare_with_peer(rounds: usize, seconds: f64, peer: Option<(&Path, &Path)>) -> Result<Comparison, String> {
+    if rounds == 0 || rounds > MAX_ROUNDS {
+        return Err(format!("rounds must be in 1..={MAX_ROUNDS}, got {rounds}"));
+    }
+    if !(seconds > 0.0 && seconds <= MAX_ROUND_SECONDS) {
+        return Err(format!(
+            "seconds per round must lie in (0, {MAX_ROUND_SECONDS}], got {seconds}"
+        ));
+    }
     let mut env = MergeEnv::new(confmerge_env::bench_scenario()).map_err(|e| e.to_string())?;
     let mut seed = 0;
     let mut cmp = Comparison {
         ours: Vec::new(),
         theirs: Vec::new(),
     };
-    for round in 1..=rounds.max(1) {
+    for round in 1..=rounds {
         let r = env_round(&mut env, &mut seed, seconds);
         print!(
             "round {round}: confmerge {:.0} steps/s, {:.0} vehicle-s/s ({:.2} vehicles per step)",
@@ -161,6 +174,14 @@ mod tests {
             env.step(&BENCH_ACTION).unwrap();
         }
         assert!(env.world().merge_record().is_some());
+    }
+
+    #[test]
+    fn comparison_settings_out_of_range_are_clear_errors() {
+        for (rounds, seconds) in [(0, 1.0), (1001, 1.0), (1, 0.0), (1, -1.0), (1, f64::NAN), (1, 1e300)] {
+            let e = compare_with_peer(rounds, seconds, None).unwrap_err();
+            assert!(e.contains("must"), "{rounds} {seconds}: {e}");
+        }
     }
 
     #[test]

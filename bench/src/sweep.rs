@@ -171,7 +171,7 @@ pub fn sweep_reporting(
     for cell in cells(policies, eps) {
         progress(&cell, 0);
         let path = cell_path(out, &fingerprint, &cell, &seed_list);
-        if let Some(rows) = read_cell(&path, &cell, &seed_list) {
+        if let Some(rows) = read_cell(&path, &fingerprint, &cell, &seed_list) {
             episodes.extend(rows);
             // The timing of a cached cell is the one measured when it ran (kept beside it).
             timings.extend(read_timing(&path));
@@ -181,7 +181,7 @@ pub fn sweep_reporting(
         let results = run_cell(tools, &cell, &seed_list)?;
         let (rows, times): (Vec<_>, Vec<_>) = results.into_iter().unzip();
         write_csv(&timing_path(&path), &times)?;
-        write_cell(&path, &rows)?;
+        write_cell(&path, &fingerprint, &rows)?;
         episodes.extend(rows);
         timings.extend(times.into_iter().map(|t| TimingRow { from_cache: false, ..t }));
         progress(&cell, seeds);
@@ -316,29 +316,39 @@ impl Drop for OutputLock {
     }
 }
 
-/// The checksum file beside a cached cell (`<cell>.csv.fnv`): FNV-1a of the cell's bytes.
+/// The checksum file beside a cached cell (`<cell>.csv.fnv`): the fingerprint of the inputs the
+/// cell was computed from (model, calibration, scenario, code) and FNV-1a of that fingerprint
+/// followed by the cell's bytes, so that a cell is tied to its inputs by its content, not only
+/// by the folder it sits in.
 fn checksum_path(path: &Path) -> std::path::PathBuf {
     let mut name = path.as_os_str().to_owned();
     name.push(".fnv");
     name.into()
 }
 
-/// Writes a finished cell and then its checksum (a cell without one is recomputed).
-fn write_cell(path: &Path, rows: &[EpisodeRow]) -> Result<(), HarnessError> {
+fn cell_checksum(fingerprint: &str, bytes: &[u8]) -> String {
+    confmerge_env::fnv1a_hex(fingerprint.bytes().chain([b'\n']).chain(bytes.iter().copied()))
+}
+
+/// Writes a finished cell and then its checksum file (a cell without one is recomputed).
+fn write_cell(path: &Path, fingerprint: &str, rows: &[EpisodeRow]) -> Result<(), HarnessError> {
     let bytes = to_csv(rows).map_err(|e| HarnessError::Write {
         path: path.display().to_string(),
         source: e.into(),
     })?;
     write_file(path, &bytes)?;
-    write_file(&checksum_path(path), confmerge_env::fnv1a_hex(bytes).as_bytes())
+    let record = format!("{fingerprint} {}", cell_checksum(fingerprint, &bytes));
+    write_file(&checksum_path(path), record.as_bytes())
 }
 
-/// A cached cell's rows, if its checksum matches and it holds exactly the episodes of `cell` on
-/// `seeds`, in order (a cut, edited or foreign file is recomputed, not trusted).
-fn read_cell(path: &Path, cell: &Cell, seeds: &[u64]) -> Option<Vec<EpisodeRow>> {
+/// A cached cell's rows, if it was computed from the inputs with `fingerprint`, its checksum
+/// matches and it holds exactly the episodes of `cell` on `seeds`, in order (a cut, edited,
+/// moved or foreign file is recomputed, not trusted).
+fn read_cell(path: &Path, fingerprint: &str, cell: &Cell, seeds: &[u64]) -> Option<Vec<EpisodeRow>> {
     let bytes = std::fs::read(path).ok()?;
-    let sum = std::fs::read_to_string(checksum_path(path)).ok()?;
-    if confmerge_env::fnv1a_hex(bytes.iter().copied()) != sum.trim() {
+    let record = std::fs::read_to_string(checksum_path(path)).ok()?;
+    let (made_from, sum) = record.trim().split_once(' ')?;
+    if made_from != fingerprint || cell_checksum(fingerprint, &bytes) != sum {
         return None;
     }
     let mut r = csv::Reader::from_reader(bytes.as_slice());

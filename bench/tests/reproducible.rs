@@ -186,6 +186,28 @@ fn an_interrupted_sweep_resumes_from_finished_cells_of_the_same_inputs_only() {
     let (third, timings) = sweep(&tools, &policies, &[0.1], 6, &sweep_dir).unwrap();
     assert_eq!(computed(&timings), 6, "the edited cell alone is recomputed");
     assert_eq!(to_csv(&first).unwrap(), to_csv(&third).unwrap());
+    // A cell copied into the folder of other inputs, checksum file and all, is not taken for
+    // theirs: its checksum file names the inputs it was computed from.
+    let other_inputs = Toolbox {
+        config: ScenarioConfig {
+            delta: 1.25,
+            ..ScenarioConfig::default()
+        },
+        ..tools.clone()
+    };
+    let with_fnv = |p: &std::path::Path| {
+        let mut s = p.as_os_str().to_owned();
+        s.push(".fnv");
+        std::path::PathBuf::from(s)
+    };
+    let record = std::fs::read_to_string(with_fnv(&cached)).unwrap();
+    assert!(record.starts_with(&tools.fingerprint()), "{record}");
+    let copied = cell_path(&sweep_dir, &other_inputs.fingerprint(), &naive, &seeds6);
+    std::fs::create_dir_all(copied.parent().unwrap()).unwrap();
+    std::fs::copy(&cached, &copied).unwrap();
+    std::fs::copy(with_fnv(&cached), with_fnv(&copied)).unwrap();
+    let (_, timings) = sweep(&other_inputs, &policies, &[0.1], 6, &sweep_dir).unwrap();
+    assert_eq!(computed(&timings), 12, "the copied cell is recomputed, not reused");
     // Other inputs (a different scenario) never reuse those cells.
     let other = Toolbox {
         config: ScenarioConfig {

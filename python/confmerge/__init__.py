@@ -187,7 +187,8 @@ class RampMergeVecEnv(VectorEnv):
 class Policy:
     """A merge policy built in Rust (``make_policy``). Call ``reset(env)`` after ``env.reset``
     and ``act(env)`` before every ``env.step``; it reads the coordinator's view of ``env``
-    (every vehicle's position and speed), as the paper's CAV does, not the observation array."""
+    (every vehicle's position and speed), as the paper's CAV does, not the observation array.
+    An env of another scenario than the policy's (other candidates, say) raises ``ValueError``."""
 
     def __init__(self, inner: Any) -> None:
         self._inner = inner

@@ -267,6 +267,7 @@ impl Tools {
                     .policy_with(name, Some(eps), &params)
                     .map_err(harness_error)?,
             ),
+            config: self.inner.config.clone(),
         })
     }
 
@@ -323,11 +324,26 @@ fn policies() -> Vec<(String, String, bool, Vec<(String, f64, String)>)> {
 struct Policy {
     // A policy keeps per-episode state; the mutex makes the object shareable as Python requires.
     inner: std::sync::Mutex<Box<dyn confmerge_baselines::MergePolicy>>,
+    /// The scenario it was built for: its model, bounds and buffers are sized for it.
+    config: ScenarioConfig,
 }
 
 impl Policy {
     fn lock(&self) -> std::sync::MutexGuard<'_, Box<dyn confmerge_baselines::MergePolicy>> {
         self.inner.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
+
+    /// An env of another scenario (other candidates, say) would be read with the wrong shapes.
+    fn check_env(&self, env: &Env) -> PyResult<()> {
+        let theirs = env.inner.config();
+        if *theirs == self.config {
+            return Ok(());
+        }
+        Err(value_error(format!(
+            "the policy was built for scenario {} and the env runs scenario {}: make the policy with the env's config",
+            confmerge_env::ScenarioStamp::of(&self.config),
+            confmerge_env::ScenarioStamp::of(theirs)
+        )))
     }
 }
 
@@ -339,17 +355,23 @@ impl Policy {
     }
 
     /// Starts an episode; call right after `env.reset`.
-    fn reset(&mut self, env: &Env) {
+    fn reset(&mut self, env: &Env) -> PyResult<()> {
+        self.check_env(env)?;
         self.lock().reset(&env.inner.world().traffic());
+        Ok(())
     }
 
     /// The action `[accel, merge]` in `[-1, 1]` for the current state of `env`.
-    fn act<'py>(&mut self, py: Python<'py>, env: &Env) -> Bound<'py, PyArray1<f64>> {
+    fn act<'py>(&mut self, py: Python<'py>, env: &Env) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        self.check_env(env)?;
         let world = env.inner.world();
         let mut policy = self.lock();
         let privileged = policy.privileged();
         let cmd = policy.act(&world.traffic(), privileged.then_some(world));
-        PyArray1::from_slice(py, &confmerge_env::command_action(world, cmd.accel, cmd.merge))
+        Ok(PyArray1::from_slice(
+            py,
+            &confmerge_env::command_action(world, cmd.accel, cmd.merge),
+        ))
     }
 
     /// Steps where no plan existed so far this episode.

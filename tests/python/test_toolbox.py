@@ -2,6 +2,7 @@
 
 import pathlib
 
+import gymnasium
 import numpy as np
 import pytest
 
@@ -132,3 +133,19 @@ def test_bad_toolbox_input_raises_the_expected_exceptions():
         confmerge.sweep(["conformal"], eps=[0.0], seeds=2, model_dir=RESULTS)
     with pytest.raises(TypeError):
         confmerge.make_policy("naive", model_dir=RESULTS).act(object())
+
+
+@pytest.mark.parametrize("name", ["conformal", "oracle", "gap-acceptance"])
+def test_a_policy_refuses_an_env_of_another_scenario(name):
+    # A model for 10 candidates read against an env with 5 would index past its buffers.
+    policy = confmerge.make_policy(name, model_dir=RESULTS)
+    env = gymnasium.make("confmerge/RampMerge-v0", num_candidates=5)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="built for scenario"):
+        policy.reset(env)
+    with pytest.raises(ValueError, match="built for scenario"):
+        policy.act(env)
+    same = gymnasium.make("confmerge/RampMerge-v0")
+    same.reset(seed=0)
+    policy.reset(same)
+    assert policy.act(same).shape == (2,)

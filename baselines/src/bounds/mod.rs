@@ -29,6 +29,17 @@ pub enum BoundError {
     /// A bound kind that takes `eps` was built without one; holds its name.
     #[error("bound `{0}` needs eps")]
     MissingEps(String),
+    /// Pooling asks for more scores per cell than there are calibration trajectories, so no
+    /// cell could ever hold them (pooling would silently be off); holds both.
+    #[error(
+        "pool_min {pool_min} exceeds the {trajectories} calibration trajectories (no cell can hold that many scores)"
+    )]
+    PoolTooLarge {
+        /// The `pool_min` asked for.
+        pool_min: usize,
+        /// Calibration trajectories available.
+        trajectories: usize,
+    },
 }
 
 /// Checks `eps` and returns it.

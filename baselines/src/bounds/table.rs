@@ -170,6 +170,12 @@ impl CalibrationTable {
                 )));
             }
         }
+        if pool_min > data.len() {
+            return Err(BoundError::PoolTooLarge {
+                pool_min,
+                trajectories: data.len(),
+            });
+        }
         let l_count = data.num_candidates();
         let steps = data.max_steps();
         let per_trajectory = nonconformity_scores(data, predictions);
@@ -271,6 +277,33 @@ impl UncertaintyBound for BoundTable {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_pool_larger_than_the_calibration_set_is_an_error() {
+        let data = Dataset {
+            candidates: vec![100.0],
+            dt: 0.1,
+            trajectories: vec![confmerge_predict::Trajectory {
+                obs: vec![[0.0; 8]; 2],
+                targets: vec![1.0, 0.9],
+                source: 0,
+                vehicle: 0,
+            }],
+        };
+        let predictions = vec![vec![1.0f32, 1.0]];
+        assert!(CalibrationTable::from_predictions_pooled(&data, &predictions, 1).is_ok());
+        let err = CalibrationTable::from_predictions_pooled(&data, &predictions, 2).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                BoundError::PoolTooLarge {
+                    pool_min: 2,
+                    trajectories: 1
+                }
+            ),
+            "{err}"
+        );
+    }
 
     #[test]
     fn late_cells_pool_the_largest_score_since_the_last_full_step() {
