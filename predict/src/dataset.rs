@@ -142,6 +142,16 @@ impl Dataset {
     }
 }
 
+/// 2^53: above it not every integer is an `f64`, so ids and frames could not be told apart.
+pub const MAX_WHOLE: f64 = 9_007_199_254_740_992.0;
+
+/// `v` as an integer if it is a whole number in `min..=MAX_WHOLE`. Ids and frames of real
+/// recordings are read as numbers and never cast blindly: ids -1 and -2 used to merge into one
+/// track, and a frame of -1e19 wrapped.
+pub fn whole_number(v: f64, min: f64) -> Option<i64> {
+    (v.fract() == 0.0 && v >= min && v <= MAX_WHOLE).then_some(v as i64)
+}
+
 /// Where the sampled path `pos` first reaches `c`: `(k, frac)` with the crossing between samples
 /// `k - 1` and `k` at fraction `frac`; `None` if it never does (or starts beyond it).
 pub fn first_crossing(pos: &[f64], c: f64) -> Option<(usize, f64)> {

@@ -20,7 +20,7 @@ use std::path::{Path, PathBuf};
 
 use confmerge_env::MISSING_NEIGHBOUR_GAP;
 
-use crate::dataset::{first_crossing, trajectory_from_arrivals, Dataset};
+use crate::dataset::{first_crossing, trajectory_from_arrivals, whole_number, Dataset, MAX_WHOLE};
 use crate::error::PredictError;
 
 /// What to extract from a recording.
@@ -92,16 +92,24 @@ impl Table {
             })
     }
 
+    /// An id or a frame: a whole number from `min` (-1 where exiD writes "none") up to
+    /// [`MAX_WHOLE`].
+    fn whole(&self, row: &(u64, csv::StringRecord), c: usize, min: f64) -> Result<i64, PredictError> {
+        let v = self.num(row, c)?;
+        whole_number(v, min).ok_or_else(|| PredictError::DataFormat {
+            path: self.path.clone(),
+            line: row.0,
+            reason: format!(
+                "`{}` must be a whole number in {min}..={MAX_WHOLE}, got {v}",
+                self.headers[c]
+            ),
+        })
+    }
+
     fn list(&self, row: &(u64, csv::StringRecord), c: usize) -> Result<Vec<i64>, PredictError> {
         let text = row.1.get(c).unwrap_or("").trim();
         text.split(';')
-            .map(|v| {
-                v.trim()
-                    .parse::<f64>()
-                    .ok()
-                    .filter(|x| x.fract() == 0.0)
-                    .map(|x| x as i64)
-            })
+            .map(|v| v.trim().parse::<f64>().ok().and_then(|x| whole_number(x, -1.0)))
             .collect::<Option<Vec<i64>>>()
             .ok_or_else(|| PredictError::DataFormat {
                 path: self.path.clone(),
@@ -156,7 +164,7 @@ pub fn load_exid(prefix: &Path, opts: &ExidOptions) -> Result<Dataset, PredictEr
     let mut class: HashMap<i64, String> = HashMap::new();
     for row in &meta.rows {
         class.insert(
-            meta.num(row, c_mid)? as i64,
+            meta.whole(row, c_mid, 0.0)?,
             row.1.get(c_class).unwrap_or("").trim().to_lowercase(),
         );
     }
@@ -179,7 +187,7 @@ pub fn load_exid(prefix: &Path, opts: &ExidOptions) -> Result<Dataset, PredictEr
     let mut tracks: HashMap<i64, Vec<Row>> = HashMap::new();
     let mut order: Vec<i64> = Vec::new();
     for row in &t.rows {
-        let id = t.num(row, c_id)? as i64;
+        let id = t.whole(row, c_id, 0.0)?;
         if !class.contains_key(&id) {
             return Err(PredictError::DataFormat {
                 path: t.path.clone(),
@@ -189,13 +197,13 @@ pub fn load_exid(prefix: &Path, opts: &ExidOptions) -> Result<Dataset, PredictEr
         }
         let lanes = t.list(row, c_lane)?;
         let r = Row {
-            frame: t.num(row, c_frame)? as i64,
+            frame: t.whole(row, c_frame, 0.0)?,
             x: t.num(row, c_x)?,
             y: t.num(row, c_y)?,
             heading: t.num(row, c_head)?,
             v: t.num(row, c_v)?,
-            lead: t.num(row, c_lead)? as i64,
-            rear: t.num(row, c_rear)? as i64,
+            lead: t.whole(row, c_lead, -1.0)?,
+            rear: t.whole(row, c_rear, -1.0)?,
             on_lane: lanes.iter().any(|l| opts.lanelets.contains(l)),
         };
         let entry = tracks.entry(id).or_insert_with(|| {

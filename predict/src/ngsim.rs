@@ -21,7 +21,7 @@ use std::path::Path;
 
 use confmerge_env::MISSING_NEIGHBOUR_GAP;
 
-use crate::dataset::{first_crossing, trajectory_from_arrivals, Dataset, Trajectory};
+use crate::dataset::{first_crossing, trajectory_from_arrivals, whole_number, Dataset, Trajectory, MAX_WHOLE};
 use crate::error::PredictError;
 
 /// Sampling time of NGSIM, s.
@@ -84,8 +84,6 @@ pub fn read_ngsim(path: &Path) -> Result<Vec<Track>, PredictError> {
     let c_time = headers.iter().position(|h| h.trim() == "Global_Time");
     let mut last_time: Option<(u64, i64, f64)> = None;
     let mut tracks: Vec<Track> = Vec::new();
-    /// Largest id or frame number accepted: exact in an f64 and far beyond any recording.
-    const MAX_WHOLE: f64 = 9.007_199_254_740_992e15;
     let mut seen: HashMap<u64, ()> = HashMap::new();
     for (i, record) in reader.records().enumerate() {
         let line = i as u64 + 2;
@@ -106,16 +104,10 @@ pub fn read_ngsim(path: &Path) -> Result<Vec<Track>, PredictError> {
                 Err(bad(format!("`{name}` is not finite")))
             }
         };
-        // Ids and frames are whole numbers in range, never cast blindly: ids -1 and -2 used to
-        // merge into one track, and Frame_ID -1e19 wrapped.
         let whole = |c: usize, name: &str| -> Result<i64, PredictError> {
             let v = field(c, name)?;
-            if v.fract() != 0.0 || !(0.0..=MAX_WHOLE).contains(&v) {
-                return Err(bad(format!(
-                    "`{name}` must be a whole number in 0..={MAX_WHOLE}, got {v}"
-                )));
-            }
-            Ok(v as i64)
+            whole_number(v, 0.0)
+                .ok_or_else(|| bad(format!("`{name}` must be a whole number in 0..={MAX_WHOLE}, got {v}")))
         };
         let id = whole(c_id, "Vehicle_ID")? as u64;
         let frame = whole(c_frame, "Frame_ID")?;

@@ -100,6 +100,45 @@ fn missing_columns_and_malformed_rows_are_errors() {
     );
 }
 
+#[test]
+fn ids_and_frames_must_be_whole_numbers_in_range() {
+    // Rewrites one value of the first track row (0-based column `col`) and loads the result.
+    let load_with = |case: usize, col: usize, value: &str| {
+        // A folder of its own (the tests run in parallel): "corrupt" a row past the end.
+        let prefix = write_recording(TRACKS_HEADER, Some(1_000_000 + case));
+        let path = prefix.with_file_name("00_tracks.csv");
+        let text = std::fs::read_to_string(&path).unwrap();
+        let mut lines: Vec<String> = text.lines().map(String::from).collect();
+        let mut fields: Vec<String> = lines[1].split(',').map(String::from).collect();
+        fields[col] = value.to_string();
+        lines[1] = fields.join(",");
+        std::fs::write(&path, lines.join("\n") + "\n").unwrap();
+        load_exid(&prefix, &opts())
+    };
+    let header: Vec<&str> = TRACKS_HEADER.split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    for (case, (name, value)) in [
+        ("trackId", "1.5"),
+        ("trackId", "-1"),
+        ("frame", "-1e19"),
+        ("frame", "1e300"),
+        ("leadId", "-2"),
+        ("rearId", "0.25"),
+        ("laneletId", "10.5"),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        match load_with(case, col(name), value) {
+            Err(PredictError::DataFormat { line: 2, reason, .. }) => {
+                assert!(reason.contains(name), "{name} = {value}: {reason}")
+            }
+            other => panic!("{name} = {value}: {other:?}"),
+        }
+    }
+    assert!(load_with(99, col("leadId"), "-1").is_ok(), "-1 is exiD's 'none'");
+}
+
 /// The same recording rotated by 35°: positions are projected on the road direction (given, or
 /// estimated from the headings), so the data set equals the unrotated one.
 #[test]
