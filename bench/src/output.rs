@@ -4,6 +4,13 @@ use serde::Serialize;
 
 use crate::error::HarnessError;
 
+/// Where a run writes what differs from run to run (`RUN.md`, `timing_*.csv`,
+/// `train_report.json` with its epoch times): `OUT/run/`, kept out of version control, so that
+/// rerunning command 1 changes nothing committed unless the results change.
+pub fn run_dir(out: &std::path::Path) -> std::path::PathBuf {
+    out.join("run")
+}
+
 /// One column of a table, typed from its CSV text: what Python receives as a numpy array (or
 /// a list of strings).
 #[derive(Clone, Debug, PartialEq)]

@@ -148,8 +148,10 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
     drop(splits.train);
     model.scenario = Some(ScenarioStamp::of(scenario));
     model.save(&out.join("model.json"))?;
+    let run = crate::output::run_dir(out);
+    create_dir(&run)?;
     write_file(
-        &out.join("train_report.json"),
+        &run.join("train_report.json"),
         serde_json::to_string_pretty(&report).expect("serialises").as_bytes(),
     )?;
     stage("train", t);
@@ -264,8 +266,8 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
         &out.join("open_loop.md"),
         open_loop_markdown(&open_loop_rows, &open_loop_resampled, cfg.eps[0]).as_bytes(),
     )?;
-    write_csv(&out.join("timing_stages.csv"), &times)?;
-    write_file(&out.join("RUN.md"), run_info(out).as_bytes())?;
+    write_csv(&run.join("timing_stages.csv"), &times)?;
+    write_file(&run.join("RUN.md"), run_info(out).as_bytes())?;
     for (p, m) in mse {
         eprintln!("test MSE {p}: {m:.4} s^2");
     }
@@ -363,7 +365,9 @@ pub fn reproduce_suite(cfg: &ReproduceConfig) -> Result<ReproduceOutput, Harness
     }
     write_csv(&cfg.out.join("scenarios.csv"), &rows)?;
     write_file(&cfg.out.join("scenarios.md"), scenarios_markdown(&rows).as_bytes())?;
-    write_csv(&cfg.out.join("timing_suite.csv"), &times)?;
+    let run = crate::output::run_dir(&cfg.out);
+    create_dir(&run)?;
+    write_csv(&run.join("timing_suite.csv"), &times)?;
     let total: f64 = times.iter().map(|t| t.seconds).sum();
     eprintln!("suite: {total:.1} s of stages");
     let mut main = main.expect("paper is a preset");

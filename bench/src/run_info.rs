@@ -31,7 +31,7 @@ pub fn run_info(out: &Path) -> String {
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
     let threads = rayon::current_num_threads();
     format!(
-        "# How these results were made\n\n- command: `{}`\n- git revision: `{git}`{}\n- machine: {cpu}, {cores} cores, {threads} rayon threads, {} {}\n\nEvery CSV here is deterministic for this revision (timing_*.csv and train_report.json's epoch time aside).\n",
+        "# How these results were made\n\n- command: `{}`\n- git revision: `{git}`{}\n- machine: {cpu}, {cores} cores, {threads} rayon threads, {} {}\n\nEvery file of the run folder but this `run/` is deterministic for this revision; `run/` holds what differs between runs (this file, timing_*.csv, train_report.json with its epoch times) and is not committed.\n",
         command.join(" "),
         if dirty { " (with uncommitted changes)" } else { "" },
         std::env::consts::OS,

@@ -152,7 +152,7 @@ pub struct StageTimes {
 }
 
 /// Writes a sweep's tables into `out`: `episodes.csv`, `summary.csv`, `paired.csv`,
-/// `summary.md` and `timing_episodes.csv`. Returns the summary rows and their Markdown.
+/// `summary.md`, and `run/timing_episodes.csv` (see [`crate::output::run_dir`]). Returns the summary rows and their Markdown.
 /// A `note` (a shift study's label) heads `summary.md`.
 pub fn write_sweep_tables(
     out: &Path,
@@ -171,7 +171,9 @@ pub fn write_sweep_tables(
     write_csv(&out.join("summary.csv"), &summary)?;
     write_csv(&out.join("paired.csv"), &paired)?;
     write_file(&out.join("summary.md"), markdown.as_bytes())?;
-    write_csv(&out.join("timing_episodes.csv"), timings)?;
+    let run = crate::output::run_dir(out);
+    crate::output::create_dir(&run)?;
+    write_csv(&run.join("timing_episodes.csv"), timings)?;
     Ok((summary, markdown))
 }
 

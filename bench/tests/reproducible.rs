@@ -28,11 +28,8 @@ fn deterministic_files(dir: &Path) -> Vec<(String, Vec<u8>)> {
     let mut files: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
         .unwrap()
         .map(|e| e.unwrap().path())
+        // Everything that varies between runs is in `run/`, a folder: every file here must match.
         .filter(|p| p.is_file())
-        .filter(|p| {
-            let name = p.file_name().unwrap().to_string_lossy().to_string();
-            !name.starts_with("timing") && name != "train_report.json" && name != "RUN.md"
-        })
         .map(|p| {
             (
                 p.file_name().unwrap().to_string_lossy().to_string(),
