@@ -17,7 +17,8 @@ fn check(name: &str, scores: &[Vec<f64>]) {
         let stats = split_study(scores, CALIBRATION, TEST, SPLITS, eps, 17).unwrap().cells;
         let (mut cov, mut tot, mut checked, mut slack) = (0.0, 0.0, 0, 0.0);
         for (cell, st) in stats.iter().enumerate() {
-            if st.total < 100.0 {
+            // Every cell with a test point: the window below widens with few of them.
+            if st.total == 0.0 {
                 continue;
             }
             let mean = st.covered / st.total;

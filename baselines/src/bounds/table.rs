@@ -342,6 +342,59 @@ mod tests {
         assert_eq!(from, vec![0, 0, 1, 1, 1, 2]);
     }
 
+    /// The rank of every cell, checked exactly on constructed data through `margin`, the lookup
+    /// the policies make: cell `(t, l)` holds the scores `1, 2, ..., K` (shuffled), so its bound
+    /// is the rank `q` itself, which must equal `ceil((K + 1)(1 - eps))` computed here in
+    /// rational arithmetic from eps = num / den (`+inf` when `q > K`). A rank off by one in either
+    /// direction fails for every K here; the statistical test's per-cell windows could not see
+    /// it at K = 500 (it moves coverage by 1 / (K + 1)).
+    #[test]
+    fn every_cell_holds_exactly_the_conformal_rank() {
+        let eps_fractions = [
+            (1u64, 10u64),
+            (1, 20),
+            (1, 100),
+            (3, 10),
+            (1, 2),
+            (7, 1000),
+            (999, 1000),
+        ];
+        let max_k = 120usize;
+        let l_count = eps_fractions.len();
+        let mut scores = Vec::new();
+        for k in 0..=max_k {
+            for _ in 0..l_count {
+                // 1..=K in an order of their own (the table sorts them).
+                let mut v: Vec<f64> = (1..=k).map(|i| i as f64).collect();
+                v.reverse();
+                v.rotate_left(k / 3);
+                v.sort_by(f64::total_cmp);
+                scores.push(v);
+            }
+        }
+        let table = CalibrationTable {
+            steps: max_k + 1,
+            num_candidates: l_count,
+            counts: scores.iter().map(Vec::len).collect(),
+            pool_min: 0,
+            pooled_from: (0..scores.len()).map(|c| c / l_count).collect(),
+            scores,
+            scenario: None,
+            model: None,
+        };
+        for (l, &(num, den)) in eps_fractions.iter().enumerate() {
+            let eps: f64 = format!("{}", num as f64 / den as f64).parse().unwrap();
+            let bound = BoundTable::new(BoundKind::Conformal { eps }, &table).unwrap();
+            for k in 0..=max_k {
+                // q = ceil((K + 1)(den - num) / den), in integers.
+                let n = (k as u64 + 1) * (den - num);
+                let q = n.div_ceil(den) as usize;
+                let want = if q > k { f64::INFINITY } else { q as f64 };
+                assert_eq!(bound.margin(k, l), want, "K {k} eps {num}/{den}");
+            }
+        }
+    }
+
     #[test]
     fn all_masked_cells_give_infinite_bounds() {
         let table = CalibrationTable {
