@@ -26,6 +26,15 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// Prints the scenario as TOML that `--config` reads back, every key with its
+    /// documentation as a comment (with `--scenario NAME`, that preset's values; with
+    /// `--config FILE`, the file over them).
+    Config {
+        /// Print the values in effect (the defaults, or the preset and file given); the only
+        /// mode for now, named so that the command says what it prints.
+        #[arg(long)]
+        defaults: bool,
+    },
     /// The whole reproduction: simulate, train, calibrate, open-loop coverage, closed-loop sweep.
     Reproduce {
         #[arg(long, default_value = "results")]
@@ -144,6 +153,17 @@ fn run(cli: Cli) -> Result<(), String> {
         None => base,
     };
     match cli.command {
+        Command::Config { defaults: _ } => {
+            let name = cli.scenario.as_deref().unwrap_or("paper");
+            println!(
+                "# confmerge scenario `{name}`{} (confmerge config --defaults); every key is optional:\n\
+                 # a file given with --config overrides just the keys it names.\n",
+                cli.config
+                    .as_ref()
+                    .map_or(String::new(), |p| format!(" with {}", p.display()))
+            );
+            print!("{}", scenario.to_commented_toml());
+        }
         Command::Reproduce { out, quick, pool_min } => {
             let mut cfg = if quick {
                 ReproduceConfig::quick(out)

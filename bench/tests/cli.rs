@@ -3,12 +3,25 @@
 use std::path::Path;
 use std::process::Command;
 
-fn confmerge(args: &[&str]) -> (bool, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_confmerge"))
+use confmerge_env::ScenarioConfig;
+
+fn run_confmerge(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_confmerge"))
         .args(args)
         .output()
-        .unwrap();
+        .unwrap()
+}
+
+/// Runs `confmerge args`: whether it succeeded and its standard error.
+fn confmerge(args: &[&str]) -> (bool, String) {
+    let out = run_confmerge(args);
     (out.status.success(), String::from_utf8_lossy(&out.stderr).to_string())
+}
+
+/// Runs `confmerge args`: whether it succeeded and its standard output.
+fn confmerge_stdout(args: &[&str]) -> (bool, String) {
+    let out = run_confmerge(args);
+    (out.status.success(), String::from_utf8_lossy(&out.stdout).to_string())
 }
 
 /// A quick reproduction shared by the tests of this file (made once).
@@ -168,4 +181,32 @@ fn simulate_writes_a_recording() {
         plans.starts_with("step,time,feasible,candidate,merge_time,merge_speed\n"),
         "{plans}"
     );
+}
+
+#[test]
+fn config_defaults_prints_a_config_that_reads_back_and_the_examples_are_valid() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    for scenario in ["paper", "inflow"] {
+        let (ok, text) = confmerge_stdout(&["config", "--defaults", "--scenario", scenario]);
+        assert!(ok, "{text}");
+        let preset = confmerge_env::preset(scenario).unwrap();
+        assert_eq!(ScenarioConfig::from_toml_str(&text).unwrap(), (preset.build)());
+        assert!(text.contains("# Upstream inflow"), "documented keys");
+    }
+    // examples/defaults.toml is the output of `confmerge config --defaults`, kept current.
+    let (_, text) = confmerge_stdout(&["config", "--defaults"]);
+    let committed = std::fs::read_to_string(root.join("examples/defaults.toml")).unwrap();
+    assert_eq!(
+        committed, text,
+        "examples/defaults.toml is stale: confmerge config --defaults > examples/defaults.toml"
+    );
+    let mut examples = 0;
+    for entry in std::fs::read_dir(root.join("examples")).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "toml") {
+            ScenarioConfig::from_path(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            examples += 1;
+        }
+    }
+    assert!(examples >= 4, "{examples} examples");
 }

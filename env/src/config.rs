@@ -200,6 +200,25 @@ impl Default for ScenarioConfig {
     }
 }
 
+include!(concat!(env!("OUT_DIR"), "/config_docs.rs"));
+
+/// `text` in lines of at most `width` characters, broken at spaces.
+fn wrap(text: &str, width: usize) -> Vec<String> {
+    let mut lines = vec![String::new()];
+    for word in text.split_whitespace() {
+        let line = lines.last_mut().expect("one line");
+        if !line.is_empty() && line.len() + 1 + word.len() > width {
+            lines.push(word.to_string());
+        } else {
+            if !line.is_empty() {
+                line.push(' ');
+            }
+            line.push_str(word);
+        }
+    }
+    lines
+}
+
 fn rule(field: &'static str, rule: &str) -> ConfigError {
     ConfigError::Invalid {
         field,
@@ -520,6 +539,23 @@ impl ScenarioConfig {
         Ok(cfg)
     }
 
+    /// The config as TOML that `--config` reads back, every key preceded by its documentation
+    /// as comment lines (`confmerge config --defaults`).
+    pub fn to_commented_toml(&self) -> String {
+        let table = toml::Table::try_from(self).expect("a config serialises to TOML");
+        let mut out = String::new();
+        for (key, doc) in CONFIG_DOCS {
+            for line in wrap(doc, 96) {
+                out.push_str("# ");
+                out.push_str(&line);
+                out.push('\n');
+            }
+            let value = table.get(*key).expect("every documented field serialises");
+            out.push_str(&format!("{key} = {value}\n\n"));
+        }
+        out
+    }
+
     /// The default scenario without randomness in the drivers' behaviour (no impulse, always
     /// attentive) and a fixed platoon size: for constructed scenarios in tests and examples.
     pub fn noise_free(num_hdvs: usize) -> Self {
@@ -553,6 +589,29 @@ impl ScenarioConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_commented_toml_reads_back_and_documents_every_key() {
+        for preset in crate::PRESETS {
+            let cfg = (preset.build)();
+            let text = cfg.to_commented_toml();
+            assert_eq!(ScenarioConfig::from_toml_str(&text).unwrap(), cfg, "{}", preset.name);
+        }
+        let text = ScenarioConfig::default().to_commented_toml();
+        let keys = serde_json::to_value(ScenarioConfig::default()).unwrap();
+        let keys = keys.as_object().unwrap();
+        assert_eq!(CONFIG_DOCS.len(), keys.len(), "every field has its doc");
+        for (key, doc) in CONFIG_DOCS {
+            assert!(keys.contains_key(*key), "{key}");
+            assert!(!doc.is_empty(), "{key} has a doc comment");
+            assert!(text.contains(&format!("\n{key} = ")), "{key} is written");
+        }
+        assert!(
+            text.contains("# Simulation and control time step, s.\ndt = 0.1\n"),
+            "{}",
+            &text[..200]
+        );
+    }
 
     #[test]
     fn default_is_valid() {
