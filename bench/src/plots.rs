@@ -79,7 +79,13 @@ where
 }
 
 /// Open-loop coverage versus time index per (predictor, bound) at one `eps`, with the nominal line.
-pub fn coverage_vs_time(rows: &[CoverageStepRow], eps: f64, dt: f64, path: &Path) -> Result<(), HarnessError> {
+pub fn coverage_vs_time(
+    data: &str,
+    rows: &[CoverageStepRow],
+    eps: f64,
+    dt: f64,
+    path: &Path,
+) -> Result<(), HarnessError> {
     let mut series: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
     for r in rows.iter().filter(|r| r.eps == eps && r.cells >= 20) {
         let key = format!("{} + {}", r.predictor, r.bound);
@@ -111,7 +117,7 @@ pub fn coverage_vs_time(rows: &[CoverageStepRow], eps: f64, dt: f64, path: &Path
         let mut chart = ChartBuilder::on(&top)
             .caption(
                 format!(
-                    "Open-loop coverage per time step, test trajectories (nominal {:.2}; steps with >= 20 test cells)",
+                    "Open-loop coverage per time step, {data} test trajectories (nominal {:.2}; steps with >= 20 test cells)",
                     1.0 - eps
                 ),
                 ("sans-serif", 18),
@@ -229,7 +235,7 @@ pub fn prediction_band(series: &[BandSeries], eps: f64, path: &Path) -> Result<(
         let mut chart = ChartBuilder::on(root)
             .caption(
                 format!(
-                    "Predicted arrival time with conformal range (1 - eps = {:.2})",
+                    "One test HDV: predicted arrival with its conformal range (1 - eps = {:.2}; +inf to the axes)",
                     1.0 - eps
                 ),
                 ("sans-serif", 22),
@@ -246,18 +252,13 @@ pub fn prediction_band(series: &[BandSeries], eps: f64, path: &Path) -> Result<(
             .draw()?;
         for (i, s) in series.iter().enumerate() {
             let c = PALETTE[i % PALETTE.len()];
+            // An infinite margin is drawn to both axes: the steps without a finite bound must not
+            // look more certain than the others.
             let band: Vec<(f64, f64)> = s
                 .points
                 .iter()
-                .filter(|p| p.2.is_finite())
                 .map(|p| (p.0, (p.1 + p.2).min(y_max)))
-                .chain(
-                    s.points
-                        .iter()
-                        .rev()
-                        .filter(|p| p.2.is_finite())
-                        .map(|p| (p.0, (p.1 - p.2).max(0.0))),
-                )
+                .chain(s.points.iter().rev().map(|p| (p.0, (p.1 - p.2).max(0.0))))
                 .collect();
             chart.draw_series(std::iter::once(Polygon::new(band, c.mix(0.2).filled())))?;
             chart
@@ -276,7 +277,12 @@ pub fn prediction_band(series: &[BandSeries], eps: f64, path: &Path) -> Result<(
                     c.stroke_width(1),
                 ))?
                 .label(format!("candidate {}: true arrival", s.candidate + 1))
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c));
+                // Dashed in the legend as in the plot.
+                .legend(move |(x, y)| {
+                    EmptyElement::at((x, y))
+                        + PathElement::new(vec![(0, 0), (6, 0)], c)
+                        + PathElement::new(vec![(10, 0), (16, 0)], c)
+                });
         }
         legend(&mut chart, SeriesLabelPosition::UpperRight)?;
         Ok(())
@@ -402,21 +408,47 @@ pub fn headway_histograms(cells: &[(String, Vec<f64>)], delta: f64, path: &Path)
     })
 }
 
-/// Position over time of every vehicle in one episode per policy; the merge is marked.
+/// Position over time of every vehicle in one episode per policy (the same seed for all): the
+/// CAV thick, the HDVs thin, the merge marked with its candidate's position and the realised
+/// headway in the panel's title, so the safety margin of the merge can be read off.
 pub fn trajectories(recordings: &[(String, Recording)], path: &Path) -> Result<(), HarnessError> {
     let panels = recordings.len().max(1);
     let cols = panels.min(3);
     let rows_n = panels.div_ceil(cols);
-    save_png(path, 460 * cols as u32, 360 * rows_n as u32, |root| {
-        let areas = root.split_evenly((rows_n, cols));
+    let seed = recordings.first().map_or(0, |(_, r)| r.seed);
+    // One position range for every panel, from the data (nothing cut off), with some room.
+    let (lo, hi) = recordings
+        .iter()
+        .flat_map(|(_, r)| r.rows.iter().map(|row| row.position))
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p), hi.max(p)));
+    let (lo, hi) = if lo <= hi { (lo, hi) } else { (0.0, 1.0) };
+    let pad = 0.03 * (hi - lo).max(1.0);
+    save_png(path, 460 * cols as u32, 360 * rows_n as u32 + 40, |root| {
+        let (title, body) = root.split_vertically(40);
+        title.draw(&Text::new(
+            format!("Vehicle positions in episode seed {seed}, one panel per policy (CAV thick, HDVs thin; x: merge)"),
+            (12, 12),
+            ("sans-serif", 18).into_font(),
+        ))?;
+        let areas = body.split_evenly((rows_n, cols));
         for ((name, rec), area) in recordings.iter().zip(areas.iter()) {
             let t_max = rec.rows.iter().map(|r| r.time).fold(1.0, f64::max);
+            let caption = match rec.merge {
+                Some(m) if m.settled && m.min_headway.is_finite() => format!(
+                    "{name}: merged at {:.1} s, candidate {}, headway {:.2} s",
+                    m.time,
+                    m.candidate + 1,
+                    m.min_headway
+                ),
+                Some(m) => format!("{name}: merged at {:.1} s, candidate {}", m.time, m.candidate + 1),
+                None => format!("{name}: no merge"),
+            };
             let mut chart = ChartBuilder::on(area)
-                .caption(name.clone(), ("sans-serif", 18))
+                .caption(caption, ("sans-serif", 15))
                 .margin(8)
                 .x_label_area_size(36)
                 .y_label_area_size(48)
-                .build_cartesian_2d(0.0..t_max, -100.0..500.0)?;
+                .build_cartesian_2d(0.0..t_max, (lo - pad)..(hi + pad))?;
             chart
                 .configure_mesh()
                 .x_desc("time (s)")
@@ -424,6 +456,8 @@ pub fn trajectories(recordings: &[(String, Recording)], path: &Path) -> Result<(
                 .label_style(("sans-serif", 12))
                 .draw()?;
             let vehicles = rec.rows.iter().map(|r| r.vehicle).max().unwrap_or(0);
+            let cav_style = RGBColor(230, 160, 0).stroke_width(3);
+            let hdv_style = PALETTE[0].stroke_width(1);
             for v in 0..=vehicles {
                 let pts: Vec<(f64, f64)> = rec
                     .rows
@@ -431,12 +465,20 @@ pub fn trajectories(recordings: &[(String, Recording)], path: &Path) -> Result<(
                     .filter(|r| r.vehicle == v)
                     .map(|r| (r.time, r.position))
                     .collect();
-                let style = if v == 0 {
-                    RGBColor(230, 160, 0).stroke_width(3)
-                } else {
-                    PALETTE[0].stroke_width(1)
-                };
-                chart.draw_series(LineSeries::new(pts, style))?;
+                let drawn = chart.draw_series(LineSeries::new(pts, if v == 0 { cav_style } else { hdv_style }))?;
+                match v {
+                    0 => {
+                        drawn
+                            .label("CAV")
+                            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], cav_style));
+                    }
+                    1 => {
+                        drawn
+                            .label("HDVs")
+                            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], hdv_style));
+                    }
+                    _ => {}
+                }
             }
             if let Some(m) = rec.merge {
                 let p = rec
@@ -445,8 +487,16 @@ pub fn trajectories(recordings: &[(String, Recording)], path: &Path) -> Result<(
                     .filter(|r| r.vehicle == 0)
                     .min_by(|a, b| (a.time - m.time).abs().total_cmp(&(b.time - m.time).abs()))
                     .map_or(0.0, |r| r.position);
+                // The merge candidate's position: where the headways of eq. (5) are measured.
+                chart.draw_series(DashedLineSeries::new(
+                    vec![(0.0, p), (t_max, p)],
+                    5,
+                    4,
+                    RED.mix(0.6).stroke_width(1),
+                ))?;
                 chart.draw_series(std::iter::once(Cross::new((m.time, p), 8, RED.stroke_width(3))))?;
             }
+            legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
         }
         Ok(())
     })

@@ -187,7 +187,13 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
         &out.join("coverage_by_time.csv"),
         &coverage_bins(&step_rows, scenario.dt, 5.0),
     )?;
-    crate::plots::coverage_vs_time(&step_rows, cfg.eps[0], scenario.dt, &out.join("coverage_vs_t.png"))?;
+    crate::plots::coverage_vs_time(
+        "simulated",
+        &step_rows,
+        cfg.eps[0],
+        scenario.dt,
+        &out.join("coverage_vs_t.png"),
+    )?;
     band_figure(
         &model,
         &calibration_data,

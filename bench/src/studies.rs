@@ -174,7 +174,13 @@ pub fn ngsim_study(
         &out.join("ngsim_coverage_by_time.csv"),
         &coverage_bins(&steps, data.dt, 10.0),
     )?;
-    crate::plots::coverage_vs_time(&steps, eps[0], data.dt, &out.join("ngsim_coverage_vs_t.png"))?;
+    crate::plots::coverage_vs_time(
+        "NGSIM US-101",
+        &steps,
+        eps[0],
+        data.dt,
+        &out.join("ngsim_coverage_vs_t.png"),
+    )?;
     let mse = test_mse(&test, &[&model, &cv], &out.join("ngsim_test_mse.json"))?;
     let mut resampled = Vec::new();
     if test_path.is_none() {

@@ -127,11 +127,12 @@ pub fn cell_path(out: &Path, fingerprint: &str, cell: &Cell, seeds: &[u64]) -> P
     // An eps with many digits (5e-324 prints 325 of them) takes its exponent form, so the
     // name stays within file-name limits.
     let eps = match format!("{}", cell.eps) {
-        short if short.len() <= 24 => short,
-        _ => format!("{:e}", cell.eps),
+        _ if cell.eps.is_nan() => String::new(), // a policy without eps: no `epsNaN` in the name
+        short if short.len() <= 24 => format!("_eps{short}"),
+        _ => format!("_eps{:e}", cell.eps),
     };
     out.join("cells").join(fingerprint).join(format!(
-        "{}_eps{}_s{}_n{}.csv",
+        "{}{}_s{}_n{}.csv",
         cell.policy,
         eps,
         seeds.first().copied().unwrap_or(0),

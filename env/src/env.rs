@@ -29,6 +29,12 @@ pub fn bench_scenario() -> ScenarioConfig {
     }
 }
 
+/// `t` rounded to nine decimals, far finer than any `dt` (>= 1 ms) and coarse enough to drop
+/// the rounding of `step * dt` (13.600000000000001 becomes 13.6).
+fn round_time(t: f64) -> f64 {
+    (t * 1e9).round() / 1e9
+}
+
 /// Reward terms (see the environment's doc). Time penalty per simulated second, charged as
 /// `dt` times this every step, so that a later merge costs more.
 pub const REWARD_TIME_PER_SECOND: f64 = -0.1;
@@ -60,7 +66,7 @@ pub struct BoxSpace {
 /// Everything `info` reports; `NaN` / `-1` where a value does not exist yet.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct Info {
-    /// Simulated time since reset, s.
+    /// Simulated time since reset, s (rounded to nine decimals).
     pub time: f64,
     /// Steps taken since reset.
     pub step: usize,
@@ -310,7 +316,9 @@ impl MergeEnv {
         let settled = rec.is_some_and(|r| r.settled);
         let min_headway = rec.map_or(f64::NAN, |r| r.min_headway);
         Info {
-            time: w.time(),
+            // Rounded to the step for readers (13.6, not 13.600000000000001); the world keeps
+            // its own `step * dt`.
+            time: round_time(w.time()),
             step: w.step_index(),
             merged: rec.is_some(),
             merge_time: rec.map_or(f64::NAN, |r| r.time),

@@ -249,10 +249,14 @@ def sweep(
     **config: Any,
 ) -> dict[str, np.ndarray]:
     """The closed-loop sweep (rayon-parallel in Rust, GIL released): every policy x eps x seed;
-    returns the episode table as a dict of numpy columns. ``seeds`` is a count (seeds
-    ``0..seeds``) or an iterable of seeds."""
+    returns the episode table as a dict of numpy arrays, one per field of the Rust ``EpisodeRow``
+    (``policy`` an array of str; ``eps`` NaN for policies without one), which
+    ``pandas.DataFrame(table)`` turns into a frame. ``seeds`` is a count (seeds ``0..seeds``) or
+    an iterable of seeds; ``policies`` and ``eps`` accept lists, tuples and arrays."""
     seed_list = list(range(seeds)) if isinstance(seeds, int) else [int(s) for s in seeds]
-    return _tools(model_dir, config, scenario, shift).sweep(list(policies), [float(e) for e in eps], seed_list)
+    eps_list = [float(e) for e in np.atleast_1d(np.asarray(eps, dtype=np.float64))]
+    table = _tools(model_dir, config, scenario, shift).sweep([str(p) for p in policies], eps_list, seed_list)
+    return {name: np.asarray(column) for name, column in table.items()}
 
 
 gymnasium.register(

@@ -211,6 +211,7 @@ impl VecEnv {
             };
         }
         column!("time", time);
+        column!("step", step);
         column!("merged", merged);
         column!("merge_time", merge_time);
         column!("merge_candidate", merge_candidate);

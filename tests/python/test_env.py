@@ -185,3 +185,20 @@ def test_make_with_module_prefix_and_time_limit():
         if term or trunc:
             break
     assert trunc and steps == 1000 or (term and info["failed_merge"]), (steps, info)
+
+
+def test_info_times_are_rounded_and_the_vector_info_has_the_single_env_keys():
+    env = gymnasium.make("confmerge/RampMerge-v0")
+    _, info = env.reset(seed=0)
+    for _ in range(136):
+        _, _, terminated, truncated, info = env.step(np.array([0.0, -1.0]))
+        if terminated or truncated:
+            break
+    assert info["time"] == round(info["step"] * 0.1, 9), info["time"]
+    assert repr(info["time"]).count("0000000") == 0, repr(info["time"])
+    vec = gymnasium.make_vec("confmerge/RampMerge-v0", num_envs=2)
+    _, vinfo = vec.reset(seed=0)
+    single_keys = {"time", "step", "merged", "merge_time", "merge_candidate", "min_headway", "violation",
+                   "collision", "failed_merge", "settled", "cav_position", "cav_speed", "cav_accel", "num_hdvs"}
+    assert single_keys >= set(info), set(info) - single_keys
+    assert {k for k in vinfo if not k.startswith("_")} == single_keys

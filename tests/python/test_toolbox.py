@@ -72,7 +72,10 @@ def test_sweep_returns_numpy_columns():
     table = confmerge.sweep(["conformal", "oracle"], eps=[0.1, 0.05], seeds=6, model_dir=RESULTS)
     assert len(table["policy"]) == 18
     assert table["merge_time"].dtype == np.float64 and table["violation"].dtype == np.bool_
-    again = confmerge.sweep(["conformal", "oracle"], eps=[0.1, 0.05], seeds=6, model_dir=RESULTS)
+    assert all(isinstance(c, np.ndarray) for c in table.values()), "one column type"
+    assert table["policy"].dtype.kind == "U" and set(table["policy"]) == {"conformal", "oracle"}
+    assert np.isnan(table["eps"][table["policy"] == "oracle"]).all()
+    again = confmerge.sweep(("conformal", "oracle"), eps=np.array([0.1, 0.05]), seeds=6, model_dir=RESULTS)
     np.testing.assert_array_equal(table["min_headway"], again["min_headway"])
 
 
