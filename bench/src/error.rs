@@ -34,6 +34,12 @@ pub enum HarnessError {
         /// The plotting library's message.
         reason: String,
     },
+    #[error("no model.json in {dir}: make one with `confmerge reproduce --out {dir}` (`--quick` for a small one in seconds)")]
+    /// The folder holds no model (a newcomer's first error: say what makes one).
+    MissingModel {
+        /// The folder given.
+        dir: String,
+    },
     #[error("cannot read the calibration {path}: {source}")]
     /// The calibration file cannot be read (missing, unreadable).
     CalibrationRead {

@@ -37,6 +37,8 @@ enum Command {
     },
     /// The whole reproduction: simulate, train, calibrate, open-loop coverage, closed-loop sweep.
     Reproduce {
+        /// Output folder; `results` holds the committed reference run, which this rewrites
+        /// byte for byte the same on an unchanged revision.
         #[arg(long, default_value = "results")]
         out: PathBuf,
         /// A small version for tests and CI.
@@ -67,6 +69,7 @@ enum Command {
     /// One episode's full recording: every vehicle every step as CSV in `--out`, the policy's
     /// plan at every step in `<out>_plans.csv`, and the episode row (merge record) on stdout.
     Simulate {
+        /// Episode seed (the sweep's episodes are seeds 10000000, 10000001, ...).
         #[arg(long, default_value_t = 0)]
         seed: u64,
         #[arg(long, default_value = "conformal", help = format!("Policy, one of: {}", policy_names().join(", ")))]
@@ -74,6 +77,7 @@ enum Command {
         /// A policy parameter over its default, as NAME=VALUE (repeatable).
         #[arg(long = "param", value_parser = parse_param)]
         params: Vec<(String, f64)>,
+        /// Miscoverage of the policy's bound, in (0, 1) (ignored by policies without one).
         #[arg(long, default_value_t = 0.1)]
         eps: f64,
         /// Folder with model.json and calibration.json (from `reproduce`).
@@ -82,6 +86,7 @@ enum Command {
         /// Accept a model and calibration made for another scenario (a shift study).
         #[arg(long)]
         shift: bool,
+        /// The recording's CSV file (the plans go beside it, in `<out>_plans.csv`).
         #[arg(long)]
         out: PathBuf,
     },
@@ -90,6 +95,7 @@ enum Command {
     /// action that merges, resets) and the Python peer, compared in simulated vehicle-seconds
     /// per second.
     EnvSpeed {
+        /// Rounds of each, alternating (1 to 1000).
         #[arg(long, default_value_t = 5)]
         rounds: usize,
         /// Seconds per round.
@@ -99,6 +105,7 @@ enum Command {
         /// `scripts/peer-venv` installs); without one only our env is timed.
         #[arg(long)]
         python: Option<PathBuf>,
+        /// The peer's script.
         #[arg(long, default_value = "bench/peers/highway_env_merge.py")]
         peer_script: PathBuf,
     },
@@ -110,16 +117,20 @@ enum Command {
             help = format!("Policies, comma separated [default: all: {}]", policy_names().join(","))
         )]
         policies: Vec<String>,
+        /// Miscoverages of the bounded policies, comma separated, each in (0, 1).
         #[arg(long, value_delimiter = ',', default_value = "0.1,0.05,0.01")]
         eps: Vec<f64>,
+        /// Episodes per cell: seeds 10000000 onwards (at most 10,000,000).
         #[arg(long, default_value_t = 1000)]
         seeds: usize,
+        /// Folder with model.json and calibration.json (from `reproduce`).
         #[arg(long, default_value = "results")]
         model_dir: PathBuf,
         /// Accept a model and calibration made for another scenario (a shift study; the summary
         /// says so).
         #[arg(long)]
         shift: bool,
+        /// Output folder: tables, `cells/` (the resumable cache) and `run/` (timings).
         #[arg(long)]
         out: PathBuf,
     },

@@ -37,6 +37,11 @@ impl Toolbox {
     /// are accepted and the toolbox says so in [`Toolbox::shift`] (a shift study). A
     /// calibration of another model is an error either way.
     pub fn load_for(config: ScenarioConfig, dir: &std::path::Path, allow_shift: bool) -> Result<Self, HarnessError> {
+        if !dir.join("model.json").exists() {
+            return Err(HarnessError::MissingModel {
+                dir: dir.display().to_string(),
+            });
+        }
         let model = LstmPredictor::load(&dir.join("model.json"))?;
         let path = dir.join("calibration.json");
         let bad = |reason: String| HarnessError::Calibration {

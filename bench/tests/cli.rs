@@ -115,6 +115,9 @@ fn bad_input_is_a_clear_error_with_nonzero_exit() {
 
     let (ok, err) = confmerge(&["--config", "/nonexistent.toml", "sweep", "--model-dir", d, "--out", o]);
     assert!(!ok && err.contains("nonexistent.toml"), "{err}");
+    // A folder without a model: the message says which command makes one.
+    let (ok, err) = confmerge(&["sweep", "--model-dir", "/nonexistent", "--out", o]);
+    assert!(!ok && err.contains("confmerge reproduce --out /nonexistent"), "{err}");
 
     // Inputs that used to count a cell twice, abort on an allocation or hang.
     let (ok, err) = confmerge(&[

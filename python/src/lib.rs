@@ -20,6 +20,7 @@ fn harness_error(e: HarnessError) -> PyErr {
             source.kind() == std::io::ErrorKind::NotFound
         }
         HarnessError::CalibrationRead { source, .. } => source.kind() == std::io::ErrorKind::NotFound,
+        HarnessError::MissingModel { .. } => true,
         _ => false,
     };
     if missing {

@@ -130,7 +130,7 @@ def test_bad_toolbox_input_raises_the_expected_exceptions():
         confmerge.make_policy("telepathy", model_dir=RESULTS)
     with pytest.raises(ValueError, match="eps"):
         confmerge.make_policy("conformal", eps=1.5, model_dir=RESULTS)
-    with pytest.raises(FileNotFoundError):
+    with pytest.raises(FileNotFoundError, match="confmerge reproduce --out /nonexistent"):
         confmerge.make_policy("conformal", model_dir="/nonexistent")
     with pytest.raises(ValueError, match="eps"):
         confmerge.sweep(["conformal"], eps=[0.0], seeds=2, model_dir=RESULTS)
