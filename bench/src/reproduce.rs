@@ -208,6 +208,23 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
     drop((calibration_data, test_data));
     let mut open_loop_rows = cov_rows.clone();
     let mut open_loop_resampled = resampled.clone();
+    // Logged under their stage (before its timing line), not after the later ones.
+    for (p, m) in &mse {
+        eprintln!("test MSE {p}: {m:.4} s^2");
+    }
+    for r in &resampled {
+        eprintln!(
+            "conformal coverage over {} re-splits ({} / {}), {} eps {}: mean {:.4}, 90% of splits in [{:.4}, {:.4}]",
+            r.splits, r.calibration, r.test, r.predictor, r.eps, r.mean_coverage, r.q05, r.q95
+        );
+    }
+    // The bound without a margin has no eps and no nominal coverage: not a line to read.
+    for r in cov_rows.iter().filter(|r| r.eps == cfg.eps[0] && r.bound != "none") {
+        eprintln!(
+            "open-loop coverage {} {} eps {}: {:.4} (nominal {:.2}), mean width {:.3} s",
+            r.predictor, r.bound, r.eps, r.coverage, r.nominal, r.mean_width
+        );
+    }
     stage("calibrate+coverage", t);
 
     let t = Instant::now();
@@ -274,22 +291,6 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
     )?;
     write_csv(&run.join("timing_stages.csv"), &times)?;
     write_file(&run.join("RUN.md"), run_info(out).as_bytes())?;
-    for (p, m) in mse {
-        eprintln!("test MSE {p}: {m:.4} s^2");
-    }
-    for r in &resampled {
-        eprintln!(
-            "conformal coverage over {} re-splits ({} / {}), {} eps {}: mean {:.4}, 90% of splits in [{:.4}, {:.4}]",
-            r.splits, r.calibration, r.test, r.predictor, r.eps, r.mean_coverage, r.q05, r.q95
-        );
-    }
-    // The bound without a margin has no eps and no nominal coverage: not a line to read.
-    for r in cov_rows.iter().filter(|r| r.eps == cfg.eps[0] && r.bound != "none") {
-        eprintln!(
-            "open-loop coverage {} {} eps {}: {:.4} (nominal {:.2}), mean width {:.3} s",
-            r.predictor, r.bound, r.eps, r.coverage, r.nominal, r.mean_width
-        );
-    }
     Ok(ReproduceOutput {
         summary,
         markdown,
