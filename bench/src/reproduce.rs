@@ -165,6 +165,8 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
     calibration.scenario = Some(ScenarioStamp::of(scenario));
     calibration.model = Some(model.fingerprint());
     write_file(&out.join("calibration.json"), calibration.to_json().as_bytes())?;
+    // The same table compactly (lossless), which the Python wheel embeds as its reference.
+    write_file(&out.join("calibration.bin"), &calibration.to_compact())?;
     crate::plots::calibration_counts(
         &calibration.counts,
         calibration.steps,

@@ -58,6 +58,51 @@ impl Toolbox {
                 source,
             })?
             .map_err(bad)?;
+        let origin = |file: &str| dir.join(file).display().to_string();
+        Self::from_parts(
+            config,
+            (model, &origin("model.json")),
+            (calibration, &origin("calibration.json")),
+            allow_shift,
+        )
+    }
+
+    /// The reference model and calibration of the `paper` scenario that a build embeds (the
+    /// Python wheel): `model.json` and `calibration.bin` (see
+    /// [`CalibrationTable::to_compact`]), checked as [`Toolbox::load_for`] checks files.
+    pub fn from_embedded(
+        config: ScenarioConfig,
+        model_json: &str,
+        calibration_bin: &[u8],
+        allow_shift: bool,
+    ) -> Result<Self, HarnessError> {
+        let model = LstmPredictor::from_json(model_json, "the embedded reference model")?;
+        let origin = "the embedded reference calibration";
+        let calibration =
+            CalibrationTable::from_compact(calibration_bin).map_err(|reason| HarnessError::Calibration {
+                path: origin.into(),
+                reason,
+            })?;
+        Self::from_parts(
+            config,
+            (model, "the embedded reference model"),
+            (calibration, origin),
+            allow_shift,
+        )
+    }
+
+    /// Checks that a model and its calibration fit each other and `config` (the scenario they
+    /// were made for, unless `allow_shift`); `origin`s name them in errors.
+    fn from_parts(
+        config: ScenarioConfig,
+        (model, model_origin): (LstmPredictor, &str),
+        (calibration, calibration_origin): (CalibrationTable, &str),
+        allow_shift: bool,
+    ) -> Result<Self, HarnessError> {
+        let bad = |reason: String| HarnessError::Calibration {
+            path: calibration_origin.to_string(),
+            reason,
+        };
         let cells = calibration.steps.checked_mul(calibration.num_candidates);
         if cells != Some(calibration.scores.len())
             || calibration.steps > confmerge_env::MAX_STEPS
@@ -94,13 +139,13 @@ impl Toolbox {
         let running = ScenarioStamp::of(&config);
         let mut shift = None;
         for (file, stamp) in [
-            ("model.json", &model.scenario),
-            ("calibration.json", &calibration.scenario),
+            (model_origin, &model.scenario),
+            (calibration_origin, &calibration.scenario),
         ] {
             if let Some(made_for) = stamp.as_ref().filter(|s| s.fingerprint != running.fingerprint) {
                 if !allow_shift {
                     return Err(HarnessError::ScenarioMismatch {
-                        file: dir.join(file).display().to_string(),
+                        file: file.to_string(),
                         made_for: made_for.clone(),
                         running: running.clone(),
                     });

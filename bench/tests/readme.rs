@@ -30,3 +30,35 @@ fn readme_tables_are_the_committed_results() {
         assert!(checked.iter().any(|c| c == expected), "README quotes no {expected}");
     }
 }
+
+/// The Python wheel embeds `results/calibration.bin` as its reference: it must be the compact
+/// form of the committed `calibration.json`, and the embedded toolbox the one loaded from files.
+#[test]
+fn the_embedded_reference_is_the_committed_calibration() {
+    use confmerge_baselines::CalibrationTable;
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let results = root.join("results");
+    let json = std::fs::read_to_string(results.join("calibration.json")).unwrap();
+    let from_json = CalibrationTable::from_json(&json).unwrap().unwrap();
+    let bin = std::fs::read(results.join("calibration.bin")).unwrap();
+    let from_bin = CalibrationTable::from_compact(&bin).unwrap();
+    assert!(
+        from_bin == from_json,
+        "results/calibration.bin is stale: rerun command 1, which writes both"
+    );
+    let model = std::fs::read_to_string(results.join("model.json")).unwrap();
+    let cfg = confmerge_env::ScenarioConfig::default();
+    let embedded = confmerge_bench::Toolbox::from_embedded(cfg.clone(), &model, &bin, false).unwrap();
+    let loaded = confmerge_bench::Toolbox::load(cfg, &results).unwrap();
+    assert_eq!(
+        embedded.fingerprint(),
+        loaded.fingerprint(),
+        "the same inputs, the same sweep cells"
+    );
+    assert!(
+        bin.len() * 2 < json.len(),
+        "compact: {} bytes against {}",
+        bin.len(),
+        json.len()
+    );
+}

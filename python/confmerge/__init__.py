@@ -215,14 +215,14 @@ def _rust_env(env: gymnasium.Env) -> Any:
     return base._env
 
 
-def _tools(model_dir: str, config: dict[str, Any], scenario: str | None = None, shift: bool = False) -> Any:
-    return _confmerge.Tools(str(model_dir), _config_json(config, scenario), bool(shift))
+def _tools(model_dir: str | None, config: dict[str, Any], scenario: str | None = None, shift: bool = False) -> Any:
+    return _confmerge.Tools(None if model_dir is None else str(model_dir), _config_json(config, scenario), bool(shift))
 
 
 def make_policy(
     name: str,
     eps: float = 0.1,
-    model_dir: str = "results",
+    model_dir: str | None = None,
     params: dict[str, float] | None = None,
     scenario: str | None = None,
     shift: bool = False,
@@ -230,7 +230,8 @@ def make_policy(
 ) -> Policy:
     """Builds policy ``name`` (one of ``POLICIES``) at miscoverage ``eps`` (used by the policies
     whose ``uses_eps``) from the trained model and calibration in ``model_dir`` (``model.json``
-    and ``calibration.json``, as written by ``confmerge reproduce``), with ``params`` over the
+    and ``calibration.json``, as written by ``confmerge reproduce``; by default the reference
+    ones of the ``paper`` scenario that ship inside the package), with ``params`` over the
     defaults of its parameters (see ``policies()``), in ``scenario`` (see ``scenarios()``) with
     keyword arguments as config fields over it. A model made for another scenario raises
     ``ValueError`` unless ``shift=True`` (a shift study). Unknown names, parameters and invalid ``eps`` raise ``ValueError``; a missing model
@@ -243,7 +244,7 @@ def sweep(
     policies: list[str],
     eps: list[float] = (0.1, 0.05, 0.01),
     seeds: Any = 100,
-    model_dir: str = "results",
+    model_dir: str | None = None,
     scenario: str | None = None,
     shift: bool = False,
     **config: Any,
@@ -252,7 +253,8 @@ def sweep(
     returns the episode table as a dict of numpy arrays, one per field of the Rust ``EpisodeRow``
     (``policy`` an array of str; ``eps`` NaN for policies without one), which
     ``pandas.DataFrame(table)`` turns into a frame. ``seeds`` is a count (seeds ``0..seeds``) or
-    an iterable of seeds; ``policies`` and ``eps`` accept lists, tuples and arrays."""
+    an iterable of seeds; ``policies`` and ``eps`` accept lists, tuples and arrays;
+    ``model_dir`` as in ``make_policy`` (by default the reference model in the package)."""
     seed_list = list(range(seeds)) if isinstance(seeds, int) else [int(s) for s in seeds]
     eps_list = [float(e) for e in np.atleast_1d(np.asarray(eps, dtype=np.float64))]
     table = _tools(model_dir, config, scenario, shift).sweep([str(p) for p in policies], eps_list, seed_list)

@@ -236,7 +236,14 @@ impl VecEnv {
     }
 }
 
-/// A trained model and its calibration, loaded from a `reproduce` output folder.
+/// The reference model and calibration of the `paper` scenario (command 1's `results/`),
+/// embedded so that the wheel works without a checkout; `calibration.bin` is the lossless
+/// compact form of `calibration.json`.
+const REFERENCE_MODEL: &str = include_str!("../../results/model.json");
+const REFERENCE_CALIBRATION: &[u8] = include_bytes!("../../results/calibration.bin");
+
+/// A trained model and its calibration, loaded from a `reproduce` output folder (or the
+/// embedded reference when none is given).
 #[pyclass(module = "confmerge._confmerge")]
 struct Tools {
     inner: Toolbox,
@@ -246,11 +253,15 @@ struct Tools {
 impl Tools {
     #[new]
     #[pyo3(signature = (model_dir, config_json, shift=false))]
-    fn new(model_dir: &str, config_json: &str, shift: bool) -> PyResult<Self> {
+    fn new(model_dir: Option<&str>, config_json: &str, shift: bool) -> PyResult<Self> {
         confmerge_bench::check_threads().map_err(harness_error)?;
         let cfg = config_from_json(config_json)?;
+        let inner = match model_dir {
+            Some(dir) => Toolbox::load_for(cfg, std::path::Path::new(dir), shift),
+            None => Toolbox::from_embedded(cfg, REFERENCE_MODEL, REFERENCE_CALIBRATION, shift),
+        };
         Ok(Self {
-            inner: Toolbox::load_for(cfg, std::path::Path::new(model_dir), shift).map_err(harness_error)?,
+            inner: inner.map_err(harness_error)?,
         })
     }
 

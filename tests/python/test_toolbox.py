@@ -152,3 +152,20 @@ def test_a_policy_refuses_an_env_of_another_scenario(name):
     same.reset(seed=0)
     policy.reset(same)
     assert policy.act(same).shape == (2,)
+
+
+def test_the_reference_model_ships_in_the_package(tmp_path, monkeypatch):
+    # From a folder with no results/ in it, the default is the embedded reference: the same
+    # episodes as the committed model and calibration give.
+    monkeypatch.chdir(tmp_path)
+    policy = confmerge.make_policy("conformal")
+    env = gymnasium.make("confmerge/RampMerge-v0")
+    env.reset(seed=1)
+    policy.reset(env)
+    assert policy.act(env).shape == (2,)
+    embedded = confmerge.sweep(["conformal", "naive"], eps=[0.1], seeds=4)
+    files = confmerge.sweep(["conformal", "naive"], eps=[0.1], seeds=4, model_dir=RESULTS)
+    for name in ("merged", "merge_time", "min_headway", "violation"):
+        np.testing.assert_array_equal(embedded[name], files[name])
+    with pytest.raises(ValueError, match="made for scenario paper"):
+        confmerge.make_policy("conformal", scenario="peak")
