@@ -224,6 +224,18 @@ proptest! {
         }
     }
 
+    /// The compact calibration the Python package embeds, through the same checks.
+    #[test]
+    fn compact_calibrations_through_the_toolbox(case in input()) {
+        let model = small_model();
+        let bytes = fuzzed(&small_calibration(&model).to_compact(), &case);
+        if let Ok(tools) = Toolbox::from_embedded(ScenarioConfig::default(), &model.to_json(), &bytes, false) {
+            for name in confmerge_baselines::policy_names() {
+                prop_assert!(tools.policy(name, 0.1).is_ok());
+            }
+        }
+    }
+
     #[test]
     fn ngsim_files(case in input()) {
         let path = scratch("ngsim").join("us101.csv");
@@ -268,6 +280,8 @@ fn seeds_are_valid_inputs() {
     model.save(&dir.join("model.json")).unwrap();
     std::fs::write(dir.join("calibration.json"), small_calibration(&model).to_json()).unwrap();
     Toolbox::load(ScenarioConfig::default(), &dir).unwrap();
+    let compact = small_calibration(&model).to_compact();
+    Toolbox::from_embedded(ScenarioConfig::default(), &model.to_json(), &compact, false).unwrap();
     let path = scratch("seed-ngsim").join("us101.csv");
     std::fs::write(&path, ngsim_seed()).unwrap();
     let ngsim = load_ngsim(&path);
