@@ -1,0 +1,27 @@
+"""The README's first-ten-minutes block, run as written from an empty folder (no checkout there:
+the reference model ships in the package)."""
+
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+README = pathlib.Path(__file__).resolve().parents[2] / "README.md"
+
+
+def _block() -> str:
+    text = README.read_text()
+    start = text.index("<!-- first-ten-minutes -->")
+    end = text.index("<!-- end first-ten-minutes -->")
+    body = text[start:end]
+    return body[body.index("```python\n") + len("```python\n") : body.rindex("```")]
+
+
+def test_the_first_ten_minutes_run_as_written(tmp_path):
+    pytest.importorskip("matplotlib")
+    run = subprocess.run([sys.executable, "-c", _block()], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    png = (tmp_path / "episode.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    assert "merged" in run.stdout
