@@ -1,7 +1,10 @@
-//! Several merge environments stepped together, in parallel (rayon), with Gymnasium's
-//! `NEXT_STEP` autoreset: the step after an episode ends resets that environment with the seed
-//! given for it instead of stepping it (its reward is 0 and its flags false on that step).
-//! `gymnasium.make_vec("confmerge/RampMerge-v0")` is this type behind a thin binding.
+//! Several merge environments stepped together, in parallel (rayon), with either of
+//! Gymnasium's autoreset modes ([`Autoreset`]): `NEXT_STEP` (the default: the step after an
+//! episode ends resets that environment with the seed given for it instead of stepping it, its
+//! reward 0 and its flags false on that step) or `SAME_STEP` (the step that ends an episode
+//! resets the environment at once; its final observation and info are kept apart, as
+//! Stable-Baselines3 and CleanRL expect). `gymnasium.make_vec("confmerge/RampMerge-v0")` is
+//! this type behind a thin binding.
 
 use rayon::prelude::*;
 use thiserror::Error;
@@ -50,9 +53,27 @@ pub enum VecEnvError {
     Env(#[from] EnvError),
 }
 
+/// When a vector environment resets an environment whose episode ended (Gymnasium's
+/// `AutoresetMode`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Autoreset {
+    /// On the next step, instead of stepping it.
+    #[default]
+    NextStep,
+    /// In the step that ended the episode; the final observation and info are kept apart
+    /// ([`VecMergeEnv::final_observations`], [`VecMergeEnv::final_infos`]).
+    SameStep,
+}
+
 /// `n` environments of one scenario, stepped together.
 #[derive(Clone, Debug)]
 pub struct VecMergeEnv {
+    autoreset: Autoreset,
+    /// With [`Autoreset::SameStep`]: which environments ended (and were reset) in the last step,
+    /// with their last observation and info before the reset.
+    ended: Vec<bool>,
+    final_observations: Vec<f32>,
+    final_infos: Vec<Info>,
     envs: Vec<MergeEnv>,
     needs_reset: Vec<bool>,
     started: bool,
@@ -64,8 +85,13 @@ pub struct VecMergeEnv {
 }
 
 impl VecMergeEnv {
-    /// `num_envs` environments of scenario `cfg` (validated).
+    /// `num_envs` environments of scenario `cfg` (validated), with `NEXT_STEP` autoreset.
     pub fn new(cfg: ScenarioConfig, num_envs: usize) -> Result<Self, VecEnvError> {
+        Self::with_autoreset(cfg, num_envs, Autoreset::NextStep)
+    }
+
+    /// [`VecMergeEnv::new`] with autoreset mode `autoreset`.
+    pub fn with_autoreset(cfg: ScenarioConfig, num_envs: usize, autoreset: Autoreset) -> Result<Self, VecEnvError> {
         if num_envs == 0 {
             return Err(VecEnvError::NoEnvs);
         }
@@ -73,6 +99,10 @@ impl VecMergeEnv {
         let obs_len = env.observation().len();
         let info = env.info();
         Ok(Self {
+            autoreset,
+            ended: vec![false; num_envs],
+            final_observations: vec![0.0; num_envs * obs_len],
+            final_infos: vec![info; num_envs],
             envs: vec![env; num_envs],
             needs_reset: vec![false; num_envs],
             started: false,
@@ -103,6 +133,7 @@ impl VecMergeEnv {
             self.rewards[i] = 0.0;
             self.terminated[i] = false;
             self.truncated[i] = false;
+            self.ended[i] = false;
         }
         self.started = true;
         self.gather_observations();
@@ -114,9 +145,12 @@ impl VecMergeEnv {
         &self.needs_reset
     }
 
-    /// Steps environment `i` with row `i` of `actions` (row-major `(n, 2)`), or resets it with
-    /// `reset_seeds[i]` if its episode ended on the last step (`reset_seeds` is needed then).
-    /// Every action is checked before anything moves, so an error changes no state.
+    /// Steps environment `i` with row `i` of `actions` (row-major `(n, 2)`). With `NEXT_STEP`,
+    /// an environment whose episode ended on the last step is reset with `reset_seeds[i]`
+    /// instead (`reset_seeds` is needed then); with `SAME_STEP`, one whose episode ends in this
+    /// step is reset right after it with `reset_seeds[i]` (needed on every step: the seed each
+    /// would use; only those of ended episodes are used). Every action is checked before
+    /// anything moves, so an error changes no state.
     pub fn step(&mut self, actions: &[f64], reset_seeds: Option<&[u64]>) -> Result<(), VecEnvError> {
         let n = self.envs.len();
         if !self.started {
@@ -134,7 +168,9 @@ impl VecMergeEnv {
                 self.check_seeds(s)?;
                 s
             }
-            None if any_reset => return Err(VecEnvError::Seeds { expected: n, got: 0 }),
+            None if any_reset || self.autoreset == Autoreset::SameStep => {
+                return Err(VecEnvError::Seeds { expected: n, got: 0 })
+            }
             None => &[],
         };
         for (i, row) in actions.chunks_exact(ACTION_DIM).enumerate() {
@@ -142,6 +178,8 @@ impl VecMergeEnv {
                 decode_action(self.envs[i].config(), row).map_err(|source| VecEnvError::Action { env: i, source })?;
             }
         }
+        let same_step = self.autoreset == Autoreset::SameStep;
+        let obs_len = self.envs[0].observation().len();
         self.envs
             .par_iter_mut()
             .zip(self.needs_reset.par_iter_mut())
@@ -149,18 +187,35 @@ impl VecMergeEnv {
             .zip(self.infos.par_iter_mut())
             .zip(self.rewards.par_iter_mut())
             .zip(self.terminated.par_iter_mut().zip(self.truncated.par_iter_mut()))
+            .zip(
+                self.ended
+                    .par_iter_mut()
+                    .zip(self.final_infos.par_iter_mut())
+                    .zip(self.final_observations.par_chunks_exact_mut(obs_len)),
+            )
             .enumerate()
-            .for_each(|(i, (((((env, reset), row), info), reward), (term, trunc)))| {
-                if *reset {
-                    *reset = false;
-                    *info = env.reset(seeds[i]);
-                    (*reward, *term, *trunc) = (0.0, false, false);
-                } else {
-                    let out = env.step(row).expect("actions were checked and no env is done");
-                    *reset = out.terminated || out.truncated;
-                    (*info, *reward, *term, *trunc) = (out.info, out.reward, out.terminated, out.truncated);
-                }
-            });
+            .for_each(
+                |(i, ((((((env, reset), row), info), reward), (term, trunc)), ((ended, final_info), final_obs)))| {
+                    *ended = false;
+                    if *reset {
+                        *reset = false;
+                        *info = env.reset(seeds[i]);
+                        (*reward, *term, *trunc) = (0.0, false, false);
+                    } else {
+                        let out = env.step(row).expect("actions were checked and no env is done");
+                        let done = out.terminated || out.truncated;
+                        (*info, *reward, *term, *trunc) = (out.info, out.reward, out.terminated, out.truncated);
+                        if done && same_step {
+                            *ended = true;
+                            final_obs.copy_from_slice(env.observation());
+                            *final_info = out.info;
+                            *info = env.reset(seeds[i]);
+                        } else {
+                            *reset = done;
+                        }
+                    }
+                },
+            );
         self.gather_observations();
         Ok(())
     }
@@ -187,9 +242,33 @@ impl VecMergeEnv {
         &self.truncated
     }
 
-    /// The info of every environment after the last reset or step.
+    /// The info of every environment after the last reset or step (with `SAME_STEP`, that of
+    /// the new episode for one that ended in the step).
     pub fn infos(&self) -> &[Info] {
         &self.infos
+    }
+
+    /// The autoreset mode.
+    pub fn autoreset(&self) -> Autoreset {
+        self.autoreset
+    }
+
+    /// With `SAME_STEP`: which environments ended their episode in the last step (and were
+    /// reset in it); always false with `NEXT_STEP`.
+    pub fn ended(&self) -> &[bool] {
+        &self.ended
+    }
+
+    /// With `SAME_STEP`: the last observation of each episode that ended in the last step, rows
+    /// as in [`VecMergeEnv::observations`] (stale for the others).
+    pub fn final_observations(&self) -> &[f32] {
+        &self.final_observations
+    }
+
+    /// With `SAME_STEP`: the last info of each episode that ended in the last step (stale for
+    /// the others).
+    pub fn final_infos(&self) -> &[Info] {
+        &self.final_infos
     }
 
     fn check_seeds(&self, seeds: &[u64]) -> Result<(), VecEnvError> {

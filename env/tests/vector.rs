@@ -53,6 +53,64 @@ fn vector_env_steps_like_single_envs_with_next_step_autoreset() {
 }
 
 #[test]
+fn vector_env_steps_like_single_envs_with_same_step_autoreset() {
+    let cfg = ScenarioConfig::default();
+    let n = 3;
+    let mut vec = VecMergeEnv::with_autoreset(cfg.clone(), n, Autoreset::SameStep).unwrap();
+    assert_eq!(vec.autoreset(), Autoreset::SameStep);
+    let mut singles: Vec<MergeEnv> = (0..n).map(|_| MergeEnv::new(cfg.clone()).unwrap()).collect();
+    vec.reset(&[1, 2, 3]).unwrap();
+    for (i, e) in singles.iter_mut().enumerate() {
+        e.reset(1 + i as u64);
+    }
+    assert_eq!(
+        vec.step(&[0.0; 6], None).unwrap_err(),
+        VecEnvError::Seeds { expected: 3, got: 0 }
+    );
+    let obs_len = singles[0].observation().len();
+    let mut ended = 0;
+    for step in 0..1500u64 {
+        let actions: Vec<f64> = (0..n)
+            .flat_map(|i| [((step + i as u64) % 7) as f64 / 3.0 - 1.0, 1.0])
+            .collect();
+        let seeds: Vec<u64> = (0..n).map(|i| 100 + step * 10 + i as u64).collect();
+        vec.step(&actions, Some(&seeds)).unwrap();
+        assert!(
+            vec.pending_resets().iter().all(|&p| !p),
+            "nothing waits for the next step"
+        );
+        for (i, e) in singles.iter_mut().enumerate() {
+            let out = e.step(&actions[2 * i..2 * i + 2]).unwrap();
+            // The step's reward and flags are the ending episode's.
+            assert_eq!(vec.rewards()[i], out.reward);
+            assert_eq!(
+                (vec.terminated()[i], vec.truncated()[i]),
+                (out.terminated, out.truncated)
+            );
+            let done = out.terminated || out.truncated;
+            assert_eq!(vec.ended()[i], done, "step {step} env {i}");
+            if done {
+                ended += 1;
+                let last = &vec.final_observations()[i * obs_len..(i + 1) * obs_len];
+                assert_eq!(last, e.observation(), "final observation");
+                assert_eq!(format!("{:?}", vec.final_infos()[i]), format!("{:?}", out.info));
+                let info = e.reset(seeds[i]);
+                assert_eq!(
+                    format!("{:?}", vec.infos()[i]),
+                    format!("{info:?}"),
+                    "the new episode's info"
+                );
+            } else {
+                assert_eq!(format!("{:?}", vec.infos()[i]), format!("{:?}", out.info), "NaN-aware");
+            }
+        }
+        let flat: Vec<f32> = singles.iter().flat_map(|e| e.observation().to_vec()).collect();
+        assert_eq!(vec.observations(), flat.as_slice(), "step {step}");
+    }
+    assert!(ended > 5, "episodes ended and reset in the same step ({ended})");
+}
+
+#[test]
 fn vector_env_errors_change_nothing() {
     let cfg = ScenarioConfig::default();
     assert_eq!(VecMergeEnv::new(cfg.clone(), 0).unwrap_err(), VecEnvError::NoEnvs);

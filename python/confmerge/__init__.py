@@ -129,19 +129,36 @@ Keyword arguments of ``RampMergeEnv(...)`` / ``gymnasium.make(...)`` are scenari
 
 
 class RampMergeVecEnv(VectorEnv):
-    """``num_envs`` merge environments stepped together in Rust (rayon, GIL released)."""
+    """``num_envs`` merge environments stepped together in Rust (rayon, GIL released).
+
+    ``autoreset_mode``: ``AutoresetMode.NEXT_STEP`` (the default, as ``gymnasium.make_vec``'s) or
+    ``AutoresetMode.SAME_STEP`` (an ended episode is reset in the step that ends it, its last
+    observation and info in ``info["final_obs"]`` and ``info["final_info"]`` with their masks, as
+    Stable-Baselines3 and CleanRL expect); step for step the same as a ``SyncVectorEnv`` of
+    ``RampMergeEnv`` in that mode."""
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
 
     def __init__(
-        self, num_envs: int = 1, max_episode_steps: int | None = None, scenario: str | None = None, **config: Any
+        self,
+        num_envs: int = 1,
+        max_episode_steps: int | None = None,
+        scenario: str | None = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+        **config: Any,
     ) -> None:
+        mode = AutoresetMode(autoreset_mode)
+        if mode not in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
+            raise ValueError(f"autoreset_mode must be NEXT_STEP or SAME_STEP, got {mode}")
+        self.metadata = {**self.metadata, "autoreset_mode": mode}
+        self._same_step = mode == AutoresetMode.SAME_STEP
+        self._upcoming: list[int] | None = None
         # The time limit is the scenario's `time_limit`; `max_episode_steps` (passed by
         # gymnasium.make_vec from the registration) must agree with it.
         self.num_envs = int(num_envs)
         self._config = dict(config)
         config_json = _config_json(self._config, scenario)
-        self._vec = _confmerge.VecEnv(config_json, self.num_envs)
+        self._vec = _confmerge.VecEnv(config_json, self.num_envs, self._same_step)
         single = _confmerge.Env(config_json)
         if max_episode_steps is not None and max_episode_steps < single.max_steps:
             raise ValueError(f"max_episode_steps={max_episode_steps} is below the scenario's time limit of {single.max_steps} steps")
@@ -161,10 +178,23 @@ class RampMergeVecEnv(VectorEnv):
         # episodes match a SyncVectorEnv of RampMergeEnv step for step.
         self._rngs = [gymnasium.utils.seeding.np_random(s)[0] for s in seeds]
         obs = self._vec.reset([self._next_seed(i) for i in range(self.num_envs)])
+        # SAME_STEP: the seed each env resets with if its episode ends, drawn ahead (each env's
+        # generator advances once per reset, as a single env's would).
+        self._upcoming = [self._next_seed(i) for i in range(self.num_envs)] if self._same_step else None
         return obs, self._info()
 
     def step(self, actions):
         a = np.ascontiguousarray(np.asarray(actions, dtype=np.float64))
+        if self._same_step:
+            if self._upcoming is None:
+                raise RuntimeError("step() called before reset(); call reset() first")
+            obs, rewards, terminated, truncated = self._vec.step(a, self._upcoming)
+            info = self._info()
+            for i, final in enumerate(self._vec.final_steps()):
+                if final is not None:
+                    info = self._add_info(info, {"final_obs": final[0], "final_info": final[1]}, i)
+                    self._upcoming[i] = self._next_seed(i)
+            return obs, rewards, terminated, truncated, info
         pending = self._vec.pending_resets()
         seeds = [self._next_seed(i) if p else 0 for i, p in enumerate(pending)] if any(pending) else None
         obs, rewards, terminated, truncated = self._vec.step(a, seeds)

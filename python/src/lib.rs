@@ -147,11 +147,42 @@ fn vec_error(e: confmerge_env::VecEnvError) -> PyErr {
 
 #[pymethods]
 impl VecEnv {
+    /// `same_step`: Gymnasium's `SAME_STEP` autoreset instead of `NEXT_STEP`.
     #[new]
-    fn new(config_json: &str, num_envs: usize) -> PyResult<Self> {
+    #[pyo3(signature = (config_json, num_envs, same_step=false))]
+    fn new(config_json: &str, num_envs: usize, same_step: bool) -> PyResult<Self> {
+        let mode = if same_step {
+            confmerge_env::Autoreset::SameStep
+        } else {
+            confmerge_env::Autoreset::NextStep
+        };
         Ok(Self {
-            inner: confmerge_env::VecMergeEnv::new(config_from_json(config_json)?, num_envs).map_err(vec_error)?,
+            inner: confmerge_env::VecMergeEnv::with_autoreset(config_from_json(config_json)?, num_envs, mode)
+                .map_err(vec_error)?,
         })
+    }
+
+    /// With `SAME_STEP`: per env, `None`, or the last observation and info of the episode
+    /// that ended in the last step (the info as the single env gives it).
+    fn final_steps<'py>(
+        &self,
+        py: Python<'py>,
+    ) -> PyResult<Vec<Option<(Bound<'py, PyArray2<f32>>, Bound<'py, PyDict>)>>> {
+        let s = self.inner.single().observation_space().shape;
+        let len = s[0] * s[1];
+        let obs = self.inner.final_observations();
+        self.inner
+            .ended()
+            .iter()
+            .enumerate()
+            .map(|(i, &ended)| {
+                if !ended {
+                    return Ok(None);
+                }
+                let o = PyArray1::from_slice(py, &obs[i * len..(i + 1) * len]).reshape([s[0], s[1]])?;
+                Ok(Some((o, info_dict(py, &self.inner.final_infos()[i])?)))
+            })
+            .collect()
     }
 
     /// Resets env `i` with `seeds[i]`; returns the stacked observations.

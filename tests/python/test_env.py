@@ -70,6 +70,40 @@ def test_make_vec_matches_sync_vector_env_step_for_step():
                 np.testing.assert_array_equal(r1[4][key][m1], r2[4][key][m1])
 
 
+def test_same_step_autoreset_matches_a_sync_vector_env_of_single_envs():
+    n = 4
+    mode = gymnasium.vector.AutoresetMode.SAME_STEP
+    vec = gymnasium.make_vec("confmerge/RampMerge-v0", num_envs=n, autoreset_mode=mode)
+    assert vec.metadata["autoreset_mode"] == mode
+    sync = gymnasium.vector.SyncVectorEnv([lambda: confmerge.RampMergeEnv() for _ in range(n)], autoreset_mode=mode)
+    o1, _ = vec.reset(seed=10)
+    o2, _ = sync.reset(seed=10)
+    np.testing.assert_array_equal(o1, o2)
+    rng = np.random.default_rng(1)
+    endings = 0
+    for _ in range(1000):
+        a = rng.uniform(-1, 1, size=(n, 2))
+        a[:, 1] = 1.0  # request the merge: episodes end often
+        r1 = vec.step(a)
+        r2 = sync.step(a)
+        for x, y in zip(r1[:4], r2[:4]):
+            np.testing.assert_array_equal(x, y)
+        i1, i2 = r1[4], r2[4]
+        np.testing.assert_array_equal(i1.get("_final_obs", np.zeros(n, bool)), i2.get("_final_obs", np.zeros(n, bool)))
+        if "_final_obs" in i2:
+            done = i2["_final_obs"]
+            endings += int(done.sum())
+            for k in np.flatnonzero(done):  # object arrays of observations, as Gymnasium builds them
+                np.testing.assert_array_equal(i1["final_obs"][k], i2["final_obs"][k])
+            f1, f2 = i1["final_info"], i2["final_info"]
+            for key in ("time", "step", "merged", "violation", "collision", "cav_position", "num_hdvs"):
+                np.testing.assert_array_equal(f1[key][done], f2[key][done], err_msg=key)
+            np.testing.assert_array_equal(f1["_merge_time"], f2.get("_merge_time", np.zeros(n, bool)))
+    assert endings > 10, endings
+    with pytest.raises(ValueError, match="autoreset_mode"):
+        confmerge.RampMergeVecEnv(num_envs=2, autoreset_mode=gymnasium.vector.AutoresetMode.DISABLED)
+
+
 def test_render_frame_shape_and_not_blank():
     env = confmerge.RampMergeEnv(render_mode="rgb_array")
     env.reset(seed=1)
