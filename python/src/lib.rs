@@ -164,10 +164,7 @@ impl VecEnv {
 
     /// With `SAME_STEP`: per env, `None`, or the last observation and info of the episode
     /// that ended in the last step (the info as the single env gives it).
-    fn final_steps<'py>(
-        &self,
-        py: Python<'py>,
-    ) -> PyResult<Vec<Option<(Bound<'py, PyArray2<f32>>, Bound<'py, PyDict>)>>> {
+    fn final_steps<'py>(&self, py: Python<'py>) -> PyResult<Vec<Option<FinalStep<'py>>>> {
         let s = self.inner.single().observation_space().shape;
         let len = s[0] * s[1];
         let obs = self.inner.final_observations();
@@ -259,6 +256,9 @@ impl VecEnv {
         Ok(d)
     }
 }
+
+/// The last observation and info of an episode that ended in a `SAME_STEP` step.
+type FinalStep<'py> = (Bound<'py, PyArray2<f32>>, Bound<'py, PyDict>);
 
 impl VecEnv {
     fn observations<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray3<f32>>> {
