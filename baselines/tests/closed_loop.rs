@@ -294,3 +294,63 @@ fn a_learning_bound_is_told_every_arrival_with_its_predictions() {
         }
     }
 }
+
+/// The loop with inflow: HDVs that come into view mid-episode get predictions from their entry
+/// on (the stream grows), the planner's bookkeeping grows with them, and a learning bound is told
+/// each arrival with one label per step since the HDV came into view, its time index counted
+/// from the entry (`Traffic::observed_steps`), as the calibration data index it.
+#[test]
+fn with_inflow_every_hdv_is_predicted_and_labelled_from_its_entry() {
+    let cfg = (confmerge_env::preset("inflow").unwrap().build)();
+    let candidates: Vec<f64> = (0..cfg.num_candidates).map(|l| cfg.candidate_position(l)).collect();
+    let mut checked_entrants = 0;
+    for seed in 0..4u64 {
+        let labels = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let bound = LearningBound {
+            base: 0.2,
+            misses: 0,
+            labels: labels.clone(),
+        };
+        let mut policy = PlannerPolicy::new(
+            "learning",
+            &ConstantVelocityPredictor::new(candidates.clone()),
+            Box::new(bound),
+            true,
+            PlannerLimits::from_config(&cfg),
+        );
+        let mut world = World::new(cfg.clone()).unwrap();
+        world.reset(seed);
+        policy.reset(&world.traffic());
+        for _ in 0..cfg.max_steps() {
+            let cmd = policy.act(&world.traffic(), None);
+            world.step(cmd.accel, cmd.merge);
+        }
+        policy.act(&world.traffic(), None);
+        let labels = labels.lock().unwrap();
+        let traffic = world.traffic();
+        let initial = traffic.hdv_entry.iter().take_while(|&&e| e == 0).count();
+        assert!(traffic.num_hdvs() > initial + 5, "seed {seed}: inflow vehicles entered");
+        for hdv in 0..traffic.num_hdvs() {
+            let entry = traffic.hdv_entry[hdv] as usize;
+            for l in 0..cfg.num_candidates {
+                let Some(truth) = traffic.arrival(hdv, l).filter(|t| t.is_finite()) else {
+                    continue;
+                };
+                let mine: Vec<&Label> = labels.iter().filter(|x| x.hdv == hdv && x.candidate == l).collect();
+                let known_at = (truth / cfg.dt).ceil() as usize;
+                assert_eq!(mine.len(), known_at - entry, "seed {seed} HDV {hdv} candidate {l}");
+                assert!(
+                    mine.iter().enumerate().all(|(k, x)| x.t == k && x.truth == truth),
+                    "seed {seed} HDV {hdv}: time index from its entry"
+                );
+                if hdv >= initial && l == cfg.num_candidates - 1 {
+                    checked_entrants += 1;
+                }
+            }
+        }
+    }
+    assert!(
+        checked_entrants > 10,
+        "{checked_entrants} inflow vehicles followed to the last candidate"
+    );
+}

@@ -2,6 +2,21 @@
 
 use confmerge_env::*;
 
+/// The actions (varied accelerations, the merge requested) and the reset seeds of step `step`
+/// for `n` environments.
+fn step_inputs(step: u64, n: usize) -> (Vec<f64>, Vec<u64>) {
+    let actions = (0..n)
+        .flat_map(|i| [((step + i as u64) % 7) as f64 / 3.0 - 1.0, 1.0])
+        .collect();
+    let seeds = (0..n).map(|i| 100 + step * 10 + i as u64).collect();
+    (actions, seeds)
+}
+
+/// The observations of `singles`, stacked as the vector env stacks its own.
+fn stacked(singles: &[MergeEnv]) -> Vec<f32> {
+    singles.iter().flat_map(|e| e.observation().to_vec()).collect()
+}
+
 #[test]
 fn vector_env_steps_like_single_envs_with_next_step_autoreset() {
     let cfg = ScenarioConfig::default();
@@ -22,10 +37,7 @@ fn vector_env_steps_like_single_envs_with_next_step_autoreset() {
     );
     let mut resets = 0;
     for step in 0..1500u64 {
-        let actions: Vec<f64> = (0..n)
-            .flat_map(|i| [((step + i as u64) % 7) as f64 / 3.0 - 1.0, 1.0])
-            .collect();
-        let seeds: Vec<u64> = (0..n).map(|i| 100 + step * 10 + i as u64).collect();
+        let (actions, seeds) = step_inputs(step, n);
         vec.step(&actions, Some(&seeds)).unwrap();
         for (i, e) in singles.iter_mut().enumerate() {
             if pending[i] {
@@ -46,8 +58,7 @@ fn vector_env_steps_like_single_envs_with_next_step_autoreset() {
             }
         }
         assert_eq!(vec.pending_resets(), pending.as_slice());
-        let flat: Vec<f32> = singles.iter().flat_map(|e| e.observation().to_vec()).collect();
-        assert_eq!(vec.observations(), flat.as_slice(), "step {step}");
+        assert_eq!(vec.observations(), stacked(&singles).as_slice(), "step {step}");
     }
     assert!(resets > 5, "episodes ended and autoreset ({resets})");
 }
@@ -70,10 +81,7 @@ fn vector_env_steps_like_single_envs_with_same_step_autoreset() {
     let obs_len = singles[0].observation().len();
     let mut ended = 0;
     for step in 0..1500u64 {
-        let actions: Vec<f64> = (0..n)
-            .flat_map(|i| [((step + i as u64) % 7) as f64 / 3.0 - 1.0, 1.0])
-            .collect();
-        let seeds: Vec<u64> = (0..n).map(|i| 100 + step * 10 + i as u64).collect();
+        let (actions, seeds) = step_inputs(step, n);
         vec.step(&actions, Some(&seeds)).unwrap();
         assert!(
             vec.pending_resets().iter().all(|&p| !p),
@@ -104,8 +112,7 @@ fn vector_env_steps_like_single_envs_with_same_step_autoreset() {
                 assert_eq!(format!("{:?}", vec.infos()[i]), format!("{:?}", out.info), "NaN-aware");
             }
         }
-        let flat: Vec<f32> = singles.iter().flat_map(|e| e.observation().to_vec()).collect();
-        assert_eq!(vec.observations(), flat.as_slice(), "step {step}");
+        assert_eq!(vec.observations(), stacked(&singles).as_slice(), "step {step}");
     }
     assert!(ended > 5, "episodes ended and reset in the same step ({ended})");
 }
