@@ -16,7 +16,7 @@ fn bench(c: &mut Criterion) {
     for n in 0..8 {
         for l in 0..10 {
             arrivals.push(4.0 + 1.6 * n as f64 + 0.75 * l as f64);
-            margins.push(0.3 + 0.02 * l as f64);
+            margins.push(confmerge_baselines::Margin::symmetric(0.3 + 0.02 * l as f64));
         }
     }
     let req = PlanRequest {

@@ -11,7 +11,7 @@ use crate::bounds::{check_eps, conformal_rank, BoundError, UncertaintyBound};
 /// Open-loop coverage of a bound on test trajectories.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Coverage {
-    /// Covered `(trajectory, t, l)` cells: true time to arrival within `C` of the prediction.
+    /// Covered `(trajectory, t, l)` cells: true time to arrival inside the bound's window.
     pub covered: usize,
     /// Evaluated `(trajectory, t, l)` cells (masked targets, already arrived, are left out).
     pub total: usize,
@@ -19,7 +19,8 @@ pub struct Coverage {
     pub per_step: Vec<(usize, usize)>,
     /// Per candidate: (covered, total).
     pub per_candidate: Vec<(usize, usize)>,
-    /// Mean width `2C` over the finite cells, s (`+inf` when no cell is finite).
+    /// Mean width `C- + C+` (`2C` for a symmetric bound) over the finite cells, s (`+inf` when
+    /// no cell is finite).
     pub mean_width: f64,
     /// Cells whose margin is `+inf` (always covered; left out of `mean_width`).
     pub infinite_cells: usize,
@@ -32,7 +33,7 @@ impl Coverage {
     }
 }
 
-/// Fraction of test cells whose true time to arrival lies in `[mu - C, mu + C]`.
+/// Fraction of test cells whose true time to arrival lies in `[mu - C-, mu + C+]`.
 pub fn coverage(data: &Dataset, predictions: &[Vec<f32>], bound: &dyn UncertaintyBound) -> Coverage {
     let l_count = data.num_candidates();
     let steps = data.max_steps();
@@ -46,16 +47,16 @@ pub fn coverage(data: &Dataset, predictions: &[Vec<f32>], bound: &dyn Uncertaint
                 if y.is_nan() {
                     continue;
                 }
-                let c = bound.margin(t, l);
-                let inside = ((y - pred[t * l_count + l]) as f64).abs() <= c;
+                let c = bound.window(t, l);
+                let inside = c.covers(pred[t * l_count + l] as f64, y as f64);
                 total += 1;
                 covered += inside as usize;
                 per_step[t].1 += 1;
                 per_step[t].0 += inside as usize;
                 per_candidate[l].1 += 1;
                 per_candidate[l].0 += inside as usize;
-                if c.is_finite() {
-                    width_sum += 2.0 * c;
+                if c.early.is_finite() && c.late.is_finite() {
+                    width_sum += c.early + c.late;
                     finite += 1;
                 } else {
                     infinite += 1;

@@ -1,6 +1,6 @@
 //! # confmerge-baselines
 //!
-//! Uncertainty bounds (split conformal, Gaussian, none), the safe merging planner of the
+//! Uncertainty bounds (split conformal, Gaussian, none, one-sided, joint, monotone), the safe merging planner of the
 //! paper's Problem 2, and the merge policies built from them.
 
 pub mod bounds;
@@ -10,7 +10,7 @@ pub mod policies;
 
 pub use bounds::{
     bound_spec, check_eps, conformal_bound, conformal_rank, BoundError, BoundKind, BoundSpec, BoundTable,
-    CalibrationTable, Label, UncertaintyBound, BOUNDS,
+    CalibrationTable, Label, Margin, Score, UncertaintyBound, BOUNDS,
 };
 pub use evaluation::{coverage, Coverage};
 pub use planner::{plan, Plan, PlanError, PlanRequest, PlannerLimits};

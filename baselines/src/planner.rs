@@ -1,7 +1,9 @@
 //! The safe merging planner (paper Problem 2): the smallest merge time `T_m` on the `dt` grid
 //! and its candidate `l` such that the energy-optimal cubic of eq. (6) through the boundary
 //! conditions (7)–(8) satisfies the limits (2)–(3) over the whole horizon and the surrogate
-//! headway constraint (13) `|mu_n^l - T_m| >= delta + C_n^l` holds for every HDV.
+//! headway constraint (13) `|mu_n^l - T_m| >= delta + C_n^l` holds for every HDV; with
+//! one-sided margins, `T_m <= mu - delta - C-` (the CAV ahead of the HDV) or
+//! `T_m >= mu + delta + C+` (behind it).
 //!
 //! Allocation-free: all scratch lives in fixed-size arrays on the stack.
 
@@ -9,6 +11,8 @@ use serde::Serialize;
 use thiserror::Error;
 
 use confmerge_env::{ScenarioConfig, MAX_CANDIDATES, MAX_HDVS};
+
+use crate::bounds::Margin;
 
 /// Why the planner rejects a [`PlanRequest`] ([`check_request`] checks it before planning).
 #[derive(Clone, Debug, Error, PartialEq)]
@@ -172,8 +176,9 @@ pub struct PlanRequest<'a> {
     /// Absolute arrival times `mu_n^l` (row `n` = HDV `n`, front first); observed arrivals for
     /// candidates an HDV has passed.
     pub arrivals: &'a [f64],
-    /// Margins `C_n^l >= 0` (0 for observed arrivals; `+inf` rules out the slots next to the HDV).
-    pub margins: &'a [f64],
+    /// Margins `C_n^l` on either side of each arrival (0 for observed arrivals; `+inf` on a
+    /// side rules out the slots next to the HDV).
+    pub margins: &'a [Margin],
 }
 
 /// The velocity profile of the cubic for `w = v_m - v0`: `(u(0), u(T), interior extremum)`.
@@ -342,12 +347,12 @@ pub fn check_request(req: &PlanRequest<'_>) -> Result<usize, PlanError> {
     if n > MAX_HDVS || l_count > MAX_CANDIDATES {
         return Err(PlanError::TooLarge(n));
     }
-    for (i, (&mu, &c)) in req.arrivals.iter().zip(req.margins).enumerate() {
+    for (i, (&mu, m)) in req.arrivals.iter().zip(req.margins).enumerate() {
         let (hdv, candidate) = (i / l_count, i % l_count);
         if mu.is_nan() {
             return Err(PlanError::NanArrival { hdv, candidate });
         }
-        if c.is_nan() || c < 0.0 {
+        if let Some(c) = [m.early, m.late].into_iter().find(|c| c.is_nan() || *c < 0.0) {
             return Err(PlanError::BadMargin {
                 hdv,
                 candidate,
@@ -369,9 +374,9 @@ fn windows(req: &PlanRequest<'_>, lim: &PlannerLimits, n: usize, l: usize, out: 
         out[i] = if mu == f64::NEG_INFINITY {
             (f64::NEG_INFINITY, f64::NEG_INFINITY)
         } else {
-            (mu - lim.delta - c, mu + lim.delta + c)
+            (mu - lim.delta - c.early, mu + lim.delta + c.late)
         };
-        unbounded[i] = c.is_infinite() && mu.is_finite();
+        unbounded[i] = (c.early.is_infinite() || c.late.is_infinite()) && mu.is_finite();
     }
     // An unbounded HDV arrives somewhere between its leader and its follower (no overtaking in
     // one lane): forbid everything from the leader's window to the follower's. (Only the
@@ -492,6 +497,58 @@ mod tests {
         assert_eq!(plan.merge_time, t);
     }
 
+    /// One-sided margins: the window an HDV forbids is `(mu - delta - early, mu + delta + late)`.
+    /// With the HDV predicted right at the empty-road merge time, a large `late` pushes the merge
+    /// to `mu + delta + late` and a large `early` changes nothing then (the CAV is behind it), and
+    /// swapping them moves the merge by exactly the difference.
+    #[test]
+    fn each_side_of_a_one_sided_window_bounds_its_own_slot() {
+        let lim = limits();
+        let cands = [200.0];
+        let empty = PlanRequest {
+            now: 0.0,
+            p: 0.0,
+            v: 20.0,
+            candidates: &cands,
+            arrivals: &[],
+            margins: &[],
+        };
+        let earliest = plan(&empty, &lim).unwrap().unwrap().merge_time;
+        let merge_behind = |m: Margin| {
+            let req = PlanRequest {
+                arrivals: &[earliest],
+                margins: &[m],
+                ..empty
+            };
+            plan(&req, &lim).unwrap().unwrap().merge_time
+        };
+        let late_wide = merge_behind(Margin { early: 0.0, late: 2.0 });
+        assert!(
+            (late_wide - (earliest + lim.delta + 2.0)).abs() <= lim.dt + 1e-9,
+            "{late_wide}"
+        );
+        let early_wide = merge_behind(Margin { early: 2.0, late: 0.0 });
+        assert!(
+            (early_wide - (earliest + lim.delta)).abs() <= lim.dt + 1e-9,
+            "{early_wide}"
+        );
+        assert!((late_wide - early_wide - 2.0).abs() <= lim.dt + 1e-9);
+        // An infinite side makes the HDV unbounded: no slot next to it at all (here: none).
+        assert!(plan(
+            &PlanRequest {
+                arrivals: &[earliest],
+                margins: &[Margin {
+                    early: 0.0,
+                    late: f64::INFINITY
+                }],
+                ..empty
+            },
+            &lim
+        )
+        .unwrap()
+        .is_none());
+    }
+
     #[test]
     fn an_hdv_past_the_candidate_before_the_episode_forbids_nothing() {
         // HDV 0 passed candidate 0 before the episode (arrival -inf); HDV 1 arrives at 20 s. The
@@ -509,7 +566,7 @@ mod tests {
         let earliest = plan(&empty, &lim).unwrap().unwrap().merge_time;
         let req = PlanRequest {
             arrivals: &[f64::NEG_INFINITY, 20.0],
-            margins: &[0.0, 0.5],
+            margins: &[Margin::symmetric(0.0), Margin::symmetric(0.5)],
             ..empty
         };
         assert_eq!(plan(&req, &lim).unwrap().unwrap().merge_time, earliest);
@@ -526,7 +583,7 @@ mod tests {
             v: 20.0,
             candidates: &cands,
             arrivals: &[5.0],
-            margins: &[0.5],
+            margins: &[Margin::symmetric(0.5)],
         };
         assert!(matches!(
             plan(
@@ -551,7 +608,7 @@ mod tests {
         assert!(matches!(
             plan(
                 &PlanRequest {
-                    margins: &[-1.0],
+                    margins: &[Margin::symmetric(-1.0)],
                     ..base
                 },
                 &lim
@@ -564,7 +621,7 @@ mod tests {
         ));
         assert!(plan(
             &PlanRequest {
-                margins: &[f64::INFINITY],
+                margins: &[Margin::symmetric(f64::INFINITY)],
                 ..base
             },
             &lim

@@ -6,7 +6,7 @@ use serde::Serialize;
 use confmerge_env::{reaches, CavLane, PlanEvent, Traffic, World, HDV_OBS_DIM, MAX_CANDIDATES, MAX_HDVS};
 use confmerge_predict::{ConstantVelocityPredictor, Predictor, PredictorStream};
 
-use crate::bounds::{Label, UncertaintyBound};
+use crate::bounds::{Label, Margin, UncertaintyBound};
 use crate::planner::{plan, Plan, PlanRequest, PlannerLimits};
 
 /// What a policy asks the CAV to do.
@@ -66,8 +66,8 @@ pub struct SlotNeighbour {
     pub hdv: u8,
     /// Absolute arrival time at the planned candidate, s: predicted, or observed if `observed`.
     pub arrival: f64,
-    /// Margin `C` the planner kept around it, s (0 for an observed arrival).
-    pub margin: f64,
+    /// Margins the planner kept around it, s (0 for an observed arrival).
+    pub margin: Margin,
     /// The HDV had already reached the candidate (no prediction was involved).
     pub observed: bool,
 }
@@ -197,8 +197,8 @@ pub struct PlannerPolicy {
     obs: Vec<[f64; HDV_OBS_DIM]>,
     mu: Vec<f64>,
     arrivals: Vec<f64>,
-    margins: Vec<f64>,
-    last_margin: [f64; MAX_CANDIDATES],
+    margins: Vec<Margin>,
+    last_margin: [Margin; MAX_CANDIDATES],
     diag: Diagnostics,
 }
 
@@ -231,7 +231,7 @@ impl PlannerPolicy {
             mu: vec![0.0; MAX_HDVS * MAX_CANDIDATES],
             arrivals: Vec::with_capacity(MAX_HDVS * MAX_CANDIDATES),
             margins: Vec::with_capacity(MAX_HDVS * MAX_CANDIDATES),
-            last_margin: [f64::INFINITY; MAX_CANDIDATES],
+            last_margin: [Margin::symmetric(f64::INFINITY); MAX_CANDIDATES],
             diag: Diagnostics::default(),
         }
     }
@@ -289,7 +289,7 @@ impl MergePolicy for PlannerPolicy {
         self.clock = EpisodeClock::default();
         self.stream.reset(traffic.num_hdvs());
         self.diag = Diagnostics::fresh(self.keeps_margin);
-        self.last_margin = [f64::INFINITY; MAX_CANDIDATES];
+        self.last_margin = [Margin::symmetric(f64::INFINITY); MAX_CANDIDATES];
         self.bound.start_episode();
         self.reported.clear();
         for p in &mut self.pending {
@@ -326,8 +326,9 @@ impl MergePolicy for PlannerPolicy {
         self.arrivals.clear();
         self.margins.clear();
         for l in 0..l_count {
-            let c = self.bound.margin(traffic.step, l);
-            if c > self.last_margin[l] + 1e-12 {
+            let c = self.bound.window(traffic.step, l);
+            let last = self.last_margin[l];
+            if c.early > last.early + 1e-12 || c.late > last.late + 1e-12 {
                 self.diag.bounds_monotone = false;
             }
             self.last_margin[l] = c;
@@ -337,12 +338,12 @@ impl MergePolicy for PlannerPolicy {
                 match traffic.arrival(i, l) {
                     Some(tau) => {
                         self.arrivals.push(tau);
-                        self.margins.push(0.0);
+                        self.margins.push(Margin::symmetric(0.0));
                     }
                     None => {
                         self.arrivals.push(traffic.time + self.mu[i * l_count + l]);
                         // Indexed like the calibration data: steps since the HDV came into view.
-                        self.margins.push(self.bound.margin(traffic.observed_steps(i), l));
+                        self.margins.push(self.bound.window(traffic.observed_steps(i), l));
                     }
                 }
             }
@@ -378,7 +379,7 @@ impl MergePolicy for PlannerPolicy {
 
 /// The HDVs on either side of plan `p`'s slot, from the arrivals and margins it was planned on
 /// (row `n` = HDV `n`).
-fn decision(traffic: &Traffic<'_>, p: &Plan, arrivals: &[f64], margins: &[f64]) -> Decision {
+fn decision(traffic: &Traffic<'_>, p: &Plan, arrivals: &[f64], margins: &[Margin]) -> Decision {
     let l_count = traffic.candidates.len();
     let neighbour = |i: usize| SlotNeighbour {
         hdv: i as u8,
@@ -508,7 +509,7 @@ impl MergePolicy for OraclePolicy {
         let start = std::time::Instant::now();
         let mut arrivals = Vec::new();
         self.rollout(world, None, &mut arrivals);
-        let margins = vec![0.0; arrivals.len()];
+        let margins = vec![Margin::symmetric(0.0); arrivals.len()];
         let mut found = None;
         for _ in 0..ORACLE_ITERATIONS {
             // HDVs that never reach a candidate in the rollout arrive after the time limit.
@@ -844,6 +845,33 @@ pub const POLICIES: &[PolicySpec] = &[
         privileged: false,
         params: &[],
         build: |inputs| planner_from_registry("gaussian", "gaussian", inputs),
+    },
+    PolicySpec {
+        name: "one-sided",
+        description: "the same planner with one-sided conformal margins (leader late, follower early; eps/2 each)",
+        uses_eps: true,
+        keeps_margin: true,
+        privileged: false,
+        params: &[],
+        build: |inputs| planner_from_registry("one-sided", "one-sided", inputs),
+    },
+    PolicySpec {
+        name: "joint",
+        description: "the same planner with margins joint over an episode's HDVs (all covered at once)",
+        uses_eps: true,
+        keeps_margin: true,
+        privileged: false,
+        params: &[],
+        build: |inputs| planner_from_registry("joint", "joint", inputs),
+    },
+    PolicySpec {
+        name: "monotone",
+        description: "the same planner with the running maximum of the pooled conformal bound (Proposition 2)",
+        uses_eps: true,
+        keeps_margin: true,
+        privileged: false,
+        params: &[],
+        build: |inputs| planner_from_registry("monotone", "monotone", inputs),
     },
     PolicySpec {
         name: "oracle",

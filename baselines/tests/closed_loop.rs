@@ -93,19 +93,14 @@ fn empty_world(p: f64, v: f64) -> World {
     world
 }
 
-/// A calibration table whose every cell holds 200 copies of `score`.
-fn constant_table(cfg: &ScenarioConfig, score: f64) -> CalibrationTable {
+/// A calibration set whose every cell holds 200 HDVs with error `score`, half early, half late,
+/// and 200 episodes with that largest error.
+fn constant_table(cfg: &ScenarioConfig, score: f32) -> CalibrationTable {
     let cells = cfg.max_steps() * cfg.num_candidates;
-    CalibrationTable {
-        steps: cfg.max_steps(),
-        num_candidates: cfg.num_candidates,
-        counts: vec![200; cells],
-        pool_min: 0,
-        pooled_from: (0..cells).map(|c| c / cfg.num_candidates).collect(),
-        scores: vec![vec![score; 200]; cells],
-        scenario: None,
-        model: None,
-    }
+    let residuals = (0..200)
+        .map(|i| vec![if i % 2 == 0 { score } else { -score }; cells])
+        .collect();
+    CalibrationTable::new(cfg.num_candidates, 0, residuals, vec![vec![score; cells]; 200]).unwrap()
 }
 
 /// The planner policy with constant-velocity predictions and bound `kind` from constant scores.
@@ -161,7 +156,7 @@ proptest! {
         for &(mu, c) in &virtual_hdvs {
             for l in 0..candidates.len() {
                 arrivals.push(mu + 0.8 * l as f64);
-                margins.push(c);
+                margins.push(Margin::symmetric(c));
             }
         }
         let cav = world.cav();
@@ -238,8 +233,8 @@ struct LearningBound {
 }
 
 impl UncertaintyBound for LearningBound {
-    fn margin(&self, _t: usize, _l: usize) -> f64 {
-        self.base + 0.1 * self.misses as f64
+    fn window(&self, _t: usize, _l: usize) -> Margin {
+        Margin::symmetric(self.base + 0.1 * self.misses as f64)
     }
     fn learns(&self) -> bool {
         true

@@ -11,16 +11,7 @@ use common::run_counting_misses;
 fn build(cfg: &ScenarioConfig, params: &[(String, f64)]) -> Box<dyn MergePolicy> {
     let spec = policy_spec("headway").unwrap();
     let values = spec.param_values(params).unwrap();
-    let calibration = CalibrationTable {
-        steps: 1,
-        num_candidates: cfg.num_candidates,
-        counts: vec![0; cfg.num_candidates],
-        pool_min: 0,
-        pooled_from: vec![0; cfg.num_candidates],
-        scores: vec![Vec::new(); cfg.num_candidates],
-        scenario: None,
-        model: None,
-    };
+    let calibration = CalibrationTable::new(cfg.num_candidates, 0, Vec::new(), Vec::new()).unwrap();
     let predictor = ConstantVelocityPredictor::new(vec![200.0; cfg.num_candidates]);
     (spec.build)(&PolicyInputs {
         config: cfg,

@@ -2,7 +2,8 @@
 //! times and merge speeds.
 
 use confmerge_baselines::planner::{cubic, plan, PlanRequest, PlannerLimits};
-use confmerge_env::ScenarioConfig;
+use confmerge_baselines::Margin;
+use confmerge_env::{EpisodeRng, ScenarioConfig};
 use proptest::prelude::*;
 
 fn limits() -> PlannerLimits {
@@ -29,7 +30,9 @@ fn headway_ok(lim: &PlannerLimits, req: &PlanRequest<'_>, l: usize, t_abs: f64) 
     let l_count = req.candidates.len();
     (0..req.arrivals.len() / l_count).all(|n| {
         let i = n * l_count + l;
-        (req.arrivals[i] - t_abs).abs() >= lim.delta + req.margins[i]
+        // Ahead of the HDV by its early margin, or behind it by its late one.
+        let (mu, m) = (req.arrivals[i], req.margins[i]);
+        t_abs <= mu - lim.delta - m.early || t_abs >= mu + lim.delta + m.late
     })
 }
 
@@ -61,8 +64,8 @@ prop_compose! {
         v in 5.0f64..35.0,
         n in 0usize..8,
         seed in any::<u64>(),
-    ) -> (f64, f64, Vec<f64>, Vec<f64>) {
-        let mut rng = confmerge_env::EpisodeRng::new(seed, 0);
+    ) -> (f64, f64, Vec<f64>, Vec<Margin>) {
+        let mut rng = EpisodeRng::new(seed, 0);
         let l_count = 10;
         let mut arrivals = Vec::new();
         let mut margins = Vec::new();
@@ -71,7 +74,11 @@ prop_compose! {
             let base = 2.0 * i as f64 + rng.range(0.0, 6.0);
             for l in 0..l_count {
                 arrivals.push(base + 0.8 * l as f64);
-                margins.push(if rng.bernoulli(0.2) { 0.0 } else { rng.range(0.0, 2.0) });
+                // Symmetric or one-sided (the sides drawn apart).
+                let side = |rng: &mut EpisodeRng| if rng.bernoulli(0.2) { 0.0 } else { rng.range(0.0, 2.0) };
+                let early = side(&mut rng);
+                let late = if rng.bernoulli(0.5) { early } else { side(&mut rng) };
+                margins.push(Margin { early, late });
             }
         }
         (p, v, arrivals, margins)
@@ -117,7 +124,7 @@ fn unbounded_hdv_rules_out_the_slots_next_to_it() {
     let cands = [200.0];
     // HDV 0 arrives at 5 s (C = 0.2), HDV 1 unbounded, HDV 2 at 15 s (C = 0.2).
     let arrivals = [5.0, 10.0, 15.0];
-    let margins = [0.2, f64::INFINITY, 0.2];
+    let margins = [0.2, f64::INFINITY, 0.2].map(Margin::symmetric);
     let req = PlanRequest {
         now: 0.0,
         p: 0.0,

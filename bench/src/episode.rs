@@ -108,11 +108,11 @@ pub fn decision_coverage(
     }
     for d in decisions.iter().rev().take_while(|d| slot(d) == slot(last)) {
         for n in [d.leader, d.follower].into_iter().flatten().filter(|n| !n.observed) {
-            if n.margin.is_infinite() {
+            if n.margin.early.is_infinite() || n.margin.late.is_infinite() {
                 out.infinite += 1;
             } else if let Some(tau) = arrival(n.hdv as usize, l) {
                 out.predictions += 1;
-                out.covered += ((tau - n.arrival).abs() <= n.margin) as usize;
+                out.covered += n.margin.covers(n.arrival, tau) as usize;
             } else {
                 out.unobserved += 1;
             }

@@ -49,15 +49,6 @@ pub enum HarnessError {
         /// Why it cannot be read.
         source: std::io::Error,
     },
-    #[error("{path} is not a valid calibration file: {source}")]
-    /// The calibration file is not the JSON of a calibration table.
-    CalibrationParse {
-        /// The calibration file.
-        path: String,
-        #[source]
-        /// The parser's error.
-        source: serde_json::Error,
-    },
     #[error("{path}: {reason}")]
     /// The calibration table is inconsistent or does not fit the model or scenario.
     Calibration {

@@ -8,7 +8,9 @@ use std::time::Instant;
 use confmerge_baselines::{policy_names, CalibrationTable};
 use confmerge_env::{ScenarioConfig, ScenarioStamp};
 use confmerge_predict::Predictor;
-use confmerge_predict::{collect_splits, train, ConstantVelocityPredictor, SplitSizes, TrainConfig};
+use confmerge_predict::{
+    collect_calibration_platoons, collect_splits, train, ConstantVelocityPredictor, SplitSizes, TrainConfig,
+};
 
 use crate::episode::run_episode;
 use crate::episode::{EpisodeRow, TimingRow};
@@ -119,6 +121,9 @@ pub struct ReproduceOutput {
     pub times: Vec<StageTimes>,
 }
 
+/// Calibration episodes whose platoons are held at once while their maxima are taken.
+const PLATOON_BATCH: usize = 100;
+
 /// The whole reproduction.
 pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<ReproduceOutput, HarnessError> {
     let out = &cfg.out;
@@ -162,13 +167,19 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
         &model.predict_dataset(&calibration_data)?,
         cfg.pool_min,
     )?;
+    // Every HDV of the same calibration episodes, for the bound joint over drivers: a hundred
+    // episodes at a time, keeping only their platoon maxima.
+    for start in (0..cfg.splits.calibration).step_by(PLATOON_BATCH) {
+        let end = (start + PLATOON_BATCH).min(cfg.splits.calibration);
+        let platoons = collect_calibration_platoons(scenario, &cfg.splits, start..end)?;
+        calibration.add_platoons(&platoons, &model.predict_dataset(&platoons)?)?;
+    }
     calibration.scenario = Some(ScenarioStamp::of(scenario));
     calibration.model = Some(model.fingerprint());
-    write_file(&out.join("calibration.json"), calibration.to_json().as_bytes())?;
-    // The same table compactly (lossless), which the Python wheel embeds as its reference.
+    // Compact and lossless; the Python wheel embeds the reference one.
     write_file(&out.join("calibration.bin"), &calibration.to_compact())?;
     crate::plots::calibration_counts(
-        &calibration.counts,
+        &calibration.absolute().counts(),
         calibration.steps,
         calibration.num_candidates,
         scenario.dt,

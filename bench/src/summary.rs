@@ -93,6 +93,9 @@ pub struct SummaryRow {
     pub monotone_fraction: f64,
     /// Coverage of the predictions that decided the merge (finite margins, observed truths).
     pub decision_coverage: Option<f64>,
+    /// Episodes in which every prediction that decided the merge was covered, of those with
+    /// such predictions (joint coverage at the decision; the per-prediction figure is above).
+    pub decision_joint_coverage: Option<f64>,
     /// The predictions that coverage counts (finite margin, observed truth).
     pub decision_predictions: usize,
     /// Predictions at the decision whose truth was never observed.
@@ -195,6 +198,14 @@ pub fn summarise(rows: &[EpisodeRow], ctx: &SummaryContext) -> SummaryRow {
             bounded && decisions > 0,
             total(|r| r.decision_covered) as f64 / decisions.max(1) as f64,
         ),
+        decision_joint_coverage: {
+            let judged = count(&|r| r.decision_predictions > 0);
+            some_if(
+                bounded && judged > 0,
+                count(&|r| r.decision_predictions > 0 && r.decision_covered == r.decision_predictions) as f64
+                    / judged.max(1) as f64,
+            )
+        },
         decision_predictions: decisions,
         decision_unobserved: total(|r| r.decision_unobserved),
         decision_infinite: total(|r| r.decision_infinite),

@@ -27,7 +27,7 @@ pub struct Toolbox {
 }
 
 impl Toolbox {
-    /// Loads `model.json` and `calibration.json` from `dir` (as written by `reproduce`), which
+    /// Loads `model.json` and `calibration.bin` from `dir` (as written by `reproduce`), which
     /// must have been made for scenario `config` and for each other.
     pub fn load(config: ScenarioConfig, dir: &std::path::Path) -> Result<Self, HarnessError> {
         Self::load_for(config, dir, false)
@@ -43,26 +43,20 @@ impl Toolbox {
             });
         }
         let model = LstmPredictor::load(&dir.join("model.json"))?;
-        let path = dir.join("calibration.json");
-        let bad = |reason: String| HarnessError::Calibration {
-            path: path.display().to_string(),
-            reason,
-        };
-        let text = std::fs::read_to_string(&path).map_err(|source| HarnessError::CalibrationRead {
+        let path = dir.join("calibration.bin");
+        let bytes = std::fs::read(&path).map_err(|source| HarnessError::CalibrationRead {
             path: path.display().to_string(),
             source,
         })?;
-        let calibration = CalibrationTable::from_json(&text)
-            .map_err(|source| HarnessError::CalibrationParse {
-                path: path.display().to_string(),
-                source,
-            })?
-            .map_err(bad)?;
+        let calibration = CalibrationTable::from_compact(&bytes).map_err(|reason| HarnessError::Calibration {
+            path: path.display().to_string(),
+            reason,
+        })?;
         let origin = |file: &str| dir.join(file).display().to_string();
         Self::from_parts(
             config,
             (model, &origin("model.json")),
-            (calibration, &origin("calibration.json")),
+            (calibration, &origin("calibration.bin")),
             allow_shift,
         )
     }
@@ -103,22 +97,9 @@ impl Toolbox {
             path: calibration_origin.to_string(),
             reason,
         };
-        let cells = calibration.steps.checked_mul(calibration.num_candidates);
-        if cells != Some(calibration.scores.len())
-            || calibration.steps > confmerge_env::MAX_STEPS
-            || calibration.counts.len() != calibration.scores.len()
-            || calibration.pooled_from.len() != calibration.scores.len()
-            || calibration
-                .counts
-                .iter()
-                .zip(&calibration.scores)
-                .any(|(&k, s)| k != s.len())
-            || calibration
-                .scores
-                .iter()
-                .any(|s| s.iter().any(|v| !v.is_finite() || *v < 0.0) || s.windows(2).any(|w| w[0] > w[1]))
-        {
-            return Err(bad("calibration table is inconsistent or holds invalid scores".into()));
+        // The set's own invariants (shapes, finite values) are checked when it is read.
+        if calibration.steps > confmerge_env::MAX_STEPS {
+            return Err(bad(format!("calibration covers {} steps", calibration.steps)));
         }
         if calibration.num_candidates != model.layout.num_candidates
             || calibration.num_candidates != config.num_candidates
@@ -206,7 +187,7 @@ impl Toolbox {
         let text = format!(
             "{}{}{}{code}",
             self.model.to_json(),
-            serde_json::to_string(&*self.calibration).expect("serialises"),
+            self.calibration.checksum(),
             serde_json::to_string(&self.config).expect("serialises")
         );
         confmerge_env::fnv1a_hex(text.into_bytes())

@@ -116,16 +116,12 @@ fn small_model() -> LstmPredictor {
 
 fn small_calibration(model: &LstmPredictor) -> CalibrationTable {
     let (steps, l) = (3, 10);
-    CalibrationTable {
-        steps,
-        num_candidates: l,
-        counts: vec![4; steps * l],
-        pool_min: 0,
-        pooled_from: (0..steps * l).map(|c| c / l).collect(),
-        scores: vec![vec![0.1, 0.5, 1.25, 3.0]; steps * l],
-        scenario: Some(confmerge_env::ScenarioStamp::of(&ScenarioConfig::default())),
-        model: Some(model.fingerprint()),
-    }
+    let residuals = [0.1f32, -0.5, 1.25, -3.0].map(|r| vec![r; steps * l]).to_vec();
+    let maxima = vec![vec![0.5f32; steps * l], vec![2.0; steps * l]];
+    let mut table = CalibrationTable::new(l, 0, residuals, maxima).unwrap();
+    table.scenario = Some(confmerge_env::ScenarioStamp::of(&ScenarioConfig::default()));
+    table.model = Some(model.fingerprint());
+    table
 }
 
 /// Two vehicles in NGSIM's columns; vehicle 1 passes the first arrival points (100 m, 150 m).
@@ -214,8 +210,8 @@ proptest! {
         let dir = scratch("calibration");
         let model = small_model();
         model.save(&dir.join("model.json")).unwrap();
-        let text = small_calibration(&model).to_json();
-        std::fs::write(dir.join("calibration.json"), fuzzed(text.as_bytes(), &case)).unwrap();
+        let bytes = small_calibration(&model).to_compact();
+        std::fs::write(dir.join("calibration.bin"), fuzzed(&bytes, &case)).unwrap();
         if let Ok(tools) = Toolbox::load(ScenarioConfig::default(), &dir) {
             // What loads must build every policy.
             for name in confmerge_baselines::policy_names() {
@@ -278,7 +274,7 @@ fn seeds_are_valid_inputs() {
     assert!(LstmPredictor::from_json(&model.to_json(), "seed").is_ok());
     let dir = scratch("seed-calibration");
     model.save(&dir.join("model.json")).unwrap();
-    std::fs::write(dir.join("calibration.json"), small_calibration(&model).to_json()).unwrap();
+    std::fs::write(dir.join("calibration.bin"), small_calibration(&model).to_compact()).unwrap();
     Toolbox::load(ScenarioConfig::default(), &dir).unwrap();
     let compact = small_calibration(&model).to_compact();
     Toolbox::from_embedded(ScenarioConfig::default(), &model.to_json(), &compact, false).unwrap();

@@ -135,7 +135,7 @@ fn neighbour(hdv: u8, arrival: f64, margin: f64, observed: bool) -> Option<SlotN
     Some(SlotNeighbour {
         hdv,
         arrival,
-        margin,
+        margin: confmerge_baselines::Margin::symmetric(margin),
         observed,
     })
 }

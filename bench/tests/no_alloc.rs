@@ -69,7 +69,7 @@ fn hot_loops_do_not_allocate() {
     let arrivals: Vec<f64> = (0..80)
         .map(|i| 4.0 + 1.6 * (i / 10) as f64 + 0.75 * (i % 10) as f64)
         .collect();
-    let margins = vec![0.4; 80];
+    let margins = vec![confmerge_baselines::Margin::symmetric(0.4); 80];
     let req = PlanRequest {
         now: 0.0,
         p: 0.0,

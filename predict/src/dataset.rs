@@ -391,6 +391,27 @@ pub fn collect_splits(cfg: &ScenarioConfig, sizes: &SplitSizes) -> Result<Simula
     })
 }
 
+/// Every HDV of the calibration episodes `episodes` (indices `0..sizes.calibration`) of
+/// [`collect_splits`] with `sizes`: the platoons the chosen calibration HDV of each episode
+/// comes from (the same seeds, so the same episodes), for the bound that is joint over an
+/// episode's drivers. Collected by range, so that a caller can hold a few at a time.
+pub fn collect_calibration_platoons(
+    cfg: &ScenarioConfig,
+    sizes: &SplitSizes,
+    episodes: std::ops::Range<usize>,
+) -> Result<Dataset, PredictError> {
+    cfg.validate().map_err(confmerge_env::EnvError::from)?;
+    let per_episode: Result<Vec<Vec<Trajectory>>, PredictError> = (episodes.start as u64..episodes.end as u64)
+        .into_par_iter()
+        .map(|e| collect_episode(cfg, sizes.seed.wrapping_add(CALIBRATION_SEED_OFFSET).wrapping_add(e)))
+        .collect();
+    Ok(Dataset {
+        candidates: (0..cfg.num_candidates).map(|l| cfg.candidate_position(l)).collect(),
+        dt: cfg.dt,
+        trajectories: per_episode?.into_iter().flatten().collect(),
+    })
+}
+
 /// The network's input encoding of `o_n(t)`: the neighbours' positions relative to the HDV's
 /// own (leader gap, follower gap, CAV offset), own position and all speeds as they are; then
 /// each feature standardised with the mean and standard deviation fitted on training data.

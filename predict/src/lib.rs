@@ -14,7 +14,8 @@ pub mod real;
 pub mod train;
 
 pub use dataset::{
-    collect_episode, collect_splits, BehaviourPolicy, Dataset, Normalisation, SimulatedSplits, SplitSizes, Trajectory,
+    collect_calibration_platoons, collect_episode, collect_splits, BehaviourPolicy, Dataset, Normalisation,
+    SimulatedSplits, SplitSizes, Trajectory,
 };
 pub use error::PredictError;
 pub use network::Layout;

@@ -1,6 +1,7 @@
 //! Uncertainty bounds `C^l(t)` per time index and candidate (paper §IV): split conformal,
-//! Gaussian and none, all from the same calibration scores; the [`UncertaintyBound`] interface
-//! the planner takes them through; and the registry of bound kinds ([`BOUNDS`]).
+//! Gaussian and none, and beyond the paper one-sided, joint over drivers and monotone, all from
+//! the same calibration set; the [`UncertaintyBound`] interface the planner takes them through;
+//! and the registry of bound kinds ([`BOUNDS`]).
 
 use serde::Serialize;
 use thiserror::Error;
@@ -11,7 +12,7 @@ pub mod table;
 
 pub use conformal::{conformal_bound, conformal_rank};
 pub use gaussian::{normal_quantile, normal_upper_quantile};
-pub use table::{cell_scores, BoundTable, CalibrationTable};
+pub use table::{cell_scores, BoundTable, CalibrationTable, Cells, Score, MONOTONE_POOL_MIN};
 
 /// Why a bound cannot be built.
 #[derive(Clone, Debug, Error, PartialEq)]
@@ -29,6 +30,12 @@ pub enum BoundError {
     /// A bound kind that takes `eps` was built without one; holds its name.
     #[error("bound `{0}` needs eps")]
     MissingEps(String),
+    /// The joint bound was asked of a calibration set without platoon maxima (made from one
+    /// HDV per episode only).
+    #[error(
+        "the joint bound needs every HDV of the calibration episodes; this calibration has one per episode (`confmerge reproduce --out DIR` makes one with them)"
+    )]
+    NoPlatoons,
     /// Pooling asks for more scores per cell than there are calibration trajectories, so no
     /// cell could ever hold them (pooling would silently be off); holds both.
     #[error(
@@ -66,6 +73,30 @@ pub enum BoundKind {
     },
     /// `C = 0`.
     None,
+    /// Lower and upper margins calibrated separately on the signed residuals, each at `eps / 2`:
+    /// an HDV arrives no earlier than `mu - C-` with probability `>= 1 - eps / 2` and no later
+    /// than `mu + C+` likewise, so a slot between two HDVs (which needs only the leader's upper
+    /// and the follower's lower side) holds with probability `>= 1 - eps`, and so does each
+    /// HDV's window `[mu - C-, mu + C+]`.
+    OneSided {
+        /// Miscoverage in (0, 1) of a slot (split evenly over its two sides).
+        eps: f64,
+    },
+    /// Split conformal on the largest score over the HDVs of a calibration episode in the cell,
+    /// one score per episode: every HDV of a new episode in cell `(t, l)` is covered at once
+    /// with probability `>= 1 - eps` (episodes, not HDVs, are the exchangeable units).
+    Joint {
+        /// Miscoverage in (0, 1) of an episode's cell.
+        eps: f64,
+    },
+    /// `max_{t <= s < steps} C(s)` of the conformal bound, calibrated with late cells pooled (at
+    /// least [`MONOTONE_POOL_MIN`] scores) so that it is finite: never below the conformal bound
+    /// at the same pooling, non-increasing in `t` (Proposition 2's condition), `+inf` beyond the
+    /// longest calibration trajectory.
+    Monotone {
+        /// Miscoverage in (0, 1), as for the conformal bound it dominates.
+        eps: f64,
+    },
 }
 
 impl BoundKind {
@@ -75,15 +106,49 @@ impl BoundKind {
             BoundKind::Conformal { .. } => "conformal".into(),
             BoundKind::Gaussian { .. } => "gaussian".into(),
             BoundKind::None => "none".into(),
+            BoundKind::OneSided { .. } => "one-sided".into(),
+            BoundKind::Joint { .. } => "joint".into(),
+            BoundKind::Monotone { .. } => "monotone".into(),
         }
     }
 
     /// The miscoverage `eps`; `None` for [`BoundKind::None`].
     pub fn eps(&self) -> Option<f64> {
         match self {
-            BoundKind::Conformal { eps } | BoundKind::Gaussian { eps } => Some(*eps),
+            BoundKind::Conformal { eps }
+            | BoundKind::Gaussian { eps }
+            | BoundKind::OneSided { eps }
+            | BoundKind::Joint { eps }
+            | BoundKind::Monotone { eps } => Some(*eps),
             BoundKind::None => None,
         }
+    }
+}
+
+/// The margins kept on either side of a predicted arrival `mu`: the HDV is taken to arrive in
+/// `[mu - early, mu + late]` (`+inf` on a side: unbounded).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Margin {
+    /// How much earlier than predicted the HDV may arrive, s (`>= 0`).
+    pub early: f64,
+    /// How much later than predicted it may arrive, s (`>= 0`).
+    pub late: f64,
+}
+
+impl Margin {
+    /// The same margin `c` on both sides (the paper's `C`).
+    pub const fn symmetric(c: f64) -> Self {
+        Self { early: c, late: c }
+    }
+
+    /// Whether a true arrival `truth` lies in the window around prediction `predicted`.
+    pub fn covers(&self, predicted: f64, truth: f64) -> bool {
+        truth >= predicted - self.early && truth <= predicted + self.late
+    }
+
+    /// The larger side: the symmetric margin that contains this window.
+    pub fn envelope(&self) -> f64 {
+        self.early.max(self.late)
     }
 }
 
@@ -104,7 +169,7 @@ pub struct Label {
     pub truth: f64,
 }
 
-/// The margin `C^l(t)` a planner keeps around a predicted arrival, and what a bound may learn.
+/// The margins `C^l(t)` a planner keeps around a predicted arrival, and what a bound may learn.
 ///
 /// A bound calibrated once implements [`UncertaintyBound::margin`] only. An online bound
 /// (adaptive conformal inference, say) also answers [`UncertaintyBound::learns`] with `true`;
@@ -113,8 +178,12 @@ pub struct Label {
 /// [`UncertaintyBound::observe`] (labels arrive late: an arrival is known only when it
 /// happens). Neither the planner nor the harness changes for such a bound.
 pub trait UncertaintyBound: Send {
-    /// `C^l(t)`, s: `>= 0`, `+inf` where no finite margin is justified.
-    fn margin(&self, t: usize, l: usize) -> f64;
+    /// The margins of cell `(t, l)`, s: each `>= 0`, `+inf` where no finite margin is justified.
+    fn window(&self, t: usize, l: usize) -> Margin;
+    /// `C^l(t)` of a symmetric bound (the larger side of [`UncertaintyBound::window`]).
+    fn margin(&self, t: usize, l: usize) -> f64 {
+        self.window(t, l).envelope()
+    }
     /// Whether the bound learns from labels (the policy records predictions only then).
     fn learns(&self) -> bool {
         false
@@ -128,8 +197,8 @@ pub trait UncertaintyBound: Send {
 /// A shared bound that learns nothing (a calibrated table shared by every policy of a sweep).
 impl<T: UncertaintyBound + Sync> UncertaintyBound for std::sync::Arc<T> {
     #[inline]
-    fn margin(&self, t: usize, l: usize) -> f64 {
-        (**self).margin(t, l)
+    fn window(&self, t: usize, l: usize) -> Margin {
+        (**self).window(t, l)
     }
 }
 
@@ -184,6 +253,36 @@ pub const BOUNDS: &[BoundSpec] = &[
         build: |eps, table| {
             let eps = needs_eps("gaussian", eps)?;
             Ok(Box::new(BoundTable::new(BoundKind::Gaussian { eps }, table)?))
+        },
+    },
+    BoundSpec {
+        name: "one-sided",
+        description: "lower and upper margins from signed scores, each at eps/2 (a slot holds with 1 - eps)",
+        uses_eps: true,
+        keeps_margin: true,
+        build: |eps, table| {
+            let eps = needs_eps("one-sided", eps)?;
+            Ok(Box::new(BoundTable::new(BoundKind::OneSided { eps }, table)?))
+        },
+    },
+    BoundSpec {
+        name: "joint",
+        description: "conformal on each calibration episode's largest score: every HDV covered at once",
+        uses_eps: true,
+        keeps_margin: true,
+        build: |eps, table| {
+            let eps = needs_eps("joint", eps)?;
+            Ok(Box::new(BoundTable::new(BoundKind::Joint { eps }, table)?))
+        },
+    },
+    BoundSpec {
+        name: "monotone",
+        description: "max over later steps of the (pooled) conformal bound: non-increasing (Proposition 2)",
+        uses_eps: true,
+        keeps_margin: true,
+        build: |eps, table| {
+            let eps = needs_eps("monotone", eps)?;
+            Ok(Box::new(BoundTable::new(BoundKind::Monotone { eps }, table)?))
         },
     },
     BoundSpec {
