@@ -80,7 +80,7 @@ enum Command {
         /// Miscoverage of the policy's bound, in (0, 1) (ignored by policies without one).
         #[arg(long, default_value_t = 0.1)]
         eps: f64,
-        /// Folder with model.json and calibration.json (from `reproduce`).
+        /// Folder with model.json and calibration.bin (from `reproduce`).
         #[arg(long, default_value = "results")]
         model_dir: PathBuf,
         /// Accept a model and calibration made for another scenario (a shift study).
@@ -123,7 +123,7 @@ enum Command {
         /// Episodes per cell: seeds 10000000 onwards (at most 10,000,000).
         #[arg(long, default_value_t = 1000)]
         seeds: usize,
-        /// Folder with model.json and calibration.json (from `reproduce`).
+        /// Folder with model.json and calibration.bin (from `reproduce`).
         #[arg(long, default_value = "results")]
         model_dir: PathBuf,
         /// Accept a model and calibration made for another scenario (a shift study; the summary

@@ -21,7 +21,7 @@ use crate::studies::{band_figure, ngsim_study, open_loop_study, resampled_covera
 use crate::summary::{cell_groups, realised_headway, SummaryContext, SummaryRow};
 use crate::sweep::{sweep_reporting, Cell, SWEEP_SEED_BASE};
 use crate::tables::{
-    coverage_bins, open_loop_markdown, scenarios_markdown, write_sweep_tables, ScenarioRow, StageTimes,
+    bounds_markdown, coverage_bins, open_loop_markdown, scenarios_markdown, write_sweep_tables, ScenarioRow, StageTimes,
 };
 use crate::toolbox::Toolbox;
 
@@ -385,6 +385,7 @@ pub fn reproduce_suite(cfg: &ReproduceConfig) -> Result<ReproduceOutput, Harness
     }
     write_csv(&cfg.out.join("scenarios.csv"), &rows)?;
     write_file(&cfg.out.join("scenarios.md"), scenarios_markdown(&rows).as_bytes())?;
+    write_file(&cfg.out.join("bounds.md"), bounds_markdown(&rows).as_bytes())?;
     let run = crate::output::run_dir(&cfg.out);
     create_dir(&run)?;
     write_csv(&run.join("timing_suite.csv"), &times)?;

@@ -26,9 +26,12 @@ pub fn open_loop_study(
             CalibrationTable::from_predictions_pooled(calibration, &predictor.predict_dataset(calibration)?, pool_min)?;
         let test_pred = predictor.predict_dataset(test)?;
         for &eps in eps_list {
+            // The joint bound is left out: it needs every HDV of the calibration episodes.
             for kind in [
                 BoundKind::Conformal { eps },
                 BoundKind::Gaussian { eps },
+                BoundKind::OneSided { eps },
+                BoundKind::Monotone { eps },
                 BoundKind::None,
             ] {
                 if matches!(kind, BoundKind::None) && eps != eps_list[0] {

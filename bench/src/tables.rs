@@ -239,6 +239,14 @@ pub struct ScenarioRow {
     pub mean_merge_time: Option<f64>,
     /// Mean merge time with failures at the time limit, s.
     pub mean_merge_time_all: f64,
+    /// Coverage of the predictions that decided the merge (policies with a margin).
+    pub decision_coverage: Option<f64>,
+    /// Episodes in which every such prediction was covered (joint coverage at the decision).
+    pub decision_joint_coverage: Option<f64>,
+    /// Mean steps without a feasible plan per episode.
+    pub mean_infeasible_steps: f64,
+    /// Episodes whose margins were non-increasing in `t` throughout (Proposition 2's condition).
+    pub monotone_fraction: f64,
 }
 
 impl ScenarioRow {
@@ -257,8 +265,54 @@ impl ScenarioRow {
             collision_rate: row.collision_rate,
             mean_merge_time: row.mean_merge_time,
             mean_merge_time_all: row.mean_merge_time_all,
+            decision_coverage: row.decision_coverage,
+            decision_joint_coverage: row.decision_joint_coverage,
+            mean_infeasible_steps: row.mean_infeasible_steps,
+            monotone_fraction: row.monotone_fraction,
         }
     }
+}
+
+/// The bound comparison of every scenario as Markdown (`bounds.md`): the planner with each
+/// bound kind (and the oracle for reference), with what the headline table leaves out:
+/// coverage at the decision per prediction and per episode, infeasible steps, and how often
+/// Proposition 2's condition held.
+pub fn bounds_markdown(rows: &[ScenarioRow]) -> String {
+    let planner_with_bound = |p: &str| {
+        [
+            "conformal",
+            "gaussian",
+            "one-sided",
+            "joint",
+            "monotone",
+            "naive",
+            "oracle",
+        ]
+        .contains(&p)
+    };
+    let mut s = String::from(
+        "| scenario | calibrated on | policy | eps | violation (95% CI) | success | merge time s, successful | merge time s, all | coverage at decision | joint at decision | infeasible steps | monotone episodes |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    for r in rows.iter().filter(|r| planner_with_bound(&r.policy)) {
+        s.push_str(&format!(
+            "| {} | {} | {} | {} | {:.3} [{:.3}, {:.3}] | {:.3} | {} | {:.2} | {} | {} | {:.1} | {:.3} |\n",
+            r.scenario,
+            r.calibrated_on,
+            r.policy,
+            eps_text(r.eps),
+            r.violation_rate,
+            r.violation_lo,
+            r.violation_hi,
+            r.success_rate,
+            cell_text(r.mean_merge_time, 2),
+            r.mean_merge_time_all,
+            cell_text(r.decision_coverage, 3),
+            cell_text(r.decision_joint_coverage, 3),
+            r.mean_infeasible_steps,
+            r.monotone_fraction,
+        ));
+    }
+    s
 }
 
 /// The table of every scenario as Markdown (`scenarios.md`, quoted by the README).

@@ -260,7 +260,7 @@ def make_policy(
 ) -> Policy:
     """Builds policy ``name`` (one of ``POLICIES``) at miscoverage ``eps`` (used by the policies
     whose ``uses_eps``) from the trained model and calibration in ``model_dir`` (``model.json``
-    and ``calibration.json``, as written by ``confmerge reproduce``; by default the reference
+    and ``calibration.bin``, as written by ``confmerge reproduce``; by default the reference
     ones of the ``paper`` scenario that ship inside the package), with ``params`` over the
     defaults of its parameters (see ``policies()``), in ``scenario`` (see ``scenarios()``) with
     keyword arguments as config fields over it. A model made for another scenario raises

@@ -268,8 +268,8 @@ impl VecEnv {
 }
 
 /// The reference model and calibration of the `paper` scenario (command 1's `results/`),
-/// embedded so that the wheel works without a checkout; `calibration.bin` is the lossless
-/// compact form of `calibration.json`.
+/// embedded so that the wheel works without a checkout (`calibration.bin`: the calibration set,
+/// see `CalibrationTable::to_compact`).
 const REFERENCE_MODEL: &str = include_str!("../../results/model.json");
 const REFERENCE_CALIBRATION: &[u8] = include_bytes!("../../results/calibration.bin");
 
