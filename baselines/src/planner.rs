@@ -471,6 +471,18 @@ mod tests {
         PlannerLimits::from_config(&ScenarioConfig::default())
     }
 
+    /// The CAV at the ramp's start at 20 m/s, no HDVs.
+    fn empty_road(candidates: &[f64]) -> PlanRequest<'_> {
+        PlanRequest {
+            now: 0.0,
+            p: 0.0,
+            v: 20.0,
+            candidates,
+            arrivals: &[],
+            margins: &[],
+        }
+    }
+
     #[test]
     fn empty_road_merges_at_earliest_feasible_time() {
         let lim = limits();
@@ -505,14 +517,7 @@ mod tests {
     fn each_side_of_a_one_sided_window_bounds_its_own_slot() {
         let lim = limits();
         let cands = [200.0];
-        let empty = PlanRequest {
-            now: 0.0,
-            p: 0.0,
-            v: 20.0,
-            candidates: &cands,
-            arrivals: &[],
-            margins: &[],
-        };
+        let empty = empty_road(&cands);
         let earliest = plan(&empty, &lim).unwrap().unwrap().merge_time;
         let merge_behind = |m: Margin| {
             let req = PlanRequest {
@@ -555,14 +560,7 @@ mod tests {
         // gap in front of HDV 1 is open: the earliest merge is the empty-road one.
         let lim = limits();
         let cands = [200.0];
-        let empty = PlanRequest {
-            now: 0.0,
-            p: 0.0,
-            v: 20.0,
-            candidates: &cands,
-            arrivals: &[],
-            margins: &[],
-        };
+        let empty = empty_road(&cands);
         let earliest = plan(&empty, &lim).unwrap().unwrap().merge_time;
         let req = PlanRequest {
             arrivals: &[f64::NEG_INFINITY, 20.0],

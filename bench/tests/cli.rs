@@ -87,7 +87,7 @@ fn bad_input_is_a_clear_error_with_nonzero_exit() {
     std::fs::create_dir_all(&corrupt).unwrap();
     let text = std::fs::read_to_string(dir.join("model.json")).unwrap();
     std::fs::write(corrupt.join("model.json"), &text[..text.len() / 3]).unwrap();
-    std::fs::copy(dir.join("calibration.json"), corrupt.join("calibration.json")).unwrap();
+    std::fs::copy(dir.join("calibration.bin"), corrupt.join("calibration.bin")).unwrap();
     let (ok, err) = confmerge(&[
         "sweep",
         "--seeds",

@@ -59,7 +59,7 @@ fn one_and_two_threads_write_identical_files() {
         "summary.csv",
         "coverage.csv",
         "model.json",
-        "calibration.json",
+        "calibration.bin",
         "coverage_vs_t.png",
     ] {
         assert!(names.contains(&expected), "{expected} missing from {names:?}");
@@ -100,35 +100,31 @@ fn an_interrupted_sweep_resumes_from_finished_cells_of_the_same_inputs_only() {
         .shift
         .as_deref()
         .is_some_and(|s| s.contains("deployed in scenario peak")));
-    // Every changed digit of the calibration is caught (13 of 25 random flips used to pass).
-    let text = std::fs::read_to_string(out.join("calibration.json")).unwrap();
-    let digits: Vec<usize> = text
-        .bytes()
-        .enumerate()
-        .filter(|(_, b)| b.is_ascii_digit())
-        .map(|(i, _)| i)
-        .collect();
+    // Every changed byte of the calibration is caught, in its header or its values.
+    let bytes = std::fs::read(out.join("calibration.bin")).unwrap();
     let flipped = out.join("flipped");
     std::fs::create_dir_all(&flipped).unwrap();
     std::fs::copy(out.join("model.json"), flipped.join("model.json")).unwrap();
     let mut state = 12345u64;
-    for _ in 0..25 {
+    for k in 0..25 {
         state = state
             .wrapping_mul(6364136223846793005)
             .wrapping_add(1442695040888963407);
-        let at = digits[(state >> 33) as usize % digits.len()];
-        let mut bytes = text.clone().into_bytes();
-        bytes[at] = if bytes[at] == b'9' { b'0' } else { bytes[at] + 1 };
-        std::fs::write(flipped.join("calibration.json"), &bytes).unwrap();
+        // Alternately in the first 2 kB (magic, length, JSON header) and anywhere.
+        let span = if k % 2 == 0 { bytes.len().min(2048) } else { bytes.len() };
+        let at = (state >> 33) as usize % span;
+        let mut changed = bytes.clone();
+        changed[at] ^= 1 << (k % 8);
+        std::fs::write(flipped.join("calibration.bin"), &changed).unwrap();
         assert!(
             Toolbox::load(ScenarioConfig::default(), &flipped).is_err(),
-            "a changed digit at byte {at} was accepted"
+            "a changed byte at {at} was accepted"
         );
     }
     // A calibration of another model is refused even in a shift study.
     let other = out.join("other-model");
     std::fs::create_dir_all(&other).unwrap();
-    std::fs::copy(out.join("calibration.json"), other.join("calibration.json")).unwrap();
+    std::fs::copy(out.join("calibration.bin"), other.join("calibration.bin")).unwrap();
     let mut model = confmerge_predict::LstmPredictor::load(&out.join("model.json")).unwrap();
     model.params[0] += 1.0;
     model.save(&other.join("model.json")).unwrap();
