@@ -97,10 +97,8 @@ impl Toolbox {
             path: calibration_origin.to_string(),
             reason,
         };
-        // The set's own invariants (shapes, finite values) are checked when it is read.
-        if calibration.steps > confmerge_env::MAX_STEPS {
-            return Err(bad(format!("calibration covers {} steps", calibration.steps)));
-        }
+        // The set's own invariants (shapes, finite values, at most MAX_STEPS) are checked when
+        // it is read (`CalibrationTable::from_compact`).
         if calibration.num_candidates != model.layout.num_candidates
             || calibration.num_candidates != config.num_candidates
         {

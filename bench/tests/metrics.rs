@@ -111,6 +111,8 @@ fn summarise_a_hand_computed_cell() {
     assert_eq!(s.decision_predictions, 8);
     assert!(close(s.decision_coverage.unwrap(), 5.0 / 8.0));
     assert_eq!((s.decision_unobserved, s.decision_infinite), (1, 1));
+    // Every prediction covered in one of the three episodes with predictions (the short merge).
+    assert!(close(s.decision_joint_coverage.unwrap(), 1.0 / 3.0));
     // Wilson intervals bracket the rates.
     assert!(s.violation_lo < 0.5 && s.violation_hi > 0.5);
 }
@@ -123,6 +125,7 @@ fn a_policy_without_a_bound_has_no_coverage_and_an_empty_cell_has_no_percentiles
         s.decision_coverage, None,
         "naive keeps no margin: coverage means nothing"
     );
+    assert_eq!(s.decision_joint_coverage, None);
     let failed_only = vec![four("oracle")[2].clone()];
     let s = summarise(&failed_only, &CTX);
     assert_eq!((s.headway_p50, s.min_ttc_p05, s.mean_merge_time), (None, None, None));
@@ -179,6 +182,20 @@ fn coverage_at_the_decision_counts_the_final_plan_only() {
     );
     // 10.55 lies outside [10.0 - 0.5, 10.0 + 0.5] but inside [10.1 - 0.5, 10.1 + 0.5].
     assert_eq!(decision_coverage(&decisions, Some(2), truth(10.55)).covered, 1);
+    // A one-sided window [mu - 0.1, mu + 1.0]: 10.9 s is inside, 9.5 s is not.
+    let one_sided = [decision(
+        0,
+        2,
+        Some(SlotNeighbour {
+            hdv: 1,
+            arrival: 10.0,
+            margin: confmerge_baselines::Margin { early: 0.1, late: 1.0 },
+            observed: false,
+        }),
+        None,
+    )];
+    assert_eq!(decision_coverage(&one_sided, Some(2), truth(10.9)).covered, 1);
+    assert_eq!(decision_coverage(&one_sided, Some(2), truth(9.5)).covered, 0);
     // No merge, or a merge elsewhere than the last plan: nothing to count.
     assert_eq!(
         decision_coverage(&decisions, None, truth(10.3)),

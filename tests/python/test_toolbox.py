@@ -11,6 +11,14 @@ import confmerge
 RESULTS = pathlib.Path(__file__).resolve().parents[2] / "results"
 
 
+def _drive(env, policy):
+    """Steps `env` with `policy` until the episode ends; returns the last info."""
+    while True:
+        _, _, term, trunc, info = env.step(policy.act(env))
+        if term or trunc:
+            return info
+
+
 @pytest.mark.parametrize("name", ["conformal", "naive", "gaussian", "gap-acceptance"])
 def test_policies_driven_from_python_merge_where_they_plan(name):
     env = confmerge.RampMergeEnv()
@@ -42,10 +50,7 @@ def test_an_episode_driven_from_python_equals_the_rust_harness(name):
         env.reset()
         env.unwrapped._env.reset(seed)  # the raw episode seed, as the harness uses it
         policy.reset(env)
-        while True:
-            _, _, term, trunc, info = env.step(policy.act(env))
-            if term or trunc:
-                break
+        info = _drive(env, policy)
         assert info["merged"] == rows["merged"][k], (name, seed)
         assert info["collision"] == rows["collision"][k] and info["failed_merge"] == rows["failed_merge"][k]
         if info["merged"]:
@@ -61,10 +66,7 @@ def test_oracle_never_violates_from_python():
     for seed in range(5):
         env.reset(seed=seed)
         policy.reset(env)
-        while True:
-            _, _, term, trunc, info = env.step(policy.act(env))
-            if term or trunc:
-                break
+        info = _drive(env, policy)
         assert info["merged"] and not info["violation"] and not info["collision"]
 
 
@@ -111,17 +113,11 @@ def test_a_policy_used_without_reset_starts_the_episode_itself(name):
     policy = confmerge.make_policy(name, model_dir=RESULTS)
     for seed in (3, 4):
         env.reset(seed=seed)
-        while True:
-            _, _, term, trunc, info = env.step(policy.act(env))
-            if term or trunc:
-                break
+        info = _drive(env, policy)
         reference = confmerge.make_policy(name, model_dir=RESULTS)
         env.reset(seed=seed)
         reference.reset(env)
-        while True:
-            _, _, term2, trunc2, info2 = env.step(reference.act(env))
-            if term2 or trunc2:
-                break
+        info2 = _drive(env, reference)
         assert info == info2, (name, seed)
 
 

@@ -300,15 +300,6 @@ impl CalibrationTable {
         self.cells(Score::Absolute, self.pool_min)
     }
 
-    /// `K_t^l` of the symmetric score (0 beyond the table).
-    pub fn count(&self, t: usize, l: usize) -> usize {
-        if t < self.steps {
-            self.absolute().scores[t * self.num_candidates + l].len()
-        } else {
-            0
-        }
-    }
-
     /// One score vector per calibration sample (`NaN` where masked): per trajectory for the
     /// per-HDV scores, per episode (its platoon maximum) for [`Score::Joint`].
     fn samples(&self, score: Score) -> Vec<Vec<f64>> {
@@ -685,8 +676,7 @@ mod tests {
         );
         assert_eq!(table.cells(Score::Joint, 0).scores, vec![vec![1.0, 3.0], vec![4.0]]);
         assert_eq!((table.trajectories(), table.episodes(), table.steps), (3, 2, 2));
-        assert_eq!(table.count(0, 0), 3);
-        assert_eq!(table.count(2, 0), 0);
+        assert_eq!(table.absolute().counts(), vec![3, 2]);
         assert!(
             CalibrationTable::new(2, 0, vec![vec![1.0]], vec![]).is_err(),
             "not a multiple of L"
