@@ -6,7 +6,7 @@ use serde::Serialize;
 use confmerge_predict::Dataset;
 
 use crate::bounds::table::cell_scores;
-use crate::bounds::{check_eps, conformal_rank, BoundError, UncertaintyBound};
+use crate::bounds::{check_eps, conformal_rank, BoundError, Label, UncertaintyBound};
 
 /// Open-loop coverage of a bound on test trajectories.
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -75,6 +75,147 @@ pub fn coverage(data: &Dataset, predictions: &[Vec<f32>], bound: &dyn Uncertaint
             f64::INFINITY
         },
         infinite_cells: infinite,
+    }
+}
+
+/// Open-loop coverage of a whole platoon at once: of the `(episode, t, l)` cells that at least
+/// one HDV of the episode is in (time index `t` counted per HDV, as the calibration's platoon
+/// maxima count it), those in which *every* such HDV's truth lies in its window.
+/// Trajectories of one episode (one [`confmerge_predict::Trajectory::source`]) must be
+/// consecutive, as [`confmerge_predict::collect_platoons`] gives them. Returns
+/// `(covered cells, cells)`.
+pub fn joint_coverage(data: &Dataset, predictions: &[Vec<f32>], bound: &dyn UncertaintyBound) -> (usize, usize) {
+    let l_count = data.num_candidates();
+    let (mut covered, mut cells) = (0, 0);
+    // Per cell of the current episode: None (no HDV in it) or whether all were covered so far.
+    let mut episode: Vec<Option<bool>> = Vec::new();
+    let mut flush = |episode: &mut Vec<Option<bool>>| {
+        for c in episode.drain(..).flatten() {
+            cells += 1;
+            covered += c as usize;
+        }
+    };
+    let mut source = None;
+    for (traj, pred) in data.trajectories.iter().zip(predictions) {
+        if source != Some(traj.source) {
+            flush(&mut episode);
+            source = Some(traj.source);
+        }
+        if episode.len() < traj.targets.len() {
+            episode.resize(traj.targets.len(), None);
+        }
+        for (cell, &y) in traj.targets.iter().enumerate() {
+            if y.is_nan() {
+                continue;
+            }
+            let inside = bound
+                .window(cell / l_count, cell % l_count)
+                .covers(pred[cell] as f64, y as f64);
+            episode[cell] = Some(episode[cell].unwrap_or(true) && inside);
+        }
+    }
+    flush(&mut episode);
+    (covered, cells)
+}
+
+/// Runs a bound over test trajectories as a stream, labels delayed as they would be on the
+/// road, and returns whether each labelled prediction was covered, in the order the bound
+/// learnt them.
+///
+/// Trajectories are taken one after another in the order given (for a recording sorted by
+/// time, earlier vehicles first; for simulated platoons, episode by episode); a new episode
+/// (another [`confmerge_predict::Trajectory::source`]) is announced with
+/// [`UncertaintyBound::start_episode`]. At step `t` every candidate `l` not yet reached is
+/// predicted with the window the bound gives now; the predictions of candidate `l` are
+/// labelled, all at once, at the first step the HDV is past it (its target masked), or at the
+/// end of the trajectory. The coverage of a bound that learns nothing is the same as
+/// [`coverage`]'s, counted in another order. Called again with the same bound, the stream goes
+/// on (`out` keeps growing).
+pub fn stream_coverage(data: &Dataset, predictions: &[Vec<f32>], bound: &mut dyn UncertaintyBound, out: &mut Stream) {
+    let l_count = data.num_candidates();
+    let mut pending: Vec<Vec<Label>> = vec![Vec::new(); l_count];
+    fn release(pending: &mut Vec<Label>, bound: &mut dyn UncertaintyBound, out: &mut Stream) {
+        for label in pending.drain(..) {
+            out.push(label.covered());
+            let m = label.margin;
+            if m.early.is_finite() && m.late.is_finite() {
+                out.finite += 1;
+                out.width_sum += m.early + m.late;
+            }
+            bound.observe(&label);
+        }
+    }
+    let mut episode = None;
+    for (traj, pred) in data.trajectories.iter().zip(predictions) {
+        if episode != Some(traj.source) {
+            bound.start_episode();
+            episode = Some(traj.source);
+        }
+        for t in 0..traj.steps() {
+            for (l, waiting) in pending.iter_mut().enumerate() {
+                let y = traj.targets[t * l_count + l];
+                if y.is_nan() {
+                    release(waiting, bound, out);
+                    continue;
+                }
+                let now = t as f64 * data.dt;
+                waiting.push(Label {
+                    t,
+                    candidate: l,
+                    hdv: traj.vehicle as usize,
+                    predicted: now + pred[t * l_count + l] as f64,
+                    truth: now + y as f64,
+                    margin: bound.window(t, l),
+                });
+            }
+        }
+        for waiting in &mut pending {
+            release(waiting, bound, out);
+        }
+    }
+}
+
+/// What [`stream_coverage`] saw: how many labelled predictions and how many of them covered,
+/// the running count of covered ones every [`STREAM_BLOCK`] labels (for coverage curves, without
+/// holding millions of flags), and the widths of the finite windows.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Stream {
+    /// Labelled predictions.
+    pub labels: usize,
+    /// Of them, those whose window (as made) held the truth.
+    pub hits: usize,
+    /// `hits` after each multiple of [`STREAM_BLOCK`] labels.
+    pub checkpoints: Vec<usize>,
+    /// Labelled predictions whose window was finite.
+    pub finite: usize,
+    /// Sum of the finite windows' widths `C- + C+`, s.
+    pub width_sum: f64,
+}
+
+/// Labels between two of [`Stream::checkpoints`].
+pub const STREAM_BLOCK: usize = 64;
+
+impl Stream {
+    fn push(&mut self, covered: bool) {
+        self.labels += 1;
+        self.hits += covered as usize;
+        if self.labels.is_multiple_of(STREAM_BLOCK) {
+            self.checkpoints.push(self.hits);
+        }
+    }
+
+    /// Fraction of the labelled predictions covered (0 for none).
+    pub fn rate(&self) -> f64 {
+        self.hits as f64 / self.labels.max(1) as f64
+    }
+
+    /// Mean width of the finite windows, s (`+inf` when none is finite).
+    pub fn mean_width(&self) -> f64 {
+        if self.finite == 0 {
+            f64::INFINITY
+        } else {
+            self.width_sum / self.finite as f64
+        }
     }
 }
 
@@ -207,4 +348,118 @@ pub fn split_study_pooled(
         per_split,
         cells: totals,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::bounds::{AdaptiveConformal, BoundKind, BoundTable, CalibrationTable, Margin};
+    use confmerge_predict::Trajectory;
+
+    /// Two HDVs of one episode and one of another, two candidates, three steps; targets in
+    /// seconds to arrival, NaN once past.
+    fn data() -> (Dataset, Vec<Vec<f32>>) {
+        let nan = f32::NAN;
+        let traj = |source: u64, vehicle: u64, targets: Vec<f32>| Trajectory {
+            obs: vec![[0.0; confmerge_env::HDV_OBS_DIM]; targets.len() / 2],
+            targets,
+            source,
+            vehicle,
+        };
+        let data = Dataset {
+            candidates: vec![0.0, 1.0],
+            dt: 1.0,
+            trajectories: vec![
+                traj(1, 0, vec![2.0, 4.0, 1.0, 3.0, nan, 2.0]),
+                traj(1, 1, vec![3.0, 5.0, 2.0, 4.0, 1.0, 3.0]),
+                traj(2, 0, vec![1.0, 2.0, nan, 1.0, nan, nan]),
+            ],
+        };
+        // Errors (truth - predicted): HDV 0 off by 0.5 everywhere, HDV 1 by 2 at candidate 1,
+        // the other episode's HDV exact.
+        let predictions = vec![
+            vec![1.5, 3.5, 0.5, 2.5, 0.0, 1.5],
+            vec![3.0, 3.0, 2.0, 2.0, 1.0, 1.0],
+            vec![1.0, 2.0, 0.0, 1.0, 0.0, 0.0],
+        ];
+        (data, predictions)
+    }
+
+    struct Fixed(f64);
+    impl UncertaintyBound for Fixed {
+        fn window(&self, _t: usize, _l: usize) -> Margin {
+            Margin::symmetric(self.0)
+        }
+    }
+
+    #[test]
+    fn joint_coverage_needs_every_hdv_of_the_episode_in_the_cell() {
+        let (data, pred) = data();
+        // Margin 1: HDV 1 misses at candidate 1 in its three steps, so episode 1's cells at
+        // candidate 1 fail (3 of them) and those at candidate 0 hold (3: t = 0, 1 by both, t = 2
+        // by HDV 1 alone); episode 2 holds its three cells.
+        assert_eq!(joint_coverage(&data, &pred, &Fixed(1.0)), (6, 9));
+        assert_eq!(joint_coverage(&data, &pred, &Fixed(2.0)), (9, 9));
+        // Margin 0.2: HDV 0's 0.5 misses too; only HDV 1's lone cell at (2, 0) and episode 2's.
+        assert_eq!(joint_coverage(&data, &pred, &Fixed(0.2)), (4, 9));
+    }
+
+    /// A fixed margin that records each label it is told.
+    struct Recording(f64, Vec<Label>);
+    impl UncertaintyBound for Recording {
+        fn window(&self, _t: usize, _l: usize) -> Margin {
+            Margin::symmetric(self.0)
+        }
+        fn learns(&self) -> bool {
+            true
+        }
+        fn observe(&mut self, label: &Label) {
+            self.1.push(*label);
+        }
+    }
+
+    #[test]
+    fn a_stream_labels_each_prediction_once_when_its_arrival_is_known() {
+        let (data, pred) = data();
+        let mut bound = Recording(1.0, Vec::new());
+        let mut stream = Stream::default();
+        stream_coverage(&data, &pred, &mut bound, &mut stream);
+        let cov = coverage(&data, &pred, &Fixed(1.0));
+        assert_eq!((stream.labels, stream.hits), (cov.total, cov.covered));
+        // HDV 0's candidate 0 is labelled at step 2 (two predictions), before its candidate 1
+        // at the end (three): all covered; then HDV 1's candidate 0, then candidate 1 (missed).
+        let order: Vec<(u64, usize, usize, bool)> = bound
+            .1
+            .iter()
+            .map(|l| (l.hdv as u64, l.candidate, l.t, l.covered()))
+            .collect();
+        let mut expected = vec![(0, 0, 0, true), (0, 0, 1, true)];
+        expected.extend((0..3).map(|t| (0, 1, t, true)));
+        expected.extend((0..3).map(|t| (1, 0, t, true)));
+        expected.extend((0..3).map(|t| (1, 1, t, false)));
+        expected.extend([(0, 0, 0, true), (0, 1, 0, true), (0, 1, 1, true)]);
+        assert_eq!(order, expected);
+        // Labels carry the truth and prediction in absolute time.
+        let first = bound.1[0];
+        assert_eq!((first.predicted, first.truth), (1.5, 2.0));
+        assert_eq!((stream.finite, stream.width_sum), (14, 28.0));
+    }
+
+    #[test]
+    fn an_online_bound_moves_only_as_its_labels_arrive() {
+        let (data, pred) = data();
+        let residuals = vec![vec![0.5f32; 6]; 9];
+        let table = CalibrationTable::new(2, 0, residuals, Vec::new()).unwrap();
+        let fixed = BoundTable::new(BoundKind::Conformal { eps: 0.1 }, &table).unwrap();
+        let mut adaptive = AdaptiveConformal::new(0.1, 0.01, &table).unwrap();
+        let mut stream = Stream::default();
+        stream_coverage(&data, &pred, &mut adaptive, &mut stream);
+        // K = 9 at eps 0.1: q = 9, the margin 0.5 at the start, as the fixed bound's; HDV 1's
+        // three predictions of candidate 1 miss by 2 s.
+        assert_eq!(fixed.window(0, 0), Margin::symmetric(0.5));
+        assert_eq!(stream.labels - stream.hits, 3);
+        let misses = (stream.labels - stream.hits) as f64;
+        assert_eq!(adaptive.labels(), 14);
+        assert!((adaptive.level() - (0.1 + 0.01 * (14.0 * 0.1 - misses))).abs() < 1e-12);
+    }
 }

@@ -9,8 +9,8 @@ pub mod planner;
 pub mod policies;
 
 pub use bounds::{
-    bound_spec, check_eps, conformal_bound, conformal_rank, BoundError, BoundKind, BoundSpec, BoundTable,
-    CalibrationTable, Label, Margin, Score, UncertaintyBound, BOUNDS,
+    bound_spec, check_eps, conformal_bound, conformal_rank, AdaptiveConformal, BoundError, BoundKind, BoundSpec,
+    BoundTable, CalibrationTable, Label, Margin, Score, UncertaintyBound, ADAPTIVE_GAMMA, BOUNDS,
 };
 pub use evaluation::{coverage, Coverage};
 pub use planner::{plan, Plan, PlanError, PlanRequest, PlannerLimits};

@@ -143,6 +143,12 @@ pub trait MergePolicy: Send {
     fn privileged(&self) -> bool {
         false
     }
+    /// Whether the policy carries what it learnt from one episode into the next (an online
+    /// bound's level): the harness then runs its episodes one after another in seed order, so
+    /// that results do not depend on how episodes are spread over threads.
+    fn learns(&self) -> bool {
+        false
+    }
 }
 
 /// The paper's fallback when no plan exists: slow down (half the braking limit, not below
@@ -187,9 +193,9 @@ pub struct PlannerPolicy {
     bound: Box<dyn UncertaintyBound>,
     /// Whether the bound keeps a nonzero margin (recorded in the diagnostics).
     keeps_margin: bool,
-    /// For a bound that learns: the predictions `(t, arrival)` of every (HDV, candidate) whose
-    /// arrival is not yet known (row `n * L + l`), reported as labels when it becomes known.
-    pending: Vec<Vec<(usize, f64)>>,
+    /// For a bound that learns: the predictions `(t, arrival, window)` of every (HDV, candidate)
+    /// whose arrival is not yet known (row `n * L + l`), reported as labels when it becomes known.
+    pending: Vec<Vec<(usize, f64, Margin)>>,
     /// Whether the arrival of (HDV, candidate) `n * L + l` was already reported.
     reported: Vec<bool>,
     clock: EpisodeClock,
@@ -261,19 +267,24 @@ impl PlannerPolicy {
                 Some(truth) if !self.reported[cell] => {
                     self.reported[cell] = true;
                     if learns {
-                        for &(t, predicted) in &self.pending[cell] {
+                        for &(t, predicted, margin) in &self.pending[cell] {
                             self.bound.observe(&Label {
                                 t,
                                 candidate,
                                 hdv,
                                 predicted,
                                 truth,
+                                margin,
                             });
                         }
                         self.pending[cell].clear();
                     }
                 }
-                None if learns => self.pending[cell].push((traffic.observed_steps(hdv), traffic.time + self.mu[cell])),
+                None if learns => {
+                    let t = traffic.observed_steps(hdv);
+                    let window = self.bound.window(t, candidate);
+                    self.pending[cell].push((t, traffic.time + self.mu[cell], window));
+                }
                 _ => {}
             }
         }
@@ -374,6 +385,10 @@ impl MergePolicy for PlannerPolicy {
 
     fn diagnostics(&self) -> &Diagnostics {
         &self.diag
+    }
+
+    fn learns(&self) -> bool {
+        self.bound.learns()
     }
 }
 
@@ -872,6 +887,15 @@ pub const POLICIES: &[PolicySpec] = &[
         privileged: false,
         params: &[],
         build: |inputs| planner_from_registry("monotone", "monotone", inputs),
+    },
+    PolicySpec {
+        name: "adaptive",
+        description: "the same planner with conformal margins at a level learnt online from known arrivals (ACI)",
+        uses_eps: true,
+        keeps_margin: true,
+        privileged: false,
+        params: &[],
+        build: |inputs| planner_from_registry("adaptive", "adaptive", inputs),
     },
     PolicySpec {
         name: "oracle",

@@ -7,7 +7,11 @@
 //! - **joint** at `eps`: every HDV of a test episode in a cell is covered at once with
 //!   probability `>= 1 - eps`, and at most `1 - eps + 1 / (K + 1)` (`K` calibration episodes);
 //! - **monotone**: never below the conformal bound at its pooling, so its coverage is at least
-//!   that bound's.
+//!   that bound's;
+//! - **adaptive** at `eps`: over a stream with delayed labels, exchangeable or shifted, the
+//!   long-run miscoverage is `eps + (alpha_1 - alpha_{T+1}) / (gamma T)` exactly (a deterministic
+//!   guarantee, checked split by split), which comes within 0.01 of `eps` on a stream of the
+//!   test episodes' HDVs whether or not its predictions are shifted.
 //!
 //! Given the pool, a uniformly random split makes calibration and test exchangeable, so the
 //! guarantees hold for the mean over splits; the splits are i.i.d. given the pool, so the
@@ -16,7 +20,10 @@
 //! eps not halved, HDVs counted instead of episodes) are checked on constructed data in the unit
 //! tests of `bounds/table.rs`, which fail on any of those.
 
-use confmerge_baselines::{BoundKind, BoundTable, CalibrationTable, UncertaintyBound};
+use confmerge_baselines::evaluation::{stream_coverage, Stream};
+use confmerge_baselines::{
+    AdaptiveConformal, BoundKind, BoundTable, CalibrationTable, UncertaintyBound, ADAPTIVE_GAMMA,
+};
 use confmerge_env::{EpisodeRng, ScenarioConfig};
 use confmerge_predict::{collect_episode, ConstantVelocityPredictor, Dataset, Predictor, Trajectory};
 
@@ -187,4 +194,63 @@ fn one_sided_joint_and_monotone_bounds_keep_their_guarantees() {
         let (m, _) = mean_se(&mono);
         eprintln!("eps {eps} monotone: mean coverage {m:.4}");
     }
+}
+
+#[test]
+fn the_adaptive_bound_reaches_nominal_long_run_coverage_with_or_without_shift() {
+    let (episodes, candidates) = pool();
+    let mut rng = EpisodeRng::new(43, 3);
+    let mut order: Vec<usize> = (0..episodes.len()).collect();
+    let eps = 0.1;
+    let (mut fixed_shifted, mut adaptive_plain, mut adaptive_shifted) = (Vec::new(), Vec::new(), Vec::new());
+    for _ in 0..SPLITS {
+        confmerge_predict::train::shuffle(&mut order, &mut rng);
+        let cal: Vec<&Episode> = order[..CALIBRATION].iter().map(|&i| &episodes[i]).collect();
+        let table = calibrate(&cal, &candidates, 0);
+        let test: Vec<&Episode> = order[CALIBRATION..].iter().map(|&i| &episodes[i]).collect();
+        // Every HDV of the test episodes, episode by episode: a stream of about 1000 HDVs.
+        let data = Dataset {
+            candidates: candidates.clone(),
+            dt: 0.1,
+            trajectories: test.iter().flat_map(|e| e.hdvs.iter().map(|h| h.0.clone())).collect(),
+        };
+        let plain: Vec<Vec<f32>> = test.iter().flat_map(|e| e.hdvs.iter().map(|h| h.1.clone())).collect();
+        // A shift the calibration never saw: every prediction 10% short of what it was.
+        let shifted: Vec<Vec<f32>> = plain.iter().map(|p| p.iter().map(|x| 0.9 * x).collect()).collect();
+        for (predictions, out) in [(&plain, &mut adaptive_plain), (&shifted, &mut adaptive_shifted)] {
+            let mut bound = AdaptiveConformal::new(eps, ADAPTIVE_GAMMA, &table).unwrap();
+            let mut stream = Stream::default();
+            stream_coverage(&data, predictions, &mut bound, &mut stream);
+            let t = stream.labels as f64;
+            let misses = (stream.labels - stream.hits) as f64;
+            assert_eq!(bound.labels() as f64, t);
+            assert_eq!(bound.misses() as f64, misses);
+            // The guarantee's identity: alpha_{T+1} = alpha_1 + gamma (T eps - misses).
+            let expected = eps + ADAPTIVE_GAMMA * (t * eps - misses);
+            assert!(
+                (bound.level() - expected).abs() < 1e-6,
+                "{} vs {expected}",
+                bound.level()
+            );
+            out.push(1.0 - misses / t);
+        }
+        let fixed = BoundTable::new(BoundKind::Conformal { eps }, &table).unwrap();
+        let mut stream = Stream::default();
+        stream_coverage(&data, &shifted, &mut { fixed }, &mut stream);
+        fixed_shifted.push(stream.rate());
+    }
+    let (plain, _) = mean_se(&adaptive_plain);
+    let (shifted, _) = mean_se(&adaptive_shifted);
+    let (fixed, _) = mean_se(&fixed_shifted);
+    eprintln!("adaptive: long-run coverage {plain:.4} unshifted, {shifted:.4} shifted; fixed shifted {fixed:.4}");
+    for (name, rates) in [("unshifted", &adaptive_plain), ("shifted", &adaptive_shifted)] {
+        let worst = rates.iter().map(|c| (c - (1.0 - eps)).abs()).fold(0.0, f64::max);
+        eprintln!("adaptive {name}: worst split {worst:.4} from nominal");
+        assert!(worst <= 0.01, "adaptive {name}: a split {worst:.4} from nominal");
+    }
+    // The shift is real: the fixed bound falls well short of nominal on it.
+    assert!(
+        fixed < 1.0 - eps - 0.05,
+        "fixed bound on the shifted stream: {fixed:.4}"
+    );
 }

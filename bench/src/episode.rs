@@ -54,6 +54,10 @@ pub struct EpisodeRow {
     pub decision_infinite: usize,
     /// Whether every margin used was non-increasing in `t` (Proposition 2's condition).
     pub bounds_monotone: bool,
+    /// HDVs that reached the merge candidate after the CAV merged there, or had not reached it
+    /// when the episode ended (0 without a merge): 0 after a merge means the CAV merged behind
+    /// the whole platoon rather than between HDVs.
+    pub hdvs_behind: usize,
 }
 
 /// Timing of one episode (not deterministic; kept apart).
@@ -193,6 +197,14 @@ pub fn run_episode(
         decision_unobserved: decisions.unobserved,
         decision_infinite: decisions.infinite,
         bounds_monotone: diag.bounds_monotone,
+        hdvs_behind: if info.merged {
+            let l = info.merge_candidate as usize;
+            (0..traffic.num_hdvs())
+                .filter(|&n| traffic.arrival(n, l).is_none_or(|tau| tau > info.merge_time))
+                .count()
+        } else {
+            0
+        },
     };
     let timing = TimingRow {
         policy: policy.name(),

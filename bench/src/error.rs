@@ -70,6 +70,9 @@ pub enum HarnessError {
     /// The same policy or eps given twice.
     #[error("{0} is given twice")]
     Duplicate(String),
+    /// A study cannot run on the data given (too few vehicles, say); holds why.
+    #[error("{0}")]
+    Study(String),
     /// More seeds than a sweep cell may have.
     #[error("{seeds} seeds per cell exceed the limit of {limit}")]
     TooManySeeds {

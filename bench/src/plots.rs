@@ -11,7 +11,7 @@ use confmerge_env::Recording;
 use crate::error::HarnessError;
 use crate::output::write_file;
 use crate::summary::SummaryRow;
-use crate::tables::CoverageStepRow;
+use crate::tables::{CoverageStepRow, OnlineCurveRow};
 
 static FONT: Once = Once::new();
 const FONT_BYTES: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
@@ -497,6 +497,93 @@ pub fn trajectories(recordings: &[(String, Recording)], path: &Path) -> Result<(
                 chart.draw_series(std::iter::once(Cross::new((m.time, p), 8, RED.stroke_width(3))))?;
             }
             legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
+        }
+        Ok(())
+    })
+}
+
+/// The online study: per stream (one panel each), the long-run coverage of the fixed and the
+/// adaptive bound at `eps` against the share of the stream seen, with the coverage of the last
+/// twentieth of the stream thin beside it, and the nominal line.
+pub fn online_coverage(curves: &[OnlineCurveRow], eps: f64, path: &Path) -> Result<(), HarnessError> {
+    let mut studies: Vec<&str> = Vec::new();
+    for c in curves.iter().filter(|c| c.eps == eps) {
+        if !studies.contains(&c.study.as_str()) {
+            studies.push(&c.study);
+        }
+    }
+    let cols = 2usize;
+    let rows_n = studies.len().div_ceil(cols).max(1);
+    let lowest = curves
+        .iter()
+        .filter(|c| c.eps == eps)
+        .map(|c| c.long_run.min(c.recent))
+        .fold(1.0 - eps, f64::min);
+    let y_min = (((lowest - 0.02) * 20.0).floor() / 20.0).max(0.0);
+    save_png(path, 1100, 330 * rows_n as u32 + 50, |root| {
+        let (title, body) = root.split_vertically(50);
+        title.draw(&Text::new(
+            format!(
+                "Coverage of arrival predictions over a test stream, labels delayed to each arrival (nominal {:.2})",
+                1.0 - eps
+            ),
+            (12, 14),
+            ("sans-serif", 18).into_font(),
+        ))?;
+        let areas = body.split_evenly((rows_n, cols));
+        for (study, area) in studies.iter().zip(areas.iter()) {
+            let labels = curves
+                .iter()
+                .filter(|c| c.study == *study && c.eps == eps)
+                .map(|c| c.labels)
+                .max()
+                .unwrap_or(0);
+            let mut chart = ChartBuilder::on(area)
+                .caption(format!("{study} ({labels} labelled predictions)"), ("sans-serif", 15))
+                .margin(8)
+                .x_label_area_size(36)
+                .y_label_area_size(52)
+                .build_cartesian_2d(0.0..1.0, y_min..1.0)?;
+            chart
+                .configure_mesh()
+                .x_desc("share of the stream seen")
+                .y_desc("coverage")
+                .label_style(("sans-serif", 12))
+                .draw()?;
+            chart
+                .draw_series(LineSeries::new(
+                    vec![(0.0, 1.0 - eps), (1.0, 1.0 - eps)],
+                    BLACK.stroke_width(2),
+                ))?
+                .label("nominal")
+                .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.stroke_width(2)));
+            for (i, bound) in ["conformal", "adaptive"].into_iter().enumerate() {
+                let c = PALETTE[i];
+                let pts: Vec<&OnlineCurveRow> = curves
+                    .iter()
+                    .filter(|r| r.study == *study && r.eps == eps && r.bound == bound)
+                    .collect();
+                let name = if bound == "conformal" {
+                    "fixed (conformal)"
+                } else {
+                    "online (adaptive)"
+                };
+                chart
+                    .draw_series(LineSeries::new(
+                        pts.iter().map(|r| (r.fraction, r.long_run)),
+                        c.stroke_width(3),
+                    ))?
+                    .label(format!("{name}, long run"))
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(3)));
+                chart
+                    .draw_series(LineSeries::new(
+                        pts.iter().map(|r| (r.fraction, r.recent)),
+                        c.mix(0.5).stroke_width(1),
+                    ))?
+                    .label(format!("{name}, last 5% of the stream"))
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.mix(0.5).stroke_width(1)));
+            }
+            legend(&mut chart, SeriesLabelPosition::LowerRight)?;
         }
         Ok(())
     })

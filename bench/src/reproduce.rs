@@ -9,7 +9,7 @@ use confmerge_baselines::{policy_names, CalibrationTable};
 use confmerge_env::{ScenarioConfig, ScenarioStamp};
 use confmerge_predict::Predictor;
 use confmerge_predict::{
-    collect_calibration_platoons, collect_splits, train, ConstantVelocityPredictor, SplitSizes, TrainConfig,
+    collect_platoons, collect_splits, train, ConstantVelocityPredictor, PlatoonSplit, SplitSizes, TrainConfig,
 };
 
 use crate::episode::run_episode;
@@ -17,11 +17,15 @@ use crate::episode::{EpisodeRow, TimingRow};
 use crate::error::HarnessError;
 use crate::output::{create_dir, write_csv, write_file};
 use crate::run_info::run_info;
-use crate::studies::{band_figure, ngsim_study, open_loop_study, resampled_coverage, test_mse, DEFAULT_NGSIM};
+use crate::studies::{
+    band_figure, ngsim_shift_study, ngsim_study, open_loop_study, platoon_studies, resampled_coverage, test_mse,
+    PlatoonStudies, DEFAULT_NGSIM,
+};
 use crate::summary::{cell_groups, realised_headway, SummaryContext, SummaryRow};
 use crate::sweep::{sweep_reporting, Cell, SWEEP_SEED_BASE};
 use crate::tables::{
-    bounds_markdown, coverage_bins, open_loop_markdown, scenarios_markdown, write_sweep_tables, ScenarioRow, StageTimes,
+    bounds_markdown, coverage_bins, joint_markdown, online_markdown, open_loop_markdown, scenarios_markdown,
+    write_sweep_tables, JointRow, OnlineCurveRow, OnlineRow, ScenarioRow, StageTimes,
 };
 use crate::toolbox::Toolbox;
 
@@ -119,6 +123,12 @@ pub struct ReproduceOutput {
     pub markdown: String,
     /// Wall time of each stage.
     pub times: Vec<StageTimes>,
+    /// Whole-platoon coverage of each bound kind on the test platoons.
+    pub joint: Vec<JointRow>,
+    /// The online study's rows (the test platoons as a stream; NGSIM's later vehicles).
+    pub online: Vec<OnlineRow>,
+    /// Its coverage curves.
+    pub online_curves: Vec<OnlineCurveRow>,
 }
 
 /// Calibration episodes whose platoons are held at once while their maxima are taken.
@@ -171,7 +181,7 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
     // episodes at a time, keeping only their platoon maxima.
     for start in (0..cfg.splits.calibration).step_by(PLATOON_BATCH) {
         let end = (start + PLATOON_BATCH).min(cfg.splits.calibration);
-        let platoons = collect_calibration_platoons(scenario, &cfg.splits, start..end)?;
+        let platoons = collect_platoons(scenario, &cfg.splits, PlatoonSplit::Calibration, start..end)?;
         calibration.add_platoons(&platoons, &model.predict_dataset(&platoons)?)?;
     }
     calibration.scenario = Some(ScenarioStamp::of(scenario));
@@ -241,6 +251,15 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
     stage("calibrate+coverage", t);
 
     let t = Instant::now();
+    let name = ScenarioStamp::of(scenario).name;
+    let PlatoonStudies {
+        joint,
+        mut online,
+        mut online_curves,
+    } = platoon_studies(&name, scenario, &cfg.splits, &model, &calibration, &cfg.eps)?;
+    stage("platoons+online", t);
+
+    let t = Instant::now();
     let tools = Toolbox {
         config: scenario.clone(),
         model: Arc::new(model),
@@ -290,6 +309,9 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
             let (rows, resampled) = ngsim_study(path, None, out, cfg.splits.seed, &cfg.train, &cfg.eps)?;
             open_loop_rows.extend(rows);
             open_loop_resampled.extend(resampled);
+            let (rows, curves) = ngsim_shift_study(path, cfg.splits.seed, &cfg.train, &cfg.eps)?;
+            online.extend(rows);
+            online_curves.extend(curves);
             stage("ngsim", t);
         } else {
             eprintln!(
@@ -302,13 +324,24 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
         &out.join("open_loop.md"),
         open_loop_markdown(&open_loop_rows, &open_loop_resampled, cfg.eps[0]).as_bytes(),
     )?;
+    write_online(out, &online, &online_curves)?;
+    write_csv(&out.join("joint.csv"), &joint)?;
     write_csv(&run.join("timing_stages.csv"), &times)?;
     write_file(&run.join("RUN.md"), run_info(out).as_bytes())?;
     Ok(ReproduceOutput {
         summary,
         markdown,
         times,
+        joint,
+        online,
+        online_curves,
     })
+}
+
+/// The online study's files in `out`: `online.csv` and `online_curves.csv`.
+fn write_online(out: &std::path::Path, rows: &[OnlineRow], curves: &[OnlineCurveRow]) -> Result<(), HarnessError> {
+    write_csv(&out.join("online.csv"), rows)?;
+    write_csv(&out.join("online_curves.csv"), curves)
 }
 
 /// Where the suite writes the runs of the other scenarios: `OUT/scenarios/<name>/`.
@@ -329,6 +362,7 @@ pub fn reproduce_suite(cfg: &ReproduceConfig) -> Result<ReproduceOutput, Harness
     let mut rows = Vec::new();
     let mut times = Vec::new();
     let mut main = None;
+    let (mut joint, mut online, mut online_curves) = (Vec::new(), Vec::new(), Vec::new());
     for preset in confmerge_env::PRESETS {
         let scenario = (preset.build)();
         eprintln!("== scenario {}: {}", preset.name, preset.description);
@@ -352,6 +386,9 @@ pub fn reproduce_suite(cfg: &ReproduceConfig) -> Result<ReproduceOutput, Harness
             stage: format!("{}: {}", preset.name, t.stage),
             ..t.clone()
         }));
+        joint.extend(output.joint.iter().cloned());
+        online.extend(output.online.iter().cloned());
+        online_curves.extend(output.online_curves.iter().cloned());
         if preset.name == "paper" {
             main = Some(output);
         }
@@ -382,10 +419,39 @@ pub fn reproduce_suite(cfg: &ReproduceConfig) -> Result<ReproduceOutput, Harness
             seconds: start.elapsed().as_secs_f64(),
             peak_rss_mb: crate::run_info::peak_rss_mb(),
         });
+        let start = Instant::now();
+        let PlatoonStudies {
+            online: shift_rows,
+            online_curves: shift_curves,
+            ..
+        } = platoon_studies(
+            &format!("{from} in {to}"),
+            &deployed,
+            &cfg.splits,
+            &*tools.model,
+            &tools.calibration,
+            &cfg.eps,
+        )?;
+        write_online(&out, &shift_rows, &shift_curves)?;
+        online.extend(shift_rows);
+        online_curves.extend(shift_curves);
+        times.push(StageTimes {
+            stage: format!("{from}-in-{to}: online"),
+            seconds: start.elapsed().as_secs_f64(),
+            peak_rss_mb: crate::run_info::peak_rss_mb(),
+        });
     }
     write_csv(&cfg.out.join("scenarios.csv"), &rows)?;
     write_file(&cfg.out.join("scenarios.md"), scenarios_markdown(&rows).as_bytes())?;
     write_file(&cfg.out.join("bounds.md"), bounds_markdown(&rows).as_bytes())?;
+    write_file(&cfg.out.join("joint.md"), joint_markdown(&joint).as_bytes())?;
+    // The streams under shift, and the default scenario's own as the reference (every
+    // scenario's own stream is in its `online.csv`).
+    let headline = |study: &str| study == "paper" || study.starts_with("ngsim") || study.contains(" in ");
+    let rows_shown: Vec<OnlineRow> = online.into_iter().filter(|r| headline(&r.study)).collect();
+    write_file(&cfg.out.join("online.md"), online_markdown(&rows_shown).as_bytes())?;
+    let shown: Vec<OnlineCurveRow> = online_curves.into_iter().filter(|c| headline(&c.study)).collect();
+    crate::plots::online_coverage(&shown, cfg.eps[0], &cfg.out.join("online_coverage.png"))?;
     let run = crate::output::run_dir(&cfg.out);
     create_dir(&run)?;
     write_csv(&run.join("timing_suite.csv"), &times)?;

@@ -2,13 +2,19 @@
 
 use std::path::Path;
 
-use confmerge_baselines::evaluation::{nonconformity_scores, split_study};
-use confmerge_baselines::{coverage, BoundKind, BoundTable, CalibrationTable, UncertaintyBound};
+use confmerge_baselines::evaluation::{
+    joint_coverage, nonconformity_scores, split_study, stream_coverage, Stream, STREAM_BLOCK,
+};
+use confmerge_baselines::{
+    coverage, AdaptiveConformal, BoundKind, BoundTable, CalibrationTable, UncertaintyBound, ADAPTIVE_GAMMA,
+};
 use confmerge_predict::{masked_mse, train, ConstantVelocityPredictor, Dataset, LstmPredictor, Predictor, TrainConfig};
 
 use crate::error::HarnessError;
 use crate::output::{create_dir, write_csv, write_file};
-use crate::tables::{coverage_bins, CoverageRow, CoverageStepRow, ResampledRow, RESPLITS};
+use crate::tables::{
+    coverage_bins, CoverageRow, CoverageStepRow, JointRow, OnlineCurveRow, OnlineRow, ResampledRow, RESPLITS,
+};
 
 /// Open-loop coverage of every (predictor, bound, eps) on `test`, calibrated on `calibration`.
 pub fn open_loop_study(
@@ -239,4 +245,261 @@ pub(crate) fn band_figure(
         })
         .collect();
     crate::plots::prediction_band(&series, eps, path)
+}
+
+/// The fixed conformal bound and the online one ([`AdaptiveConformal`]) run side by side over
+/// one test stream, fed in batches ([`OnlineStudy::feed`]) so that a long stream of platoons
+/// need not be held at once.
+#[derive(Debug)]
+pub struct OnlineStudy {
+    study: String,
+    runs: Vec<(f64, OnlineBound, Stream)>,
+}
+
+#[derive(Debug)]
+enum OnlineBound {
+    Fixed(BoundTable),
+    Adaptive(AdaptiveConformal),
+}
+
+impl OnlineBound {
+    fn as_bound(&mut self) -> &mut dyn UncertaintyBound {
+        match self {
+            OnlineBound::Fixed(b) => b,
+            OnlineBound::Adaptive(b) => b,
+        }
+    }
+}
+
+/// Points per curve of [`OnlineStudy::finish`].
+const CURVE_POINTS: usize = 200;
+
+/// The step sizes the online study runs the adaptive bound at: the registry's
+/// ([`ADAPTIVE_GAMMA`]) and a fifth and four times it, to show the trade between how fast the
+/// level follows a shift and how far it swings after a burst of misses.
+pub const ONLINE_GAMMAS: [f64; 3] = [ADAPTIVE_GAMMA / 5.0, ADAPTIVE_GAMMA, ADAPTIVE_GAMMA * 4.0];
+
+impl OnlineStudy {
+    /// The two bounds at every `eps` from `table`, for study `study` (a name for the tables).
+    pub fn new(study: &str, table: &CalibrationTable, eps_list: &[f64]) -> Result<Self, HarnessError> {
+        let mut runs = Vec::new();
+        for &eps in eps_list {
+            runs.push((
+                eps,
+                OnlineBound::Fixed(BoundTable::new(BoundKind::Conformal { eps }, table)?),
+                Stream::default(),
+            ));
+            for gamma in ONLINE_GAMMAS {
+                runs.push((
+                    eps,
+                    OnlineBound::Adaptive(AdaptiveConformal::new(eps, gamma, table)?),
+                    Stream::default(),
+                ));
+            }
+        }
+        Ok(Self {
+            study: study.into(),
+            runs,
+        })
+    }
+
+    /// The stream goes on with `data` (predicted as `predictions`).
+    pub fn feed(&mut self, data: &Dataset, predictions: &[Vec<f32>]) {
+        for (_, bound, stream) in &mut self.runs {
+            stream_coverage(data, predictions, bound.as_bound(), stream);
+        }
+    }
+
+    /// One row per (bound, eps), and each run's long-run coverage and coverage over the last
+    /// twentieth of the stream at [`CURVE_POINTS`] points along it.
+    pub fn finish(self) -> (Vec<OnlineRow>, Vec<OnlineCurveRow>) {
+        let mut rows = Vec::new();
+        let mut curves = Vec::new();
+        for (eps, bound, stream) in self.runs {
+            let (name, level, gamma) = match &bound {
+                OnlineBound::Fixed(_) => ("conformal", None, None),
+                OnlineBound::Adaptive(b) => ("adaptive", Some(b.level()), Some(b.gamma())),
+            };
+            let n = stream.labels;
+            let coverage = stream.rate();
+            rows.push(OnlineRow {
+                study: self.study.clone(),
+                bound: name.into(),
+                gamma,
+                eps,
+                nominal: 1.0 - eps,
+                labels: n,
+                coverage,
+                gap: coverage - (1.0 - eps),
+                infinite_fraction: (n - stream.finite) as f64 / n.max(1) as f64,
+                mean_width: stream.mean_width(),
+                final_level: level,
+            });
+            // Curves of the fixed bound and of the registry's adaptive one, at the stream's
+            // checkpoints (every STREAM_BLOCK labels; hits at 0 labels are 0).
+            if gamma.is_some_and(|g| g != ADAPTIVE_GAMMA) {
+                continue;
+            }
+            let blocks = stream.checkpoints.len();
+            let hits = |b: usize| if b == 0 { 0 } else { stream.checkpoints[b - 1] };
+            let window = (blocks / 20).max(1);
+            let points = CURVE_POINTS.min(blocks);
+            for k in 1..=points {
+                let end = blocks * k / points;
+                let start = end.saturating_sub(window);
+                curves.push(OnlineCurveRow {
+                    study: self.study.clone(),
+                    bound: name.into(),
+                    eps,
+                    labels: end * STREAM_BLOCK,
+                    fraction: end as f64 / blocks as f64,
+                    long_run: hits(end) as f64 / (end * STREAM_BLOCK) as f64,
+                    recent: (hits(end) - hits(start)) as f64 / ((end - start) * STREAM_BLOCK) as f64,
+                });
+            }
+        }
+        (rows, curves)
+    }
+}
+
+/// Per-HDV and whole-platoon open-loop coverage of the bound kinds beyond the paper and the
+/// paper's, on the test platoons (every HDV of the test episodes), so that the joint bound's
+/// guarantee is read beside the per-HDV ones it is stronger than. Fed in batches of episodes.
+#[derive(Debug)]
+pub struct JointStudy {
+    data: String,
+    /// Per (eps, bound): covered and counted `(HDV, t, l)` cells, covered and counted
+    /// `(episode, t, l)` cells.
+    runs: Vec<(f64, BoundKind, BoundTable, [usize; 4])>,
+}
+
+impl JointStudy {
+    /// Every kind at every `eps` from `table` (the joint bound only if it has platoons).
+    pub fn new(data: &str, table: &CalibrationTable, eps_list: &[f64]) -> Result<Self, HarnessError> {
+        let mut runs = Vec::new();
+        for &eps in eps_list {
+            for kind in [
+                BoundKind::Conformal { eps },
+                BoundKind::OneSided { eps },
+                BoundKind::Joint { eps },
+                BoundKind::Monotone { eps },
+            ] {
+                match BoundTable::new(kind, table) {
+                    Err(confmerge_baselines::BoundError::NoPlatoons) => {}
+                    b => runs.push((eps, kind, b?, [0; 4])),
+                }
+            }
+        }
+        Ok(Self {
+            data: data.into(),
+            runs,
+        })
+    }
+
+    /// Counts the platoons of `data` (whole episodes, consecutive).
+    pub fn feed(&mut self, data: &Dataset, predictions: &[Vec<f32>]) {
+        for (_, _, bound, counts) in &mut self.runs {
+            let per_hdv = coverage(data, predictions, bound);
+            let (covered, cells) = joint_coverage(data, predictions, bound);
+            for (c, add) in counts.iter_mut().zip([per_hdv.covered, per_hdv.total, covered, cells]) {
+                *c += add;
+            }
+        }
+    }
+
+    /// One row per (eps, bound).
+    pub fn finish(self) -> Vec<JointRow> {
+        self.runs
+            .into_iter()
+            .map(|(eps, kind, _, [hc, hn, jc, jn])| JointRow {
+                data: self.data.clone(),
+                bound: kind.label(),
+                eps,
+                nominal: 1.0 - eps,
+                hdv_coverage: hc as f64 / hn.max(1) as f64,
+                hdv_cells: hn,
+                joint_coverage: jc as f64 / jn.max(1) as f64,
+                episode_cells: jn,
+            })
+            .collect()
+    }
+}
+
+/// Test episodes whose platoons are held at once by [`platoon_studies`].
+const TEST_PLATOON_BATCH: usize = 20;
+
+/// The studies that need whole test platoons (every HDV of the test episodes of `sizes`,
+/// [`TEST_PLATOON_BATCH`] episodes at a time): whole-platoon coverage of each bound kind, and
+/// the online study (fixed against adaptive) over the platoons as one stream, episode by
+/// episode, under study name `study`.
+pub fn platoon_studies(
+    study: &str,
+    scenario: &confmerge_env::ScenarioConfig,
+    sizes: &confmerge_predict::SplitSizes,
+    model: &dyn Predictor,
+    table: &CalibrationTable,
+    eps: &[f64],
+) -> Result<PlatoonStudies, HarnessError> {
+    let mut joint = JointStudy::new(study, table, eps)?;
+    let mut online = OnlineStudy::new(study, table, eps)?;
+    for start in (0..sizes.test).step_by(TEST_PLATOON_BATCH) {
+        let end = (start + TEST_PLATOON_BATCH).min(sizes.test);
+        let platoons =
+            confmerge_predict::collect_platoons(scenario, sizes, confmerge_predict::PlatoonSplit::Test, start..end)?;
+        let predictions = model.predict_dataset(&platoons)?;
+        joint.feed(&platoons, &predictions);
+        online.feed(&platoons, &predictions);
+    }
+    let (online, online_curves) = online.finish();
+    Ok(PlatoonStudies {
+        joint: joint.finish(),
+        online,
+        online_curves,
+    })
+}
+
+/// What [`platoon_studies`] measured.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PlatoonStudies {
+    /// Whole-platoon coverage per bound kind and eps.
+    pub joint: Vec<JointRow>,
+    /// The online study's rows.
+    pub online: Vec<OnlineRow>,
+    /// Its coverage curves.
+    pub online_curves: Vec<OnlineCurveRow>,
+}
+
+/// How many NGSIM vehicles, the last by id, the shift study tests on.
+pub const NGSIM_LATER_VEHICLES: usize = 60;
+
+/// The NGSIM shift study: the paper's network trained on three fifths of the earlier vehicles
+/// (all but the last [`NGSIM_LATER_VEHICLES`] by id), calibrated on the other two fifths, and
+/// run over the later vehicles as a stream in id order (so in time order: later in the peak),
+/// with the fixed and the adaptive bound.
+pub fn ngsim_shift_study(
+    path: &Path,
+    seed: u64,
+    train_cfg: &TrainConfig,
+    eps: &[f64],
+) -> Result<(Vec<OnlineRow>, Vec<OnlineCurveRow>), HarnessError> {
+    let mut data = confmerge_predict::ngsim::load_ngsim(path)?;
+    data.trajectories.sort_by_key(|t| t.vehicle);
+    let n = data.len();
+    if n <= NGSIM_LATER_VEHICLES * 2 {
+        return Err(HarnessError::Study(format!(
+            "the NGSIM shift study needs more than {} vehicles, {} has {n}",
+            NGSIM_LATER_VEHICLES * 2,
+            path.display()
+        )));
+    }
+    let later = data.subset(&(n - NGSIM_LATER_VEHICLES..n).collect::<Vec<_>>());
+    let mut earlier: Vec<usize> = (0..n - NGSIM_LATER_VEHICLES).collect();
+    confmerge_predict::train::shuffle(&mut earlier, &mut confmerge_env::EpisodeRng::new(seed, 6));
+    let cut = earlier.len() * 3 / 5;
+    let (model, _) = train(&data.subset(&earlier[..cut]), train_cfg)?;
+    let calibration = data.subset(&earlier[cut..]);
+    let table = CalibrationTable::from_predictions(&calibration, &model.predict_dataset(&calibration)?)?;
+    let mut online = OnlineStudy::new("ngsim: later vehicles", &table, eps)?;
+    online.feed(&later, &model.predict_dataset(&later)?);
+    Ok(online.finish())
 }

@@ -91,6 +91,9 @@ pub struct SummaryRow {
     pub mean_infeasible_steps: f64,
     /// Episodes whose margins were non-increasing in `t` throughout.
     pub monotone_fraction: f64,
+    /// Of the merges, those behind the whole platoon (no HDV behind the CAV at its candidate);
+    /// empty without merges.
+    pub behind_platoon_rate: Option<f64>,
     /// Coverage of the predictions that decided the merge (finite margins, observed truths).
     pub decision_coverage: Option<f64>,
     /// Episodes in which every prediction that decided the merge was covered, of those with
@@ -194,6 +197,13 @@ pub fn summarise(rows: &[EpisodeRow], ctx: &SummaryContext) -> SummaryRow {
         missed_candidates: total(|r| r.missed_candidates),
         mean_infeasible_steps: mean(&rows.iter().map(|r| r.infeasible_steps as f64).collect::<Vec<_>>()),
         monotone_fraction: rate(count(&|r| r.bounds_monotone)),
+        behind_platoon_rate: {
+            let merged = count(&|r| r.merged);
+            some_if(
+                merged > 0,
+                count(&|r| r.merged && r.hdvs_behind == 0) as f64 / merged.max(1) as f64,
+            )
+        },
         decision_coverage: some_if(
             bounded && decisions > 0,
             total(|r| r.decision_covered) as f64 / decisions.max(1) as f64,

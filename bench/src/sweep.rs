@@ -40,10 +40,18 @@ pub fn cells(policies: &[String], eps: &[f64]) -> Vec<Cell> {
     out
 }
 
-/// Runs `seeds` episodes of one cell in parallel (same seeds for every policy).
+/// Runs `seeds` episodes of one cell in parallel (same seeds for every policy); those of a
+/// policy that learns across episodes ([`MergePolicy::learns`]) one after another in the order
+/// given, with one policy, so that what it learns does not depend on the thread count.
 pub fn run_cell(tools: &Toolbox, cell: &Cell, seeds: &[u64]) -> Result<Vec<(EpisodeRow, TimingRow)>, HarnessError> {
     let eps = (!cell.eps.is_nan()).then_some(cell.eps);
-    tools.policy_with(&cell.policy, eps, &[])?; // fail fast on a bad name or eps
+    let mut first = tools.policy_with(&cell.policy, eps, &[])?; // fails fast on a bad name or eps
+    if first.learns() {
+        return seeds
+            .iter()
+            .map(|&seed| run_episode(&tools.config, first.as_mut(), cell.eps, seed, None))
+            .collect();
+    }
     seeds
         .par_iter()
         .map_init(

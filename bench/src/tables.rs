@@ -211,6 +211,111 @@ pub fn open_loop_markdown(rows: &[CoverageRow], resampled: &[ResampledRow], eps:
     s
 }
 
+/// One row of the online study: a bound run over a test stream with delayed labels.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct OnlineRow {
+    /// Which stream: the data, and for a shift, what the model and calibration were made on.
+    pub study: String,
+    /// `conformal` (calibrated once) or `adaptive` (its level learnt online).
+    pub bound: String,
+    /// The adaptive bound's step size per label (empty for the fixed bound).
+    pub gamma: Option<f64>,
+    /// Target miscoverage.
+    pub eps: f64,
+    /// `1 - eps`.
+    pub nominal: f64,
+    /// Labelled predictions `(HDV, t, l)` in the stream.
+    pub labels: usize,
+    /// Long-run coverage: fraction of them whose window (as made) held the truth.
+    pub coverage: f64,
+    /// `coverage - nominal`.
+    pub gap: f64,
+    /// Fraction of the windows that were `+inf`.
+    pub infinite_fraction: f64,
+    /// Mean width of the finite windows, s.
+    pub mean_width: f64,
+    /// The adaptive bound's level at the end of the stream (empty for the fixed bound).
+    pub final_level: Option<f64>,
+}
+
+/// One point of an online study's coverage curve.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct OnlineCurveRow {
+    /// Which stream, as in [`OnlineRow::study`].
+    pub study: String,
+    /// `conformal` or `adaptive`.
+    pub bound: String,
+    /// Target miscoverage.
+    pub eps: f64,
+    /// Labels learnt so far.
+    pub labels: usize,
+    /// `labels` over the stream's length.
+    pub fraction: f64,
+    /// Coverage of every label so far.
+    pub long_run: f64,
+    /// Coverage of the last twentieth of the stream before this point.
+    pub recent: f64,
+}
+
+/// One row of the whole-platoon coverage table (open loop, test platoons).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct JointRow {
+    /// Data set (scenario name).
+    pub data: String,
+    /// Bound kind.
+    pub bound: String,
+    /// Miscoverage.
+    pub eps: f64,
+    /// `1 - eps`.
+    pub nominal: f64,
+    /// Coverage per `(HDV, t, l)`.
+    pub hdv_coverage: f64,
+    /// `(HDV, t, l)` cells counted.
+    pub hdv_cells: usize,
+    /// Coverage per `(episode, t, l)`: every HDV of the episode in the cell covered at once.
+    pub joint_coverage: f64,
+    /// `(episode, t, l)` cells counted.
+    pub episode_cells: usize,
+}
+
+/// The online study's table (`online.md`): long-run coverage of the fixed and the adaptive
+/// bound on each stream.
+pub fn online_markdown(rows: &[OnlineRow]) -> String {
+    let mut s = String::from(
+        "| stream | bound | gamma | eps | labelled predictions | long-run coverage | minus nominal | infinite windows | mean finite width (s) | final level |\n|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    for r in rows {
+        s.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {:.4} | {:+.4} | {:.3} | {:.2} | {} |\n",
+            r.study,
+            r.bound,
+            r.gamma.map_or("-".to_string(), |g| g.to_string()),
+            r.eps,
+            r.labels,
+            r.coverage,
+            r.gap,
+            r.infinite_fraction,
+            r.mean_width,
+            r.final_level.map_or("-".to_string(), |a| format!("{a:.4}"))
+        ));
+    }
+    s
+}
+
+/// The whole-platoon table (`joint.md`).
+pub fn joint_markdown(rows: &[JointRow]) -> String {
+    let mut s = String::from(
+        "| scenario | bound | eps | per-HDV coverage | per-episode (whole platoon) coverage | episode cells |\n|---|---|---|---|---|---|\n",
+    );
+    for r in rows {
+        s.push_str(&format!(
+            "| {} | {} | {} | {:.4} | {:.4} | {} |\n",
+            r.data, r.bound, r.eps, r.hdv_coverage, r.joint_coverage, r.episode_cells
+        ));
+    }
+    s
+}
+
 /// One row of the table of every scenario: a policy's headline figures in one scenario (or a
 /// shift case: a scenario's model and calibration deployed in another).
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -247,6 +352,8 @@ pub struct ScenarioRow {
     pub mean_infeasible_steps: f64,
     /// Episodes whose margins were non-increasing in `t` throughout (Proposition 2's condition).
     pub monotone_fraction: f64,
+    /// Of the merges, those behind the whole platoon.
+    pub behind_platoon_rate: Option<f64>,
 }
 
 impl ScenarioRow {
@@ -269,6 +376,7 @@ impl ScenarioRow {
             decision_joint_coverage: row.decision_joint_coverage,
             mean_infeasible_steps: row.mean_infeasible_steps,
             monotone_fraction: row.monotone_fraction,
+            behind_platoon_rate: row.behind_platoon_rate,
         }
     }
 }
@@ -285,17 +393,18 @@ pub fn bounds_markdown(rows: &[ScenarioRow]) -> String {
             "one-sided",
             "joint",
             "monotone",
+            "adaptive",
             "naive",
             "oracle",
         ]
         .contains(&p)
     };
     let mut s = String::from(
-        "| scenario | calibrated on | policy | eps | violation (95% CI) | success | merge time s, successful | merge time s, all | coverage at decision | joint at decision | infeasible steps | monotone episodes |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "| scenario | calibrated on | policy | eps | violation (95% CI) | success | merge time s, successful | merge time s, all | coverage at decision | joint at decision | infeasible steps | monotone episodes | merges behind the platoon |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in rows.iter().filter(|r| planner_with_bound(&r.policy)) {
         s.push_str(&format!(
-            "| {} | {} | {} | {} | {:.3} [{:.3}, {:.3}] | {:.3} | {} | {:.2} | {} | {} | {:.1} | {:.3} |\n",
+            "| {} | {} | {} | {} | {:.3} [{:.3}, {:.3}] | {:.3} | {} | {:.2} | {} | {} | {:.1} | {:.3} | {} |\n",
             r.scenario,
             r.calibrated_on,
             r.policy,
@@ -310,6 +419,7 @@ pub fn bounds_markdown(rows: &[ScenarioRow]) -> String {
             cell_text(r.decision_joint_coverage, 3),
             r.mean_infeasible_steps,
             r.monotone_fraction,
+            cell_text(r.behind_platoon_rate, 3),
         ));
     }
     s

@@ -25,6 +25,7 @@ fn row(policy: &str, seed: u64) -> EpisodeRow {
         decision_unobserved: 0,
         decision_infinite: 0,
         bounds_monotone: true,
+        hdvs_behind: 2,
     }
 }
 
@@ -36,6 +37,7 @@ fn four(policy: &str) -> Vec<EpisodeRow> {
         decision_unobserved: 1,
         infeasible_steps: 2,
         bounds_monotone: false,
+        hdvs_behind: 0,
         ..row(policy, 1)
     };
     let short = EpisodeRow {
@@ -108,6 +110,8 @@ fn summarise_a_hand_computed_cell() {
     assert_eq!(s.missed_candidates, 1);
     assert!(close(s.mean_infeasible_steps, 3.0));
     assert!(close(s.monotone_fraction, 0.75));
+    // Three merges (the failed one is not), one of them behind the whole platoon.
+    assert!(close(s.behind_platoon_rate.unwrap(), 1.0 / 3.0));
     assert_eq!(s.decision_predictions, 8);
     assert!(close(s.decision_coverage.unwrap(), 5.0 / 8.0));
     assert_eq!((s.decision_unobserved, s.decision_infinite), (1, 1));

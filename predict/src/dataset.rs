@@ -391,19 +391,34 @@ pub fn collect_splits(cfg: &ScenarioConfig, sizes: &SplitSizes) -> Result<Simula
     })
 }
 
-/// Every HDV of the calibration episodes `episodes` (indices `0..sizes.calibration`) of
-/// [`collect_splits`] with `sizes`: the platoons the chosen calibration HDV of each episode
-/// comes from (the same seeds, so the same episodes), for the bound that is joint over an
-/// episode's drivers. Collected by range, so that a caller can hold a few at a time.
-pub fn collect_calibration_platoons(
+/// Which split's episodes [`collect_platoons`] replays.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PlatoonSplit {
+    /// The calibration episodes (`0..sizes.calibration`).
+    Calibration,
+    /// The test episodes (`0..sizes.test`).
+    Test,
+}
+
+/// Every HDV of the calibration or test episodes `episodes` of [`collect_splits`] with
+/// `sizes`: the platoons the chosen HDV of each episode comes from (the same seeds, so the same
+/// episodes), in episode order and front to back within one, for the bound that is joint over
+/// an episode's drivers and for studies that need a whole platoon. Collected by range, so that
+/// a caller can hold a few at a time.
+pub fn collect_platoons(
     cfg: &ScenarioConfig,
     sizes: &SplitSizes,
+    split: PlatoonSplit,
     episodes: std::ops::Range<usize>,
 ) -> Result<Dataset, PredictError> {
     cfg.validate().map_err(confmerge_env::EnvError::from)?;
+    let offset = match split {
+        PlatoonSplit::Calibration => CALIBRATION_SEED_OFFSET,
+        PlatoonSplit::Test => TEST_SEED_OFFSET,
+    };
     let per_episode: Result<Vec<Vec<Trajectory>>, PredictError> = (episodes.start as u64..episodes.end as u64)
         .into_par_iter()
-        .map(|e| collect_episode(cfg, sizes.seed.wrapping_add(CALIBRATION_SEED_OFFSET).wrapping_add(e)))
+        .map(|e| collect_episode(cfg, sizes.seed.wrapping_add(offset).wrapping_add(e)))
         .collect();
     Ok(Dataset {
         candidates: (0..cfg.num_candidates).map(|l| cfg.candidate_position(l)).collect(),

@@ -14,7 +14,7 @@ pub mod real;
 pub mod train;
 
 pub use dataset::{
-    collect_calibration_platoons, collect_episode, collect_splits, BehaviourPolicy, Dataset, Normalisation,
+    collect_episode, collect_platoons, collect_splits, BehaviourPolicy, Dataset, Normalisation, PlatoonSplit,
     SimulatedSplits, SplitSizes, Trajectory,
 };
 pub use error::PredictError;

@@ -38,7 +38,7 @@ def test_policies_driven_from_python_merge_where_they_plan(name):
         assert not info["collision"]
 
 
-@pytest.mark.parametrize("name", ["conformal", "naive", "one-sided", "joint", "monotone", "gap-acceptance", "headway", "oracle"])
+@pytest.mark.parametrize("name", ["conformal", "naive", "one-sided", "joint", "monotone", "adaptive", "gap-acceptance", "headway", "oracle"])
 def test_an_episode_driven_from_python_equals_the_rust_harness(name):
     # The harness's episode row (confmerge.sweep runs run_episode) against the same episode
     # driven from Python through actions: the same merge, to the rounding of the action encoding.
@@ -167,7 +167,7 @@ def test_the_reference_model_ships_in_the_package(tmp_path, monkeypatch):
         confmerge.make_policy("conformal", scenario="peak")
 
 
-@pytest.mark.parametrize("name", ["one-sided", "joint", "monotone"])
+@pytest.mark.parametrize("name", ["one-sided", "joint", "monotone", "adaptive"])
 def test_the_bounds_beyond_the_paper_ship_in_the_package(name):
     # The embedded reference calibration holds what every bound kind needs (the joint bound:
     # the platoon maxima), so these policies build without a checkout.

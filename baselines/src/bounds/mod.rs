@@ -6,10 +6,12 @@
 use serde::Serialize;
 use thiserror::Error;
 
+pub mod adaptive;
 pub mod conformal;
 pub mod gaussian;
 pub mod table;
 
+pub use adaptive::{score_at_level, AdaptiveConformal, ADAPTIVE_GAMMA};
 pub use conformal::{conformal_bound, conformal_rank};
 pub use gaussian::{normal_quantile, normal_upper_quantile};
 pub use table::{cell_scores, BoundTable, CalibrationTable, Cells, Score, MONOTONE_POOL_MIN};
@@ -24,6 +26,9 @@ pub enum BoundError {
     /// trajectory), or a split study asks for more trajectories than the pool holds; holds which.
     #[error("calibration predictions do not match the data set: {0}")]
     Shape(String),
+    /// An online bound's step size is not a finite number above 0; holds the value given.
+    #[error("the step size gamma must be a finite number above 0, got {0}")]
+    InvalidStep(f64),
     /// No bound of this name is in [`BOUNDS`]; holds the name asked for.
     #[error("unknown bound `{0}` (known: {known})", known = bound_names())]
     UnknownBound(String),
@@ -154,7 +159,7 @@ impl Margin {
 
 /// A prediction whose truth became known: HDV `hdv`'s arrival at candidate `candidate`,
 /// predicted at time index `t` (steps since the HDV was first observed) as `predicted`
-/// (absolute time, s), happened at `truth`.
+/// (absolute time, s) with the bound's window `margin` of that moment, happened at `truth`.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct Label {
     /// Time index `t` the prediction was made at (the row of `C^l(t)` it was planned with).
@@ -167,12 +172,22 @@ pub struct Label {
     pub predicted: f64,
     /// Observed absolute arrival time `tau_n^l`, s.
     pub truth: f64,
+    /// The window the bound gave this prediction when it was made (an online bound's level
+    /// moves, so whether the prediction was covered is decided by this, not by today's level).
+    pub margin: Margin,
+}
+
+impl Label {
+    /// Whether the window the prediction was made with held the truth.
+    pub fn covered(&self) -> bool {
+        self.margin.covers(self.predicted, self.truth)
+    }
 }
 
 /// The margins `C^l(t)` a planner keeps around a predicted arrival, and what a bound may learn.
 ///
-/// A bound calibrated once implements [`UncertaintyBound::margin`] only. An online bound
-/// (adaptive conformal inference, say) also answers [`UncertaintyBound::learns`] with `true`;
+/// A bound calibrated once implements [`UncertaintyBound::window`] only. An online bound
+/// ([`AdaptiveConformal`]) also answers [`UncertaintyBound::learns`] with `true`;
 /// the policy then keeps every prediction it makes and, when an HDV's arrival at a candidate
 /// becomes known, reports each prediction of that arrival through
 /// [`UncertaintyBound::observe`] (labels arrive late: an arrival is known only when it
@@ -283,6 +298,17 @@ pub const BOUNDS: &[BoundSpec] = &[
         build: |eps, table| {
             let eps = needs_eps("monotone", eps)?;
             Ok(Box::new(BoundTable::new(BoundKind::Monotone { eps }, table)?))
+        },
+    },
+    BoundSpec {
+        name: "adaptive",
+        description:
+            "conformal at a level moved online by each known arrival (adaptive conformal inference, delayed labels)",
+        uses_eps: true,
+        keeps_margin: true,
+        build: |eps, table| {
+            let eps = needs_eps("adaptive", eps)?;
+            Ok(Box::new(AdaptiveConformal::new(eps, ADAPTIVE_GAMMA, table)?))
         },
     },
     BoundSpec {
