@@ -289,14 +289,14 @@ pub fn online_markdown(rows: &[OnlineRow]) -> String {
             "| {} | {} | {} | {} | {} | {:.4} | {:+.4} | {:.3} | {:.2} | {} |\n",
             r.study,
             r.bound,
-            r.gamma.map_or("-".to_string(), |g| g.to_string()),
+            eps_text(r.gamma),
             r.eps,
             r.labels,
             r.coverage,
             r.gap,
             r.infinite_fraction,
             r.mean_width,
-            r.final_level.map_or("-".to_string(), |a| format!("{a:.4}"))
+            cell_text(r.final_level, 4)
         ));
     }
     s
