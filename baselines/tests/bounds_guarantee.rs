@@ -234,9 +234,9 @@ fn the_adaptive_bound_reaches_nominal_long_run_coverage_with_or_without_shift() 
             );
             out.push(1.0 - misses / t);
         }
-        let fixed = BoundTable::new(BoundKind::Conformal { eps }, &table).unwrap();
+        let mut fixed = BoundTable::new(BoundKind::Conformal { eps }, &table).unwrap();
         let mut stream = Stream::default();
-        stream_coverage(&data, &shifted, &mut { fixed }, &mut stream);
+        stream_coverage(&data, &shifted, &mut fixed, &mut stream);
         fixed_shifted.push(stream.rate());
     }
     let (plain, _) = mean_se(&adaptive_plain);

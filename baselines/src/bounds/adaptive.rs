@@ -44,7 +44,8 @@ pub fn score_at_level(sorted: &[f64], alpha: f64) -> f64 {
 /// labels, `alpha_{T+1} = alpha_1 + gamma (T eps - misses)`, so the miscoverage of the labelled
 /// predictions is `eps + (alpha_1 - alpha_{T+1}) / (gamma T)`. With labels delayed by at most
 /// `D` predictions, the level stays in `[-gamma (D + 1), 1 + gamma (D + 1)]` (below 0 every
-/// window is `+inf` and nothing is missed; above 1 every window is 0), so the long-run
+/// window is `+inf` and nothing is missed; above 1 every window is 0 and only an exact
+/// prediction is covered), so the long-run
 /// miscoverage is within `(1 + gamma (D + 1)) / (gamma T)` of `eps`: it tends to `eps` however the
 /// traffic shifts. What it does not give is the split-conformal guarantee for any one
 /// prediction.
@@ -221,7 +222,8 @@ mod tests {
         // Labels are immediate here (D = 0): the level stays in [-gamma, 1 + gamma].
         assert!(lowest >= -gamma && highest <= 1.0 + gamma, "{lowest} {highest}");
         assert!((miscoverage - eps).abs() <= (1.0 + gamma) / (gamma * t));
-        // The fixed bound at the same level misses far more once the errors have doubled.
+        // The errors grew beyond the calibration's, so the level ends below where it started
+        // (wider windows than the fixed bound's at eps).
         assert!(bound.level() < eps);
     }
 
