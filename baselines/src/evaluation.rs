@@ -199,7 +199,7 @@ impl Stream {
     fn push(&mut self, covered: bool) {
         self.labels += 1;
         self.hits += covered as usize;
-        if self.labels.is_multiple_of(STREAM_BLOCK) {
+        if self.labels % STREAM_BLOCK == 0 {
             self.checkpoints.push(self.hits);
         }
     }

@@ -337,7 +337,7 @@ pub fn check_request(req: &PlanRequest<'_>) -> Result<usize, PlanError> {
     if !req.p.is_finite() || !req.v.is_finite() {
         return Err(PlanError::BadState { p: req.p, v: req.v });
     }
-    if req.arrivals.len() != req.margins.len() || !req.arrivals.len().is_multiple_of(l_count) {
+    if req.arrivals.len() != req.margins.len() || req.arrivals.len() % l_count != 0 {
         return Err(PlanError::Shape {
             expected: req.margins.len(),
             got: req.arrivals.len(),

@@ -3,7 +3,9 @@
 
 use serde::Serialize;
 
-use confmerge_env::{reaches, CavLane, PlanEvent, Traffic, World, HDV_OBS_DIM, MAX_CANDIDATES, MAX_HDVS};
+use confmerge_env::{
+    reaches, CavLane, NeighbourWindow, PlanEvent, PlanOverlay, Traffic, World, HDV_OBS_DIM, MAX_CANDIDATES, MAX_HDVS,
+};
 use confmerge_predict::{ConstantVelocityPredictor, Predictor, PredictorStream};
 
 use crate::bounds::{Label, Margin, UncertaintyBound};
@@ -115,6 +117,27 @@ impl Diagnostics {
             bounded,
             ..Self::default()
         }
+    }
+
+    /// The last planning step's plan for drawing ([`confmerge_env::render_rgb`]): its candidate
+    /// and merge time, and the bound of each predicted neighbour of the slot as a window of
+    /// arrival times (an observed neighbour has none). `None` before the first planning step.
+    pub fn overlay(&self) -> Option<PlanOverlay> {
+        let event = self.plans.last()?;
+        let decision = self.decisions.last().filter(|d| d.step as usize == event.step);
+        let window = |n: Option<SlotNeighbour>| {
+            n.filter(|n| !n.observed).map(|n| NeighbourWindow {
+                hdv: n.hdv as usize,
+                earliest: n.arrival - n.margin.early,
+                latest: n.arrival + n.margin.late,
+            })
+        };
+        Some(PlanOverlay {
+            made_at: event.time,
+            plan: event.feasible.then_some((event.candidate as usize, event.merge_time)),
+            leader: window(decision.and_then(|d| d.leader)),
+            follower: window(decision.and_then(|d| d.follower)),
+        })
     }
 
     /// Records one planning step: the plan (or its absence) and the time it took.

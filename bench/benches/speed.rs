@@ -111,7 +111,7 @@ fn bench(c: &mut Criterion) {
         g.bench_function(name, |b| {
             b.iter(|| {
                 seed += 1;
-                run_episode(&tools.config, policy.as_mut(), 0.1, seed, None).unwrap()
+                run_episode(&tools.config, policy.as_mut(), 0.1, seed, &mut []).unwrap()
             })
         });
     }

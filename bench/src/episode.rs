@@ -2,8 +2,8 @@
 
 use serde::Serialize;
 
-use confmerge_baselines::{missed_target, Decision, MergePolicy};
-use confmerge_env::{CavLane, MergeEnv, Recording, ScenarioConfig};
+use confmerge_baselines::{missed_target, Decision, Diagnostics, MergePolicy};
+use confmerge_env::{CavLane, MergeEnv, Recording, ScenarioConfig, World};
 
 use crate::error::HarnessError;
 
@@ -125,20 +125,42 @@ pub fn decision_coverage(
     out
 }
 
-/// Runs one episode of `policy` on `seed`; with `recording`, records every step.
+/// What watches an episode step by step: a [`Recording`], a video.
+pub trait EpisodeObserver {
+    /// Called after the reset and after every step, with what the policy recorded so far.
+    fn observe(&mut self, world: &World, diagnostics: &Diagnostics) -> Result<(), HarnessError>;
+    /// Called once after the last step's [`EpisodeObserver::observe`].
+    fn finish(&mut self, _world: &World, _diagnostics: &Diagnostics) -> Result<(), HarnessError> {
+        Ok(())
+    }
+}
+
+impl EpisodeObserver for Recording {
+    fn observe(&mut self, world: &World, _diagnostics: &Diagnostics) -> Result<(), HarnessError> {
+        self.capture(world);
+        Ok(())
+    }
+
+    fn finish(&mut self, _world: &World, diagnostics: &Diagnostics) -> Result<(), HarnessError> {
+        self.plans = diagnostics.plans.clone();
+        Ok(())
+    }
+}
+
+/// Runs one episode of `policy` on `seed`; every observer sees every step.
 pub fn run_episode(
     cfg: &ScenarioConfig,
     policy: &mut dyn MergePolicy,
     eps: f64,
     seed: u64,
-    mut recording: Option<&mut Recording>,
+    observers: &mut [&mut dyn EpisodeObserver],
 ) -> Result<(EpisodeRow, TimingRow), HarnessError> {
     let start = std::time::Instant::now();
     let mut env = MergeEnv::new(cfg.clone())?;
     env.reset(seed);
     policy.reset(&env.world().traffic());
-    if let Some(r) = recording.as_deref_mut() {
-        r.capture(env.world());
+    for o in observers.iter_mut() {
+        o.observe(env.world(), policy.diagnostics())?;
     }
     let mut energy = 0.0;
     let mut missed_candidates = 0;
@@ -158,16 +180,16 @@ pub fn run_episode(
         if let Some(ttc) = world.traffic().cav_time_to_collision() {
             min_ttc = if min_ttc.is_nan() { ttc } else { min_ttc.min(ttc) };
         }
-        if let Some(r) = recording.as_deref_mut() {
-            r.capture(world);
+        for o in observers.iter_mut() {
+            o.observe(world, policy.diagnostics())?;
         }
         if out.terminated || out.truncated {
             break out;
         }
     };
     let diag = policy.diagnostics();
-    if let Some(r) = recording {
-        r.plans = diag.plans.clone();
+    for o in observers.iter_mut() {
+        o.finish(env.world(), diag)?;
     }
     let traffic = env.world().traffic();
     let info = out.info;

@@ -107,4 +107,7 @@ pub enum HarnessError {
         /// This sweep's settings.
         mine: String,
     },
+    /// A video that cannot be made as asked (frame rate, file type, encoder).
+    #[error("video: {0}")]
+    Video(String),
 }

@@ -23,8 +23,9 @@ pub mod summary;
 pub mod sweep;
 pub mod tables;
 pub mod toolbox;
+pub mod video;
 
-pub use episode::{decision_coverage, run_episode, DecisionCoverage, EpisodeRow, TimingRow};
+pub use episode::{decision_coverage, run_episode, DecisionCoverage, EpisodeObserver, EpisodeRow, TimingRow};
 pub use error::HarnessError;
 pub use output::{columns, create_dir, to_csv, write_csv, write_file, Column};
 #[cfg(feature = "cli")]
@@ -47,3 +48,4 @@ pub use tables::{
     StageTimes, RESPLITS,
 };
 pub use toolbox::{Toolbox, CODE_VERSION};
+pub use video::{write_episode_video, GifRecorder, VideoOptions};

@@ -6,7 +6,7 @@ use std::process::ExitCode;
 
 use confmerge_baselines::policy_names;
 use confmerge_bench::*;
-use confmerge_env::{Recording, ScenarioConfig};
+use confmerge_env::{Recording, RenderOptions, ScenarioConfig};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -66,8 +66,9 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
-    /// One episode's full recording: every vehicle every step as CSV in `--out`, the policy's
-    /// plan at every step in `<out>_plans.csv`, and the episode row (merge record) on stdout.
+    /// One episode: the episode row (merge record) on stdout; with `--out`, every vehicle every
+    /// step as CSV and the policy's plan at every step in `<out>_plans.csv`; with `--video`, an
+    /// animated GIF of the episode with the plan of every step.
     Simulate {
         /// Episode seed (the sweep's episodes are seeds 10000000, 10000001, ...).
         #[arg(long, default_value_t = 0)]
@@ -88,7 +89,22 @@ enum Command {
         shift: bool,
         /// The recording's CSV file (the plans go beside it, in `<out>_plans.csv`).
         #[arg(long)]
-        out: PathBuf,
+        out: Option<PathBuf>,
+        /// An animated GIF of the episode (`.gif`; convert to `.mp4` with ffmpeg if needed).
+        #[arg(long)]
+        video: Option<PathBuf>,
+        /// The video's frame rate, frames per simulated second (real time; at most 1 / dt).
+        #[arg(long, default_value_t = 10.0)]
+        fps: f64,
+        /// The video's frame size, pixels, as WIDTHxHEIGHT.
+        #[arg(long, default_value = "960x320", value_parser = parse_size)]
+        size: (usize, usize),
+        /// Metres of road across a frame (the view follows the CAV).
+        #[arg(long, default_value_t = 100.0)]
+        span: f64,
+        /// Colour HDVs by their hidden mode (attentive / inattentive), which the CAV cannot see.
+        #[arg(long)]
+        show_modes: bool,
     },
     /// The env step's speed beside highway-env's `merge-v0` measured in the same run: rounds
     /// alternate our step loop (the benchmark scenario: inflow on, 5 HDVs at reset, the constant
@@ -137,6 +153,16 @@ enum Command {
 }
 
 /// `NAME=VALUE` of `--param`.
+/// `WIDTHxHEIGHT` in pixels (the renderer checks the range).
+fn parse_size(text: &str) -> Result<(usize, usize), String> {
+    let bad = || format!("expected WIDTHxHEIGHT in pixels, like 960x320, got `{text}`");
+    let (w, h) = text.split_once(['x', 'X']).ok_or_else(bad)?;
+    Ok((
+        w.trim().parse().map_err(|_| bad())?,
+        h.trim().parse().map_err(|_| bad())?,
+    ))
+}
+
 fn parse_param(text: &str) -> Result<(String, f64), String> {
     let (name, value) = text
         .split_once('=')
@@ -211,19 +237,54 @@ fn run(cli: Cli) -> Result<(), String> {
             model_dir,
             shift,
             out,
+            video,
+            fps,
+            size,
+            span,
+            show_modes,
         } => {
             let tools = load_tools(scenario.clone(), &model_dir, shift)?;
             let mut p = tools
                 .policy_with(&policy, Some(eps), &params)
                 .map_err(|e| e.to_string())?;
+            let options = VideoOptions {
+                render: RenderOptions {
+                    width: size.0,
+                    height: size.1,
+                    span,
+                    show_modes,
+                },
+                fps,
+            };
+            if let Some(path) = &video {
+                confmerge_bench::video::check_gif_path(path).map_err(|e| e.to_string())?;
+            }
             let mut rec = Recording::new(seed);
-            let (row, _) = run_episode(&scenario, p.as_mut(), eps, seed, Some(&mut rec)).map_err(|e| e.to_string())?;
-            write_file(&out, &rec.to_csv().map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
-            let plans = out.with_file_name(format!(
-                "{}_plans.csv",
-                out.file_stem().map_or("episode".into(), |s| s.to_string_lossy())
-            ));
-            write_file(&plans, &rec.plans_to_csv().map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
+            let mut gif = match &video {
+                Some(_) => Some(GifRecorder::new(&options, scenario.dt).map_err(|e| e.to_string())?),
+                None => None,
+            };
+            let mut observers: Vec<&mut dyn EpisodeObserver> = Vec::new();
+            if out.is_some() {
+                observers.push(&mut rec);
+            }
+            if let Some(g) = gif.as_mut() {
+                observers.push(g);
+            }
+            let (row, _) = run_episode(&scenario, p.as_mut(), eps, seed, &mut observers).map_err(|e| e.to_string())?;
+            if let Some(out) = &out {
+                write_file(out, &rec.to_csv().map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
+                let plans = out.with_file_name(format!(
+                    "{}_plans.csv",
+                    out.file_stem().map_or("episode".into(), |s| s.to_string_lossy())
+                ));
+                write_file(&plans, &rec.plans_to_csv().map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
+            }
+            if let (Some(path), Some(g)) = (&video, gif) {
+                let frames = g.frames();
+                write_file(path, &g.into_bytes().map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
+                eprintln!("wrote {} ({frames} frames)", path.display());
+            }
             println!("{}", serde_json::to_string(&row).expect("serialises"));
         }
         Command::EnvSpeed {

@@ -6,6 +6,7 @@ use plotters::style::FontStyle;
 use std::path::Path;
 use std::sync::Once;
 
+use confmerge_env::render::FONT_BYTES;
 use confmerge_env::Recording;
 
 use crate::error::HarnessError;
@@ -14,7 +15,6 @@ use crate::summary::SummaryRow;
 use crate::tables::{CoverageStepRow, OnlineCurveRow};
 
 static FONT: Once = Once::new();
-const FONT_BYTES: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
 const PALETTE: [RGBColor; 6] = [
     RGBColor(31, 119, 180),
     RGBColor(214, 39, 40),

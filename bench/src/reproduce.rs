@@ -298,7 +298,7 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
     for name in &cfg.policies {
         let mut policy = tools.policy(name, cfg.eps[0])?;
         let mut rec = confmerge_env::Recording::new(FIGURE_SEED);
-        run_episode(scenario, policy.as_mut(), cfg.eps[0], FIGURE_SEED, Some(&mut rec))?;
+        run_episode(scenario, policy.as_mut(), cfg.eps[0], FIGURE_SEED, &mut [&mut rec])?;
         recordings.push((name.clone(), rec));
     }
     crate::plots::trajectories(&recordings, &out.join("trajectories.png"))?;

@@ -49,14 +49,14 @@ pub fn run_cell(tools: &Toolbox, cell: &Cell, seeds: &[u64]) -> Result<Vec<(Epis
     if first.learns() {
         return seeds
             .iter()
-            .map(|&seed| run_episode(&tools.config, first.as_mut(), cell.eps, seed, None))
+            .map(|&seed| run_episode(&tools.config, first.as_mut(), cell.eps, seed, &mut []))
             .collect();
     }
     seeds
         .par_iter()
         .map_init(
             || tools.policy_with(&cell.policy, eps, &[]).expect("checked above"),
-            |policy, &seed| run_episode(&tools.config, policy.as_mut(), cell.eps, seed, None),
+            |policy, &seed| run_episode(&tools.config, policy.as_mut(), cell.eps, seed, &mut []),
         )
         .collect()
 }

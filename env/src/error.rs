@@ -71,12 +71,15 @@ pub enum EnvError {
         /// The presets there are.
         known: String,
     },
-    /// A frame size outside `1..=MAX_RENDER_SIDE` per side.
-    #[error("render size {width} x {height} is outside 1..={max} pixels per side", max = crate::render::MAX_RENDER_SIDE)]
+    /// A frame size outside `MIN_RENDER_SIDE..=MAX_RENDER_SIDE` per side.
+    #[error("render size {width} x {height} is outside {min}..={max} pixels per side", min = crate::render::MIN_RENDER_SIDE, max = crate::render::MAX_RENDER_SIDE)]
     RenderSize {
         /// Width asked for.
         width: usize,
         /// Height asked for.
         height: usize,
     },
+    /// A rendered stretch of road outside `RENDER_SPAN_RANGE`.
+    #[error("render span {0} m is outside {lo}..={hi} m", lo = crate::render::RENDER_SPAN_RANGE.0, hi = crate::render::RENDER_SPAN_RANGE.1)]
+    RenderSpan(f64),
 }

@@ -31,7 +31,7 @@ pub use error::{ActionError, ConfigError, EnvError};
 pub use io::{fnv1a_hex, write_atomic};
 pub use presets::{preset, preset_names, Preset, ScenarioStamp, PRESETS};
 pub use record::{PlanEvent, RecordRow, Recording};
-pub use render::{render_rgb, MAX_RENDER_SIDE};
+pub use render::{render_rgb, NeighbourWindow, PlanOverlay, RenderOptions, MAX_RENDER_SIDE};
 pub use rng::EpisodeRng;
 pub use vector::{Autoreset, VecEnvError, VecMergeEnv};
 pub use world::{

@@ -60,7 +60,7 @@ impl Trajectory {
     /// Builds a trajectory from a flat `steps x width` observation array (the batch API's
     /// input), checking the width.
     pub fn from_flat(obs: &[f32], width: usize, targets: Vec<f32>) -> Result<Self, PredictError> {
-        if width != HDV_OBS_DIM || !obs.len().is_multiple_of(HDV_OBS_DIM) {
+        if width != HDV_OBS_DIM || obs.len() % HDV_OBS_DIM != 0 {
             return Err(PredictError::WrongInputWidth {
                 expected: HDV_OBS_DIM,
                 got: width,

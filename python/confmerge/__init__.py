@@ -24,6 +24,7 @@ __all__ = [
     "default_config",
     "make_policy",
     "policies",
+    "record_video",
     "scenarios",
     "sweep",
 ]
@@ -83,10 +84,22 @@ class RampMergeEnv(gymnasium.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(self, render_mode: str | None = None, scenario: str | None = None, **config: Any) -> None:
+    def __init__(
+        self,
+        render_mode: str | None = None,
+        scenario: str | None = None,
+        render_width: int = 960,
+        render_height: int = 320,
+        render_span: float = 100.0,
+        render_modes: bool = False,
+        **config: Any,
+    ) -> None:
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
+        self._render = (int(render_width), int(render_height), float(render_span), bool(render_modes))
+        #: A ``Policy`` whose plan ``render()`` draws (the plan of the step just taken), or None.
+        self.render_policy: Policy | None = None
         self._scenario = scenario
         self._config = dict(config)
         self._env = _confmerge.Env(_config_json(self._config, scenario))
@@ -110,7 +123,8 @@ class RampMergeEnv(gymnasium.Env):
 
     def render(self):
         if self.render_mode == "rgb_array":
-            return self._env.render(600, 200)
+            policy = None if self.render_policy is None else self.render_policy._inner
+            return self._env.render(*self._render, policy)
         return None
 
     def close(self) -> None:
@@ -123,7 +137,14 @@ RampMergeEnv.__doc__ = (
 ## Python
 Keyword arguments of ``RampMergeEnv(...)`` / ``gymnasium.make(...)`` are scenario config fields
 (``default_config()`` lists them); ``reset(options={"config": {...}})`` changes them.
-``render_mode="rgb_array"`` renders a 600x200 frame.
+``render_mode="rgb_array"``: ``render()`` returns a ``(render_height, render_width, 3)`` uint8
+frame (default 960x320) of ``render_span`` metres of road (default 100) around the CAV, to
+scale: lanes and markings, the ramp's approach, merging section and taper, the candidates, cars
+coloured by role (HDVs by hidden mode with ``render_modes=True``, a privileged view), and a
+panel with time, CAV speed and plan. Set ``env.unwrapped.render_policy = policy`` to draw that
+policy's plan of the step just taken: its candidate, the planned slot, and each neighbour's
+bound as a shaded band (the positions from which the neighbour, at its current speed, would
+reach the candidate inside its bound). ``confmerge.record_video`` writes a whole episode as a GIF.
 """
 )
 
@@ -268,6 +289,34 @@ def make_policy(
     raises ``FileNotFoundError``."""
     pairs = [(str(k), float(v)) for k, v in (params or {}).items()]
     return Policy(_tools(model_dir, config, scenario, shift).policy(name, float(eps), pairs))
+
+
+def record_video(
+    path: str,
+    policy: str = "conformal",
+    eps: float = 0.1,
+    seed: int = 0,
+    fps: float = 10.0,
+    width: int = 960,
+    height: int = 320,
+    span: float = 100.0,
+    show_modes: bool = False,
+    model_dir: str | None = None,
+    params: dict[str, float] | None = None,
+    scenario: str | None = None,
+    shift: bool = False,
+    **config: Any,
+) -> dict[str, Any]:
+    """Runs one episode of ``policy`` (as in ``make_policy``) on episode seed ``seed`` (the seed
+    of ``confmerge simulate --seed``) and writes it to ``path`` as an animated GIF: a frame as
+    ``RampMergeEnv.render()`` draws it, with the plan of every step, every ``round(1 / (fps dt))``
+    steps, playing in real time; the last frame holds 1.5 s. Only ``.gif`` is written (convert
+    with ``ffmpeg -i episode.gif episode.mp4``). Returns the episode's row (the fields of the
+    sweep table) with ``frames``. Bad sizes, frame rates or paths raise ``ValueError``."""
+    pairs = [(str(k), float(v)) for k, v in (params or {}).items()]
+    tools = _tools(model_dir, config, scenario, shift)
+    frames, row = tools.video(str(policy), float(eps), pairs, int(seed), str(path), float(fps), int(width), int(height), float(span), bool(show_modes))
+    return {**json.loads(row), "frames": frames}
 
 
 def sweep(

@@ -6,7 +6,7 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use confmerge_bench::{Column, HarnessError, Toolbox};
-use confmerge_env::{render_rgb, Info, MergeEnv, ScenarioConfig};
+use confmerge_env::{render_rgb, Info, MergeEnv, RenderOptions, ScenarioConfig};
 
 fn value_error(e: impl std::fmt::Display) -> PyErr {
     PyValueError::new_err(e.to_string())
@@ -118,8 +118,25 @@ impl Env {
         ))
     }
 
-    fn render<'py>(&self, py: Python<'py>, width: usize, height: usize) -> PyResult<Bound<'py, PyArray3<u8>>> {
-        let img = render_rgb(self.inner.world(), width, height).map_err(value_error)?;
+    /// A frame (`confmerge_env::render_rgb`), with the plan `policy` made at the step just taken.
+    #[pyo3(signature = (width, height, span, show_modes, policy=None))]
+    fn render<'py>(
+        &self,
+        py: Python<'py>,
+        width: usize,
+        height: usize,
+        span: f64,
+        show_modes: bool,
+        policy: Option<&Policy>,
+    ) -> PyResult<Bound<'py, PyArray3<u8>>> {
+        let options = RenderOptions {
+            width,
+            height,
+            span,
+            show_modes,
+        };
+        let overlay = policy.and_then(|p| p.lock().diagnostics().overlay());
+        let img = render_rgb(self.inner.world(), &options, overlay.as_ref()).map_err(value_error)?;
         PyArray1::from_vec(py, img).reshape([height, width, 3])
     }
 }
@@ -313,6 +330,49 @@ impl Tools {
             ),
             config: self.inner.config.clone(),
         })
+    }
+
+    /// One episode of policy `name` on episode seed `seed` as a GIF at `path`
+    /// (`confmerge_bench::write_episode_video`); returns the frame count and the episode row as JSON.
+    #[pyo3(signature = (name, eps, params, seed, path, fps, width, height, span, show_modes))]
+    fn video(
+        &self,
+        py: Python<'_>,
+        name: &str,
+        eps: f64,
+        params: Vec<(String, f64)>,
+        seed: u64,
+        path: &str,
+        fps: f64,
+        width: usize,
+        height: usize,
+        span: f64,
+        show_modes: bool,
+    ) -> PyResult<(usize, String)> {
+        let options = confmerge_bench::VideoOptions {
+            render: RenderOptions {
+                width,
+                height,
+                span,
+                show_modes,
+            },
+            fps,
+        };
+        let tools = &self.inner;
+        let (row, frames) = py
+            .detach(|| {
+                confmerge_bench::write_episode_video(
+                    tools,
+                    name,
+                    Some(eps),
+                    &params,
+                    seed,
+                    &options,
+                    std::path::Path::new(path),
+                )
+            })
+            .map_err(harness_error)?;
+        Ok((frames, serde_json::to_string(&row).expect("serialises")))
     }
 
     /// Closed-loop sweep: every policy x eps x `seeds` episodes (rayon, GIL released); the

@@ -108,10 +108,48 @@ def test_render_frame_shape_and_not_blank():
     env = confmerge.RampMergeEnv(render_mode="rgb_array")
     env.reset(seed=1)
     frame = env.render()
-    assert frame.shape == (200, 600, 3) and frame.dtype == np.uint8
-    assert len(np.unique(frame.reshape(-1, 3), axis=0)) >= 4
+    assert frame.shape == (320, 960, 3) and frame.dtype == np.uint8
+    assert len(np.unique(frame.reshape(-1, 3), axis=0)) >= 10
+    small = confmerge.RampMergeEnv(render_mode="rgb_array", render_width=480, render_height=160, render_span=60.0)
+    small.reset(seed=1)
+    assert small.render().shape == (160, 480, 3)
     env.close()
     env.close()
+
+
+def test_render_draws_the_plan_of_the_policy_it_is_given():
+    env = gymnasium.make("confmerge/RampMerge-v0", render_mode="rgb_array")
+    policy = confmerge.make_policy("conformal", eps=0.1)
+    env.reset(seed=4)
+    policy.reset(env)
+    for _ in range(20):
+        env.step(policy.act(env))
+    plain = env.render()
+    env.unwrapped.render_policy = policy
+    planned = env.render()
+    assert (plain != planned).any(), "the plan (candidate, slot, bounds, panel text) is drawn"
+    env.step(np.array([0.0, -1.0]))  # a step the policy did not plan: its old plan is not drawn
+    env.unwrapped.render_policy = None
+    again = env.render()
+    env.unwrapped.render_policy = policy
+    np.testing.assert_array_equal(again, env.render())
+
+
+def test_record_video_writes_a_gif_of_the_episode(tmp_path):
+    path = tmp_path / "episode.gif"
+    row = confmerge.record_video(str(path), policy="conformal", eps=0.1, seed=10000004, fps=5.0, width=320, height=120)
+    data = path.read_bytes()
+    assert data[:6] == b"GIF89a" and data[-1:] == b"\x3b"
+    assert row["seed"] == 10000004 and row["merged"] and row["frames"] >= 10
+    # Two steps per frame at 5 fps (dt 0.1 s), plus the last state.
+    max_steps = confmerge.RampMergeEnv()._env.max_steps
+    assert row["frames"] <= max_steps // 2 + 2
+    with pytest.raises(ValueError, match="gif"):
+        confmerge.record_video(str(tmp_path / "episode.mp4"))
+    with pytest.raises(ValueError, match="fps"):
+        confmerge.record_video(str(path), fps=0.0)
+    with pytest.raises(ValueError, match="render size"):
+        confmerge.record_video(str(path), width=10)
 
 
 def test_bad_input_raises_clear_exceptions():
@@ -201,8 +239,10 @@ def test_render_size_is_limited():
     env = confmerge.RampMergeEnv(render_mode="rgb_array")
     env.reset(seed=0)
     with pytest.raises(ValueError, match="render size"):
-        env.unwrapped._env.render(100000, 100000)
-    assert env.render().shape == (200, 600, 3)
+        env.unwrapped._env.render(100000, 100000, 100.0, False)
+    with pytest.raises(ValueError, match="render span"):
+        confmerge.RampMergeEnv(render_mode="rgb_array", render_span=float("nan")).render()
+    assert env.render().shape == (320, 960, 3)
 
 
 def test_make_with_module_prefix_and_time_limit():

@@ -24,4 +24,6 @@ def test_the_first_ten_minutes_run_as_written(tmp_path):
     assert run.returncode == 0, run.stderr
     png = (tmp_path / "episode.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    assert (tmp_path / "frame.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (tmp_path / "episode.gif").read_bytes()[:6] == b"GIF89a"
     assert "merged" in run.stdout

@@ -150,7 +150,7 @@ impl CalibrationTable {
             return Err(BoundError::Shape("no candidates".into()));
         }
         for (what, rows) in [("trajectory", &residuals), ("platoon maximum", &platoon_maxima)] {
-            if let Some(bad) = rows.iter().position(|r| !r.len().is_multiple_of(num_candidates)) {
+            if let Some(bad) = rows.iter().position(|r| r.len() % num_candidates != 0) {
                 return Err(BoundError::Shape(format!(
                     "{what} {bad} has {} values, not a multiple of {num_candidates} candidates",
                     rows[bad].len()
