@@ -33,6 +33,10 @@ __all__ = [
 #: conformal planner and its baselines. ``policies()`` gives their descriptions and parameters.
 POLICIES = tuple(name for name, *_ in _confmerge.policies())
 
+#: The first episode seed of a sweep (``confmerge_bench::SWEEP_SEED_BASE``): ``sweep(seeds=n)``
+#: runs episode seeds ``SWEEP_SEED_BASE + i``, as the CLI's sweep and ``reproduce`` do.
+SWEEP_SEED_BASE: int = _confmerge.SWEEP_SEED_BASE
+
 
 def policies() -> list[dict[str, Any]]:
     """Every policy of the Rust registry: ``name``, ``description``, ``uses_eps`` and
@@ -70,11 +74,13 @@ def _config_json(config: dict[str, Any], scenario: str | None = None) -> str:
     return _confmerge.scenario_config_json(scenario, json.dumps(config))
 
 
-def _spaces(env: Any) -> tuple[spaces.Box, spaces.Box]:
+def _spaces(env: Any, flat: bool) -> tuple[spaces.Box, spaces.Box]:
+    # float32 both (what Stable-Baselines3's checker asks for); the env takes any float action
+    # and computes in float64, and a Policy's actions are float64 so that they are exact.
     rows, feats = env.observation_shape
     bound = env.observation_bound
-    obs = spaces.Box(-bound, bound, shape=(rows, feats), dtype=np.float32)
-    act = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float64)
+    obs = spaces.Box(-bound, bound, shape=(rows * feats,) if flat else (rows, feats), dtype=np.float32)
+    act = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
     return obs, act
 
 
@@ -92,6 +98,7 @@ class RampMergeEnv(gymnasium.Env):
         render_height: int = 320,
         render_span: float = 100.0,
         render_modes: bool = False,
+        flat_observation: bool = False,
         **config: Any,
     ) -> None:
         if render_mode not in (None, "rgb_array"):
@@ -102,24 +109,32 @@ class RampMergeEnv(gymnasium.Env):
         self.render_policy: Policy | None = None
         self._scenario = scenario
         self._config = dict(config)
+        self._flat = bool(flat_observation)
         self._env = _confmerge.Env(_config_json(self._config, scenario))
-        self.observation_space, self.action_space = _spaces(self._env)
+        self.observation_space, self.action_space = _spaces(self._env, self._flat)
+
+    def _obs(self, obs: np.ndarray) -> np.ndarray:
+        return obs.reshape(-1) if self._flat else obs
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         if options and "config" in options:
             self._config.update(options["config"])
             self._env = _confmerge.Env(_config_json(self._config, self._scenario))
-            self.observation_space, self.action_space = _spaces(self._env)
-        episode_seed = int(self.np_random.integers(0, 2**63 - 1))  # same draw as RampMergeVecEnv
+            self.observation_space, self.action_space = _spaces(self._env, self._flat)
+        # The seed scheme: reset(seed=s) runs episode seed s itself (the episode of
+        # `confmerge simulate --seed s` and of the sweep row with seed s); reset() without a seed
+        # draws the next episode seed from np_random (seeded by the last reset(seed=...)).
+        episode_seed = seed if seed is not None else int(self.np_random.integers(0, 2**63 - 1))
         obs, info = self._env.reset(episode_seed)
-        return obs, info
+        return self._obs(obs), info
 
     def step(self, action):
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (2,):
             raise ValueError(f"action must have shape (2,), got {a.shape}")
-        return self._env.step(np.ascontiguousarray(a))
+        obs, reward, terminated, truncated, info = self._env.step(np.ascontiguousarray(a))
+        return self._obs(obs), reward, terminated, truncated, info
 
     def render(self):
         if self.render_mode == "rgb_array":
@@ -137,7 +152,9 @@ RampMergeEnv.__doc__ = (
 ## Python
 Keyword arguments of ``RampMergeEnv(...)`` / ``gymnasium.make(...)`` are scenario config fields
 (``default_config()`` lists them); ``reset(options={"config": {...}})`` changes them.
-``render_mode="rgb_array"``: ``render()`` returns a ``(render_height, render_width, 3)`` uint8
+``flat_observation=True`` gives the observation as one vector of ``rows x features`` (row-major),
+for learners that take flat inputs; the action space is float32 (a float64 action is also taken,
+and the env computes in float64). ``render_mode="rgb_array"``: ``render()`` returns a ``(render_height, render_width, 3)`` uint8
 frame (default 960x320) of ``render_span`` metres of road (default 100) around the CAV, to
 scale: lanes and markings, the ramp's approach, merging section and taper, the candidates, cars
 coloured by role (HDVs by hidden mode with ``render_modes=True``, a privileged view), and a
@@ -166,6 +183,7 @@ class RampMergeVecEnv(VectorEnv):
         max_episode_steps: int | None = None,
         scenario: str | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+        flat_observation: bool = False,
         **config: Any,
     ) -> None:
         mode = AutoresetMode(autoreset_mode)
@@ -183,7 +201,8 @@ class RampMergeVecEnv(VectorEnv):
         single = _confmerge.Env(config_json)
         if max_episode_steps is not None and max_episode_steps < single.max_steps:
             raise ValueError(f"max_episode_steps={max_episode_steps} is below the scenario's time limit of {single.max_steps} steps")
-        self.single_observation_space, self.single_action_space = _spaces(single)
+        self._flat = bool(flat_observation)
+        self.single_observation_space, self.single_action_space = _spaces(single, self._flat)
         self.observation_space = gymnasium.vector.utils.batch_space(self.single_observation_space, self.num_envs)
         self.action_space = gymnasium.vector.utils.batch_space(self.single_action_space, self.num_envs)
 
@@ -194,11 +213,12 @@ class RampMergeVecEnv(VectorEnv):
             seeds = [seed + i for i in range(self.num_envs)]
         else:
             seeds = [int(s) for s in seed]
-        # Env i gets the episode seed a single RampMergeEnv seeded with seeds[i] would use.
+        # Env i runs episode seed seeds[i], as a single RampMergeEnv reset with seed=seeds[i] does;
+        # later episodes draw their seeds from the env's own generator, seeded with seeds[i].
         # Each env keeps its own generator, exactly as gymnasium.Env.np_random would, so autoreset
         # episodes match a SyncVectorEnv of RampMergeEnv step for step.
         self._rngs = [gymnasium.utils.seeding.np_random(s)[0] for s in seeds]
-        obs = self._vec.reset([self._next_seed(i) for i in range(self.num_envs)])
+        obs = self._obs(self._vec.reset(seeds))
         # SAME_STEP: the seed each env resets with if its episode ends, drawn ahead (each env's
         # generator advances once per reset, as a single env's would).
         self._upcoming = [self._next_seed(i) for i in range(self.num_envs)] if self._same_step else None
@@ -213,13 +233,17 @@ class RampMergeVecEnv(VectorEnv):
             info = self._info()
             for i, final in enumerate(self._vec.final_steps()):
                 if final is not None:
-                    info = self._add_info(info, {"final_obs": final[0], "final_info": final[1]}, i)
+                    last = final[0].reshape(-1) if self._flat else final[0]
+                    info = self._add_info(info, {"final_obs": last, "final_info": final[1]}, i)
                     self._upcoming[i] = self._next_seed(i)
-            return obs, rewards, terminated, truncated, info
+            return self._obs(obs), rewards, terminated, truncated, info
         pending = self._vec.pending_resets()
         seeds = [self._next_seed(i) if p else 0 for i, p in enumerate(pending)] if any(pending) else None
         obs, rewards, terminated, truncated = self._vec.step(a, seeds)
-        return obs, rewards, terminated, truncated, self._info()
+        return self._obs(obs), rewards, terminated, truncated, self._info()
+
+    def _obs(self, obs: np.ndarray) -> np.ndarray:
+        return obs.reshape(self.num_envs, -1) if self._flat else obs
 
     def _next_seed(self, i: int) -> int:
         return int(self._rngs[i].integers(0, 2**63 - 1))
@@ -331,10 +355,12 @@ def sweep(
     """The closed-loop sweep (rayon-parallel in Rust, GIL released): every policy x eps x seed;
     returns the episode table as a dict of numpy arrays, one per field of the Rust ``EpisodeRow``
     (``policy`` an array of str; ``eps`` NaN for policies without one), which
-    ``pandas.DataFrame(table)`` turns into a frame. ``seeds`` is a count (seeds ``0..seeds``) or
-    an iterable of seeds; ``policies`` and ``eps`` accept lists, tuples and arrays;
+    ``pandas.DataFrame(table)`` turns into a frame. ``seeds`` is a count ``n`` (the episode seeds
+    ``SWEEP_SEED_BASE + i`` for ``i < n``, those of ``confmerge sweep --seeds n`` and of
+    ``results/episodes.csv``) or an iterable of episode seeds; ``env.reset(seed=s)`` replays
+    the row with seed ``s``; ``policies`` and ``eps`` accept lists, tuples and arrays;
     ``model_dir`` as in ``make_policy`` (by default the reference model in the package)."""
-    seed_list = list(range(seeds)) if isinstance(seeds, int) else [int(s) for s in seeds]
+    seed_list = [SWEEP_SEED_BASE + i for i in range(seeds)] if isinstance(seeds, int) else [int(s) for s in seeds]
     eps_list = [float(e) for e in np.atleast_1d(np.asarray(eps, dtype=np.float64))]
     table = _tools(model_dir, config, scenario, shift).sweep([str(p) for p in policies], eps_list, seed_list)
     return {name: np.asarray(column) for name, column in table.items()}

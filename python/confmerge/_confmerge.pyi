@@ -9,6 +9,7 @@ __all__ = [
     "ENV_DOC",
     "Env",
     "Policy",
+    "SWEEP_SEED_BASE",
     "Tools",
     "VecEnv",
     "conformal_bound",
@@ -19,6 +20,7 @@ __all__ = [
 ]
 
 ENV_DOC: str
+SWEEP_SEED_BASE: int
 
 @final
 class Env:

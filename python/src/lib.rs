@@ -541,6 +541,7 @@ fn _confmerge(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(scenarios, m)?)?;
     m.add_function(wrap_pyfunction!(scenario_config_json, m)?)?;
     m.add("ENV_DOC", confmerge_env::ENV_DOC)?;
+    m.add("SWEEP_SEED_BASE", confmerge_bench::SWEEP_SEED_BASE)?;
     m.add_function(wrap_pyfunction!(default_config_json, m)?)?;
     Ok(())
 }

@@ -9,11 +9,31 @@ from gymnasium.utils.env_checker import check_env
 import confmerge
 
 
-def test_check_env_passes_without_warnings():
-    env = gymnasium.make("confmerge/RampMerge-v0").unwrapped
+@pytest.mark.parametrize("flat", [False, True])
+def test_check_env_passes_without_warnings(flat):
+    env = gymnasium.make("confmerge/RampMerge-v0", flat_observation=flat).unwrapped
+    assert env.action_space.dtype == np.float32 and env.observation_space.dtype == np.float32
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         check_env(env, skip_render_check=True)
+
+
+def test_flat_observations_are_the_rows_laid_end_to_end():
+    grid = confmerge.RampMergeEnv()
+    flat = confmerge.RampMergeEnv(flat_observation=True)
+    assert flat.observation_space.shape == (int(np.prod(grid.observation_space.shape)),)
+    o1, _ = grid.reset(seed=3)
+    o2, _ = flat.reset(seed=3)
+    np.testing.assert_array_equal(o1.reshape(-1), o2)
+    action = np.array([0.3, -1.0], dtype=np.float32)
+    for _ in range(30):
+        o1, *_ = grid.step(action)
+        o2, *_ = flat.step(action)
+        np.testing.assert_array_equal(o1.reshape(-1), o2)
+    vec = confmerge.RampMergeVecEnv(num_envs=3, flat_observation=True)
+    ov, _ = vec.reset(seed=3)
+    assert ov.shape == (3, o2.size) and vec.single_observation_space == flat.observation_space
+    np.testing.assert_array_equal(ov[0], flat.reset(seed=3)[0])
 
 
 def test_passive_checker_silent_over_a_whole_episode():

@@ -42,13 +42,15 @@ def test_policies_driven_from_python_merge_where_they_plan(name):
 def test_an_episode_driven_from_python_equals_the_rust_harness(name):
     # The harness's episode row (confmerge.sweep runs run_episode) against the same episode
     # driven from Python through actions: the same merge, to the rounding of the action encoding.
+    # The seed scheme: sweep(seeds=3) runs episode seeds SWEEP_SEED_BASE + 0, 1, 2 (as the CLI and
+    # results/episodes.csv), and env.reset(seed=s) replays the row with seed s.
+    rows = confmerge.sweep([name], eps=[0.1], seeds=3, model_dir=RESULTS)
     seeds = [10_000_000, 10_000_001, 10_000_002]
-    rows = confmerge.sweep([name], eps=[0.1], seeds=seeds, model_dir=RESULTS)
-    env = confmerge.RampMergeEnv()
+    assert list(rows["seed"]) == seeds and confmerge.SWEEP_SEED_BASE == seeds[0]
+    env = gymnasium.make("confmerge/RampMerge-v0")
     policy = confmerge.make_policy(name, eps=0.1, model_dir=RESULTS)
     for k, seed in enumerate(seeds):
-        env.reset()
-        env.unwrapped._env.reset(seed)  # the raw episode seed, as the harness uses it
+        env.reset(seed=seed)
         policy.reset(env)
         info = _drive(env, policy)
         assert info["merged"] == rows["merged"][k], (name, seed)
