@@ -7,15 +7,17 @@ pub mod bounds;
 pub mod evaluation;
 pub mod planner;
 pub mod policies;
+pub mod shield;
 
 pub use bounds::{
     bound_spec, check_eps, conformal_bound, conformal_rank, AdaptiveConformal, BoundError, BoundKind, BoundSpec,
     BoundTable, CalibrationTable, Label, Margin, Score, UncertaintyBound, ADAPTIVE_GAMMA, BOUNDS,
 };
 pub use evaluation::{coverage, Coverage};
-pub use planner::{plan, Plan, PlanError, PlanRequest, PlannerLimits};
+pub use planner::{plan, slot_is_free, Plan, PlanError, PlanRequest, PlannerLimits};
 pub use policies::{
-    execute, missed_target, policy_names, policy_spec, Command, Decision, Diagnostics, GapAcceptancePolicy,
-    HeadwayPolicy, MergePolicy, OraclePolicy, ParamSpec, PlannerPolicy, PolicyError, PolicyInputs, PolicySpec,
-    SlotNeighbour, POLICIES,
+    agent_policy_names, execute, merge_policy_names, missed_target, planner, policy_names, policy_spec, Command,
+    Decision, Diagnostics, GapAcceptancePolicy, HeadwayPolicy, MergePolicy, OraclePolicy, ParamSpec, PlannerPolicy,
+    PolicyError, PolicyInputs, PolicySpec, SlotNeighbour, POLICIES,
 };
+pub use shield::{GreedyPolicy, RandomPolicy, Shield, Shielded};

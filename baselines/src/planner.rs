@@ -59,6 +59,14 @@ pub enum PlanError {
         /// Length of `arrivals`.
         got: usize,
     },
+    /// A candidate index beyond the request's candidates.
+    #[error("candidate {candidate} does not exist ({count} candidates)")]
+    NoSuchCandidate {
+        /// The index asked for.
+        candidate: usize,
+        /// How many candidates the request has.
+        count: usize,
+    },
 }
 
 /// Limits the planner works within (from the scenario).
@@ -397,6 +405,22 @@ fn windows(req: &PlanRequest<'_>, lim: &PlannerLimits, n: usize, l: usize, out: 
                 .map_or(f64::INFINITY, |j| out[j].1);
         }
     }
+}
+
+/// Whether merging at candidate `l` at absolute time `t` keeps eq. (5) against every HDV's
+/// bound: `t` lies outside every window `(mu - delta - C-, mu + delta + C+)` of Problem 2
+/// (the windows [`plan`] searches between).
+pub fn slot_is_free(req: &PlanRequest<'_>, lim: &PlannerLimits, l: usize, t: f64) -> Result<bool, PlanError> {
+    let n = check_request(req)?;
+    if l >= req.candidates.len() {
+        return Err(PlanError::NoSuchCandidate {
+            candidate: l,
+            count: req.candidates.len(),
+        });
+    }
+    let mut win = [(0.0, 0.0); MAX_HDVS];
+    windows(req, lim, n, l, &mut win);
+    Ok(!win[..n].iter().any(|&(lo, hi)| t > lo && t < hi))
 }
 
 /// Solves Problem 2 for one step. `Ok(None)` means no feasible plan exists.

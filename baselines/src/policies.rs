@@ -48,13 +48,13 @@ pub fn missed_target(cmd: &Command, before: &confmerge_env::CavState, world: &Wo
 /// a step that does not follow the last one starts another episode (a caller that forgot
 /// `reset`). `reset` itself is still the way to start one.
 #[derive(Clone, Copy, Debug, Default)]
-struct EpisodeClock {
+pub(crate) struct EpisodeClock {
     last: Option<usize>,
 }
 
 impl EpisodeClock {
     /// Records `step`; true when it cannot belong to the episode of the last one.
-    fn new_episode(&mut self, step: usize) -> bool {
+    pub(crate) fn new_episode(&mut self, step: usize) -> bool {
         let fresh = self.last.is_some_and(|last| step <= last);
         self.last = Some(step);
         fresh
@@ -103,6 +103,8 @@ pub struct Diagnostics {
     pub bounded: bool,
     /// Whether every `C^l(t)` used was non-increasing in `t` (Proposition 2's condition).
     pub bounds_monotone: bool,
+    /// Steps on which a safety shield replaced the agent's command (0 without a shield).
+    pub shield_interventions: usize,
     /// Wall time spent planning, s (not deterministic).
     pub planner_seconds: f64,
     /// Planning steps timed in `planner_seconds`.
@@ -222,13 +224,14 @@ pub struct PlannerPolicy {
     /// Whether the arrival of (HDV, candidate) `n * L + l` was already reported.
     reported: Vec<bool>,
     clock: EpisodeClock,
-    limits: PlannerLimits,
+    pub(crate) limits: PlannerLimits,
     obs: Vec<[f64; HDV_OBS_DIM]>,
     mu: Vec<f64>,
-    arrivals: Vec<f64>,
-    margins: Vec<Margin>,
+    /// The last step's arrivals and margins as the planner used them (row `n * L + l`).
+    pub(crate) arrivals: Vec<f64>,
+    pub(crate) margins: Vec<Margin>,
     last_margin: [Margin; MAX_CANDIDATES],
-    diag: Diagnostics,
+    pub(crate) diag: Diagnostics,
 }
 
 impl std::fmt::Debug for PlannerPolicy {
@@ -590,7 +593,7 @@ impl MergePolicy for OraclePolicy {
 
 /// The first candidate the CAV has not reached while it is on the ramp (`None` after the merge
 /// or past the last candidate): what the rule-based policies decide about.
-fn next_candidate_on_ramp(traffic: &Traffic<'_>) -> Option<usize> {
+pub(crate) fn next_candidate_on_ramp(traffic: &Traffic<'_>) -> Option<usize> {
     let cav = traffic.cav;
     if cav.lane != CavLane::Ramp {
         return None;
@@ -817,6 +820,9 @@ pub struct PolicySpec {
     pub keeps_margin: bool,
     /// Whether it reads the simulator's state (an upper bound, not a deployable policy).
     pub privileged: bool,
+    /// A stand-in for a learned agent (greedy, random; with or without the safety shield):
+    /// swept in the shield study, not among the merge policies of the main tables.
+    pub agent: bool,
     /// Its numeric parameters, in the order [`PolicyInputs::params`] holds their values.
     pub params: &'static [ParamSpec],
     /// Builds the policy from `inputs` (parameter values filled in by [`PolicySpec::param_values`]).
@@ -835,19 +841,29 @@ fn planner_from_registry(
     bound: &str,
     inputs: &PolicyInputs<'_>,
 ) -> Result<Box<dyn MergePolicy>, PolicyError> {
+    Ok(Box::new(planner(name, name, bound, inputs)?))
+}
+
+/// The planner labelled `label` with bound kind `bound`, for policy `policy` (named in errors).
+pub fn planner(
+    label: &str,
+    policy: &str,
+    bound: &str,
+    inputs: &PolicyInputs<'_>,
+) -> Result<PlannerPolicy, PolicyError> {
     let spec = crate::bounds::bound_spec(bound)?;
     let eps = if spec.uses_eps {
-        Some(inputs.eps.ok_or_else(|| PolicyError::MissingEps(name.to_string()))?)
+        Some(inputs.eps.ok_or_else(|| PolicyError::MissingEps(policy.to_string()))?)
     } else {
         None
     };
-    Ok(Box::new(PlannerPolicy::new(
-        name,
+    Ok(PlannerPolicy::new(
+        label,
         inputs.predictor,
         (spec.build)(eps, inputs.calibration)?,
         spec.keeps_margin,
         PlannerLimits::from_config(inputs.config),
-    )))
+    ))
 }
 
 fn candidate_positions(cfg: &confmerge_env::ScenarioConfig) -> Vec<f64> {
@@ -863,6 +879,7 @@ pub const POLICIES: &[PolicySpec] = &[
         uses_eps: true,
         keeps_margin: true,
         privileged: false,
+        agent: false,
         params: &[],
         build: |inputs| planner_from_registry("conformal", "conformal", inputs),
     },
@@ -872,6 +889,7 @@ pub const POLICIES: &[PolicySpec] = &[
         uses_eps: false,
         keeps_margin: false,
         privileged: false,
+        agent: false,
         params: &[],
         build: |inputs| planner_from_registry("naive", "none", inputs),
     },
@@ -881,6 +899,7 @@ pub const POLICIES: &[PolicySpec] = &[
         uses_eps: true,
         keeps_margin: true,
         privileged: false,
+        agent: false,
         params: &[],
         build: |inputs| planner_from_registry("gaussian", "gaussian", inputs),
     },
@@ -890,6 +909,7 @@ pub const POLICIES: &[PolicySpec] = &[
         uses_eps: true,
         keeps_margin: true,
         privileged: false,
+        agent: false,
         params: &[],
         build: |inputs| planner_from_registry("one-sided", "one-sided", inputs),
     },
@@ -899,6 +919,7 @@ pub const POLICIES: &[PolicySpec] = &[
         uses_eps: true,
         keeps_margin: true,
         privileged: false,
+        agent: false,
         params: &[],
         build: |inputs| planner_from_registry("joint", "joint", inputs),
     },
@@ -908,6 +929,7 @@ pub const POLICIES: &[PolicySpec] = &[
         uses_eps: true,
         keeps_margin: true,
         privileged: false,
+        agent: false,
         params: &[],
         build: |inputs| planner_from_registry("monotone", "monotone", inputs),
     },
@@ -917,6 +939,7 @@ pub const POLICIES: &[PolicySpec] = &[
         uses_eps: true,
         keeps_margin: true,
         privileged: false,
+        agent: false,
         params: &[],
         build: |inputs| planner_from_registry("adaptive", "adaptive", inputs),
     },
@@ -926,6 +949,7 @@ pub const POLICIES: &[PolicySpec] = &[
         uses_eps: false,
         keeps_margin: false,
         privileged: true,
+        agent: false,
         params: &[],
         build: |inputs| Ok(Box::new(OraclePolicy::new(PlannerLimits::from_config(inputs.config)))),
     },
@@ -935,6 +959,7 @@ pub const POLICIES: &[PolicySpec] = &[
         uses_eps: false,
         keeps_margin: false,
         privileged: false,
+        agent: false,
         params: &[ParamSpec {
             name: "margin",
             default: 0.5,
@@ -953,6 +978,7 @@ pub const POLICIES: &[PolicySpec] = &[
         uses_eps: false,
         keeps_margin: false,
         privileged: false,
+        agent: false,
         params: &[ParamSpec {
             name: "min_gap",
             default: 3.0,
@@ -960,7 +986,57 @@ pub const POLICIES: &[PolicySpec] = &[
         }],
         build: |inputs| Ok(Box::new(HeadwayPolicy::new(inputs.params[0]))),
     },
+    PolicySpec {
+        name: "greedy",
+        description: "stand-in agent: full acceleration, merges at the first candidate with any gap",
+        uses_eps: false,
+        keeps_margin: false,
+        privileged: false,
+        agent: true,
+        params: &[],
+        build: |_| Ok(Box::new(crate::shield::GreedyPolicy::default())),
+    },
+    PolicySpec {
+        name: "greedy-shielded",
+        description: "the greedy agent behind the conformal safety shield",
+        uses_eps: true,
+        keeps_margin: true,
+        privileged: false,
+        agent: true,
+        params: &[],
+        build: |inputs| shielded(crate::shield::GreedyPolicy::default(), "greedy-shielded", inputs),
+    },
+    PolicySpec {
+        name: "random",
+        description: "stand-in agent: uniform random acceleration, merge requested with probability 1/2",
+        uses_eps: false,
+        keeps_margin: false,
+        privileged: false,
+        agent: true,
+        params: &[],
+        build: |_| Ok(Box::new(crate::shield::RandomPolicy::default())),
+    },
+    PolicySpec {
+        name: "random-shielded",
+        description: "the random agent behind the conformal safety shield",
+        uses_eps: true,
+        keeps_margin: true,
+        privileged: false,
+        agent: true,
+        params: &[],
+        build: |inputs| shielded(crate::shield::RandomPolicy::default(), "random-shielded", inputs),
+    },
 ];
+
+/// `agent` behind the conformal safety shield at the inputs' eps.
+fn shielded<P: MergePolicy + 'static>(
+    agent: P,
+    name: &str,
+    inputs: &PolicyInputs<'_>,
+) -> Result<Box<dyn MergePolicy>, PolicyError> {
+    let shield = crate::shield::Shield::new(planner("conformal", name, "conformal", inputs)?);
+    Ok(Box::new(crate::shield::Shielded::new(agent, shield, name)))
+}
 
 /// The registry entry of policy `name`.
 pub fn policy_spec(name: &str) -> Result<&'static PolicySpec, PolicyError> {
@@ -973,6 +1049,16 @@ pub fn policy_spec(name: &str) -> Result<&'static PolicySpec, PolicyError> {
 /// Every policy's name, in registry order.
 pub fn policy_names() -> Vec<&'static str> {
     POLICIES.iter().map(|p| p.name).collect()
+}
+
+/// The merge policies of the main tables: every policy but the agents of the shield study.
+pub fn merge_policy_names() -> Vec<&'static str> {
+    POLICIES.iter().filter(|p| !p.agent).map(|p| p.name).collect()
+}
+
+/// The shield study's agents, each without and with the shield.
+pub fn agent_policy_names() -> Vec<&'static str> {
+    POLICIES.iter().filter(|p| p.agent).map(|p| p.name).collect()
 }
 
 impl PolicySpec {

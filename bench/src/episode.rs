@@ -58,6 +58,8 @@ pub struct EpisodeRow {
     /// when the episode ended (0 without a merge): 0 after a merge means the CAV merged behind
     /// the whole platoon rather than between HDVs.
     pub hdvs_behind: usize,
+    /// Steps on which the safety shield replaced the agent's command (0 without a shield).
+    pub shield_interventions: usize,
 }
 
 /// Timing of one episode (not deterministic; kept apart).
@@ -227,6 +229,7 @@ pub fn run_episode(
         } else {
             0
         },
+        shield_interventions: diag.shield_interventions,
     };
     let timing = TimingRow {
         policy: policy.name(),

@@ -4,7 +4,7 @@ use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use confmerge_baselines::policy_names;
+use confmerge_baselines::{merge_policy_names, policy_names};
 use confmerge_bench::*;
 use confmerge_env::{Recording, RenderOptions, ScenarioConfig};
 
@@ -130,7 +130,11 @@ enum Command {
         #[arg(
             long,
             value_delimiter = ',',
-            help = format!("Policies, comma separated [default: all: {}]", policy_names().join(","))
+            help = format!(
+                "Policies, comma separated, of: {} [default: the merge policies, all but the shield study's agents: {}]",
+                policy_names().join(","),
+                merge_policy_names().join(",")
+            )
         )]
         policies: Vec<String>,
         /// Miscoverages of the bounded policies, comma separated, each in (0, 1).
@@ -306,7 +310,7 @@ fn run(cli: Cli) -> Result<(), String> {
         } => {
             let tools = load_tools(scenario, &model_dir, shift)?;
             let policies = if policies.is_empty() {
-                policy_names().iter().map(|s| s.to_string()).collect()
+                merge_policy_names().iter().map(|s| s.to_string()).collect()
             } else {
                 policies
             };

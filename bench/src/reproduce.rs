@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
-use confmerge_baselines::{policy_names, CalibrationTable};
+use confmerge_baselines::{agent_policy_names, merge_policy_names, CalibrationTable};
 use confmerge_env::{ScenarioConfig, ScenarioStamp};
 use confmerge_predict::Predictor;
 use confmerge_predict::{
@@ -25,7 +25,7 @@ use crate::summary::{cell_groups, realised_headway, SummaryContext, SummaryRow};
 use crate::sweep::{sweep_reporting, Cell, SWEEP_SEED_BASE};
 use crate::tables::{
     bounds_markdown, coverage_bins, joint_markdown, online_markdown, open_loop_markdown, scenarios_markdown,
-    write_sweep_tables, JointRow, OnlineCurveRow, OnlineRow, ScenarioRow, StageTimes,
+    shield_markdown, write_sweep_tables, JointRow, OnlineCurveRow, OnlineRow, ScenarioRow, StageTimes,
 };
 use crate::toolbox::Toolbox;
 
@@ -58,7 +58,7 @@ impl ReproduceConfig {
             out,
             splits: SplitSizes::default(),
             train: TrainConfig::default(),
-            policies: policy_names().iter().map(|s| s.to_string()).collect(),
+            policies: merge_policy_names().iter().map(|s| s.to_string()).collect(),
             eps: vec![0.1, 0.05, 0.01],
             seeds: 1000,
             ngsim: Some(PathBuf::from(DEFAULT_NGSIM)),
@@ -441,6 +441,29 @@ pub fn reproduce_suite(cfg: &ReproduceConfig) -> Result<ReproduceOutput, Harness
             peak_rss_mb: crate::run_info::peak_rss_mb(),
         });
     }
+    let start = Instant::now();
+    eprintln!("== shield: stand-in agents without and with the conformal safety shield, in paper");
+    let shield_out = scenario_dir(&cfg.out, "shield");
+    create_dir(&shield_out)?;
+    let tools = Toolbox::load((confmerge_env::preset("paper")?.build)(), &cfg.out)?;
+    let agents: Vec<String> = agent_policy_names().iter().map(|s| s.to_string()).collect();
+    let (episodes, timings) = sweep_with_bar(&tools, &agents, &cfg.eps, cfg.seeds, &shield_out)?;
+    let (summary, _) = write_sweep_tables(
+        &shield_out,
+        &episodes,
+        &timings,
+        &SummaryContext::from_config(&tools.config),
+        None,
+    )?;
+    write_file(
+        &cfg.out.join("shield.md"),
+        shield_markdown(&summary, &episodes).as_bytes(),
+    )?;
+    times.push(StageTimes {
+        stage: "shield: sweep".to_string(),
+        seconds: start.elapsed().as_secs_f64(),
+        peak_rss_mb: crate::run_info::peak_rss_mb(),
+    });
     write_csv(&cfg.out.join("scenarios.csv"), &rows)?;
     write_file(&cfg.out.join("scenarios.md"), scenarios_markdown(&rows).as_bytes())?;
     write_file(&cfg.out.join("bounds.md"), bounds_markdown(&rows).as_bytes())?;

@@ -448,3 +448,47 @@ pub fn scenarios_markdown(rows: &[ScenarioRow]) -> String {
     }
     s
 }
+
+/// The shield study's table: each agent without and with the conformal safety shield, and how
+/// often the shield acted (share of episodes with an intervention; interventions per episode).
+pub fn shield_markdown(summary: &[SummaryRow], episodes: &[EpisodeRow]) -> String {
+    let mut s = String::from(
+        "| policy | eps | success | violation (95% CI) | collision | merge time s, successful | episodes the shield acted in | interventions per episode |\n|---|---|---|---|---|---|---|---|\n",
+    );
+    for r in summary {
+        let cell: Vec<&EpisodeRow> = episodes
+            .iter()
+            .filter(|e| {
+                e.policy == r.policy && (e.eps == r.eps.unwrap_or(f64::NAN) || (e.eps.is_nan() && r.eps.is_none()))
+            })
+            .collect();
+        let n = cell.len().max(1) as f64;
+        // In this table the agents with eps are the shielded ones (the shield's bound takes it).
+        let (acted, per_episode) = if r.eps.is_some() {
+            (
+                format!(
+                    "{:.3}",
+                    cell.iter().filter(|e| e.shield_interventions > 0).count() as f64 / n
+                ),
+                format!(
+                    "{:.1}",
+                    cell.iter().map(|e| e.shield_interventions).sum::<usize>() as f64 / n
+                ),
+            )
+        } else {
+            ("-".to_string(), "-".to_string())
+        };
+        s.push_str(&format!(
+            "| {} | {} | {:.3} | {:.3} [{:.3}, {:.3}] | {:.3} | {} | {acted} | {per_episode} |\n",
+            r.policy,
+            eps_text(r.eps),
+            r.success_rate,
+            r.violation_rate,
+            r.violation_lo,
+            r.violation_hi,
+            r.collision_rate,
+            cell_text(r.mean_merge_time, 2),
+        ));
+    }
+    s
+}

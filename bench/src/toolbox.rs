@@ -2,7 +2,7 @@
 
 use std::sync::Arc;
 
-use confmerge_baselines::{check_eps, policy_spec, CalibrationTable, MergePolicy, PolicyError, PolicyInputs};
+use confmerge_baselines::{check_eps, policy_spec, CalibrationTable, MergePolicy, PolicyError, PolicyInputs, Shield};
 use confmerge_env::{ScenarioConfig, ScenarioStamp};
 use confmerge_predict::LstmPredictor;
 
@@ -163,14 +163,25 @@ impl Toolbox {
             None
         };
         let values = spec.param_values(params)?;
-        let inputs = PolicyInputs {
+        Ok((spec.build)(&self.inputs(eps, &values))?)
+    }
+
+    /// A conformal safety shield ([`Shield`]) whose guard is the planner with bound `bound` (a
+    /// name of the bound registry, `BOUNDS`) at miscoverage `eps`.
+    pub fn shield(&self, bound: &str, eps: f64) -> Result<Shield, HarnessError> {
+        let eps = check_eps(eps)?;
+        let guard = confmerge_baselines::planner("shield", "shield", bound, &self.inputs(Some(eps), &[]))?;
+        Ok(Shield::new(guard))
+    }
+
+    fn inputs<'a>(&'a self, eps: Option<f64>, params: &'a [f64]) -> PolicyInputs<'a> {
+        PolicyInputs {
             config: &self.config,
             predictor: &*self.model,
             calibration: &self.calibration,
             eps,
-            params: &values,
-        };
-        Ok((spec.build)(&inputs)?)
+            params,
+        }
     }
 
     /// A fingerprint of everything a sweep cell depends on besides its policy and seeds: the

@@ -26,6 +26,7 @@ fn row(policy: &str, seed: u64) -> EpisodeRow {
         decision_infinite: 0,
         bounds_monotone: true,
         hdvs_behind: 2,
+        shield_interventions: 0,
     }
 }
 
@@ -38,6 +39,7 @@ fn four(policy: &str) -> Vec<EpisodeRow> {
         infeasible_steps: 2,
         bounds_monotone: false,
         hdvs_behind: 0,
+        shield_interventions: 0,
         ..row(policy, 1)
     };
     let short = EpisodeRow {

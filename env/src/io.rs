@@ -29,12 +29,17 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
 /// FNV-1a 64-bit hash of a byte stream, as 16 hex digits: a checksum for model files and a
 /// fingerprint for cached results (not for security).
 pub fn fnv1a_hex(bytes: impl IntoIterator<Item = u8>) -> String {
+    format!("{:016x}", fnv1a(bytes))
+}
+
+/// FNV-1a 64-bit hash of a byte stream (see [`fnv1a_hex`]).
+pub fn fnv1a(bytes: impl IntoIterator<Item = u8>) -> u64 {
     let mut h: u64 = 0xcbf29ce484222325;
     for b in bytes {
         h ^= b as u64;
         h = h.wrapping_mul(0x100000001b3);
     }
-    format!("{h:016x}")
+    h
 }
 
 #[cfg(test)]

@@ -28,13 +28,13 @@ pub use env::{
     BENCH_ACTION, ENV_DOC, OBS_FEATURES,
 };
 pub use error::{ActionError, ConfigError, EnvError};
-pub use io::{fnv1a_hex, write_atomic};
+pub use io::{fnv1a, fnv1a_hex, write_atomic};
 pub use presets::{preset, preset_names, Preset, ScenarioStamp, PRESETS};
 pub use record::{PlanEvent, RecordRow, Recording};
 pub use render::{render_rgb, NeighbourWindow, PlanOverlay, RenderOptions, MAX_RENDER_SIDE};
 pub use rng::EpisodeRng;
 pub use vector::{Autoreset, VecEnvError, VecMergeEnv};
 pub use world::{
-    admissible_cav_accel, cav_position_after, reaches, CavLane, CavState, Collision, MergeRecord, StepEvents, Traffic,
-    World, CROSSING_TOLERANCE, HDV_OBS_DIM, MISSING_NEIGHBOUR_GAP,
+    admissible_cav_accel, cav_position_after, crossing_time, reaches, CavLane, CavState, Collision, MergeRecord,
+    StepEvents, Traffic, World, CROSSING_TOLERANCE, HDV_OBS_DIM, MISSING_NEIGHBOUR_GAP,
 };

@@ -96,6 +96,14 @@ pub fn reaches(p: f64, candidate: f64) -> bool {
     p >= candidate - CROSSING_TOLERANCE
 }
 
+/// When a vehicle going from `p_old` (at `t0`) to `p_new` (one step `dt` later) crosses `c`:
+/// linear within the step, and the end of the step for a crossing within the tolerance of
+/// [`reaches`] (the CAV may stop a hair short of `c`). The merge time of the world's record.
+#[inline]
+pub fn crossing_time(t0: f64, dt: f64, c: f64, p_old: f64, p_new: f64) -> f64 {
+    t0 + dt * ((c - p_old) / (p_new - p_old)).min(1.0)
+}
+
 /// Paper eq. (1): the position after one step `dt` at constant acceleration `u`.
 #[inline]
 pub fn cav_position_after(p: f64, v: f64, u: f64, dt: f64) -> f64 {
@@ -702,7 +710,7 @@ impl World {
                 let c = self.candidates[crossed];
                 // Within the crossing tolerance the CAV may stop a hair short of `c`: the
                 // merge then happens at the end of the step.
-                let time = t0 + dt * ((c - cav_p_old) / (p_new - cav_p_old)).min(1.0);
+                let time = crossing_time(t0, dt, c, cav_p_old, p_new);
                 self.cav.lane = CavLane::Highway;
                 self.cav_slot = self.hdv_p.iter().filter(|&&p| p > p_new).count();
                 self.merge = Some(MergeRecord {

@@ -27,6 +27,7 @@ __all__ = [
     "record_video",
     "scenarios",
     "sweep",
+    "wrappers",
 ]
 
 #: Policy names, from the Rust registry (``confmerge_baselines::POLICIES``): the reference
@@ -381,3 +382,5 @@ for _name, _gym, _text, _sources in _confmerge.scenarios():
         vector_entry_point="confmerge:RampMergeVecEnv",
         kwargs={"scenario": _name},
     )
+
+from . import wrappers  # noqa: E402  (uses the names above)

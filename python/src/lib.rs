@@ -375,6 +375,14 @@ impl Tools {
         Ok((frames, serde_json::to_string(&row).expect("serialises")))
     }
 
+    /// A conformal safety shield with the planner of bound `bound` at `eps` as its guard.
+    fn shield(&self, bound: &str, eps: f64) -> PyResult<Shield> {
+        Ok(Shield {
+            inner: std::sync::Mutex::new(self.inner.shield(bound, eps).map_err(harness_error)?),
+            config: self.inner.config.clone(),
+        })
+    }
+
     /// Closed-loop sweep: every policy x eps x `seeds` episodes (rayon, GIL released); the
     /// episode table as a dict of columns, one per field of the Rust `EpisodeRow`.
     fn sweep<'py>(
@@ -437,17 +445,8 @@ impl Policy {
         self.inner.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
     }
 
-    /// An env of another scenario (other candidates, say) would be read with the wrong shapes.
     fn check_env(&self, env: &Env) -> PyResult<()> {
-        let theirs = env.inner.config();
-        if *theirs == self.config {
-            return Ok(());
-        }
-        Err(value_error(format!(
-            "the policy was built for scenario {} and the env runs scenario {}: make the policy with the env's config",
-            confmerge_env::ScenarioStamp::of(&self.config),
-            confmerge_env::ScenarioStamp::of(theirs)
-        )))
+        check_scenario(&self.config, env)
     }
 }
 
@@ -483,6 +482,77 @@ impl Policy {
     fn infeasible_steps(&self) -> usize {
         self.lock().diagnostics().infeasible_steps
     }
+}
+
+/// A conformal safety shield (`confmerge_baselines::Shield`): `filter(env, action)` returns the
+/// action to execute and whether the shield replaced the agent's.
+#[pyclass(module = "confmerge._confmerge")]
+struct Shield {
+    inner: std::sync::Mutex<confmerge_baselines::Shield>,
+    /// The scenario its guard was built for.
+    config: ScenarioConfig,
+}
+
+impl Shield {
+    fn lock(&self) -> std::sync::MutexGuard<'_, confmerge_baselines::Shield> {
+        self.inner.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
+}
+
+#[pymethods]
+impl Shield {
+    /// Starts an episode; call right after `env.reset`.
+    fn reset(&mut self, env: &Env) -> PyResult<()> {
+        check_scenario(&self.config, env)?;
+        self.lock().reset(&env.inner.world().traffic());
+        Ok(())
+    }
+
+    /// The action to execute in place of `action` (`[accel, merge]` in `[-1, 1]`), and whether
+    /// the shield replaced it; call once per step, before `env.step`.
+    fn filter<'py>(
+        &mut self,
+        py: Python<'py>,
+        env: &Env,
+        action: PyReadonlyArray1<'py, f64>,
+    ) -> PyResult<(Bound<'py, PyArray1<f64>>, bool)> {
+        check_scenario(&self.config, env)?;
+        let world = env.inner.world();
+        let a = action.as_slice().map_err(value_error)?;
+        let (accel, merge) = confmerge_env::decode_action(world.config(), a).map_err(value_error)?;
+        let proposed = confmerge_baselines::Command {
+            accel,
+            merge,
+            target: None,
+        };
+        let (cmd, acted) = self.lock().filter(&world.traffic(), proposed);
+        let out = if acted {
+            confmerge_env::command_action(world, cmd.accel, cmd.merge)
+        } else {
+            [a[0], a[1]]
+        };
+        Ok((PyArray1::from_slice(py, &out), acted))
+    }
+
+    /// Steps the shield replaced so far this episode.
+    #[getter]
+    fn interventions(&self) -> usize {
+        self.lock().diagnostics().shield_interventions
+    }
+}
+
+/// An env of another scenario than the one a policy or shield was built for (other candidates,
+/// say) would be read with the wrong shapes.
+fn check_scenario(built_for: &ScenarioConfig, env: &Env) -> PyResult<()> {
+    let theirs = env.inner.config();
+    if theirs == built_for {
+        return Ok(());
+    }
+    Err(value_error(format!(
+        "the policy was built for scenario {} and the env runs scenario {}: make the policy with the env's config",
+        confmerge_env::ScenarioStamp::of(built_for),
+        confmerge_env::ScenarioStamp::of(theirs)
+    )))
 }
 
 /// The split-conformal bound of `scores` at miscoverage `eps` (`inf` when the rank exceeds the count).
@@ -536,6 +606,7 @@ fn _confmerge(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<VecEnv>()?;
     m.add_class::<Tools>()?;
     m.add_class::<Policy>()?;
+    m.add_class::<Shield>()?;
     m.add_function(wrap_pyfunction!(conformal_bound, m)?)?;
     m.add_function(wrap_pyfunction!(policies, m)?)?;
     m.add_function(wrap_pyfunction!(scenarios, m)?)?;

@@ -296,3 +296,36 @@ def test_info_times_are_rounded_and_the_vector_info_has_the_single_env_keys():
                    "collision", "failed_merge", "settled", "cav_position", "cav_speed", "cav_accel", "num_hdvs"}
     assert single_keys >= set(info), set(info) - single_keys
     assert {k for k in vinfo if not k.startswith("_")} == single_keys
+
+
+def test_safety_shield_replaces_unsafe_actions_and_says_so():
+    from confmerge.wrappers import SafetyShield
+
+    env = SafetyShield(gymnasium.make("confmerge/RampMerge-v0"), bound="conformal", eps=0.1)
+    obs, info = env.reset(seed=10_000_002)
+    assert info["shield_acted"] is False and env.observation_space == env.unwrapped.observation_space
+    greedy = np.array([1.0, 1.0], dtype=np.float32)  # full acceleration, merge whenever crossing
+    acted = 0
+    while True:
+        obs, reward, terminated, truncated, info = env.step(greedy)
+        acted += info["shield_acted"]
+        if info["shield_acted"]:
+            assert not np.array_equal(info["shield_action"], greedy)
+        if terminated or truncated:
+            break
+    assert acted == env.interventions > 0
+    assert info["merged"] and not info["violation"] and not info["collision"]
+    # The reference planner's own actions pass untouched.
+    policy = confmerge.make_policy("conformal", eps=0.1)
+    env.reset(seed=10_000_003)
+    policy.reset(env)
+    while True:
+        action = policy.act(env)
+        *_, terminated, truncated, info = env.step(action)
+        assert not info["shield_acted"]
+        if terminated or truncated:
+            break
+    with pytest.raises(ValueError, match="finite"):
+        env.step(np.array([np.nan, 0.0]))
+    with pytest.raises(TypeError, match="RampMergeEnv"):
+        SafetyShield(gymnasium.make("CartPole-v1"))
