@@ -20,19 +20,35 @@
 
 use confmerge_env::{crossing_time, reaches, CavLane, EpisodeRng, Traffic, World};
 
-use crate::planner::{plan, slot_is_free, PlanRequest};
+use crate::planner::{plan, slot_is_free, PlanRequest, PlannerLimits};
 use crate::policies::{next_candidate_on_ramp, Command, Diagnostics, EpisodeClock, MergePolicy, PlannerPolicy};
+
+/// The share of eq. (2)'s acceleration range the shield keeps in reserve: an agent's command
+/// passes only if a plan exists from the state it leads to within the range shrunk by this
+/// share, so the planner keeps the rest to absorb how predictions change from step to step.
+pub const SHIELD_RESERVE: f64 = 0.5;
+
+/// Accelerations closer than this are one command, m/s² (the action encoding's round trip
+/// moves one by about 1e-15).
+const SAME_COMMAND_TOLERANCE: f64 = 1e-9;
 
 /// The shield's check and fallback: a planner policy (`guard`) advanced every step.
 #[derive(Debug)]
 pub struct Shield {
     guard: PlannerPolicy,
+    /// The guard's limits with [`SHIELD_RESERVE`] of the acceleration range held back.
+    check: PlannerLimits,
 }
 
 impl Shield {
     /// A shield whose checks and fallback are `guard`'s (the conformal planner, typically).
     pub fn new(guard: PlannerPolicy) -> Self {
-        Self { guard }
+        let check = PlannerLimits {
+            u_min: guard.limits.u_min * (1.0 - SHIELD_RESERVE),
+            u_max: guard.limits.u_max * (1.0 - SHIELD_RESERVE),
+            ..guard.limits
+        };
+        Self { guard, check }
     }
 
     /// Starts an episode (call with the first step's traffic).
@@ -45,8 +61,9 @@ impl Shield {
     pub fn filter(&mut self, traffic: &Traffic<'_>, proposed: Command) -> (Command, bool) {
         let own = self.guard.act(traffic, None);
         // The planner's own command (its plan's step, or its fallback when it has no plan) is
-        // never overruled: replacing it by itself is no intervention.
-        let same = proposed.accel == own.accel && proposed.merge == own.merge;
+        // never overruled: replacing it by itself is no intervention. (To within what the
+        // [-1, 1] action encoding keeps of it, for an agent that drives through actions.)
+        let same = (proposed.accel - own.accel).abs() <= SAME_COMMAND_TOLERANCE && proposed.merge == own.merge;
         if traffic.cav.lane != CavLane::Ramp || same || self.admits(traffic, &proposed) {
             return (proposed, false);
         }
@@ -91,7 +108,7 @@ impl Shield {
             return slot_is_free(&request(traffic.time, cav.p, cav.v), &self.guard.limits, l, t).unwrap_or(false);
         }
         let next = request(traffic.time + dt, p_next, cav.v + u * dt);
-        let Ok(Some(theirs)) = plan(&next, &self.guard.limits) else {
+        let Ok(Some(theirs)) = plan(&next, &self.check) else {
             return false;
         };
         // The guard's own plan of this step (just recorded by its `act`), if it found one.

@@ -260,22 +260,16 @@ fn run(cli: Cli) -> Result<(), String> {
                 },
                 fps,
             };
-            if let Some(path) = &video {
-                confmerge_bench::video::check_gif_path(path).map_err(|e| e.to_string())?;
-            }
             let mut rec = Recording::new(seed);
-            let mut gif = match &video {
-                Some(_) => Some(GifRecorder::new(&options, scenario.dt).map_err(|e| e.to_string())?),
-                None => None,
-            };
-            let mut observers: Vec<&mut dyn EpisodeObserver> = Vec::new();
-            if out.is_some() {
-                observers.push(&mut rec);
-            }
-            if let Some(g) = gif.as_mut() {
-                observers.push(g);
-            }
-            let (row, _) = run_episode(&scenario, p.as_mut(), eps, seed, &mut observers).map_err(|e| e.to_string())?;
+            let (row, frames) = confmerge_bench::video::run_recorded(
+                &scenario,
+                p.as_mut(),
+                eps,
+                seed,
+                out.is_some().then_some(&mut rec),
+                video.as_deref().map(|path| (&options, path)),
+            )
+            .map_err(|e| e.to_string())?;
             if let Some(out) = &out {
                 write_file(out, &rec.to_csv().map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
                 let plans = out.with_file_name(format!(
@@ -284,9 +278,7 @@ fn run(cli: Cli) -> Result<(), String> {
                 ));
                 write_file(&plans, &rec.plans_to_csv().map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
             }
-            if let (Some(path), Some(g)) = (&video, gif) {
-                let frames = g.frames();
-                write_file(path, &g.into_bytes().map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
+            if let (Some(path), Some(frames)) = (&video, frames) {
                 eprintln!("wrote {} ({frames} frames)", path.display());
             }
             println!("{}", serde_json::to_string(&row).expect("serialises"));

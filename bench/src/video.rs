@@ -194,18 +194,51 @@ pub fn write_episode_video(
     options: &VideoOptions,
     path: &Path,
 ) -> Result<(EpisodeRow, usize), HarnessError> {
-    check_gif_path(path)?;
     let mut policy = tools.policy_with(name, eps, params)?;
-    let mut video = GifRecorder::new(options, tools.config.dt)?;
-    let (row, _) = run_episode(
+    let (row, frames) = run_recorded(
         &tools.config,
         policy.as_mut(),
         eps.unwrap_or(f64::NAN),
         seed,
-        &mut [&mut video],
+        None,
+        Some((options, path)),
     )?;
-    let frames = video.frames();
-    write_file(path, &video.into_bytes()?)?;
+    Ok((row, frames.unwrap_or(0)))
+}
+
+/// Runs one episode of `policy` on `seed`, recording it into `recording` if given and writing
+/// it as a GIF if `video` names the options and the file. Returns the row and the frame count.
+pub fn run_recorded(
+    cfg: &confmerge_env::ScenarioConfig,
+    policy: &mut dyn confmerge_baselines::MergePolicy,
+    eps: f64,
+    seed: u64,
+    recording: Option<&mut confmerge_env::Recording>,
+    video: Option<(&VideoOptions, &Path)>,
+) -> Result<(EpisodeRow, Option<usize>), HarnessError> {
+    let mut gif = match video {
+        Some((options, path)) => {
+            check_gif_path(path)?;
+            Some(GifRecorder::new(options, cfg.dt)?)
+        }
+        None => None,
+    };
+    let mut observers: Vec<&mut dyn EpisodeObserver> = Vec::new();
+    if let Some(r) = recording {
+        observers.push(r);
+    }
+    if let Some(g) = gif.as_mut() {
+        observers.push(g);
+    }
+    let (row, _) = run_episode(cfg, policy, eps, seed, &mut observers)?;
+    let frames = match (gif, video) {
+        (Some(g), Some((_, path))) => {
+            let frames = g.frames();
+            write_file(path, &g.into_bytes()?)?;
+            Some(frames)
+        }
+        _ => None,
+    };
     Ok((row, frames))
 }
 

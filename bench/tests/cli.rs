@@ -187,6 +187,60 @@ fn simulate_writes_a_recording() {
 }
 
 #[test]
+fn simulate_writes_a_video_and_refuses_what_it_cannot_write() {
+    let dir = model_dir();
+    let gif = dir.join("episode.gif");
+    let csv = dir.join("with-video.csv");
+    let args = |video: &str, size: &str| {
+        let d = dir.to_str().unwrap().to_string();
+        vec![
+            "simulate".to_string(),
+            "--seed".into(),
+            "3".into(),
+            "--model-dir".into(),
+            d,
+            "--video".into(),
+            video.to_string(),
+            "--size".into(),
+            size.to_string(),
+            "--fps".into(),
+            "5".into(),
+        ]
+    };
+    let run = |a: Vec<String>| confmerge(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    let mut with_csv = args(gif.to_str().unwrap(), "320x120");
+    with_csv.extend(["--out".to_string(), csv.to_str().unwrap().to_string()]);
+    let (ok, err) = run(with_csv);
+    assert!(ok, "{err}");
+    let bytes = std::fs::read(&gif).unwrap();
+    assert!(bytes.starts_with(b"GIF89a") && bytes.ends_with(&[0x3b]), "a whole GIF");
+    let frames: usize = err
+        .split_whitespace()
+        .find_map(|w| w.strip_prefix('(').and_then(|n| n.parse().ok()))
+        .unwrap();
+    let steps = std::fs::read_to_string(&csv)
+        .unwrap()
+        .lines()
+        .filter(|l| l.contains(",cav,"))
+        .count();
+    // A frame every other step at 5 fps (dt 0.1 s), the first and the last state included.
+    assert!(
+        frames == steps.div_ceil(2) || frames == steps.div_ceil(2) + 1,
+        "{frames} frames for {steps} states"
+    );
+    for (video, size, message) in [
+        ("episode.mp4", "320x120", "not a .gif"),
+        ("episode.gif", "5x5", "render size"),
+        ("episode.gif", "wide", "WIDTHxHEIGHT"),
+    ] {
+        let (ok, err) = run(args(dir.join(video).to_str().unwrap(), size));
+        assert!(!ok && err.contains(message), "{video} {size}: {err}");
+    }
+    assert!(!dir.join("episode.mp4").exists());
+    no_temporary_files(&dir);
+}
+
+#[test]
 fn config_defaults_prints_a_config_that_reads_back_and_the_examples_are_valid() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     for scenario in ["paper", "inflow"] {

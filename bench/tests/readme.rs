@@ -26,7 +26,12 @@ fn readme_tables_are_the_committed_results() {
         checked.push(name.to_string());
         rest = &rest[body_end + close.len()..];
     }
-    for expected in ["results/summary.md", "results/open_loop.md", "results/scenarios.md"] {
+    for expected in [
+        "results/summary.md",
+        "results/open_loop.md",
+        "results/scenarios.md",
+        "results/shield.md",
+    ] {
         assert!(checked.iter().any(|c| c == expected), "README quotes no {expected}");
     }
 }

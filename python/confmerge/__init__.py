@@ -351,6 +351,8 @@ def sweep(
     model_dir: str | None = None,
     scenario: str | None = None,
     shift: bool = False,
+    executor: str = "local",
+    ray_options: dict[str, Any] | None = None,
     **config: Any,
 ) -> dict[str, np.ndarray]:
     """The closed-loop sweep (rayon-parallel in Rust, GIL released): every policy x eps x seed;
@@ -360,10 +362,20 @@ def sweep(
     ``SWEEP_SEED_BASE + i`` for ``i < n``, those of ``confmerge sweep --seeds n`` and of
     ``results/episodes.csv``) or an iterable of episode seeds; ``env.reset(seed=s)`` replays
     the row with seed ``s``; ``policies`` and ``eps`` accept lists, tuples and arrays;
-    ``model_dir`` as in ``make_policy`` (by default the reference model in the package)."""
+    ``model_dir`` as in ``make_policy`` (by default the reference model in the package).
+    ``executor="ray"`` runs it as Ray tasks over seed chunks (``confmerge.distributed``: the same
+    table, value for value); ``ray_options`` are its ``chunk_size``, ``num_cpus``,
+    ``max_retries`` and ``cache_dir``."""
     seed_list = [SWEEP_SEED_BASE + i for i in range(seeds)] if isinstance(seeds, int) else [int(s) for s in seeds]
     eps_list = [float(e) for e in np.atleast_1d(np.asarray(eps, dtype=np.float64))]
-    table = _tools(model_dir, config, scenario, shift).sweep([str(p) for p in policies], eps_list, seed_list)
+    names = [str(p) for p in policies]
+    if executor == "ray" and seed_list:
+        from . import distributed
+
+        return distributed.sweep(names, eps_list, seed_list, model_dir, config, scenario, shift, **(ray_options or {}))
+    if executor not in ("local", "ray"):
+        raise ValueError(f"executor must be 'local' or 'ray', got {executor!r}")
+    table = _tools(model_dir, config, scenario, shift).sweep(names, eps_list, seed_list)
     return {name: np.asarray(column) for name, column in table.items()}
 
 

@@ -313,6 +313,29 @@ impl Tools {
         })
     }
 
+    /// The tools from a model file's text and a calibration file's bytes (what a `reproduce`
+    /// folder holds), checked as `model_dir` loading checks them; for workers that get the
+    /// files through Ray's object store.
+    #[staticmethod]
+    #[pyo3(signature = (model_json, calibration, config_json, shift=false))]
+    fn from_files(model_json: &str, calibration: &[u8], config_json: &str, shift: bool) -> PyResult<Self> {
+        confmerge_bench::check_threads().map_err(harness_error)?;
+        let cfg = config_from_json(config_json)?;
+        Ok(Self {
+            inner: Toolbox::from_embedded(cfg, model_json, calibration, shift).map_err(harness_error)?,
+        })
+    }
+
+    /// Whether policy `name` carries what it learns from one episode into the next (its
+    /// episodes then run in seed order within a cell).
+    fn learns(&self, name: &str, eps: f64) -> PyResult<bool> {
+        Ok(self
+            .inner
+            .policy_with(name, Some(eps), &[])
+            .map_err(harness_error)?
+            .learns())
+    }
+
     /// Set for a shift study: which scenario the model was made for and where it is deployed.
     #[getter]
     fn shift(&self) -> Option<String> {
@@ -407,6 +430,12 @@ impl Tools {
         }
         Ok(d)
     }
+}
+
+/// The embedded reference model (text) and calibration (bytes).
+#[pyfunction]
+fn reference_files(py: Python<'_>) -> (&'static str, Bound<'_, pyo3::types::PyBytes>) {
+    (REFERENCE_MODEL, pyo3::types::PyBytes::new(py, REFERENCE_CALIBRATION))
 }
 
 /// The registry of policies: name, description, whether it takes eps, and its parameters
@@ -609,6 +638,7 @@ fn _confmerge(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Shield>()?;
     m.add_function(wrap_pyfunction!(conformal_bound, m)?)?;
     m.add_function(wrap_pyfunction!(policies, m)?)?;
+    m.add_function(wrap_pyfunction!(reference_files, m)?)?;
     m.add_function(wrap_pyfunction!(scenarios, m)?)?;
     m.add_function(wrap_pyfunction!(scenario_config_json, m)?)?;
     m.add("ENV_DOC", confmerge_env::ENV_DOC)?;

@@ -1,0 +1,161 @@
+"""Sweeps on Ray: the closed-loop sweep split into tasks over seed chunks, on one machine or a cluster.
+
+    import ray, confmerge
+    ray.init()                                   # or ray.init(address="auto") / RAY_ADDRESS=...
+    table = confmerge.sweep(["conformal", "naive"], eps=[0.1], seeds=1000, executor="ray")
+
+Each task runs the Rust sweep (``confmerge.sweep``) on one chunk of seeds for every policy and
+eps, with its rayon pool sized to the task's ``num_cpus``; the model and calibration are put in
+Ray's object store once and every task reads them from there. Tasks finish in any order; the
+table is put back in the local sweep's order (cells in policy and eps order, seeds in the order
+given), so it equals the local sweep's value for value: each episode depends on its seed alone.
+A policy that learns across episodes (``adaptive``) runs its whole cell in one task, in seed
+order, as the local sweep does. A task whose worker dies is retried (``max_retries``); with
+``cache_dir`` every finished chunk is saved there (a temporary file, then a rename) and a rerun
+with the same arguments reuses it, so an interrupted sweep resumes where it stopped.
+
+Needs Ray (``pip install confmerge[ray]``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import pathlib
+import tempfile
+from typing import Any
+
+import numpy as np
+
+from . import _confmerge, _config_json, policies as _registry
+
+__all__ = ["sweep"]
+
+#: Set to a file path, makes the first task to start exit its worker process (and create the
+#: file): how the tests check that a killed task is retried. Never set outside tests.
+FAIL_ONCE_ENV = "CONFMERGE_RAY_FAIL_ONCE"
+
+
+def _run_chunk(files: tuple[str, bytes, str, bool], names: list[str], eps: list[float], seeds: list[int], threads: int) -> dict[str, Any]:
+    marker = os.environ.get(FAIL_ONCE_ENV)
+    if marker and not os.path.exists(marker):
+        pathlib.Path(marker).touch()
+        os._exit(1)  # a worker killed mid-task
+    os.environ.setdefault("RAYON_NUM_THREADS", str(threads))
+    model_json, calibration, config_json, shift = files
+    tools = _confmerge.Tools.from_files(model_json, calibration, config_json, shift)
+    table = tools.sweep(names, eps, seeds)
+    return {name: np.asarray(column) for name, column in table.items()}
+
+
+def _files(model_dir: str | None) -> tuple[str, bytes]:
+    if model_dir is None:
+        return _confmerge.reference_files()
+    folder = pathlib.Path(model_dir)
+    model = folder / "model.json"
+    if not model.exists():
+        raise FileNotFoundError(f"no model.json in {folder}: make one with `confmerge reproduce --out {folder}`")
+    return model.read_text(), (folder / "calibration.bin").read_bytes()
+
+
+def _save(path: pathlib.Path, table: dict[str, np.ndarray]) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    with os.fdopen(fd, "wb") as f:
+        np.savez(f, **table)
+    os.replace(tmp, path)
+
+
+def _load(path: pathlib.Path) -> dict[str, np.ndarray] | None:
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {k: data[k] for k in data.files}
+    except (OSError, ValueError):
+        return None  # absent or damaged: run the chunk again
+
+
+def sweep(
+    policies: list[str],
+    eps: list[float],
+    seeds: list[int],
+    model_dir: str | None,
+    config: dict[str, Any],
+    scenario: str | None = None,
+    shift: bool = False,
+    chunk_size: int = 100,
+    num_cpus: int = 1,
+    max_retries: int = 3,
+    cache_dir: str | None = None,
+) -> dict[str, np.ndarray]:
+    """The sweep of ``confmerge.sweep`` on Ray (called by it with ``executor="ray"``; see the
+    module doc). ``chunk_size`` seeds per task, ``num_cpus`` CPUs (and rayon threads) per task."""
+    import ray
+
+    if chunk_size < 1 or num_cpus < 1 or max_retries < 0:
+        raise ValueError(f"chunk_size and num_cpus must be >= 1 and max_retries >= 0, got {chunk_size}, {num_cpus}, {max_retries}")
+    if not ray.is_initialized():
+        ray.init()  # joins the cluster of RAY_ADDRESS if set, else starts a local one
+    model_json, calibration = _files(model_dir)
+    config_json = _config_json(config, scenario)
+    tools = _confmerge.Tools.from_files(model_json, calibration, config_json, shift)
+    uses_eps = {p["name"]: p["uses_eps"] for p in _registry()}
+    for name in policies:
+        if name not in uses_eps:
+            tools.policy(name, eps[0] if eps else 0.1)  # raises the registry's ValueError
+    learning = [p for p in policies if tools.learns(p, eps[0] if eps else 0.1)]
+    plain = [p for p in policies if p not in learning]
+    # Tasks: every plain policy on each chunk of seeds; each learning policy on all seeds.
+    jobs = [(plain, seeds[i : i + chunk_size]) for i in range(0, len(seeds), chunk_size)] if plain else []
+    jobs += [([p], seeds) for p in learning]
+    key = hashlib.sha256(json.dumps([policies, eps, seeds, config_json, shift, chunk_size]).encode())
+    key.update(model_json.encode())
+    key.update(calibration)
+    cache = pathlib.Path(cache_dir) / key.hexdigest()[:16] if cache_dir else None
+    if cache:
+        cache.mkdir(parents=True, exist_ok=True)
+    results: dict[int, dict[str, np.ndarray]] = {}
+    files = ray.put((model_json, calibration, config_json, bool(shift)))
+    task = ray.remote(num_cpus=num_cpus, max_retries=max_retries, retry_exceptions=False)(_run_chunk)
+    pending = {}
+    for j, (names, chunk) in enumerate(jobs):
+        cached = _load(cache / f"chunk{j}.npz") if cache else None
+        if cached is not None:
+            results[j] = cached
+        else:
+            pending[task.remote(files, names, list(eps), list(chunk), num_cpus)] = j
+    while pending:  # completion order
+        done, _ = ray.wait(list(pending), num_returns=1)
+        j = pending.pop(done[0])
+        results[j] = ray.get(done[0])
+        if cache:
+            _save(cache / f"chunk{j}.npz", results[j])
+    return _merge(policies, eps, seeds, uses_eps, jobs, results)
+
+
+def _merge(
+    policies: list[str],
+    eps: list[float],
+    seeds: list[int],
+    uses_eps: dict[str, bool],
+    jobs: list[tuple[list[str], list[int]]],
+    results: dict[int, dict[str, np.ndarray]],
+) -> dict[str, np.ndarray]:
+    """The chunks' rows in the local sweep's order: cells (policy, then eps), seeds as given."""
+    position = {s: k for k, s in enumerate(seeds)}
+    # A cell is (policy, eps), eps None for a policy without one (its rows carry NaN).
+    cells: list[tuple[str, float | None]] = []
+    for p in policies:
+        if uses_eps[p]:
+            cells.extend((p, float(e)) for e in eps)
+        else:
+            cells.append((p, None))
+    cell_index = {cell: c for c, cell in enumerate(cells)}
+    parts, keys = [], []
+    for j in range(len(jobs)):
+        table = results[j]
+        cell = [cell_index[(str(p), float(e) if uses_eps[str(p)] else None)] for p, e in zip(table["policy"], table["eps"])]
+        keys.extend(zip(cell, (position[int(s)] for s in table["seed"])))
+        parts.append(table)
+    order = sorted(range(len(keys)), key=keys.__getitem__)
+    columns = parts[0].keys() if parts else []
+    return {name: np.concatenate([p[name] for p in parts])[order] for name in columns}

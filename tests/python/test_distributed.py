@@ -1,0 +1,96 @@
+"""Sweeps on Ray against the local sweep, and the RLlib registration (no training)."""
+
+import os
+import pathlib
+
+import gymnasium
+import numpy as np
+import pytest
+
+import confmerge
+
+ray = pytest.importorskip("ray")
+
+RESULTS = pathlib.Path(__file__).resolve().parents[2] / "results"
+POLICIES = ["conformal", "naive", "adaptive", "greedy-shielded"]
+
+
+def start_ray():
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    start_ray()
+    yield
+    ray.shutdown()
+
+
+def assert_same_table(a, b):
+    assert list(a) == list(b)
+    for name in a:
+        if a[name].dtype.kind == "f":
+            np.testing.assert_array_equal(a[name], b[name], err_msg=name)  # NaN == NaN here
+        else:
+            assert (a[name] == b[name]).all(), name
+
+
+def test_a_ray_sweep_equals_the_local_sweep_and_resumes_from_its_chunks(local_ray, tmp_path):
+    local = confmerge.sweep(POLICIES, eps=[0.1, 0.05], seeds=30)
+    options = {"chunk_size": 7, "num_cpus": 1, "cache_dir": str(tmp_path)}
+    remote = confmerge.sweep(POLICIES, eps=[0.1, 0.05], seeds=30, executor="ray", ray_options=options)
+    assert_same_table(local, remote)
+    # Every finished chunk is on disk; a rerun reuses them (none is rewritten) ...
+    chunks = sorted(tmp_path.glob("*/chunk*.npz"))
+    assert len(chunks) == 5 + 1, chunks  # 30 seeds in chunks of 7, and the learning policy's cell
+    stamps = {c: c.stat().st_mtime_ns for c in chunks}
+    again = confmerge.sweep(POLICIES, eps=[0.1, 0.05], seeds=30, executor="ray", ray_options=options)
+    assert_same_table(local, again)
+    assert {c: c.stat().st_mtime_ns for c in chunks} == stamps
+    # ... and one lost chunk is run again alone.
+    chunks[0].unlink()
+    resumed = confmerge.sweep(POLICIES, eps=[0.1, 0.05], seeds=30, executor="ray", ray_options=options)
+    assert_same_table(local, resumed)
+    assert chunks[0].exists() and all(c.stat().st_mtime_ns == stamps[c] for c in chunks[1:])
+
+
+def test_a_killed_task_is_retried(local_ray, tmp_path, monkeypatch):
+    marker = tmp_path / "killed"
+    # Workers started from here on inherit the variable: the first task to start exits its
+    # worker process, and ray.remote's max_retries runs it again.
+    ray.shutdown()
+    monkeypatch.setenv("CONFMERGE_RAY_FAIL_ONCE", str(marker))
+    start_ray()
+    try:
+        remote = confmerge.sweep(["naive"], eps=[0.1], seeds=12, executor="ray", ray_options={"chunk_size": 4})
+    finally:
+        ray.shutdown()
+        monkeypatch.delenv("CONFMERGE_RAY_FAIL_ONCE")
+        start_ray()
+    assert marker.exists(), "a worker was killed"
+    assert_same_table(confmerge.sweep(["naive"], eps=[0.1], seeds=12), remote)
+
+
+def test_ray_sweep_rejects_bad_input(local_ray):
+    with pytest.raises(ValueError, match="unknown policy"):
+        confmerge.sweep(["nope"], eps=[0.1], seeds=3, executor="ray")
+    with pytest.raises(ValueError, match="chunk_size"):
+        confmerge.sweep(["naive"], eps=[0.1], seeds=3, executor="ray", ray_options={"chunk_size": 0})
+    with pytest.raises(ValueError, match="executor"):
+        confmerge.sweep(["naive"], eps=[0.1], seeds=3, executor="dask")
+
+
+def test_rllib_registration_makes_the_env_from_rays_registry(local_ray):
+    import confmerge.rllib
+    from ray.tune.registry import ENV_CREATOR, _global_registry
+
+    name = confmerge.rllib.register()
+    assert name == "confmerge/RampMerge-v0"
+    env = _global_registry.get(ENV_CREATOR, name)({"flat_observation": True, "delta": 1.5})
+    obs, info = env.reset(seed=confmerge.SWEEP_SEED_BASE)
+    assert obs.shape == env.observation_space.shape and obs.ndim == 1
+    assert env.unwrapped._config["delta"] == 1.5
+    peak = confmerge.rllib.register("confmerge/RampMerge-Peak-v0", name="peak")
+    assert isinstance(_global_registry.get(ENV_CREATOR, peak)({}).unwrapped, confmerge.RampMergeEnv)
+    with pytest.raises(ValueError, match="unknown confmerge env id"):
+        confmerge.rllib.register("CartPole-v1")
