@@ -37,14 +37,21 @@ __all__ = ["sweep"]
 FAIL_ONCE_ENV = "CONFMERGE_RAY_FAIL_ONCE"
 
 
-def _run_chunk(files: tuple[str, bytes, str, bool], names: list[str], eps: list[float], seeds: list[int], threads: int) -> dict[str, Any]:
+#: The tools a worker process built, by the key of their inputs: a worker that runs several
+#: chunks reads the calibration once.
+_WORKER_TOOLS: dict[str, Any] = {}
+
+
+def _run_chunk(key: str, files: tuple[str, bytes, str, bool], names: list[str], eps: list[float], seeds: list[int], threads: int) -> dict[str, Any]:
     marker = os.environ.get(FAIL_ONCE_ENV)
     if marker and not os.path.exists(marker):
         pathlib.Path(marker).touch()
         os._exit(1)  # a worker killed mid-task
     os.environ.setdefault("RAYON_NUM_THREADS", str(threads))
-    model_json, calibration, config_json, shift = files
-    tools = _confmerge.Tools.from_files(model_json, calibration, config_json, shift)
+    tools = _WORKER_TOOLS.get(key)
+    if tools is None:
+        model_json, calibration, config_json, shift = files
+        tools = _WORKER_TOOLS.setdefault(key, _confmerge.Tools.from_files(model_json, calibration, config_json, shift))
     table = tools.sweep(names, eps, seeds)
     return {name: np.asarray(column) for name, column in table.items()}
 
@@ -107,9 +114,11 @@ def sweep(
     # Tasks: every plain policy on each chunk of seeds; each learning policy on all seeds.
     jobs = [(plain, seeds[i : i + chunk_size]) for i in range(0, len(seeds), chunk_size)] if plain else []
     jobs += [([p], seeds) for p in learning]
-    key = hashlib.sha256(json.dumps([policies, eps, seeds, config_json, shift, chunk_size]).encode())
-    key.update(model_json.encode())
-    key.update(calibration)
+    inputs = hashlib.sha256(json.dumps([config_json, shift]).encode())
+    inputs.update(model_json.encode())
+    inputs.update(calibration)
+    key = inputs.copy()
+    key.update(json.dumps([policies, eps, seeds, chunk_size]).encode())
     cache = pathlib.Path(cache_dir) / key.hexdigest()[:16] if cache_dir else None
     if cache:
         cache.mkdir(parents=True, exist_ok=True)
@@ -122,7 +131,7 @@ def sweep(
         if cached is not None:
             results[j] = cached
         else:
-            pending[task.remote(files, names, list(eps), list(chunk), num_cpus)] = j
+            pending[task.remote(inputs.hexdigest(), files, names, list(eps), list(chunk), num_cpus)] = j
     while pending:  # completion order
         done, _ = ray.wait(list(pending), num_returns=1)
         j = pending.pop(done[0])
