@@ -48,4 +48,4 @@ pub use tables::{
     StageTimes, RESPLITS,
 };
 pub use toolbox::{Toolbox, CODE_VERSION};
-pub use video::{write_episode_video, GifRecorder, VideoOptions};
+pub use video::{write_episode_video, FrameGrabber, GifRecorder, VideoOptions};

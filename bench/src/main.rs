@@ -105,6 +105,13 @@ enum Command {
         /// Colour HDVs by their hidden mode (attentive / inattentive), which the CAV cannot see.
         #[arg(long)]
         show_modes: bool,
+        /// One frame of the episode as a PNG (`--size`, `--span`, `--show-modes` apply), at
+        /// `--frame-at` seconds.
+        #[arg(long)]
+        frame: Option<PathBuf>,
+        /// The time of the `--frame`, s (the episode's last state if it ends before).
+        #[arg(long, default_value_t = 5.0)]
+        frame_at: f64,
     },
     /// The env step's speed beside highway-env's `merge-v0` measured in the same run: rounds
     /// alternate our step loop (the benchmark scenario: inflow on, 5 HDVs at reset, the constant
@@ -246,6 +253,8 @@ fn run(cli: Cli) -> Result<(), String> {
             size,
             span,
             show_modes,
+            frame,
+            frame_at,
         } => {
             let tools = load_tools(scenario.clone(), &model_dir, shift)?;
             let mut p = tools
@@ -261,6 +270,10 @@ fn run(cli: Cli) -> Result<(), String> {
                 fps,
             };
             let mut rec = Recording::new(seed);
+            let mut still = match &frame {
+                Some(_) => Some(FrameGrabber::new(&options.render, frame_at).map_err(|e| e.to_string())?),
+                None => None,
+            };
             let (row, frames) = confmerge_bench::video::run_recorded(
                 &scenario,
                 p.as_mut(),
@@ -268,8 +281,13 @@ fn run(cli: Cli) -> Result<(), String> {
                 seed,
                 out.is_some().then_some(&mut rec),
                 video.as_deref().map(|path| (&options, path)),
+                still.as_mut(),
             )
             .map_err(|e| e.to_string())?;
+            if let (Some(path), Some(image)) = (&frame, still.as_ref().and_then(|s| s.frame())) {
+                confmerge_bench::plots::write_rgb_png(path, size.0 as u32, size.1 as u32, image)
+                    .map_err(|e| e.to_string())?;
+            }
             if let Some(out) = &out {
                 write_file(out, &rec.to_csv().map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
                 let plans = out.with_file_name(format!(

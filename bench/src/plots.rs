@@ -49,13 +49,22 @@ fn save_png(
         draw(&root).map_err(|e| err(e.to_string()))?;
         root.present().map_err(|e| err(e.to_string()))?;
     }
+    write_rgb_png(path, width, height, &buf)
+}
+
+/// Writes `rgb` (`width x height x 3` bytes, row-major) as a PNG file (temporary file, then rename).
+pub fn write_rgb_png(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result<(), HarnessError> {
+    let err = |e: String| HarnessError::Render {
+        path: path.display().to_string(),
+        reason: e,
+    };
     let mut png_bytes = Vec::new();
     {
         let mut enc = png::Encoder::new(&mut png_bytes, width, height);
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
         let mut w = enc.write_header().map_err(|e| err(e.to_string()))?;
-        w.write_image_data(&buf).map_err(|e| err(e.to_string()))?;
+        w.write_image_data(rgb).map_err(|e| err(e.to_string()))?;
     }
     write_file(path, &png_bytes)
 }

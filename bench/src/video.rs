@@ -151,6 +151,50 @@ impl EpisodeObserver for GifRecorder {
     }
 }
 
+/// Keeps the frame of one state of an episode: the first at or after `time`, or the last one.
+#[derive(Debug)]
+pub struct FrameGrabber {
+    options: RenderOptions,
+    time: f64,
+    frame: Option<Vec<u8>>,
+}
+
+impl FrameGrabber {
+    /// Grabs the state at `time`, s (rejects a bad size or span, or a time that is not finite).
+    pub fn new(options: &RenderOptions, time: f64) -> Result<Self, HarnessError> {
+        options.validate()?;
+        if !time.is_finite() {
+            return Err(HarnessError::Video(format!("frame time {time} is not finite")));
+        }
+        Ok(Self {
+            options: *options,
+            time,
+            frame: None,
+        })
+    }
+
+    /// The frame grabbed (`width x height x 3` RGB bytes), once the episode has run.
+    pub fn frame(&self) -> Option<&[u8]> {
+        self.frame.as_deref()
+    }
+}
+
+impl EpisodeObserver for FrameGrabber {
+    fn observe(&mut self, world: &World, diagnostics: &Diagnostics) -> Result<(), HarnessError> {
+        if self.frame.is_none() && world.time() >= self.time - 1e-9 {
+            self.frame = Some(render_rgb(world, &self.options, diagnostics.overlay().as_ref())?);
+        }
+        Ok(())
+    }
+
+    fn finish(&mut self, world: &World, diagnostics: &Diagnostics) -> Result<(), HarnessError> {
+        if self.frame.is_none() {
+            self.frame = Some(render_rgb(world, &self.options, diagnostics.overlay().as_ref())?);
+        }
+        Ok(())
+    }
+}
+
 /// The palette: the renderer's colours, then a 6x6x6 cube.
 fn palette() -> Vec<[u8; 3]> {
     let mut p: Vec<[u8; 3]> = PALETTE.to_vec();
@@ -202,6 +246,7 @@ pub fn write_episode_video(
         seed,
         None,
         Some((options, path)),
+        None,
     )?;
     Ok((row, frames.unwrap_or(0)))
 }
@@ -215,6 +260,7 @@ pub fn run_recorded(
     seed: u64,
     recording: Option<&mut confmerge_env::Recording>,
     video: Option<(&VideoOptions, &Path)>,
+    still: Option<&mut FrameGrabber>,
 ) -> Result<(EpisodeRow, Option<usize>), HarnessError> {
     let mut gif = match video {
         Some((options, path)) => {
@@ -229,6 +275,9 @@ pub fn run_recorded(
     }
     if let Some(g) = gif.as_mut() {
         observers.push(g);
+    }
+    if let Some(f) = still {
+        observers.push(f);
     }
     let (row, _) = run_episode(cfg, policy, eps, seed, &mut observers)?;
     let frames = match (gif, video) {

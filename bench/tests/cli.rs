@@ -209,9 +209,17 @@ fn simulate_writes_a_video_and_refuses_what_it_cannot_write() {
     };
     let run = |a: Vec<String>| confmerge(&a.iter().map(String::as_str).collect::<Vec<_>>());
     let mut with_csv = args(gif.to_str().unwrap(), "320x120");
+    let png = dir.join("frame.png");
     with_csv.extend(["--out".to_string(), csv.to_str().unwrap().to_string()]);
+    with_csv.extend([
+        "--frame".to_string(),
+        png.to_str().unwrap().to_string(),
+        "--frame-at".into(),
+        "2.5".into(),
+    ]);
     let (ok, err) = run(with_csv);
     assert!(ok, "{err}");
+    assert!(std::fs::read(&png).unwrap().starts_with(b"\x89PNG\r\n\x1a\n"));
     let bytes = std::fs::read(&gif).unwrap();
     assert!(bytes.starts_with(b"GIF89a") && bytes.ends_with(&[0x3b]), "a whole GIF");
     let frames: usize = err

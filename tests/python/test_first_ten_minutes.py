@@ -10,12 +10,17 @@ import pytest
 README = pathlib.Path(__file__).resolve().parents[2] / "README.md"
 
 
-def _block() -> str:
+def _block(name: str = "first-ten-minutes") -> str:
     text = README.read_text()
-    start = text.index("<!-- first-ten-minutes -->")
-    end = text.index("<!-- end first-ten-minutes -->")
+    start = text.index(f"<!-- {name} -->")
+    end = text.index(f"<!-- end {name} -->")
     body = text[start:end]
     return body[body.index("```python\n") + len("```python\n") : body.rindex("```")]
+
+
+def test_the_python_overview_runs_as_written(tmp_path):
+    run = subprocess.run([sys.executable, "-c", _block("python-overview")], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
 
 
 def test_the_first_ten_minutes_run_as_written(tmp_path):
