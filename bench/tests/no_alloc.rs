@@ -51,6 +51,24 @@ fn hot_loops_do_not_allocate() {
     });
     assert_eq!(n, 0, "MergeEnv::step allocated {n} times");
 
+    // The kinematics observation, and clipped out-of-range actions, allocate nothing either.
+    let kinematics = confmerge_env::EnvOptions {
+        observation: confmerge_env::ObservationKind::Kinematics,
+        ..confmerge_env::EnvOptions::default()
+    };
+    let mut env = MergeEnv::with_options(cfg.clone(), kinematics).unwrap();
+    env.reset(3);
+    let n = allocations_during(|| {
+        for k in 0..300 {
+            if env.is_done() {
+                break;
+            }
+            env.step(&[((k % 7) as f64 - 3.0) / 2.0, if k > 100 { 3.0 } else { -3.0 }])
+                .unwrap();
+        }
+    });
+    assert_eq!(n, 0, "MergeEnv::step (kinematics, clipped actions) allocated {n} times");
+
     // With inflow, vehicles entering mid-episode fit the buffers sized at construction.
     let inflow = confmerge_env::preset("inflow").map(|p| (p.build)()).unwrap();
     let mut env = MergeEnv::new(inflow).unwrap();

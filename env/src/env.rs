@@ -6,8 +6,116 @@ use crate::config::ScenarioConfig;
 use crate::error::{ActionError, EnvError};
 use crate::world::{CavLane, StepEvents, World};
 
-/// Features per row of the observation: presence, x, v, lane.
+/// Features per row of the raw observation: presence, x, v, lane.
 pub const OBS_FEATURES: usize = 4;
+/// Features per row of the kinematics observation: presence, x, y, vx, vy.
+pub const KINEMATICS_FEATURES: usize = 5;
+/// Ranges the kinematics observation divides by (highway-env's `Kinematics` defaults for a
+/// vehicle speed limit of 40 m/s): relative x within ±200 m, speeds within ±80 m/s; y within
+/// two lanes of [`crate::render::LANE_WIDTH`].
+pub const KINEMATICS_X_RANGE: f64 = 200.0;
+/// See [`KINEMATICS_X_RANGE`].
+pub const KINEMATICS_V_RANGE: f64 = 80.0;
+
+/// What the observation holds.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ObservationKind {
+    /// Rows `(presence, x, v, lane)` in metres and m/s (the CAV's absolute position): the units
+    /// the paper's predictor and planner reason in. The default.
+    #[default]
+    Raw,
+    /// highway-env's `Kinematics`: rows `(presence, x, y, vx, vy)`, the HDVs relative to the
+    /// CAV, scaled by fixed ranges and clipped to `[-1, 1]` (see the environment doc).
+    Kinematics,
+}
+
+impl ObservationKind {
+    /// The kind named `name` (`raw` or `kinematics`).
+    pub fn parse(name: &str) -> Result<Self, EnvError> {
+        match name {
+            "raw" => Ok(Self::Raw),
+            "kinematics" => Ok(Self::Kinematics),
+            other => Err(EnvError::UnknownObservation(other.to_string())),
+        }
+    }
+
+    /// Features per row.
+    pub fn features(self) -> usize {
+        match self {
+            Self::Raw => OBS_FEATURES,
+            Self::Kinematics => KINEMATICS_FEATURES,
+        }
+    }
+
+    /// The symmetric bound of every component.
+    pub fn bound(self) -> f64 {
+        match self {
+            Self::Raw => OBS_BOUND,
+            Self::Kinematics => 1.0,
+        }
+    }
+}
+
+/// How the environment presents itself to an agent (the world is the same either way).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub struct EnvOptions {
+    /// The observation's kind.
+    pub observation: ObservationKind,
+    /// Clip finite out-of-range action components to `[-1, 1]` (highway-env's convention; the
+    /// default) instead of rejecting them. NaN and infinite components are errors either way.
+    pub clip_actions: bool,
+}
+
+impl Default for EnvOptions {
+    fn default() -> Self {
+        Self {
+            observation: ObservationKind::Raw,
+            clip_actions: true,
+        }
+    }
+}
+
+/// The reward of one step by term (they add up to the step's reward).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct RewardTerms {
+    /// Time penalty, `REWARD_TIME_PER_SECOND dt`.
+    pub time: f64,
+    /// Acceleration penalty, `REWARD_ACCEL_PER_SECOND (u / max|u|)² dt`.
+    pub acceleration: f64,
+    /// `REWARD_MERGE` in the step the merge executes without a collision, else 0.
+    pub merge: f64,
+    /// `REWARD_VIOLATION` when the merge record settles with a violation, else 0.
+    pub violation: f64,
+    /// `REWARD_COLLISION` in the step of a collision, else 0.
+    pub collision: f64,
+    /// `REWARD_FAILED_MERGE` when the CAV passes the last candidate, else 0.
+    pub failed_merge: f64,
+}
+
+impl RewardTerms {
+    /// The terms' names, in the order of [`RewardTerms::values`].
+    pub const NAMES: [&'static str; 6] = [
+        "time",
+        "acceleration",
+        "merge",
+        "violation",
+        "collision",
+        "failed_merge",
+    ];
+
+    /// The terms, in the order of [`RewardTerms::NAMES`].
+    pub fn values(&self) -> [f64; 6] {
+        [
+            self.time,
+            self.acceleration,
+            self.merge,
+            self.violation,
+            self.collision,
+            self.failed_merge,
+        ]
+    }
+}
 /// Every observation value lies within `±OBS_BOUND` (positions within 100 km of the start).
 pub const OBS_BOUND: f64 = 1e5;
 /// Components of the action: acceleration command and merge request.
@@ -94,6 +202,8 @@ pub struct Info {
     pub cav_accel: f64,
     /// HDVs in the world: the platoon drawn at reset and the inflow vehicles that have entered.
     pub num_hdvs: usize,
+    /// The last step's reward by term (all zero after a reset).
+    pub rewards: RewardTerms,
 }
 
 /// Result of one `step`.
@@ -131,6 +241,25 @@ pub fn decode_action(cfg: &ScenarioConfig, action: &[f64]) -> Result<(f64, bool)
     Ok((u, action[1] > 0.0))
 }
 
+/// `action` with its finite components clipped to `[-1, 1]`; a wrong length or a NaN or
+/// infinite component is an error, as in [`decode_action`].
+pub fn clip_action(action: &[f64]) -> Result<[f64; ACTION_DIM], ActionError> {
+    if action.len() != ACTION_DIM {
+        return Err(ActionError::WrongLength {
+            expected: ACTION_DIM,
+            got: action.len(),
+        });
+    }
+    let mut out = [0.0; ACTION_DIM];
+    for (index, (&value, o)) in action.iter().zip(&mut out).enumerate() {
+        if !value.is_finite() {
+            return Err(ActionError::NotFinite { index, value });
+        }
+        *o = value.clamp(-1.0, 1.0);
+    }
+    Ok(out)
+}
+
 /// Inverse of [`decode_action`]'s acceleration map: the action component for acceleration `u`.
 pub fn encode_accel(cfg: &ScenarioConfig, u: f64) -> f64 {
     let a = 2.0 * (u - cfg.cav_u_min) / (cfg.cav_u_max - cfg.cav_u_min) - 1.0;
@@ -156,6 +285,7 @@ pub fn command_action(world: &World, u_cmd: f64, merge: bool) -> [f64; ACTION_DI
 #[derive(Clone, Debug)]
 pub struct MergeEnv {
     world: World,
+    options: EnvOptions,
     obs: Vec<f32>,
     /// HDV rows of `obs` with presence 1, the first ones (the others are all zero).
     rows_present: usize,
@@ -166,15 +296,22 @@ pub struct MergeEnv {
 }
 
 impl MergeEnv {
-    /// An environment for scenario `cfg` (validated); call [`Self::reset`] before the first step.
+    /// An environment for scenario `cfg` (validated) with the default [`EnvOptions`]; call
+    /// [`Self::reset`] before the first step.
     pub fn new(cfg: ScenarioConfig) -> Result<Self, EnvError> {
+        Self::with_options(cfg, EnvOptions::default())
+    }
+
+    /// An environment for scenario `cfg` presented as `options` say.
+    pub fn with_options(cfg: ScenarioConfig, options: EnvOptions) -> Result<Self, EnvError> {
         let rows = 1 + cfg.obs_vehicles;
         let inv_u_scale = 1.0 / cfg.cav_u_max.max(-cfg.cav_u_min);
         let max_steps = cfg.max_steps();
         let world = World::new(cfg)?;
         let mut env = Self {
             world,
-            obs: vec![0.0; rows * OBS_FEATURES],
+            options,
+            obs: vec![0.0; rows * options.observation.features()],
             rows_present: 0,
             done: true,
             inv_u_scale,
@@ -194,23 +331,31 @@ impl MergeEnv {
         &self.world
     }
 
-    /// The observation space: `Box(-OBS_BOUND, OBS_BOUND, (1 + obs_vehicles, OBS_FEATURES), float32)`.
+    /// The options the environment was made with.
+    pub fn options(&self) -> EnvOptions {
+        self.options
+    }
+
+    /// The observation space: `Box(-OBS_BOUND, OBS_BOUND, (1 + obs_vehicles, OBS_FEATURES),
+    /// float32)` raw, `Box(-1, 1, (1 + obs_vehicles, KINEMATICS_FEATURES), float32)` kinematics.
     pub fn observation_space(&self) -> BoxSpace {
+        let kind = self.options.observation;
         BoxSpace {
-            shape: vec![1 + self.config().obs_vehicles, OBS_FEATURES],
-            low: -OBS_BOUND,
-            high: OBS_BOUND,
+            shape: vec![1 + self.config().obs_vehicles, kind.features()],
+            low: -kind.bound(),
+            high: kind.bound(),
             dtype: "float32",
         }
     }
 
-    /// The action space: `Box(-1, 1, (ACTION_DIM,), float64)`, acceleration command and merge request.
+    /// The action space: `Box(-1, 1, (ACTION_DIM,), float32)`, acceleration command and merge
+    /// request (float64 actions are taken too; the environment computes in float64).
     pub fn action_space(&self) -> BoxSpace {
         BoxSpace {
             shape: vec![ACTION_DIM],
             low: -1.0,
             high: 1.0,
-            dtype: "float64",
+            dtype: "float32",
         }
     }
 
@@ -222,7 +367,7 @@ impl MergeEnv {
         self.info()
     }
 
-    /// The current observation, row-major `(1 + obs_vehicles, 4)`.
+    /// The current observation, row-major `(1 + obs_vehicles, features)`.
     pub fn observation(&self) -> &[f32] {
         &self.obs
     }
@@ -238,9 +383,19 @@ impl MergeEnv {
         if self.done {
             return Err(ActionError::NeedsReset);
         }
-        let (u_cmd, merge) = decode_action(self.config(), action)?;
+        let (u_cmd, merge) = self.decode(action)?;
         let events = self.world.step(u_cmd, merge);
         Ok(self.finish_step(events))
+    }
+
+    /// `action` as `(acceleration command, merge request)` under this environment's options:
+    /// clipped first with `clip_actions`, else out-of-range components are errors.
+    pub fn decode(&self, action: &[f64]) -> Result<(f64, bool), ActionError> {
+        if self.options.clip_actions {
+            decode_action(self.config(), &clip_action(action)?)
+        } else {
+            decode_action(self.config(), action)
+        }
     }
 
     /// Throughput probe (the benchmarks' loop): `steps` steps with the constant `action`,
@@ -283,20 +438,20 @@ impl MergeEnv {
         let cfg = self.world.config();
         let dt = cfg.dt;
         let u = self.world.cav().u * self.inv_u_scale;
-        let mut reward = REWARD_TIME_PER_SECOND * dt + REWARD_ACCEL_PER_SECOND * u * u * dt;
-        if events.merged && !events.collision {
-            reward += REWARD_MERGE;
-        }
-        let info = self.info();
-        if events.settled && info.violation {
-            reward += REWARD_VIOLATION;
-        }
-        if events.collision {
-            reward += REWARD_COLLISION;
-        }
-        if events.failed_merge {
-            reward += REWARD_FAILED_MERGE;
-        }
+        let mut info = self.info();
+        let term = |on: bool, value: f64| if on { value } else { 0.0 };
+        let terms = RewardTerms {
+            time: REWARD_TIME_PER_SECOND * dt,
+            acceleration: REWARD_ACCEL_PER_SECOND * u * u * dt,
+            merge: term(events.merged && !events.collision, REWARD_MERGE),
+            violation: term(events.settled && info.violation, REWARD_VIOLATION),
+            collision: term(events.collision, REWARD_COLLISION),
+            failed_merge: term(events.failed_merge, REWARD_FAILED_MERGE),
+        };
+        // Summed in the order the terms were added before they were reported one by one.
+        let reward =
+            terms.time + terms.acceleration + terms.merge + terms.violation + terms.collision + terms.failed_merge;
+        info.rewards = terms;
         let terminated = info.collision || info.failed_merge || info.settled;
         let truncated = !terminated && self.world.step_index() >= self.max_steps;
         self.done = terminated || truncated;
@@ -332,11 +487,60 @@ impl MergeEnv {
             cav_speed: cav.v,
             cav_accel: cav.u,
             num_hdvs: self.world.num_hdvs(),
+            rewards: RewardTerms::default(),
         }
     }
 
     #[inline(always)]
     fn write_observation(&mut self) {
+        match self.options.observation {
+            ObservationKind::Raw => self.write_raw_observation(),
+            ObservationKind::Kinematics => self.write_kinematics_observation(),
+        }
+    }
+
+    /// highway-env's `Kinematics` rows: the CAV first, `(1, x, y, vx, vy)` with `x` its position
+    /// relative to the end of the merging section (so the row says how much ramp is left) and
+    /// `y` its lateral offset below the highway lane; then the nearest HDVs relative to it; each
+    /// component divided by its range and clipped to `[-1, 1]`; absent rows all zero.
+    fn write_kinematics_observation(&mut self) {
+        let traffic = self.world.traffic();
+        let cav = traffic.cav;
+        let cfg = traffic.cfg;
+        let y_range = 2.0 * crate::render::LANE_WIDTH;
+        let y_cav = if cav.lane == CavLane::Ramp {
+            crate::render::LANE_WIDTH
+        } else {
+            0.0
+        };
+        let scale = |v: f64, range: f64| (v / range).clamp(-1.0, 1.0) as f32;
+        let (lo, hi) = nearest_window(traffic.hdv_p, cav.p, cfg.obs_vehicles);
+        let (cav_row, hdv_rows) = self.obs.split_at_mut(KINEMATICS_FEATURES);
+        cav_row.copy_from_slice(&[
+            1.0,
+            scale(cav.p - cfg.merge_section_end(), KINEMATICS_X_RANGE),
+            scale(y_cav, y_range),
+            scale(cav.v, KINEMATICS_V_RANGE),
+            0.0,
+        ]);
+        for (j, row) in hdv_rows.chunks_exact_mut(KINEMATICS_FEATURES).enumerate() {
+            let i = lo + j;
+            if i < hi {
+                row.copy_from_slice(&[
+                    1.0,
+                    scale(traffic.hdv_p[i] - cav.p, KINEMATICS_X_RANGE),
+                    scale(-y_cav, y_range),
+                    scale(traffic.hdv_v[i] - cav.v, KINEMATICS_V_RANGE),
+                    0.0,
+                ]);
+            } else {
+                row.fill(0.0);
+            }
+        }
+    }
+
+    #[inline(always)]
+    fn write_raw_observation(&mut self) {
         let traffic = self.world.traffic();
         let cav = traffic.cav;
         let (hdv_p, hdv_v) = (traffic.hdv_p, traffic.hdv_v);

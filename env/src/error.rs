@@ -79,6 +79,9 @@ pub enum EnvError {
         /// Height asked for.
         height: usize,
     },
+    /// An observation kind that does not exist.
+    #[error("unknown observation kind `{0}` (known: raw, kinematics)")]
+    UnknownObservation(String),
     /// A rendered stretch of road outside `RENDER_SPAN_RANGE`.
     #[error("render span {0} m is outside {lo}..={hi} m", lo = crate::render::RENDER_SPAN_RANGE.0, hi = crate::render::RENDER_SPAN_RANGE.1)]
     RenderSpan(f64),

@@ -10,7 +10,7 @@ use rayon::prelude::*;
 use thiserror::Error;
 
 use crate::config::ScenarioConfig;
-use crate::env::{decode_action, Info, MergeEnv, ACTION_DIM};
+use crate::env::{EnvOptions, Info, MergeEnv, ACTION_DIM};
 use crate::error::{ActionError, EnvError};
 
 /// What a vector step cannot do; nothing is stepped when it fails.
@@ -92,10 +92,20 @@ impl VecMergeEnv {
 
     /// [`VecMergeEnv::new`] with autoreset mode `autoreset`.
     pub fn with_autoreset(cfg: ScenarioConfig, num_envs: usize, autoreset: Autoreset) -> Result<Self, VecEnvError> {
+        Self::with_options(cfg, num_envs, autoreset, EnvOptions::default())
+    }
+
+    /// [`VecMergeEnv::with_autoreset`] with every environment presented as `options` say.
+    pub fn with_options(
+        cfg: ScenarioConfig,
+        num_envs: usize,
+        autoreset: Autoreset,
+        options: EnvOptions,
+    ) -> Result<Self, VecEnvError> {
         if num_envs == 0 {
             return Err(VecEnvError::NoEnvs);
         }
-        let env = MergeEnv::new(cfg)?;
+        let env = MergeEnv::with_options(cfg, options)?;
         let obs_len = env.observation().len();
         let info = env.info();
         Ok(Self {
@@ -175,7 +185,9 @@ impl VecMergeEnv {
         };
         for (i, row) in actions.chunks_exact(ACTION_DIM).enumerate() {
             if !self.needs_reset[i] {
-                decode_action(self.envs[i].config(), row).map_err(|source| VecEnvError::Action { env: i, source })?;
+                self.envs[i]
+                    .decode(row)
+                    .map_err(|source| VecEnvError::Action { env: i, source })?;
             }
         }
         let same_step = self.autoreset == Autoreset::SameStep;

@@ -152,7 +152,11 @@ fn passing_the_last_candidate_without_merging_fails() {
 
 #[test]
 fn bad_actions_are_typed_errors_and_change_nothing() {
-    let mut env = MergeEnv::new(ScenarioConfig::default()).unwrap();
+    let strict = confmerge_env::EnvOptions {
+        clip_actions: false,
+        ..confmerge_env::EnvOptions::default()
+    };
+    let mut env = MergeEnv::with_options(ScenarioConfig::default(), strict).unwrap();
     env.reset(8);
     let before = env.observation().to_vec();
     assert!(matches!(

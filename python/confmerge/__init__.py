@@ -17,6 +17,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from . import _confmerge
 
 __all__ = [
+    "ENV_OPTIONS",
     "Policy",
     "RampMergeEnv",
     "RampMergeVecEnv",
@@ -85,44 +86,90 @@ def _spaces(env: Any, flat: bool) -> tuple[spaces.Box, spaces.Box]:
     return obs, act
 
 
+#: The environment's own options (not scenario fields) and their defaults.
+ENV_OPTIONS: dict[str, Any] = {
+    "observation": "raw",
+    "flat_observation": False,
+    "clip_actions": True,
+    "render_width": 960,
+    "render_height": 320,
+    "render_span": 100.0,
+    "render_modes": False,
+}
+
+
 class RampMergeEnv(gymnasium.Env):
     # The docstring is the Rust environment's documentation (one source: env/src/ramp_merge.md),
     # set below the class.
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(
-        self,
-        render_mode: str | None = None,
-        scenario: str | None = None,
-        render_width: int = 960,
-        render_height: int = 320,
-        render_span: float = 100.0,
-        render_modes: bool = False,
-        flat_observation: bool = False,
-        **config: Any,
-    ) -> None:
+    def __init__(self, render_mode: str | None = None, scenario: str | None = None, **config: Any) -> None:
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.render_mode = render_mode
-        self._render = (int(render_width), int(render_height), float(render_span), bool(render_modes))
         #: A ``Policy`` whose plan ``render()`` draws (the plan of the step just taken), or None.
         self.render_policy: Policy | None = None
         self._scenario = scenario
-        self._config = dict(config)
-        self._flat = bool(flat_observation)
-        self._env = _confmerge.Env(_config_json(self._config, scenario))
+        self._options = dict(ENV_OPTIONS)
+        self._config: dict[str, Any] = {}
+        self._pending: dict[str, Any] = {}
+        self._apply(config)
+
+    def _apply(self, changes: dict[str, Any]) -> None:
+        # Scenario fields go to Rust (validated there); the env's options are checked here.
+        options = {k: v for k, v in changes.items() if k in ENV_OPTIONS}
+        fields = {k: v for k, v in changes.items() if k not in ENV_OPTIONS and k != "scenario"}
+        scenario = changes.get("scenario", self._scenario)
+        merged_options = {**self._options, **options}
+        merged_fields = {**self._config, **fields}
+        env = _confmerge.Env(
+            _config_json(merged_fields, scenario), str(merged_options["observation"]), bool(merged_options["clip_actions"])
+        )
+        self._scenario, self._options, self._config, self._env = scenario, merged_options, merged_fields, env
+        self._flat = bool(merged_options["flat_observation"])
+        self._render = (
+            int(merged_options["render_width"]),
+            int(merged_options["render_height"]),
+            float(merged_options["render_span"]),
+            bool(merged_options["render_modes"]),
+        )
         self.observation_space, self.action_space = _spaces(self._env, self._flat)
+
+    @classmethod
+    def default_config(cls) -> dict[str, Any]:
+        """The default configuration (highway-env's convention): every field of the ``paper``
+        scenario, ``scenario``, and the env's options (``ENV_OPTIONS``)."""
+        return {**default_config(), "scenario": None, **ENV_OPTIONS}
+
+    @property
+    def config(self) -> dict[str, Any]:
+        """The whole configuration in use: every scenario field, ``scenario`` and the options."""
+        return {**json.loads(_config_json(self._config, self._scenario)), "scenario": self._scenario, **self._options}
+
+    def configure(self, config: dict[str, Any]) -> None:
+        """Changes the configuration from the next ``reset`` on (highway-env's way); keys are
+        those of ``config``. An unknown key or a bad value raises ``ValueError`` here, not at
+        the reset."""
+        unknown = set(config) - set(self.default_config())
+        if unknown:
+            raise ValueError(f"unknown config keys: {', '.join(sorted(unknown))}")
+        pending = {**self._pending, **config}
+        # Validate now (builds a throwaway env with the pending changes).
+        fields = {k: v for k, v in pending.items() if k not in ENV_OPTIONS and k != "scenario"}
+        options = {**self._options, **{k: v for k, v in pending.items() if k in ENV_OPTIONS}}
+        _confmerge.Env(_config_json({**self._config, **fields}, pending.get("scenario", self._scenario)), str(options["observation"]), bool(options["clip_actions"]))
+        self._pending = pending
 
     def _obs(self, obs: np.ndarray) -> np.ndarray:
         return obs.reshape(-1) if self._flat else obs
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
-        if options and "config" in options:
-            self._config.update(options["config"])
-            self._env = _confmerge.Env(_config_json(self._config, self._scenario))
-            self.observation_space, self.action_space = _spaces(self._env, self._flat)
+        changes = {**self._pending, **((options or {}).get("config") or {})}
+        if changes:
+            self._apply(changes)
+            self._pending = {}
         # The seed scheme: reset(seed=s) runs episode seed s itself (the episode of
         # `confmerge simulate --seed s` and of the sweep row with seed s); reset() without a seed
         # draws the next episode seed from np_random (seeded by the last reset(seed=...)).
@@ -152,10 +199,11 @@ RampMergeEnv.__doc__ = (
     + """
 ## Python
 Keyword arguments of ``RampMergeEnv(...)`` / ``gymnasium.make(...)`` are scenario config fields
-(``default_config()`` lists them); ``reset(options={"config": {...}})`` changes them.
+(``default_config()`` lists them) and the env's options (``ENV_OPTIONS``: ``observation``,
+``flat_observation``, ``clip_actions``, ``render_width``, ``render_height``, ``render_span``,
+``render_modes``); ``configure({...})`` or ``reset(options={"config": {...}})`` changes them.
 ``flat_observation=True`` gives the observation as one vector of ``rows x features`` (row-major),
-for learners that take flat inputs; the action space is float32 (a float64 action is also taken,
-and the env computes in float64). ``render_mode="rgb_array"``: ``render()`` returns a ``(render_height, render_width, 3)`` uint8
+for learners that take flat inputs. ``render_mode="rgb_array"``: ``render()`` returns a ``(render_height, render_width, 3)`` uint8
 frame (default 960x320) of ``render_span`` metres of road (default 100) around the CAV, to
 scale: lanes and markings, the ramp's approach, merging section and taper, the candidates, cars
 coloured by role (HDVs by hidden mode with ``render_modes=True``, a privileged view), and a
@@ -184,7 +232,9 @@ class RampMergeVecEnv(VectorEnv):
         max_episode_steps: int | None = None,
         scenario: str | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+        observation: str = "raw",
         flat_observation: bool = False,
+        clip_actions: bool = True,
         **config: Any,
     ) -> None:
         mode = AutoresetMode(autoreset_mode)
@@ -196,10 +246,11 @@ class RampMergeVecEnv(VectorEnv):
         # The time limit is the scenario's `time_limit`; `max_episode_steps` (passed by
         # gymnasium.make_vec from the registration) must agree with it.
         self.num_envs = int(num_envs)
-        self._config = dict(config)
+        # Render options mean nothing to a vector env without rendering; the others are fields.
+        self._config = {k: v for k, v in config.items() if not k.startswith("render_")}
         config_json = _config_json(self._config, scenario)
-        self._vec = _confmerge.VecEnv(config_json, self.num_envs, self._same_step)
-        single = _confmerge.Env(config_json)
+        self._vec = _confmerge.VecEnv(config_json, self.num_envs, self._same_step, str(observation), bool(clip_actions))
+        single = _confmerge.Env(config_json, str(observation), bool(clip_actions))
         if max_episode_steps is not None and max_episode_steps < single.max_steps:
             raise ValueError(f"max_episode_steps={max_episode_steps} is below the scenario's time limit of {single.max_steps} steps")
         self._flat = bool(flat_observation)
@@ -254,6 +305,10 @@ class RampMergeVecEnv(VectorEnv):
         defined = {"merge_time": info["merged"], "merge_candidate": info["merged"], "min_headway": info["settled"]}
         for key in list(info):
             info["_" + key] = defined.get(key, np.ones(self.num_envs, dtype=bool)).copy()
+        # A nested dict carries its own masks, as Gymnasium's vector info does.
+        rewards = info["rewards"]
+        for key in list(rewards):
+            rewards["_" + key] = np.ones(self.num_envs, dtype=bool)
         return info
 
     def close_extras(self, **kwargs: Any) -> None:

@@ -57,7 +57,20 @@ fn info_dict<'py>(py: Python<'py>, info: &Info) -> PyResult<Bound<'py, PyDict>> 
     d.set_item("cav_speed", info.cav_speed)?;
     d.set_item("cav_accel", info.cav_accel)?;
     d.set_item("num_hdvs", info.num_hdvs)?;
+    let rewards = PyDict::new(py);
+    for (name, value) in confmerge_env::RewardTerms::NAMES.iter().zip(info.rewards.values()) {
+        rewards.set_item(*name, value)?;
+    }
+    d.set_item("rewards", rewards)?;
     Ok(d)
+}
+
+/// The presentation options from their Python names.
+fn env_options(observation: &str, clip_actions: bool) -> PyResult<confmerge_env::EnvOptions> {
+    Ok(confmerge_env::EnvOptions {
+        observation: confmerge_env::ObservationKind::parse(observation).map_err(value_error)?,
+        clip_actions,
+    })
 }
 
 /// One merge environment (see `confmerge.RampMergeEnv` for the Gymnasium face).
@@ -69,9 +82,11 @@ struct Env {
 #[pymethods]
 impl Env {
     #[new]
-    fn new(config_json: &str) -> PyResult<Self> {
+    #[pyo3(signature = (config_json, observation="raw", clip_actions=true))]
+    fn new(config_json: &str, observation: &str, clip_actions: bool) -> PyResult<Self> {
+        let options = env_options(observation, clip_actions)?;
         Ok(Self {
-            inner: MergeEnv::new(config_from_json(config_json)?).map_err(value_error)?,
+            inner: MergeEnv::with_options(config_from_json(config_json)?, options).map_err(value_error)?,
         })
     }
 
@@ -166,15 +181,22 @@ fn vec_error(e: confmerge_env::VecEnvError) -> PyErr {
 impl VecEnv {
     /// `same_step`: Gymnasium's `SAME_STEP` autoreset instead of `NEXT_STEP`.
     #[new]
-    #[pyo3(signature = (config_json, num_envs, same_step=false))]
-    fn new(config_json: &str, num_envs: usize, same_step: bool) -> PyResult<Self> {
+    #[pyo3(signature = (config_json, num_envs, same_step=false, observation="raw", clip_actions=true))]
+    fn new(
+        config_json: &str,
+        num_envs: usize,
+        same_step: bool,
+        observation: &str,
+        clip_actions: bool,
+    ) -> PyResult<Self> {
         let mode = if same_step {
             confmerge_env::Autoreset::SameStep
         } else {
             confmerge_env::Autoreset::NextStep
         };
+        let options = env_options(observation, clip_actions)?;
         Ok(Self {
-            inner: confmerge_env::VecMergeEnv::with_autoreset(config_from_json(config_json)?, num_envs, mode)
+            inner: confmerge_env::VecMergeEnv::with_options(config_from_json(config_json)?, num_envs, mode, options)
                 .map_err(vec_error)?,
         })
     }
@@ -270,6 +292,14 @@ impl VecEnv {
         column!("cav_speed", cav_speed);
         column!("cav_accel", cav_accel);
         column!("num_hdvs", num_hdvs);
+        let rewards = PyDict::new(py);
+        for (k, name) in confmerge_env::RewardTerms::NAMES.iter().enumerate() {
+            rewards.set_item(
+                *name,
+                PyArray1::from_vec(py, infos.iter().map(|i| i.rewards.values()[k]).collect()),
+            )?;
+        }
+        d.set_item("rewards", rewards)?;
         Ok(d)
     }
 }

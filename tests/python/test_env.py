@@ -179,8 +179,13 @@ def test_bad_input_raises_clear_exceptions():
         env.step(np.array([np.nan, 0.0]))
     with pytest.raises(ValueError, match="shape"):
         env.step(np.zeros(3))
+    env.step(np.array([2.0, 0.0]))  # clipped to 1.0: clip_actions is on by default
+    strict = confmerge.RampMergeEnv(clip_actions=False)
+    strict.reset(seed=0)
     with pytest.raises(ValueError, match="outside"):
-        env.step(np.array([2.0, 0.0]))
+        strict.step(np.array([2.0, 0.0]))
+    with pytest.raises(ValueError, match="unknown observation"):
+        confmerge.RampMergeEnv(observation="pixels")
     with pytest.raises(ValueError, match="unknown field"):
         confmerge.RampMergeEnv(dtt=0.1)
     with pytest.raises(ValueError, match="cav_v_min"):
@@ -293,7 +298,7 @@ def test_info_times_are_rounded_and_the_vector_info_has_the_single_env_keys():
     vec = gymnasium.make_vec("confmerge/RampMerge-v0", num_envs=2)
     _, vinfo = vec.reset(seed=0)
     single_keys = {"time", "step", "merged", "merge_time", "merge_candidate", "min_headway", "violation",
-                   "collision", "failed_merge", "settled", "cav_position", "cav_speed", "cav_accel", "num_hdvs"}
+                   "collision", "failed_merge", "settled", "cav_position", "cav_speed", "cav_accel", "num_hdvs", "rewards"}
     assert single_keys >= set(info), set(info) - single_keys
     assert {k for k in vinfo if not k.startswith("_")} == single_keys
 
@@ -329,3 +334,44 @@ def test_safety_shield_replaces_unsafe_actions_and_says_so():
         env.step(np.array([np.nan, 0.0]))
     with pytest.raises(TypeError, match="RampMergeEnv"):
         SafetyShield(gymnasium.make("CartPole-v1"))
+
+
+@pytest.mark.parametrize("observation", ["raw", "kinematics"])
+@pytest.mark.parametrize("flat", [False, True])
+@pytest.mark.parametrize("clip", [False, True])
+def test_check_env_is_clean_in_every_mode(observation, flat, clip):
+    env = gymnasium.make("confmerge/RampMerge-v0", observation=observation, flat_observation=flat, clip_actions=clip).unwrapped
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env, skip_render_check=True)
+    obs, _ = env.reset(seed=1)
+    assert env.observation_space.contains(obs)
+
+
+def test_highway_env_conventions_config_configure_default_config_and_rewards():
+    defaults = confmerge.RampMergeEnv.default_config()
+    assert defaults["observation"] == "raw" and defaults["clip_actions"] is True and defaults["delta"] == 1.0
+    env = gymnasium.make("confmerge/RampMerge-v0")
+    assert env.unwrapped.config == defaults
+    env.unwrapped.configure({"observation": "kinematics", "delta": 1.5})
+    assert env.unwrapped.config["observation"] == "raw", "configure takes effect at the next reset"
+    obs, info = env.reset(seed=3)
+    assert env.unwrapped.config["observation"] == "kinematics" and env.unwrapped.config["delta"] == 1.5
+    assert obs.shape[1] == 5 and np.abs(obs).max() <= 1.0
+    assert set(info["rewards"]) == {"time", "acceleration", "merge", "violation", "collision", "failed_merge"}
+    assert sum(info["rewards"].values()) == 0.0
+    total = 0.0
+    while True:
+        obs, reward, terminated, truncated, info = env.step(np.array([0.5, 1.0], dtype=np.float32))
+        assert sum(info["rewards"].values()) == pytest.approx(reward, abs=1e-12)
+        total += info["rewards"]["merge"]
+        if terminated or truncated:
+            break
+    assert total == 10.0, "the merge bonus, once"
+    with pytest.raises(ValueError, match="unknown config keys"):
+        env.unwrapped.configure({"dtt": 0.1})
+    with pytest.raises(ValueError, match="cav_v_min"):
+        env.unwrapped.configure({"cav_v_min": -1.0})
+    vec = confmerge.RampMergeVecEnv(num_envs=2, observation="kinematics")
+    vobs, vinfo = vec.reset(seed=3)
+    assert vobs.shape == (2,) + obs.shape and set(vinfo["rewards"]) >= {"time", "_time"}
