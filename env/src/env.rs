@@ -180,7 +180,8 @@ pub struct Info {
     pub step: usize,
     /// Whether the CAV has merged into the highway lane.
     pub merged: bool,
-    /// Merge time `T_m`, s (interpolated within the step); `NaN` before the merge.
+    /// Merge time `T_m`, s (interpolated within the step, rounded to nine decimals); `NaN`
+    /// before the merge.
     pub merge_time: f64,
     /// Candidate the CAV merged at (0-based); -1 before the merge.
     pub merge_candidate: i64,
@@ -476,7 +477,8 @@ impl MergeEnv {
             time: round_time(w.time()),
             step: w.step_index(),
             merged: rec.is_some(),
-            merge_time: rec.map_or(f64::NAN, |r| r.time),
+            // Rounded like `time` (22.8, not 22.800000000000004, for a merge at a step's end).
+            merge_time: rec.map_or(f64::NAN, |r| round_time(r.time)),
             merge_candidate: rec.map_or(-1, |r| r.candidate as i64),
             min_headway,
             violation: settled && min_headway <= w.config().delta,
