@@ -8,6 +8,12 @@
 //!   leads to (same predictions and bounds, one step later) that merges no later than the
 //!   planner's own plan of this step.
 //!
+//! The plan from the next state is looked for within [`SHIELD_RESERVE`] less of the acceleration
+//! range than the guard's own plans use, so when the guard's plan needs more than the reduced
+//! range (hard braking to let a platoon pass, say) only commands with the planner's own effect
+//! pass: the shield then drives, which is why it acts in most steps of an agent that knows
+//! nothing of the traffic.
+//!
 //! The second half of that rule keeps the planner's liveness: a shield that only asked for
 //! *some* feasible plan let a greedy agent race until the one plan left was a slow crawl to the
 //! last candidate, which the next step's bounds no longer allowed (traced on seed 10000002: 116
@@ -28,9 +34,28 @@ use crate::policies::{next_candidate_on_ramp, Command, Diagnostics, EpisodeClock
 /// share, so the planner keeps the rest to absorb how predictions change from step to step.
 pub const SHIELD_RESERVE: f64 = 0.5;
 
-/// Accelerations closer than this are one command, m/s² (the action encoding's round trip
-/// moves one by about 1e-15).
-const SAME_COMMAND_TOLERANCE: f64 = 1e-9;
+/// Accelerations closer than this share of eq. (2)'s range are one command: an agent that
+/// drives through float32 actions gets the planner's command back to about 1e-7 of it.
+const SAME_COMMAND_TOLERANCE: f64 = 1e-6;
+
+/// Whether commands `a` and `b` make the world do the same: the same applied acceleration (after
+/// eqs. (2)-(3)), to [`SAME_COMMAND_TOLERANCE`] of the range, and the same merge, where a merge
+/// request counts only in a step that crosses a candidate.
+fn same_effect(traffic: &Traffic<'_>, a: &Command, b: &Command) -> bool {
+    let cfg = traffic.cfg;
+    let (ua, ub) = (traffic.cav_accel_for(a.accel), traffic.cav_accel_for(b.accel));
+    if !ua.is_finite() || (ua - ub).abs() > SAME_COMMAND_TOLERANCE * (cfg.cav_u_max - cfg.cav_u_min) {
+        return false;
+    }
+    let crosses = |u_cmd: f64| {
+        let next = traffic.cav_position_after(u_cmd);
+        traffic
+            .candidates
+            .iter()
+            .any(|&c| !reaches(traffic.cav.p, c) && reaches(next, c))
+    };
+    (a.merge && crosses(a.accel)) == (b.merge && crosses(b.accel))
+}
 
 /// The shield's check and fallback: a planner policy (`guard`) advanced every step.
 #[derive(Debug)]
@@ -61,10 +86,9 @@ impl Shield {
     pub fn filter(&mut self, traffic: &Traffic<'_>, proposed: Command) -> (Command, bool) {
         let own = self.guard.act(traffic, None);
         // The planner's own command (its plan's step, or its fallback when it has no plan) is
-        // never overruled: replacing it by itself is no intervention. (To within what the
-        // [-1, 1] action encoding keeps of it, for an agent that drives through actions.)
-        let same = (proposed.accel - own.accel).abs() <= SAME_COMMAND_TOLERANCE && proposed.merge == own.merge;
-        if traffic.cav.lane != CavLane::Ramp || same || self.admits(traffic, &proposed) {
+        // never overruled: replacing it by what the world would do anyway is no intervention.
+        if traffic.cav.lane != CavLane::Ramp || same_effect(traffic, &proposed, &own) || self.admits(traffic, &proposed)
+        {
             return (proposed, false);
         }
         self.guard.diag.shield_interventions += 1;

@@ -195,6 +195,9 @@ impl EpisodeObserver for FrameGrabber {
     }
 }
 
+// Every index fits a byte: the renderer's colours and the cube.
+const _: () = assert!(PALETTE.len() + 216 <= 256);
+
 /// The palette: the renderer's colours, then a 6x6x6 cube.
 fn palette() -> Vec<[u8; 3]> {
     let mut p: Vec<[u8; 3]> = PALETTE.to_vec();
@@ -205,7 +208,6 @@ fn palette() -> Vec<[u8; 3]> {
             }
         }
     }
-    debug_assert!(p.len() <= 256);
     p
 }
 

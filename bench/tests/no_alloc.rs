@@ -34,20 +34,26 @@ fn allocations_during(f: impl FnOnce()) -> usize {
     ALLOCATIONS.load(Ordering::SeqCst) - before
 }
 
+/// Allocations of up to 300 steps of `env` from seed 3 with `action(k)` at step `k`.
+fn stepping_allocations(env: &mut MergeEnv, action: impl Fn(usize) -> [f64; 2]) -> usize {
+    env.reset(3);
+    allocations_during(|| {
+        for k in 0..300 {
+            if env.is_done() {
+                break;
+            }
+            env.step(&action(k)).unwrap();
+        }
+    })
+}
+
 // One test function, so no other test thread allocates while counting.
 #[test]
 fn hot_loops_do_not_allocate() {
     let cfg = ScenarioConfig::default();
     let mut env = MergeEnv::new(cfg.clone()).unwrap();
-    env.reset(3);
-    let n = allocations_during(|| {
-        for k in 0..300 {
-            if env.is_done() {
-                break;
-            }
-            env.step(&[((k % 7) as f64 - 3.0) / 3.0, if k > 100 { 1.0 } else { -1.0 }])
-                .unwrap();
-        }
+    let n = stepping_allocations(&mut env, |k| {
+        [((k % 7) as f64 - 3.0) / 3.0, if k > 100 { 1.0 } else { -1.0 }]
     });
     assert_eq!(n, 0, "MergeEnv::step allocated {n} times");
 
@@ -57,15 +63,8 @@ fn hot_loops_do_not_allocate() {
         ..confmerge_env::EnvOptions::default()
     };
     let mut env = MergeEnv::with_options(cfg.clone(), kinematics).unwrap();
-    env.reset(3);
-    let n = allocations_during(|| {
-        for k in 0..300 {
-            if env.is_done() {
-                break;
-            }
-            env.step(&[((k % 7) as f64 - 3.0) / 2.0, if k > 100 { 3.0 } else { -3.0 }])
-                .unwrap();
-        }
+    let n = stepping_allocations(&mut env, |k| {
+        [((k % 7) as f64 - 3.0) / 2.0, if k > 100 { 3.0 } else { -3.0 }]
     });
     assert_eq!(n, 0, "MergeEnv::step (kinematics, clipped actions) allocated {n} times");
 

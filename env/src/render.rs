@@ -404,8 +404,10 @@ impl<'a> Frame<'a> {
 
     /// The planned slot and the neighbours' bounds turned into space.
     fn plan(&mut self, o: &PlanOverlay) {
-        let Some((l, _)) = o.plan else { return };
-        let c = self.world.candidates()[l];
+        // An overlay from another scenario's policy may name a candidate this road lacks.
+        let Some(&c) = o.plan.and_then(|(l, _)| self.world.candidates().get(l)) else {
+            return;
+        };
         let now = self.world.time();
         let traffic = self.world.traffic();
         let (lane_top, lane_bottom) = (self.py(0.0), self.py(LANE_WIDTH));

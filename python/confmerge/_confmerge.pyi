@@ -6,6 +6,7 @@ import numpy as np
 import numpy.typing as npt
 
 __all__ = [
+    "CODE_VERSION",
     "ENV_DOC",
     "Env",
     "Policy",
@@ -21,6 +22,7 @@ __all__ = [
     "scenarios",
 ]
 
+CODE_VERSION: str
 ENV_DOC: str
 SWEEP_SEED_BASE: int
 

@@ -24,6 +24,7 @@ import json
 import os
 import pathlib
 import tempfile
+import zipfile
 from typing import Any
 
 import numpy as np
@@ -77,7 +78,7 @@ def _load(path: pathlib.Path) -> dict[str, np.ndarray] | None:
     try:
         with np.load(path, allow_pickle=False) as data:
             return {k: data[k] for k in data.files}
-    except (OSError, ValueError):
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile):
         return None  # absent or damaged: run the chunk again
 
 
@@ -105,16 +106,19 @@ def sweep(
     model_json, calibration = _files(model_dir)
     config_json = _config_json(config, scenario)
     tools = _confmerge.Tools.from_files(model_json, calibration, config_json, shift)
+    # The local sweep of no seeds checks the names and eps exactly as the local path does (a
+    # ValueError here, before any task starts) and gives the columns of an empty table.
+    empty = {name: np.asarray(column) for name, column in tools.sweep(policies, eps, []).items()}
+    if not policies or not seeds:
+        return empty
     uses_eps = {p["name"]: p["uses_eps"] for p in _registry()}
-    for name in policies:
-        if name not in uses_eps:
-            tools.policy(name, eps[0] if eps else 0.1)  # raises the registry's ValueError
     learning = [p for p in policies if tools.learns(p, eps[0] if eps else 0.1)]
     plain = [p for p in policies if p not in learning]
-    # Tasks: every plain policy on each chunk of seeds; each learning policy on all seeds.
-    jobs = [(plain, seeds[i : i + chunk_size]) for i in range(0, len(seeds), chunk_size)] if plain else []
-    jobs += [([p], seeds) for p in learning]
-    inputs = hashlib.sha256(json.dumps([config_json, shift]).encode())
+    # Tasks: every plain policy on each chunk of seeds; each learning policy on all seeds. A
+    # job is (policies, index of its first seed, its seeds).
+    jobs = [(plain, i, seeds[i : i + chunk_size]) for i in range(0, len(seeds), chunk_size)] if plain else []
+    jobs += [([p], 0, seeds) for p in learning]
+    inputs = hashlib.sha256(json.dumps([config_json, shift, _confmerge.CODE_VERSION]).encode())
     inputs.update(model_json.encode())
     inputs.update(calibration)
     key = inputs.copy()
@@ -126,7 +130,7 @@ def sweep(
     files = ray.put((model_json, calibration, config_json, bool(shift)))
     task = ray.remote(num_cpus=num_cpus, max_retries=max_retries, retry_exceptions=False)(_run_chunk)
     pending = {}
-    for j, (names, chunk) in enumerate(jobs):
+    for j, (names, _, chunk) in enumerate(jobs):
         cached = _load(cache / f"chunk{j}.npz") if cache else None
         if cached is not None:
             results[j] = cached
@@ -138,19 +142,19 @@ def sweep(
         results[j] = ray.get(done[0])
         if cache:
             _save(cache / f"chunk{j}.npz", results[j])
-    return _merge(policies, eps, seeds, uses_eps, jobs, results)
+    return _merge(policies, eps, uses_eps, jobs, results)
 
 
 def _merge(
     policies: list[str],
     eps: list[float],
-    seeds: list[int],
     uses_eps: dict[str, bool],
-    jobs: list[tuple[list[str], list[int]]],
+    jobs: list[tuple[list[str], int, list[int]]],
     results: dict[int, dict[str, np.ndarray]],
 ) -> dict[str, np.ndarray]:
-    """The chunks' rows in the local sweep's order: cells (policy, then eps), seeds as given."""
-    position = {s: k for k, s in enumerate(seeds)}
+    """The chunks' rows in the local sweep's order: cells (policy, then eps), seeds as given
+    (a row's place in its cell is its job's first seed index plus its place in the job's cell,
+    so repeated seeds keep their order too)."""
     # A cell is (policy, eps), eps None for a policy without one (its rows carry NaN).
     cells: list[tuple[str, float | None]] = []
     for p in policies:
@@ -160,10 +164,13 @@ def _merge(
             cells.append((p, None))
     cell_index = {cell: c for c, cell in enumerate(cells)}
     parts, keys = [], []
-    for j in range(len(jobs)):
+    for j, (_, first, _) in enumerate(jobs):
         table = results[j]
-        cell = [cell_index[(str(p), float(e) if uses_eps[str(p)] else None)] for p, e in zip(table["policy"], table["eps"])]
-        keys.extend(zip(cell, (position[int(s)] for s in table["seed"])))
+        seen: dict[int, int] = {}
+        for p, e in zip(table["policy"], table["eps"]):
+            cell = cell_index[(str(p), float(e) if uses_eps[str(p)] else None)]
+            keys.append((cell, first + seen.get(cell, 0)))
+            seen[cell] = seen.get(cell, 0) + 1
         parts.append(table)
     order = sorted(range(len(keys)), key=keys.__getitem__)
     columns = parts[0].keys() if parts else []

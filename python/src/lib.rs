@@ -150,6 +150,9 @@ impl Env {
             span,
             show_modes,
         };
+        if let Some(p) = policy {
+            check_scenario(&p.config, self)?;
+        }
         let overlay = policy.and_then(|p| p.lock().diagnostics().overlay());
         let img = render_rgb(self.inner.world(), &options, overlay.as_ref()).map_err(value_error)?;
         PyArray1::from_vec(py, img).reshape([height, width, 3])
@@ -578,7 +581,8 @@ impl Shield {
         check_scenario(&self.config, env)?;
         let world = env.inner.world();
         let a = action.as_slice().map_err(value_error)?;
-        let (accel, merge) = confmerge_env::decode_action(world.config(), a).map_err(value_error)?;
+        // Decoded as the env will decode it (clipped unless the env was made strict).
+        let (accel, merge) = env.inner.decode(a).map_err(value_error)?;
         let proposed = confmerge_baselines::Command {
             accel,
             merge,
@@ -673,6 +677,7 @@ fn _confmerge(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(scenario_config_json, m)?)?;
     m.add("ENV_DOC", confmerge_env::ENV_DOC)?;
     m.add("SWEEP_SEED_BASE", confmerge_bench::SWEEP_SEED_BASE)?;
+    m.add("CODE_VERSION", confmerge_bench::CODE_VERSION)?;
     m.add_function(wrap_pyfunction!(default_config_json, m)?)?;
     Ok(())
 }

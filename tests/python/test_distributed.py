@@ -71,9 +71,19 @@ def test_a_killed_task_is_retried(local_ray, tmp_path, monkeypatch):
     assert_same_table(confmerge.sweep(["naive"], eps=[0.1], seeds=12), remote)
 
 
+def test_repeated_seeds_and_empty_sweeps_match_the_local_sweep(local_ray):
+    seeds = [10_000_005, 10_000_007, 10_000_005, 10_000_001]
+    local = confmerge.sweep(["naive", "adaptive"], eps=[0.1], seeds=seeds)
+    remote = confmerge.sweep(["naive", "adaptive"], eps=[0.1], seeds=seeds, executor="ray", ray_options={"chunk_size": 3})
+    assert_same_table(local, remote)
+    assert_same_table(confmerge.sweep([], eps=[0.1], seeds=3), confmerge.sweep([], eps=[0.1], seeds=3, executor="ray"))
+
+
 def test_ray_sweep_rejects_bad_input(local_ray):
     with pytest.raises(ValueError, match="unknown policy"):
         confmerge.sweep(["nope"], eps=[0.1], seeds=3, executor="ray")
+    with pytest.raises(ValueError, match="twice"):
+        confmerge.sweep(["naive", "naive"], eps=[0.1], seeds=3, executor="ray")
     with pytest.raises(ValueError, match="chunk_size"):
         confmerge.sweep(["naive"], eps=[0.1], seeds=3, executor="ray", ray_options={"chunk_size": 0})
     with pytest.raises(ValueError, match="executor"):

@@ -332,6 +332,8 @@ def test_safety_shield_replaces_unsafe_actions_and_says_so():
             break
     with pytest.raises(ValueError, match="finite"):
         env.step(np.array([np.nan, 0.0]))
+    env.reset(seed=10_000_004)
+    env.step(np.array([1.7, -3.0]))  # out of range: clipped, as the env itself does by default
     with pytest.raises(TypeError, match="RampMergeEnv"):
         SafetyShield(gymnasium.make("CartPole-v1"))
 
