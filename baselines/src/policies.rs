@@ -33,15 +33,22 @@ impl Command {
 }
 
 /// Whether the step just taken missed the command's target: the CAV, on the ramp at `before`,
-/// crossed the candidate `cmd` headed for without merging there. `world` is the state after the
-/// step. A policy that executes its plans never misses; this is how the harness checks it.
-pub fn missed_target(cmd: &Command, before: &confmerge_env::CavState, world: &World) -> bool {
+/// crossed the candidate `cmd` headed for without merging there. `after` is its state after
+/// the step and `merge` the merge record then (the world's, or [`confmerge_env::ObservedTraffic`]'s).
+/// A policy that executes its plans never misses; this is how the harness checks it.
+pub fn missed_target(
+    cmd: &Command,
+    before: &confmerge_env::CavState,
+    after: &confmerge_env::CavState,
+    candidates: &[f64],
+    merge: Option<confmerge_env::MergeRecord>,
+) -> bool {
     let Some(l) = cmd.target else {
         return false;
     };
-    let c = world.candidates()[l];
-    let merged_there = world.merge_record().is_some_and(|m| m.candidate == l);
-    before.lane == CavLane::Ramp && !reaches(before.p, c) && reaches(world.cav().p, c) && !merged_there
+    let c = candidates[l];
+    let merged_there = merge.is_some_and(|m| m.candidate == l);
+    before.lane == CavLane::Ramp && !reaches(before.p, c) && reaches(after.p, c) && !merged_there
 }
 
 /// Notices a new episode from the step indices `act` sees: within an episode they increase, so

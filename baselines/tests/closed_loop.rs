@@ -167,7 +167,7 @@ proptest! {
             let cmd = execute(&world.traffic(), &p, k);
             let before = world.cav();
             world.step(cmd.accel, cmd.merge);
-            prop_assert!(!missed_target(&cmd, &before, &world), "missed candidate {} at step {}", p.candidate, k);
+            prop_assert!(!missed_target(&cmd, &before, &world.cav(), world.candidates(), world.merge_record()), "missed candidate {} at step {}", p.candidate, k);
             // On the plan to the micrometre, but where the speed limit clips a step (the executed
             // speed differs from the cubic's by a dt² on alternate steps): then to the millimetre,
             // and the next step lands on the plan again.

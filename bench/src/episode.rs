@@ -2,8 +2,8 @@
 
 use serde::Serialize;
 
-use confmerge_baselines::{missed_target, Decision, Diagnostics, MergePolicy};
-use confmerge_env::{CavLane, MergeEnv, Recording, ScenarioConfig, World};
+use confmerge_baselines::{missed_target, Command, Decision, Diagnostics, MergePolicy};
+use confmerge_env::{round_time, CavLane, CavState, MergeEnv, MergeRecord, Recording, ScenarioConfig, Traffic, World};
 
 use crate::error::HarnessError;
 
@@ -149,6 +149,96 @@ impl EpisodeObserver for Recording {
     }
 }
 
+/// What an episode measures step by step beside the merge record: the CAV's ramp energy, the
+/// missed candidates and the smallest time to collision after the merge.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct StepMeter {
+    energy: f64,
+    missed_candidates: usize,
+    min_ttc: f64,
+}
+
+impl StepMeter {
+    pub(crate) fn new() -> Self {
+        Self {
+            energy: 0.0,
+            missed_candidates: 0,
+            min_ttc: f64::NAN,
+        }
+    }
+
+    /// The step just taken under `cmd`, from the CAV at `before` to the view `after`, with the
+    /// merge record `merge` after it.
+    pub(crate) fn record(&mut self, cmd: &Command, before: &CavState, after: &Traffic<'_>, merge: Option<MergeRecord>) {
+        if before.lane == CavLane::Ramp {
+            self.energy += after.cav.u.powi(2) * after.cfg.dt;
+        }
+        self.missed_candidates += missed_target(cmd, before, &after.cav, after.candidates, merge) as usize;
+        // After the merge until the record settles (the episode ends there).
+        if let Some(ttc) = after.cav_time_to_collision() {
+            self.min_ttc = if self.min_ttc.is_nan() {
+                ttc
+            } else {
+                self.min_ttc.min(ttc)
+            };
+        }
+    }
+}
+
+/// How an episode ended, in the world's or another simulator's terms.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Ending {
+    pub(crate) merge: Option<MergeRecord>,
+    pub(crate) collision: bool,
+    pub(crate) failed_merge: bool,
+    pub(crate) truncated: bool,
+}
+
+/// The row of an episode that ended as `ending`, with the final view `traffic`.
+pub(crate) fn episode_row(
+    (policy, eps, seed): (&dyn MergePolicy, f64, u64),
+    ending: &Ending,
+    meter: &StepMeter,
+    traffic: &Traffic<'_>,
+) -> EpisodeRow {
+    let diag = policy.diagnostics();
+    let rec = ending.merge;
+    let settled = rec.is_some_and(|r| r.settled);
+    let min_headway = rec.map_or(f64::NAN, |r| r.min_headway);
+    // Rounded as the env's info rounds it (22.8, not 22.800000000000004).
+    let merge_time = rec.map_or(f64::NAN, |r| round_time(r.time));
+    let decisions = decision_coverage(&diag.decisions, rec.map(|r| r.candidate), |n, l| traffic.arrival(n, l));
+    EpisodeRow {
+        policy: policy.name(),
+        eps,
+        seed,
+        merged: rec.is_some(),
+        merge_time,
+        candidate: rec.map_or(-1, |r| r.candidate as i64),
+        min_headway,
+        violation: settled && min_headway <= traffic.cfg.delta,
+        collision: ending.collision,
+        failed_merge: ending.failed_merge,
+        truncated: ending.truncated,
+        missed_candidates: meter.missed_candidates,
+        min_ttc: meter.min_ttc,
+        energy: meter.energy,
+        infeasible_steps: diag.infeasible_steps,
+        decision_predictions: decisions.predictions,
+        decision_covered: decisions.covered,
+        decision_unobserved: decisions.unobserved,
+        decision_infinite: decisions.infinite,
+        bounds_monotone: diag.bounds_monotone,
+        hdvs_behind: match rec {
+            Some(r) => (0..traffic.num_hdvs())
+                .filter(|&n| traffic.arrival(n, r.candidate).is_none_or(|tau| tau > merge_time))
+                .count(),
+            None => 0,
+        },
+        shield_interventions: diag.shield_interventions,
+    }
+}
+
 /// Runs one episode of `policy` on `seed`; every observer sees every step.
 pub fn run_episode(
     cfg: &ScenarioConfig,
@@ -164,9 +254,7 @@ pub fn run_episode(
     for o in observers.iter_mut() {
         o.observe(env.world(), policy.diagnostics())?;
     }
-    let mut energy = 0.0;
-    let mut missed_candidates = 0;
-    let mut min_ttc = f64::NAN;
+    let mut meter = StepMeter::new();
     let out = loop {
         let world = env.world();
         let traffic = world.traffic();
@@ -174,14 +262,7 @@ pub fn run_episode(
         let before = world.cav();
         let out = env.step_command(cmd.accel, cmd.merge).expect("episode not done");
         let world = env.world();
-        if before.lane == CavLane::Ramp {
-            energy += world.cav().u.powi(2) * cfg.dt;
-        }
-        missed_candidates += missed_target(&cmd, &before, world) as usize;
-        // After the merge until the record settles (the episode ends there).
-        if let Some(ttc) = world.traffic().cav_time_to_collision() {
-            min_ttc = if min_ttc.is_nan() { ttc } else { min_ttc.min(ttc) };
-        }
+        meter.record(&cmd, &before, &world.traffic(), world.merge_record());
         for o in observers.iter_mut() {
             o.observe(world, policy.diagnostics())?;
         }
@@ -193,44 +274,14 @@ pub fn run_episode(
     for o in observers.iter_mut() {
         o.finish(env.world(), diag)?;
     }
-    let traffic = env.world().traffic();
-    let info = out.info;
-    let decisions = decision_coverage(
-        &diag.decisions,
-        info.merged.then_some(info.merge_candidate as usize),
-        |n, l| traffic.arrival(n, l),
-    );
-    let row = EpisodeRow {
-        policy: policy.name(),
-        eps,
-        seed,
-        merged: info.merged,
-        merge_time: info.merge_time,
-        candidate: info.merge_candidate,
-        min_headway: info.min_headway,
-        violation: info.violation,
-        collision: info.collision,
-        failed_merge: info.failed_merge,
+    let world = env.world();
+    let ending = Ending {
+        merge: world.merge_record(),
+        collision: world.collision().is_some(),
+        failed_merge: world.failed_merge(),
         truncated: out.truncated,
-        missed_candidates,
-        min_ttc,
-        energy,
-        infeasible_steps: diag.infeasible_steps,
-        decision_predictions: decisions.predictions,
-        decision_covered: decisions.covered,
-        decision_unobserved: decisions.unobserved,
-        decision_infinite: decisions.infinite,
-        bounds_monotone: diag.bounds_monotone,
-        hdvs_behind: if info.merged {
-            let l = info.merge_candidate as usize;
-            (0..traffic.num_hdvs())
-                .filter(|&n| traffic.arrival(n, l).is_none_or(|tau| tau > info.merge_time))
-                .count()
-        } else {
-            0
-        },
-        shield_interventions: diag.shield_interventions,
     };
+    let row = episode_row((&*policy, eps, seed), &ending, &meter, &world.traffic());
     let timing = TimingRow {
         policy: policy.name(),
         eps,

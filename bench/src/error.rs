@@ -107,6 +107,13 @@ pub enum HarnessError {
         /// This sweep's settings.
         mine: String,
     },
+    /// A privileged policy (it reads the simulator's hidden state) asked to run in another
+    /// simulator.
+    #[error("policy `{0}` reads our world's hidden state and cannot run in another simulator")]
+    Privileged(String),
+    /// A step asked of an external episode that is over.
+    #[error("the episode is over: start another")]
+    EpisodeOver,
     /// A video that cannot be made as asked (frame rate, file type, encoder).
     #[error("video: {0}")]
     Video(String),

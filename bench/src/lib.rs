@@ -9,6 +9,7 @@
 
 pub mod episode;
 pub mod error;
+pub mod external;
 pub mod output;
 #[cfg(feature = "cli")]
 pub mod plots;
@@ -27,6 +28,7 @@ pub mod video;
 
 pub use episode::{decision_coverage, run_episode, DecisionCoverage, EpisodeObserver, EpisodeRow, TimingRow};
 pub use error::HarnessError;
+pub use external::ExternalEpisode;
 pub use output::{columns, create_dir, to_csv, write_csv, write_file, Column};
 #[cfg(feature = "cli")]
 pub use reproduce::{

@@ -139,7 +139,7 @@ pub fn bench_scenario() -> ScenarioConfig {
 
 /// `t` rounded to nine decimals, far finer than any `dt` (>= 1 ms) and coarse enough to drop
 /// the rounding of `step * dt` (13.600000000000001 becomes 13.6).
-fn round_time(t: f64) -> f64 {
+pub fn round_time(t: f64) -> f64 {
     (t * 1e9).round() / 1e9
 }
 

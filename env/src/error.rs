@@ -85,4 +85,8 @@ pub enum EnvError {
     /// A rendered stretch of road outside `RENDER_SPAN_RANGE`.
     #[error("render span {0} m is outside {lo}..={hi} m", lo = crate::render::RENDER_SPAN_RANGE.0, hi = crate::render::RENDER_SPAN_RANGE.1)]
     RenderSpan(f64),
+    /// An observed state of another simulator that the coordinator's view cannot take (see
+    /// [`crate::ObservedTraffic`]): holds what is wrong with it.
+    #[error("observed traffic rejected: {0}")]
+    Observation(String),
 }

@@ -12,6 +12,7 @@ pub mod env;
 pub mod error;
 pub mod io;
 pub mod math;
+pub mod observed;
 pub mod presets;
 pub mod record;
 pub mod render;
@@ -24,11 +25,13 @@ pub use config::{
 };
 pub use driver::{DriverMode, DriverParams};
 pub use env::{
-    bench_scenario, clip_action, command_action, decode_action, encode_accel, BoxSpace, EnvOptions, Info, MergeEnv,
-    ObservationKind, RewardTerms, StepOutcome, ACTION_DIM, BENCH_ACTION, ENV_DOC, KINEMATICS_FEATURES, OBS_FEATURES,
+    bench_scenario, clip_action, command_action, decode_action, encode_accel, round_time, BoxSpace, EnvOptions, Info,
+    MergeEnv, ObservationKind, RewardTerms, StepOutcome, ACTION_DIM, BENCH_ACTION, ENV_DOC, KINEMATICS_FEATURES,
+    OBS_FEATURES,
 };
 pub use error::{ActionError, ConfigError, EnvError};
 pub use io::{fnv1a, fnv1a_hex, write_atomic};
+pub use observed::ObservedTraffic;
 pub use presets::{preset, preset_names, Preset, ScenarioStamp, PRESETS};
 pub use record::{PlanEvent, RecordRow, Recording};
 pub use render::{render_rgb, NeighbourWindow, PlanOverlay, RenderOptions, MAX_RENDER_SIDE};

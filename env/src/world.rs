@@ -66,6 +66,87 @@ pub struct MergeRecord {
     pub settled: bool,
 }
 
+impl MergeRecord {
+    /// A record of a merge at candidate `candidate` at time `time`, not settled yet.
+    fn new(time: f64, candidate: usize) -> Self {
+        Self {
+            time,
+            candidate,
+            min_headway: f64::NAN,
+            all_arrivals_known: false,
+            settled: false,
+        }
+    }
+
+    /// Settles the record at time `now` once every HDV's arrival at its candidate is known
+    /// (`arrivals`: row `n`, `stride` candidates per row), or `settle_horizon` after the merge,
+    /// when the missing arrivals are known to lie at least that far after it. Returns whether
+    /// it settled in this call. The world and [`crate::ObservedTraffic`] settle by this one rule.
+    pub(crate) fn try_settle(&mut self, arrivals: &[f64], stride: usize, now: f64, settle_horizon: f64) -> bool {
+        if self.settled {
+            return false;
+        }
+        let mut min_headway = f64::INFINITY;
+        let mut all_known = true;
+        for &tau in arrivals.iter().skip(self.candidate).step_by(stride) {
+            if tau.is_nan() {
+                all_known = false;
+            } else if tau.is_finite() {
+                min_headway = min_headway.min((self.time - tau).abs());
+            }
+        }
+        let waited = now - self.time;
+        if !(all_known || waited >= settle_horizon) {
+            return false;
+        }
+        if !all_known {
+            min_headway = min_headway.min(waited);
+        }
+        self.min_headway = min_headway;
+        self.all_arrivals_known = all_known;
+        self.settled = true;
+        true
+    }
+}
+
+/// What a step on the ramp did to the CAV's merge ([`ramp_progress`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) enum RampProgress {
+    /// Still on the ramp.
+    OnRamp,
+    /// Merged at the first candidate crossed in the step.
+    Merged(MergeRecord),
+    /// Passed the last candidate without merging.
+    Exited,
+}
+
+/// The CAV's candidate bookkeeping for one step on the ramp from `p_old` (at `t0`) to `p_new`
+/// (at `t0 + dt`): `next` moves past every candidate reached ([`reaches`]); with
+/// `merge_request` the CAV merges at the first of them, at its [`crossing_time`]. The world and
+/// [`crate::ObservedTraffic`] decide merges by this one rule.
+pub(crate) fn ramp_progress(
+    candidates: &[f64],
+    next: &mut usize,
+    (t0, dt): (f64, f64),
+    (p_old, p_new): (f64, f64),
+    merge_request: bool,
+) -> RampProgress {
+    let crossed = *next;
+    while candidates.get(*next).is_some_and(|&c| reaches(p_new, c)) {
+        *next += 1;
+    }
+    if merge_request && *next > crossed {
+        // Within the crossing tolerance the CAV may stop a hair short of `c`: the merge then
+        // happens at the end of the step.
+        let time = crossing_time(t0, dt, candidates[crossed], p_old, p_new);
+        RampProgress::Merged(MergeRecord::new(time, crossed))
+    } else if p_new > *candidates.last().expect("L >= 1") {
+        RampProgress::Exited
+    } else {
+        RampProgress::OnRamp
+    }
+}
+
 /// Two bodies overlapped in the same lane.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct Collision {
@@ -531,7 +612,7 @@ impl World {
 
     /// Index of the first candidate ahead of position `p`.
     fn first_candidate_after(&self, p: f64) -> usize {
-        self.candidates.iter().take_while(|&&c| c <= p).count()
+        first_candidate_after(&self.candidates, p)
     }
 
     /// Next candidates and arrival rows from the current positions: candidates already behind
@@ -698,28 +779,17 @@ impl World {
         // 3. Lane change and failed merge. The CAV merges at the first candidate it crossed.
         if cav_on_ramp {
             let p_new = self.cav.p;
-            let crossed = self.cav_next_candidate;
-            while self
-                .candidates
-                .get(self.cav_next_candidate)
-                .is_some_and(|&c| reaches(p_new, c))
-            {
-                self.cav_next_candidate += 1;
-            }
-            if merge_request && self.cav_next_candidate > crossed {
-                let c = self.candidates[crossed];
-                // Within the crossing tolerance the CAV may stop a hair short of `c`: the
-                // merge then happens at the end of the step.
-                let time = crossing_time(t0, dt, c, cav_p_old, p_new);
+            let progress = ramp_progress(
+                &self.candidates,
+                &mut self.cav_next_candidate,
+                (t0, dt),
+                (cav_p_old, p_new),
+                merge_request,
+            );
+            if let RampProgress::Merged(record) = progress {
                 self.cav.lane = CavLane::Highway;
                 self.cav_slot = self.hdv_p.iter().filter(|&&p| p > p_new).count();
-                self.merge = Some(MergeRecord {
-                    time,
-                    candidate: crossed,
-                    min_headway: f64::NAN,
-                    all_arrivals_known: false,
-                    settled: false,
-                });
+                self.merge = Some(record);
                 events.merged = true;
                 // A body overlap at the instant of the lane change is a collision.
                 if self.collision.is_none() {
@@ -732,7 +802,7 @@ impl World {
                         events.collision = true;
                     }
                 }
-            } else if p_new > *self.candidates.last().expect("L >= 1") {
+            } else if progress == RampProgress::Exited {
                 self.cav.lane = CavLane::Exited;
                 self.failed_merge = true;
                 events.failed_merge = true;
@@ -756,30 +826,7 @@ impl World {
 
         // 5. Settle the merge record once the headways are known.
         if let Some(rec) = self.merge.as_mut() {
-            if !rec.settled {
-                let l = rec.candidate;
-                let stride = self.candidates.len();
-                let mut min_headway = f64::INFINITY;
-                let mut all_known = true;
-                for i in 0..self.hdv_p.len() {
-                    let tau = self.arrivals[i * stride + l];
-                    if tau.is_nan() {
-                        all_known = false;
-                    } else if tau.is_finite() {
-                        min_headway = min_headway.min((rec.time - tau).abs());
-                    }
-                }
-                let waited = t1 - rec.time;
-                if all_known || waited >= self.cfg.settle_horizon {
-                    if !all_known {
-                        min_headway = min_headway.min(waited);
-                    }
-                    rec.min_headway = min_headway;
-                    rec.all_arrivals_known = all_known;
-                    rec.settled = true;
-                    events.settled = true;
-                }
-            }
+            events.settled = rec.try_settle(&self.arrivals, self.candidates.len(), t1, self.cfg.settle_horizon);
         }
 
         // 6. Upstream inflow.
@@ -1009,13 +1056,18 @@ impl World {
     }
 }
 
+/// Index of the first candidate ahead of `p`: those before it are passed (no arrival observed).
+pub(crate) fn first_candidate_after(candidates: &[f64], p: f64) -> usize {
+    candidates.iter().take_while(|&&c| c <= p).count()
+}
+
 /// Records the arrivals of an HDV that moved from `p_old` to `p_new` during the step starting at
 /// `t0` at the candidates it crossed (interpolated in the step), and returns the position of the
 /// next candidate ahead (infinite once past them all). Candidates are in order, so the crossed
 /// ones start at `*next`. Rare (a few times per HDV and episode), so kept out of the hot loop.
 #[cold]
 #[inline(never)]
-fn record_crossings(
+pub(crate) fn record_crossings(
     candidates: &[f64],
     next: &mut usize,
     arrival_row: &mut [f64],

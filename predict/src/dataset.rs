@@ -8,7 +8,7 @@
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use confmerge_env::{CavLane, EpisodeRng, ScenarioConfig, World, HDV_OBS_DIM};
+use confmerge_env::{CavLane, EpisodeRng, ScenarioConfig, Traffic, World, HDV_OBS_DIM};
 
 use crate::error::PredictError;
 
@@ -230,11 +230,11 @@ impl BehaviourPolicy {
         }
     }
 
-    /// Acceleration command and merge request for the current state.
-    pub fn act(&mut self, world: &World) -> (f64, bool) {
+    /// Acceleration command and merge request for the current state (the world's, or another
+    /// simulator's through [`confmerge_env::ObservedTraffic`]).
+    pub fn act(&mut self, traffic: &Traffic<'_>) -> (f64, bool) {
         self.perturbation = 0.95 * self.perturbation + 0.3 * self.rng.normal();
         let u = self.mean_accel + self.perturbation;
-        let traffic = world.traffic();
         let cav = traffic.cav;
         if cav.lane != CavLane::Ramp {
             return (u, false);
@@ -252,6 +252,48 @@ impl BehaviourPolicy {
     }
 }
 
+/// The HDV trajectories of one data-collection episode, recorded step by step: `o_n(t)` of
+/// every HDV in view from the step it came into view until it has passed the last candidate,
+/// turned into targets by [`TrajectoryRecorder::finish`]. The simulator's episodes and those
+/// recorded in another simulator ([`confmerge_env::ObservedTraffic`]) go through it alike.
+#[derive(Clone, Debug, Default)]
+pub struct TrajectoryRecorder {
+    obs: Vec<Vec<[f32; HDV_OBS_DIM]>>,
+}
+
+impl TrajectoryRecorder {
+    /// Records the observations of the current step.
+    pub fn record(&mut self, traffic: &Traffic<'_>) {
+        let last = traffic.candidates.len() - 1;
+        self.obs.resize(traffic.num_hdvs(), Vec::new());
+        for (i, o) in self.obs.iter_mut().enumerate() {
+            // Past every candidate nothing is left to predict (the steps would be cut below):
+            // not recording them keeps a long episode's memory to what is learnt from it.
+            if traffic.arrival(i, last).is_none() {
+                o.push(traffic.hdv_observation(i).map(|x| x as f32));
+            }
+        }
+    }
+
+    /// One trajectory per HDV with something to learn, from the arrivals in `traffic` (the
+    /// episode's last state); `source` names the episode.
+    pub fn finish(self, traffic: &Traffic<'_>, source: u64) -> Vec<Trajectory> {
+        let (dt, l_count) = (traffic.cfg.dt, traffic.candidates.len());
+        self.obs
+            .into_iter()
+            .enumerate()
+            .filter_map(|(i, o)| {
+                // Candidates passed before the start (-inf) have no observed arrival.
+                let arrivals: Vec<f64> = (0..l_count)
+                    .map(|l| traffic.arrival(i, l).filter(|t| t.is_finite()).unwrap_or(f64::NAN))
+                    .collect();
+                let entry = traffic.hdv_entry[i] as f64;
+                trajectory_from_arrivals(o, |k| (entry + k as f64) * dt, &arrivals, source, i as u64)
+            })
+            .collect()
+    }
+}
+
 /// Runs one data-collection episode under the behaviour policy until every HDV in view has
 /// passed the last candidate (or the time limit) and returns one trajectory per HDV, each from
 /// the step it came into view (inflow vehicles later than the platoon).
@@ -259,36 +301,15 @@ pub fn collect_episode(cfg: &ScenarioConfig, seed: u64) -> Result<Vec<Trajectory
     let mut world = World::new(cfg.clone()).map_err(confmerge_env::EnvError::from)?;
     world.reset(seed);
     let mut policy = BehaviourPolicy::new(seed, cfg.num_candidates);
-    let mut obs: Vec<Vec<[f32; HDV_OBS_DIM]>> = Vec::new();
+    let mut recorder = TrajectoryRecorder::default();
     let max_steps = cfg.max_steps();
-    let last = cfg.num_candidates - 1;
     while world.step_index() < max_steps && !world.all_hdvs_cleared() {
         let traffic = world.traffic();
-        obs.resize(traffic.num_hdvs(), Vec::new());
-        for (i, o) in obs.iter_mut().enumerate() {
-            // Past every candidate nothing is left to predict (the steps would be cut below):
-            // not recording them keeps a long episode's memory to what is learnt from it.
-            if traffic.arrival(i, last).is_none() {
-                o.push(traffic.hdv_observation(i).map(|x| x as f32));
-            }
-        }
-        let (u, merge) = policy.act(&world);
+        recorder.record(&traffic);
+        let (u, merge) = policy.act(&traffic);
         world.step(u, merge);
     }
-    let traffic = world.traffic();
-    let out = obs
-        .into_iter()
-        .enumerate()
-        .filter_map(|(i, o)| {
-            // Candidates passed before the start (-inf) have no observed arrival.
-            let arrivals: Vec<f64> = (0..cfg.num_candidates)
-                .map(|l| traffic.arrival(i, l).filter(|t| t.is_finite()).unwrap_or(f64::NAN))
-                .collect();
-            let entry = traffic.hdv_entry[i] as f64;
-            trajectory_from_arrivals(o, |k| (entry + k as f64) * cfg.dt, &arrivals, seed, i as u64)
-        })
-        .collect();
-    Ok(out)
+    Ok(recorder.finish(&world.traffic(), seed))
 }
 
 /// Sizes of the three splits (in HDV trajectories) and the seed of the split.

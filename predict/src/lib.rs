@@ -15,7 +15,7 @@ pub mod train;
 
 pub use dataset::{
     collect_episode, collect_platoons, collect_splits, BehaviourPolicy, Dataset, Normalisation, PlatoonSplit,
-    SimulatedSplits, SplitSizes, Trajectory,
+    SimulatedSplits, SplitSizes, Trajectory, TrajectoryRecorder,
 };
 pub use error::PredictError;
 pub use network::Layout;

@@ -12,7 +12,7 @@ pub fn run_counting_misses(world: &mut World, policy: &mut dyn MergePolicy) -> (
         let cmd = policy.act(&world.traffic(), policy.privileged().then_some(&*world));
         let before = world.cav();
         world.step(cmd.accel, cmd.merge);
-        missed += missed_target(&cmd, &before, world) as usize;
+        missed += missed_target(&cmd, &before, &world.cav(), world.candidates(), world.merge_record()) as usize;
         if world.merge_record().is_some_and(|r| r.settled) || world.cav().lane == CavLane::Exited {
             break;
         }
