@@ -5,11 +5,36 @@
 //! collection, drives the CAV by the behaviour policy and records the HDVs' trajectories.
 
 use confmerge_baselines::{Command, MergePolicy};
-use confmerge_env::{CavState, ObservedTraffic, ScenarioConfig, StepEvents};
-use confmerge_predict::{BehaviourPolicy, Trajectory, TrajectoryRecorder};
+use confmerge_env::{CavState, ObservedTraffic, ScenarioConfig, StepEvents, World};
+use confmerge_predict::{BehaviourPolicy, Dataset, Trajectory, TrajectoryRecorder};
 
 use crate::episode::{episode_row, Ending, StepMeter};
 use crate::{EpisodeRow, HarnessError};
+
+/// The starting state of episode `seed` in our world for scenario `cfg`: the CAV's position
+/// and speed on the ramp and the platoon's positions and speeds (front first). Another
+/// simulator that starts from it runs the same episode's traffic under its own drivers.
+pub fn starting_state(cfg: &ScenarioConfig, seed: u64) -> Result<StartingState, HarnessError> {
+    let mut world = World::new(cfg.clone()).map_err(confmerge_env::EnvError::from)?;
+    world.reset(seed);
+    let t = world.traffic();
+    Ok(StartingState {
+        cav: (t.cav.p, t.cav.v),
+        hdv_p: t.hdv_p.to_vec(),
+        hdv_v: t.hdv_v.to_vec(),
+    })
+}
+
+/// See [`starting_state`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct StartingState {
+    /// The CAV's position and speed.
+    pub cav: (f64, f64),
+    /// HDV positions, front first, m.
+    pub hdv_p: Vec<f64>,
+    /// HDV speeds, m/s.
+    pub hdv_v: Vec<f64>,
+}
 
 /// Who drives the CAV in an external episode.
 enum Driver {
@@ -200,5 +225,55 @@ impl ExternalEpisode {
             Driver::Behaviour(_, recorder) => Some(recorder.finish(&self.observed.traffic(), self.seed)),
             Driver::Policy(_) => None,
         }
+    }
+}
+
+/// The trajectories of data-collection episodes in another simulator, as a [`Dataset`] over
+/// the scenario's candidates and step: what [`Dataset::save`] writes for the trainer.
+#[derive(Clone, Debug)]
+pub struct RecordedData {
+    dataset: Dataset,
+}
+
+impl RecordedData {
+    /// An empty set for scenario `cfg`.
+    pub fn new(cfg: &ScenarioConfig) -> Self {
+        Self {
+            dataset: Dataset {
+                candidates: (0..cfg.num_candidates).map(|l| cfg.candidate_position(l)).collect(),
+                dt: cfg.dt,
+                trajectories: Vec::new(),
+            },
+        }
+    }
+
+    /// Adds a finished data-collection episode's trajectories; returns how many it had. A
+    /// measured episode or one of another scenario is an error.
+    pub fn add(&mut self, episode: ExternalEpisode) -> Result<usize, HarnessError> {
+        let cfg = episode.observed.config();
+        if cfg.dt != self.dataset.dt || cfg.num_candidates != self.dataset.num_candidates() {
+            return Err(HarnessError::Study("the episode is of another scenario than the data set".into()));
+        }
+        let trajectories = episode
+            .into_trajectories()
+            .ok_or_else(|| HarnessError::Study("a measured episode records no trajectories".into()))?;
+        let n = trajectories.len();
+        self.dataset.trajectories.extend(trajectories);
+        Ok(n)
+    }
+
+    /// Adds the trajectories of `other` (another process's share, say), which must be over the
+    /// same candidates and step.
+    pub fn extend(&mut self, other: Dataset) -> Result<(), HarnessError> {
+        if other.dt != self.dataset.dt || other.candidates != self.dataset.candidates {
+            return Err(HarnessError::Study("the data set is of another scenario".into()));
+        }
+        self.dataset.trajectories.extend(other.trajectories);
+        Ok(())
+    }
+
+    /// The data set so far.
+    pub fn dataset(&self) -> &Dataset {
+        &self.dataset
     }
 }

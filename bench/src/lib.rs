@@ -28,15 +28,15 @@ pub mod video;
 
 pub use episode::{decision_coverage, run_episode, DecisionCoverage, EpisodeObserver, EpisodeRow, TimingRow};
 pub use error::HarnessError;
-pub use external::ExternalEpisode;
-pub use output::{columns, create_dir, to_csv, write_csv, write_file, Column};
+pub use external::{starting_state, ExternalEpisode, RecordedData, StartingState};
+pub use output::{columns, create_dir, from_csv, to_csv, write_csv, write_file, Column};
 #[cfg(feature = "cli")]
 pub use reproduce::{
     reproduce, reproduce_suite, scenario_dir, sweep_with_bar, ReproduceConfig, ReproduceOutput, FIGURE_SEED,
     SHIFT_CASES,
 };
 #[cfg(feature = "cli")]
-pub use studies::{ngsim_study, open_loop_study, resampled_coverage, test_mse, DEFAULT_NGSIM};
+pub use studies::{deployed_coverage, ngsim_study, open_loop_study, recording_study, RecordingStudy, resampled_coverage, test_mse, DEFAULT_NGSIM};
 pub use summary::{
     cell_groups, paired, paired_rows, realised_headway, summarise, summary_markdown, summary_rows, PairedRow,
     SummaryContext, SummaryRow, PAIRED_REFERENCES,

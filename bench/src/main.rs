@@ -49,13 +49,26 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         pool_min: usize,
     },
-    /// Open-loop coverage on real data (NGSIM US-101 format): train, calibrate and test on a
-    /// seeded split of its vehicles, or test on the vehicles of `--test`.
+    /// Open-loop coverage on recorded data: train, calibrate and test on a seeded split of its
+    /// vehicles, or test on the vehicles of `--test`. The data: real NGSIM US-101 (`--ngsim`) or
+    /// a data set file of another simulator's episodes (`--dataset`, as `python -m
+    /// confmerge.highway collect` writes), which also writes `model.json` and `calibration.bin`
+    /// for closed-loop runs.
     Coverage {
         /// The NGSIM US-101 recording (CSV with the columns Vehicle_ID, Frame_ID, Global_Time,
         /// local_y(m), v_Vel(m), Space_Headway(m), in metres and m/s).
+        #[arg(long, required_unless_present = "dataset", conflicts_with = "dataset")]
+        ngsim: Option<PathBuf>,
+        /// A data set file (JSON, `Dataset`): HDV trajectories recorded in another simulator.
         #[arg(long)]
-        ngsim: PathBuf,
+        dataset: Option<PathBuf>,
+        /// Label of the data set's files and rows (`<label>_coverage.csv`); `ngsim` for `--ngsim`.
+        #[arg(long, default_value = "highway")]
+        label: String,
+        /// Also measure, on the test split, a model made elsewhere with its own calibration:
+        /// `NAME=DIR` (DIR holds `model.json` and `calibration.bin`); repeatable.
+        #[arg(long, value_name = "NAME=DIR")]
+        deploy: Vec<String>,
         /// A separate test file in the same format (vehicles never seen in training).
         #[arg(long)]
         test: Option<PathBuf>,
@@ -228,15 +241,48 @@ fn run(cli: Cli) -> Result<(), String> {
             .map_err(|e| e.to_string())?;
             println!("{}", output.markdown);
         }
-        Command::Coverage { ngsim, test, out, seed } => {
+        Command::Coverage {
+            ngsim,
+            dataset,
+            label,
+            deploy,
+            test,
+            out,
+            seed,
+        } => {
             let train = confmerge_predict::TrainConfig::default();
-            let (rows, _) = ngsim_study(&ngsim, test.as_deref(), &out, seed, &train, &[0.1, 0.05, 0.01])
-                .map_err(|e| e.to_string())?;
-            println!("| predictor | bound | 1-eps | coverage | mean width (s) |\n|---|---|---|---|---|");
+            let eps = [0.1, 0.05, 0.01];
+            let rows = match (ngsim, dataset) {
+                (Some(ngsim), _) if deploy.is_empty() => {
+                    ngsim_study(&ngsim, test.as_deref(), &out, seed, &train, &eps).map_err(|e| e.to_string())?.0
+                }
+                (Some(_), _) => return Err("--deploy is for --dataset".into()),
+                (None, Some(path)) => {
+                    let load = |p: &std::path::Path| confmerge_predict::Dataset::load(p).map_err(|e| e.to_string());
+                    let data = load(&path)?;
+                    let test = test.as_deref().map(load).transpose()?;
+                    let mut deployed = Vec::new();
+                    for item in &deploy {
+                        let (name, dir) = item.split_once('=').ok_or(format!("--deploy {item}: expected NAME=DIR"))?;
+                        deployed.push((name, load_tools(scenario.clone(), std::path::Path::new(dir), true)?));
+                    }
+                    let deployed: Vec<(&str, &Toolbox)> = deployed.iter().map(|(n, t)| (*n, t)).collect();
+                    let study = RecordingStudy {
+                        label: &label,
+                        title: &label,
+                        seed,
+                        toolbox_files: true,
+                        deployed: &deployed,
+                    };
+                    recording_study(&study, data, test, &out, &train, &eps).map_err(|e| e.to_string())?.0
+                }
+                (None, None) => unreachable!("clap requires --ngsim or --dataset"),
+            };
+            println!("| data | predictor | bound | 1-eps | coverage | mean width (s) |\n|---|---|---|---|---|---|");
             for r in rows {
                 println!(
-                    "| {} | {} | {:.2} | {:.4} | {:.2} |",
-                    r.predictor, r.bound, r.nominal, r.coverage, r.mean_width
+                    "| {} | {} | {} | {:.2} | {:.4} | {:.2} |",
+                    r.data, r.predictor, r.bound, r.nominal, r.coverage, r.mean_width
                 );
             }
         }

@@ -25,6 +25,11 @@ pub enum Column {
     Text(Vec<String>),
 }
 
+/// Rows read back from CSV text written by [`to_csv`] (`NaN` and `inf` included).
+pub fn from_csv<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<Vec<T>, csv::Error> {
+    csv::Reader::from_reader(bytes).deserialize().collect()
+}
+
 /// The columns of `rows` as their CSV serialisation names and types them (every value `true`
 /// or `false`: booleans; integers: integers; numbers, `NaN` and `inf` included: floats; else
 /// text), so every field of a row type reaches Python without a list to keep in step.

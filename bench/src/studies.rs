@@ -144,19 +144,57 @@ pub fn ngsim_study(
     train_cfg: &TrainConfig,
     eps: &[f64],
 ) -> Result<(Vec<CoverageRow>, Vec<ResampledRow>), HarnessError> {
-    create_dir(out)?;
     let data = confmerge_predict::ngsim::load_ngsim(path)?;
+    let test = test_path.map(confmerge_predict::ngsim::load_ngsim).transpose()?;
+    let study = RecordingStudy {
+        label: "ngsim",
+        title: "NGSIM US-101",
+        seed,
+        toolbox_files: false,
+        deployed: &[],
+    };
+    recording_study(&study, data, test, out, train_cfg, eps)
+}
+
+/// What [`recording_study`] is asked to do beside its own split.
+#[derive(Clone, Copy, Debug)]
+pub struct RecordingStudy<'a> {
+    /// Prefix of the files written (`<label>_coverage.csv`, ...) and the `data` column.
+    pub label: &'a str,
+    /// The recording's name in figure titles.
+    pub title: &'a str,
+    /// Seed of the train / calibration / test split.
+    pub seed: u64,
+    /// Also write `model.json` and `calibration.bin`, which policies are built from
+    /// ([`crate::Toolbox::load`]) for closed-loop runs on the recording's simulator.
+    pub toolbox_files: bool,
+    /// Models made elsewhere, each with its calibration, whose coverage on this recording's
+    /// test split is measured too (a shift across simulators): `(name, toolbox)`.
+    pub deployed: &'a [(&'a str, &'a crate::Toolbox)],
+}
+
+/// Open-loop coverage on a recorded data set (NGSIM, another simulator's episodes): train the
+/// paper's network on a seeded split of its trajectories, calibrate on another, and measure
+/// coverage on the rest (or on `test`), with the split study when the test set is a split.
+/// Writes `<label>_*.csv` and `<label>_coverage_vs_t.png` into `out`.
+pub fn recording_study(
+    study: &RecordingStudy<'_>,
+    data: Dataset,
+    test: Option<Dataset>,
+    out: &Path,
+    train_cfg: &TrainConfig,
+    eps: &[f64],
+) -> Result<(Vec<CoverageRow>, Vec<ResampledRow>), HarnessError> {
+    let label = study.label;
+    create_dir(out)?;
     let mut order: Vec<usize> = (0..data.len()).collect();
-    confmerge_predict::train::shuffle(&mut order, &mut confmerge_env::EpisodeRng::new(seed, 5));
+    confmerge_predict::train::shuffle(&mut order, &mut confmerge_env::EpisodeRng::new(study.seed, 5));
     let n = order.len();
-    let (train_set, calibration, test) = match test_path {
-        Some(tp) => {
+    let split_test = test.is_none();
+    let (train_set, calibration, test) = match test {
+        Some(test) => {
             let cut = n * 3 / 5;
-            (
-                data.subset(&order[..cut]),
-                data.subset(&order[cut..]),
-                confmerge_predict::ngsim::load_ngsim(tp)?,
-            )
+            (data.subset(&order[..cut]), data.subset(&order[cut..]), test)
         }
         None => {
             let (a, b) = (n / 2, n / 2 + n / 3);
@@ -168,44 +206,90 @@ pub fn ngsim_study(
         }
     };
     eprintln!(
-        "ngsim: {} train / {} calibration / {} test vehicles",
+        "{label}: {} train / {} calibration / {} test vehicles",
         train_set.len(),
         calibration.len(),
         test.len()
     );
     let (model, _) = train(&train_set, train_cfg)?;
-    model.save(&out.join("ngsim_model.json"))?;
+    model.save(&out.join(format!("{label}_model.json")))?;
+    if study.toolbox_files {
+        model.save(&out.join("model.json"))?;
+        let mut table = CalibrationTable::from_predictions(&calibration, &model.predict_dataset(&calibration)?)?;
+        table.model = Some(model.fingerprint());
+        write_file(&out.join("calibration.bin"), &table.to_compact())?;
+    }
     let cv = ConstantVelocityPredictor::new(data.candidates.clone());
-    let (rows, steps) = open_loop_study("ngsim", &[&model, &cv], &calibration, &test, eps, 0)?;
-    write_csv(&out.join("ngsim_coverage.csv"), &rows)?;
-    write_csv(&out.join("ngsim_coverage_per_step.csv"), &steps)?;
+    let (mut rows, steps) = open_loop_study(label, &[&model, &cv], &calibration, &test, eps, 0)?;
+    for (name, tools) in study.deployed {
+        rows.extend(deployed_coverage(&format!("{label}, {name} model"), tools, &test, eps)?);
+    }
+    write_csv(&out.join(format!("{label}_coverage.csv")), &rows)?;
+    write_csv(&out.join(format!("{label}_coverage_per_step.csv")), &steps)?;
     write_csv(
-        &out.join("ngsim_coverage_by_time.csv"),
+        &out.join(format!("{label}_coverage_by_time.csv")),
         &coverage_bins(&steps, data.dt, 10.0),
     )?;
     crate::plots::coverage_vs_time(
-        "NGSIM US-101",
+        study.title,
         &steps,
         eps[0],
         data.dt,
-        &out.join("ngsim_coverage_vs_t.png"),
+        &out.join(format!("{label}_coverage_vs_t.png")),
     )?;
-    let mse = test_mse(&test, &[&model, &cv], &out.join("ngsim_test_mse.json"))?;
+    let mse = test_mse(&test, &[&model, &cv], &out.join(format!("{label}_test_mse.json")))?;
     let mut resampled = Vec::new();
-    if test_path.is_none() {
-        resampled = resampled_coverage("ngsim", &[&model, &cv], &calibration, &test, eps)?;
-        write_csv(&out.join("ngsim_coverage_resampled.csv"), &resampled)?;
+    if split_test {
+        resampled = resampled_coverage(label, &[&model, &cv], &calibration, &test, eps)?;
+        write_csv(&out.join(format!("{label}_coverage_resampled.csv")), &resampled)?;
     }
     for r in rows.iter().filter(|r| r.eps == eps[0]) {
         eprintln!(
-            "ngsim coverage {} {} eps {}: {:.4} (nominal {:.2}), mean width {:.2} s",
-            r.predictor, r.bound, r.eps, r.coverage, r.nominal, r.mean_width
+            "{} coverage {} {} eps {}: {:.4} (nominal {:.2}), mean width {:.2} s",
+            r.data, r.predictor, r.bound, r.eps, r.coverage, r.nominal, r.mean_width
         );
     }
     for (p, m) in mse {
-        eprintln!("ngsim test MSE {p}: {m:.3} s^2");
+        eprintln!("{label} test MSE {p}: {m:.3} s^2");
     }
     Ok((rows, resampled))
+}
+
+/// Open-loop coverage on `test` of a model made elsewhere with its own calibration (a shift
+/// study: nothing is recalibrated), for the conformal and Gaussian bounds at every `eps`.
+pub fn deployed_coverage(
+    data_label: &str,
+    tools: &crate::Toolbox,
+    test: &Dataset,
+    eps_list: &[f64],
+) -> Result<Vec<CoverageRow>, HarnessError> {
+    if test.num_candidates() != tools.model.layout.num_candidates {
+        return Err(HarnessError::Study(format!(
+            "the deployed model has {} candidates, the data {}",
+            tools.model.layout.num_candidates,
+            test.num_candidates()
+        )));
+    }
+    let pred = tools.model.predict_dataset(test)?;
+    let mut rows = Vec::new();
+    for &eps in eps_list {
+        for kind in [BoundKind::Conformal { eps }, BoundKind::Gaussian { eps }] {
+            let bound = BoundTable::new(kind, &tools.calibration)?;
+            let cov = coverage(test, &pred, &bound);
+            rows.push(CoverageRow {
+                data: data_label.into(),
+                predictor: tools.model.name().into(),
+                bound: kind.label(),
+                eps,
+                nominal: 1.0 - eps,
+                coverage: cov.rate(),
+                cells: cov.total,
+                mean_width: cov.mean_width,
+                infinite_cells: cov.infinite_cells,
+            });
+        }
+    }
+    Ok(rows)
 }
 
 /// The Fig. 2 view for the longest test trajectory, candidates 1 and 6.

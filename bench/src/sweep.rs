@@ -360,8 +360,7 @@ fn read_cell(path: &Path, fingerprint: &str, cell: &Cell, seeds: &[u64]) -> Opti
     if made_from != fingerprint || cell_checksum(fingerprint, &bytes) != sum {
         return None;
     }
-    let mut r = csv::Reader::from_reader(bytes.as_slice());
-    let rows = r.deserialize().collect::<Result<Vec<EpisodeRow>, _>>().ok()?;
+    let rows: Vec<EpisodeRow> = crate::output::from_csv(&bytes).ok()?;
     let matches = rows.len() == seeds.len()
         && rows.iter().zip(seeds).all(|(row, &seed)| {
             row.seed == seed && row.policy == cell.policy && row.eps.to_bits() == cell.eps.to_bits()

@@ -115,6 +115,16 @@ impl ObservedTraffic {
         admissible_cav_accel(&self.cfg, 1.0 / self.cfg.dt, self.cav.v, u_cmd)
     }
 
+    /// Where the CAV on the ramp will be after one step under command `u_cmd`: (position,
+    /// speed), the bits [`ObservedTraffic::advance`] computes, for the other simulator to place
+    /// its ego during the step. `None` once it has left the ramp.
+    pub fn cav_after(&self, u_cmd: f64) -> Option<(f64, f64)> {
+        (self.cav.lane == CavLane::Ramp).then(|| {
+            let u = self.cav_accel_for(u_cmd);
+            (cav_position_after(self.cav.p, self.cav.v, u, self.cfg.dt), self.cav.v + u * self.cfg.dt)
+        })
+    }
+
     /// Advances the view by one step `dt`.
     ///
     /// - `u_cmd`, `merge_request`: the policy's command for the step. While the CAV is on the
@@ -167,11 +177,11 @@ impl ObservedTraffic {
         self.take_hdvs(&hdv_p[old_count..], &hdv_v[old_count..])?;
         match self.cav.lane {
             CavLane::Ramp => {
-                let u = self.cav_accel_for(u_cmd);
                 let p_old = self.cav.p;
-                let p_new = cav_position_after(p_old, self.cav.v, u, dt);
+                let u = self.cav_accel_for(u_cmd);
+                let (p_new, v_new) = self.cav_after(u_cmd).expect("on the ramp");
                 self.cav.p = p_new;
-                self.cav.v += u * dt;
+                self.cav.v = v_new;
                 self.cav.u = u;
                 match ramp_progress(
                     &self.candidates,

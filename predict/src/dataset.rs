@@ -17,7 +17,9 @@ use crate::error::PredictError;
 pub struct Trajectory {
     /// `o_n(t)` for every step.
     pub obs: Vec<[f32; HDV_OBS_DIM]>,
-    /// Time to arrival at each candidate, s, `steps x L` row-major; `NaN` where masked.
+    /// Time to arrival at each candidate, s, `steps x L` row-major; `NaN` where masked (`null`
+    /// in a data set file).
+    #[serde(with = "nan_as_null")]
     pub targets: Vec<f32>,
     /// Where it came from: the episode seed (0 in real recordings and from
     /// [`Trajectory::from_flat`]).
@@ -79,6 +81,20 @@ impl Trajectory {
     }
 }
 
+/// Masked targets as JSON `null` (JSON has no NaN).
+mod nan_as_null {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(values: &[f32], s: S) -> Result<S::Ok, S::Error> {
+        s.collect_seq(values.iter().map(|v| (!v.is_nan()).then_some(*v)))
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f32>, D::Error> {
+        let values: Vec<Option<f32>> = Vec::deserialize(d)?;
+        Ok(values.into_iter().map(|v| v.unwrap_or(f32::NAN)).collect())
+    }
+}
+
 /// A set of trajectories over the same candidates.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Dataset {
@@ -105,6 +121,40 @@ impl Dataset {
     /// Whether there are no trajectories.
     pub fn is_empty(&self) -> bool {
         self.trajectories.is_empty()
+    }
+
+    /// Writes the data set as JSON, atomically (temporary file, then rename): the file
+    /// [`Dataset::load`] reads, how recordings of another simulator reach the trainer.
+    pub fn save(&self, path: &std::path::Path) -> Result<(), PredictError> {
+        let text = serde_json::to_string(self).expect("a data set serialises");
+        confmerge_env::write_atomic(path, text.as_bytes()).map_err(|source| PredictError::Io {
+            path: path.display().to_string(),
+            source,
+        })
+    }
+
+    /// Reads a data set written by [`Dataset::save`] and checks it ([`Dataset::validate`],
+    /// candidates increasing, `dt` positive).
+    pub fn load(path: &std::path::Path) -> Result<Self, PredictError> {
+        let origin = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|source| PredictError::Io {
+            path: origin.clone(),
+            source,
+        })?;
+        let bad = |reason: String| PredictError::DataFormat {
+            path: origin.clone(),
+            line: 0,
+            reason,
+        };
+        let data: Dataset = serde_json::from_str(&text).map_err(|e| bad(format!("not a data set file: {e}")))?;
+        if data.candidates.is_empty() || data.candidates.windows(2).any(|w| !(w[0] < w[1])) {
+            return Err(bad("candidates must be at least one and increasing".into()));
+        }
+        if !(data.dt > 0.0 && data.dt.is_finite()) {
+            return Err(bad(format!("dt must be a positive number, got {}", data.dt)));
+        }
+        data.validate().map_err(|e| bad(e.to_string()))?;
+        Ok(data)
     }
 
     /// Checks that there is at least one trajectory and that every one passes

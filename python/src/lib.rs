@@ -65,6 +65,20 @@ fn info_dict<'py>(py: Python<'py>, info: &Info) -> PyResult<Bound<'py, PyDict>> 
     Ok(d)
 }
 
+/// Episode rows as a dict of columns (numpy arrays; text as lists), one per `EpisodeRow` field.
+fn columns_dict<'py>(py: Python<'py>, rows: &[confmerge_bench::EpisodeRow]) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    for (name, column) in confmerge_bench::columns(rows).map_err(value_error)? {
+        match column {
+            Column::Bool(v) => d.set_item(name, PyArray1::from_vec(py, v))?,
+            Column::Int(v) => d.set_item(name, PyArray1::from_vec(py, v))?,
+            Column::Float(v) => d.set_item(name, PyArray1::from_vec(py, v))?,
+            Column::Text(v) => d.set_item(name, v)?,
+        }
+    }
+    Ok(d)
+}
+
 /// The presentation options from their Python names.
 fn env_options(observation: &str, clip_actions: bool) -> PyResult<confmerge_env::EnvOptions> {
     Ok(confmerge_env::EnvOptions {
@@ -431,6 +445,33 @@ impl Tools {
         Ok((frames, serde_json::to_string(&row).expect("serialises")))
     }
 
+    /// An episode of policy `name` in another simulator (`confmerge.highway`) with episode seed
+    /// `seed`, from the CAV at `cav` (position, speed) and the HDVs at `hdv_p`, `hdv_v` (front first).
+    #[pyo3(signature = (name, eps, params, seed, cav, hdv_p, hdv_v))]
+    #[allow(clippy::too_many_arguments)]
+    fn external_episode(
+        &self,
+        name: &str,
+        eps: f64,
+        params: Vec<(String, f64)>,
+        seed: u64,
+        cav: (f64, f64),
+        hdv_p: Vec<f64>,
+        hdv_v: Vec<f64>,
+    ) -> PyResult<ExternalEpisode> {
+        let policy = self.inner.policy_with(name, Some(eps), &params).map_err(harness_error)?;
+        let eps = if Toolbox::uses_eps(name) { eps } else { f64::NAN };
+        let inner = confmerge_bench::ExternalEpisode::with_policy(
+            self.inner.config.clone(),
+            policy,
+            (eps, seed),
+            cav,
+            (&hdv_p, &hdv_v),
+        )
+        .map_err(harness_error)?;
+        Ok(ExternalEpisode::new(inner))
+    }
+
     /// A conformal safety shield with the planner of bound `bound` at `eps` as its guard.
     fn shield(&self, bound: &str, eps: f64) -> PyResult<Shield> {
         Ok(Shield {
@@ -452,16 +493,7 @@ impl Tools {
         let rows = py
             .detach(|| confmerge_bench::sweep_episodes(tools, &policies, &eps, &seeds))
             .map_err(harness_error)?;
-        let d = PyDict::new(py);
-        for (name, column) in confmerge_bench::columns(&rows).map_err(value_error)? {
-            match column {
-                Column::Bool(v) => d.set_item(name, PyArray1::from_vec(py, v))?,
-                Column::Int(v) => d.set_item(name, PyArray1::from_vec(py, v))?,
-                Column::Float(v) => d.set_item(name, PyArray1::from_vec(py, v))?,
-                Column::Text(v) => d.set_item(name, v)?,
-            }
-        }
-        Ok(d)
+        columns_dict(py, &rows)
     }
 }
 
@@ -663,6 +695,208 @@ fn default_config_json() -> String {
     serde_json::to_string(&ScenarioConfig::default()).expect("serialises")
 }
 
+/// An episode in another simulator (`confmerge_bench::ExternalEpisode`): per step `command()`,
+/// the simulator applies it, `advance(...)` with what it reports, until `done`.
+#[pyclass(module = "confmerge._confmerge")]
+struct ExternalEpisode {
+    /// `None` once its trajectories went into a `RecordedData`. A policy keeps per-episode
+    /// state; the mutex makes the object shareable as Python requires.
+    inner: std::sync::Mutex<Option<confmerge_bench::ExternalEpisode>>,
+}
+
+impl ExternalEpisode {
+    fn new(inner: confmerge_bench::ExternalEpisode) -> Self {
+        Self {
+            inner: std::sync::Mutex::new(Some(inner)),
+        }
+    }
+
+    fn with<T>(&self, f: impl FnOnce(&mut confmerge_bench::ExternalEpisode) -> T) -> PyResult<T> {
+        let mut guard = self.inner.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        let episode = guard
+            .as_mut()
+            .ok_or_else(|| PyRuntimeError::new_err("the episode was handed to a RecordedData"))?;
+        Ok(f(episode))
+    }
+}
+
+#[pymethods]
+impl ExternalEpisode {
+    /// A data-collection episode under the behaviour policy of episode `seed` in scenario
+    /// `config_json`.
+    #[staticmethod]
+    fn behaviour(config_json: &str, seed: u64, cav: (f64, f64), hdv_p: Vec<f64>, hdv_v: Vec<f64>) -> PyResult<Self> {
+        let cfg = config_from_json(config_json)?;
+        let inner = confmerge_bench::ExternalEpisode::with_behaviour(cfg, seed, cav, (&hdv_p, &hdv_v))
+            .map_err(harness_error)?;
+        Ok(Self::new(inner))
+    }
+
+    /// The command for this step: (acceleration on the ramp, already admissible; merge request;
+    /// the CAV's position and speed after the step while on the ramp, else `None`).
+    #[allow(clippy::type_complexity)]
+    fn command(&self) -> PyResult<(f64, bool, Option<(f64, f64)>)> {
+        let (cmd, after) = self.with(|e| e.command().map(|c| (c, e.observed().cav_after(c.accel))))?.map_err(harness_error)?;
+        Ok((cmd.accel, cmd.merge, after))
+    }
+
+    /// Ends the step: the merged CAV's (position, speed), every HDV's positions and speeds in
+    /// the order first reported, and the simulator's collision flag. Returns the step's events
+    /// (merged, failed_merge, collision, settled).
+    fn advance(
+        &self,
+        merged_cav: (f64, f64),
+        hdv_p: Vec<f64>,
+        hdv_v: Vec<f64>,
+        collision: bool,
+    ) -> PyResult<(bool, bool, bool, bool)> {
+        let e = self
+            .with(|e| e.advance(merged_cav, (&hdv_p, &hdv_v), collision))?
+            .map_err(harness_error)?;
+        Ok((e.merged, e.failed_merge, e.collision, e.settled))
+    }
+
+    /// Whether the episode is over.
+    #[getter]
+    fn done(&self) -> PyResult<bool> {
+        self.with(|e| e.done())
+    }
+
+    /// The CAV: (position, speed, lane), lane one of `ramp`, `highway`, `exited`.
+    #[getter]
+    fn cav(&self) -> PyResult<(f64, f64, &'static str)> {
+        let c = self.with(|e| e.cav())?;
+        let lane = match c.lane {
+            confmerge_env::CavLane::Ramp => "ramp",
+            confmerge_env::CavLane::Highway => "highway",
+            confmerge_env::CavLane::Exited => "exited",
+        };
+        Ok((c.p, c.v, lane))
+    }
+
+    /// The finished measured episode's row as CSV text (header and one line), for
+    /// `EpisodeTable.add_csv`.
+    fn row_csv(&self) -> PyResult<String> {
+        let (done, row) = self.with(|e| (e.done(), e.row()))?;
+        match row {
+            Some(r) if done => Ok(String::from_utf8(confmerge_bench::to_csv(&[r]).map_err(value_error)?).expect("CSV is UTF-8")),
+            Some(_) => Err(PyValueError::new_err("the episode is not over")),
+            None => Err(PyValueError::new_err("a data-collection episode has no row")),
+        }
+    }
+
+    /// The measured episode's row so far as a dict of one-element columns (`None` for data
+    /// collection).
+    fn row<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyDict>>> {
+        match self.with(|e| e.row())? {
+            Some(r) => Ok(Some(columns_dict(py, std::slice::from_ref(&r))?)),
+            None => Ok(None),
+        }
+    }
+}
+
+/// Rows of measured external episodes, written as a sweep's tables (`write_sweep_tables`).
+#[pyclass(module = "confmerge._confmerge")]
+struct EpisodeTable {
+    rows: Vec<confmerge_bench::EpisodeRow>,
+    config: ScenarioConfig,
+}
+
+#[pymethods]
+impl EpisodeTable {
+    #[new]
+    fn new(config_json: &str) -> PyResult<Self> {
+        Ok(Self {
+            rows: Vec::new(),
+            config: config_from_json(config_json)?,
+        })
+    }
+
+    /// Adds rows as CSV text (`ExternalEpisode.row_csv()`, from any process).
+    fn add_csv(&mut self, text: &str) -> PyResult<()> {
+        let rows: Vec<confmerge_bench::EpisodeRow> = confmerge_bench::from_csv(text.as_bytes()).map_err(value_error)?;
+        self.rows.extend(rows);
+        Ok(())
+    }
+
+    fn __len__(&self) -> usize {
+        self.rows.len()
+    }
+
+    /// The rows as a dict of columns, as `sweep` returns them.
+    fn columns<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        columns_dict(py, &self.rows)
+    }
+
+    /// Writes `episodes.csv`, `summary.csv`, `paired.csv` and `summary.md` into `out` (headed by
+    /// `note`); returns the Markdown.
+    #[pyo3(signature = (out, note=None))]
+    fn write(&self, out: &str, note: Option<&str>) -> PyResult<String> {
+        let out = std::path::Path::new(out);
+        confmerge_bench::create_dir(out).map_err(harness_error)?;
+        let ctx = confmerge_bench::SummaryContext::from_config(&self.config);
+        let (_, markdown) =
+            confmerge_bench::write_sweep_tables(out, &self.rows, &[], &ctx, note).map_err(harness_error)?;
+        Ok(markdown)
+    }
+}
+
+/// Trajectories of data-collection episodes (`confmerge_bench::RecordedData`), saved as the
+/// data set file the `confmerge coverage --dataset` trainer reads.
+#[pyclass(module = "confmerge._confmerge")]
+struct RecordedData {
+    inner: confmerge_bench::RecordedData,
+}
+
+#[pymethods]
+impl RecordedData {
+    #[new]
+    fn new(config_json: &str) -> PyResult<Self> {
+        Ok(Self {
+            inner: confmerge_bench::RecordedData::new(&config_from_json(config_json)?),
+        })
+    }
+
+    /// Takes a finished data-collection episode's trajectories; returns their number.
+    fn add(&mut self, episode: &ExternalEpisode) -> PyResult<usize> {
+        let taken = episode.inner.lock().unwrap_or_else(|poisoned| poisoned.into_inner()).take();
+        let e = taken.ok_or_else(|| PyRuntimeError::new_err("the episode was already added"))?;
+        self.inner.add(e).map_err(harness_error)
+    }
+
+    fn __len__(&self) -> usize {
+        self.inner.dataset().len()
+    }
+
+    /// The data set as JSON text (what `save` writes), to hand to another process.
+    fn to_json(&self) -> String {
+        serde_json::to_string(self.inner.dataset()).expect("a data set serialises")
+    }
+
+    /// Adds the trajectories of a data set's JSON text (`to_json`) of the same scenario.
+    fn extend_json(&mut self, text: &str) -> PyResult<()> {
+        let other: confmerge_predict::Dataset = serde_json::from_str(text).map_err(value_error)?;
+        other.validate().map_err(value_error)?;
+        self.inner.extend(other).map_err(harness_error)
+    }
+
+    /// Writes the data set (JSON, atomically).
+    fn save(&self, path: &str) -> PyResult<()> {
+        self.inner
+            .dataset()
+            .save(std::path::Path::new(path))
+            .map_err(|e| harness_error(e.into()))
+    }
+}
+
+/// The starting state of episode `seed` of scenario `config_json` in our world: (CAV position,
+/// CAV speed, HDV positions, HDV speeds), front of the platoon first.
+#[pyfunction]
+fn starting_state(config_json: &str, seed: u64) -> PyResult<(f64, f64, Vec<f64>, Vec<f64>)> {
+    let s = confmerge_bench::starting_state(&config_from_json(config_json)?, seed).map_err(harness_error)?;
+    Ok((s.cav.0, s.cav.1, s.hdv_p, s.hdv_v))
+}
+
 #[pymodule]
 fn _confmerge(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Env>()?;
@@ -670,6 +904,10 @@ fn _confmerge(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Tools>()?;
     m.add_class::<Policy>()?;
     m.add_class::<Shield>()?;
+    m.add_class::<ExternalEpisode>()?;
+    m.add_class::<RecordedData>()?;
+    m.add_class::<EpisodeTable>()?;
+    m.add_function(wrap_pyfunction!(starting_state, m)?)?;
     m.add_function(wrap_pyfunction!(conformal_bound, m)?)?;
     m.add_function(wrap_pyfunction!(policies, m)?)?;
     m.add_function(wrap_pyfunction!(reference_files, m)?)?;
