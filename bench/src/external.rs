@@ -252,7 +252,9 @@ impl RecordedData {
     pub fn add(&mut self, episode: ExternalEpisode) -> Result<usize, HarnessError> {
         let cfg = episode.observed.config();
         if cfg.dt != self.dataset.dt || cfg.num_candidates != self.dataset.num_candidates() {
-            return Err(HarnessError::Study("the episode is of another scenario than the data set".into()));
+            return Err(HarnessError::Study(
+                "the episode is of another scenario than the data set".into(),
+            ));
         }
         let trajectories = episode
             .into_trajectories()

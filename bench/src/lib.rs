@@ -36,7 +36,10 @@ pub use reproduce::{
     SHIFT_CASES,
 };
 #[cfg(feature = "cli")]
-pub use studies::{deployed_coverage, ngsim_study, open_loop_study, recording_study, RecordingStudy, resampled_coverage, test_mse, DEFAULT_NGSIM};
+pub use studies::{
+    deployed_coverage, ngsim_study, open_loop_study, recording_study, resampled_coverage, test_mse, RecordingStudy,
+    DEFAULT_NGSIM,
+};
 pub use summary::{
     cell_groups, paired, paired_rows, realised_headway, summarise, summary_markdown, summary_rows, PairedRow,
     SummaryContext, SummaryRow, PAIRED_REFERENCES,

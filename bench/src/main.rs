@@ -69,6 +69,10 @@ enum Command {
         /// `NAME=DIR` (DIR holds `model.json` and `calibration.bin`); repeatable.
         #[arg(long, value_name = "NAME=DIR")]
         deploy: Vec<String>,
+        /// With `--dataset`: also write `model.json` and `calibration.bin` into `--out`, which
+        /// `sweep --model-dir` and Python's `model_dir=` build policies from.
+        #[arg(long, requires = "dataset")]
+        toolbox: bool,
         /// A separate test file in the same format (vehicles never seen in training).
         #[arg(long)]
         test: Option<PathBuf>,
@@ -146,6 +150,19 @@ enum Command {
         peer_script: PathBuf,
     },
     /// The closed-loop sweep from a saved model and calibration.
+    /// Data-collection episodes of the scenario (the behaviour policy's, as `reproduce` trains
+    /// on) written as a data set file (JSON), for `coverage --dataset` or one's own trainer.
+    Collect {
+        /// Data set file to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Number of episodes.
+        #[arg(long, default_value_t = 600)]
+        episodes: u64,
+        /// Seed of the first episode (the others follow it).
+        #[arg(long, default_value_t = 0)]
+        first_seed: u64,
+    },
     Sweep {
         #[arg(
             long,
@@ -241,11 +258,26 @@ fn run(cli: Cli) -> Result<(), String> {
             .map_err(|e| e.to_string())?;
             println!("{}", output.markdown);
         }
+        Command::Collect {
+            out,
+            episodes,
+            first_seed,
+        } => {
+            let data = confmerge_predict::collect_dataset(&scenario, first_seed..first_seed + episodes)
+                .map_err(|e| e.to_string())?;
+            data.save(&out).map_err(|e| e.to_string())?;
+            eprintln!(
+                "{episodes} episodes, {} HDV trajectories -> {}",
+                data.len(),
+                out.display()
+            );
+        }
         Command::Coverage {
             ngsim,
             dataset,
             label,
             deploy,
+            toolbox,
             test,
             out,
             seed,
@@ -254,7 +286,9 @@ fn run(cli: Cli) -> Result<(), String> {
             let eps = [0.1, 0.05, 0.01];
             let rows = match (ngsim, dataset) {
                 (Some(ngsim), _) if deploy.is_empty() => {
-                    ngsim_study(&ngsim, test.as_deref(), &out, seed, &train, &eps).map_err(|e| e.to_string())?.0
+                    ngsim_study(&ngsim, test.as_deref(), &out, seed, &train, &eps)
+                        .map_err(|e| e.to_string())?
+                        .0
                 }
                 (Some(_), _) => return Err("--deploy is for --dataset".into()),
                 (None, Some(path)) => {
@@ -263,7 +297,9 @@ fn run(cli: Cli) -> Result<(), String> {
                     let test = test.as_deref().map(load).transpose()?;
                     let mut deployed = Vec::new();
                     for item in &deploy {
-                        let (name, dir) = item.split_once('=').ok_or(format!("--deploy {item}: expected NAME=DIR"))?;
+                        let (name, dir) = item
+                            .split_once('=')
+                            .ok_or(format!("--deploy {item}: expected NAME=DIR"))?;
                         deployed.push((name, load_tools(scenario.clone(), std::path::Path::new(dir), true)?));
                     }
                     let deployed: Vec<(&str, &Toolbox)> = deployed.iter().map(|(n, t)| (*n, t)).collect();
@@ -271,10 +307,14 @@ fn run(cli: Cli) -> Result<(), String> {
                         label: &label,
                         title: &label,
                         seed,
-                        toolbox_files: true,
+                        by_episode: true,
+                        toolbox_files: toolbox,
+                        open_loop_table: true,
                         deployed: &deployed,
                     };
-                    recording_study(&study, data, test, &out, &train, &eps).map_err(|e| e.to_string())?.0
+                    recording_study(&study, data, test, &out, &train, &eps)
+                        .map_err(|e| e.to_string())?
+                        .0
                 }
                 (None, None) => unreachable!("clap requires --ngsim or --dataset"),
             };

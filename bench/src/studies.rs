@@ -13,7 +13,8 @@ use confmerge_predict::{masked_mse, train, ConstantVelocityPredictor, Dataset, L
 use crate::error::HarnessError;
 use crate::output::{create_dir, write_csv, write_file};
 use crate::tables::{
-    coverage_bins, CoverageRow, CoverageStepRow, JointRow, OnlineCurveRow, OnlineRow, ResampledRow, RESPLITS,
+    coverage_bins, open_loop_markdown, CoverageRow, CoverageStepRow, JointRow, OnlineCurveRow, OnlineRow, ResampledRow,
+    RESPLITS,
 };
 
 /// Open-loop coverage of every (predictor, bound, eps) on `test`, calibrated on `calibration`.
@@ -150,7 +151,9 @@ pub fn ngsim_study(
         label: "ngsim",
         title: "NGSIM US-101",
         seed,
+        by_episode: false,
         toolbox_files: false,
+        open_loop_table: false,
         deployed: &[],
     };
     recording_study(&study, data, test, out, train_cfg, eps)
@@ -165,9 +168,17 @@ pub struct RecordingStudy<'a> {
     pub title: &'a str,
     /// Seed of the train / calibration / test split.
     pub seed: u64,
+    /// Split by episode (the trajectories' `source`): train on every HDV of half the episodes,
+    /// calibrate on one HDV (drawn by the seed) of each of a third, test on every HDV of the
+    /// rest, so that calibration scores are independent draws, as in the simulator's splits.
+    /// Otherwise trajectories are split one by one (real recordings have no episodes).
+    pub by_episode: bool,
     /// Also write `model.json` and `calibration.bin`, which policies are built from
     /// ([`crate::Toolbox::load`]) for closed-loop runs on the recording's simulator.
     pub toolbox_files: bool,
+    /// Also write `<label>_open_loop.md`: the open-loop table at the first `eps`
+    /// ([`open_loop_markdown`]), deployed models and the split study included.
+    pub open_loop_table: bool,
     /// Models made elsewhere, each with its calibration, whose coverage on this recording's
     /// test split is measured too (a shift across simulators): `(name, toolbox)`.
     pub deployed: &'a [(&'a str, &'a crate::Toolbox)],
@@ -187,24 +198,34 @@ pub fn recording_study(
 ) -> Result<(Vec<CoverageRow>, Vec<ResampledRow>), HarnessError> {
     let label = study.label;
     create_dir(out)?;
-    let mut order: Vec<usize> = (0..data.len()).collect();
-    confmerge_predict::train::shuffle(&mut order, &mut confmerge_env::EpisodeRng::new(study.seed, 5));
-    let n = order.len();
     let split_test = test.is_none();
-    let (train_set, calibration, test) = match test {
-        Some(test) => {
-            let cut = n * 3 / 5;
-            (data.subset(&order[..cut]), data.subset(&order[cut..]), test)
-        }
-        None => {
-            let (a, b) = (n / 2, n / 2 + n / 3);
-            (
-                data.subset(&order[..a]),
-                data.subset(&order[a..b]),
-                data.subset(&order[b..]),
-            )
+    let (train_set, calibration, test) = if study.by_episode {
+        split_by_episode(&data, test, study.seed)
+    } else {
+        let mut order: Vec<usize> = (0..data.len()).collect();
+        confmerge_predict::train::shuffle(&mut order, &mut confmerge_env::EpisodeRng::new(study.seed, 5));
+        let n = order.len();
+        match test {
+            Some(test) => {
+                let cut = n * 3 / 5;
+                (data.subset(&order[..cut]), data.subset(&order[cut..]), test)
+            }
+            None => {
+                let (a, b) = (n / 2, n / 2 + n / 3);
+                (
+                    data.subset(&order[..a]),
+                    data.subset(&order[a..b]),
+                    data.subset(&order[b..]),
+                )
+            }
         }
     };
+    if train_set.is_empty() || calibration.is_empty() || test.is_empty() {
+        return Err(HarnessError::Study(format!(
+            "{label}: too little data for a train / calibration / test split ({} trajectories)",
+            data.len()
+        )));
+    }
     eprintln!(
         "{label}: {} train / {} calibration / {} test vehicles",
         train_set.len(),
@@ -243,6 +264,12 @@ pub fn recording_study(
         resampled = resampled_coverage(label, &[&model, &cv], &calibration, &test, eps)?;
         write_csv(&out.join(format!("{label}_coverage_resampled.csv")), &resampled)?;
     }
+    if study.open_loop_table {
+        write_file(
+            &out.join(format!("{label}_open_loop.md")),
+            open_loop_markdown(&rows, &resampled, eps[0]).as_bytes(),
+        )?;
+    }
     for r in rows.iter().filter(|r| r.eps == eps[0]) {
         eprintln!(
             "{} coverage {} {} eps {}: {:.4} (nominal {:.2}), mean width {:.2} s",
@@ -253,6 +280,34 @@ pub fn recording_study(
         eprintln!("{label} test MSE {p}: {m:.3} s^2");
     }
     Ok((rows, resampled))
+}
+
+/// The episode split of [`RecordingStudy::by_episode`] (with `test` given, its episodes
+/// split three to two between training and calibration).
+fn split_by_episode(data: &Dataset, test: Option<Dataset>, seed: u64) -> (Dataset, Dataset, Dataset) {
+    let mut episodes: Vec<u64> = data.trajectories.iter().map(|t| t.source).collect();
+    episodes.sort_unstable();
+    episodes.dedup();
+    let mut rng = confmerge_env::EpisodeRng::new(seed, 5);
+    confmerge_predict::train::shuffle(&mut episodes, &mut rng);
+    let n = episodes.len();
+    let (a, b) = match test {
+        Some(_) => (n * 3 / 5, n),
+        None => (n / 2, n / 2 + n / 3),
+    };
+    let of = |range: &[u64]| -> Vec<Vec<usize>> {
+        range
+            .iter()
+            .map(|e| (0..data.len()).filter(|&i| data.trajectories[i].source == *e).collect())
+            .collect()
+    };
+    let train: Vec<usize> = of(&episodes[..a]).concat();
+    let calibration: Vec<usize> = of(&episodes[a..b])
+        .into_iter()
+        .map(|hdvs| hdvs[rng.int_inclusive(0, hdvs.len() - 1)])
+        .collect();
+    let test = test.unwrap_or_else(|| data.subset(&of(&episodes[b..]).concat()));
+    (data.subset(&train), data.subset(&calibration), test)
 }
 
 /// Open-loop coverage on `test` of a model made elsewhere with its own calibration (a shift

@@ -14,7 +14,10 @@ fn tools() -> Toolbox {
 fn start_state(world: &World) -> ((f64, f64), Vec<f64>, Vec<f64>) {
     let s = confmerge_bench::starting_state(world.config(), world.seed()).unwrap();
     let t = world.traffic();
-    assert_eq!((s.cav, &s.hdv_p[..], &s.hdv_v[..]), ((t.cav.p, t.cav.v), t.hdv_p, t.hdv_v));
+    assert_eq!(
+        (s.cav, &s.hdv_p[..], &s.hdv_v[..]),
+        ((t.cav.p, t.cav.v), t.hdv_p, t.hdv_v)
+    );
     (s.cav, s.hdv_p, s.hdv_v)
 }
 

@@ -121,7 +121,10 @@ impl ObservedTraffic {
     pub fn cav_after(&self, u_cmd: f64) -> Option<(f64, f64)> {
         (self.cav.lane == CavLane::Ramp).then(|| {
             let u = self.cav_accel_for(u_cmd);
-            (cav_position_after(self.cav.p, self.cav.v, u, self.cfg.dt), self.cav.v + u * self.cfg.dt)
+            (
+                cav_position_after(self.cav.p, self.cav.v, u, self.cfg.dt),
+                self.cav.v + u * self.cfg.dt,
+            )
         })
     }
 

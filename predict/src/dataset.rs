@@ -362,6 +362,19 @@ pub fn collect_episode(cfg: &ScenarioConfig, seed: u64) -> Result<Vec<Trajectory
     Ok(recorder.finish(&world.traffic(), seed))
 }
 
+/// Every HDV trajectory of the data-collection episodes `seeds` (in parallel, in seed order):
+/// the data set `confmerge collect` writes.
+pub fn collect_dataset(cfg: &ScenarioConfig, seeds: std::ops::Range<u64>) -> Result<Dataset, PredictError> {
+    cfg.validate().map_err(confmerge_env::EnvError::from)?;
+    let seeds: Vec<u64> = seeds.collect();
+    let episodes: Result<Vec<_>, _> = seeds.par_iter().map(|&s| collect_episode(cfg, s)).collect();
+    Ok(Dataset {
+        candidates: (0..cfg.num_candidates).map(|l| cfg.candidate_position(l)).collect(),
+        dt: cfg.dt,
+        trajectories: episodes?.into_iter().flatten().collect(),
+    })
+}
+
 /// Sizes of the three splits (in HDV trajectories) and the seed of the split.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SplitSizes {

@@ -14,8 +14,8 @@ pub mod real;
 pub mod train;
 
 pub use dataset::{
-    collect_episode, collect_platoons, collect_splits, BehaviourPolicy, Dataset, Normalisation, PlatoonSplit,
-    SimulatedSplits, SplitSizes, Trajectory, TrajectoryRecorder,
+    collect_dataset, collect_episode, collect_platoons, collect_splits, BehaviourPolicy, Dataset, Normalisation,
+    PlatoonSplit, SimulatedSplits, SplitSizes, Trajectory, TrajectoryRecorder,
 };
 pub use error::PredictError;
 pub use network::Layout;

@@ -192,7 +192,10 @@ class RampMergeScene(MergeGenericEnv):
             vehicle.randomize_behavior()
             road.vehicles.append(vehicle)
             self.platoon.append(vehicle)
-        cav = RampCav(road, np.zeros(2), speed=cav_v)
+        # Once merged it follows highway-env's IDM at the road's speed limit (our world's CAV
+        # desires min(v_max, 30 m/s): the same 30 on the paper's numbers).
+        speed_limit = road.network.get_lane(HIGHWAY_LANE).speed_limit
+        cav = RampCav(road, np.zeros(2), speed=cav_v, target_speed=min(speed_limit, self.scenario["cav_v_max"]))
         cav.scene = self
         self.place_on_ramp(cav, cav_p, cav_v)
         road.vehicles.append(cav)
@@ -244,8 +247,14 @@ class RampMergeScene(MergeGenericEnv):
         while not episode.done:
             accel, _merge, after = episode.command()
             if cav.on_ramp:
-                p0, v0, _lane = episode.cav
-                cav.follow(p0, v0, accel, after, self.dt)
+                p0, v0, lane = episode.cav
+                if lane == "exited":
+                    # Past the last candidate without merging (data collection goes on until
+                    # the HDVs have passed): our world's CAV leaves the scene, so does this one.
+                    self.road.vehicles.remove(cav)
+                    cav.on_ramp = False
+                else:
+                    cav.follow(p0, v0, accel, after, self.dt)
             self.simulate_step()
             merged, _failed, _collision, _settled = episode.advance(
                 self._cav_state(), self.hdv_positions(), self.hdv_speeds(), self.collision()
@@ -309,12 +318,15 @@ def _collect_chunk(job: tuple) -> list[tuple[int, str]]:
 
 
 def _map(function: Any, jobs: list, processes: int) -> list:
-    """``function`` over ``jobs`` in order, in ``processes`` processes (1: here)."""
+    """``function`` over ``jobs`` in order, in ``processes`` processes (1: here). Forked where
+    the system forks (Linux: a calling script needs no ``__main__`` guard); spawned elsewhere,
+    where it does, as for any ``multiprocessing`` pool."""
     if processes <= 1 or len(jobs) <= 1:
         return [function(j) for j in jobs]
     import multiprocessing
 
-    with multiprocessing.get_context("spawn").Pool(processes) as pool:
+    method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+    with multiprocessing.get_context(method).Pool(processes) as pool:
         return pool.map(function, jobs)
 
 
@@ -373,6 +385,58 @@ def collect(seeds: list[int], path: str, scenario: str = "paper", processes: int
     return len(data)
 
 
+#: The closed-loop sweeps of the study (``scripts/highway-study``): folder, world, model.
+STUDY_SWEEPS = (
+    ("ours", "ours", "paper (ours)"),
+    ("highway-env", "highway-env", "highway-env"),
+    ("highway-env-paper-model", "highway-env", "paper (ours): shift"),
+    ("ours-highway-model", "ours", "highway-env: shift"),
+)
+
+
+def report(out: str) -> str:
+    """The study's tables side by side (``highway.md`` in ``out``): the open-loop tables the
+    Rust study wrote and the closed-loop summaries of ``STUDY_SWEEPS``."""
+    import csv
+
+    parts = ["# highway-env beside our world\n", "Made by `scripts/highway-study` (see the README).\n"]
+    for label, title in (("highway", "Open loop in highway-env's data"), ("paper", "Open loop in our world's data")):
+        path = os.path.join(out, f"{label}_open_loop.md")
+        if os.path.exists(path):
+            with open(path) as f:
+                parts.append(f"## {title}\n\n{f.read().strip()}\n")
+    rows = []
+    for folder, world, model in STUDY_SWEEPS:
+        path = os.path.join(out, folder, "summary.csv")
+        if not os.path.exists(path):
+            continue
+        with open(path) as f:
+            for r in csv.DictReader(f):
+                rows.append((r["policy"], world, model, r))
+    if rows:
+        lines = [
+            "## Closed loop\n",
+            "| policy | world | model and calibration | episodes | success | violation (95% CI) | collision (95% CI) | merge time s, successful |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        order = {name: i for i, (_, _, name) in enumerate(STUDY_SWEEPS)}
+        for policy, world, model, r in sorted(rows, key=lambda x: (x[0], order[x[2]])):
+            f = lambda k: float(r[k])  # noqa: E731
+            lines.append(
+                f"| {policy} | {world} | {model} | {r['episodes']} | {f('success_rate'):.3f} "
+                f"| {f('violation_rate'):.3f} [{f('violation_lo'):.3f}, {f('violation_hi'):.3f}] "
+                f"| {f('collision_rate'):.3f} [{f('collision_lo'):.3f}, {f('collision_hi'):.3f}] | {f('mean_merge_time'):.2f} |"
+            )
+        parts.append("\n".join(lines) + "\n")
+    text = "\n".join(parts)
+    path = os.path.join(out, "highway.md")
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+    return text
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m confmerge.highway", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -388,13 +452,17 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--model-dir", default=None, help="model.json + calibration.bin (default: the embedded paper ones)")
     s.add_argument("--shift", action="store_true", help="deploy a model made for another scenario or simulator")
     s.add_argument("--note", default=None)
+    r = sub.add_parser("report", help="the study's tables side by side -> OUT/highway.md")
+    r.add_argument("--out", required=True)
     for p in (c, s):
         p.add_argument("--scenario", default="paper")
         p.add_argument("--processes", type=int, default=os.cpu_count() or 1)
         p.add_argument("--frames-per-step", type=int, default=1)
     args = parser.parse_args(argv)
     start = time.perf_counter()
-    if args.command == "collect":
+    if args.command == "report":
+        print(report(args.out))
+    elif args.command == "collect":
         n = collect(range(args.first_seed, args.first_seed + args.episodes), args.out, args.scenario, args.processes, args.frames_per_step)
         print(f"highway-env: {args.episodes} episodes, {n} HDV trajectories -> {args.out} in {time.perf_counter() - start:.1f} s", file=sys.stderr)
     else:

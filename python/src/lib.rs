@@ -459,7 +459,10 @@ impl Tools {
         hdv_p: Vec<f64>,
         hdv_v: Vec<f64>,
     ) -> PyResult<ExternalEpisode> {
-        let policy = self.inner.policy_with(name, Some(eps), &params).map_err(harness_error)?;
+        let policy = self
+            .inner
+            .policy_with(name, Some(eps), &params)
+            .map_err(harness_error)?;
         let eps = if Toolbox::uses_eps(name) { eps } else { f64::NAN };
         let inner = confmerge_bench::ExternalEpisode::with_policy(
             self.inner.config.clone(),
@@ -736,7 +739,9 @@ impl ExternalEpisode {
     /// the CAV's position and speed after the step while on the ramp, else `None`).
     #[allow(clippy::type_complexity)]
     fn command(&self) -> PyResult<(f64, bool, Option<(f64, f64)>)> {
-        let (cmd, after) = self.with(|e| e.command().map(|c| (c, e.observed().cav_after(c.accel))))?.map_err(harness_error)?;
+        let (cmd, after) = self
+            .with(|e| e.command().map(|c| (c, e.observed().cav_after(c.accel))))?
+            .map_err(harness_error)?;
         Ok((cmd.accel, cmd.merge, after))
     }
 
@@ -779,7 +784,9 @@ impl ExternalEpisode {
     fn row_csv(&self) -> PyResult<String> {
         let (done, row) = self.with(|e| (e.done(), e.row()))?;
         match row {
-            Some(r) if done => Ok(String::from_utf8(confmerge_bench::to_csv(&[r]).map_err(value_error)?).expect("CSV is UTF-8")),
+            Some(r) if done => {
+                Ok(String::from_utf8(confmerge_bench::to_csv(&[r]).map_err(value_error)?).expect("CSV is UTF-8"))
+            }
             Some(_) => Err(PyValueError::new_err("the episode is not over")),
             None => Err(PyValueError::new_err("a data-collection episode has no row")),
         }
@@ -859,7 +866,11 @@ impl RecordedData {
 
     /// Takes a finished data-collection episode's trajectories; returns their number.
     fn add(&mut self, episode: &ExternalEpisode) -> PyResult<usize> {
-        let taken = episode.inner.lock().unwrap_or_else(|poisoned| poisoned.into_inner()).take();
+        let taken = episode
+            .inner
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
+            .take();
         let e = taken.ok_or_else(|| PyRuntimeError::new_err("the episode was already added"))?;
         self.inner.add(e).map_err(harness_error)
     }
