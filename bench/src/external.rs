@@ -199,6 +199,15 @@ impl ExternalEpisode {
         &self.observed
     }
 
+    /// What the measured episode's policy recorded so far (its plan events among them); `None`
+    /// for data collection.
+    pub fn diagnostics(&self) -> Option<&confmerge_baselines::Diagnostics> {
+        match &self.driver {
+            Driver::Policy(policy) => Some(policy.diagnostics()),
+            Driver::Behaviour(..) => None,
+        }
+    }
+
     /// The measured episode's row (so far, if it is not over). `None` for data collection.
     pub fn row(&self) -> Option<EpisodeRow> {
         let Driver::Policy(policy) = &self.driver else {

@@ -27,7 +27,8 @@ Action Space
 
 Observation Space
     The policy sees the coordinator's view (every HDV's position and speed, observed
-    arrivals), as in our env. highway-env's own observation is not computed (nothing reads it).
+    arrivals), as in our env. highway-env's own observation is computed at reset only
+    (nothing reads it).
 
 Rewards
     None: the episode is measured (``EpisodeRow``), not rewarded.
@@ -80,6 +81,10 @@ MERGE_SECTION_X = 1000.0
 CONVERGE_LENGTH = 80.0
 #: Merging lane beyond the last candidate: room for the lane change before the obstacle.
 LANE_CHANGE_ROOM = 30.0
+#: Speed no vehicle here reaches, m/s: the road after the merge runs this times the time limit,
+#: so that no vehicle leaves it within an episode (past its end highway-env's vehicles lose
+#: their lane, and with it their leader, and collide).
+ROAD_SPEED_BOUND = 50.0
 #: The highway lane the ramp joins (the right one of two) and the ramp's lanes in order.
 HIGHWAY_LANE = ("b", "c", 1)
 RAMP_LANES = (("j", "k", 0), ("k", "b", 0), ("b", "c", 2))
@@ -161,7 +166,7 @@ class RampMergeScene(MergeGenericEnv):
             "before_merge_length": MERGE_SECTION_X - CONVERGE_LENGTH,
             "converge_merge_length": CONVERGE_LENGTH,
             "parallel_merge_length": span + LANE_CHANGE_ROOM,
-            "after_merge_length": 150,
+            "after_merge_length": max(150.0, ROAD_SPEED_BOUND * float(s["time_limit"])),
             "policy_frequency": 1.0 / self.dt,
             "simulation_frequency": int(frames_per_step) / self.dt,
             "observation": {"type": "Kinematics", "vehicles_count": 1},
@@ -197,6 +202,7 @@ class RampMergeScene(MergeGenericEnv):
         speed_limit = road.network.get_lane(HIGHWAY_LANE).speed_limit
         cav = RampCav(road, np.zeros(2), speed=cav_v, target_speed=min(speed_limit, self.scenario["cav_v_max"]))
         cav.scene = self
+        cav.color = (50, 200, 0)  # highway-env's ego green in its renderings
         self.place_on_ramp(cav, cav_p, cav_v)
         road.vehicles.append(cav)
         self.vehicle = cav

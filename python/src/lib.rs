@@ -792,6 +792,20 @@ impl ExternalEpisode {
         }
     }
 
+    /// The policy's plan events so far: (step, time, feasible, candidate, merge_time,
+    /// merge_speed), as `confmerge simulate` writes them (empty for data collection).
+    #[allow(clippy::type_complexity)]
+    fn plans(&self) -> PyResult<Vec<(usize, f64, bool, i64, f64, f64)>> {
+        self.with(|e| {
+            e.diagnostics().map_or(Vec::new(), |d| {
+                d.plans
+                    .iter()
+                    .map(|p| (p.step, p.time, p.feasible, p.candidate, p.merge_time, p.merge_speed))
+                    .collect()
+            })
+        })
+    }
+
     /// The measured episode's row so far as a dict of one-element columns (`None` for data
     /// collection).
     fn row<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyDict>>> {

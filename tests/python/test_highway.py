@@ -34,6 +34,10 @@ def test_the_scene_starts_where_our_world_starts(scene: highway.RampMergeScene) 
         lane = scene.road.network.get_lane(("b", "c", 2))
         xs = [c + scene.offset for c in scene.candidates]
         assert lane.start[0] == pytest.approx(xs[0]) and xs[-1] < lane.end[0]
+        # The road outlasts the episode: past its end highway-env's vehicles lose their leader.
+        end = scene.road.network.get_lane(("c", "d", 1)).end[0]
+        front = max(v.position[0] for v in scene.platoon)
+        assert end - front > scene.scenario["time_limit"] * 35.0
 
 
 def test_policies_run_in_highway_env_and_merge_at_the_candidate(scene: highway.RampMergeScene) -> None:
