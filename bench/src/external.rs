@@ -98,6 +98,22 @@ impl ExternalEpisode {
         })
     }
 
+    /// The next measured episode of the same policy, once this one is over: with seed `seed`
+    /// from the state `cav`, `hdv_p`, `hdv_v`. The policy is reset for it but keeps what it
+    /// carries across episodes (an online bound's level, as a sweep cell's episodes do), so a
+    /// cell run episode after episode in seed order gives our sweep's rows for such policies too.
+    pub fn next(self, seed: u64, cav: (f64, f64), hdvs: (&[f64], &[f64])) -> Result<Self, HarnessError> {
+        if !self.done() {
+            return Err(HarnessError::Study("the episode is not over: finish it first".into()));
+        }
+        let Driver::Policy(policy) = self.driver else {
+            return Err(HarnessError::Study(
+                "a data-collection episode has no policy to go on with".into(),
+            ));
+        };
+        Self::with_policy(self.observed.config().clone(), policy, (self.eps, seed), cav, hdvs)
+    }
+
     /// A data-collection episode under the behaviour policy of episode `seed` (as the world's
     /// data sets are collected), recording the HDVs until every one has passed the last
     /// candidate or the time limit.

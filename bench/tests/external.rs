@@ -73,6 +73,50 @@ fn an_external_episode_on_our_world_measures_what_run_episode_measures() {
 }
 
 #[test]
+fn a_chain_of_external_episodes_is_a_sweep_cell_even_for_a_policy_that_learns() {
+    // The online bound carries its level across episodes: `next` keeps the policy, so a cell run
+    // episode after episode in seed order gives `sweep_episodes`' rows.
+    let tools = tools();
+    let cfg = tools.config.clone();
+    assert!(tools.policy("adaptive", 0.1).unwrap().learns());
+    let seeds: Vec<u64> = (0..30).map(|i| SWEEP_SEED_BASE + i).collect();
+    let reference = confmerge_bench::sweep_episodes(&tools, &["adaptive".to_string()], &[0.1], &seeds).unwrap();
+    let mut rows = Vec::new();
+    let mut episode: Option<ExternalEpisode> = None;
+    for &seed in &seeds {
+        let mut world = World::new(cfg.clone()).unwrap();
+        world.reset(seed);
+        let (cav, hdv_p, hdv_v) = start_state(&world);
+        let mut ep = match episode.take() {
+            None => ExternalEpisode::with_policy(
+                cfg.clone(),
+                tools.policy("adaptive", 0.1).unwrap(),
+                (0.1, seed),
+                cav,
+                (&hdv_p, &hdv_v),
+            )
+            .unwrap(),
+            Some(prev) => prev.next(seed, cav, (&hdv_p, &hdv_v)).unwrap(),
+        };
+        drive(&mut world, &mut ep);
+        rows.push(ep.row().unwrap());
+        episode = Some(ep);
+    }
+    let csv = |r: &[confmerge_bench::EpisodeRow]| confmerge_bench::to_csv(r).unwrap();
+    assert_eq!(csv(&rows), csv(&reference));
+    // And what it carries shows: fresh policies per episode give other rows.
+    let fresh: Vec<_> = seeds
+        .iter()
+        .map(|&s| {
+            run_episode(&cfg, tools.policy("adaptive", 0.1).unwrap().as_mut(), 0.1, s, &mut [])
+                .unwrap()
+                .0
+        })
+        .collect();
+    assert_ne!(csv(&fresh), csv(&reference));
+}
+
+#[test]
 fn data_collection_in_an_external_episode_records_what_collect_episode_records() {
     let cfg = ScenarioConfig::default();
     for seed in 0..10 {

@@ -302,11 +302,23 @@ def _measured(scene: RampMergeScene, tools: Any, policy: str, eps: float, params
 
 
 def _sweep_chunk(job: tuple) -> list[str]:
-    """A worker's share of a sweep: CSV rows of ``(policy, eps, seed)`` jobs."""
-    (model_dir, scenario, shift, config, frames, jobs) = job
+    """A worker's share of a sweep: CSV rows of one cell's seeds, ``(policy, eps, seeds)``, run
+    one after another by one policy, as our sweep's workers do (a policy that learns across
+    episodes gets its whole cell, in seed order)."""
+    (model_dir, scenario, shift, config, frames, (policy, eps, seeds)) = job
     scene = RampMergeScene(scenario, frames, **config)
     tools = _tools(model_dir, config, scenario, shift)
-    return [_measured(scene, tools, policy, eps, None, seed).row_csv() for policy, eps, seed in jobs]
+    rows = []
+    episode = None
+    for seed in seeds:
+        cav, hdv_p, hdv_v = scene.start(seed)
+        if episode is None:
+            episode = tools.external_episode(policy, eps, [], int(seed), cav, hdv_p, hdv_v)
+        else:
+            episode.next_episode(int(seed), cav, hdv_p, hdv_v)
+        scene.drive(episode)
+        rows.append(episode.row_csv())
+    return rows
 
 
 def _collect_chunk(job: tuple) -> list[tuple[int, str]]:
@@ -359,17 +371,21 @@ def sweep(
         if name in PRIVILEGED:
             raise ValueError(f"policy {name!r} reads our world's hidden state and cannot run in highway-env")
     seed_list = list(range(_confmerge.SWEEP_SEED_BASE, _confmerge.SWEEP_SEED_BASE + int(seeds))) if np.isscalar(seeds) else [int(s) for s in seeds]
-    _tools(model_dir, config, scenario, shift)  # bad names and files fail here, not in a worker
-    jobs = [(p, float(e) if _uses_eps(p) else float("nan"), s) for p in policies for e in (eps if _uses_eps(p) else eps[:1]) for s in seed_list]
-    parts = _chunks(list(enumerate(jobs)), processes)
-    work = [(model_dir, scenario, shift, config, frames_per_step, [j for _, j in part]) for part in parts]
-    results = _map(_sweep_chunk, work, processes)
-    ordered: list[tuple[int, str]] = []
-    for part, rows in zip(parts, results):
-        ordered.extend(zip((i for i, _ in part), rows))
+    tools = _tools(model_dir, config, scenario, shift)  # bad names and files fail here, not in a worker
+    cells = [(p, float(e) if _uses_eps(p) else float("nan")) for p in policies for e in (eps if _uses_eps(p) else eps[:1])]
+    # A cell whose policy learns across episodes runs whole and in seed order; the others are
+    # cut in contiguous parts, one per process. Either way the rows do not depend on `processes`.
+    units = []
+    for policy, e in cells if seed_list else []:
+        learns = tools.learns(policy, e if not math.isnan(e) else 0.1)
+        parts = 1 if learns else max(1, min(processes, len(seed_list)))
+        size = -(-len(seed_list) // parts)
+        units.extend((policy, e, seed_list[i : i + size]) for i in range(0, len(seed_list), size))
+    work = [(model_dir, scenario, shift, config, frames_per_step, unit) for unit in units]
     table = _confmerge.EpisodeTable(_config_json(config, scenario))
-    for _, csv in sorted(ordered):
-        table.add_csv(csv)
+    for rows in _map(_sweep_chunk, work, processes):
+        for csv in rows:
+            table.add_csv(csv)
     return table
 
 

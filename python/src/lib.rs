@@ -707,6 +707,9 @@ struct ExternalEpisode {
     inner: std::sync::Mutex<Option<confmerge_bench::ExternalEpisode>>,
 }
 
+/// Why an `ExternalEpisode` holds nothing.
+const GONE: &str = "the episode is gone: handed to a RecordedData, or its next episode could not start";
+
 impl ExternalEpisode {
     fn new(inner: confmerge_bench::ExternalEpisode) -> Self {
         Self {
@@ -716,9 +719,7 @@ impl ExternalEpisode {
 
     fn with<T>(&self, f: impl FnOnce(&mut confmerge_bench::ExternalEpisode) -> T) -> PyResult<T> {
         let mut guard = self.inner.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
-        let episode = guard
-            .as_mut()
-            .ok_or_else(|| PyRuntimeError::new_err("the episode was handed to a RecordedData"))?;
+        let episode = guard.as_mut().ok_or_else(|| PyRuntimeError::new_err(GONE))?;
         Ok(f(episode))
     }
 }
@@ -733,6 +734,25 @@ impl ExternalEpisode {
         let inner = confmerge_bench::ExternalEpisode::with_behaviour(cfg, seed, cav, (&hdv_p, &hdv_v))
             .map_err(harness_error)?;
         Ok(Self::new(inner))
+    }
+
+    /// Goes on to the next episode of the same policy (this one must be over; take its row
+    /// first): seed `seed` from the given state. What the policy carries across episodes (an
+    /// online bound's level) goes on with it.
+    fn next_episode(&self, seed: u64, cav: (f64, f64), hdv_p: Vec<f64>, hdv_v: Vec<f64>) -> PyResult<()> {
+        let mut guard = self.inner.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        let episode = guard.take().ok_or_else(|| PyRuntimeError::new_err(GONE))?;
+        if !episode.done() {
+            *guard = Some(episode);
+            return Err(PyValueError::new_err("the episode is not over: finish it first"));
+        }
+        match episode.next(seed, cav, (&hdv_p, &hdv_v)) {
+            Ok(next) => {
+                *guard = Some(next);
+                Ok(())
+            }
+            Err(e) => Err(harness_error(e)),
+        }
     }
 
     /// The command for this step: (acceleration on the ramp, already admissible; merge request;

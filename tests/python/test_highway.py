@@ -81,16 +81,38 @@ def test_policies_run_in_highway_env_and_merge_at_the_candidate(scene: highway.R
 def test_run_and_sweep_give_the_same_rows_in_any_number_of_processes() -> None:
     one = highway.run("conformal", 0.1, SEEDS[0])
     assert one["seed"] == SEEDS[0] and one["merged"]
-    table = highway.sweep(["conformal", "naive"], [0.1], SEEDS[:2], processes=1)
-    forked = highway.sweep(["conformal", "naive"], [0.1], SEEDS[:2], processes=2)
+    seeds = SEEDS[:3]
+    table = highway.sweep(["conformal", "naive", "adaptive"], [0.1], seeds, processes=1)
+    forked = highway.sweep(["conformal", "naive", "adaptive"], [0.1], seeds, processes=2)
     a, b = table.columns(), forked.columns()
-    assert a["policy"] == ["conformal", "conformal", "naive", "naive"]
-    assert list(a["seed"]) == SEEDS[:2] * 2
+    assert a["policy"] == ["conformal"] * 3 + ["naive"] * 3 + ["adaptive"] * 3
+    assert list(a["seed"]) == seeds * 3
     for k in a:
         assert np.array_equal(np.asarray(a[k]), np.asarray(b[k])) or all(
             (x == y) or (isinstance(x, float) and math.isnan(x) and math.isnan(y)) for x, y in zip(a[k], b[k])
         ), k
     assert a["merge_time"][0] == pytest.approx(one["merge_time"])
+    # The online bound's cell starts from a fresh policy (and carries its level on from there,
+    # as in our sweeps: bench/tests/external.rs checks that chain against sweep_episodes).
+    fresh = highway.run("adaptive", 0.1, seeds[0])
+    assert a["policy"][6] == "adaptive" and a["merge_time"][6] == pytest.approx(fresh["merge_time"])
+    assert highway.sweep(["naive"], [0.1], []).columns() == confmerge.sweep(["naive"], [0.1], [])  # {} as ours
+
+
+def test_an_episode_goes_on_with_its_policy_only_when_over(scene: highway.RampMergeScene) -> None:
+    tools = confmerge._tools(None, {}, "paper")
+    cav, hdv_p, hdv_v = scene.start(SEEDS[0])
+    episode = tools.external_episode("naive", 0.1, [], SEEDS[0], cav, hdv_p, hdv_v)
+    with pytest.raises(ValueError, match="not over"):
+        episode.next_episode(SEEDS[1], cav, hdv_p, hdv_v)
+    with pytest.raises(ValueError, match="not over"):
+        episode.row_csv()
+    scene.drive(episode)
+    first = episode.row_csv()
+    cav, hdv_p, hdv_v = scene.start(SEEDS[1])
+    episode.next_episode(SEEDS[1], cav, hdv_p, hdv_v)
+    scene.drive(episode)
+    assert episode.row()["seed"][0] == SEEDS[1] and first != episode.row_csv()
 
 
 def test_collection_writes_a_data_set_the_trainer_reads(tmp_path) -> None:
