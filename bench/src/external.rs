@@ -98,20 +98,28 @@ impl ExternalEpisode {
         })
     }
 
-    /// The next measured episode of the same policy, once this one is over: with seed `seed`
-    /// from the state `cav`, `hdv_p`, `hdv_v`. The policy is reset for it but keeps what it
-    /// carries across episodes (an online bound's level, as a sweep cell's episodes do), so a
-    /// cell run episode after episode in seed order gives our sweep's rows for such policies too.
-    pub fn next(self, seed: u64, cav: (f64, f64), hdvs: (&[f64], &[f64])) -> Result<Self, HarnessError> {
+    /// Goes on to the next measured episode of the same policy, once this one is over: seed
+    /// `seed` from the state `cav`, `hdv_p`, `hdv_v`. The policy is reset for it but keeps what
+    /// it carries across episodes (an online bound's level, as a sweep cell's episodes do), so
+    /// a cell run episode after episode in seed order gives our sweep's rows for such policies
+    /// too. On an error (the episode is not over, a data-collection one, a rejected state)
+    /// nothing changes.
+    pub fn next(&mut self, seed: u64, cav: (f64, f64), (hdv_p, hdv_v): (&[f64], &[f64])) -> Result<(), HarnessError> {
         if !self.done() {
             return Err(HarnessError::Study("the episode is not over: finish it first".into()));
         }
-        let Driver::Policy(policy) = self.driver else {
+        let Driver::Policy(policy) = &mut self.driver else {
             return Err(HarnessError::Study(
                 "a data-collection episode has no policy to go on with".into(),
             ));
         };
-        Self::with_policy(self.observed.config().clone(), policy, (self.eps, seed), cav, hdvs)
+        let observed = Self::start(self.observed.config().clone(), cav, hdv_p, hdv_v)?;
+        policy.reset(&observed.traffic());
+        self.observed = observed;
+        self.seed = seed;
+        self.meter = StepMeter::new();
+        self.pending = None;
+        Ok(())
     }
 
     /// A data-collection episode under the behaviour policy of episode `seed` (as the world's
@@ -272,28 +280,44 @@ impl RecordedData {
         }
     }
 
-    /// Adds a finished data-collection episode's trajectories; returns how many it had. A
-    /// measured episode or one of another scenario is an error.
-    pub fn add(&mut self, episode: ExternalEpisode) -> Result<usize, HarnessError> {
+    /// Whether `episode` can be added: a finished data-collection episode of this scenario.
+    pub fn check(&self, episode: &ExternalEpisode) -> Result<(), HarnessError> {
         let cfg = episode.observed.config();
-        if cfg.dt != self.dataset.dt || cfg.num_candidates != self.dataset.num_candidates() {
+        let candidates: Vec<f64> = (0..cfg.num_candidates).map(|l| cfg.candidate_position(l)).collect();
+        if cfg.dt != self.dataset.dt || candidates != self.dataset.candidates {
             return Err(HarnessError::Study(
                 "the episode is of another scenario than the data set".into(),
             ));
         }
-        let trajectories = episode
-            .into_trajectories()
-            .ok_or_else(|| HarnessError::Study("a measured episode records no trajectories".into()))?;
+        if matches!(episode.driver, Driver::Policy(_)) {
+            return Err(HarnessError::Study("a measured episode records no trajectories".into()));
+        }
+        if !episode.done() {
+            return Err(HarnessError::Study(
+                "the episode is not over: its trajectories would be cut short".into(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Adds a finished data-collection episode's trajectories ([`RecordedData::check`]);
+    /// returns how many it had.
+    pub fn add(&mut self, episode: ExternalEpisode) -> Result<usize, HarnessError> {
+        self.check(&episode)?;
+        let trajectories = episode.into_trajectories().expect("checked: a data-collection episode");
         let n = trajectories.len();
         self.dataset.trajectories.extend(trajectories);
         Ok(n)
     }
 
-    /// Adds the trajectories of `other` (another process's share, say), which must be over the
-    /// same candidates and step.
+    /// Adds the trajectories of `other` (another process's share, say, possibly none), which
+    /// must be over the same candidates and step, each one well formed.
     pub fn extend(&mut self, other: Dataset) -> Result<(), HarnessError> {
         if other.dt != self.dataset.dt || other.candidates != self.dataset.candidates {
             return Err(HarnessError::Study("the data set is of another scenario".into()));
+        }
+        for (i, t) in other.trajectories.iter().enumerate() {
+            t.validate(i, other.num_candidates())?;
         }
         self.dataset.trajectories.extend(other.trajectories);
         Ok(())

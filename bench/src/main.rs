@@ -149,7 +149,6 @@ enum Command {
         #[arg(long, default_value = "bench/peers/highway_env_merge.py")]
         peer_script: PathBuf,
     },
-    /// The closed-loop sweep from a saved model and calibration.
     /// Data-collection episodes of the scenario (the behaviour policy's, as `reproduce` trains
     /// on) written as a data set file (JSON), for `coverage --dataset` or one's own trainer.
     Collect {
@@ -163,6 +162,7 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         first_seed: u64,
     },
+    /// The closed-loop sweep from a saved model and calibration.
     Sweep {
         #[arg(
             long,

@@ -318,11 +318,13 @@ pub fn deployed_coverage(
     test: &Dataset,
     eps_list: &[f64],
 ) -> Result<Vec<CoverageRow>, HarnessError> {
-    if test.num_candidates() != tools.model.layout.num_candidates {
+    let cfg = &tools.config;
+    let candidates: Vec<f64> = (0..cfg.num_candidates).map(|l| cfg.candidate_position(l)).collect();
+    if test.candidates != candidates || test.dt != cfg.dt || test.num_candidates() != tools.model.layout.num_candidates
+    {
         return Err(HarnessError::Study(format!(
-            "the deployed model has {} candidates, the data {}",
-            tools.model.layout.num_candidates,
-            test.num_candidates()
+            "the deployed model predicts at {candidates:?} m every {} s, the data are at {:?} m every {} s",
+            cfg.dt, test.candidates, test.dt
         )));
     }
     let pred = tools.model.predict_dataset(test)?;

@@ -96,7 +96,12 @@ fn a_chain_of_external_episodes_is_a_sweep_cell_even_for_a_policy_that_learns() 
                 (&hdv_p, &hdv_v),
             )
             .unwrap(),
-            Some(prev) => prev.next(seed, cav, (&hdv_p, &hdv_v)).unwrap(),
+            Some(mut prev) => {
+                // Not over yet (the previous one is done, but a rejected state changes nothing).
+                assert!(prev.next(seed, (0.0, 1e3), (&hdv_p, &hdv_v)).is_err());
+                prev.next(seed, cav, (&hdv_p, &hdv_v)).unwrap();
+                prev
+            }
         };
         drive(&mut world, &mut ep);
         rows.push(ep.row().unwrap());
@@ -139,6 +144,58 @@ fn data_collection_in_an_external_episode_records_what_collect_episode_records()
 }
 
 #[test]
+fn inflow_vehicles_reported_as_they_appear_are_the_worlds_inflow() {
+    // The `inflow` scenario appends HDVs behind the platoon as they enter: reported in that order,
+    // the view gives them the world's entry steps and arrivals, for a policy and for data.
+    let cfg = (confmerge_env::preset("inflow").unwrap().build)();
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let tools = Toolbox::load_for(cfg.clone(), &root.join("results"), true).unwrap();
+    let mut grew = false;
+    for seed in (0..10).map(|i| SWEEP_SEED_BASE + i) {
+        let (reference, _) = run_episode(
+            &cfg,
+            tools.policy("conformal", 0.1).unwrap().as_mut(),
+            0.1,
+            seed,
+            &mut [],
+        )
+        .unwrap();
+        let mut world = World::new(cfg.clone()).unwrap();
+        world.reset(seed);
+        let (cav, hdv_p, hdv_v) = start_state(&world);
+        let at_start = hdv_p.len();
+        let mut episode = ExternalEpisode::with_policy(
+            cfg.clone(),
+            tools.policy("conformal", 0.1).unwrap(),
+            (0.1, seed),
+            cav,
+            (&hdv_p, &hdv_v),
+        )
+        .unwrap();
+        drive(&mut world, &mut episode);
+        grew |= world.num_hdvs() > at_start;
+        let csv = |r: &confmerge_bench::EpisodeRow| confmerge_bench::to_csv(std::slice::from_ref(r)).unwrap();
+        assert_eq!(csv(&episode.row().unwrap()), csv(&reference), "seed {seed}");
+        assert_eq!(episode.observed().traffic().hdv_entry, world.traffic().hdv_entry);
+    }
+    for seed in 0..5 {
+        let reference = confmerge_predict::collect_episode(&cfg, seed).unwrap();
+        let mut world = World::new(cfg.clone()).unwrap();
+        world.reset(seed);
+        let (cav, hdv_p, hdv_v) = start_state(&world);
+        let mut episode = ExternalEpisode::with_behaviour(cfg.clone(), seed, cav, (&hdv_p, &hdv_v)).unwrap();
+        drive(&mut world, &mut episode);
+        let got = episode.into_trajectories().unwrap();
+        assert_eq!(got.len(), reference.len(), "seed {seed}");
+        assert!(got
+            .iter()
+            .zip(&reference)
+            .all(|(a, b)| a.obs == b.obs && a.vehicle == b.vehicle));
+    }
+    assert!(grew, "no inflow vehicle entered: the test says nothing");
+}
+
+#[test]
 fn bad_reports_are_errors() {
     let tools = tools();
     let cfg = tools.config.clone();
@@ -174,6 +231,11 @@ fn bad_reports_are_errors() {
     );
     let mut ep = start(&[30.0, 10.0], &[25.0, 25.0], (0.0, 20.0)).unwrap();
     ep.command().unwrap();
+    let too_many = vec![1.0; confmerge_env::MAX_HDVS + 1];
+    assert!(
+        observation(ep.advance((0.0, 0.0), (&too_many, &too_many), false).map(|_| ())),
+        "too many"
+    );
     assert!(
         observation(ep.advance((0.0, 0.0), (&[32.0], &[25.0]), false).map(|_| ())),
         "a vehicle vanished"

@@ -69,9 +69,20 @@ impl ObservedTraffic {
 
     /// Starts an episode: the CAV on the ramp at position `cav_p` with speed `cav_v`, and the
     /// HDVs in view (front of the platoon first). Candidates behind a vehicle have no observed
-    /// arrival.
+    /// arrival. A rejected state leaves the view as it was.
     pub fn start(&mut self, (cav_p, cav_v): (f64, f64), hdv_p: &[f64], hdv_v: &[f64]) -> Result<(), EnvError> {
         check_finite("CAV state", &[cav_p, cav_v])?;
+        check_hdvs(hdv_p, hdv_v)?;
+        if hdv_p.windows(2).any(|w| w[0] < w[1]) {
+            return Err(EnvError::Observation(
+                "HDV positions must start front of the platoon first (non-increasing)".into(),
+            ));
+        }
+        if first_candidate_after(&self.candidates, cav_p) >= self.candidates.len() {
+            return Err(EnvError::Observation(format!(
+                "the CAV starts at {cav_p} m, past the last candidate"
+            )));
+        }
         if !(cav_v >= self.cfg.cav_v_min && cav_v <= self.cfg.cav_v_max) {
             return Err(EnvError::Observation(format!(
                 "CAV speed {cav_v} m/s lies outside the scenario's [{}, {}]",
@@ -87,11 +98,6 @@ impl ObservedTraffic {
         };
         self.cav_slot = 0;
         self.cav_next_candidate = first_candidate_after(&self.candidates, cav_p);
-        if self.cav_next_candidate >= self.candidates.len() {
-            return Err(EnvError::Observation(format!(
-                "the CAV starts at {cav_p} m, past the last candidate"
-            )));
-        }
         self.hdv_p.clear();
         self.hdv_v.clear();
         self.next_candidate.clear();
@@ -100,13 +106,7 @@ impl ObservedTraffic {
         self.merge = None;
         self.failed_merge = false;
         self.collision = false;
-        check_hdvs(hdv_p, hdv_v)?;
-        self.take_hdvs(hdv_p, hdv_v)?;
-        if self.hdv_p.windows(2).any(|w| w[0] < w[1]) {
-            return Err(EnvError::Observation(
-                "HDV positions must start front of the platoon first (non-increasing)".into(),
-            ));
-        }
+        self.take_hdvs(hdv_p, hdv_v);
         Ok(())
     }
 
@@ -157,6 +157,7 @@ impl ObservedTraffic {
         check_finite("merged CAV state", &[merged_cav.0, merged_cav.1])?;
         check_finite("command", &[u_cmd])?;
         check_hdvs(hdv_p, hdv_v)?;
+        // Every check before anything changes: a rejected report leaves the view as it was.
         let mut events = StepEvents::default();
         let dt = self.cfg.dt;
         let t0 = self.time();
@@ -177,7 +178,7 @@ impl ObservedTraffic {
             self.hdv_v[i] = hdv_v[i];
         }
         self.step += 1;
-        self.take_hdvs(&hdv_p[old_count..], &hdv_v[old_count..])?;
+        self.take_hdvs(&hdv_p[old_count..], &hdv_v[old_count..]);
         match self.cav.lane {
             CavLane::Ramp => {
                 let p_old = self.cav.p;
@@ -224,11 +225,8 @@ impl ObservedTraffic {
         Ok(events)
     }
 
-    /// Appends HDVs coming into view at the current step.
-    fn take_hdvs(&mut self, hdv_p: &[f64], hdv_v: &[f64]) -> Result<(), EnvError> {
-        if self.hdv_p.len() + hdv_p.len() > MAX_HDVS {
-            return Err(EnvError::Observation(format!("more than {MAX_HDVS} HDVs in view")));
-        }
+    /// Appends HDVs coming into view at the current step (checked by [`check_hdvs`]).
+    fn take_hdvs(&mut self, hdv_p: &[f64], hdv_v: &[f64]) {
         for (&p, &v) in hdv_p.iter().zip(hdv_v) {
             let passed = first_candidate_after(&self.candidates, p);
             self.hdv_p.push(p);
@@ -238,7 +236,6 @@ impl ObservedTraffic {
                 .extend((0..self.candidates.len()).map(|l| if l < passed { f64::NEG_INFINITY } else { f64::NAN }));
             self.entry_step.push(self.step as u32);
         }
-        Ok(())
     }
 
     /// The coordinator's view, as policies take it.
@@ -309,7 +306,12 @@ impl ObservedTraffic {
     }
 }
 
+/// The checks of an HDV report: as many speeds as positions, finite values, at most
+/// [`MAX_HDVS`] vehicles (the world's buffers; a view holds every vehicle ever reported).
 fn check_hdvs(hdv_p: &[f64], hdv_v: &[f64]) -> Result<(), EnvError> {
+    if hdv_p.len() > MAX_HDVS {
+        return Err(EnvError::Observation(format!("more than {MAX_HDVS} HDVs in view")));
+    }
     if hdv_p.len() != hdv_v.len() {
         return Err(EnvError::Observation(format!(
             "{} HDV positions but {} speeds",

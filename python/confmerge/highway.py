@@ -1,7 +1,7 @@
 """The same policies in highway-env's merge scene (``pip install 'confmerge[highway]'``).
 
 Description
-    highway-env's merge road (``MergeGenericEnv``: a two-lane highway, a ramp that converges
+    highway-env's merge road (``ConnectedLaneMergeGenericEnv``: a two-lane highway, a ramp that converges
     on a sine curve and runs beside the right lane, an obstacle where it ends) with the CAV on
     the ramp and a platoon of highway-env ``IDMVehicle`` s in the lane it joins, driven by
     highway-env's IDM and checked by its collision test. The merging section holds the
@@ -64,11 +64,11 @@ from typing import Any
 
 import numpy as np
 
-from . import _config_json, _confmerge, _tools
+from . import _config_json, _confmerge
 
 try:
     import highway_env  # noqa: F401  (registers its environments)
-    from highway_env.envs.merge_env import MergeGenericEnv
+    from highway_env.envs.merge_env import ConnectedLaneMergeGenericEnv
     from highway_env.vehicle.behavior import IDMVehicle
     from highway_env.vehicle.kinematics import Vehicle
 except ImportError as error:  # pragma: no cover - the message is the point
@@ -81,6 +81,8 @@ MERGE_SECTION_X = 1000.0
 CONVERGE_LENGTH = 80.0
 #: Merging lane beyond the last candidate: room for the lane change before the obstacle.
 LANE_CHANGE_ROOM = 30.0
+#: highway-env's speed limit on this road (MergeGenericEnv's lanes), m/s.
+SPEED_LIMIT = 30.0
 #: Speed no vehicle here reaches, m/s: the road after the merge runs this times the time limit,
 #: so that no vehicle leaves it within an episode (past its end highway-env's vehicles lose
 #: their lane, and with it their leader, and collide).
@@ -88,8 +90,6 @@ ROAD_SPEED_BOUND = 50.0
 #: The highway lane the ramp joins (the right one of two) and the ramp's lanes in order.
 HIGHWAY_LANE = ("b", "c", 1)
 RAMP_LANES = (("j", "k", 0), ("k", "b", 0), ("b", "c", 2))
-#: Policies that read our world's hidden state cannot run here.
-PRIVILEGED = ("oracle",)
 
 
 class RampCav(IDMVehicle):
@@ -143,8 +143,10 @@ class RampCav(IDMVehicle):
         self.on_state_update()
 
 
-class RampMergeScene(MergeGenericEnv):
-    """highway-env's merge road with the CAV on the ramp (see the module's doc)."""
+class RampMergeScene(ConnectedLaneMergeGenericEnv):
+    """highway-env's merge road with the CAV on the ramp (see the module's doc). Its
+    connected-lane neighbour search (highway-env 1.12) lets a vehicle see its leader across the
+    road's segment ends, one of which is the first candidate."""
 
     def __init__(self, scenario: str | None = "paper", frames_per_step: int = 1, render_mode: str | None = None, **overrides: Any) -> None:
         if int(frames_per_step) != frames_per_step or frames_per_step < 1:
@@ -152,6 +154,12 @@ class RampMergeScene(MergeGenericEnv):
         self.scenario_json = _config_json(overrides, scenario)
         self.scenario = json.loads(self.scenario_json)
         s = self.scenario
+        if s["inflow_rate"] > 0:
+            raise ValueError("the highway-env scene has no inflow: use a scenario with inflow_rate = 0")
+        if s["hdv_speed_max"] > SPEED_LIMIT:
+            raise ValueError(
+                f"HDV speeds above the road's {SPEED_LIMIT} m/s limit: highway-env's IDM clips desired speeds to it"
+            )
         self.dt = float(s["dt"])
         self.candidates = [s["first_candidate"] + l * s["candidate_spacing"] for l in range(s["num_candidates"])]
         #: x of a position p of our world.
@@ -281,15 +289,16 @@ def run(
     scenario: str = "paper",
     shift: bool = False,
     scene: RampMergeScene | None = None,
+    frames_per_step: int = 1,
     **config: Any,
 ) -> dict[str, Any]:
     """One episode of ``policy`` in highway-env on episode seed ``seed``; its row as a dict
     (the fields of our sweeps' rows). ``model_dir`` names a model and calibration (by default
-    the reference ones of ``paper``); ``shift=True`` deploys ones made elsewhere."""
-    if policy in PRIVILEGED:
-        raise ValueError(f"policy {policy!r} reads our world's hidden state and cannot run in highway-env")
-    scene = scene or RampMergeScene(scenario, **config)
-    tools = _tools(model_dir, config, scenario, shift)
+    the reference ones of ``paper``); ``shift=True`` deploys ones made elsewhere. ``scene``
+    reuses a scene (its scenario then rules; ``scenario``, ``frames_per_step`` and ``config``
+    build one otherwise)."""
+    scene = scene or RampMergeScene(scenario, frames_per_step, **config)
+    tools = _confmerge.Tools(model_dir, scene.scenario_json, bool(shift))
     episode = _measured(scene, tools, policy, eps, params, seed)
     row = episode.row()
     return {k: (v[0] if isinstance(v, list) else v.item()) for k, v in row.items()}
@@ -307,7 +316,7 @@ def _sweep_chunk(job: tuple) -> list[str]:
     episodes gets its whole cell, in seed order)."""
     (model_dir, scenario, shift, config, frames, (policy, eps, seeds)) = job
     scene = RampMergeScene(scenario, frames, **config)
-    tools = _tools(model_dir, config, scenario, shift)
+    tools = _confmerge.Tools(model_dir, scene.scenario_json, bool(shift))
     rows = []
     episode = None
     for seed in seeds:
@@ -367,11 +376,15 @@ def sweep(
     """Every policy x eps x seed in highway-env (seeds: a count, from ``SWEEP_SEED_BASE`` as
     our sweeps, or a list); returns a ``confmerge._confmerge.EpisodeTable`` (``columns()``,
     ``write(out)``). Rows are in (policy, eps, seed) order whatever ``processes``."""
-    for name in policies:
-        if name in PRIVILEGED:
-            raise ValueError(f"policy {name!r} reads our world's hidden state and cannot run in highway-env")
+    for what, values in (("policy", list(policies)), ("eps", list(eps))):
+        if len(set(values)) != len(values):
+            raise ValueError(f"a {what} is given twice: {values}")
     seed_list = list(range(_confmerge.SWEEP_SEED_BASE, _confmerge.SWEEP_SEED_BASE + int(seeds))) if np.isscalar(seeds) else [int(s) for s in seeds]
-    tools = _tools(model_dir, config, scenario, shift)  # bad names and files fail here, not in a worker
+    # Bad names, files and scenarios fail here, not in a worker.
+    tools = _confmerge.Tools(model_dir, RampMergeScene(scenario, frames_per_step, **config).scenario_json, bool(shift))
+    for name in policies:
+        if tools.privileged(name, 0.1):
+            raise ValueError(f"policy {name!r} reads our world's hidden state and cannot run in highway-env")
     cells = [(p, float(e) if _uses_eps(p) else float("nan")) for p in policies for e in (eps if _uses_eps(p) else eps[:1])]
     # A cell whose policy learns across episodes runs whole and in seed order; the others are
     # cut in contiguous parts, one per process. Either way the rows do not depend on `processes`.

@@ -383,6 +383,16 @@ impl Tools {
             .learns())
     }
 
+    /// Whether policy `name` reads the simulator's hidden state (the oracle): it cannot run in
+    /// another simulator.
+    fn privileged(&self, name: &str, eps: f64) -> PyResult<bool> {
+        Ok(self
+            .inner
+            .policy_with(name, Some(eps), &[])
+            .map_err(harness_error)?
+            .privileged())
+    }
+
     /// Set for a shift study: which scenario the model was made for and where it is deployed.
     #[getter]
     fn shift(&self) -> Option<String> {
@@ -708,7 +718,7 @@ struct ExternalEpisode {
 }
 
 /// Why an `ExternalEpisode` holds nothing.
-const GONE: &str = "the episode is gone: handed to a RecordedData, or its next episode could not start";
+const GONE: &str = "the episode is gone: its trajectories went into a RecordedData";
 
 impl ExternalEpisode {
     fn new(inner: confmerge_bench::ExternalEpisode) -> Self {
@@ -738,21 +748,10 @@ impl ExternalEpisode {
 
     /// Goes on to the next episode of the same policy (this one must be over; take its row
     /// first): seed `seed` from the given state. What the policy carries across episodes (an
-    /// online bound's level) goes on with it.
+    /// online bound's level) goes on with it; on an error nothing changes.
     fn next_episode(&self, seed: u64, cav: (f64, f64), hdv_p: Vec<f64>, hdv_v: Vec<f64>) -> PyResult<()> {
-        let mut guard = self.inner.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
-        let episode = guard.take().ok_or_else(|| PyRuntimeError::new_err(GONE))?;
-        if !episode.done() {
-            *guard = Some(episode);
-            return Err(PyValueError::new_err("the episode is not over: finish it first"));
-        }
-        match episode.next(seed, cav, (&hdv_p, &hdv_v)) {
-            Ok(next) => {
-                *guard = Some(next);
-                Ok(())
-            }
-            Err(e) => Err(harness_error(e)),
-        }
+        self.with(|e| e.next(seed, cav, (&hdv_p, &hdv_v)))?
+            .map_err(harness_error)
     }
 
     /// The command for this step: (acceleration on the ramp, already admissible; merge request;
@@ -900,13 +899,11 @@ impl RecordedData {
 
     /// Takes a finished data-collection episode's trajectories; returns their number.
     fn add(&mut self, episode: &ExternalEpisode) -> PyResult<usize> {
-        let taken = episode
-            .inner
-            .lock()
-            .unwrap_or_else(|poisoned| poisoned.into_inner())
-            .take();
-        let e = taken.ok_or_else(|| PyRuntimeError::new_err("the episode was already added"))?;
-        self.inner.add(e).map_err(harness_error)
+        let mut guard = episode.inner.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        let e = guard.as_ref().ok_or_else(|| PyRuntimeError::new_err(GONE))?;
+        // Checked before it is taken: a refused episode stays usable.
+        self.inner.check(e).map_err(harness_error)?;
+        self.inner.add(guard.take().expect("present")).map_err(harness_error)
     }
 
     fn __len__(&self) -> usize {
@@ -921,7 +918,6 @@ impl RecordedData {
     /// Adds the trajectories of a data set's JSON text (`to_json`) of the same scenario.
     fn extend_json(&mut self, text: &str) -> PyResult<()> {
         let other: confmerge_predict::Dataset = serde_json::from_str(text).map_err(value_error)?;
-        other.validate().map_err(value_error)?;
         self.inner.extend(other).map_err(harness_error)
     }
 

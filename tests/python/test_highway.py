@@ -40,6 +40,22 @@ def test_the_scene_starts_where_our_world_starts(scene: highway.RampMergeScene) 
         assert end - front > scene.scenario["time_limit"] * 35.0
 
 
+def test_a_vehicle_sees_its_leader_across_a_segment_end(scene: highway.RampMergeScene) -> None:
+    # The merging section starts at the first candidate, where the highway's lane segments meet:
+    # without highway-env's connected-lane search a follower there would not see its leader.
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    scene.start(SEEDS[0])
+    road = scene.road
+    before = road.network.get_lane(("a", "b", 1)).position(highway.MERGE_SECTION_X - 10.0, 0.0)
+    after = road.network.get_lane(("b", "c", 1)).position(12.0, 0.0)
+    follower, leader = IDMVehicle(road, before, speed=25.0), IDMVehicle(road, after, speed=25.0)
+    road.vehicles.extend([follower, leader])
+    front, _ = road.neighbour_vehicles(follower, follower.lane_index)
+    assert front is leader
+    scene.start(SEEDS[0])
+
+
 def test_policies_run_in_highway_env_and_merge_at_the_candidate(scene: highway.RampMergeScene) -> None:
     tools = confmerge._tools(None, {}, "paper")
     for policy in ["conformal", "naive", "gap-acceptance"]:
@@ -136,6 +152,12 @@ def test_written_tables_and_bad_input(tmp_path) -> None:
     assert (tmp_path / "sweep" / "episodes.csv").read_text().count("\n") == 3
     with pytest.raises(ValueError, match="hidden state"):
         highway.sweep(["oracle"], [0.1], 1)
+    with pytest.raises(ValueError, match="twice"):
+        highway.sweep(["naive", "naive"], [0.1], 1)
+    with pytest.raises(ValueError, match="no inflow"):
+        highway.RampMergeScene("inflow")
+    with pytest.raises(ValueError, match="unknown policy|unknown"):
+        highway.sweep(["nonsense"], [0.1], 1)
     with pytest.raises(ValueError, match="frames_per_step"):
         highway.RampMergeScene(frames_per_step=0)
     with pytest.raises(ValueError):
@@ -151,8 +173,13 @@ def test_written_tables_and_bad_input(tmp_path) -> None:
         episode = tools.external_episode("naive", 0.1, [], 1, (0.0, 20.0), [10.0], [25.0])
         episode.advance((0.0, 0.0), [], [], False)
     data = _confmerge.RecordedData(scene_config())
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="another scenario"):
         data.extend_json('{"candidates": [1.0], "dt": 0.1, "trajectories": []}')
+    # A measured or unfinished episode is refused and stays usable.
+    episode = tools.external_episode("naive", 0.1, [], 1, (0.0, 20.0), [10.0], [25.0])
+    with pytest.raises(ValueError, match="measured"):
+        data.add(episode)
+    episode.command()
 
 
 def scene_config() -> str:
