@@ -244,6 +244,35 @@ proptest! {
         let _ = load_exid(&exid_dir(&fuzzed(EXID_TRACKS.as_bytes(), &case)), &exid_options());
     }
 
+    /// Data set files (another simulator's recordings for `coverage --dataset`): what loads
+    /// trains without a panic's worth of bad shapes.
+    #[test]
+    fn dataset_files(case in input()) {
+        let path = scratch("dataset").join("data.json");
+        std::fs::write(&path, fuzzed(&dataset_seed(), &case)).unwrap();
+        if let Ok(data) = confmerge_predict::Dataset::load(&path) {
+            prop_assert!(data.validate().is_ok());
+        }
+    }
+
+    /// The boundary another simulator reports through (`ExternalEpisode`, Python's
+    /// `confmerge.highway`): any numbers and lengths, in any order of calls.
+    #[test]
+    fn external_episode_reports(values in prop::collection::vec(any::<u64>(), 0..60), cut in 0usize..8) {
+        let x: Vec<f64> = values.iter().map(|&b| f64::from_bits(b)).collect();
+        let get = |i: usize| x.get(i).copied().unwrap_or(1.0);
+        let split = cut.min(x.len());
+        let cfg = ScenarioConfig::default();
+        let started = confmerge_bench::ExternalEpisode::with_behaviour(cfg, 1, (get(0), get(1)), (&x[..split], &x[..split]));
+        if let Ok(mut episode) = started {
+            for chunk in x.chunks(4) {
+                let _ = episode.command();
+                let n = chunk.len().min(cut);
+                let _ = episode.advance((chunk[0], get(2)), (&chunk[..n], &chunk[..n]), chunk[0].is_sign_negative());
+            }
+        }
+    }
+
     /// The Python `step`/`reset` boundary, in Rust: any action values (NaN, infinities, out of
     /// range), any lengths and seeds, on the single and the vector env.
     #[test]
@@ -267,6 +296,14 @@ proptest! {
     }
 }
 
+/// A small valid data set file: two episodes of our world.
+fn dataset_seed() -> Vec<u8> {
+    let data = confmerge_predict::collect_dataset(&ScenarioConfig::default(), 0..2).unwrap();
+    let path = scratch("dataset-seed").join("data.json");
+    data.save(&path).unwrap();
+    std::fs::read(path).unwrap()
+}
+
 /// The seeds the mutations start from are valid inputs, so the fuzzing reaches past the parsers.
 #[test]
 fn seeds_are_valid_inputs() {
@@ -284,6 +321,9 @@ fn seeds_are_valid_inputs() {
     assert!(ngsim.is_ok(), "{ngsim:?}");
     let exid = load_exid(&exid_dir(EXID_TRACKS.as_bytes()), &exid_options());
     assert!(exid.is_ok(), "{exid:?}");
+    let path = scratch("seed-dataset").join("data.json");
+    std::fs::write(&path, dataset_seed()).unwrap();
+    assert!(confmerge_predict::Dataset::load(&path).is_ok());
     assert!(
         ScenarioConfig::from_toml_str("dt = 0.1\ntime_limit = 60.0\nhdv_count_max = 5\nfirst_candidate = 200.0\n")
             .is_ok()

@@ -31,6 +31,7 @@ fn readme_tables_are_the_committed_results() {
         "results/open_loop.md",
         "results/scenarios.md",
         "results/shield.md",
+        "results/highway/highway.md",
     ] {
         assert!(checked.iter().any(|c| c == expected), "README quotes no {expected}");
     }
