@@ -41,7 +41,7 @@ enum Driver {
     /// A merge policy, measured.
     Policy(Box<dyn MergePolicy>),
     /// The data-collection behaviour policy, whose episodes are recorded.
-    Behaviour(BehaviourPolicy, Box<TrajectoryRecorder>),
+    Behaviour(Box<(BehaviourPolicy, TrajectoryRecorder)>),
 }
 
 /// One episode in another simulator. Per step: [`ExternalEpisode::command`], the other
@@ -135,7 +135,7 @@ impl ExternalEpisode {
         let observed = Self::start(cfg, cav, hdv_p, hdv_v)?;
         Ok(Self {
             observed,
-            driver: Driver::Behaviour(behaviour, Box::default()),
+            driver: Driver::Behaviour(Box::new((behaviour, TrajectoryRecorder::default()))),
             eps: f64::NAN,
             seed,
             meter: StepMeter::new(),
@@ -167,7 +167,8 @@ impl ExternalEpisode {
         let traffic = self.observed.traffic();
         let mut cmd = match &mut self.driver {
             Driver::Policy(policy) => policy.act(&traffic, None),
-            Driver::Behaviour(behaviour, recorder) => {
+            Driver::Behaviour(collection) => {
+                let (behaviour, recorder) = &mut **collection;
                 recorder.record(&traffic);
                 let (accel, merge) = behaviour.act(&traffic);
                 Command {
@@ -255,7 +256,7 @@ impl ExternalEpisode {
     /// as its source); `None` for a measured episode.
     pub fn into_trajectories(self) -> Option<Vec<Trajectory>> {
         match self.driver {
-            Driver::Behaviour(_, recorder) => Some(recorder.finish(&self.observed.traffic(), self.seed)),
+            Driver::Behaviour(collection) => Some(collection.1.finish(&self.observed.traffic(), self.seed)),
             Driver::Policy(_) => None,
         }
     }

@@ -13,8 +13,8 @@ use confmerge_predict::{masked_mse, train, ConstantVelocityPredictor, Dataset, L
 use crate::error::HarnessError;
 use crate::output::{create_dir, write_csv, write_file};
 use crate::tables::{
-    coverage_bins, open_loop_markdown, CoverageRow, CoverageStepRow, JointRow, OnlineCurveRow, OnlineRow, ResampledRow,
-    RESPLITS,
+    coverage_bins, online_markdown, open_loop_markdown, CoverageRow, CoverageStepRow, JointRow, OnlineCurveRow,
+    OnlineRow, ResampledRow, RESPLITS,
 };
 
 /// Open-loop coverage of every (predictor, bound, eps) on `test`, calibrated on `calibration`.
@@ -242,8 +242,18 @@ pub fn recording_study(
     }
     let cv = ConstantVelocityPredictor::new(data.candidates.clone());
     let (mut rows, steps) = open_loop_study(label, &[&model, &cv], &calibration, &test, eps, 0)?;
+    let mut online = Vec::new();
     for (name, tools) in study.deployed {
-        rows.extend(deployed_coverage(&format!("{label}, {name} model"), tools, &test, eps)?);
+        let data_label = format!("{label}, {name} model");
+        rows.extend(deployed_coverage(&data_label, tools, &test, eps)?);
+        // The fixed bound against the online one over the test split as a stream: how much of
+        // the shift the online level takes back without recalibration.
+        let mut stream = OnlineStudy::new(&data_label, &tools.calibration, &eps[..1])?;
+        stream.feed(&test, &tools.model.predict_dataset(&test)?);
+        online.extend(stream.finish().0);
+    }
+    if !online.is_empty() {
+        write_csv(&out.join(format!("{label}_online.csv")), &online)?;
     }
     write_csv(&out.join(format!("{label}_coverage.csv")), &rows)?;
     write_csv(&out.join(format!("{label}_coverage_per_step.csv")), &steps)?;
@@ -265,10 +275,14 @@ pub fn recording_study(
         write_csv(&out.join(format!("{label}_coverage_resampled.csv")), &resampled)?;
     }
     if study.open_loop_table {
-        write_file(
-            &out.join(format!("{label}_open_loop.md")),
-            open_loop_markdown(&rows, &resampled, eps[0]).as_bytes(),
-        )?;
+        let mut text = open_loop_markdown(&rows, &resampled, eps[0]);
+        if !online.is_empty() {
+            text.push_str(&format!(
+                "\nThe deployed model's test split as a stream, fixed against online bound:\n\n{}",
+                online_markdown(&online)
+            ));
+        }
+        write_file(&out.join(format!("{label}_open_loop.md")), text.as_bytes())?;
     }
     for r in rows.iter().filter(|r| r.eps == eps[0]) {
         eprintln!(

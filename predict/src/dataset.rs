@@ -147,8 +147,9 @@ impl Dataset {
             reason,
         };
         let data: Dataset = serde_json::from_str(&text).map_err(|e| bad(format!("not a data set file: {e}")))?;
-        if data.candidates.is_empty() || data.candidates.windows(2).any(|w| !(w[0] < w[1])) {
-            return Err(bad("candidates must be at least one and increasing".into()));
+        let c = &data.candidates;
+        if c.is_empty() || c.iter().any(|x| !x.is_finite()) || c.windows(2).any(|w| w[0] >= w[1]) {
+            return Err(bad("candidates must be at least one, finite and increasing".into()));
         }
         if !(data.dt > 0.0 && data.dt.is_finite()) {
             return Err(bad(format!("dt must be a positive number, got {}", data.dt)));
