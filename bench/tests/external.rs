@@ -5,6 +5,7 @@
 
 use confmerge_bench::{run_episode, ExternalEpisode, HarnessError, Toolbox, SWEEP_SEED_BASE};
 use confmerge_env::{CavLane, EnvError, ScenarioConfig, World};
+use confmerge_predict::Trajectory;
 
 fn tools() -> Toolbox {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
@@ -36,6 +37,18 @@ fn drive(world: &mut World, episode: &mut ExternalEpisode) {
             assert_eq!(episode.cav().p.to_bits(), t.cav.p.to_bits());
         }
     }
+}
+
+/// Episode `seed`'s data collection in our world and through an external episode fed by it.
+fn collected(cfg: &ScenarioConfig, seed: u64) -> (Vec<Trajectory>, Vec<Trajectory>) {
+    let reference = confmerge_predict::collect_episode(cfg, seed).unwrap();
+    let mut world = World::new(cfg.clone()).unwrap();
+    world.reset(seed);
+    let (cav, hdv_p, hdv_v) = start_state(&world);
+    let mut episode = ExternalEpisode::with_behaviour(cfg.clone(), seed, cav, (&hdv_p, &hdv_v)).unwrap();
+    drive(&mut world, &mut episode);
+    assert!(episode.row().is_none());
+    (reference, episode.into_trajectories().unwrap())
 }
 
 #[test]
@@ -125,14 +138,7 @@ fn a_chain_of_external_episodes_is_a_sweep_cell_even_for_a_policy_that_learns() 
 fn data_collection_in_an_external_episode_records_what_collect_episode_records() {
     let cfg = ScenarioConfig::default();
     for seed in 0..10 {
-        let reference = confmerge_predict::collect_episode(&cfg, seed).unwrap();
-        let mut world = World::new(cfg.clone()).unwrap();
-        world.reset(seed);
-        let (cav, hdv_p, hdv_v) = start_state(&world);
-        let mut episode = ExternalEpisode::with_behaviour(cfg.clone(), seed, cav, (&hdv_p, &hdv_v)).unwrap();
-        drive(&mut world, &mut episode);
-        assert!(episode.row().is_none());
-        let got = episode.into_trajectories().unwrap();
+        let (reference, got) = collected(&cfg, seed);
         assert!(!got.is_empty());
         assert_eq!(got.len(), reference.len(), "seed {seed}");
         for (a, b) in got.iter().zip(&reference) {
@@ -179,13 +185,7 @@ fn inflow_vehicles_reported_as_they_appear_are_the_worlds_inflow() {
         assert_eq!(episode.observed().traffic().hdv_entry, world.traffic().hdv_entry);
     }
     for seed in 0..5 {
-        let reference = confmerge_predict::collect_episode(&cfg, seed).unwrap();
-        let mut world = World::new(cfg.clone()).unwrap();
-        world.reset(seed);
-        let (cav, hdv_p, hdv_v) = start_state(&world);
-        let mut episode = ExternalEpisode::with_behaviour(cfg.clone(), seed, cav, (&hdv_p, &hdv_v)).unwrap();
-        drive(&mut world, &mut episode);
-        let got = episode.into_trajectories().unwrap();
+        let (reference, got) = collected(&cfg, seed);
         assert_eq!(got.len(), reference.len(), "seed {seed}");
         assert!(got
             .iter()
