@@ -296,12 +296,15 @@ proptest! {
     }
 }
 
-/// A small valid data set file: two episodes of our world.
+/// A small valid data set file's bytes: two episodes of our world (made once; the tests run in
+/// parallel, so nothing shared is written to disk).
 fn dataset_seed() -> Vec<u8> {
-    let data = confmerge_predict::collect_dataset(&ScenarioConfig::default(), 0..2).unwrap();
-    let path = scratch("dataset-seed").join("data.json");
-    data.save(&path).unwrap();
-    std::fs::read(path).unwrap()
+    static SEED: std::sync::OnceLock<Vec<u8>> = std::sync::OnceLock::new();
+    SEED.get_or_init(|| {
+        let data = confmerge_predict::collect_dataset(&ScenarioConfig::default(), 0..2).unwrap();
+        serde_json::to_vec(&data).unwrap()
+    })
+    .clone()
 }
 
 /// The seeds the mutations start from are valid inputs, so the fuzzing reaches past the parsers.
