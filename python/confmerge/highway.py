@@ -103,6 +103,7 @@ class RampCav(IDMVehicle):
         self.on_ramp = True
         self._path: tuple[float, float, float, float, float] | None = None
         self._elapsed = 0.0
+        self._step_dt = 0.0
 
     def follow(self, p0: float, v0: float, accel: float, after: tuple[float, float], step_dt: float) -> None:
         """The step ahead on the ramp: from ``(p0, v0)`` under ``accel`` to ``after``."""
