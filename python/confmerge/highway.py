@@ -255,6 +255,20 @@ class RampMergeScene(ConnectedLaneMergeGenericEnv):
         """highway-env's own test: a crashed CAV or HDV."""
         return bool(self.cav.crashed or any(v.crashed for v in self.platoon))
 
+    def episode(
+        self,
+        policy: str = "conformal",
+        eps: float = 0.1,
+        seed: int = 0,
+        model_dir: str | None = None,
+        params: dict[str, float] | None = None,
+        shift: bool = False,
+    ) -> Any:
+        """Starts episode ``seed`` and returns ``policy``'s ``ExternalEpisode`` on it (see
+        ``run``), for ``drive`` or a loop of one's own."""
+        tools = _confmerge.Tools(model_dir, self.scenario_json, bool(shift))
+        return _started(self, tools, policy, eps, params, seed)
+
     def drive(self, episode: Any, frames: list | None = None) -> Any:
         """Runs ``episode`` (a ``confmerge._confmerge.ExternalEpisode`` started from this
         scene's state) to its end; with ``frames`` (a list), appends ``render()`` of every step."""
@@ -299,16 +313,14 @@ def run(
     reuses a scene (its scenario then rules; ``scenario``, ``frames_per_step`` and ``config``
     build one otherwise)."""
     scene = scene or RampMergeScene(scenario, frames_per_step, **config)
-    tools = _confmerge.Tools(model_dir, scene.scenario_json, bool(shift))
-    episode = _measured(scene, tools, policy, eps, params, seed)
+    episode = scene.drive(scene.episode(policy, eps, seed, model_dir, params, shift))
     row = episode.row()
     return {k: (v[0] if isinstance(v, list) else v.item()) for k, v in row.items()}
 
 
-def _measured(scene: RampMergeScene, tools: Any, policy: str, eps: float, params: dict[str, float] | None, seed: int) -> Any:
+def _started(scene: RampMergeScene, tools: Any, policy: str, eps: float, params: dict[str, float] | None, seed: int) -> Any:
     cav, hdv_p, hdv_v = scene.start(seed)
-    episode = tools.external_episode(policy, float(eps), list((params or {}).items()), int(seed), cav, hdv_p, hdv_v)
-    return scene.drive(episode)
+    return tools.external_episode(policy, float(eps), list((params or {}).items()), int(seed), cav, hdv_p, hdv_v)
 
 
 def _sweep_chunk(job: tuple) -> list[str]:

@@ -32,3 +32,11 @@ def test_the_first_ten_minutes_run_as_written(tmp_path):
     assert (tmp_path / "frame.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (tmp_path / "episode.gif").read_bytes()[:6] == b"GIF89a"
     assert "merged" in run.stdout
+
+
+def test_the_highway_overview_runs_as_written(tmp_path):
+    pytest.importorskip("highway_env")
+    run = subprocess.run([sys.executable, "-c", _block("highway-overview")], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr
+    assert "| conformal |" in run.stdout and (tmp_path / "out" / "episodes.csv").exists()
+    assert (tmp_path / "data.json").stat().st_size > 1000
