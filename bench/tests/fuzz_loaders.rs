@@ -149,8 +149,10 @@ fn ngsim_seed() -> String {
 const EXID_TRACKS: &str = "recordingId,trackId,frame,xCenter,yCenter,heading,xVelocity,yVelocity,lonVelocity,laneletId,leadId,rearId\n\
 0,1,0,10.0,5.0,0.0,20,0,20.0,10,-1,-1\n0,1,1,10.8,5.0,0.0,20,0,20.0,10,-1,-1\n0,1,2,11.6,5.0,0.0,20,0,20.0,10;11,-1,-1\n";
 
-fn exid_dir(tracks: &[u8]) -> PathBuf {
-    let dir = scratch("exid");
+/// An exiD recording with `tracks` in the scratch folder `name` (one per test: the tests run in
+/// parallel and must not write each other's files).
+fn exid_dir(name: &str, tracks: &[u8]) -> PathBuf {
+    let dir = scratch(name);
     std::fs::write(
         dir.join("00_recordingMeta.csv"),
         "recordingId,locationId,frameRate,speedLimit\n0,2,25,33.33\n",
@@ -241,7 +243,7 @@ proptest! {
 
     #[test]
     fn exid_tracks(case in input()) {
-        let _ = load_exid(&exid_dir(&fuzzed(EXID_TRACKS.as_bytes(), &case)), &exid_options());
+        let _ = load_exid(&exid_dir("exid", &fuzzed(EXID_TRACKS.as_bytes(), &case)), &exid_options());
     }
 
     /// Data set files (another simulator's recordings for `coverage --dataset`): what loads
@@ -322,7 +324,7 @@ fn seeds_are_valid_inputs() {
     std::fs::write(&path, ngsim_seed()).unwrap();
     let ngsim = load_ngsim(&path);
     assert!(ngsim.is_ok(), "{ngsim:?}");
-    let exid = load_exid(&exid_dir(EXID_TRACKS.as_bytes()), &exid_options());
+    let exid = load_exid(&exid_dir("seed-exid", EXID_TRACKS.as_bytes()), &exid_options());
     assert!(exid.is_ok(), "{exid:?}");
     let path = scratch("seed-dataset").join("data.json");
     std::fs::write(&path, dataset_seed()).unwrap();
