@@ -9,7 +9,10 @@ __all__ = [
     "CODE_VERSION",
     "ENV_DOC",
     "Env",
+    "EpisodeTable",
+    "ExternalEpisode",
     "Policy",
+    "RecordedData",
     "SWEEP_SEED_BASE",
     "Shield",
     "Tools",
@@ -20,6 +23,7 @@ __all__ = [
     "reference_files",
     "scenario_config_json",
     "scenarios",
+    "starting_state",
 ]
 
 CODE_VERSION: str
