@@ -194,14 +194,47 @@ pub(crate) struct Ending {
     pub(crate) truncated: bool,
 }
 
+impl Ending {
+    /// How the episode in `world` ended (`truncated`: at the time limit).
+    pub(crate) fn of(world: &World, truncated: bool) -> Self {
+        Self {
+            merge: world.merge_record(),
+            collision: world.collision().is_some(),
+            failed_merge: world.failed_merge(),
+            truncated,
+        }
+    }
+}
+
+/// Who drove an episode (the row's author), as its row records it: the name, what it recorded of itself
+/// ([`Diagnostics`]: empty for an outside agent), its eps and the episode seed.
+pub(crate) struct Author<'a> {
+    pub(crate) name: String,
+    pub(crate) diagnostics: &'a Diagnostics,
+    pub(crate) eps: f64,
+    pub(crate) seed: u64,
+}
+
+impl<'a> Author<'a> {
+    /// A policy of the harness (its own name and diagnostics).
+    pub(crate) fn policy(policy: &'a dyn MergePolicy, eps: f64, seed: u64) -> Self {
+        Self {
+            name: policy.name(),
+            diagnostics: policy.diagnostics(),
+            eps,
+            seed,
+        }
+    }
+}
+
 /// The row of an episode that ended as `ending`, with the final view `traffic`.
-pub(crate) fn episode_row(
-    (policy, eps, seed): (&dyn MergePolicy, f64, u64),
-    ending: &Ending,
-    meter: &StepMeter,
-    traffic: &Traffic<'_>,
-) -> EpisodeRow {
-    let diag = policy.diagnostics();
+pub(crate) fn episode_row(author: Author<'_>, ending: &Ending, meter: &StepMeter, traffic: &Traffic<'_>) -> EpisodeRow {
+    let Author {
+        name,
+        diagnostics: diag,
+        eps,
+        seed,
+    } = author;
     let rec = ending.merge;
     let settled = rec.is_some_and(|r| r.settled);
     let min_headway = rec.map_or(f64::NAN, |r| r.min_headway);
@@ -209,7 +242,7 @@ pub(crate) fn episode_row(
     let merge_time = rec.map_or(f64::NAN, |r| round_time(r.time));
     let decisions = decision_coverage(&diag.decisions, rec.map(|r| r.candidate), |n, l| traffic.arrival(n, l));
     EpisodeRow {
-        policy: policy.name(),
+        policy: name,
         eps,
         seed,
         merged: rec.is_some(),
@@ -275,13 +308,8 @@ pub fn run_episode(
         o.finish(env.world(), diag)?;
     }
     let world = env.world();
-    let ending = Ending {
-        merge: world.merge_record(),
-        collision: world.collision().is_some(),
-        failed_merge: world.failed_merge(),
-        truncated: out.truncated,
-    };
-    let row = episode_row((&*policy, eps, seed), &ending, &meter, &world.traffic());
+    let ending = Ending::of(world, out.truncated);
+    let row = episode_row(Author::policy(&*policy, eps, seed), &ending, &meter, &world.traffic());
     let timing = TimingRow {
         policy: policy.name(),
         eps,

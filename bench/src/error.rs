@@ -117,4 +117,16 @@ pub enum HarnessError {
     /// A video that cannot be made as asked (frame rate, file type, encoder).
     #[error("video: {0}")]
     Video(String),
+    /// An outside agent's action that the env refuses (NaN, the wrong length, or outside
+    /// `[-1, 1]` when clipping is off), at the episode seed and step where it came.
+    #[error("the agent's action at episode seed {seed}, step {step}: {source}")]
+    AgentAction {
+        /// The episode seed.
+        seed: u64,
+        /// The step (0 = the first action of the episode).
+        step: usize,
+        #[source]
+        /// What is wrong with the action.
+        source: confmerge_env::ActionError,
+    },
 }

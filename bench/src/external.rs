@@ -8,7 +8,7 @@ use confmerge_baselines::{Command, MergePolicy};
 use confmerge_env::{CavState, ObservedTraffic, ScenarioConfig, StepEvents, World};
 use confmerge_predict::{BehaviourPolicy, Dataset, Trajectory, TrajectoryRecorder};
 
-use crate::episode::{episode_row, Ending, StepMeter};
+use crate::episode::{episode_row, Author, Ending, StepMeter};
 use crate::{EpisodeRow, HarnessError};
 
 /// The starting state of episode `seed` in our world for scenario `cfg`: the CAV's position
@@ -245,7 +245,7 @@ impl ExternalEpisode {
             truncated: self.observed.truncated(),
         };
         Some(episode_row(
-            (policy.as_ref(), self.eps, self.seed),
+            Author::policy(policy.as_ref(), self.eps, self.seed),
             &ending,
             &self.meter,
             &self.observed.traffic(),

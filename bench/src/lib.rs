@@ -7,6 +7,7 @@
 //! summaries, tables): what the Python binding needs, without clap, plotters, png or indicatif.
 //! With it: figures, the open-loop studies, the whole reproduction and the `confmerge` command.
 
+pub mod agent;
 pub mod episode;
 pub mod error;
 pub mod external;
@@ -26,6 +27,10 @@ pub mod tables;
 pub mod toolbox;
 pub mod video;
 
+pub use agent::{
+    agent_fingerprint, check_agent_name, read_agent_rows, write_agent_rows, AgentEpisode, MAX_AGENT_ENVS,
+    MAX_AGENT_NAME,
+};
 pub use episode::{decision_coverage, run_episode, DecisionCoverage, EpisodeObserver, EpisodeRow, TimingRow};
 pub use error::HarnessError;
 pub use external::{starting_state, ExternalEpisode, RecordedData, StartingState};
@@ -45,8 +50,8 @@ pub use summary::{
     SummaryContext, SummaryRow, PAIRED_REFERENCES,
 };
 pub use sweep::{
-    cell_path, cells, check_sweep, check_threads, run_cell, sweep, sweep_episodes, sweep_reporting, Cell, MAX_SEEDS,
-    MAX_THREADS, SWEEP_SEED_BASE,
+    cell_path, cells, check_sweep, check_threads, run_cell, run_policy_episodes, sweep, sweep_episodes,
+    sweep_reporting, Cell, MAX_SEEDS, MAX_THREADS, SWEEP_SEED_BASE,
 };
 pub use tables::{
     coverage_bins, open_loop_markdown, write_sweep_tables, CoverageBinRow, CoverageRow, CoverageStepRow, ResampledRow,

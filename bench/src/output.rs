@@ -19,6 +19,8 @@ pub enum Column {
     Bool(Vec<bool>),
     /// Every value an integer.
     Int(Vec<i64>),
+    /// Every value an integer >= 0, some beyond `i64` (seeds >= 2^63).
+    UInt(Vec<u64>),
     /// Every value a number (`NaN` and `inf` included).
     Float(Vec<f64>),
     /// Anything else.
@@ -31,8 +33,8 @@ pub fn from_csv<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<Vec<T>, 
 }
 
 /// The columns of `rows` as their CSV serialisation names and types them (every value `true`
-/// or `false`: booleans; integers: integers; numbers, `NaN` and `inf` included: floats; else
-/// text), so every field of a row type reaches Python without a list to keep in step.
+/// or `false`: booleans; integers: integers; numbers, `NaN` and `inf` included: floats; numbers
+/// and empty cells (an `Option<f64>`): floats with `NaN` for the empty ones; else text), so every field of a row type reaches Python without a list to keep in step.
 pub fn columns<T: Serialize>(rows: &[T]) -> Result<Vec<(String, Column)>, csv::Error> {
     let bytes = to_csv(rows)?;
     let mut reader = csv::Reader::from_reader(bytes.as_slice());
@@ -47,7 +49,11 @@ pub fn columns<T: Serialize>(rows: &[T]) -> Result<Vec<(String, Column)>, csv::E
                 Column::Bool(field(i).map(|v| v == "true").collect())
             } else if let Ok(v) = field(i).map(str::parse::<i64>).collect::<Result<Vec<_>, _>>() {
                 Column::Int(v)
+            } else if let Ok(v) = field(i).map(str::parse::<u64>).collect::<Result<Vec<_>, _>>() {
+                Column::UInt(v)
             } else if let Ok(v) = field(i).map(str::parse::<f64>).collect::<Result<Vec<_>, _>>() {
+                Column::Float(v)
+            } else if let Some(v) = optional_numbers(field(i)) {
                 Column::Float(v)
             } else {
                 Column::Text(field(i).map(str::to_string).collect())
@@ -55,6 +61,22 @@ pub fn columns<T: Serialize>(rows: &[T]) -> Result<Vec<(String, Column)>, csv::E
             (name, column)
         })
         .collect())
+}
+
+/// A column of numbers and empty cells (an `Option<f64>` field) as numbers with `NaN` for the
+/// empty ones; `None` unless at least one cell holds a number.
+fn optional_numbers<'a>(values: impl Iterator<Item = &'a str>) -> Option<Vec<f64>> {
+    let mut any = false;
+    let out = values
+        .map(|v| match v {
+            "" => Some(f64::NAN),
+            text => {
+                any = true;
+                text.parse::<f64>().ok()
+            }
+        })
+        .collect::<Option<Vec<f64>>>()?;
+    any.then_some(out)
 }
 
 /// Rows as CSV with a header row.

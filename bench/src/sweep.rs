@@ -45,19 +45,36 @@ pub fn cells(policies: &[String], eps: &[f64]) -> Vec<Cell> {
 /// given, with one policy, so that what it learns does not depend on the thread count.
 pub fn run_cell(tools: &Toolbox, cell: &Cell, seeds: &[u64]) -> Result<Vec<(EpisodeRow, TimingRow)>, HarnessError> {
     let eps = (!cell.eps.is_nan()).then_some(cell.eps);
-    let mut first = tools.policy_with(&cell.policy, eps, &[])?; // fails fast on a bad name or eps
+    run_policy_episodes(&tools.config, cell.eps, seeds, &|| {
+        tools.policy_with(&cell.policy, eps, &[])
+    })
+}
+
+/// Runs episode `seeds` of the policies `make` builds, as [`run_cell`] runs a registry's cell
+/// (in parallel, one policy per worker; a policy that learns runs every seed in order), with
+/// `eps` in the rows: the way in for a policy of one's own (a crate of its own that implements
+/// [`MergePolicy`](confmerge_baselines::MergePolicy)). `make` is called once up front, so a
+/// policy that cannot be built fails before any episode runs.
+pub fn run_policy_episodes(
+    cfg: &confmerge_env::ScenarioConfig,
+    eps: f64,
+    seeds: &[u64],
+    make: &(dyn Fn() -> Result<Box<dyn confmerge_baselines::MergePolicy>, HarnessError> + Sync),
+) -> Result<Vec<(EpisodeRow, TimingRow)>, HarnessError> {
+    let mut first = make()?;
     if first.learns() {
         return seeds
             .iter()
-            .map(|&seed| run_episode(&tools.config, first.as_mut(), cell.eps, seed, &mut []))
+            .map(|&seed| run_episode(cfg, first.as_mut(), eps, seed, &mut []))
             .collect();
     }
     seeds
         .par_iter()
-        .map_init(
-            || tools.policy_with(&cell.policy, eps, &[]).expect("checked above"),
-            |policy, &seed| run_episode(&tools.config, policy.as_mut(), cell.eps, seed, &mut []),
-        )
+        .map_init(make, |policy, &seed| match policy {
+            Ok(policy) => run_episode(cfg, policy.as_mut(), eps, seed, &mut []),
+            // Built once above; a factory that fails only on a later call is reported too.
+            Err(e) => Err(HarnessError::Study(format!("cannot build the policy again: {e}"))),
+        })
         .collect()
 }
 
@@ -340,7 +357,7 @@ fn cell_checksum(fingerprint: &str, bytes: &[u8]) -> String {
 }
 
 /// Writes a finished cell and then its checksum file (a cell without one is recomputed).
-fn write_cell(path: &Path, fingerprint: &str, rows: &[EpisodeRow]) -> Result<(), HarnessError> {
+pub(crate) fn write_cell(path: &Path, fingerprint: &str, rows: &[EpisodeRow]) -> Result<(), HarnessError> {
     let bytes = to_csv(rows).map_err(|e| HarnessError::Write {
         path: path.display().to_string(),
         source: e.into(),
@@ -353,7 +370,7 @@ fn write_cell(path: &Path, fingerprint: &str, rows: &[EpisodeRow]) -> Result<(),
 /// A cached cell's rows, if it was computed from the inputs with `fingerprint`, its checksum
 /// matches and it holds exactly the episodes of `cell` on `seeds`, in order (a cut, edited,
 /// moved or foreign file is recomputed, not trusted).
-fn read_cell(path: &Path, fingerprint: &str, cell: &Cell, seeds: &[u64]) -> Option<Vec<EpisodeRow>> {
+pub(crate) fn read_cell(path: &Path, fingerprint: &str, cell: &Cell, seeds: &[u64]) -> Option<Vec<EpisodeRow>> {
     let bytes = std::fs::read(path).ok()?;
     let record = std::fs::read_to_string(checksum_path(path)).ok()?;
     let (made_from, sum) = record.trim().split_once(' ')?;

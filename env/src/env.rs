@@ -272,11 +272,16 @@ pub fn encode_accel(cfg: &ScenarioConfig, u: f64) -> f64 {
 /// [`MergeEnv`] and the docstring of the Python `RampMergeEnv`, from one file.
 pub const ENV_DOC: &str = include_str!("ramp_merge.md");
 
+/// Whether two actions are the same numbers to the bit (`-0.0` is not `0.0`, NaN is never an
+/// encoded action).
+fn same_bits(a: &[f64; ACTION_DIM], b: &[f64]) -> bool {
+    a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+}
+
 /// The action that asks the world for command `(u_cmd, merge)` in its current state: the
 /// acceleration the world would apply ([`World::admissible_cav_accel`]) encoded in `[-1, 1]`,
 /// and the merge request as `+1` / `-1`. Stepping with it equals [`MergeEnv::step_command`] up
-/// to the rounding of the encoding (tested), so a policy driven through actions (from Python)
-/// does what it does in the harness.
+/// to the rounding of the encoding (tested); [`MergeEnv::encode_command`] removes even that.
 pub fn command_action(world: &World, u_cmd: f64, merge: bool) -> [f64; ACTION_DIM] {
     let u = world.admissible_cav_accel(world.cav().v, u_cmd);
     [encode_accel(world.config(), u), if merge { 1.0 } else { -1.0 }]
@@ -294,6 +299,26 @@ pub struct MergeEnv {
     /// `1 / max |u|`, for the acceleration penalty.
     inv_u_scale: f64,
     max_steps: usize,
+    /// The command a policy computed for the current state and the action it was encoded as
+    /// ([`MergeEnv::encode_command`]); cleared by every step and reset.
+    encoded: Option<EncodedCommand>,
+}
+
+/// A command of a policy and the action in `[-1, 1]` that encodes it. The encoding rounds (the
+/// decoded acceleration can differ from the command in its last bits), so the env keeps the
+/// command beside the action: stepping with that very action executes the command itself, and
+/// a policy driven through actions (from Python, behind a shield, in `confmerge.evaluate`) runs
+/// the harness's episode bit for bit.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EncodedCommand {
+    /// The action handed out.
+    pub action: [f64; ACTION_DIM],
+    /// The acceleration command it stands for, m/s² (before eqs. (2)-(3)).
+    pub u_cmd: f64,
+    /// The merge request.
+    pub merge: bool,
+    /// The candidate the policy heads for, if it said (the harness counts a missed one).
+    pub target: Option<usize>,
 }
 
 impl MergeEnv {
@@ -317,6 +342,7 @@ impl MergeEnv {
             done: true,
             inv_u_scale,
             max_steps,
+            encoded: None,
         };
         env.write_observation();
         Ok(env)
@@ -364,6 +390,7 @@ impl MergeEnv {
     pub fn reset(&mut self, seed: u64) -> Info {
         self.world.reset(seed);
         self.done = false;
+        self.encoded = None;
         self.write_observation();
         self.info()
     }
@@ -392,6 +419,37 @@ impl MergeEnv {
     /// `action` as `(acceleration command, merge request)` under this environment's options:
     /// clipped first with `clip_actions`, else out-of-range components are errors.
     pub fn decode(&self, action: &[f64]) -> Result<(f64, bool), ActionError> {
+        self.decode_command(action).map(|(u, merge, _)| (u, merge))
+    }
+
+    /// [`MergeEnv::decode`] with the candidate the command heads for: the command itself for
+    /// the action [`MergeEnv::encode_command`] handed out for this state, else the decoded
+    /// action (no candidate).
+    pub fn decode_command(&self, action: &[f64]) -> Result<(f64, bool, Option<usize>), ActionError> {
+        if let Some(e) = self
+            .encoded
+            .filter(|e| action.len() == ACTION_DIM && same_bits(&e.action, action))
+        {
+            return Ok((e.u_cmd, e.merge, e.target));
+        }
+        self.decode_plain(action).map(|(u, merge)| (u, merge, None))
+    }
+
+    /// The action that encodes command `u_cmd`, `merge` (heading for `target`) in this state
+    /// ([`command_action`]), remembered with the command until the next step or reset, so that
+    /// stepping with it executes the command exactly ([`EncodedCommand`]).
+    pub fn encode_command(&mut self, u_cmd: f64, merge: bool, target: Option<usize>) -> [f64; ACTION_DIM] {
+        let action = command_action(&self.world, u_cmd, merge);
+        self.encoded = Some(EncodedCommand {
+            action,
+            u_cmd,
+            merge,
+            target,
+        });
+        action
+    }
+
+    fn decode_plain(&self, action: &[f64]) -> Result<(f64, bool), ActionError> {
         if self.options.clip_actions {
             decode_action(self.config(), &clip_action(action)?)
         } else {
@@ -434,6 +492,7 @@ impl MergeEnv {
     // Always inlined (two callers): the step's reward, flags and observation in one frame.
     #[inline(always)]
     fn finish_step(&mut self, events: StepEvents) -> StepOutcome {
+        self.encoded = None;
         // First, so that nothing computed below has to be saved across it.
         self.write_observation();
         let cfg = self.world.config();

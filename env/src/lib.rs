@@ -25,9 +25,9 @@ pub use config::{
 };
 pub use driver::{DriverMode, DriverParams};
 pub use env::{
-    bench_scenario, clip_action, command_action, decode_action, encode_accel, round_time, BoxSpace, EnvOptions, Info,
-    MergeEnv, ObservationKind, RewardTerms, StepOutcome, ACTION_DIM, BENCH_ACTION, ENV_DOC, KINEMATICS_FEATURES,
-    OBS_FEATURES,
+    bench_scenario, clip_action, command_action, decode_action, encode_accel, round_time, BoxSpace, EncodedCommand,
+    EnvOptions, Info, MergeEnv, ObservationKind, RewardTerms, StepOutcome, ACTION_DIM, BENCH_ACTION, ENV_DOC,
+    KINEMATICS_FEATURES, OBS_FEATURES,
 };
 pub use error::{ActionError, ConfigError, EnvError};
 pub use io::{fnv1a, fnv1a_hex, write_atomic};

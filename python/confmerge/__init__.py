@@ -18,15 +18,19 @@ from . import _confmerge
 
 __all__ = [
     "ENV_OPTIONS",
+    "AgentError",
     "Policy",
     "RampMergeEnv",
     "RampMergeVecEnv",
+    "compare",
     "conformal_bound",
     "default_config",
+    "evaluate",
     "make_policy",
     "policies",
     "record_video",
     "scenarios",
+    "summary",
     "sweep",
     "wrappers",
 ]
@@ -116,14 +120,25 @@ class RampMergeEnv(gymnasium.Env):
         self._pending: dict[str, Any] = {}
         self._apply(config)
 
-    def _apply(self, changes: dict[str, Any]) -> None:
+    @classmethod
+    def _around(cls, env: Any, setup: dict[str, Any]) -> "RampMergeEnv":
+        # A RampMergeEnv on an existing Rust env (an evaluation's slot, `confmerge.evaluate`),
+        # built with the scenario, fields and options of `setup`.
+        self = cls.__new__(cls)
+        self.render_mode, self.render_policy = None, None
+        self._scenario, self._options, self._config, self._pending = setup["scenario"], dict(ENV_OPTIONS), {}, {}
+        options = {k: setup[k] for k in ("observation", "flat_observation", "clip_actions")}
+        self._apply({**setup["config"], **options}, env)
+        return self
+
+    def _apply(self, changes: dict[str, Any], built: Any = None) -> None:
         # Scenario fields go to Rust (validated there); the env's options are checked here.
         options = {k: v for k, v in changes.items() if k in ENV_OPTIONS}
         fields = {k: v for k, v in changes.items() if k not in ENV_OPTIONS and k != "scenario"}
         scenario = changes.get("scenario", self._scenario)
         merged_options = {**self._options, **options}
         merged_fields = {**self._config, **fields}
-        env = _confmerge.Env(
+        env = built or _confmerge.Env(
             _config_json(merged_fields, scenario), str(merged_options["observation"]), bool(merged_options["clip_actions"])
         )
         self._scenario, self._options, self._config, self._env = scenario, merged_options, merged_fields, env
@@ -451,3 +466,4 @@ for _name, _gym, _text, _sources in _confmerge.scenarios():
     )
 
 from . import wrappers  # noqa: E402  (uses the names above)
+from .evaluation import AgentError, compare, evaluate, summary  # noqa: E402  (uses the names above)

@@ -65,13 +65,15 @@ fn info_dict<'py>(py: Python<'py>, info: &Info) -> PyResult<Bound<'py, PyDict>> 
     Ok(d)
 }
 
-/// Episode rows as a dict of columns (numpy arrays; text as lists), one per `EpisodeRow` field.
-fn columns_dict<'py>(py: Python<'py>, rows: &[confmerge_bench::EpisodeRow]) -> PyResult<Bound<'py, PyDict>> {
+/// Rows as a dict of columns (numpy arrays; text as lists), one per field (of `EpisodeRow`,
+/// `SummaryRow`, `PairedRow`).
+fn columns_dict<'py, T: serde::Serialize>(py: Python<'py>, rows: &[T]) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
     for (name, column) in confmerge_bench::columns(rows).map_err(value_error)? {
         match column {
             Column::Bool(v) => d.set_item(name, PyArray1::from_vec(py, v))?,
             Column::Int(v) => d.set_item(name, PyArray1::from_vec(py, v))?,
+            Column::UInt(v) => d.set_item(name, PyArray1::from_vec(py, v))?,
             Column::Float(v) => d.set_item(name, PyArray1::from_vec(py, v))?,
             Column::Text(v) => d.set_item(name, v)?,
         }
@@ -485,6 +487,17 @@ impl Tools {
         Ok(ExternalEpisode::new(inner))
     }
 
+    /// The fingerprint an agent's cached rows are kept under (`confmerge_bench::agent_fingerprint`).
+    fn agent_fingerprint(&self, setup: &str) -> String {
+        confmerge_bench::agent_fingerprint(&self.inner, setup)
+    }
+
+    /// The scenario's configuration as JSON.
+    #[getter]
+    fn config_json(&self) -> String {
+        serde_json::to_string(&self.inner.config).expect("a config serialises")
+    }
+
     /// A conformal safety shield with the planner of bound `bound` at `eps` as its guard.
     fn shield(&self, bound: &str, eps: f64) -> PyResult<Shield> {
         Ok(Shield {
@@ -572,15 +585,17 @@ impl Policy {
     }
 
     /// The action `[accel, merge]` in `[-1, 1]` for the current state of `env`.
-    fn act<'py>(&mut self, py: Python<'py>, env: &Env) -> PyResult<Bound<'py, PyArray1<f64>>> {
-        self.check_env(env)?;
+    /// The env keeps the command beside the action (`MergeEnv::encode_command`): stepping with
+    /// this action executes the command exactly, as the Rust harness does.
+    fn act<'py>(&mut self, py: Python<'py>, mut env: PyRefMut<'_, Env>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        self.check_env(&env)?;
         let world = env.inner.world();
         let mut policy = self.lock();
         let privileged = policy.privileged();
         let cmd = policy.act(&world.traffic(), privileged.then_some(world));
         Ok(PyArray1::from_slice(
             py,
-            &confmerge_env::command_action(world, cmd.accel, cmd.merge),
+            &env.inner.encode_command(cmd.accel, cmd.merge, cmd.target),
         ))
     }
 
@@ -620,22 +635,18 @@ impl Shield {
     fn filter<'py>(
         &mut self,
         py: Python<'py>,
-        env: &Env,
+        mut env: PyRefMut<'_, Env>,
         action: PyReadonlyArray1<'py, f64>,
     ) -> PyResult<(Bound<'py, PyArray1<f64>>, bool)> {
-        check_scenario(&self.config, env)?;
-        let world = env.inner.world();
+        check_scenario(&self.config, &env)?;
         let a = action.as_slice().map_err(value_error)?;
         // Decoded as the env will decode it (clipped unless the env was made strict).
-        let (accel, merge) = env.inner.decode(a).map_err(value_error)?;
-        let proposed = confmerge_baselines::Command {
-            accel,
-            merge,
-            target: None,
-        };
-        let (cmd, acted) = self.lock().filter(&world.traffic(), proposed);
+        let (accel, merge, target) = env.inner.decode_command(a).map_err(value_error)?;
+        let proposed = confmerge_baselines::Command { accel, merge, target };
+        let (cmd, acted) = self.lock().filter(&env.inner.world().traffic(), proposed);
         let out = if acted {
-            confmerge_env::command_action(world, cmd.accel, cmd.merge)
+            // Kept beside its action, as a policy's command is: executed exactly.
+            env.inner.encode_command(cmd.accel, cmd.merge, cmd.target)
         } else {
             [a[0], a[1]]
         };
@@ -646,6 +657,179 @@ impl Shield {
     #[getter]
     fn interventions(&self) -> usize {
         self.lock().diagnostics().shield_interventions
+    }
+}
+
+/// An outside agent's evaluation over episode seeds: `num_envs` envs, each running the next
+/// seed when its episode ends, measured by `confmerge_bench::AgentEpisode` (the harness's rows).
+/// The Python loop asks for the running slots' observations and answers with their actions.
+#[pyclass(module = "confmerge._confmerge")]
+struct Evaluation {
+    envs: Vec<Py<Env>>,
+    // An episode's shield holds its predictor's state; the mutex makes the object shareable as
+    // Python requires (`&mut self` methods reach it without locking).
+    slots: std::sync::Mutex<Vec<confmerge_bench::AgentEpisode>>,
+    /// Per slot, the index (into `seeds`) of the episode it runs.
+    running: Vec<Option<usize>>,
+    seeds: Vec<u64>,
+    next: usize,
+    rows: Vec<Option<confmerge_bench::EpisodeRow>>,
+    config: ScenarioConfig,
+    obs_shape: (usize, usize),
+}
+
+#[pymethods]
+impl Evaluation {
+    /// Agent `name` on `seeds` over `num_envs` envs of `tools`' scenario with the env options
+    /// `observation` and `clip_actions`, behind a shield of bound `shield` at `eps` if given;
+    /// `eps` is recorded in the rows (NaN for none).
+    #[new]
+    #[pyo3(signature = (tools, name, eps, seeds, num_envs, observation, clip_actions, shield=None))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        py: Python<'_>,
+        tools: &Tools,
+        name: &str,
+        eps: f64,
+        seeds: Vec<u64>,
+        num_envs: usize,
+        observation: &str,
+        clip_actions: bool,
+        shield: Option<&str>,
+    ) -> PyResult<Self> {
+        confmerge_bench::check_agent_name(name).map_err(harness_error)?;
+        if seeds.len() > confmerge_bench::MAX_SEEDS {
+            return Err(harness_error(HarnessError::TooManySeeds {
+                seeds: seeds.len(),
+                limit: confmerge_bench::MAX_SEEDS,
+            }));
+        }
+        if num_envs == 0 || num_envs > confmerge_bench::MAX_AGENT_ENVS {
+            return Err(value_error(format!(
+                "num_envs must be 1 to {}, got {num_envs}",
+                confmerge_bench::MAX_AGENT_ENVS
+            )));
+        }
+        let config = tools.inner.config.clone();
+        let options = env_options(observation, clip_actions)?;
+        let count = num_envs.min(seeds.len()).max(1);
+        let mut envs = Vec::with_capacity(count);
+        let mut slots = Vec::with_capacity(count);
+        for _ in 0..count {
+            let env = MergeEnv::with_options(config.clone(), options).map_err(value_error)?;
+            envs.push(Py::new(py, Env { inner: env })?);
+            let guard = match shield {
+                Some(bound) => Some(tools.inner.shield(bound, eps).map_err(harness_error)?),
+                None => None,
+            };
+            slots.push(confmerge_bench::AgentEpisode::new(name, eps, guard));
+        }
+        let obs_shape = envs[0].borrow(py).observation_shape();
+        Ok(Self {
+            running: vec![None; count],
+            rows: vec![None; seeds.len()],
+            envs,
+            slots: std::sync::Mutex::new(slots),
+            seeds,
+            next: 0,
+            config,
+            obs_shape,
+        })
+    }
+
+    /// The envs, one per slot (a coordinator-view agent reads slot `i` through `envs()[i]`).
+    fn envs(&self, py: Python<'_>) -> Vec<Py<Env>> {
+        self.envs.iter().map(|e| e.clone_ref(py)).collect()
+    }
+
+    /// Starts the next seed in every idle slot; returns the slots that started (an agent with
+    /// a `reset(env)` is told of each).
+    fn begin(&mut self, py: Python<'_>) -> Vec<usize> {
+        let mut started = Vec::new();
+        let slots = self.slots.get_mut().unwrap_or_else(|p| p.into_inner());
+        for i in 0..slots.len() {
+            if self.running[i].is_none() && self.next < self.seeds.len() {
+                let mut env = self.envs[i].borrow_mut(py);
+                slots[i].start(&mut env.inner, self.seeds[self.next]);
+                self.running[i] = Some(self.next);
+                self.next += 1;
+                started.push(i);
+            }
+        }
+        started
+    }
+
+    /// The slots running an episode, in slot order.
+    fn active(&self) -> Vec<usize> {
+        (0..self.running.len()).filter(|&i| self.running[i].is_some()).collect()
+    }
+
+    /// `(seed, step)` of the episode in slot `i` (for error messages).
+    fn position(&self, i: usize) -> PyResult<(u64, usize)> {
+        let slots = self.slots.lock().unwrap_or_else(|p| p.into_inner());
+        let slot = slots.get(i).ok_or_else(|| value_error(format!("no slot {i}")))?;
+        Ok((slot.seed(), slot.steps()))
+    }
+
+    /// The running slots' observations, `(len(active()), rows, features)`.
+    fn observations<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray3<f32>>> {
+        let (r, c) = self.obs_shape;
+        let mut out = Vec::with_capacity(self.envs.len() * r * c);
+        let mut n = 0;
+        for (env, running) in self.envs.iter().zip(&self.running) {
+            if running.is_some() {
+                out.extend_from_slice(env.borrow(py).inner.observation());
+                n += 1;
+            }
+        }
+        PyArray1::from_vec(py, out).reshape([n, r, c])
+    }
+
+    /// One step of every running slot with `actions` (`(len(active()), 2)`, in slot order),
+    /// checked whole before any env steps; slots whose episode ended start the next seed.
+    /// Returns the slots that started a new episode.
+    fn step(&mut self, py: Python<'_>, actions: PyReadonlyArray2<'_, f64>) -> PyResult<Vec<usize>> {
+        let active = self.active();
+        let shape = actions.shape();
+        let slots = self.slots.get_mut().unwrap_or_else(|p| p.into_inner());
+        if shape != [active.len(), confmerge_env::ACTION_DIM] {
+            let (seed, step) = active.first().map_or((0, 0), |&i| (slots[i].seed(), slots[i].steps()));
+            return Err(value_error(format!(
+                "the agent returned actions of shape {shape:?} at episode seed {seed}, step {step}: expected ({}, {}), one action per running episode",
+                active.len(),
+                confmerge_env::ACTION_DIM
+            )));
+        }
+        let actions = actions.as_array();
+        let row = |k: usize| [actions[[k, 0]], actions[[k, 1]]];
+        for (k, &i) in active.iter().enumerate() {
+            slots[i]
+                .check(&self.envs[i].borrow(py).inner, &row(k))
+                .map_err(harness_error)?;
+        }
+        for (k, &i) in active.iter().enumerate() {
+            let mut env = self.envs[i].borrow_mut(py);
+            if let Some(done) = slots[i].step(&mut env.inner, &row(k)).map_err(harness_error)? {
+                let index = self.running[i].take().expect("an active slot runs an episode");
+                self.rows[index] = Some(done);
+            }
+        }
+        Ok(self.begin(py))
+    }
+
+    /// Episodes finished so far.
+    #[getter]
+    fn finished(&self) -> usize {
+        self.rows.iter().filter(|r| r.is_some()).count()
+    }
+
+    /// The rows in seed order, as a table; every episode must have finished.
+    fn table(&self) -> PyResult<EpisodeTable> {
+        let rows: Option<Vec<_>> = self.rows.iter().cloned().collect();
+        Ok(EpisodeTable {
+            rows: rows.ok_or_else(|| PyRuntimeError::new_err("the evaluation has episodes still running"))?,
+            config: self.config.clone(),
+        })
     }
 }
 
@@ -863,9 +1047,66 @@ impl EpisodeTable {
         self.rows.len()
     }
 
+    /// Appends the rows of `other`.
+    fn extend(&mut self, other: &EpisodeTable) {
+        self.rows.extend(other.rows.iter().cloned());
+    }
+
+    /// The rows as CSV text (read back by `add_csv`, in any process).
+    fn csv(&self) -> PyResult<String> {
+        let bytes = confmerge_bench::to_csv(&self.rows).map_err(value_error)?;
+        String::from_utf8(bytes).map_err(value_error)
+    }
+
+    /// Appends the rows of agent `name` (eps `eps`) on `seeds` cached in `cache_dir` under
+    /// `fingerprint`, if they are there intact; whether they were.
+    fn load_cached(&mut self, cache_dir: &str, fingerprint: &str, name: &str, eps: f64, seeds: Vec<u64>) -> bool {
+        match confmerge_bench::read_agent_rows(std::path::Path::new(cache_dir), fingerprint, name, eps, &seeds) {
+            Some(rows) => {
+                self.rows.extend(rows);
+                true
+            }
+            None => false,
+        }
+    }
+
+    /// Caches the rows (one agent's consecutive episodes) in `cache_dir` under `fingerprint`.
+    fn save_cached(&self, cache_dir: &str, fingerprint: &str) -> PyResult<()> {
+        confmerge_bench::write_agent_rows(std::path::Path::new(cache_dir), fingerprint, &self.rows)
+            .map_err(harness_error)
+    }
+
     /// The rows as a dict of columns, as `sweep` returns them.
     fn columns<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         columns_dict(py, &self.rows)
+    }
+
+    /// The summary row of each (policy, eps) cell (`confmerge_bench::summary_rows`, as
+    /// `results/summary.csv` has them), as columns.
+    fn summary<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let ctx = confmerge_bench::SummaryContext::from_config(&self.config);
+        columns_dict(py, &confmerge_bench::summary_rows(&self.rows, &ctx))
+    }
+
+    /// Each cell against `reference` (one cell) on the seeds they share
+    /// (`confmerge_bench::paired`, as in `results/paired.csv`), as columns.
+    fn compare<'py>(&self, py: Python<'py>, reference: &EpisodeTable) -> PyResult<Bound<'py, PyDict>> {
+        columns_dict(py, &self.paired_rows(reference)?)
+    }
+
+    /// The summary of `reference`'s cells and then these, with the paired rows against
+    /// `reference` if given, as Markdown (`confmerge_bench::summary_markdown`, the layout of
+    /// `results/summary.md`).
+    #[pyo3(signature = (reference=None))]
+    fn markdown(&self, reference: Option<&EpisodeTable>) -> PyResult<String> {
+        let ctx = confmerge_bench::SummaryContext::from_config(&self.config);
+        let mut rows = reference.map_or_else(Vec::new, |r| confmerge_bench::summary_rows(&r.rows, &ctx));
+        rows.extend(confmerge_bench::summary_rows(&self.rows, &ctx));
+        let paired = match reference {
+            Some(r) => self.paired_rows(r)?,
+            None => Vec::new(),
+        };
+        Ok(confmerge_bench::summary_markdown(&rows, &paired))
     }
 
     /// Writes `episodes.csv`, `summary.csv`, `paired.csv` and `summary.md` into `out` (headed by
@@ -878,6 +1119,22 @@ impl EpisodeTable {
         let (_, markdown) =
             confmerge_bench::write_sweep_tables(out, &self.rows, &[], &ctx, note).map_err(harness_error)?;
         Ok(markdown)
+    }
+}
+
+impl EpisodeTable {
+    fn paired_rows(&self, reference: &EpisodeTable) -> PyResult<Vec<confmerge_bench::PairedRow>> {
+        let base = confmerge_bench::cell_groups(&reference.rows);
+        let [base] = base.as_slice() else {
+            return Err(value_error(format!(
+                "the reference must be one policy at one eps, got {} cells",
+                base.len()
+            )));
+        };
+        Ok(confmerge_bench::cell_groups(&self.rows)
+            .iter()
+            .map(|cell| confmerge_bench::paired(cell, base))
+            .collect())
     }
 }
 
@@ -948,6 +1205,7 @@ fn _confmerge(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<ExternalEpisode>()?;
     m.add_class::<RecordedData>()?;
     m.add_class::<EpisodeTable>()?;
+    m.add_class::<Evaluation>()?;
     m.add_function(wrap_pyfunction!(starting_state, m)?)?;
     m.add_function(wrap_pyfunction!(conformal_bound, m)?)?;
     m.add_function(wrap_pyfunction!(policies, m)?)?;

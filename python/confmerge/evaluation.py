@@ -1,0 +1,322 @@
+"""Your own agent on the benchmark: ``evaluate`` runs it on the reference's episode seeds and
+measures it with the harness's own Rust code; ``summary`` and ``compare`` put its rows beside
+the reference policies' with the intervals and paired tests of ``results/summary.md``.
+
+    import numpy as np, confmerge
+    agent = lambda obs: np.array([0.2, 1.0])           # one observation -> one action
+    table = confmerge.evaluate(agent, seeds=200, name="always-merge")
+    print(confmerge.compare(table, baseline="conformal", format="markdown"))
+
+Agents, told apart by what they have (checked in this order):
+
+- ``predict(obs, deterministic=True)`` (Stable-Baselines3): called with a batch of
+  observations ``(n, rows, features)`` (``(n, rows * features)`` with ``flat_observation``),
+  returns ``(actions, state)`` with actions ``(n, 2)``;
+- ``reset(env)`` and ``act(env)`` (like ``confmerge.Policy``, the coordinator's view): told of
+  each new episode with ``reset(env)``, asked ``act(env)`` every step, where ``env`` is a
+  ``RampMergeEnv`` on the episode (what ``confmerge.Policy.act`` reads); its episodes run one
+  after another, since it may keep state;
+- a callable: ``agent(obs) -> action`` for one observation, or for a batch when it has
+  ``batched = True`` (or ``evaluate(..., batched=True)``).
+
+The rows are those of ``confmerge.sweep``: every field of the Rust ``EpisodeRow``, the same
+episode seeds (``seeds=n`` runs ``SWEEP_SEED_BASE + i``), every column measured by the same Rust
+code (``confmerge_bench::AgentEpisode``). The columns a policy reports of itself
+(``infeasible_steps``, ``decision_*``, ``bounds_monotone``) are the shield's planner's behind a
+shield and empty (0, ``True``) for an agent alone; ``missed_candidates`` counts a policy's
+planned candidate crossed without a merge, and an agent names none.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+import numbers
+from typing import Any, Callable
+
+import numpy as np
+
+from . import SWEEP_SEED_BASE, RampMergeEnv, _confmerge, _tools, sweep
+
+__all__ = ["AgentError", "compare", "evaluate", "summary"]
+
+
+class AgentError(RuntimeError):
+    """The agent raised: the message names the episode seed and step; the agent's own
+    exception is the ``__cause__``."""
+
+
+def _seed_list(seeds: Any) -> list[int]:
+    """``seeds`` as episode seeds: a count ``n`` (``SWEEP_SEED_BASE + i``) or an iterable of seeds."""
+    if isinstance(seeds, (bool, np.bool_)) or isinstance(seeds, (str, bytes)):
+        raise TypeError(f"seeds must be a count or an iterable of integer seeds, got {seeds!r}")
+    if isinstance(seeds, numbers.Integral):
+        if seeds < 0:
+            raise ValueError(f"seeds must be a count >= 0, got {seeds}")
+        return [SWEEP_SEED_BASE + i for i in range(int(seeds))]
+    out = []
+    for s in seeds:
+        if isinstance(s, (bool, np.bool_)) or not isinstance(s, numbers.Integral):
+            raise TypeError(f"seeds must be integers, got {s!r}")
+        if not 0 <= s < 2**64:
+            raise ValueError(f"seeds must lie in [0, 2**64), got {s}")
+        out.append(int(s))
+    return out
+
+
+def _kind(agent: Any, batched: bool | None) -> str:
+    if hasattr(agent, "predict"):
+        return "predict"
+    if hasattr(agent, "reset") and hasattr(agent, "act"):
+        return "policy"
+    if callable(agent):
+        return "batched" if (batched if batched is not None else getattr(agent, "batched", False)) else "single"
+    raise TypeError(
+        f"an agent is a callable, an object with predict(obs, deterministic=True) or one with reset(env) and act(env); got {type(agent).__name__}"
+    )
+
+
+class _Progress:
+    """A one-line progress count on stderr (shown for long runs on a terminal, or when asked)."""
+
+    def __init__(self, total: int, show: bool | None) -> None:
+        self.total, self.done, self.start = total, 0, time.perf_counter()
+        self.show = show if show is not None else (total >= 1000 and sys.stderr.isatty())
+
+    def add(self, n: int) -> None:
+        self.done += n
+        if self.show and n:
+            rate = self.done / max(time.perf_counter() - self.start, 1e-9)
+            sys.stderr.write(f"\rconfmerge.evaluate: {self.done}/{self.total} episodes ({rate:.0f}/s)")
+            sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.show:
+            sys.stderr.write("\n")
+
+
+def _actions(raw: Any, n: int, where: Callable[[], str]) -> np.ndarray:
+    try:
+        a = np.asarray(raw, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"the agent returned {type(raw).__name__}, not numbers, {where()}") from e
+    if a.shape != (n, 2):
+        shape = a.shape[1:] if n == 1 and a.ndim >= 1 else a.shape  # one action: its own shape
+        raise ValueError(f"the agent returned actions of shape {shape} {where()}: expected {(2,) if n == 1 else (n, 2)}")
+    return np.ascontiguousarray(a)
+
+
+def _run(agent: Any, kind: str, tools: Any, label: str, eps: float, seeds: list[int], setup: dict[str, Any], progress: _Progress) -> Any:
+    """One chunk of episodes; returns its ``EpisodeTable``."""
+    num_envs = 1 if kind == "policy" else setup["num_envs"]
+    ev = _confmerge.Evaluation(tools, label, eps, seeds, num_envs, setup["observation"], setup["clip_actions"], setup["shield"])
+    flat = setup["flat_observation"]
+    envs = [RampMergeEnv._around(e, setup) for e in ev.envs()] if kind == "policy" else []
+
+    def where(slot: int) -> str:
+        seed, step = ev.position(slot)
+        return f"at episode seed {seed}, step {step}"
+
+    started = ev.begin()
+    while True:
+        active = ev.active()
+        if not active:
+            break
+        current = active[0]
+        try:
+            if kind == "policy":
+                for i in started:
+                    current = i
+                    agent.reset(envs[i])
+                actions = []
+                for i in active:
+                    current = i
+                    actions.append(agent.act(envs[i]))
+                raw: Any = actions
+            else:
+                obs = ev.observations()
+                if flat:
+                    obs = obs.reshape(len(active), -1)
+                if kind == "single":
+                    raw = []
+                    for k, i in enumerate(active):
+                        current = i
+                        raw.append(agent(obs[k]))
+                else:
+                    raw = agent.predict(obs, deterministic=True)[0] if kind == "predict" else agent(obs)
+        except Exception as e:  # the agent's own failure, with where it happened
+            raise AgentError(f"the agent raised {type(e).__name__}: {e} ({where(current)})") from e
+        if kind in ("single", "policy"):
+            raw = [_actions([a], 1, lambda: where(i)).reshape(2) for a, i in zip(raw, active)]
+        done_before = ev.finished
+        started = ev.step(_actions(raw, len(active), lambda: where(active[0]) + f" ({len(active)} running episodes)"))
+        progress.add(ev.finished - done_before)
+    return ev.table()
+
+
+def evaluate(
+    agent: Any,
+    scenario: str | None = None,
+    seeds: Any = 1000,
+    *,
+    name: str | None = None,
+    shield: str | None = None,
+    eps: float | None = None,
+    batched: bool | None = None,
+    num_envs: int = 64,
+    observation: str = "raw",
+    flat_observation: bool = False,
+    clip_actions: bool = True,
+    model_dir: str | None = None,
+    shift: bool = False,
+    progress: bool | None = None,
+    cache_dir: str | None = None,
+    chunk_size: int = 1000,
+    executor: str = "local",
+    ray_options: dict[str, Any] | None = None,
+    **config: Any,
+) -> dict[str, np.ndarray]:
+    """Runs ``agent`` (see the module doc for the three kinds) on episode ``seeds`` of
+    ``scenario`` (with ``config`` fields over it) and returns the episode table of
+    ``confmerge.sweep``: a dict of numpy arrays, one per field of the Rust ``EpisodeRow``, in seed
+    order, ``policy`` = ``name`` (default: the agent's ``name`` attribute, else its class name).
+
+    ``shield``: a bound name (``"conformal"``, ...) puts the agent behind the conformal safety
+    shield at miscoverage ``eps`` (default 0.1; recorded in the ``eps`` column, NaN without a
+    shield unless ``eps`` is given). The env options ``observation``, ``flat_observation`` and
+    ``clip_actions`` (on by default: actions are clipped into the action space; off, an action
+    outside it is an error) are those of ``RampMergeEnv``. ``num_envs`` episodes run side by side
+    for a batched agent. ``model_dir`` / ``shift`` as in ``make_policy`` (the shield's model).
+
+    ``cache_dir``: each finished chunk of ``chunk_size`` episodes is saved there (with a checksum)
+    and reused by a rerun with the same name, seeds and setup: an interrupted evaluation resumes.
+    The agent is opaque to the cache: a changed agent needs another ``name`` or folder.
+    ``executor="ray"`` runs the chunks as Ray tasks (the agent is pickled to the workers), with
+    the same table value for value; ``ray_options``: ``num_cpus``, ``max_retries``.
+
+    Errors: an agent that raises gives ``AgentError`` naming the episode seed and step; a NaN,
+    wrong-shaped or (strict) out-of-range action a ``ValueError`` naming them too."""
+    kind = _kind(agent, batched)
+    seed_list = _seed_list(seeds)
+    label = str(name if name is not None else getattr(agent, "name", None) or type(agent).__name__)
+    if shield is not None and eps is None:
+        eps = 0.1
+    eps_value = float("nan") if eps is None else float(eps)
+    for arg, value in (("num_envs", num_envs), ("chunk_size", chunk_size)):
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+            raise ValueError(f"{arg} must be an integer >= 1, got {value!r}")
+    if executor not in ("local", "ray"):
+        raise ValueError(f"executor must be 'local' or 'ray', got {executor!r}")
+    setup = {
+        "scenario": scenario,
+        "config": dict(config),
+        "num_envs": int(num_envs),
+        "observation": str(observation),
+        "flat_observation": bool(flat_observation),
+        "clip_actions": bool(clip_actions),
+        "shield": None if shield is None else str(shield),
+    }
+    tools = _tools(model_dir, config, scenario, shift)
+    # Checks the name, the shield and the options before any episode runs (an empty chunk).
+    _run(agent, kind, tools, label, eps_value, [], setup, _Progress(0, False))
+    chunks = [seed_list[i : i + int(chunk_size)] for i in range(0, len(seed_list), int(chunk_size))]
+    if executor == "ray":
+        from . import distributed
+
+        parts = distributed.evaluate_chunks(agent, kind, label, eps_value, chunks, setup, model_dir, shift, tools, **(ray_options or {}))
+    else:
+        fingerprint = tools.agent_fingerprint(json.dumps([label, kind, eps_value, setup["shield"], setup["observation"], setup["flat_observation"], setup["clip_actions"]]))
+        bar = _Progress(len(seed_list), progress)
+        parts = []
+        for chunk in chunks:
+            part = _confmerge.EpisodeTable(tools.config_json)
+            if cache_dir is not None and part.load_cached(str(cache_dir), fingerprint, label, eps_value, chunk):
+                bar.add(len(chunk))
+            else:
+                part = _run(agent, kind, tools, label, eps_value, chunk, setup, bar)
+                if cache_dir is not None:
+                    part.save_cached(str(cache_dir), fingerprint)
+            parts.append(part)
+        bar.close()
+    table = _confmerge.EpisodeTable(tools.config_json)
+    for part in parts:
+        table.extend(part)
+    return _columns(table)
+
+
+def _columns(table: Any) -> dict[str, np.ndarray]:
+    return {name: np.asarray(column) for name, column in table.columns().items()}
+
+
+def _table(table: dict[str, Any], tools_config: str) -> Any:
+    """A Python episode table (``evaluate``'s or ``sweep``'s, or a DataFrame of one) as the Rust
+    ``EpisodeTable`` (through CSV: a missing or mistyped column is a ``ValueError`` naming it)."""
+    import csv
+    import io
+
+    columns = {str(k): list(np.asarray(v).tolist()) for k, v in dict(table).items()}
+    lengths = {len(v) for v in columns.values()}
+    if len(lengths) > 1:
+        raise ValueError(f"the table's columns differ in length: {sorted(lengths)}")
+    text = io.StringIO()
+    writer = csv.writer(text, lineterminator="\n")
+    writer.writerow(columns)
+    cell = lambda v: ("true" if v else "false") if isinstance(v, bool) else repr(v) if isinstance(v, float) else str(v)  # noqa: E731
+    for row in zip(*columns.values()):
+        writer.writerow([cell(v) for v in row])
+    out = _confmerge.EpisodeTable(tools_config)
+    if columns and lengths != {0}:
+        out.add_csv(text.getvalue())
+    return out
+
+
+def _output(columns: dict[str, Any], markdown: Callable[[], str], format: str) -> Any:
+    if format == "columns":
+        return {name: np.asarray(column) for name, column in columns.items()}
+    if format == "markdown":
+        return markdown()
+    if format == "dataframe":
+        import pandas
+
+        return pandas.DataFrame({name: np.asarray(column) for name, column in columns.items()})
+    raise ValueError(f"format must be 'columns', 'markdown' or 'dataframe', got {format!r}")
+
+
+def summary(table: dict[str, Any], scenario: str | None = None, format: str = "columns", **config: Any) -> Any:
+    """The summary row of each (policy, eps) cell of ``table`` (rates with Wilson intervals,
+    headway quantiles, merge times with bootstrap intervals, ...): the Rust ``summary_rows`` that
+    writes ``results/summary.csv``, under ``scenario``'s delta and time limit. ``format``:
+    ``"columns"`` (dict of numpy arrays), ``"markdown"`` (the layout of ``results/summary.md``)
+    or ``"dataframe"`` (pandas)."""
+    from . import _config_json
+
+    rust = _table(table, _config_json(config, scenario))
+    return _output(rust.summary(), rust.markdown, format)
+
+
+def compare(
+    table: dict[str, Any],
+    baseline: str = "conformal",
+    eps: float = 0.1,
+    scenario: str | None = None,
+    model_dir: str | None = None,
+    shift: bool = False,
+    reference: dict[str, Any] | None = None,
+    format: str = "columns",
+    **config: Any,
+) -> Any:
+    """Each cell of ``table`` against policy ``baseline`` of the registry (at ``eps`` if it uses
+    one) on the seeds of ``table``: the mean merge-time difference over the seeds both merged on
+    and the violation-rate difference, each with its paired-bootstrap 95% interval, the
+    discordant seeds and the exact McNemar p (the Rust ``paired`` of ``results/paired.csv``).
+    The baseline is run with ``sweep`` unless its rows are given as ``reference``. ``format`` as
+    in ``summary``; ``"markdown"`` gives the baseline's and the table's summary rows, then the
+    paired rows, as ``results/summary.md`` lays them out."""
+    tools = _tools(model_dir, config, scenario, shift)
+    if reference is None:
+        seeds = list(dict.fromkeys(int(s) for s in np.asarray(table["seed"], dtype=np.uint64).tolist()))
+        reference = sweep([baseline], [eps], seeds=seeds, model_dir=model_dir, scenario=scenario, shift=shift, **config)
+    rust = _table(table, tools.config_json)
+    base = _table(reference, tools.config_json)
+    return _output(rust.compare(base), lambda: rust.markdown(base), format)
