@@ -31,7 +31,7 @@ import numpy as np
 
 from . import _confmerge, _config_json, policies as _registry
 
-__all__ = ["sweep"]
+__all__ = ["evaluate_chunks", "sweep"]
 
 #: Set to a file path, makes the first task to start exit its worker process (and create the
 #: file): how the tests check that a killed task is retried. Never set outside tests.
@@ -175,3 +175,62 @@ def _merge(
     order = sorted(range(len(keys)), key=keys.__getitem__)
     columns = parts[0].keys() if parts else []
     return {name: np.concatenate([p[name] for p in parts])[order] for name in columns}
+
+
+def _evaluate_chunk(agent: Any, kind: str, label: str, eps: float, seeds: list[int], setup: dict[str, Any], files: Any, threads: int) -> str:
+    """One chunk of ``confmerge.evaluate`` on a worker: its rows as CSV text (exact floats)."""
+    from . import evaluation
+
+    marker = os.environ.get(FAIL_ONCE_ENV)
+    if marker and not os.path.exists(marker):
+        pathlib.Path(marker).touch()
+        os._exit(1)  # a worker killed mid-task
+    os.environ.setdefault("RAYON_NUM_THREADS", str(threads))
+    tools = None
+    if files is not None:
+        key = hashlib.sha256(repr(files[2:]).encode() + files[0].encode() + files[1]).hexdigest()
+        tools = _WORKER_TOOLS.get(key)
+        if tools is None:
+            tools = _WORKER_TOOLS.setdefault(key, _confmerge.Tools.from_files(*files))
+    table = evaluation._run(agent, kind, tools, label, eps, seeds, setup, evaluation._Progress(0, False))
+    return table.csv()
+
+
+def evaluate_chunks(
+    agent: Any,
+    kind: str,
+    label: str,
+    eps: float,
+    chunks: list[list[int]],
+    setup: dict[str, Any],
+    model_dir: str | None,
+    shift: bool,
+    num_cpus: int = 1,
+    max_retries: int = 3,
+):
+    """``confmerge.evaluate``'s chunks as Ray tasks (called by it with ``executor="ray"``): the
+    agent is put in the object store once (pickled) and every task reads it from there. Yields
+    ``(index, EpisodeTable)`` as chunks finish, in completion order; the caller puts them back in
+    seed order. Each chunk's rows depend on its seeds alone, so the table equals the local one."""
+    import ray
+
+    if isinstance(num_cpus, bool) or not isinstance(num_cpus, int) or num_cpus < 1:
+        raise ValueError(f"ray_options num_cpus must be an integer >= 1, got {num_cpus!r}")
+    if isinstance(max_retries, bool) or not isinstance(max_retries, int) or max_retries < 0:
+        raise ValueError(f"ray_options max_retries must be an integer >= 0, got {max_retries!r}")
+    if not chunks:
+        return
+    if not ray.is_initialized():
+        ray.init()  # joins the cluster of RAY_ADDRESS if set, else starts a local one
+    files = None
+    if setup["shield"] is not None:
+        files = ray.put((*_files(model_dir), setup["config_json"], bool(shift)))
+    agent_ref = ray.put(agent)
+    task = ray.remote(num_cpus=num_cpus, max_retries=max_retries, retry_exceptions=False)(_evaluate_chunk)
+    pending = {task.remote(agent_ref, kind, label, eps, chunk, setup, files, num_cpus): j for j, chunk in enumerate(chunks)}
+    while pending:  # completion order
+        done, _ = ray.wait(list(pending), num_returns=1)
+        j = pending.pop(done[0])
+        part = _confmerge.EpisodeTable(setup["config_json"])
+        part.add_csv(ray.get(done[0]))
+        yield j, part

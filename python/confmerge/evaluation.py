@@ -37,7 +37,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from . import SWEEP_SEED_BASE, RampMergeEnv, _confmerge, _tools, sweep
+from . import SWEEP_SEED_BASE, RampMergeEnv, _config_json, _confmerge, _tools, sweep
 
 __all__ = ["AgentError", "compare", "evaluate", "summary"]
 
@@ -108,9 +108,12 @@ def _actions(raw: Any, n: int, where: Callable[[], str]) -> np.ndarray:
 
 
 def _run(agent: Any, kind: str, tools: Any, label: str, eps: float, seeds: list[int], setup: dict[str, Any], progress: _Progress) -> Any:
-    """One chunk of episodes; returns its ``EpisodeTable``."""
+    """One chunk of episodes; returns its ``EpisodeTable``. ``tools`` (the model, calibration and
+    scenario) are needed only behind a shield."""
     num_envs = 1 if kind == "policy" else setup["num_envs"]
-    ev = _confmerge.Evaluation(tools, label, eps, seeds, num_envs, setup["observation"], setup["clip_actions"], setup["shield"])
+    ev = _confmerge.Evaluation(
+        setup["config_json"], label, eps, seeds, num_envs, setup["observation"], setup["clip_actions"], tools, setup["shield"]
+    )
     flat = setup["flat_observation"]
     envs = [RampMergeEnv._around(e, setup) for e in ev.envs()] if kind == "policy" else []
 
@@ -192,8 +195,10 @@ def evaluate(
     ``cache_dir``: each finished chunk of ``chunk_size`` episodes is saved there (with a checksum)
     and reused by a rerun with the same name, seeds and setup: an interrupted evaluation resumes.
     The agent is opaque to the cache: a changed agent needs another ``name`` or folder.
-    ``executor="ray"`` runs the chunks as Ray tasks (the agent is pickled to the workers), with
-    the same table value for value; ``ray_options``: ``num_cpus``, ``max_retries``.
+    ``executor="ray"`` runs the chunks as Ray tasks with the same table value for value; the
+    agent is pickled to the workers (cloudpickle: an agent whose class lives in a module the
+    workers cannot import needs Ray's ``runtime_env``); ``ray_options``: ``num_cpus``,
+    ``max_retries``.
 
     Errors: an agent that raises gives ``AgentError`` naming the episode seed and step; a NaN,
     wrong-shaped or (strict) out-of-range action a ``ValueError`` naming them too."""
@@ -209,6 +214,7 @@ def evaluate(
     if executor not in ("local", "ray"):
         raise ValueError(f"executor must be 'local' or 'ray', got {executor!r}")
     setup = {
+        "config_json": _config_json(config, scenario),
         "scenario": scenario,
         "config": dict(config),
         "num_envs": int(num_envs),
@@ -217,29 +223,41 @@ def evaluate(
         "clip_actions": bool(clip_actions),
         "shield": None if shield is None else str(shield),
     }
-    tools = _tools(model_dir, config, scenario, shift)
+    # The model and calibration are loaded only where they are used: by a shield, or for the
+    # cache's fingerprint.
+    tools = _tools(model_dir, config, scenario, shift) if shield is not None or cache_dir is not None else None
     # Checks the name, the shield and the options before any episode runs (an empty chunk).
     _run(agent, kind, tools, label, eps_value, [], setup, _Progress(0, False))
     chunks = [seed_list[i : i + int(chunk_size)] for i in range(0, len(seed_list), int(chunk_size))]
+    fingerprint = "" if tools is None else tools.agent_fingerprint(
+        json.dumps([label, kind, eps_value, setup["shield"], setup["observation"], setup["flat_observation"], setup["clip_actions"]])
+    )
+    bar = _Progress(len(seed_list), progress)
+    parts: list[Any] = [None] * len(chunks)
+    for j, chunk in enumerate(chunks):
+        part = _confmerge.EpisodeTable(setup["config_json"])
+        if cache_dir is not None and part.load_cached(str(cache_dir), fingerprint, label, eps_value, chunk):
+            parts[j] = part
+            bar.add(len(chunk))
+    todo = [j for j, part in enumerate(parts) if part is None]
+
+    def finished(j: int, part: Any) -> None:
+        # Saved as soon as it is done: an interrupted evaluation keeps every finished chunk.
+        if cache_dir is not None:
+            part.save_cached(str(cache_dir), fingerprint)
+        parts[j] = part
+
     if executor == "ray":
         from . import distributed
 
-        parts = distributed.evaluate_chunks(agent, kind, label, eps_value, chunks, setup, model_dir, shift, tools, **(ray_options or {}))
+        for j, part in distributed.evaluate_chunks(agent, kind, label, eps_value, [chunks[j] for j in todo], setup, model_dir, shift, **(ray_options or {})):
+            finished(todo[j], part)
+            bar.add(len(chunks[todo[j]]))
     else:
-        fingerprint = tools.agent_fingerprint(json.dumps([label, kind, eps_value, setup["shield"], setup["observation"], setup["flat_observation"], setup["clip_actions"]]))
-        bar = _Progress(len(seed_list), progress)
-        parts = []
-        for chunk in chunks:
-            part = _confmerge.EpisodeTable(tools.config_json)
-            if cache_dir is not None and part.load_cached(str(cache_dir), fingerprint, label, eps_value, chunk):
-                bar.add(len(chunk))
-            else:
-                part = _run(agent, kind, tools, label, eps_value, chunk, setup, bar)
-                if cache_dir is not None:
-                    part.save_cached(str(cache_dir), fingerprint)
-            parts.append(part)
-        bar.close()
-    table = _confmerge.EpisodeTable(tools.config_json)
+        for j in todo:
+            finished(j, _run(agent, kind, tools, label, eps_value, chunks[j], setup, bar))
+    bar.close()
+    table = _confmerge.EpisodeTable(setup["config_json"])
     for part in parts:
         table.extend(part)
     return _columns(table)
@@ -289,8 +307,6 @@ def summary(table: dict[str, Any], scenario: str | None = None, format: str = "c
     writes ``results/summary.csv``, under ``scenario``'s delta and time limit. ``format``:
     ``"columns"`` (dict of numpy arrays), ``"markdown"`` (the layout of ``results/summary.md``)
     or ``"dataframe"`` (pandas)."""
-    from . import _config_json
-
     rust = _table(table, _config_json(config, scenario))
     return _output(rust.summary(), rust.markdown, format)
 
@@ -313,10 +329,10 @@ def compare(
     The baseline is run with ``sweep`` unless its rows are given as ``reference``. ``format`` as
     in ``summary``; ``"markdown"`` gives the baseline's and the table's summary rows, then the
     paired rows, as ``results/summary.md`` lays them out."""
-    tools = _tools(model_dir, config, scenario, shift)
+    config_json = _config_json(config, scenario)
     if reference is None:
         seeds = list(dict.fromkeys(int(s) for s in np.asarray(table["seed"], dtype=np.uint64).tolist()))
         reference = sweep([baseline], [eps], seeds=seeds, model_dir=model_dir, scenario=scenario, shift=shift, **config)
-    rust = _table(table, tools.config_json)
-    base = _table(reference, tools.config_json)
+    rust = _table(table, config_json)
+    base = _table(reference, config_json)
     return _output(rust.compare(base), lambda: rust.markdown(base), format)

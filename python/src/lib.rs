@@ -680,21 +680,23 @@ struct Evaluation {
 
 #[pymethods]
 impl Evaluation {
-    /// Agent `name` on `seeds` over `num_envs` envs of `tools`' scenario with the env options
-    /// `observation` and `clip_actions`, behind a shield of bound `shield` at `eps` if given;
-    /// `eps` is recorded in the rows (NaN for none).
+    /// Agent `name` on `seeds` over `num_envs` envs of scenario `config_json` with the env
+    /// options `observation` and `clip_actions`, behind a shield of bound `shield` at `eps` made
+    /// from `tools` if given (the tools must be of the same scenario); `eps` is recorded in the
+    /// rows (NaN for none).
     #[new]
-    #[pyo3(signature = (tools, name, eps, seeds, num_envs, observation, clip_actions, shield=None))]
+    #[pyo3(signature = (config_json, name, eps, seeds, num_envs, observation, clip_actions, tools=None, shield=None))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
-        tools: &Tools,
+        config_json: &str,
         name: &str,
         eps: f64,
         seeds: Vec<u64>,
         num_envs: usize,
         observation: &str,
         clip_actions: bool,
+        tools: Option<&Tools>,
         shield: Option<&str>,
     ) -> PyResult<Self> {
         confmerge_bench::check_agent_name(name).map_err(harness_error)?;
@@ -710,7 +712,21 @@ impl Evaluation {
                 confmerge_bench::MAX_AGENT_ENVS
             )));
         }
-        let config = tools.inner.config.clone();
+        let config = config_from_json(config_json)?;
+        let guard = match (shield, tools) {
+            (Some(_), None) => {
+                return Err(value_error(
+                    "a shield needs the tools (model and calibration) it is made from",
+                ))
+            }
+            (Some(bound), Some(tools)) if tools.inner.config == config => Some((bound, &tools.inner)),
+            (Some(_), Some(_)) => {
+                return Err(value_error(
+                    "the shield's tools are of another scenario than the evaluation",
+                ))
+            }
+            (None, _) => None,
+        };
         let options = env_options(observation, clip_actions)?;
         let count = num_envs.min(seeds.len()).max(1);
         let mut envs = Vec::with_capacity(count);
@@ -718,11 +734,11 @@ impl Evaluation {
         for _ in 0..count {
             let env = MergeEnv::with_options(config.clone(), options).map_err(value_error)?;
             envs.push(Py::new(py, Env { inner: env })?);
-            let guard = match shield {
-                Some(bound) => Some(tools.inner.shield(bound, eps).map_err(harness_error)?),
+            let shield = match guard {
+                Some((bound, tools)) => Some(tools.shield(bound, eps).map_err(harness_error)?),
                 None => None,
             };
-            slots.push(confmerge_bench::AgentEpisode::new(name, eps, guard));
+            slots.push(confmerge_bench::AgentEpisode::new(name, eps, shield));
         }
         let obs_shape = envs[0].borrow(py).observation_shape();
         Ok(Self {

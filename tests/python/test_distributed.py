@@ -104,3 +104,34 @@ def test_rllib_registration_makes_the_env_from_rays_registry(local_ray):
     assert isinstance(_global_registry.get(ENV_CREATOR, peak)({}).unwrapped, confmerge.RampMergeEnv)
     with pytest.raises(ValueError, match="unknown confmerge env id"):
         confmerge.rllib.register("CartPole-v1")
+
+
+def test_evaluate_on_ray_equals_the_local_evaluation(local_ray, tmp_path):
+    class ThresholdAgent:
+        """A batched agent; a class of the test's own (pickled by value, as the workers cannot
+        import this test module)."""
+
+        def __init__(self, speed: float) -> None:
+            self.speed = speed
+
+        def predict(self, obs, deterministic=True):
+            out = np.empty((obs.shape[0], 2))
+            out[:, 0] = 0.5
+            out[:, 1] = np.where(obs[:, 0, 1] > self.speed, 1.0, -1.0)
+            return out, None
+
+    agent = ThresholdAgent(19.0)
+    local = confmerge.evaluate(agent, seeds=23, name="threshold", chunk_size=5)
+    remote = confmerge.evaluate(agent, seeds=23, name="threshold", chunk_size=5, executor="ray", ray_options={"num_cpus": 1})
+    assert_same_table(local, remote)
+    # Behind the shield, the workers build it from the shipped model and calibration.
+    shielded = confmerge.evaluate(agent, seeds=6, name="threshold", shield="conformal", chunk_size=3)
+    remote = confmerge.evaluate(agent, seeds=6, name="threshold", shield="conformal", chunk_size=3, executor="ray")
+    assert_same_table(shielded, remote)
+    # The chunk cache is the driver's: a rerun on Ray after a local run reuses every chunk.
+    cached = confmerge.evaluate(agent, seeds=10, name="threshold", chunk_size=5, cache_dir=str(tmp_path))
+    agent.speed = float("nan")  # a changed agent would give other rows: none is asked for
+    again = confmerge.evaluate(agent, seeds=10, name="threshold", chunk_size=5, cache_dir=str(tmp_path), executor="ray")
+    assert_same_table(cached, again)
+    with pytest.raises(ValueError, match="num_cpus"):
+        confmerge.evaluate(agent, seeds=3, name="threshold", executor="ray", ray_options={"num_cpus": 0})
