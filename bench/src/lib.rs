@@ -8,6 +8,7 @@
 //! With it: figures, the open-loop studies, the whole reproduction and the `confmerge` command.
 
 pub mod agent;
+pub mod calibrate;
 pub mod episode;
 pub mod error;
 pub mod external;
@@ -31,6 +32,7 @@ pub use agent::{
     agent_fingerprint, check_agent_name, read_agent_rows, write_agent_rows, AgentEpisode, MAX_AGENT_ENVS,
     MAX_AGENT_NAME,
 };
+pub use calibrate::{calibrate, calibrate_on_scenario};
 pub use episode::{decision_coverage, run_episode, DecisionCoverage, EpisodeObserver, EpisodeRow, TimingRow};
 pub use error::HarnessError;
 pub use external::{starting_state, ExternalEpisode, RecordedData, StartingState};

@@ -5,12 +5,9 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
-use confmerge_baselines::{agent_policy_names, merge_policy_names, CalibrationTable};
+use confmerge_baselines::{agent_policy_names, merge_policy_names};
 use confmerge_env::{ScenarioConfig, ScenarioStamp};
-use confmerge_predict::Predictor;
-use confmerge_predict::{
-    collect_platoons, collect_splits, train, ConstantVelocityPredictor, PlatoonSplit, SplitSizes, TrainConfig,
-};
+use confmerge_predict::{collect_splits, train, ConstantVelocityPredictor, SplitSizes, TrainConfig};
 
 use crate::episode::run_episode;
 use crate::episode::{EpisodeRow, TimingRow};
@@ -47,7 +44,7 @@ pub struct ReproduceConfig {
     /// The NGSIM file for the real-data study (skipped when absent).
     pub ngsim: Option<PathBuf>,
     /// Pool late calibration cells until they hold this many scores (0: no pooling, the paper's
-    /// per-step table); see [`CalibrationTable::pool_min`].
+    /// per-step table); see [`confmerge_baselines::CalibrationTable::pool_min`].
     pub pool_min: usize,
 }
 
@@ -131,9 +128,6 @@ pub struct ReproduceOutput {
     pub online_curves: Vec<OnlineCurveRow>,
 }
 
-/// Calibration episodes whose platoons are held at once while their maxima are taken.
-const PLATOON_BATCH: usize = 100;
-
 /// The whole reproduction.
 pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<ReproduceOutput, HarnessError> {
     let out = &cfg.out;
@@ -172,19 +166,7 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
     stage("train", t);
 
     let t = Instant::now();
-    let mut calibration = CalibrationTable::from_predictions_pooled(
-        &calibration_data,
-        &model.predict_dataset(&calibration_data)?,
-        cfg.pool_min,
-    )?;
-    // Every HDV of the same calibration episodes, for the bound joint over drivers: a hundred
-    // episodes at a time, keeping only their platoon maxima.
-    for start in (0..cfg.splits.calibration).step_by(PLATOON_BATCH) {
-        let end = (start + PLATOON_BATCH).min(cfg.splits.calibration);
-        let platoons = collect_platoons(scenario, &cfg.splits, PlatoonSplit::Calibration, start..end)?;
-        calibration.add_platoons(&platoons, &model.predict_dataset(&platoons)?)?;
-    }
-    calibration.scenario = Some(ScenarioStamp::of(scenario));
+    let mut calibration = crate::calibrate::calibrate(scenario, &model, &calibration_data, &cfg.splits, cfg.pool_min)?;
     calibration.model = Some(model.fingerprint());
     // Compact and lossless; the Python wheel embeds the reference one.
     write_file(&out.join("calibration.bin"), &calibration.to_compact())?;

@@ -162,7 +162,8 @@ pub fn summarise(rows: &[EpisodeRow], ctx: &SummaryContext) -> SummaryRow {
     let decisions = total(|r| r.decision_predictions);
     let bounded = rows
         .first()
-        .is_some_and(|r| policy_spec(&r.policy).is_ok_and(|s| s.keeps_margin));
+        // A policy of one's own (not in the registry) keeps a margin if it recorded decisions.
+        .is_some_and(|r| policy_spec(&r.policy).map_or(decisions > 0, |s| s.keeps_margin));
     let (s_lo, s_hi) = wilson(successes, n);
     let (v_lo, v_hi) = wilson(violations, n);
     let (c_lo, c_hi) = wilson(collisions, n);

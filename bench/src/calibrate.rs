@@ -1,0 +1,53 @@
+//! Split-conformal calibration of any arrival-time predictor, as command 1 calibrates the LSTM.
+
+use confmerge_baselines::CalibrationTable;
+use confmerge_env::{ScenarioConfig, ScenarioStamp};
+use confmerge_predict::{collect_platoons, collect_splits, Dataset, PlatoonSplit, Predictor, SplitSizes};
+
+use crate::error::HarnessError;
+
+/// Calibration episodes whose platoons are collected and scored at once (held no longer).
+const PLATOON_BATCH: usize = 100;
+
+/// The calibration set of `predictor` on `calibration` (the calibration split of
+/// [`collect_splits`] with `sizes`, one HDV per episode): the signed residuals per trajectory,
+/// the symmetric bounds' late cells pooled to `pool_min` scores, and the platoon maxima of the
+/// same episodes for the bound joint over drivers; stamped with `scenario`. What `reproduce`
+/// writes as `calibration.bin`, for a predictor of one's own as for the LSTM (whose fingerprint
+/// the caller adds as `model`).
+pub fn calibrate(
+    scenario: &ScenarioConfig,
+    predictor: &dyn Predictor,
+    calibration: &Dataset,
+    sizes: &SplitSizes,
+    pool_min: usize,
+) -> Result<CalibrationTable, HarnessError> {
+    let mut table =
+        CalibrationTable::from_predictions_pooled(calibration, &predictor.predict_dataset(calibration)?, pool_min)?;
+    for start in (0..sizes.calibration).step_by(PLATOON_BATCH) {
+        let end = (start + PLATOON_BATCH).min(sizes.calibration);
+        let platoons = collect_platoons(scenario, sizes, PlatoonSplit::Calibration, start..end)?;
+        table.add_platoons(&platoons, &predictor.predict_dataset(&platoons)?)?;
+    }
+    table.scenario = Some(ScenarioStamp::of(scenario));
+    Ok(table)
+}
+
+/// [`calibrate`] on the calibration split it collects itself (`sizes.train` is not used: no
+/// training data is simulated).
+pub fn calibrate_on_scenario(
+    scenario: &ScenarioConfig,
+    predictor: &dyn Predictor,
+    sizes: &SplitSizes,
+    pool_min: usize,
+) -> Result<CalibrationTable, HarnessError> {
+    let splits = collect_splits(
+        scenario,
+        &SplitSizes {
+            train: 0,
+            test: 0,
+            ..sizes.clone()
+        },
+    )?;
+    calibrate(scenario, predictor, &splits.calibration, sizes, pool_min)
+}
