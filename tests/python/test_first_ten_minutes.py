@@ -40,3 +40,10 @@ def test_the_highway_overview_runs_as_written(tmp_path):
     assert run.returncode == 0, run.stderr
     assert "| conformal |" in run.stdout and (tmp_path / "out" / "episodes.csv").exists()
     assert (tmp_path / "data.json").stat().st_size > 1000
+
+
+def test_the_evaluate_your_own_agent_block_runs_as_written(tmp_path):
+    run = subprocess.run([sys.executable, "-c", _block("evaluate-your-own-agent")], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert "| throttle |" in run.stdout and "| throttle-shielded | 0.1 |" in run.stdout
+    assert run.stdout.count("McNemar") == 2
