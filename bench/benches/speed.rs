@@ -6,7 +6,6 @@
 #![allow(missing_docs)]
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
-use std::sync::Arc;
 
 use confmerge_baselines::policy_names;
 use confmerge_baselines::CalibrationTable;
@@ -41,15 +40,7 @@ fn toolbox() -> (Toolbox, SimulatedSplits) {
         &model.predict_dataset(&splits.calibration).unwrap(),
     )
     .unwrap();
-    (
-        Toolbox {
-            config: cfg,
-            model: Arc::new(model),
-            calibration: Arc::new(calibration),
-            shift: None,
-        },
-        splits,
-    )
+    (Toolbox::trained(cfg, model, calibration), splits)
 }
 
 /// The paper's training shape: 3000 trajectories of exactly 150 steps.

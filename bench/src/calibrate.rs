@@ -1,6 +1,6 @@
 //! Split-conformal calibration of any arrival-time predictor, as command 1 calibrates the LSTM.
 
-use confmerge_baselines::CalibrationTable;
+use confmerge_baselines::{coverage, BoundKind, BoundTable, CalibrationTable, Coverage};
 use confmerge_env::{ScenarioConfig, ScenarioStamp};
 use confmerge_predict::{collect_platoons, collect_splits, Dataset, PlatoonSplit, Predictor, SplitSizes};
 
@@ -50,4 +50,31 @@ pub fn calibrate_on_scenario(
         },
     )?;
     calibrate(scenario, predictor, &splits.calibration, sizes, pool_min)
+}
+
+/// Open-loop coverage of `predictor` on the test split of [`collect_splits`] with `sizes` (one
+/// HDV of each of `sizes.test` episodes, never seen in calibration) under bound `kind` built
+/// from `calibration`: the share of (step, candidate) cells whose interval holds the true
+/// arrival, as `results/coverage.csv` counts it.
+pub fn open_loop_coverage(
+    scenario: &ScenarioConfig,
+    predictor: &dyn Predictor,
+    calibration: &CalibrationTable,
+    sizes: &SplitSizes,
+    kind: BoundKind,
+) -> Result<Coverage, HarnessError> {
+    let splits = collect_splits(
+        scenario,
+        &SplitSizes {
+            train: 0,
+            calibration: 0,
+            ..sizes.clone()
+        },
+    )?;
+    let predictions = predictor.predict_dataset(&splits.test)?;
+    Ok(coverage(
+        &splits.test,
+        &predictions,
+        &BoundTable::new(kind, calibration)?,
+    ))
 }

@@ -32,7 +32,7 @@ pub use agent::{
     agent_fingerprint, check_agent_name, read_agent_rows, write_agent_rows, AgentEpisode, MAX_AGENT_ENVS,
     MAX_AGENT_NAME,
 };
-pub use calibrate::{calibrate, calibrate_on_scenario};
+pub use calibrate::{calibrate, calibrate_on_scenario, open_loop_coverage};
 pub use episode::{decision_coverage, run_episode, DecisionCoverage, EpisodeObserver, EpisodeRow, TimingRow};
 pub use error::HarnessError;
 pub use external::{starting_state, ExternalEpisode, RecordedData, StartingState};

@@ -2,7 +2,6 @@
 
 use serde::Serialize;
 use std::path::PathBuf;
-use std::sync::Arc;
 use std::time::Instant;
 
 use confmerge_baselines::{agent_policy_names, merge_policy_names};
@@ -242,12 +241,7 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
     stage("platoons+online", t);
 
     let t = Instant::now();
-    let tools = Toolbox {
-        config: scenario.clone(),
-        model: Arc::new(model),
-        calibration: Arc::new(calibration),
-        shift: None,
-    };
+    let tools = Toolbox::trained(scenario.clone(), model, calibration);
     let (episodes, timings) = sweep_with_bar(&tools, &cfg.policies, &cfg.eps, cfg.seeds, out)?;
     let (summary, markdown) =
         write_sweep_tables(out, &episodes, &timings, &SummaryContext::from_config(scenario), None)?;

@@ -334,8 +334,7 @@ pub fn deployed_coverage(
 ) -> Result<Vec<CoverageRow>, HarnessError> {
     let cfg = &tools.config;
     let candidates: Vec<f64> = (0..cfg.num_candidates).map(|l| cfg.candidate_position(l)).collect();
-    if test.candidates != candidates || test.dt != cfg.dt || test.num_candidates() != tools.model.layout.num_candidates
-    {
+    if test.candidates != candidates || test.dt != cfg.dt || test.num_candidates() != tools.model.num_candidates() {
         return Err(HarnessError::Study(format!(
             "the deployed model predicts at {candidates:?} m every {} s, the data are at {:?} m every {} s",
             cfg.dt, test.candidates, test.dt

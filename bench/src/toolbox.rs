@@ -4,7 +4,7 @@ use std::sync::Arc;
 
 use confmerge_baselines::{check_eps, policy_spec, CalibrationTable, MergePolicy, PolicyError, PolicyInputs, Shield};
 use confmerge_env::{ScenarioConfig, ScenarioStamp};
-use confmerge_predict::LstmPredictor;
+use confmerge_predict::{LstmPredictor, Predictor};
 
 use crate::error::HarnessError;
 
@@ -13,12 +13,16 @@ use crate::error::HarnessError;
 pub const CODE_VERSION: &str = concat!(env!("CARGO_PKG_VERSION"), "+", env!("CONFMERGE_CODE_HASH"));
 
 /// What policies are built from: the trained model and its calibration scores.
-#[derive(Clone, Debug)]
+#[derive(Clone)]
 pub struct Toolbox {
     /// The scenario the policies run in.
     pub config: ScenarioConfig,
-    /// The trained arrival-time predictor.
-    pub model: Arc<LstmPredictor>,
+    /// The arrival-time predictor: the trained LSTM, or a predictor of one's own
+    /// ([`Toolbox::with_predictor`]).
+    pub model: Arc<dyn Predictor>,
+    /// What identifies the predictor in [`Toolbox::fingerprint`]: the LSTM's model file, or
+    /// the identity a predictor of one's own was given.
+    pub model_identity: Arc<str>,
     /// Its calibration scores per cell.
     pub calibration: Arc<CalibrationTable>,
     /// Set when the model and calibration were made for another scenario than `config` and
@@ -26,7 +30,30 @@ pub struct Toolbox {
     pub shift: Option<String>,
 }
 
+impl std::fmt::Debug for Toolbox {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Toolbox")
+            .field("config", &self.config)
+            .field("model", &self.model.name())
+            .field("calibration", &self.calibration)
+            .field("shift", &self.shift)
+            .finish_non_exhaustive()
+    }
+}
+
 impl Toolbox {
+    /// Tools from a model just trained and its calibration, for the scenario they were made in
+    /// (no checks: `reproduce` made both).
+    pub fn trained(config: ScenarioConfig, model: LstmPredictor, calibration: CalibrationTable) -> Self {
+        Self {
+            config,
+            model_identity: model.to_json().into(),
+            model: Arc::new(model),
+            calibration: Arc::new(calibration),
+            shift: None,
+        }
+    }
+
     /// Loads `model.json` and `calibration.bin` from `dir` (as written by `reproduce`), which
     /// must have been made for scenario `config` and for each other.
     pub fn load(config: ScenarioConfig, dir: &std::path::Path) -> Result<Self, HarnessError> {
@@ -136,9 +163,55 @@ impl Toolbox {
         }
         Ok(Self {
             config,
+            model_identity: model.to_json().into(),
             model: Arc::new(model),
             calibration: Arc::new(calibration),
             shift,
+        })
+    }
+
+    /// Tools with a predictor of one's own and its calibration (`calibrate`), for scenario
+    /// `config`: the registry's planners then predict with it. The calibration must have the
+    /// scenario's candidates and, if stamped, be made for `config`; `identity` names the
+    /// predictor in the fingerprint (its version, its weights' hash: what the caches key on).
+    pub fn with_predictor(
+        config: ScenarioConfig,
+        predictor: Arc<dyn Predictor>,
+        calibration: CalibrationTable,
+        identity: &str,
+    ) -> Result<Self, HarnessError> {
+        let bad = |reason: String| HarnessError::Calibration {
+            path: "the calibration given".into(),
+            reason,
+        };
+        config.validate().map_err(confmerge_env::EnvError::from)?;
+        if predictor.num_candidates() != config.num_candidates || calibration.num_candidates != config.num_candidates {
+            return Err(bad(format!(
+                "predictor `{}` predicts {} candidates, the calibration has {} and the scenario {}",
+                predictor.name(),
+                predictor.num_candidates(),
+                calibration.num_candidates,
+                config.num_candidates
+            )));
+        }
+        let running = ScenarioStamp::of(&config);
+        if let Some(made_for) = calibration
+            .scenario
+            .as_ref()
+            .filter(|s| s.fingerprint != running.fingerprint)
+        {
+            return Err(HarnessError::ScenarioMismatch {
+                file: "the calibration given".into(),
+                made_for: made_for.clone(),
+                running,
+            });
+        }
+        Ok(Self {
+            config,
+            model_identity: format!("predictor {} {identity}", predictor.name()).into(),
+            model: predictor,
+            calibration: Arc::new(calibration),
+            shift: None,
         })
     }
 
@@ -195,7 +268,7 @@ impl Toolbox {
     pub fn fingerprint_with_code(&self, code: &str) -> String {
         let text = format!(
             "{}{}{}{code}",
-            self.model.to_json(),
+            self.model_identity,
             self.calibration.checksum(),
             serde_json::to_string(&self.config).expect("serialises")
         );

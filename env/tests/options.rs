@@ -115,3 +115,34 @@ fn the_reward_terms_add_up_to_the_reward() {
         "a reset's info has no reward"
     );
 }
+
+#[test]
+fn an_encoded_command_is_executed_exactly_and_other_actions_decode_as_before() {
+    use confmerge_env::{MergeEnv, ScenarioConfig};
+    let cfg = ScenarioConfig::default();
+    let mut by_command = MergeEnv::new(cfg.clone()).unwrap();
+    let mut by_action = MergeEnv::new(cfg.clone()).unwrap();
+    by_command.reset(3);
+    by_action.reset(3);
+    // Commands whose encoding rounds: the decoded acceleration differs from them in the last bits.
+    let mut rounded = 0;
+    for k in 0..200 {
+        let u = -2.9 + 0.0291 * k as f64 + 1e-13;
+        let action = by_action.encode_command(u, false, Some(1));
+        rounded += (confmerge_env::decode_action(&cfg, &action).unwrap().0.to_bits() != u.to_bits()) as usize;
+        // The action handed out stands for its command (and candidate) until the next step.
+        assert_eq!(by_action.decode_command(&action).unwrap(), (u, false, Some(1)));
+        // An action that is not the one handed out decodes plainly, with no candidate.
+        let other = [action[0], 1.0];
+        assert_eq!(by_action.decode_command(&other).unwrap().2, None);
+        by_command.step_command(u, false).unwrap();
+        let out = by_action.step(&action).unwrap();
+        assert_eq!(by_action.world().cav(), by_command.world().cav(), "step {k}");
+        // Used up by the step.
+        assert_eq!(by_action.decode_command(&action).unwrap().2, None);
+        if out.terminated || out.truncated {
+            break;
+        }
+    }
+    assert!(rounded > 0, "the test needs commands that the encoding rounds");
+}

@@ -19,14 +19,19 @@ from . import _confmerge
 __all__ = [
     "ENV_OPTIONS",
     "AgentError",
+    "Calibration",
     "Policy",
+    "Predictor",
+    "ReferenceStream",
     "RampMergeEnv",
     "RampMergeVecEnv",
+    "calibrate",
     "compare",
     "conformal_bound",
     "default_config",
     "evaluate",
     "make_policy",
+    "open_loop_coverage",
     "policies",
     "record_video",
     "scenarios",
@@ -361,7 +366,22 @@ def _rust_env(env: gymnasium.Env) -> Any:
     return base._env
 
 
-def _tools(model_dir: str | None, config: dict[str, Any], scenario: str | None = None, shift: bool = False) -> Any:
+def _tools(
+    model_dir: str | None,
+    config: dict[str, Any],
+    scenario: str | None = None,
+    shift: bool = False,
+    predictor: Any = None,
+    calibration: Any = None,
+) -> Any:
+    if predictor is not None:
+        if model_dir is not None or shift:
+            raise ValueError("predictor= replaces the model of model_dir (and a shift study): give one or the other")
+        from .predictors import tools_with
+
+        return tools_with(predictor, calibration, config, scenario)
+    if calibration is not None:
+        raise ValueError("calibration= goes with predictor=; the model of model_dir comes with its own calibration")
     return _confmerge.Tools(None if model_dir is None else str(model_dir), _config_json(config, scenario), bool(shift))
 
 
@@ -372,6 +392,8 @@ def make_policy(
     params: dict[str, float] | None = None,
     scenario: str | None = None,
     shift: bool = False,
+    predictor: Any = None,
+    calibration: Any = None,
     **config: Any,
 ) -> Policy:
     """Builds policy ``name`` (one of ``POLICIES``) at miscoverage ``eps`` (used by the policies
@@ -381,9 +403,11 @@ def make_policy(
     defaults of its parameters (see ``policies()``), in ``scenario`` (see ``scenarios()``) with
     keyword arguments as config fields over it. A model made for another scenario raises
     ``ValueError`` unless ``shift=True`` (a shift study). Unknown names, parameters and invalid ``eps`` raise ``ValueError``; a missing model
-    raises ``FileNotFoundError``."""
+    raises ``FileNotFoundError``. ``predictor`` and ``calibration`` put a predictor of one's own
+    in the model's place (``confmerge.predictors``: an object with ``stream()`` or a built-in's
+    name, and its ``confmerge.calibrate``)."""
     pairs = [(str(k), float(v)) for k, v in (params or {}).items()]
-    return Policy(_tools(model_dir, config, scenario, shift).policy(name, float(eps), pairs))
+    return Policy(_tools(model_dir, config, scenario, shift, predictor, calibration).policy(name, float(eps), pairs))
 
 
 def record_video(
@@ -423,6 +447,8 @@ def sweep(
     shift: bool = False,
     executor: str = "local",
     ray_options: dict[str, Any] | None = None,
+    predictor: Any = None,
+    calibration: Any = None,
     **config: Any,
 ) -> dict[str, np.ndarray]:
     """The closed-loop sweep (rayon-parallel in Rust, GIL released): every policy x eps x seed;
@@ -435,17 +461,21 @@ def sweep(
     ``model_dir`` as in ``make_policy`` (by default the reference model in the package).
     ``executor="ray"`` runs it as Ray tasks over seed chunks (``confmerge.distributed``: the same
     table, value for value); ``ray_options`` are its ``chunk_size``, ``num_cpus``,
-    ``max_retries`` and ``cache_dir``."""
+    ``max_retries`` and ``cache_dir``. ``predictor`` and ``calibration`` as in ``make_policy``
+    (local only: a Python predictor's calls hold the interpreter's lock, so its episodes run one
+    at a time)."""
     seed_list = [SWEEP_SEED_BASE + i for i in range(seeds)] if isinstance(seeds, int) else [int(s) for s in seeds]
     eps_list = [float(e) for e in np.atleast_1d(np.asarray(eps, dtype=np.float64))]
     names = [str(p) for p in policies]
+    if executor == "ray" and predictor is not None:
+        raise ValueError("predictor= runs on the local executor")
     if executor == "ray" and seed_list:
         from . import distributed
 
         return distributed.sweep(names, eps_list, seed_list, model_dir, config, scenario, shift, **(ray_options or {}))
     if executor not in ("local", "ray"):
         raise ValueError(f"executor must be 'local' or 'ray', got {executor!r}")
-    table = _tools(model_dir, config, scenario, shift).sweep(names, eps_list, seed_list)
+    table = _tools(model_dir, config, scenario, shift, predictor, calibration).sweep(names, eps_list, seed_list)
     return {name: np.asarray(column) for name, column in table.items()}
 
 
@@ -467,3 +497,4 @@ for _name, _gym, _text, _sources in _confmerge.scenarios():
 
 from . import wrappers  # noqa: E402  (uses the names above)
 from .evaluation import AgentError, compare, evaluate, summary  # noqa: E402  (uses the names above)
+from .predictors import Calibration, Predictor, ReferenceStream, calibrate, open_loop_coverage  # noqa: E402

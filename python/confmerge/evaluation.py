@@ -23,8 +23,11 @@ The rows are those of ``confmerge.sweep``: every field of the Rust ``EpisodeRow`
 episode seeds (``seeds=n`` runs ``SWEEP_SEED_BASE + i``), every column measured by the same Rust
 code (``confmerge_bench::AgentEpisode``). The columns a policy reports of itself
 (``infeasible_steps``, ``decision_*``, ``bounds_monotone``) are the shield's planner's behind a
-shield and empty (0, ``True``) for an agent alone; ``missed_candidates`` counts a policy's
-planned candidate crossed without a merge, and an agent names none.
+shield and empty (0, ``True``) for an agent alone. ``missed_candidates`` counts candidates a
+command headed for and crossed without merging: an agent's own actions name no candidate, the
+actions of a ``confmerge.Policy`` do (the env keeps the command beside the action it encodes,
+``MergeEnv::encode_command``, so an agent that passes them on drives the policy's episode bit
+for bit).
 """
 
 from __future__ import annotations
@@ -173,6 +176,8 @@ def evaluate(
     clip_actions: bool = True,
     model_dir: str | None = None,
     shift: bool = False,
+    predictor: Any = None,
+    calibration: Any = None,
     progress: bool | None = None,
     cache_dir: str | None = None,
     chunk_size: int = 1000,
@@ -190,7 +195,8 @@ def evaluate(
     shield unless ``eps`` is given). The env options ``observation``, ``flat_observation`` and
     ``clip_actions`` (on by default: actions are clipped into the action space; off, an action
     outside it is an error) are those of ``RampMergeEnv``. ``num_envs`` episodes run side by side
-    for a batched agent. ``model_dir`` / ``shift`` as in ``make_policy`` (the shield's model).
+    for a batched agent. ``model_dir`` / ``shift``, or ``predictor`` / ``calibration``, as in
+    ``make_policy`` (the shield's model).
 
     ``cache_dir``: each finished chunk of ``chunk_size`` episodes is saved there (with a checksum)
     and reused by a rerun with the same name, seeds and setup: an interrupted evaluation resumes.
@@ -208,6 +214,8 @@ def evaluate(
     if shield is not None and eps is None:
         eps = 0.1
     eps_value = float("nan") if eps is None else float(eps)
+    if executor == "ray" and predictor is not None:
+        raise ValueError("predictor= runs on the local executor")
     for arg, value in (("num_envs", num_envs), ("chunk_size", chunk_size)):
         if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
             raise ValueError(f"{arg} must be an integer >= 1, got {value!r}")
@@ -225,7 +233,8 @@ def evaluate(
     }
     # The model and calibration are loaded only where they are used: by a shield, or for the
     # cache's fingerprint.
-    tools = _tools(model_dir, config, scenario, shift) if shield is not None or cache_dir is not None else None
+    needs_tools = shield is not None or cache_dir is not None or predictor is not None
+    tools = _tools(model_dir, config, scenario, shift, predictor, calibration) if needs_tools else None
     # Checks the name, the shield and the options before any episode runs (an empty chunk).
     _run(agent, kind, tools, label, eps_value, [], setup, _Progress(0, False))
     chunks = [seed_list[i : i + int(chunk_size)] for i in range(0, len(seed_list), int(chunk_size))]

@@ -25,8 +25,8 @@ class SafetyShield(gymnasium.Wrapper):
     ``info["shield_acted"]`` says whether the shield replaced the agent's action in the step,
     ``info["shield_action"]`` is the action executed; ``reset`` gives ``shield_acted=False``.
     The observation, reward and spaces are the wrapped env's, so a learner trains on the
-    shielded env unchanged. ``model_dir`` and ``shift`` as in ``confmerge.make_policy`` (by
-    default the reference model and calibration in the package)."""
+    shielded env unchanged. ``model_dir`` and ``shift``, or ``predictor`` and ``calibration``, as
+    in ``confmerge.make_policy`` (by default the reference model and calibration in the package)."""
 
     def __init__(
         self,
@@ -35,12 +35,15 @@ class SafetyShield(gymnasium.Wrapper):
         eps: float = 0.1,
         model_dir: str | None = None,
         shift: bool = False,
+        predictor: Any = None,
+        calibration: Any = None,
     ) -> None:
         super().__init__(env)
         base = env.unwrapped
         if not isinstance(base, RampMergeEnv):
             raise TypeError(f"SafetyShield wraps a RampMergeEnv, got {type(base).__name__}")
-        self._shield = _tools(model_dir, base._config, base._scenario, shift).shield(str(bound), float(eps))
+        tools = _tools(model_dir, base._config, base._scenario, shift, predictor, calibration)
+        self._shield = tools.shield(str(bound), float(eps))
 
     @property
     def interventions(self) -> int:

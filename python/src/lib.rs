@@ -6,6 +6,8 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use confmerge_bench::{Column, HarnessError, Toolbox};
+
+mod predictor;
 use confmerge_env::{render_rgb, Info, MergeEnv, RenderOptions, ScenarioConfig};
 
 fn value_error(e: impl std::fmt::Display) -> PyErr {
@@ -344,6 +346,8 @@ const REFERENCE_CALIBRATION: &[u8] = include_bytes!("../../results/calibration.b
 #[pyclass(module = "confmerge._confmerge")]
 struct Tools {
     inner: Toolbox,
+    /// A Python predictor's first error (`with_predictor`); never set for the LSTM.
+    errors: predictor::PredictorErrors,
 }
 
 #[pymethods]
@@ -359,6 +363,7 @@ impl Tools {
         };
         Ok(Self {
             inner: inner.map_err(harness_error)?,
+            errors: Default::default(),
         })
     }
 
@@ -372,7 +377,26 @@ impl Tools {
         let cfg = config_from_json(config_json)?;
         Ok(Self {
             inner: Toolbox::from_embedded(cfg, model_json, calibration, shift).map_err(harness_error)?,
+            errors: Default::default(),
         })
+    }
+
+    /// Tools whose planners predict with `predictor` (a Python `confmerge.Predictor`) and its
+    /// `calibration` (`confmerge.calibrate`), in scenario `config_json`; `identity` names the
+    /// predictor in fingerprints.
+    #[staticmethod]
+    fn with_predictor(
+        py: Python<'_>,
+        predictor: Py<PyAny>,
+        calibration: &Calibration,
+        config_json: &str,
+        identity: &str,
+    ) -> PyResult<Self> {
+        let cfg = config_from_json(config_json)?;
+        let (predictor, errors) = predictor::any_predictor(py, predictor, &cfg, REFERENCE_MODEL)?;
+        let inner =
+            Toolbox::with_predictor(cfg, predictor, calibration.inner.clone(), identity).map_err(harness_error)?;
+        Ok(Self { inner, errors })
     }
 
     /// Whether policy `name` carries what it learns from one episode into the next (its
@@ -411,6 +435,7 @@ impl Tools {
                     .map_err(harness_error)?,
             ),
             config: self.inner.config.clone(),
+            errors: self.errors.clone(),
         })
     }
 
@@ -454,6 +479,7 @@ impl Tools {
                 )
             })
             .map_err(harness_error)?;
+        self.errors.check()?;
         Ok((frames, serde_json::to_string(&row).expect("serialises")))
     }
 
@@ -471,6 +497,11 @@ impl Tools {
         hdv_p: Vec<f64>,
         hdv_v: Vec<f64>,
     ) -> PyResult<ExternalEpisode> {
+        if self.errors.is_python() {
+            return Err(value_error(
+                "a Python predictor drives our world's episodes (make_policy, sweep, evaluate), not another simulator's",
+            ));
+        }
         let policy = self
             .inner
             .policy_with(name, Some(eps), &params)
@@ -503,6 +534,7 @@ impl Tools {
         Ok(Shield {
             inner: std::sync::Mutex::new(self.inner.shield(bound, eps).map_err(harness_error)?),
             config: self.inner.config.clone(),
+            errors: self.errors.clone(),
         })
     }
 
@@ -516,10 +548,9 @@ impl Tools {
         seeds: Vec<u64>,
     ) -> PyResult<Bound<'py, PyDict>> {
         let tools = &self.inner;
-        let rows = py
-            .detach(|| confmerge_bench::sweep_episodes(tools, &policies, &eps, &seeds))
-            .map_err(harness_error)?;
-        columns_dict(py, &rows)
+        let rows = py.detach(|| confmerge_bench::sweep_episodes(tools, &policies, &eps, &seeds));
+        self.errors.check()?;
+        columns_dict(py, &rows.map_err(harness_error)?)
     }
 }
 
@@ -558,6 +589,8 @@ struct Policy {
     inner: std::sync::Mutex<Box<dyn confmerge_baselines::MergePolicy>>,
     /// The scenario it was built for: its model, bounds and buffers are sized for it.
     config: ScenarioConfig,
+    /// Its Python predictor's first error, raised after the call that met it.
+    errors: predictor::PredictorErrors,
 }
 
 impl Policy {
@@ -581,7 +614,7 @@ impl Policy {
     fn reset(&mut self, env: &Env) -> PyResult<()> {
         self.check_env(env)?;
         self.lock().reset(&env.inner.world().traffic());
-        Ok(())
+        self.errors.check()
     }
 
     /// The action `[accel, merge]` in `[-1, 1]` for the current state of `env`.
@@ -593,6 +626,7 @@ impl Policy {
         let mut policy = self.lock();
         let privileged = policy.privileged();
         let cmd = policy.act(&world.traffic(), privileged.then_some(world));
+        self.errors.check()?;
         Ok(PyArray1::from_slice(
             py,
             &env.inner.encode_command(cmd.accel, cmd.merge, cmd.target),
@@ -613,6 +647,8 @@ struct Shield {
     inner: std::sync::Mutex<confmerge_baselines::Shield>,
     /// The scenario its guard was built for.
     config: ScenarioConfig,
+    /// Its guard's Python predictor's first error.
+    errors: predictor::PredictorErrors,
 }
 
 impl Shield {
@@ -627,7 +663,7 @@ impl Shield {
     fn reset(&mut self, env: &Env) -> PyResult<()> {
         check_scenario(&self.config, env)?;
         self.lock().reset(&env.inner.world().traffic());
-        Ok(())
+        self.errors.check()
     }
 
     /// The action to execute in place of `action` (`[accel, merge]` in `[-1, 1]`), and whether
@@ -644,6 +680,7 @@ impl Shield {
         let (accel, merge, target) = env.inner.decode_command(a).map_err(value_error)?;
         let proposed = confmerge_baselines::Command { accel, merge, target };
         let (cmd, acted) = self.lock().filter(&env.inner.world().traffic(), proposed);
+        self.errors.check()?;
         let out = if acted {
             // Kept beside its action, as a policy's command is: executed exactly.
             env.inner.encode_command(cmd.accel, cmd.merge, cmd.target)
@@ -674,6 +711,10 @@ struct Evaluation {
     seeds: Vec<u64>,
     next: usize,
     rows: Vec<Option<confmerge_bench::EpisodeRow>>,
+    /// Rows written so far.
+    finished: usize,
+    /// The shield's Python predictor's first error.
+    errors: predictor::PredictorErrors,
     config: ScenarioConfig,
     obs_shape: (usize, usize),
 }
@@ -744,6 +785,8 @@ impl Evaluation {
         Ok(Self {
             running: vec![None; count],
             rows: vec![None; seeds.len()],
+            finished: 0,
+            errors: tools.map(|t| t.errors.clone()).unwrap_or_default(),
             envs,
             slots: std::sync::Mutex::new(slots),
             seeds,
@@ -825,9 +868,12 @@ impl Evaluation {
         }
         for (k, &i) in active.iter().enumerate() {
             let mut env = self.envs[i].borrow_mut(py);
-            if let Some(done) = slots[i].step(&mut env.inner, &row(k)).map_err(harness_error)? {
+            let done = slots[i].step(&mut env.inner, &row(k));
+            self.errors.check()?;
+            if let Some(done) = done.map_err(harness_error)? {
                 let index = self.running[i].take().expect("an active slot runs an episode");
                 self.rows[index] = Some(done);
+                self.finished += 1;
             }
         }
         Ok(self.begin(py))
@@ -836,7 +882,7 @@ impl Evaluation {
     /// Episodes finished so far.
     #[getter]
     fn finished(&self) -> usize {
-        self.rows.iter().filter(|r| r.is_some()).count()
+        self.finished
     }
 
     /// The rows in seed order, as a table; every episode must have finished.
@@ -846,6 +892,188 @@ impl Evaluation {
             rows: rows.ok_or_else(|| PyRuntimeError::new_err("the evaluation has episodes still running"))?,
             config: self.config.clone(),
         })
+    }
+}
+
+/// A calibration set (`confmerge_baselines::CalibrationTable`): the signed residuals of a
+/// predictor on calibration episodes, from which every bound is built.
+#[pyclass(module = "confmerge._confmerge")]
+struct Calibration {
+    inner: confmerge_baselines::CalibrationTable,
+}
+
+#[pymethods]
+impl Calibration {
+    /// The reference calibration of the `paper` scenario that ships in the package.
+    #[staticmethod]
+    fn reference() -> PyResult<Self> {
+        let inner = confmerge_baselines::CalibrationTable::from_compact(REFERENCE_CALIBRATION).map_err(|reason| {
+            harness_error(HarnessError::Calibration {
+                path: "the embedded reference calibration".into(),
+                reason,
+            })
+        })?;
+        Ok(Self { inner })
+    }
+
+    /// Reads a `calibration.bin` (as `reproduce` and `save` write it).
+    #[staticmethod]
+    fn load(path: &str) -> PyResult<Self> {
+        let bytes = std::fs::read(path).map_err(|e| {
+            harness_error(HarnessError::CalibrationRead {
+                path: path.into(),
+                source: e,
+            })
+        })?;
+        let inner = confmerge_baselines::CalibrationTable::from_compact(&bytes).map_err(|reason| {
+            harness_error(HarnessError::Calibration {
+                path: path.into(),
+                reason,
+            })
+        })?;
+        Ok(Self { inner })
+    }
+
+    /// Writes it as `calibration.bin` is written (a temporary file, then a rename).
+    fn save(&self, path: &str) -> PyResult<()> {
+        confmerge_bench::write_file(std::path::Path::new(path), &self.inner.to_compact()).map_err(harness_error)
+    }
+
+    /// Calibration trajectories.
+    #[getter]
+    fn trajectories(&self) -> usize {
+        self.inner.trajectories()
+    }
+
+    /// Candidates it scores.
+    #[getter]
+    fn num_candidates(&self) -> usize {
+        self.inner.num_candidates
+    }
+
+    /// The checksum of its scores (what the reference calibration's fingerprint holds).
+    #[getter]
+    fn checksum(&self) -> String {
+        self.inner.checksum().to_string()
+    }
+
+    /// The scenario it was made for, if stamped.
+    #[getter]
+    fn scenario(&self) -> Option<String> {
+        self.inner.scenario.as_ref().map(|s| s.to_string())
+    }
+}
+
+/// The split sizes of command 1 with `calibration` calibration and `test` test episodes.
+fn split_sizes(calibration: usize, test: usize) -> confmerge_predict::SplitSizes {
+    confmerge_predict::SplitSizes {
+        calibration,
+        test,
+        ..Default::default()
+    }
+}
+
+/// Calibrates the Python predictor `predictor` on `episodes` calibration episodes of scenario
+/// `config_json` (`confmerge_bench::calibrate_on_scenario`: the code of `calibration.bin`).
+#[pyfunction]
+fn calibrate(
+    py: Python<'_>,
+    predictor: Py<PyAny>,
+    config_json: &str,
+    episodes: usize,
+    pool_min: usize,
+) -> PyResult<Calibration> {
+    let cfg = config_from_json(config_json)?;
+    let (predictor, errors) = predictor::any_predictor(py, predictor, &cfg, REFERENCE_MODEL)?;
+    let sizes = split_sizes(episodes, 0);
+    let table = py.detach(|| confmerge_bench::calibrate_on_scenario(&cfg, &*predictor, &sizes, pool_min));
+    errors.check()?;
+    Ok(Calibration {
+        inner: table.map_err(harness_error)?,
+    })
+}
+
+/// Open-loop coverage of the Python predictor `predictor` on `episodes` test episodes of
+/// scenario `config_json` under bound `bound` at `eps` from `calibration`
+/// (`confmerge_bench::open_loop_coverage`): `(covered, cells, mean_width, infinite_cells)`.
+#[pyfunction]
+#[pyo3(signature = (predictor, calibration, config_json, episodes, bound, eps))]
+fn open_loop_coverage(
+    py: Python<'_>,
+    predictor: Py<PyAny>,
+    calibration: &Calibration,
+    config_json: &str,
+    episodes: usize,
+    bound: &str,
+    eps: f64,
+) -> PyResult<(usize, usize, f64, usize)> {
+    let cfg = config_from_json(config_json)?;
+    let kind = confmerge_baselines::BoundKind::from_label(bound, eps).map_err(value_error)?;
+    let (predictor, errors) = predictor::any_predictor(py, predictor, &cfg, REFERENCE_MODEL)?;
+    let sizes = split_sizes(0, episodes);
+    let table = &calibration.inner;
+    let cov = py.detach(|| confmerge_bench::open_loop_coverage(&cfg, &*predictor, table, &sizes, kind));
+    errors.check()?;
+    let cov = cov.map_err(harness_error)?;
+    Ok((cov.covered, cov.total, cov.mean_width, cov.infinite_cells))
+}
+
+/// The shipped LSTM's closed-loop stream (`LstmPredictor::stream`) with the Python stream's
+/// face: `reset(num_hdvs)`, `step(obs) -> times`; for Python predictors built on it.
+#[pyclass(module = "confmerge._confmerge")]
+struct ReferenceStream {
+    inner: std::sync::Mutex<Box<dyn confmerge_predict::PredictorStream>>,
+    candidates: usize,
+}
+
+#[pymethods]
+impl ReferenceStream {
+    /// A fresh stream of the model in `model_dir` (default: the reference model in the package).
+    #[new]
+    #[pyo3(signature = (model_dir=None))]
+    fn new(model_dir: Option<&str>) -> PyResult<Self> {
+        let model = match model_dir {
+            Some(dir) => confmerge_predict::LstmPredictor::load(&std::path::Path::new(dir).join("model.json")),
+            None => confmerge_predict::LstmPredictor::from_json(REFERENCE_MODEL, "the embedded reference model"),
+        }
+        .map_err(|e| harness_error(e.into()))?;
+        Ok(Self {
+            candidates: confmerge_predict::Predictor::num_candidates(&model),
+            inner: std::sync::Mutex::new(confmerge_predict::Predictor::stream(&model)),
+        })
+    }
+
+    fn reset(&self, num_hdvs: usize) -> PyResult<()> {
+        if num_hdvs > confmerge_env::MAX_HDVS {
+            return Err(value_error(format!(
+                "num_hdvs must be at most {}, got {num_hdvs}",
+                confmerge_env::MAX_HDVS
+            )));
+        }
+        self.inner.lock().unwrap_or_else(|p| p.into_inner()).reset(num_hdvs);
+        Ok(())
+    }
+
+    /// Advances every HDV by one observation (`(n, 8)` float64); their times to arrival `(n, L)`.
+    fn step<'py>(&self, py: Python<'py>, obs: PyReadonlyArray2<'py, f64>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let n = obs.shape()[0];
+        if obs.shape()[1] != confmerge_env::HDV_OBS_DIM || n > confmerge_env::MAX_HDVS {
+            return Err(value_error(format!(
+                "obs must be (n <= {}, {}), got {:?}",
+                confmerge_env::MAX_HDVS,
+                confmerge_env::HDV_OBS_DIM,
+                obs.shape()
+            )));
+        }
+        let view = obs.as_array();
+        let rows: Vec<[f64; confmerge_env::HDV_OBS_DIM]> =
+            (0..n).map(|i| std::array::from_fn(|j| view[[i, j]])).collect();
+        let mut out = vec![0.0; n * self.candidates];
+        self.inner
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .step(&rows, &mut out);
+        PyArray1::from_vec(py, out).reshape([n, self.candidates])
     }
 }
 
@@ -1222,6 +1450,10 @@ fn _confmerge(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<RecordedData>()?;
     m.add_class::<EpisodeTable>()?;
     m.add_class::<Evaluation>()?;
+    m.add_class::<Calibration>()?;
+    m.add_class::<ReferenceStream>()?;
+    m.add_function(wrap_pyfunction!(calibrate, m)?)?;
+    m.add_function(wrap_pyfunction!(open_loop_coverage, m)?)?;
     m.add_function(wrap_pyfunction!(starting_state, m)?)?;
     m.add_function(wrap_pyfunction!(conformal_bound, m)?)?;
     m.add_function(wrap_pyfunction!(policies, m)?)?;

@@ -117,6 +117,22 @@ impl BoundKind {
         }
     }
 
+    /// The kind named `label` (as [`BoundKind::label`] spells it) at miscoverage `eps` (checked;
+    /// ignored by `none`).
+    pub fn from_label(label: &str, eps: f64) -> Result<Self, BoundError> {
+        let kind = match label {
+            "none" => return Ok(BoundKind::None),
+            "conformal" => BoundKind::Conformal { eps },
+            "gaussian" => BoundKind::Gaussian { eps },
+            "one-sided" => BoundKind::OneSided { eps },
+            "joint" => BoundKind::Joint { eps },
+            "monotone" => BoundKind::Monotone { eps },
+            other => return Err(BoundError::UnknownBound(other.to_string())),
+        };
+        check_eps(eps)?;
+        Ok(kind)
+    }
+
     /// The miscoverage `eps`; `None` for [`BoundKind::None`].
     pub fn eps(&self) -> Option<f64> {
         match self {
