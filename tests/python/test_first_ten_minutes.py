@@ -47,3 +47,10 @@ def test_the_evaluate_your_own_agent_block_runs_as_written(tmp_path):
     assert run.returncode == 0, run.stderr
     assert "| throttle |" in run.stdout and "| throttle-shielded | 0.1 |" in run.stdout
     assert run.stdout.count("McNemar") == 2
+
+
+def test_the_evaluate_your_own_predictor_block_runs_as_written(tmp_path):
+    run = subprocess.run([sys.executable, "-c", _block("evaluate-your-own-predictor")], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert "'coverage':" in run.stdout
+    assert "| conformal | 0.1 |" in run.stdout and "| conformal-cv | 0.1 | conformal |" in run.stdout
