@@ -28,15 +28,17 @@ pub const MAX_AGENT_NAME: usize = 64;
 /// Checks an agent's name: 1 to [`MAX_AGENT_NAME`] letters, digits, `-`, `_`, `.` or `+`, not
 /// starting with `.`, so that it is a table label and a file name, never a path.
 pub fn check_agent_name(name: &str) -> Result<(), HarnessError> {
+    // A name that reads as a number would turn the table's `policy` column into numbers.
     let ok = !name.is_empty()
         && name.len() <= MAX_AGENT_NAME
         && !name.starts_with('.')
-        && name.chars().all(|c| c.is_ascii_alphanumeric() || "-_.+".contains(c));
+        && name.chars().all(|c| c.is_ascii_alphanumeric() || "-_.+".contains(c))
+        && name.parse::<f64>().is_err();
     if ok {
         Ok(())
     } else {
         Err(HarnessError::Study(format!(
-            "agent name {name:?} must be 1 to {MAX_AGENT_NAME} letters, digits, '-', '_', '.' or '+', not starting with '.'"
+            "agent name {name:?} must be 1 to {MAX_AGENT_NAME} letters, digits, '-', '_', '.' or '+', not starting with '.' and not a number"
         )))
     }
 }
@@ -47,6 +49,13 @@ pub fn check_agent_name(name: &str) -> Result<(), HarnessError> {
 /// another name or another cache folder.
 pub fn agent_fingerprint(tools: &Toolbox, setup: &str) -> String {
     confmerge_env::fnv1a_hex(format!("{}\nagent {setup}", tools.fingerprint()).into_bytes())
+}
+
+/// [`agent_fingerprint`] for an agent without a shield, which uses no model: the scenario
+/// `cfg`, the code ([`crate::CODE_VERSION`]) and `setup`.
+pub fn agent_fingerprint_for_config(cfg: &confmerge_env::ScenarioConfig, setup: &str) -> String {
+    let scenario = serde_json::to_string(cfg).expect("a config serialises");
+    confmerge_env::fnv1a_hex(format!("{scenario}{}\nagent {setup}", crate::CODE_VERSION).into_bytes())
 }
 
 /// The rows of agent `name` (eps `eps`) on `seeds` cached in `dir` under `fingerprint`, if a

@@ -63,6 +63,30 @@ pub fn open_loop_coverage(
     sizes: &SplitSizes,
     kind: BoundKind,
 ) -> Result<Coverage, HarnessError> {
+    if calibration.num_candidates != scenario.num_candidates || predictor.num_candidates() != scenario.num_candidates {
+        return Err(HarnessError::Calibration {
+            path: "the calibration given".into(),
+            reason: format!(
+                "it scores {} candidates, predictor `{}` predicts {} and the scenario has {}",
+                calibration.num_candidates,
+                predictor.name(),
+                predictor.num_candidates(),
+                scenario.num_candidates
+            ),
+        });
+    }
+    let running = ScenarioStamp::of(scenario);
+    if let Some(made_for) = calibration
+        .scenario
+        .as_ref()
+        .filter(|s| s.fingerprint != running.fingerprint)
+    {
+        return Err(HarnessError::ScenarioMismatch {
+            file: "the calibration given".into(),
+            made_for: made_for.clone(),
+            running,
+        });
+    }
     let splits = collect_splits(
         scenario,
         &SplitSizes {

@@ -238,9 +238,13 @@ impl ExternalEpisode {
         let Driver::Policy(policy) = &self.driver else {
             return None;
         };
+        let traffic = self.observed.traffic();
+        let merge = self.observed.merge_record();
         let ending = Ending {
-            merge: self.observed.merge_record(),
+            merge,
             collision: self.observed.collision(),
+            at_fault: self.observed.collision()
+                && crate::episode::cav_at_fault_in_view(&traffic, merge.map(|r| r.time)),
             failed_merge: self.observed.failed_merge(),
             truncated: self.observed.truncated(),
         };

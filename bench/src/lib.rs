@@ -29,11 +29,15 @@ pub mod toolbox;
 pub mod video;
 
 pub use agent::{
-    agent_fingerprint, check_agent_name, read_agent_rows, write_agent_rows, AgentEpisode, MAX_AGENT_ENVS,
-    MAX_AGENT_NAME,
+    agent_fingerprint, agent_fingerprint_for_config, check_agent_name, read_agent_rows, write_agent_rows, AgentEpisode,
+    MAX_AGENT_ENVS, MAX_AGENT_NAME,
 };
 pub use calibrate::{calibrate, calibrate_on_scenario, open_loop_coverage};
-pub use episode::{decision_coverage, run_episode, DecisionCoverage, EpisodeObserver, EpisodeRow, TimingRow};
+pub use episode::{
+    cav_at_fault, cav_at_fault_in_view, decision_coverage, merge_score, run_episode, ComfortMeter, CourtesyMeter,
+    DecisionCoverage, EpisodeObserver, EpisodeRow, TimingRow, COMFORT_ACCEL, COMFORT_JERK, HARD_BRAKE, JERK_WINDOW,
+    SCORE_WEIGHTS,
+};
 pub use error::HarnessError;
 pub use external::{starting_state, ExternalEpisode, RecordedData, StartingState};
 pub use output::{columns, create_dir, from_csv, to_csv, write_csv, write_file, Column};
@@ -48,8 +52,8 @@ pub use studies::{
     DEFAULT_NGSIM,
 };
 pub use summary::{
-    cell_groups, paired, paired_rows, realised_headway, summarise, summary_markdown, summary_rows, PairedRow,
-    SummaryContext, SummaryRow, PAIRED_REFERENCES,
+    cell_groups, merge_score_markdown, paired, paired_rows, realised_headway, summarise, summary_markdown,
+    summary_rows, PairedRow, SummaryContext, SummaryRow, PAIRED_REFERENCES,
 };
 pub use sweep::{
     cell_path, cells, check_sweep, check_threads, run_cell, run_policy_episodes, sweep, sweep_episodes,

@@ -105,6 +105,26 @@ pub struct SummaryRow {
     pub decision_unobserved: usize,
     /// Predictions at the decision with an infinite margin.
     pub decision_infinite: usize,
+    /// Episodes with a collision the CAV caused ([`crate::cav_at_fault`]), with its Wilson 95%
+    /// interval; the rest of `collision_rate` the CAV suffered.
+    pub at_fault_collision_rate: f64,
+    /// Lower end.
+    pub at_fault_collision_lo: f64,
+    /// Upper end.
+    pub at_fault_collision_hi: f64,
+    /// Of the merges with a follower, those where it braked harder than [`crate::HARD_BRAKE`]
+    /// (empty without such merges).
+    pub hard_brake_rate: Option<f64>,
+    /// 5th percentile of the follower's lowest acceleration after the merge, m/s².
+    pub follower_min_accel_p05: Option<f64>,
+    /// Episodes whose every step kept nuPlan's comfort bounds.
+    pub comfort_rate: f64,
+    /// Mean merge score ([`crate::merge_score`]), with its bootstrap 95% interval.
+    pub mean_merge_score: f64,
+    /// Lower end.
+    pub merge_score_lo: f64,
+    /// Upper end.
+    pub merge_score_hi: f64,
 }
 
 /// Seed of the bootstrap resampling of every summary (fixed, so summaries are deterministic).
@@ -167,6 +187,15 @@ pub fn summarise(rows: &[EpisodeRow], ctx: &SummaryContext) -> SummaryRow {
     let (s_lo, s_hi) = wilson(successes, n);
     let (v_lo, v_hi) = wilson(violations, n);
     let (c_lo, c_hi) = wilson(collisions, n);
+    let at_fault = count(&|r| r.at_fault_collision);
+    let (f_lo, f_hi) = wilson(at_fault, n);
+    let follower_brakes: Vec<f64> = rows
+        .iter()
+        .map(|r| r.follower_min_accel)
+        .filter(|a| !a.is_nan())
+        .collect();
+    let scores: Vec<f64> = rows.iter().map(|r| r.merge_score).collect();
+    let (score_lo, score_hi) = bootstrap_mean(&scores, BOOTSTRAP_SEED);
     let some_if = |ok: bool, x: f64| ok.then_some(x);
     SummaryRow {
         policy: rows.first().map_or(String::new(), |r| r.policy.clone()),
@@ -220,7 +249,46 @@ pub fn summarise(rows: &[EpisodeRow], ctx: &SummaryContext) -> SummaryRow {
         decision_predictions: decisions,
         decision_unobserved: total(|r| r.decision_unobserved),
         decision_infinite: total(|r| r.decision_infinite),
+        at_fault_collision_rate: rate(at_fault),
+        at_fault_collision_lo: f_lo,
+        at_fault_collision_hi: f_hi,
+        hard_brake_rate: some_if(
+            !follower_brakes.is_empty(),
+            count(&|r| r.follower_hard_brake) as f64 / follower_brakes.len().max(1) as f64,
+        ),
+        follower_min_accel_p05: percentile(&follower_brakes, 0.05),
+        comfort_rate: rate(count(&|r| r.comfortable)),
+        mean_merge_score: mean(&scores),
+        merge_score_lo: if scores.is_empty() { 0.0 } else { score_lo },
+        merge_score_hi: if scores.is_empty() { 0.0 } else { score_hi },
     }
+}
+
+/// The metrics a learned agent is ranked by, per cell, as Markdown: the merge score with its
+/// interval and its parts beside it (`results/merge_score.md`).
+pub fn merge_score_markdown(rows: &[SummaryRow]) -> String {
+    let mut s = String::from(
+        "| policy | eps | merge score (95% CI) | success | eq. (5) violation | collision: at fault / suffered | follower brakes > 3 m/s² | follower min accel p05 m/s² | comfortable | merge time s, all |\n|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    for r in rows {
+        s.push_str(&format!(
+            "| {} | {} | {:.3} [{:.3}, {:.3}] | {:.3} | {:.3} | {:.3} / {:.3} | {} | {} | {:.3} | {:.2} |\n",
+            r.policy,
+            eps_text(r.eps),
+            r.mean_merge_score,
+            r.merge_score_lo,
+            r.merge_score_hi,
+            r.success_rate,
+            r.violation_rate,
+            r.at_fault_collision_rate,
+            r.collision_rate - r.at_fault_collision_rate,
+            cell_text(r.hard_brake_rate, 3),
+            cell_text(r.follower_min_accel_p05, 2),
+            r.comfort_rate,
+            r.mean_merge_time_all,
+        ));
+    }
+    s
 }
 
 /// One policy against a reference policy on the same seeds.

@@ -6,7 +6,9 @@ use std::path::Path;
 use crate::episode::{EpisodeRow, TimingRow};
 use crate::error::HarnessError;
 use crate::output::{write_csv, write_file};
-use crate::summary::{cell_text, eps_text, paired_rows, summary_markdown, summary_rows, SummaryContext, SummaryRow};
+use crate::summary::{
+    cell_text, eps_text, merge_score_markdown, paired_rows, summary_markdown, summary_rows, SummaryContext, SummaryRow,
+};
 
 /// Number of random re-splits of the open-loop study (`resampled_coverage`).
 pub const RESPLITS: usize = 200;
@@ -152,7 +154,7 @@ pub struct StageTimes {
 }
 
 /// Writes a sweep's tables into `out`: `episodes.csv`, `summary.csv`, `paired.csv`,
-/// `summary.md`, and `run/timing_episodes.csv` (see [`crate::output::run_dir`]). Returns the summary rows and their Markdown.
+/// `summary.md`, `merge_score.md` (the ranking metrics), and `run/timing_episodes.csv` (see [`crate::output::run_dir`]). Returns the summary rows and their Markdown.
 /// A `note` (a shift study's label) heads `summary.md`.
 pub fn write_sweep_tables(
     out: &Path,
@@ -171,6 +173,7 @@ pub fn write_sweep_tables(
     write_csv(&out.join("summary.csv"), &summary)?;
     write_csv(&out.join("paired.csv"), &paired)?;
     write_file(&out.join("summary.md"), markdown.as_bytes())?;
+    write_file(&out.join("merge_score.md"), merge_score_markdown(&summary).as_bytes())?;
     let run = crate::output::run_dir(out);
     crate::output::create_dir(&run)?;
     write_csv(&run.join("timing_episodes.csv"), timings)?;

@@ -27,6 +27,12 @@ fn row(policy: &str, seed: u64) -> EpisodeRow {
         bounds_monotone: true,
         hdvs_behind: 2,
         shield_interventions: 0,
+        at_fault_collision: false,
+        follower_min_accel: -1.0,
+        follower_hard_brake: false,
+        max_abs_jerk: 1.0,
+        comfortable: true,
+        merge_score: 0.0,
     }
 }
 
@@ -237,4 +243,192 @@ fn paired_comparison_on_shared_seeds() {
     assert!(close(p.violation_diff, 0.0));
     assert_eq!(p.mcnemar_p, 1.0);
     assert!(p.violation_diff_lo <= 0.0 && p.violation_diff_hi >= 0.0);
+}
+
+#[test]
+fn fault_follows_who_struck_whom_and_when() {
+    use confmerge_env::Collision;
+    let delta = 1.0;
+    // The CAV (id 0) behind: it struck the HDV ahead of it.
+    assert!(cav_at_fault(
+        &Collision {
+            time: 30.0,
+            first: 3,
+            second: 0
+        },
+        Some(10.0),
+        delta
+    ));
+    // Struck from behind within delta of the merge: a cut-in.
+    assert!(cav_at_fault(
+        &Collision {
+            time: 10.6,
+            first: 0,
+            second: 4
+        },
+        Some(10.0),
+        delta
+    ));
+    assert!(cav_at_fault(
+        &Collision {
+            time: 11.0,
+            first: 0,
+            second: 4
+        },
+        Some(10.0),
+        delta
+    ));
+    // Struck from behind later: suffered.
+    assert!(!cav_at_fault(
+        &Collision {
+            time: 11.2,
+            first: 0,
+            second: 4
+        },
+        Some(10.0),
+        delta
+    ));
+    // Two HDVs: not the CAV's collision.
+    assert!(!cav_at_fault(
+        &Collision {
+            time: 11.2,
+            first: 2,
+            second: 3
+        },
+        Some(10.0),
+        delta
+    ));
+}
+
+#[test]
+fn the_follower_brake_is_its_lowest_acceleration_after_the_merge() {
+    let mut m = CourtesyMeter::default();
+    let dt = 0.1;
+    m.record(false, 0, &[20.0, 20.0], dt); // on the ramp: nothing
+    assert!(m.min_accel.is_nan());
+    m.record(true, 1, &[20.0, 20.0], dt); // the merge step: HDV 1 is the follower
+    assert!(m.min_accel.is_nan());
+    m.record(true, 1, &[20.0, 19.8], dt); // -2 m/s²
+    m.record(true, 1, &[20.0, 19.4], dt); // -4 m/s²
+    m.record(true, 1, &[10.0, 19.5], dt); // +1 (and the HDV ahead is not the follower)
+    assert!((m.min_accel + 4.0).abs() < 1e-9, "{}", m.min_accel);
+    // A merge behind the whole platoon has no follower.
+    let mut alone = CourtesyMeter::default();
+    alone.record(true, 2, &[20.0, 20.0], dt);
+    alone.record(true, 2, &[19.0, 19.0], dt);
+    assert!(alone.min_accel.is_nan());
+}
+
+#[test]
+fn comfort_takes_the_jerk_over_a_second_and_nuplans_bounds() {
+    let dt = 0.1;
+    let mut smooth = ComfortMeter::default();
+    for k in 0..50 {
+        smooth.record(-2.0 + 0.03 * k as f64, dt); // 0.3 m/s³
+    }
+    assert!(
+        smooth.comfortable && (smooth.max_abs_jerk - 0.3).abs() < 1e-9,
+        "{}",
+        smooth.max_abs_jerk
+    );
+    // One jump of 6.5 m/s² in a step: 6.5 m/s³ over the second after it.
+    let mut jump = ComfortMeter::default();
+    for k in 0..30 {
+        jump.record(if k < 15 { -4.0 } else { 2.4 }, dt);
+    }
+    assert!(
+        !jump.comfortable && (jump.max_abs_jerk - 6.4).abs() < 1e-9,
+        "{}",
+        jump.max_abs_jerk
+    );
+    // Full throttle beyond 2.40 m/s² is uncomfortable at any jerk.
+    let mut throttle = ComfortMeter::default();
+    throttle.record(2.5, dt);
+    assert!(!throttle.comfortable);
+}
+
+#[test]
+fn the_merge_score_is_gated_and_weighted() {
+    let limit = 60.0;
+    let clean = EpisodeRow {
+        merge_time: 12.0,
+        ..row("naive", 1)
+    };
+    // (5 * (1 - 12/60) + 3 * 1 + 2 * 1) / 10 = 0.9
+    assert!((merge_score(&clean, limit) - 0.9).abs() < 1e-12);
+    let braked = EpisodeRow {
+        follower_hard_brake: true,
+        comfortable: false,
+        ..clean.clone()
+    };
+    assert!((merge_score(&braked, limit) - 0.4).abs() < 1e-12);
+    for gated in [
+        EpisodeRow {
+            violation: true,
+            ..clean.clone()
+        },
+        EpisodeRow {
+            at_fault_collision: true,
+            collision: true,
+            ..clean.clone()
+        },
+        EpisodeRow {
+            merged: false,
+            merge_time: f64::NAN,
+            ..clean.clone()
+        },
+    ] {
+        assert_eq!(merge_score(&gated, limit), 0.0);
+    }
+    // Suffered, not caused: the collision does not gate the score.
+    let suffered = EpisodeRow {
+        collision: true,
+        ..clean.clone()
+    };
+    assert!(merge_score(&suffered, limit) > 0.0);
+}
+
+#[test]
+fn the_summary_splits_collisions_by_fault_and_averages_the_score() {
+    let ctx = SummaryContext {
+        delta: 1.0,
+        time_limit: 60.0,
+    };
+    let mut rows = vec![
+        EpisodeRow {
+            merge_score: 0.9,
+            ..row("naive", 1)
+        },
+        EpisodeRow {
+            collision: true,
+            at_fault_collision: true,
+            follower_hard_brake: true,
+            follower_min_accel: -5.0,
+            ..row("naive", 2)
+        },
+        EpisodeRow {
+            collision: true,
+            merge_score: 0.5,
+            comfortable: false,
+            ..row("naive", 3)
+        },
+        EpisodeRow {
+            merged: false,
+            follower_min_accel: f64::NAN,
+            ..row("naive", 4)
+        },
+    ];
+    rows[3].merge_score = 0.0;
+    let s = summarise(&rows, &ctx);
+    assert_eq!(s.collision_rate, 0.5);
+    assert_eq!(s.at_fault_collision_rate, 0.25);
+    assert_eq!(s.hard_brake_rate, Some(1.0 / 3.0));
+    assert_eq!(s.comfort_rate, 0.75);
+    assert!((s.mean_merge_score - 0.35).abs() < 1e-12);
+    assert!(s.merge_score_lo <= s.mean_merge_score && s.mean_merge_score <= s.merge_score_hi);
+    let md = merge_score_markdown(&[s]);
+    assert!(
+        md.contains("| naive | - | 0.350 [") && md.contains("| 0.250 / 0.250 |"),
+        "{md}"
+    );
 }

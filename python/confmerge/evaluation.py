@@ -50,13 +50,17 @@ class AgentError(RuntimeError):
     exception is the ``__cause__``."""
 
 
+#: Most episodes one evaluation runs (``confmerge_bench::MAX_SEEDS``, the sweep's limit per cell).
+MAX_SEEDS = 10_000_000
+
+
 def _seed_list(seeds: Any) -> list[int]:
     """``seeds`` as episode seeds: a count ``n`` (``SWEEP_SEED_BASE + i``) or an iterable of seeds."""
     if isinstance(seeds, (bool, np.bool_)) or isinstance(seeds, (str, bytes)):
         raise TypeError(f"seeds must be a count or an iterable of integer seeds, got {seeds!r}")
     if isinstance(seeds, numbers.Integral):
-        if seeds < 0:
-            raise ValueError(f"seeds must be a count >= 0, got {seeds}")
+        if not 0 <= seeds <= MAX_SEEDS:
+            raise ValueError(f"seeds must be a count in [0, {MAX_SEEDS}], got {seeds}")
         return [SWEEP_SEED_BASE + i for i in range(int(seeds))]
     out = []
     for s in seeds:
@@ -65,6 +69,8 @@ def _seed_list(seeds: Any) -> list[int]:
         if not 0 <= s < 2**64:
             raise ValueError(f"seeds must lie in [0, 2**64), got {s}")
         out.append(int(s))
+        if len(out) > MAX_SEEDS:
+            raise ValueError(f"seeds must hold at most {MAX_SEEDS} seeds")
     return out
 
 
@@ -100,14 +106,25 @@ class _Progress:
 
 
 def _actions(raw: Any, n: int, where: Callable[[], str]) -> np.ndarray:
+    """A batch of ``n`` actions, ``(n, 2)`` float64."""
     try:
         a = np.asarray(raw, dtype=np.float64)
     except (TypeError, ValueError) as e:
         raise ValueError(f"the agent returned {type(raw).__name__}, not numbers, {where()}") from e
     if a.shape != (n, 2):
-        shape = a.shape[1:] if n == 1 and a.ndim >= 1 else a.shape  # one action: its own shape
-        raise ValueError(f"the agent returned actions of shape {shape} {where()}: expected {(2,) if n == 1 else (n, 2)}")
+        raise ValueError(f"the agent returned actions of shape {a.shape} {where()}: expected ({n}, 2)")
     return np.ascontiguousarray(a)
+
+
+def _action(raw: Any, where: Callable[[], str]) -> np.ndarray:
+    """One action, ``(2,)`` float64."""
+    try:
+        a = np.asarray(raw, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"the agent returned {type(raw).__name__}, not numbers, {where()}") from e
+    if a.shape != (2,):
+        raise ValueError(f"the agent returned an action of shape {a.shape} {where()}: expected (2,)")
+    return a
 
 
 def _run(agent: Any, kind: str, tools: Any, label: str, eps: float, seeds: list[int], setup: dict[str, Any], progress: _Progress) -> Any:
@@ -152,9 +169,10 @@ def _run(agent: Any, kind: str, tools: Any, label: str, eps: float, seeds: list[
                 else:
                     raw = agent.predict(obs, deterministic=True)[0] if kind == "predict" else agent(obs)
         except Exception as e:  # the agent's own failure, with where it happened
-            raise AgentError(f"the agent raised {type(e).__name__}: {e} ({where(current)})") from e
+            batch = "" if kind in ("single", "policy") else f"; the batch of {len(active)} running episodes starts there"
+            raise AgentError(f"the agent raised {type(e).__name__}: {e} ({where(current)}{batch})") from e
         if kind in ("single", "policy"):
-            raw = [_actions([a], 1, lambda: where(i)).reshape(2) for a, i in zip(raw, active)]
+            raw = [_action(a, lambda: where(i)) for a, i in zip(raw, active)]
         done_before = ev.finished
         started = ev.step(_actions(raw, len(active), lambda: where(active[0]) + f" ({len(active)} running episodes)"))
         progress.add(ev.finished - done_before)
@@ -216,6 +234,8 @@ def evaluate(
     eps_value = float("nan") if eps is None else float(eps)
     if executor == "ray" and predictor is not None:
         raise ValueError("predictor= runs on the local executor")
+    if predictor is not None and shield is None:
+        raise ValueError("predictor= is the shield's predictor: give shield= too (an agent alone predicts nothing of ours)")
     for arg, value in (("num_envs", num_envs), ("chunk_size", chunk_size)):
         if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
             raise ValueError(f"{arg} must be an integer >= 1, got {value!r}")
@@ -231,16 +251,34 @@ def evaluate(
         "clip_actions": bool(clip_actions),
         "shield": None if shield is None else str(shield),
     }
-    # The model and calibration are loaded only where they are used: by a shield, or for the
-    # cache's fingerprint.
-    needs_tools = shield is not None or cache_dir is not None or predictor is not None
-    tools = _tools(model_dir, config, scenario, shift, predictor, calibration) if needs_tools else None
+    # The model and calibration only where they are used: by a shield (whose predictor may be
+    # the user's). The cache is keyed on the scenario, the code and the setup, and on the
+    # shield's tools where there is one.
+    tools = _tools(model_dir, config, scenario, shift, predictor, calibration) if shield is not None else None
+    learns = tools is not None and tools.shield(str(shield), float(eps_value)).learns
+    if learns:
+        # A shield whose bound learns across episodes (adaptive) runs them in seed order on one
+        # shield, as the sweep runs such a policy's cell: one env, one chunk.
+        if executor == "ray":
+            raise ValueError(f"a shield of bound {shield!r} learns across episodes: its episodes run in order, locally")
+        setup["num_envs"], chunk_size = 1, max(len(seed_list), 1)
+    if cache_dir is not None and predictor is not None:
+        from .predictors import identity
+
+        if identity(predictor) is None:
+            raise ValueError("a Python predictor is cached under its `identity` attribute (a version, a weights hash): give it one, or leave out cache_dir")
     # Checks the name, the shield and the options before any episode runs (an empty chunk).
     _run(agent, kind, tools, label, eps_value, [], setup, _Progress(0, False))
     chunks = [seed_list[i : i + int(chunk_size)] for i in range(0, len(seed_list), int(chunk_size))]
-    fingerprint = "" if tools is None else tools.agent_fingerprint(
-        json.dumps([label, kind, eps_value, setup["shield"], setup["observation"], setup["flat_observation"], setup["clip_actions"]])
-    )
+    fingerprint = ""
+    if cache_dir is not None:
+        from .predictors import identity
+
+        what = json.dumps([label, kind, eps_value, setup["shield"], setup["observation"], setup["flat_observation"], setup["clip_actions"]])
+        if tools is not None:  # the shield's model and calibration, or the user's predictor
+            fingerprint = tools.agent_fingerprint(what + json.dumps(identity(predictor) if predictor is not None else None))
+        else:
+            fingerprint = _confmerge.agent_fingerprint_for_config(setup["config_json"], what)
     bar = _Progress(len(seed_list), progress)
     parts: list[Any] = [None] * len(chunks)
     for j, chunk in enumerate(chunks):

@@ -5,9 +5,11 @@ split-conformal code, ``open_loop_coverage`` measures its bounds on the test epi
 
 A predictor is an object with ``stream()``, returning a fresh per-episode state with
 ``reset(num_hdvs)`` and ``step(obs) -> times``: ``obs`` is ``(n, 8)`` float64, the observation
-``o_n(t)`` of every HDV in view this step (front of the platoon first; the features of
-``confmerge_env::World::hdv_observation``: 0 lane offset, 1 lateral speed, 2 position m, 3 speed
-m/s, 4 acceleration m/s^2, 5 gap to the leader m, 6 the leader's speed m/s, 7 time s), ``times``
+``o_n(t)`` of every HDV in view this step (front of the platoon first; the paper's
+``(x_{n-1}, x_n, x_{n+1}, x_c)`` with ``x = (p, v)``, as ``confmerge_env::World::hdv_observation``
+gives it: 0 the leader's position m, 1 its speed m/s, 2 the HDV's own position, 3 its speed, 4
+the follower's position, 5 its speed, 6 the CAV's position, 7 its speed; a missing neighbour is a
+virtual vehicle 250 m away at the HDV's speed), ``times``
 is ``(n, len(candidates))``: each HDV's predicted time to arrival at each candidate, s. It may
 keep what it needs of the history (the shipped LSTM keeps one hidden state per HDV). With
 inflow, ``obs`` can hold more rows than the step before: the new HDVs are appended at the end
@@ -98,14 +100,19 @@ def _calibration(calibration: Any) -> Any:
     raise TypeError(f"calibration must be a confmerge.Calibration or the path of a calibration.bin, got {type(calibration).__name__}")
 
 
-def _identity(predictor: Any) -> str:
-    # What names the predictor in fingerprints: a built-in's name, or the object's class and id
-    # (a Python predictor is opaque: its caches are this process's).
-    return predictor if isinstance(predictor, str) else f"{type(predictor).__module__}.{type(predictor).__qualname__}@{id(predictor)}"
+def identity(predictor: Any) -> str | None:
+    """What names ``predictor`` in fingerprints (the caches' keys): a built-in's name, or the
+    object's ``identity`` attribute (its version, its weights' hash); ``None`` for a Python
+    predictor without one, which is opaque and so never cached."""
+    if isinstance(predictor, str):
+        return predictor
+    own = getattr(predictor, "identity", None)
+    return None if own is None else f"{type(predictor).__module__}.{type(predictor).__qualname__}:{own}"
 
 
 def tools_with(predictor: Any, calibration: Any, config: dict[str, Any], scenario: str | None) -> Any:
     """The tools whose planners predict with ``predictor`` and ``calibration``."""
     if calibration is None:
         raise ValueError("a predictor needs its calibration: calibration=confmerge.calibrate(predictor, ...)")
-    return _confmerge.Tools.with_predictor(predictor, _calibration(calibration), _config_json(config, scenario), _identity(predictor))
+    name = identity(predictor) or f"{type(predictor).__qualname__}@{id(predictor)}"
+    return _confmerge.Tools.with_predictor(predictor, _calibration(calibration), _config_json(config, scenario), name)

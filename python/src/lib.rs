@@ -690,6 +690,12 @@ impl Shield {
         Ok((PyArray1::from_slice(py, &out), acted))
     }
 
+    /// Whether its bound learns across episodes (adaptive): its episodes must run in order.
+    #[getter]
+    fn learns(&self) -> bool {
+        self.lock().learns()
+    }
+
     /// Steps the shield replaced so far this episode.
     #[getter]
     fn interventions(&self) -> usize {
@@ -1018,12 +1024,24 @@ fn open_loop_coverage(
     Ok((cov.covered, cov.total, cov.mean_width, cov.infinite_cells))
 }
 
+/// The fingerprint an unshielded agent's cached rows are kept under in scenario `config_json`
+/// (`confmerge_bench::agent_fingerprint_for_config`: no model is involved).
+#[pyfunction]
+fn agent_fingerprint_for_config(config_json: &str, setup: &str) -> PyResult<String> {
+    Ok(confmerge_bench::agent_fingerprint_for_config(
+        &config_from_json(config_json)?,
+        setup,
+    ))
+}
+
 /// The shipped LSTM's closed-loop stream (`LstmPredictor::stream`) with the Python stream's
 /// face: `reset(num_hdvs)`, `step(obs) -> times`; for Python predictors built on it.
 #[pyclass(module = "confmerge._confmerge")]
 struct ReferenceStream {
     inner: std::sync::Mutex<Box<dyn confmerge_predict::PredictorStream>>,
     candidates: usize,
+    /// HDVs of the last step (a step may add HDVs, never drop them, until the next reset).
+    hdvs: std::sync::atomic::AtomicUsize,
 }
 
 #[pymethods]
@@ -1040,6 +1058,7 @@ impl ReferenceStream {
         Ok(Self {
             candidates: confmerge_predict::Predictor::num_candidates(&model),
             inner: std::sync::Mutex::new(confmerge_predict::Predictor::stream(&model)),
+            hdvs: 0.into(),
         })
     }
 
@@ -1051,6 +1070,7 @@ impl ReferenceStream {
             )));
         }
         self.inner.lock().unwrap_or_else(|p| p.into_inner()).reset(num_hdvs);
+        self.hdvs.store(num_hdvs, std::sync::atomic::Ordering::Relaxed);
         Ok(())
     }
 
@@ -1065,6 +1085,13 @@ impl ReferenceStream {
                 obs.shape()
             )));
         }
+        let before = self.hdvs.load(std::sync::atomic::Ordering::Relaxed);
+        if n < before {
+            return Err(value_error(format!(
+                "obs has {n} HDVs, fewer than the {before} of the last step: HDVs come into view, they never leave a stream (reset to start another)"
+            )));
+        }
+        self.hdvs.store(n, std::sync::atomic::Ordering::Relaxed);
         let view = obs.as_array();
         let rows: Vec<[f64; confmerge_env::HDV_OBS_DIM]> =
             (0..n).map(|i| std::array::from_fn(|j| view[[i, j]])).collect();
@@ -1340,7 +1367,7 @@ impl EpisodeTable {
 
     /// The summary of `reference`'s cells and then these, with the paired rows against
     /// `reference` if given, as Markdown (`confmerge_bench::summary_markdown`, the layout of
-    /// `results/summary.md`).
+    /// `results/summary.md`), then their merge scores (`results/merge_score.md`).
     #[pyo3(signature = (reference=None))]
     fn markdown(&self, reference: Option<&EpisodeTable>) -> PyResult<String> {
         let ctx = confmerge_bench::SummaryContext::from_config(&self.config);
@@ -1350,7 +1377,11 @@ impl EpisodeTable {
             Some(r) => self.paired_rows(r)?,
             None => Vec::new(),
         };
-        Ok(confmerge_bench::summary_markdown(&rows, &paired))
+        Ok(format!(
+            "{}\n{}",
+            confmerge_bench::summary_markdown(&rows, &paired),
+            confmerge_bench::merge_score_markdown(&rows)
+        ))
     }
 
     /// Writes `episodes.csv`, `summary.csv`, `paired.csv` and `summary.md` into `out` (headed by
@@ -1454,6 +1485,7 @@ fn _confmerge(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<ReferenceStream>()?;
     m.add_function(wrap_pyfunction!(calibrate, m)?)?;
     m.add_function(wrap_pyfunction!(open_loop_coverage, m)?)?;
+    m.add_function(wrap_pyfunction!(agent_fingerprint_for_config, m)?)?;
     m.add_function(wrap_pyfunction!(starting_state, m)?)?;
     m.add_function(wrap_pyfunction!(conformal_bound, m)?)?;
     m.add_function(wrap_pyfunction!(policies, m)?)?;

@@ -13,7 +13,7 @@ use std::sync::{Arc, Mutex};
 use numpy::{PyArray1, PyArrayMethods, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 
-use confmerge_env::HDV_OBS_DIM;
+use confmerge_env::{HDV_OBS_DIM, MAX_HDVS};
 use confmerge_predict::{Predictor, PredictorStream, Trajectory};
 
 /// The first error of a Python predictor's calls, shared by the predictor and its streams.
@@ -111,9 +111,23 @@ impl Predictor for PyPredictor {
         self.predict_many(&[trajectory]).pop().unwrap_or_default()
     }
 
-    /// Every trajectory at once, one stream step per time step (a batch of all of them): a
-    /// trajectory that has ended repeats its last observation, and its outputs are dropped.
+    /// The trajectories in batches of at most [`MAX_HDVS`] (a stream's limit), each batch on a
+    /// fresh stream, one stream step per time step: a trajectory that has ended repeats its last
+    /// observation, and its outputs are dropped.
     fn predict_many(&self, items: &[&Trajectory]) -> Vec<Vec<f32>> {
+        items
+            .chunks(MAX_HDVS)
+            .flat_map(|batch| self.predict_batch(batch))
+            .collect()
+    }
+
+    fn stream(&self) -> Box<dyn PredictorStream> {
+        Box::new(self.open_stream())
+    }
+}
+
+impl PyPredictor {
+    fn predict_batch(&self, items: &[&Trajectory]) -> Vec<Vec<f32>> {
         let l_count = self.candidates;
         let mut out: Vec<Vec<f32>> = items.iter().map(|t| Vec::with_capacity(t.steps() * l_count)).collect();
         let longest = items.iter().map(|t| t.steps()).max().unwrap_or(0);
@@ -137,10 +151,6 @@ impl Predictor for PyPredictor {
             }
         }
         out
-    }
-
-    fn stream(&self) -> Box<dyn PredictorStream> {
-        Box::new(self.open_stream())
     }
 }
 

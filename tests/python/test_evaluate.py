@@ -18,7 +18,8 @@ RESULTS = pathlib.Path(__file__).resolve().parents[2] / "results"
 #: Columns measured from the world (the same for any driver of the same commands).
 WORLD_COLUMNS = [
     "seed", "merged", "merge_time", "candidate", "min_headway", "violation", "collision",
-    "failed_merge", "truncated", "min_ttc", "energy", "hdvs_behind",
+    "failed_merge", "truncated", "min_ttc", "energy", "hdvs_behind", "at_fault_collision",
+    "follower_min_accel", "follower_hard_brake", "max_abs_jerk", "comfortable", "merge_score",
 ]
 
 
@@ -255,3 +256,31 @@ def test_compare_runs_the_baseline_on_the_tables_seeds():
         confmerge.summary(table, format="xml")
     with pytest.raises(ValueError, match="one policy at one eps"):
         confmerge.compare(table, reference=confmerge.sweep(["naive", "oracle"], [0.1], seeds=3))
+
+
+def test_a_learning_shield_runs_its_episodes_in_order_whatever_the_batch():
+    agent = lambda obs: np.array([1.0, 1.0])  # noqa: E731
+    one = confmerge.evaluate(agent, seeds=6, name="a", shield="adaptive", num_envs=1, chunk_size=2)
+    many = confmerge.evaluate(agent, seeds=6, name="a", shield="adaptive", num_envs=8, chunk_size=3)
+    assert all(same(one[k], many[k]) for k in one)
+    with pytest.raises(ValueError, match="learns across episodes"):
+        confmerge.evaluate(agent, seeds=2, name="a", shield="adaptive", executor="ray")
+
+
+def test_the_cache_of_an_unshielded_agent_needs_no_model(tmp_path):
+    agent = lambda obs: np.array([0.5, 1.0])  # noqa: E731
+    first = confmerge.evaluate(agent, "dense", seeds=4, name="a", cache_dir=str(tmp_path))
+    again = confmerge.evaluate(lambda obs: 1 / 0, "dense", seeds=4, name="a", cache_dir=str(tmp_path))
+    assert all(same(first[k], again[k]) for k in first)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"name": "2024"}, "not a number"),
+        ({"predictor": "constant-velocity"}, "give shield= too"),
+    ],
+)
+def test_more_refusals(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        confmerge.evaluate(lambda obs: np.zeros(2), seeds=1, **{"name": "x", **kwargs})

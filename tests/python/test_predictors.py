@@ -142,3 +142,26 @@ def test_predictor_arguments_are_checked():
     # A calibration of another scenario is refused, as a model of another scenario is.
     with pytest.raises(ValueError, match="made for scenario"):
         confmerge.make_policy("conformal", scenario="dense", predictor="constant-velocity", calibration=confmerge.Calibration.reference())
+
+
+def test_a_predictor_on_the_lstm_stream_calibrates_past_one_streams_limit():
+    # 100 calibration trajectories: batches of at most 64 HDVs, each on a fresh stream.
+    wrapped = confmerge.calibrate(WrappedLstm(), episodes=100)
+    rust = confmerge.calibrate("lstm", episodes=100)
+    assert wrapped.trajectories == 100
+    assert confmerge.open_loop_coverage(WrappedLstm(), wrapped, episodes=20)["cells"] > 0
+    assert rust.trajectories == 100
+
+
+def test_open_loop_coverage_refuses_a_calibration_of_other_candidates():
+    with pytest.raises(ValueError, match="candidates"):
+        confmerge.open_loop_coverage("constant-velocity", confmerge.Calibration.reference(), num_candidates=12, episodes=2)
+
+
+def test_the_reference_stream_never_drops_hdvs():
+    s = confmerge.ReferenceStream()
+    s.reset(3)
+    assert s.step(np.zeros((3, 8))).shape == (3, 10)
+    assert s.step(np.zeros((4, 8))).shape == (4, 10)  # one came into view
+    with pytest.raises(ValueError, match="fewer than"):
+        s.step(np.zeros((2, 8)))
