@@ -52,17 +52,13 @@ pub fn calibrate_on_scenario(
     calibrate(scenario, predictor, &splits.calibration, sizes, pool_min)
 }
 
-/// Open-loop coverage of `predictor` on the test split of [`collect_splits`] with `sizes` (one
-/// HDV of each of `sizes.test` episodes, never seen in calibration) under bound `kind` built
-/// from `calibration`: the share of (step, candidate) cells whose interval holds the true
-/// arrival, as `results/coverage.csv` counts it.
-pub fn open_loop_coverage(
+/// Checks that `predictor` and `calibration` (a predictor of one's own and its calibration)
+/// fit `scenario`: the same candidates, and a calibration made for `scenario` if it says.
+pub fn check_fit(
     scenario: &ScenarioConfig,
     predictor: &dyn Predictor,
     calibration: &CalibrationTable,
-    sizes: &SplitSizes,
-    kind: BoundKind,
-) -> Result<Coverage, HarnessError> {
+) -> Result<(), HarnessError> {
     if calibration.num_candidates != scenario.num_candidates || predictor.num_candidates() != scenario.num_candidates {
         return Err(HarnessError::Calibration {
             path: "the calibration given".into(),
@@ -76,17 +72,32 @@ pub fn open_loop_coverage(
         });
     }
     let running = ScenarioStamp::of(scenario);
-    if let Some(made_for) = calibration
+    match calibration
         .scenario
         .as_ref()
         .filter(|s| s.fingerprint != running.fingerprint)
     {
-        return Err(HarnessError::ScenarioMismatch {
+        Some(made_for) => Err(HarnessError::ScenarioMismatch {
             file: "the calibration given".into(),
             made_for: made_for.clone(),
             running,
-        });
+        }),
+        None => Ok(()),
     }
+}
+
+/// Open-loop coverage of `predictor` on the test split of [`collect_splits`] with `sizes` (one
+/// HDV of each of `sizes.test` episodes, never seen in calibration) under bound `kind` built
+/// from `calibration`: the share of (step, candidate) cells whose interval holds the true
+/// arrival, as `results/coverage.csv` counts it.
+pub fn open_loop_coverage(
+    scenario: &ScenarioConfig,
+    predictor: &dyn Predictor,
+    calibration: &CalibrationTable,
+    sizes: &SplitSizes,
+    kind: BoundKind,
+) -> Result<Coverage, HarnessError> {
+    check_fit(scenario, predictor, calibration)?;
     let splits = collect_splits(
         scenario,
         &SplitSizes {

@@ -180,32 +180,8 @@ impl Toolbox {
         calibration: CalibrationTable,
         identity: &str,
     ) -> Result<Self, HarnessError> {
-        let bad = |reason: String| HarnessError::Calibration {
-            path: "the calibration given".into(),
-            reason,
-        };
         config.validate().map_err(confmerge_env::EnvError::from)?;
-        if predictor.num_candidates() != config.num_candidates || calibration.num_candidates != config.num_candidates {
-            return Err(bad(format!(
-                "predictor `{}` predicts {} candidates, the calibration has {} and the scenario {}",
-                predictor.name(),
-                predictor.num_candidates(),
-                calibration.num_candidates,
-                config.num_candidates
-            )));
-        }
-        let running = ScenarioStamp::of(&config);
-        if let Some(made_for) = calibration
-            .scenario
-            .as_ref()
-            .filter(|s| s.fingerprint != running.fingerprint)
-        {
-            return Err(HarnessError::ScenarioMismatch {
-                file: "the calibration given".into(),
-                made_for: made_for.clone(),
-                running,
-            });
-        }
+        crate::calibrate::check_fit(&config, &*predictor, &calibration)?;
         Ok(Self {
             config,
             model_identity: format!("predictor {} {identity}", predictor.name()).into(),
