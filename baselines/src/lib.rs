@@ -4,6 +4,7 @@
 //! paper's Problem 2, and the merge policies built from them.
 
 pub mod bounds;
+pub mod clearance;
 pub mod evaluation;
 pub mod planner;
 pub mod policies;
@@ -13,11 +14,12 @@ pub use bounds::{
     bound_spec, check_eps, conformal_bound, conformal_rank, AdaptiveConformal, BoundError, BoundKind, BoundSpec,
     BoundTable, CalibrationTable, Label, Margin, Score, UncertaintyBound, ADAPTIVE_GAMMA, BOUNDS,
 };
+pub use clearance::{Clearance, DEFAULT_GATE_REACTION};
 pub use evaluation::{coverage, Coverage};
 pub use planner::{plan, slot_is_free, Plan, PlanError, PlanRequest, PlannerLimits};
 pub use policies::{
     agent_policy_names, execute, merge_policy_names, missed_target, planner, policy_names, policy_spec, Command,
-    Decision, Diagnostics, GapAcceptancePolicy, HeadwayPolicy, MergePolicy, OraclePolicy, ParamSpec, PlannerPolicy,
-    PolicyError, PolicyInputs, PolicySpec, SlotNeighbour, POLICIES,
+    Decision, Diagnostics, GapAcceptancePolicy, HeadwayPolicy, Labelled, MergePolicy, OraclePolicy, ParamSpec,
+    PlannerPolicy, PolicyError, PolicyInputs, PolicySpec, SlotNeighbour, POLICIES,
 };
 pub use shield::{GreedyPolicy, RandomPolicy, Shield, Shielded};

@@ -13,6 +13,7 @@ use thiserror::Error;
 use confmerge_env::{ScenarioConfig, MAX_CANDIDATES, MAX_HDVS};
 
 use crate::bounds::Margin;
+use crate::clearance::Clearance;
 
 /// Why the planner rejects a [`PlanRequest`] ([`check_request`] checks it before planning).
 #[derive(Clone, Debug, Error, PartialEq)]
@@ -425,7 +426,69 @@ pub fn slot_is_free(req: &PlanRequest<'_>, lim: &PlannerLimits, l: usize, t: f64
 
 /// Solves Problem 2 for one step. `Ok(None)` means no feasible plan exists.
 pub fn plan(req: &PlanRequest<'_>, lim: &PlannerLimits) -> Result<Option<Plan>, PlanError> {
+    plan_with_clearance(req, lim, None)
+}
+
+/// The clearance a plan must keep at its lane change ([`plan_with_clearance`]): the RSS
+/// distance, and each HDV's current speed (row `n` = HDV `n`, as in the request).
+#[derive(Clone, Copy, Debug)]
+pub struct ClearanceCheck<'a> {
+    /// The distance's parameters.
+    pub clearance: Clearance,
+    /// HDV speeds now, m/s.
+    pub speeds: &'a [f64],
+}
+
+/// Lowest speed the clearance's time headways divide by, m/s (a stopped HDV then needs a long
+/// but finite headway, not an infinite one).
+const CLEARANCE_MIN_SPEED: f64 = 1.0;
+
+impl ClearanceCheck<'_> {
+    /// Whether merging at candidate `l` at time `t` with speed `v_m` keeps the clearance to
+    /// every bounded HDV, each placed at `t` from its bound at the candidate at its current
+    /// speed: an HDV through the candidate by `mu + C+` at `v` is at least `v (t - mu - C+)`
+    /// past it at `t`, one not there before `mu - C-` at most `v (mu - C- - t)` short of it.
+    /// So the CAV needs `t - mu - C+ >= (length + d(v_m, v)) / v` behind it and
+    /// `mu - C- - t >= (length + d(v, v_m)) / v` ahead of it ([`Clearance::required_gap`]).
+    /// HDVs with an infinite margin are left to the windows, which forbid their whole range.
+    fn holds(&self, req: &PlanRequest<'_>, l: usize, t: f64, v_m: f64) -> bool {
+        let l_count = req.candidates.len();
+        let c = &self.clearance;
+        self.speeds.iter().enumerate().all(|(i, &v)| {
+            let (mu, m) = (req.arrivals[i * l_count + l], req.margins[i * l_count + l]);
+            if !mu.is_finite() || m.early.is_infinite() || m.late.is_infinite() {
+                return true;
+            }
+            let v = v.max(CLEARANCE_MIN_SPEED);
+            let (latest, earliest) = (mu + m.late, mu - m.early);
+            if t >= latest {
+                t - latest >= (c.length + c.required_gap(v_m, v)) / v
+            } else if t <= earliest {
+                earliest - t >= (c.length + c.required_gap(v, v_m)) / v
+            } else {
+                false
+            }
+        })
+    }
+}
+
+/// [`plan`] whose plans also keep `check`'s clearance at the lane change
+/// ([`ClearanceCheck::holds`] at the plan's merge time and speed): eq. (5)'s time headway
+/// becomes, for each HDV, the larger of `delta` and the RSS distance in time.
+pub fn plan_with_clearance(
+    req: &PlanRequest<'_>,
+    lim: &PlannerLimits,
+    check: Option<&ClearanceCheck<'_>>,
+) -> Result<Option<Plan>, PlanError> {
     let n = check_request(req)?;
+    if let Some(c) = check {
+        if c.speeds.len() != n {
+            return Err(PlanError::Shape {
+                expected: n,
+                got: c.speeds.len(),
+            });
+        }
+    }
     // The speed limits contain the current speed (which the margin of `from_config` may
     // exclude): a plan cannot undo where the CAV already is.
     let lim = &PlannerLimits {
@@ -471,6 +534,10 @@ pub fn plan(req: &PlanRequest<'_>, lim: &PlannerLimits) -> Result<Option<Plan>, 
                 continue;
             }
             if let Some(w) = choose_terminal_speed(lim, t, dist, req.v) {
+                if check.is_some_and(|c| !c.holds(req, l, t_abs, req.v + w)) {
+                    k += 1;
+                    continue;
+                }
                 best = Some(Plan {
                     candidate: l,
                     merge_position: c,

@@ -9,7 +9,8 @@ use confmerge_env::{
 use confmerge_predict::{ConstantVelocityPredictor, Predictor, PredictorStream};
 
 use crate::bounds::{Label, Margin, UncertaintyBound};
-use crate::planner::{plan, Plan, PlanRequest, PlannerLimits};
+use crate::clearance::{Clearance, DEFAULT_GATE_REACTION};
+use crate::planner::{plan, plan_with_clearance, ClearanceCheck, Plan, PlanRequest, PlannerLimits};
 
 /// What a policy asks the CAV to do.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
@@ -112,6 +113,8 @@ pub struct Diagnostics {
     pub bounds_monotone: bool,
     /// Steps on which a safety shield replaced the agent's command (0 without a shield).
     pub shield_interventions: usize,
+    /// Steps on which the clearance gate postponed a planned lane change (0 without a gate).
+    pub gate_postponements: usize,
     /// Wall time spent planning, s (not deterministic).
     pub planner_seconds: f64,
     /// Planning steps timed in `planner_seconds`.
@@ -183,6 +186,50 @@ pub trait MergePolicy: Send {
     }
 }
 
+/// A policy under another name in result rows (a registry policy with parameters chosen by a
+/// study, say); everything else is the inner policy's.
+pub struct Labelled {
+    inner: Box<dyn MergePolicy>,
+    label: String,
+}
+
+impl std::fmt::Debug for Labelled {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Labelled").field("label", &self.label).finish()
+    }
+}
+
+impl Labelled {
+    /// `inner`, named `label` in result rows.
+    pub fn new(inner: Box<dyn MergePolicy>, label: impl Into<String>) -> Self {
+        Self {
+            inner,
+            label: label.into(),
+        }
+    }
+}
+
+impl MergePolicy for Labelled {
+    fn name(&self) -> String {
+        self.label.clone()
+    }
+    fn reset(&mut self, traffic: &Traffic<'_>) {
+        self.inner.reset(traffic)
+    }
+    fn act(&mut self, traffic: &Traffic<'_>, world: Option<&World>) -> Command {
+        self.inner.act(traffic, world)
+    }
+    fn diagnostics(&self) -> &Diagnostics {
+        self.inner.diagnostics()
+    }
+    fn privileged(&self) -> bool {
+        self.inner.privileged()
+    }
+    fn learns(&self) -> bool {
+        self.inner.learns()
+    }
+}
+
 /// The paper's fallback when no plan exists: slow down (half the braking limit, not below
 /// `v_min`) and let HDVs pass.
 fn fallback(traffic: &Traffic<'_>) -> Command {
@@ -238,6 +285,12 @@ pub struct PlannerPolicy {
     pub(crate) arrivals: Vec<f64>,
     pub(crate) margins: Vec<Margin>,
     last_margin: [Margin; MAX_CANDIDATES],
+    /// The clearance a lane change must have on measured states ([`PlannerPolicy::with_gate`]).
+    gate: Option<Clearance>,
+    /// The factor on every margin the bound gives ([`PlannerPolicy::with_margin_scale`]).
+    margin_scale: f64,
+    /// The clearance plans keep at their lane change ([`PlannerPolicy::with_plan_clearance`]).
+    plan_clearance: Option<Clearance>,
     pub(crate) diag: Diagnostics,
 }
 
@@ -271,8 +324,54 @@ impl PlannerPolicy {
             arrivals: Vec::with_capacity(MAX_HDVS * MAX_CANDIDATES),
             margins: Vec::with_capacity(MAX_HDVS * MAX_CANDIDATES),
             last_margin: [Margin::symmetric(f64::INFINITY); MAX_CANDIDATES],
+            gate: None,
+            margin_scale: 1.0,
+            plan_clearance: None,
             diag: Diagnostics::default(),
         }
+    }
+
+    /// The planner behind a clearance gate: a planned lane change starts only where the
+    /// CAV has `clearance` to its new leader and follower on measured states
+    /// ([`Clearance::lane_change_clear`]); else it is postponed: the CAV slows down as when no
+    /// plan exists and re-plans next step (counted in [`Diagnostics::gate_postponements`]).
+    pub fn with_gate(mut self, clearance: Clearance) -> Self {
+        self.gate = Some(clearance);
+        self
+    }
+
+    /// The planner with every margin of its bound times `scale` (`>= 0`; [`Margin::scaled`]):
+    /// the knob a risk calibration turns (`confmerge_bench::learn_then_test`). Learning bounds
+    /// still learn from their own, unscaled, windows.
+    pub fn with_margin_scale(mut self, scale: f64) -> Self {
+        self.margin_scale = scale;
+        self
+    }
+
+    /// The planner whose plans keep `clearance` at their lane change, with the HDVs placed at
+    /// the merge time from their bounds at the candidate and their measured speeds
+    /// ([`crate::planner::plan_with_clearance`]): the plan itself respects space, not only the
+    /// gate that checks it at the last step.
+    pub fn with_plan_clearance(mut self, clearance: Clearance) -> Self {
+        self.plan_clearance = Some(clearance);
+        self
+    }
+
+    /// `cmd` (a planned step), or the postponement if it starts a lane change the gate refuses.
+    fn gated(&mut self, traffic: &Traffic<'_>, cmd: Command) -> Command {
+        let Some(gate) = self.gate.filter(|_| cmd.merge) else {
+            return cmd;
+        };
+        let u = traffic.cav_accel_for(cmd.accel);
+        let (p, v) = (
+            traffic.cav_position_after(cmd.accel),
+            traffic.cav.v + u * traffic.cfg.dt,
+        );
+        if gate.lane_change_clear(traffic, p, v) {
+            return cmd;
+        }
+        self.diag.gate_postponements += 1;
+        fallback(traffic)
     }
 }
 
@@ -387,7 +486,8 @@ impl MergePolicy for PlannerPolicy {
                     None => {
                         self.arrivals.push(traffic.time + self.mu[i * l_count + l]);
                         // Indexed like the calibration data: steps since the HDV came into view.
-                        self.margins.push(self.bound.window(traffic.observed_steps(i), l));
+                        let window = self.bound.window(traffic.observed_steps(i), l);
+                        self.margins.push(window.scaled(self.margin_scale));
                     }
                 }
             }
@@ -403,14 +503,19 @@ impl MergePolicy for PlannerPolicy {
         let start = std::time::Instant::now();
         // A request the planner rejects (say, a NaN prediction) is treated like an infeasible one:
         // the CAV falls back to slowing down, the conservative choice, and the step is counted.
-        let result = plan(&req, &self.limits).unwrap_or(None);
+        let check = self.plan_clearance.map(|clearance| ClearanceCheck {
+            clearance,
+            speeds: traffic.hdv_v,
+        });
+        let result = plan_with_clearance(&req, &self.limits, check.as_ref()).unwrap_or(None);
         self.diag.record_plan(traffic, result.as_ref(), start);
         match result {
             Some(p) => {
                 self.diag
                     .decisions
                     .push(decision(traffic, &p, &self.arrivals, &self.margins));
-                execute(traffic, &p, 0)
+                let cmd = execute(traffic, &p, 0);
+                self.gated(traffic, cmd)
             }
             None => fallback(traffic),
         }
@@ -806,6 +911,18 @@ pub enum PolicyError {
         /// The value given.
         value: f64,
     },
+    /// A parameter override's value is outside the parameter's range.
+    #[error("parameter `{param}` of `{policy}` must be {expected}, got {value}")]
+    ParamRange {
+        /// The policy's name.
+        policy: String,
+        /// The parameter's name.
+        param: String,
+        /// The value given.
+        value: f64,
+        /// What the parameter takes.
+        expected: &'static str,
+    },
     /// A policy that takes `eps` was built without one; holds its name.
     #[error("policy `{0}` takes eps; none given")]
     MissingEps(String),
@@ -842,13 +959,87 @@ impl std::fmt::Debug for PolicySpec {
     }
 }
 
-/// The planner policy named `name` with the bound kind `bound` of the bound registry.
+/// The parameters of every planner policy of the registry: its clearance gate
+/// ([`PlannerPolicy::with_gate`]), off by default.
+const PLANNER_PARAMS: &[ParamSpec] = &[
+    ParamSpec {
+        name: "gate",
+        default: 0.0,
+        description: "1: start a lane change only with the RSS clearance to the new leader and follower on measured states; 0: no gate",
+    },
+    ParamSpec {
+        name: "gate_reaction",
+        default: DEFAULT_GATE_REACTION,
+        description: "the RSS distance's reaction time rho (gate and plan clearance), s",
+    },
+    ParamSpec {
+        name: "margin_scale",
+        default: 1.0,
+        description: "factor on every margin of the bound (0 trusts the predictions, 1 the bound as calibrated)",
+    },
+    ParamSpec {
+        name: "clearance",
+        default: 0.0,
+        description: "1: plans keep the RSS clearance at the lane change (HDVs placed from their bounds at their speeds); 0: eq. (5) only",
+    },
+];
+
+/// [`PLANNER_PARAMS`] with the gate on.
+const GATED_PLANNER_PARAMS: &[ParamSpec] = &[
+    ParamSpec {
+        default: 1.0,
+        ..PLANNER_PARAMS[0]
+    },
+    PLANNER_PARAMS[1],
+    PLANNER_PARAMS[2],
+    PLANNER_PARAMS[3],
+];
+
+/// [`PLANNER_PARAMS`] with the gate and the plan's clearance on: the space-safe planner.
+const SPACE_SAFE_PARAMS: &[ParamSpec] = &[
+    GATED_PLANNER_PARAMS[0],
+    PLANNER_PARAMS[1],
+    PLANNER_PARAMS[2],
+    ParamSpec {
+        default: 1.0,
+        ..PLANNER_PARAMS[3]
+    },
+];
+
+/// The planner policy named `name` with the bound kind `bound` of the bound registry, behind
+/// the clearance gate if its `gate` parameter ([`PLANNER_PARAMS`]) is 1.
 fn planner_from_registry(
     name: &str,
     bound: &str,
     inputs: &PolicyInputs<'_>,
 ) -> Result<Box<dyn MergePolicy>, PolicyError> {
-    Ok(Box::new(planner(name, name, bound, inputs)?))
+    let [gate, reaction, scale, clearance] = [0, 1, 2, 3].map(|i| inputs.params[i]);
+    let range = |param: &str, value: f64, expected: &'static str| PolicyError::ParamRange {
+        policy: name.to_string(),
+        param: param.to_string(),
+        value,
+        expected,
+    };
+    for (param, value) in [("gate", gate), ("clearance", clearance)] {
+        if value != 0.0 && value != 1.0 {
+            return Err(range(param, value, "0 (off) or 1 (on)"));
+        }
+    }
+    if reaction < 0.0 {
+        return Err(range("gate_reaction", reaction, "a time >= 0 s"));
+    }
+    if scale < 0.0 {
+        return Err(range("margin_scale", scale, "a factor >= 0"));
+    }
+    let mut policy = planner(name, name, bound, inputs)?.with_margin_scale(scale);
+    let distance = Clearance::from_config(inputs.config, reaction);
+    if gate == 1.0 {
+        policy = policy.with_gate(distance);
+    }
+    if clearance == 1.0 {
+        policy = policy.with_plan_clearance(distance);
+    }
+    Ok(Box::new(policy))
 }
 
 /// The planner labelled `label` with bound kind `bound`, for policy `policy` (named in errors).
@@ -887,8 +1078,28 @@ pub const POLICIES: &[PolicySpec] = &[
         keeps_margin: true,
         privileged: false,
         agent: false,
-        params: &[],
+        params: PLANNER_PARAMS,
         build: |inputs| planner_from_registry("conformal", "conformal", inputs),
+    },
+    PolicySpec {
+        name: "conformal-gated",
+        description: "the paper's planner with split-conformal margins behind the clearance gate (RSS distance at the lane change)",
+        uses_eps: true,
+        keeps_margin: true,
+        privileged: false,
+        agent: false,
+        params: GATED_PLANNER_PARAMS,
+        build: |inputs| planner_from_registry("conformal-gated", "conformal", inputs),
+    },
+    PolicySpec {
+        name: "conformal-rss",
+        description: "the paper's planner safe in space: split-conformal margins, plans that keep the RSS clearance at the lane change, and the gate",
+        uses_eps: true,
+        keeps_margin: true,
+        privileged: false,
+        agent: false,
+        params: SPACE_SAFE_PARAMS,
+        build: |inputs| planner_from_registry("conformal-rss", "conformal", inputs),
     },
     PolicySpec {
         name: "naive",
@@ -897,7 +1108,7 @@ pub const POLICIES: &[PolicySpec] = &[
         keeps_margin: false,
         privileged: false,
         agent: false,
-        params: &[],
+        params: PLANNER_PARAMS,
         build: |inputs| planner_from_registry("naive", "none", inputs),
     },
     PolicySpec {
@@ -907,7 +1118,7 @@ pub const POLICIES: &[PolicySpec] = &[
         keeps_margin: true,
         privileged: false,
         agent: false,
-        params: &[],
+        params: PLANNER_PARAMS,
         build: |inputs| planner_from_registry("gaussian", "gaussian", inputs),
     },
     PolicySpec {
@@ -917,7 +1128,7 @@ pub const POLICIES: &[PolicySpec] = &[
         keeps_margin: true,
         privileged: false,
         agent: false,
-        params: &[],
+        params: PLANNER_PARAMS,
         build: |inputs| planner_from_registry("one-sided", "one-sided", inputs),
     },
     PolicySpec {
@@ -927,7 +1138,7 @@ pub const POLICIES: &[PolicySpec] = &[
         keeps_margin: true,
         privileged: false,
         agent: false,
-        params: &[],
+        params: PLANNER_PARAMS,
         build: |inputs| planner_from_registry("joint", "joint", inputs),
     },
     PolicySpec {
@@ -937,7 +1148,7 @@ pub const POLICIES: &[PolicySpec] = &[
         keeps_margin: true,
         privileged: false,
         agent: false,
-        params: &[],
+        params: PLANNER_PARAMS,
         build: |inputs| planner_from_registry("monotone", "monotone", inputs),
     },
     PolicySpec {
@@ -947,7 +1158,7 @@ pub const POLICIES: &[PolicySpec] = &[
         keeps_margin: true,
         privileged: false,
         agent: false,
-        params: &[],
+        params: PLANNER_PARAMS,
         build: |inputs| planner_from_registry("adaptive", "adaptive", inputs),
     },
     PolicySpec {

@@ -60,6 +60,8 @@ pub struct EpisodeRow {
     pub hdvs_behind: usize,
     /// Steps on which the safety shield replaced the agent's command (0 without a shield).
     pub shield_interventions: usize,
+    /// Steps on which the clearance gate postponed a planned lane change (0 without a gate).
+    pub gate_postponements: usize,
     /// A collision the CAV caused ([`cav_at_fault`]): it struck the vehicle ahead, or was
     /// struck from behind within `delta` of its lane change (a cut-in).
     pub at_fault_collision: bool,
@@ -469,6 +471,7 @@ pub(crate) fn episode_row(author: Author<'_>, ending: &Ending, meter: &StepMeter
             None => 0,
         },
         shield_interventions: diag.shield_interventions,
+        gate_postponements: diag.gate_postponements,
         at_fault_collision: ending.at_fault,
         follower_min_accel: meter.courtesy.min_accel,
         follower_hard_brake: meter.courtesy.min_accel < HARD_BRAKE,

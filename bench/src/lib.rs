@@ -17,6 +17,7 @@ pub mod output;
 pub mod plots;
 #[cfg(feature = "cli")]
 pub mod reproduce;
+pub mod risk;
 pub mod run_info;
 pub mod speed;
 pub mod stats;
@@ -47,6 +48,10 @@ pub use reproduce::{
     SHIFT_CASES,
 };
 #[cfg(feature = "cli")]
+pub use risk::{
+    fixed_sequence, learn_then_test, ltt_policy, RiskChoice, RiskTest, DEFAULT_RISK_DELTA, DEFAULT_RISK_EPISODES,
+    DEFAULT_SCALES, LTT_POLICY, RISK_SEED_BASE,
+};
 pub use studies::{
     deployed_coverage, ngsim_study, open_loop_study, recording_study, resampled_coverage, test_mse, RecordingStudy,
     DEFAULT_NGSIM,

@@ -191,6 +191,28 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Learn-then-Test risk calibration of the space-safe planner (`conformal-ltt` from `conformal-rss`): per eps, the
+    /// smallest margin scale whose episode risk (eq. (5) violation or collision) is certified
+    /// <= eps with probability 1 - delta (0.1) on calibration seeds 20000000 onwards; then the
+    /// chosen planner beside conformal, conformal-gated and the oracle on the test seeds.
+    /// Writes `risk.csv`, `risk.md` and the sweep's tables to `--out`.
+    Risk {
+        /// Episode risks, comma separated, each in (0, 1).
+        #[arg(long, value_delimiter = ',', default_value = "0.1,0.05,0.01")]
+        eps: Vec<f64>,
+        /// Calibration episodes per tested setting.
+        #[arg(long, default_value_t = confmerge_bench::DEFAULT_RISK_EPISODES)]
+        episodes: usize,
+        /// Test episodes: seeds 10000000 onwards.
+        #[arg(long, default_value_t = 1000)]
+        seeds: usize,
+        /// Folder with model.json and calibration.bin (from `reproduce`).
+        #[arg(long, default_value = "results")]
+        model_dir: PathBuf,
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 /// `NAME=VALUE` of `--param`.
@@ -416,6 +438,34 @@ fn run(cli: Cli) -> Result<(), String> {
             let (_, markdown) = write_sweep_tables(&out, &episodes, &timings, &ctx, tools.shift.as_deref())
                 .map_err(|e| e.to_string())?;
             println!("{markdown}");
+        }
+        Command::Risk {
+            eps,
+            episodes,
+            seeds,
+            model_dir,
+            out,
+        } => {
+            let tools = load_tools(scenario, &model_dir, false)?;
+            let ctx = SummaryContext::from_config(&tools.config);
+            let reference = ["conformal", "conformal-gated", "conformal-rss", "oracle"].map(String::from);
+            let (mut rows, mut timings) =
+                sweep_with_bar(&tools, &reference, &eps, seeds, &out).map_err(|e| e.to_string())?;
+            let seed_list: Vec<u64> = (0..seeds as u64)
+                .map(|s| confmerge_bench::SWEEP_SEED_BASE + s)
+                .collect();
+            let (risk_rows, runs) =
+                confmerge_bench::risk::risk_study(&tools, &eps, episodes, &seed_list).map_err(|e| e.to_string())?;
+            for (row, timing) in runs {
+                rows.push(row);
+                timings.push(timing);
+            }
+            let (summary, markdown) =
+                write_sweep_tables(&out, &rows, &timings, &ctx, None).map_err(|e| e.to_string())?;
+            let name = confmerge_env::ScenarioStamp::of(&tools.config).name;
+            let risk =
+                confmerge_bench::risk::write_risk(&out, &name, &risk_rows, &summary).map_err(|e| e.to_string())?;
+            println!("{risk}\n{markdown}");
         }
     }
     Ok(())

@@ -45,6 +45,8 @@ pub struct ReproduceConfig {
     /// Pool late calibration cells until they hold this many scores (0: no pooling, the paper's
     /// per-step table); see [`confmerge_baselines::CalibrationTable::pool_min`].
     pub pool_min: usize,
+    /// Calibration episodes per setting of the risk calibration ([`crate::risk::risk_study`]).
+    pub risk_episodes: usize,
 }
 
 impl ReproduceConfig {
@@ -59,6 +61,7 @@ impl ReproduceConfig {
             seeds: 1000,
             ngsim: Some(PathBuf::from(DEFAULT_NGSIM)),
             pool_min: 0,
+            risk_episodes: crate::risk::DEFAULT_RISK_EPISODES,
         }
     }
 
@@ -76,6 +79,7 @@ impl ReproduceConfig {
                 ..TrainConfig::default()
             },
             seeds: 40,
+            risk_episodes: 50,
             ..Self::full(out)
         }
     }
@@ -125,6 +129,8 @@ pub struct ReproduceOutput {
     pub online: Vec<OnlineRow>,
     /// Its coverage curves.
     pub online_curves: Vec<OnlineCurveRow>,
+    /// The risk calibration's rows of `risk.md` (without the header).
+    pub risk: String,
 }
 
 /// The whole reproduction.
@@ -242,21 +248,31 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
 
     let t = Instant::now();
     let tools = Toolbox::trained(scenario.clone(), model, calibration);
-    let (episodes, timings) = sweep_with_bar(&tools, &cfg.policies, &cfg.eps, cfg.seeds, out)?;
-    let (summary, markdown) =
-        write_sweep_tables(out, &episodes, &timings, &SummaryContext::from_config(scenario), None)?;
-    let missed: usize = summary.iter().map(|r| r.missed_candidates).sum();
-    eprintln!(
-        "sweep: {missed} planned candidates missed in {} episodes",
-        episodes.len()
-    );
+    let (mut episodes, mut timings) = sweep_with_bar(&tools, &cfg.policies, &cfg.eps, cfg.seeds, out)?;
     let sweep_seconds = t.elapsed().as_secs_f64();
-    stage("sweep", t);
     eprintln!(
         "sweep: {} episodes, {:.0} episodes/s",
         episodes.len(),
         episodes.len() as f64 / sweep_seconds.max(1e-9)
     );
+    stage("sweep", t);
+    let t = Instant::now();
+    let seed_list: Vec<u64> = (0..cfg.seeds as u64).map(|s| SWEEP_SEED_BASE + s).collect();
+    let (risk_rows, ltt_runs) = crate::risk::risk_study(&tools, &cfg.eps, cfg.risk_episodes, &seed_list)?;
+    for (episode, timing) in ltt_runs {
+        episodes.push(episode);
+        timings.push(timing);
+    }
+    let (summary, markdown) =
+        write_sweep_tables(out, &episodes, &timings, &SummaryContext::from_config(scenario), None)?;
+    crate::risk::write_risk(out, &name, &risk_rows, &summary)?;
+    let risk = crate::risk::risk_table_rows(&name, &risk_rows, &summary);
+    let missed: usize = summary.iter().map(|r| r.missed_candidates).sum();
+    eprintln!(
+        "sweep: {missed} planned candidates missed in {} episodes",
+        episodes.len()
+    );
+    stage("risk", t);
     let t = Instant::now();
     crate::plots::violation_vs_merge_time(&summary, &out.join("violation_vs_merge_time.png"))?;
     let headways: Vec<(String, Vec<f64>)> = cell_groups(&episodes)
@@ -311,6 +327,7 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
         joint,
         online,
         online_curves,
+        risk,
     })
 }
 
@@ -339,6 +356,7 @@ pub fn reproduce_suite(cfg: &ReproduceConfig) -> Result<ReproduceOutput, Harness
     let mut times = Vec::new();
     let mut main = None;
     let (mut joint, mut online, mut online_curves) = (Vec::new(), Vec::new(), Vec::new());
+    let mut risk = String::from(crate::risk::RISK_TABLE_HEADER);
     for preset in confmerge_env::PRESETS {
         let scenario = (preset.build)();
         eprintln!("== scenario {}: {}", preset.name, preset.description);
@@ -363,6 +381,7 @@ pub fn reproduce_suite(cfg: &ReproduceConfig) -> Result<ReproduceOutput, Harness
             ..t.clone()
         }));
         joint.extend(output.joint.iter().cloned());
+        risk.push_str(&output.risk);
         online.extend(output.online.iter().cloned());
         online_curves.extend(output.online_curves.iter().cloned());
         if preset.name == "paper" {
@@ -443,6 +462,7 @@ pub fn reproduce_suite(cfg: &ReproduceConfig) -> Result<ReproduceOutput, Harness
     write_csv(&cfg.out.join("scenarios.csv"), &rows)?;
     write_file(&cfg.out.join("scenarios.md"), scenarios_markdown(&rows).as_bytes())?;
     write_file(&cfg.out.join("bounds.md"), bounds_markdown(&rows).as_bytes())?;
+    write_file(&cfg.out.join("risk_scenarios.md"), risk.as_bytes())?;
     write_file(&cfg.out.join("joint.md"), joint_markdown(&joint).as_bytes())?;
     // The streams under shift, and the default scenario's own as the reference (every
     // scenario's own stream is in its `online.csv`).

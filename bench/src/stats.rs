@@ -26,18 +26,29 @@ pub fn median(values: &[f64]) -> f64 {
 /// is positive, `c` where only the second is. Under the null each discordant pair goes either
 /// way with probability 1/2, so the p-value is `min(1, 2 P(X <= min(b, c)))`, `X ~ Bin(b + c, 1/2)`.
 pub fn mcnemar_exact(b: usize, c: usize) -> f64 {
-    let n = b + c;
-    if n == 0 {
+    if b + c == 0 {
         return 1.0;
     }
-    // pmf(k) in logs, summed from k = 0: exact enough and free of over- and underflow.
-    let mut log_pmf = -(n as f64) * std::f64::consts::LN_2;
-    let mut tail = 0.0;
-    for k in 0..=b.min(c) {
-        tail += log_pmf.exp();
-        log_pmf += ((n - k) as f64).ln() - ((k + 1) as f64).ln();
+    (2.0 * binomial_cdf(b.min(c), b + c, 0.5)).min(1.0)
+}
+
+/// `P(X <= k)` for `X ~ Bin(n, p)`, `p` in `[0, 1]`: the pmf in logs, summed from 0, exact
+/// enough and free of over- and underflow (the binomial tests of McNemar and Learn-then-Test).
+pub fn binomial_cdf(k: usize, n: usize, p: f64) -> f64 {
+    if k >= n || p <= 0.0 {
+        return 1.0;
     }
-    (2.0 * tail).min(1.0)
+    if p >= 1.0 {
+        return 0.0;
+    }
+    let (ln_p, ln_q) = (p.ln(), (-p).ln_1p());
+    let mut log_pmf = n as f64 * ln_q;
+    let mut tail = 0.0;
+    for i in 0..=k {
+        tail += log_pmf.exp();
+        log_pmf += ((n - i) as f64).ln() - ((i + 1) as f64).ln() + ln_p - ln_q;
+    }
+    tail.min(1.0)
 }
 
 /// Wilson score interval at 95% for `k` successes in `n` trials.

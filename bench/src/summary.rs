@@ -146,12 +146,14 @@ fn success(r: &EpisodeRow) -> bool {
     r.merged && !r.collision
 }
 
-fn violated(r: &EpisodeRow) -> bool {
+/// An episode's loss: eq. (5) violated or a collision (the summary's violation, and what the
+/// risk calibration counts).
+pub fn violated(r: &EpisodeRow) -> bool {
     r.violation || r.collision
 }
 
 /// Merge time with failures counted at the time limit.
-fn merge_time_or_limit(r: &EpisodeRow, ctx: &SummaryContext) -> f64 {
+pub fn merge_time_or_limit(r: &EpisodeRow, ctx: &SummaryContext) -> f64 {
     if success(r) {
         r.merge_time
     } else {

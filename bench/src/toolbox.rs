@@ -2,7 +2,9 @@
 
 use std::sync::Arc;
 
-use confmerge_baselines::{check_eps, policy_spec, CalibrationTable, MergePolicy, PolicyError, PolicyInputs, Shield};
+use confmerge_baselines::{
+    check_eps, policy_spec, CalibrationTable, Labelled, MergePolicy, PolicyError, PolicyInputs, Shield,
+};
 use confmerge_env::{ScenarioConfig, ScenarioStamp};
 use confmerge_predict::{LstmPredictor, Predictor};
 
@@ -213,6 +215,18 @@ impl Toolbox {
         };
         let values = spec.param_values(params)?;
         Ok((spec.build)(&self.inputs(eps, &values))?)
+    }
+
+    /// [`Toolbox::policy_with`], named `label` in result rows ([`Labelled`]): a registry
+    /// policy with parameters a study chose (the risk calibration's `conformal-ltt`).
+    pub fn policy_labelled(
+        &self,
+        name: &str,
+        label: &str,
+        eps: Option<f64>,
+        params: &[(String, f64)],
+    ) -> Result<Box<dyn MergePolicy>, HarnessError> {
+        Ok(Box::new(Labelled::new(self.policy_with(name, eps, params)?, label)))
     }
 
     /// A conformal safety shield ([`Shield`]) whose guard is the planner with bound `bound` (a

@@ -27,6 +27,7 @@ fn row(policy: &str, seed: u64) -> EpisodeRow {
         bounds_monotone: true,
         hdvs_behind: 2,
         shield_interventions: 0,
+        gate_postponements: 0,
         at_fault_collision: false,
         follower_min_accel: -1.0,
         follower_hard_brake: false,
@@ -46,6 +47,7 @@ fn four(policy: &str) -> Vec<EpisodeRow> {
         bounds_monotone: false,
         hdvs_behind: 0,
         shield_interventions: 0,
+        gate_postponements: 0,
         ..row(policy, 1)
     };
     let short = EpisodeRow {

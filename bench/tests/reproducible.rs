@@ -19,6 +19,7 @@ fn tiny(out: &Path) -> ReproduceConfig {
             ..TrainConfig::default()
         },
         seeds: 8,
+        risk_episodes: 10,
         ngsim: None,
         ..ReproduceConfig::full(out.to_path_buf())
     }

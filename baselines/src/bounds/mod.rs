@@ -167,6 +167,19 @@ impl Margin {
         truth >= predicted - self.early && truth <= predicted + self.late
     }
 
+    /// Both sides times `scale` (`>= 0`): a planner's margin scaled as a risk calibration
+    /// chooses it. Scale 0 trusts the prediction (`C = 0`, also where the margin is
+    /// infinite); an infinite margin stays infinite at any positive scale.
+    pub fn scaled(&self, scale: f64) -> Self {
+        if scale == 0.0 {
+            return Self::symmetric(0.0);
+        }
+        Self {
+            early: self.early * scale,
+            late: self.late * scale,
+        }
+    }
+
     /// The larger side: the symmetric margin that contains this window.
     pub fn envelope(&self) -> f64 {
         self.early.max(self.late)

@@ -1,0 +1,359 @@
+//! Risk calibrated on the decision, not on each prediction: Learn-then-Test.
+//!
+//! The conformal bound covers each HDV's arrival at each step with probability `1 - eps`; what
+//! matters is the *episode*: that it ends without an eq. (5) violation or a collision. The
+//! per-prediction guarantee is far stronger than that (the paper's planner at eps 0.1 violates
+//! in 0.1% of `paper` episodes) and slow. Learn-then-Test (Angelopoulos, Bates, Candès, Jordan,
+//! Lei 2021, "Learn then Test: Calibrating Predictive Algorithms to Achieve Risk Control")
+//! chooses the planner's margin scale `lambda` ([`PlannerPolicy::with_margin_scale`]) by
+//! hypothesis tests: for each setting `lambda_j`, `H_j: risk(lambda_j) > eps`, with the exact
+//! binomial p-value `P(Bin(n, eps) <= k_j)` of the `k_j` lossy episodes out of `n` calibration
+//! episodes. Testing in a fixed sequence, from the most conservative setting to the most
+//! aggressive, and stopping at the first one not rejected at level `delta` controls the
+//! family-wise error at `delta`: with probability at least `1 - delta` over the calibration
+//! episodes, every setting declared valid has episode risk `<= eps` on new episodes from the
+//! same scenario. Since the guarantee covers every valid setting at once, any of them may be
+//! taken: the one with the smallest mean merge time on the calibration episodes (a failed
+//! merge counted at the time limit). That is not always the smallest margin: with margins too
+//! small the planner chases gaps that close and more of its episodes end without a merge.
+//!
+//! The calibration episodes are seeds [`RISK_SEED_BASE`]` + i`, disjoint from the sweep's test
+//! seeds (`SWEEP_SEED_BASE + i`, `i < MAX_SEEDS`) and from the data-collection seeds (below
+//! `SWEEP_SEED_BASE`).
+//!
+//! [`PlannerPolicy::with_margin_scale`]: confmerge_baselines::PlannerPolicy::with_margin_scale
+
+use serde::Serialize;
+
+use confmerge_baselines::check_eps;
+
+use crate::episode::EpisodeRow;
+use crate::error::HarnessError;
+use crate::stats::binomial_cdf;
+use crate::sweep::run_policy_episodes;
+use crate::toolbox::Toolbox;
+
+/// First seed of the risk-calibration episodes (see the module documentation).
+pub const RISK_SEED_BASE: u64 = 20_000_000;
+
+/// The margin scales tested, most conservative first: the calibrated bound (1) down to the
+/// predictions trusted (0).
+pub const DEFAULT_SCALES: &[f64] = &[1.0, 0.8, 0.6, 0.5, 0.4, 0.3, 0.2, 0.1, 0.0];
+
+/// The family-wise error level of the tests: the guarantee holds with probability `1 - delta`.
+pub const DEFAULT_RISK_DELTA: f64 = 0.1;
+
+/// Calibration episodes per tested setting.
+pub const DEFAULT_RISK_EPISODES: usize = 500;
+
+/// The policy label of the planner the risk calibration chose, in result tables.
+pub const LTT_POLICY: &str = "conformal-ltt";
+
+/// One tested setting.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct RiskTest {
+    /// The margin scale tested.
+    pub scale: f64,
+    /// Calibration episodes run.
+    pub episodes: usize,
+    /// Of them, those with an eq. (5) violation or a collision.
+    pub losses: usize,
+    /// `P(Bin(episodes, eps) <= losses)`: the p-value of `risk > eps`.
+    pub p_value: f64,
+    /// Rejected at `delta` (and every setting before it was): declared valid.
+    pub valid: bool,
+    /// Mean merge time over the calibration episodes, a failed merge at the time limit, s:
+    /// what the choice among valid settings minimises.
+    pub mean_merge_time_all: f64,
+}
+
+/// What the fixed-sequence test found at one `eps`.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct RiskChoice {
+    /// The episode risk asked for.
+    pub eps: f64,
+    /// The family-wise error level.
+    pub delta: f64,
+    /// The settings tested, in order (the sequence stops after the first not rejected).
+    pub tests: Vec<RiskTest>,
+    /// The valid scale with the smallest mean merge time; `None` when even the first setting was not rejected (no
+    /// setting is certified: too few episodes for this `eps`, or a risk above it).
+    pub scale: Option<f64>,
+}
+
+/// The fixed-sequence Learn-then-Test over `scales` (most conservative first), with `count(scale)`
+/// returning the lossy episodes, the episodes run and their mean merge time at that scale.
+pub fn fixed_sequence<E>(
+    eps: f64,
+    delta: f64,
+    scales: &[f64],
+    mut count: impl FnMut(f64) -> Result<(usize, usize, f64), E>,
+) -> Result<RiskChoice, E> {
+    let mut tests: Vec<RiskTest> = Vec::new();
+    for &s in scales {
+        let (losses, episodes, mean_merge_time_all) = count(s)?;
+        let p_value = binomial_cdf(losses, episodes, eps);
+        let valid = episodes > 0 && p_value <= delta;
+        tests.push(RiskTest {
+            scale: s,
+            episodes,
+            losses,
+            p_value,
+            valid,
+            mean_merge_time_all,
+        });
+        if !valid {
+            break;
+        }
+    }
+    let scale = tests
+        .iter()
+        .filter(|t| t.valid)
+        .min_by(|a, b| a.mean_merge_time_all.total_cmp(&b.mean_merge_time_all))
+        .map(|t| t.scale);
+    Ok(RiskChoice {
+        eps,
+        delta,
+        tests,
+        scale,
+    })
+}
+
+/// Learn-then-Test for the space-safe planner (`conformal-rss`: clearance in the plan and the gate) in the
+/// toolbox's scenario at episode risk `eps`: `episodes` calibration episodes per setting.
+pub fn learn_then_test(
+    tools: &Toolbox,
+    eps: f64,
+    delta: f64,
+    scales: &[f64],
+    episodes: usize,
+) -> Result<RiskChoice, HarnessError> {
+    check_eps(eps)?;
+    if !(delta > 0.0 && delta < 1.0) {
+        return Err(HarnessError::Study(format!("delta must lie in (0, 1), got {delta}")));
+    }
+    if let Some(&s) = scales.iter().find(|s| !(s.is_finite() && **s >= 0.0)) {
+        return Err(HarnessError::Study(format!(
+            "margin scales must be finite and >= 0, got {s}"
+        )));
+    }
+    let seeds: Vec<u64> = (0..episodes as u64).map(|i| RISK_SEED_BASE + i).collect();
+    fixed_sequence(eps, delta, scales, |scale| {
+        let rows = run_policy_episodes(&tools.config, eps, &seeds, &|| ltt_policy(tools, eps, scale))?;
+        let ctx = crate::summary::SummaryContext::from_config(&tools.config);
+        let time: f64 = rows
+            .iter()
+            .map(|(r, _)| crate::summary::merge_time_or_limit(r, &ctx))
+            .sum();
+        Ok((
+            rows.iter().filter(|(r, _)| crate::summary::violated(r)).count(),
+            rows.len(),
+            time / rows.len().max(1) as f64,
+        ))
+    })
+}
+
+/// The planner a risk calibration chose, labelled [`LTT_POLICY`]: `conformal-rss` at `eps`
+/// with margin scale `scale`.
+pub fn ltt_policy(
+    tools: &Toolbox,
+    eps: f64,
+    scale: f64,
+) -> Result<Box<dyn confmerge_baselines::MergePolicy>, HarnessError> {
+    let params = [("margin_scale".to_string(), scale)];
+    tools.policy_labelled("conformal-rss", LTT_POLICY, Some(eps), &params)
+}
+
+/// One row of `risk.csv`: a tested setting at one eps.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct RiskRow {
+    /// The episode risk asked for.
+    pub eps: f64,
+    /// The family-wise error level.
+    pub delta: f64,
+    /// The margin scale tested.
+    pub scale: f64,
+    /// Calibration episodes run.
+    pub episodes: usize,
+    /// Of them, those with an eq. (5) violation or a collision.
+    pub losses: usize,
+    /// The p-value of `risk > eps`.
+    pub p_value: f64,
+    /// Declared valid.
+    pub valid: bool,
+    /// Mean merge time over the calibration episodes, s.
+    pub mean_merge_time_all: f64,
+    /// The setting [`LTT_POLICY`] runs at this eps.
+    pub chosen: bool,
+}
+
+/// The risk calibration of a reproduction: [`learn_then_test`] at every eps of `eps_list`
+/// (`episodes` calibration episodes per setting), then [`LTT_POLICY`] at the chosen scale
+/// (scale 1, `conformal-rss` itself, where none is certified) on the test `seeds`. Returns
+/// the tests as rows and the test episodes.
+pub fn risk_study(
+    tools: &Toolbox,
+    eps_list: &[f64],
+    episodes: usize,
+    seeds: &[u64],
+) -> Result<(Vec<RiskRow>, Vec<(EpisodeRow, crate::episode::TimingRow)>), HarnessError> {
+    let mut rows = Vec::new();
+    let mut runs = Vec::new();
+    for &eps in eps_list {
+        let choice = learn_then_test(tools, eps, DEFAULT_RISK_DELTA, DEFAULT_SCALES, episodes)?;
+        let scale = choice.scale.unwrap_or(DEFAULT_SCALES[0]);
+        rows.extend(choice.tests.iter().map(|t| RiskRow {
+            eps,
+            delta: choice.delta,
+            scale: t.scale,
+            episodes: t.episodes,
+            losses: t.losses,
+            p_value: t.p_value,
+            valid: t.valid,
+            mean_merge_time_all: t.mean_merge_time_all,
+            chosen: t.scale == scale,
+        }));
+        runs.extend(run_policy_episodes(&tools.config, eps, seeds, &|| {
+            ltt_policy(tools, eps, scale)
+        })?);
+    }
+    Ok((rows, runs))
+}
+
+/// The header of the risk tables (`risk.md`, and the suite's `risk_scenarios.md`).
+pub const RISK_TABLE_HEADER: &str = "| scenario | eps | delta | tested: scale (losses / episodes, p, mean merge time s) | chosen scale | test: violation or collision (95% CI) | collision | merge time s, all | x oracle | success |\n|---|---|---|---|---|---|---|---|---|---|\n";
+
+/// The rows of the risk table for one scenario: per eps, the settings tested (`x` marks the
+/// one not rejected) and the one chosen, then what the chosen planner gave on the test seeds
+/// beside the oracle (from the run's summary rows).
+pub fn risk_table_rows(scenario: &str, rows: &[RiskRow], summary: &[crate::summary::SummaryRow]) -> String {
+    let mut out = String::new();
+    let oracle = summary.iter().find(|r| r.policy == "oracle");
+    let mut eps_seen: Vec<f64> = Vec::new();
+    for r in rows {
+        if eps_seen.contains(&r.eps) {
+            continue;
+        }
+        eps_seen.push(r.eps);
+        let tests: Vec<String> = rows
+            .iter()
+            .filter(|t| t.eps == r.eps)
+            .map(|t| {
+                let mark = if t.valid { "" } else { " x" };
+                format!(
+                    "{} ({}/{}, {:.3}, {:.1}){mark}",
+                    t.scale, t.losses, t.episodes, t.p_value, t.mean_merge_time_all
+                )
+            })
+            .collect();
+        let chosen = rows.iter().find(|t| t.eps == r.eps && t.chosen);
+        let scale = chosen.map_or("-".to_string(), |t| {
+            format!("{}{}", t.scale, if t.valid { "" } else { " (none certified)" })
+        });
+        let cells = match summary.iter().find(|s| s.policy == LTT_POLICY && s.eps == Some(r.eps)) {
+            Some(s) => format!(
+                "{:.3} [{:.3}, {:.3}] | {:.3} | {:.2} | {} | {:.3}",
+                s.violation_rate,
+                s.violation_lo,
+                s.violation_hi,
+                s.collision_rate,
+                s.mean_merge_time_all,
+                oracle.map_or("-".to_string(), |o| format!(
+                    "{:.2}",
+                    s.mean_merge_time_all / o.mean_merge_time_all
+                )),
+                s.success_rate
+            ),
+            None => "- | - | - | - | -".to_string(),
+        };
+        out.push_str(&format!(
+            "| {scenario} | {} | {} | {} | {scale} | {cells} |\n",
+            r.eps,
+            r.delta,
+            tests.join("; ")
+        ));
+    }
+    out
+}
+
+/// Writes a run's `risk.csv` and `risk.md` into `out`; returns the Markdown.
+pub fn write_risk(
+    out: &std::path::Path,
+    scenario: &str,
+    rows: &[RiskRow],
+    summary: &[crate::summary::SummaryRow],
+) -> Result<String, HarnessError> {
+    let markdown = format!("{RISK_TABLE_HEADER}{}", risk_table_rows(scenario, rows, summary));
+    crate::output::write_csv(&out.join("risk.csv"), rows)?;
+    crate::output::write_file(&out.join("risk.md"), markdown.as_bytes())?;
+    Ok(markdown)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Losses of `n` Bernoulli(`risk`) episodes from a seeded stream.
+    fn losses(rng: &mut confmerge_env::EpisodeRng, risk: f64, n: usize) -> usize {
+        (0..n).filter(|_| rng.bernoulli(risk)).count()
+    }
+
+    #[test]
+    fn the_sequence_stops_at_the_first_setting_not_rejected() {
+        // Risks 0, 0.02, 0.2, 0.0 (a later safe setting is never reached).
+        let risks = [(1.0, 0), (0.5, 4), (0.2, 100), (0.0, 0)];
+        let choice = fixed_sequence(0.1, 0.1, &[1.0, 0.5, 0.2, 0.0], |s| {
+            Ok::<_, ()>((risks.iter().find(|r| r.0 == s).unwrap().1, 500, s))
+        })
+        .unwrap();
+        assert_eq!(choice.tests.len(), 3);
+        assert_eq!(choice.scale, Some(0.5));
+        assert!(choice.tests[2].p_value > 0.1 && !choice.tests[2].valid);
+    }
+
+    #[test]
+    fn no_setting_is_certified_when_the_first_fails() {
+        let choice = fixed_sequence(0.01, 0.1, &[1.0, 0.0], |_| Ok::<_, ()>((3, 100, 0.0))).unwrap();
+        assert_eq!((choice.scale, choice.tests.len()), (None, 1));
+    }
+
+    /// The guarantee, checked statistically: scales whose true risk rises past eps; over many
+    /// calibration draws, the share whose chosen scale has true risk above eps stays at most
+    /// delta (plus three standard errors of the share).
+    #[test]
+    fn the_chosen_setting_has_risk_at_most_eps_with_probability_one_minus_delta() {
+        let (eps, delta, n, trials) = (0.1, 0.1, 200, 2000);
+        let scales = [1.0, 0.8, 0.6, 0.4, 0.2, 0.0];
+        // Risk at each scale: safe, safe, exactly eps, just above, far above (the hardest case
+        // for the test is a setting at or just above eps).
+        let risk = |s: f64| [0.01, 0.05, 0.1, 0.11, 0.2, 0.4][scales.iter().position(|&x| x == s).unwrap()];
+        let mut rng = confmerge_env::EpisodeRng::new(7, 0);
+        let mut bad = 0;
+        for _ in 0..trials {
+            let choice = fixed_sequence(eps, delta, &scales, |s| {
+                Ok::<_, ()>((losses(&mut rng, risk(s), n), n, s))
+            })
+            .unwrap();
+            bad += choice.scale.is_some_and(|s| risk(s) > eps) as usize;
+        }
+        let share = bad as f64 / trials as f64;
+        let tolerance = 3.0 * (delta * (1.0 - delta) / trials as f64).sqrt();
+        assert!(
+            share <= delta + tolerance,
+            "share {share} of draws chose a setting with risk above eps"
+        );
+        // And the test has power: a setting of risk 0.05 is certified in most draws.
+        let mut certified = 0;
+        for _ in 0..200 {
+            let c = fixed_sequence(eps, delta, &scales, |s| {
+                Ok::<_, ()>((losses(&mut rng, risk(s), n), n, s))
+            })
+            .unwrap();
+            certified += c.scale.is_some_and(|s| s <= 0.8) as usize;
+        }
+        assert!(
+            certified > 100,
+            "only {certified} of 200 draws certified scale 0.8 (risk 0.05)"
+        );
+    }
+}

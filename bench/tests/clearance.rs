@@ -1,0 +1,104 @@
+//! Safe in space: the clearance gate and the plan's clearance in the closed loop, on the
+//! committed `dense` model (results/scenarios/dense), where eq. (5) alone lets bodies overlap.
+
+use confmerge_baselines::{Clearance, MergePolicy, DEFAULT_GATE_REACTION};
+use confmerge_bench::{run_episode, Toolbox, SWEEP_SEED_BASE};
+use confmerge_env::{CavLane, World};
+
+fn dense() -> Toolbox {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let cfg = (confmerge_env::preset("dense").unwrap().build)();
+    Toolbox::load(cfg, &root.join("results/scenarios/dense")).unwrap()
+}
+
+/// The RSS condition written out independently of `Clearance::lane_change_clear`: every HDV,
+/// carried over the step, sorted by position; the nearest one strictly ahead of the CAV's
+/// position after the step and the nearest one at or behind it.
+fn clearance_holds(c: &Clearance, hdv: &[(f64, f64)], dt: f64, cav: (f64, f64)) -> bool {
+    let mut moved: Vec<(f64, f64)> = hdv.iter().map(|&(p, v)| (p + v * dt, v)).collect();
+    moved.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let gap_needed = |v_rear: f64, v_front: f64| {
+        (v_rear * c.reaction + (v_rear * v_rear - v_front * v_front) / (2.0 * c.braking)).max(0.0) + c.standstill
+    };
+    let leader = moved.iter().find(|h| h.0 > cav.0);
+    let follower = moved.iter().rev().find(|h| h.0 <= cav.0);
+    leader.is_none_or(|l| l.0 - cav.0 - c.length >= gap_needed(cav.1, l.1))
+        && follower.is_none_or(|f| cav.0 - f.0 - c.length >= gap_needed(f.1, cav.1))
+}
+
+/// The episodes in which the paper's planner collides in `dense` (1000 seeds, eps 0.1 and 0.05,
+/// `confmerge sweep --scenario dense`). Traced (10000010): eq. (5) held, a yielding HDV being
+/// predicted to arrive seconds later, while it was 2 m behind the CAV at its lane change.
+const DENSE_COLLISIONS: &[(f64, &[u64])] = &[
+    (
+        0.1,
+        &[
+            10_000_010, 10_000_153, 10_000_182, 10_000_283, 10_000_380, 10_000_383, 10_000_385, 10_000_476, 10_000_512,
+            10_000_618, 10_000_626, 10_000_635, 10_000_638, 10_000_732, 10_000_777, 10_000_803, 10_000_824,
+        ],
+    ),
+    (
+        0.05,
+        &[10_000_153, 10_000_189, 10_000_294, 10_000_618, 10_000_753, 10_000_838],
+    ),
+];
+
+#[test]
+fn the_dense_collisions_of_the_paper_planner_are_gone_with_the_clearance() {
+    let tools = dense();
+    for &(eps, seeds) in DENSE_COLLISIONS {
+        for &seed in seeds {
+            let mut old = tools.policy("conformal", eps).unwrap();
+            let (row, _) = run_episode(&tools.config, old.as_mut(), eps, seed, &mut []).unwrap();
+            assert!(
+                row.collision,
+                "seed {seed}: the paper's planner no longer collides; trace it again"
+            );
+            for name in ["conformal-gated", "conformal-rss"] {
+                let mut new = tools.policy(name, eps).unwrap();
+                let (row, _) = run_episode(&tools.config, new.as_mut(), eps, seed, &mut []).unwrap();
+                assert!(!row.collision, "{name}, eps {eps}, seed {seed}: {row:?}");
+            }
+        }
+    }
+}
+
+#[test]
+fn no_lane_change_starts_without_the_clearance_in_the_closed_loop() {
+    // Every step on which the world executes a gated planner's lane change, the states before
+    // the step meet the RSS distance at the CAV's position after it.
+    let tools = dense();
+    let gate = Clearance::from_config(&tools.config, DEFAULT_GATE_REACTION);
+    let mut world = World::new(tools.config.clone()).unwrap();
+    let mut merges = 0;
+    for name in ["conformal-gated", "conformal-rss"] {
+        let mut policy: Box<dyn MergePolicy> = tools.policy(name, 0.1).unwrap();
+        for seed in (0..60).map(|i| SWEEP_SEED_BASE + i) {
+            world.reset(seed);
+            policy.reset(&world.traffic());
+            while world.cav().lane == CavLane::Ramp && world.step_index() < tools.config.max_steps() {
+                let traffic = world.traffic();
+                let cmd = policy.act(&traffic, None);
+                let hdv: Vec<(f64, f64)> = traffic
+                    .hdv_p
+                    .iter()
+                    .copied()
+                    .zip(traffic.hdv_v.iter().copied())
+                    .collect();
+                let u = traffic.cav_accel_for(cmd.accel);
+                let cav = (
+                    traffic.cav_position_after(cmd.accel),
+                    traffic.cav.v + u * tools.config.dt,
+                );
+                if world.step(cmd.accel, cmd.merge).merged {
+                    merges += 1;
+                    assert!(
+                        clearance_holds(&gate, &hdv, tools.config.dt, cav),
+                        "{name}, seed {seed}"
+                    );
+                }
+            }
+        }
+    }
+    assert!(merges > 100, "only {merges} merges checked");
+}
