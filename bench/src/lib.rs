@@ -49,8 +49,8 @@ pub use reproduce::{
 };
 #[cfg(feature = "cli")]
 pub use risk::{
-    fixed_sequence, learn_then_test, ltt_policy, RiskChoice, RiskTest, DEFAULT_RISK_DELTA, DEFAULT_RISK_EPISODES,
-    DEFAULT_SCALES, LTT_POLICY, RISK_SEED_BASE,
+    fixed_sequence, learn_then_test, ltt_policy, RiskChoice, RiskStudy, RiskTest, DEFAULT_RISK_DELTA,
+    DEFAULT_RISK_EPISODES, DEFAULT_SCALES, LTT_POLICY, RISK_SEED_BASE,
 };
 pub use studies::{
     deployed_coverage, ngsim_study, open_loop_study, recording_study, resampled_coverage, test_mse, RecordingStudy,

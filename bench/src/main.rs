@@ -454,9 +454,10 @@ fn run(cli: Cli) -> Result<(), String> {
             let seed_list: Vec<u64> = (0..seeds as u64)
                 .map(|s| confmerge_bench::SWEEP_SEED_BASE + s)
                 .collect();
-            let (risk_rows, runs) =
+            let study =
                 confmerge_bench::risk::risk_study(&tools, &eps, episodes, &seed_list).map_err(|e| e.to_string())?;
-            for (row, timing) in runs {
+            let risk_rows = study.rows;
+            for (row, timing) in study.episodes {
                 rows.push(row);
                 timings.push(timing);
             }

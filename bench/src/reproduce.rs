@@ -248,6 +248,8 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
 
     let t = Instant::now();
     let tools = Toolbox::trained(scenario.clone(), model, calibration);
+    // The reproduction owns its folders: the last run's sweep settings are not a conflict.
+    crate::sweep::forget_settings(out)?;
     let (mut episodes, mut timings) = sweep_with_bar(&tools, &cfg.policies, &cfg.eps, cfg.seeds, out)?;
     let sweep_seconds = t.elapsed().as_secs_f64();
     eprintln!(
@@ -258,8 +260,9 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
     stage("sweep", t);
     let t = Instant::now();
     let seed_list: Vec<u64> = (0..cfg.seeds as u64).map(|s| SWEEP_SEED_BASE + s).collect();
-    let (risk_rows, ltt_runs) = crate::risk::risk_study(&tools, &cfg.eps, cfg.risk_episodes, &seed_list)?;
-    for (episode, timing) in ltt_runs {
+    let study = crate::risk::risk_study(&tools, &cfg.eps, cfg.risk_episodes, &seed_list)?;
+    let risk_rows = study.rows;
+    for (episode, timing) in study.episodes {
         episodes.push(episode);
         timings.push(timing);
     }
@@ -400,6 +403,7 @@ pub fn reproduce_suite(cfg: &ReproduceConfig) -> Result<ReproduceOutput, Harness
         let tools = Toolbox::load_for(deployed.clone(), &model_dir, true)?;
         let out = scenario_dir(&cfg.out, &format!("{from}-in-{to}"));
         create_dir(&out)?;
+        crate::sweep::forget_settings(&out)?;
         let (episodes, timings) = sweep_with_bar(&tools, &cfg.policies, &cfg.eps, cfg.seeds, &out)?;
         let (summary, _) = write_sweep_tables(
             &out,
@@ -442,6 +446,7 @@ pub fn reproduce_suite(cfg: &ReproduceConfig) -> Result<ReproduceOutput, Harness
     create_dir(&shield_out)?;
     let tools = Toolbox::load((confmerge_env::preset("paper")?.build)(), &cfg.out)?;
     let agents: Vec<String> = agent_policy_names().iter().map(|s| s.to_string()).collect();
+    crate::sweep::forget_settings(&shield_out)?;
     let (episodes, timings) = sweep_with_bar(&tools, &agents, &cfg.eps, cfg.seeds, &shield_out)?;
     let (summary, _) = write_sweep_tables(
         &shield_out,

@@ -49,9 +49,13 @@ pub const DEFAULT_RISK_EPISODES: usize = 500;
 /// The policy label of the planner the risk calibration chose, in result tables.
 pub const LTT_POLICY: &str = "conformal-ltt";
 
-/// One tested setting.
+/// One tested setting (a row of `risk.csv`).
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct RiskTest {
+    /// The episode risk asked for.
+    pub eps: f64,
+    /// The family-wise error level.
+    pub delta: f64,
     /// The margin scale tested.
     pub scale: f64,
     /// Calibration episodes run.
@@ -65,6 +69,9 @@ pub struct RiskTest {
     /// Mean merge time over the calibration episodes, a failed merge at the time limit, s:
     /// what the choice among valid settings minimises.
     pub mean_merge_time_all: f64,
+    /// The setting the planner [`LTT_POLICY`] runs at this eps: the choice, or the first
+    /// setting where none is certified.
+    pub chosen: bool,
 }
 
 /// What the fixed-sequence test found at one `eps`.
@@ -95,12 +102,15 @@ pub fn fixed_sequence<E>(
         let p_value = binomial_cdf(losses, episodes, eps);
         let valid = episodes > 0 && p_value <= delta;
         tests.push(RiskTest {
+            eps,
+            delta,
             scale: s,
             episodes,
             losses,
             p_value,
             valid,
             mean_merge_time_all,
+            chosen: false,
         });
         if !valid {
             break;
@@ -111,6 +121,10 @@ pub fn fixed_sequence<E>(
         .filter(|t| t.valid)
         .min_by(|a, b| a.mean_merge_time_all.total_cmp(&b.mean_merge_time_all))
         .map(|t| t.scale);
+    let run = scale.unwrap_or(scales[0]);
+    for t in &mut tests {
+        t.chosen = t.scale == run;
+    }
     Ok(RiskChoice {
         eps,
         delta,
@@ -164,60 +178,35 @@ pub fn ltt_policy(
     tools.policy_labelled("conformal-rss", LTT_POLICY, Some(eps), &params)
 }
 
-/// One row of `risk.csv`: a tested setting at one eps.
-#[derive(Clone, Debug, PartialEq, Serialize)]
-pub struct RiskRow {
-    /// The episode risk asked for.
-    pub eps: f64,
-    /// The family-wise error level.
-    pub delta: f64,
-    /// The margin scale tested.
-    pub scale: f64,
-    /// Calibration episodes run.
-    pub episodes: usize,
-    /// Of them, those with an eq. (5) violation or a collision.
-    pub losses: usize,
-    /// The p-value of `risk > eps`.
-    pub p_value: f64,
-    /// Declared valid.
-    pub valid: bool,
-    /// Mean merge time over the calibration episodes, s.
-    pub mean_merge_time_all: f64,
-    /// The setting [`LTT_POLICY`] runs at this eps.
-    pub chosen: bool,
+/// What [`risk_study`] returns.
+#[derive(Clone, Debug)]
+pub struct RiskStudy {
+    /// The tests, as rows of `risk.csv`.
+    pub rows: Vec<RiskTest>,
+    /// The chosen planner's episodes on the test seeds.
+    pub episodes: Vec<(EpisodeRow, crate::episode::TimingRow)>,
 }
 
 /// The risk calibration of a reproduction: [`learn_then_test`] at every eps of `eps_list`
 /// (`episodes` calibration episodes per setting), then [`LTT_POLICY`] at the chosen scale
-/// (scale 1, `conformal-rss` itself, where none is certified) on the test `seeds`. Returns
-/// the tests as rows and the test episodes.
+/// (scale 1, `conformal-rss` itself, where none is certified) on the test `seeds`.
 pub fn risk_study(
     tools: &Toolbox,
     eps_list: &[f64],
     episodes: usize,
     seeds: &[u64],
-) -> Result<(Vec<RiskRow>, Vec<(EpisodeRow, crate::episode::TimingRow)>), HarnessError> {
+) -> Result<RiskStudy, HarnessError> {
     let mut rows = Vec::new();
     let mut runs = Vec::new();
     for &eps in eps_list {
         let choice = learn_then_test(tools, eps, DEFAULT_RISK_DELTA, DEFAULT_SCALES, episodes)?;
         let scale = choice.scale.unwrap_or(DEFAULT_SCALES[0]);
-        rows.extend(choice.tests.iter().map(|t| RiskRow {
-            eps,
-            delta: choice.delta,
-            scale: t.scale,
-            episodes: t.episodes,
-            losses: t.losses,
-            p_value: t.p_value,
-            valid: t.valid,
-            mean_merge_time_all: t.mean_merge_time_all,
-            chosen: t.scale == scale,
-        }));
+        rows.extend(choice.tests);
         runs.extend(run_policy_episodes(&tools.config, eps, seeds, &|| {
             ltt_policy(tools, eps, scale)
         })?);
     }
-    Ok((rows, runs))
+    Ok(RiskStudy { rows, episodes: runs })
 }
 
 /// The header of the risk tables (`risk.md`, and the suite's `risk_scenarios.md`).
@@ -226,7 +215,7 @@ pub const RISK_TABLE_HEADER: &str = "| scenario | eps | delta | tested: scale (l
 /// The rows of the risk table for one scenario: per eps, the settings tested (`x` marks the
 /// one not rejected) and the one chosen, then what the chosen planner gave on the test seeds
 /// beside the oracle (from the run's summary rows).
-pub fn risk_table_rows(scenario: &str, rows: &[RiskRow], summary: &[crate::summary::SummaryRow]) -> String {
+pub fn risk_table_rows(scenario: &str, rows: &[RiskTest], summary: &[crate::summary::SummaryRow]) -> String {
     let mut out = String::new();
     let oracle = summary.iter().find(|r| r.policy == "oracle");
     let mut eps_seen: Vec<f64> = Vec::new();
@@ -280,7 +269,7 @@ pub fn risk_table_rows(scenario: &str, rows: &[RiskRow], summary: &[crate::summa
 pub fn write_risk(
     out: &std::path::Path,
     scenario: &str,
-    rows: &[RiskRow],
+    rows: &[RiskTest],
     summary: &[crate::summary::SummaryRow],
 ) -> Result<String, HarnessError> {
     let markdown = format!("{RISK_TABLE_HEADER}{}", risk_table_rows(scenario, rows, summary));

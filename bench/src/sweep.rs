@@ -241,6 +241,20 @@ struct SweepSettings {
     seeds: usize,
 }
 
+/// Forgets which sweep `out` holds (its `cells/sweep.json`), so that a sweep of other settings
+/// may write there: for a reproduction, which owns its output folder and rewrites every table
+/// (after an upgrade its policies may differ from the last run's). The cached cells stay, each
+/// reusable only under its own fingerprint.
+pub fn forget_settings(out: &Path) -> Result<(), HarnessError> {
+    match std::fs::remove_file(out.join("cells").join("sweep.json")) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(HarnessError::Write {
+            path: out.join("cells").join("sweep.json").display().to_string(),
+            source: e,
+        }),
+        _ => Ok(()),
+    }
+}
+
 fn check_settings(out: &Path, policies: &[String], eps: &[f64], seeds: usize) -> Result<(), HarnessError> {
     let path = out.join("cells").join("sweep.json");
     let mine = SweepSettings {

@@ -181,3 +181,22 @@ def test_the_bounds_beyond_the_paper_ship_in_the_package(name):
     policy.reset(env)
     _, _, term, trunc, info = env.step(policy.act(env))
     assert not (term or trunc) and info["step"] == 1
+
+
+def test_every_planner_takes_the_clearance_gate_and_a_margin_scale():
+    # One parameter set for every planner of the registry (baselines PLANNER_PARAMS): the
+    # gate and the plan's clearance are switches, the margin scale a factor >= 0.
+    for name in ("conformal", "naive", "gaussian", "conformal-gated", "conformal-rss"):
+        spec = next(p for p in confmerge.policies() if p["name"] == name)
+        assert {"gate", "gate_reaction", "margin_scale", "clearance"} <= set(spec["params"]), name
+    rss = next(p for p in confmerge.policies() if p["name"] == "conformal-rss")
+    assert rss["params"]["gate"][0] == 1.0 and rss["params"]["clearance"][0] == 1.0
+    gated = confmerge.make_policy("conformal", model_dir=RESULTS, params={"gate": 1, "margin_scale": 0.5})
+    assert gated.name == "conformal"
+    with pytest.raises(ValueError, match="`gate` of `conformal` must be 0 \\(off\\) or 1 \\(on\\), got 2"):
+        confmerge.make_policy("conformal", model_dir=RESULTS, params={"gate": 2})
+    with pytest.raises(ValueError, match="margin_scale.*>= 0"):
+        confmerge.make_policy("conformal-rss", model_dir=RESULTS, params={"margin_scale": -0.1})
+    # The gate's postponements are a column of every row (0 without a gate).
+    table = confmerge.sweep(["conformal", "conformal-gated"], eps=[0.1], seeds=4, model_dir=RESULTS)
+    assert (table["gate_postponements"][table["policy"] == "conformal"] == 0).all()
