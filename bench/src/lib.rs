@@ -47,11 +47,11 @@ pub use reproduce::{
     reproduce, reproduce_suite, scenario_dir, sweep_with_bar, ReproduceConfig, ReproduceOutput, FIGURE_SEED,
     SHIFT_CASES,
 };
-#[cfg(feature = "cli")]
 pub use risk::{
     fixed_sequence, learn_then_test, ltt_policy, RiskChoice, RiskStudy, RiskTest, DEFAULT_RISK_DELTA,
     DEFAULT_RISK_EPISODES, DEFAULT_SCALES, LTT_POLICY, RISK_SEED_BASE,
 };
+#[cfg(feature = "cli")]
 pub use studies::{
     deployed_coverage, ngsim_study, open_loop_study, recording_study, resampled_coverage, test_mse, RecordingStudy,
     DEFAULT_NGSIM,
