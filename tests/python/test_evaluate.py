@@ -284,3 +284,24 @@ def test_the_cache_of_an_unshielded_agent_needs_no_model(tmp_path):
 def test_more_refusals(kwargs, match):
     with pytest.raises(ValueError, match=match):
         confmerge.evaluate(lambda obs: np.zeros(2), seeds=1, **{"name": "x", **kwargs})
+
+
+def test_a_stable_baselines3_agent_evaluates_as_its_own_loop_sees_it():
+    # The real thing where it is installed (not in CI: it needs torch; examples/agents.py
+    # trains and evaluates PPO on 1000 seeds). A briefly trained PPO evaluated batched over
+    # the vector env gives the rows its own one-episode-at-a-time Gymnasium loop sees.
+    sb3 = pytest.importorskip("stable_baselines3")
+    options = {"observation": "kinematics", "flat_observation": True}
+    env = gymnasium.make("confmerge/RampMerge-v0", **options)
+    model = sb3.PPO("MlpPolicy", env, n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu")
+    model.learn(total_timesteps=64)
+    table = confmerge.evaluate(model, seeds=6, name="ppo", num_envs=4, **options)
+    for i, seed in enumerate(table["seed"]):
+        obs, info = env.reset(seed=int(seed))
+        while True:
+            action, _ = model.predict(obs[None], deterministic=True)
+            obs, _, terminated, truncated, info = env.step(action[0])
+            if terminated or truncated:
+                break
+        assert bool(table["merged"][i]) == info["merged"] and bool(table["collision"][i]) == info["collision"], seed
+        assert bool(table["violation"][i]) == info["violation"], seed
