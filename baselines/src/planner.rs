@@ -447,7 +447,11 @@ impl ClearanceCheck<'_> {
     /// Whether merging at candidate `l` at time `t` with speed `v_m` keeps the clearance to
     /// every bounded HDV, each placed at `t` from its bound at the candidate at its current
     /// speed: an HDV through the candidate by `mu + C+` at `v` is at least `v (t - mu - C+)`
-    /// past it at `t`, one not there before `mu - C-` at most `v (mu - C- - t)` short of it.
+    /// past it at `t`, one not there before `mu - C-` at least `v (mu - C- - t)` short of it,
+    /// both as long as it keeps its current speed (an approximation: speeds are measured, not
+    /// bounded; the gate checks the measured states again at the lane change). An HDV already
+    /// through the candidate is placed from its observed arrival at its current speed, not from
+    /// its measured position (to be tightened).
     /// So the CAV needs `t - mu - C+ >= (length + d(v_m, v)) / v` behind it and
     /// `mu - C- - t >= (length + d(v, v_m)) / v` ahead of it ([`Clearance::required_gap`]).
     /// HDVs with an infinite margin are left to the windows, which forbid their whole range.

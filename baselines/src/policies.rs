@@ -335,6 +335,8 @@ impl PlannerPolicy {
     /// CAV has `clearance` to its new leader and follower on measured states
     /// ([`Clearance::lane_change_clear`]); else it is postponed: the CAV slows down as when no
     /// plan exists and re-plans next step (counted in [`Diagnostics::gate_postponements`]).
+    /// The CAV is then about to cross the candidate, so the merge moves to a later one; refused
+    /// at the last candidate, the episode ends without a merge.
     pub fn with_gate(mut self, clearance: Clearance) -> Self {
         self.gate = Some(clearance);
         self
@@ -959,8 +961,10 @@ impl std::fmt::Debug for PolicySpec {
     }
 }
 
-/// The parameters of every planner policy of the registry: its clearance gate
-/// ([`PlannerPolicy::with_gate`]), off by default.
+/// The parameters of every planner policy of the registry: the clearance gate
+/// ([`PlannerPolicy::with_gate`]) and its reaction time, the margin scale
+/// ([`PlannerPolicy::with_margin_scale`]) and the plan's clearance
+/// ([`PlannerPolicy::with_plan_clearance`]); by default the paper's planner unchanged.
 const PLANNER_PARAMS: &[ParamSpec] = &[
     ParamSpec {
         name: "gate",
@@ -1013,7 +1017,10 @@ fn planner_from_registry(
     bound: &str,
     inputs: &PolicyInputs<'_>,
 ) -> Result<Box<dyn MergePolicy>, PolicyError> {
-    let [gate, reaction, scale, clearance] = [0, 1, 2, 3].map(|i| inputs.params[i]);
+    // Values in `PLANNER_PARAMS` order; a caller that builds `PolicyInputs` by hand with fewer
+    // gets the defaults for the rest.
+    let [gate, reaction, scale, clearance] =
+        [0, 1, 2, 3].map(|i| inputs.params.get(i).copied().unwrap_or(PLANNER_PARAMS[i].default));
     let range = |param: &str, value: f64, expected: &'static str| PolicyError::ParamRange {
         policy: name.to_string(),
         param: param.to_string(),

@@ -191,10 +191,13 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
-    /// Learn-then-Test risk calibration of the space-safe planner (`conformal-ltt` from `conformal-rss`): per eps, the
-    /// smallest margin scale whose episode risk (eq. (5) violation or collision) is certified
-    /// <= eps with probability 1 - delta (0.1) on calibration seeds 20000000 onwards; then the
-    /// chosen planner beside conformal, conformal-gated and the oracle on the test seeds.
+    /// Learn-then-Test risk calibration of the space-safe planner (`conformal-ltt` from
+    /// `conformal-rss`): per eps, margin scales tested in a fixed sequence on calibration seeds
+    /// 20000000 onwards, each certified when its episode risk (eq. (5) violation or collision)
+    /// is <= eps with probability 1 - delta (delta 0.1); of the certified ones the fastest on the
+    /// calibration episodes; then the chosen planner beside conformal, conformal-gated,
+    /// conformal-rss and the oracle on the test seeds. Certifying eps 0.01 at delta 0.1 needs at
+    /// least 230 episodes per setting (0.99^230 < 0.1).
     /// Writes `risk.csv`, `risk.md` and the sweep's tables to `--out`.
     Risk {
         /// Episode risks, comma separated, each in (0, 1).

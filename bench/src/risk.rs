@@ -121,7 +121,7 @@ pub fn fixed_sequence<E>(
         .filter(|t| t.valid)
         .min_by(|a, b| a.mean_merge_time_all.total_cmp(&b.mean_merge_time_all))
         .map(|t| t.scale);
-    let run = scale.unwrap_or(scales[0]);
+    let run = scale.or(scales.first().copied()).unwrap_or(f64::NAN);
     for t in &mut tests {
         t.chosen = t.scale == run;
     }
@@ -145,6 +145,9 @@ pub fn learn_then_test(
     check_eps(eps)?;
     if !(delta > 0.0 && delta < 1.0) {
         return Err(HarnessError::Study(format!("delta must lie in (0, 1), got {delta}")));
+    }
+    if scales.is_empty() {
+        return Err(HarnessError::Study("no margin scales to test".into()));
     }
     if let Some(&s) = scales.iter().find(|s| !(s.is_finite() && **s >= 0.0)) {
         return Err(HarnessError::Study(format!(
