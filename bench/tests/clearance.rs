@@ -5,10 +5,20 @@ use confmerge_baselines::{Clearance, MergePolicy, DEFAULT_GATE_REACTION};
 use confmerge_bench::{run_episode, Toolbox, SWEEP_SEED_BASE};
 use confmerge_env::{CavLane, World};
 
-fn dense() -> Toolbox {
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
-    let cfg = (confmerge_env::preset("dense").unwrap().build)();
-    Toolbox::load(cfg, &root.join("results/scenarios/dense")).unwrap()
+/// `dense` with command 1's committed model and a calibration made here by
+/// `calibrate_on_scenario` (the per-scenario `calibration.bin` files are not committed; this one
+/// is not bit for bit command 1's, so the collision test asserts that the paper's planner still
+/// collides on each listed seed), built once for the tests of this file.
+fn dense() -> &'static Toolbox {
+    static TOOLS: std::sync::OnceLock<Toolbox> = std::sync::OnceLock::new();
+    TOOLS.get_or_init(|| {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+        let cfg = (confmerge_env::preset("dense").unwrap().build)();
+        let model = confmerge_predict::LstmPredictor::load(&root.join("results/scenarios/dense/model.json")).unwrap();
+        let sizes = confmerge_predict::SplitSizes::default();
+        let calibration = confmerge_bench::calibrate_on_scenario(&cfg, &model, &sizes, 0).unwrap();
+        Toolbox::trained(cfg, model, calibration)
+    })
 }
 
 /// The RSS condition written out independently of `Clearance::lane_change_clear`: every HDV,
@@ -27,7 +37,7 @@ fn clearance_holds(c: &Clearance, hdv: &[(f64, f64)], dt: f64, cav: (f64, f64)) 
 }
 
 /// The episodes in which the paper's planner collides in `dense` (1000 seeds, eps 0.1 and 0.05,
-/// `confmerge sweep --scenario dense`). Traced (10000010): eq. (5) held, a yielding HDV being
+/// `confmerge sweep --scenario dense` on command 1's run; under the calibration made here too). Traced (10000010): eq. (5) held, a yielding HDV being
 /// predicted to arrive seconds later, while it was 2 m behind the CAV at its lane change.
 const DENSE_COLLISIONS: &[(f64, &[u64])] = &[
     (
