@@ -196,9 +196,11 @@ enum Command {
     /// 20000000 onwards, each certified when its episode risk (eq. (5) violation or collision)
     /// is <= eps with probability 1 - delta (delta 0.1); of the certified ones the fastest on the
     /// calibration episodes; then the chosen planner beside conformal, conformal-gated,
-    /// conformal-rss and the oracle on the test seeds. Certifying eps 0.01 at delta 0.1 needs at
+    /// conformal-rss and the oracle on the test seeds, and the online rule (`conformal-cdt`,
+    /// conformal decision theory: the scale moved by 0.05 (loss - eps) after each test episode,
+    /// in seed order, starting from the chosen one). Certifying eps 0.01 at delta 0.1 needs at
     /// least 230 episodes per setting (0.99^230 < 0.1).
-    /// Writes `risk.csv`, `risk.md` and the sweep's tables to `--out`.
+    /// Writes `risk.csv`, `risk_online.csv`, `risk.md` and the sweep's tables to `--out`.
     Risk {
         /// Episode risks, comma separated, each in (0, 1).
         #[arg(long, value_delimiter = ',', default_value = "0.1,0.05,0.01")]
@@ -450,26 +452,23 @@ fn run(cli: Cli) -> Result<(), String> {
             out,
         } => {
             let tools = load_tools(scenario, &model_dir, false)?;
-            let ctx = SummaryContext::from_config(&tools.config);
             let reference = ["conformal", "conformal-gated", "conformal-rss", "oracle"].map(String::from);
             let (mut rows, mut timings) =
                 sweep_with_bar(&tools, &reference, &eps, seeds, &out).map_err(|e| e.to_string())?;
             let seed_list: Vec<u64> = (0..seeds as u64)
                 .map(|s| confmerge_bench::SWEEP_SEED_BASE + s)
                 .collect();
-            let study =
-                confmerge_bench::risk::risk_study(&tools, &eps, episodes, &seed_list).map_err(|e| e.to_string())?;
-            let risk_rows = study.rows;
-            for (row, timing) in study.episodes {
-                rows.push(row);
-                timings.push(timing);
-            }
-            let (summary, markdown) =
-                write_sweep_tables(&out, &rows, &timings, &ctx, None).map_err(|e| e.to_string())?;
-            let name = confmerge_env::ScenarioStamp::of(&tools.config).name;
-            let risk =
-                confmerge_bench::risk::write_risk(&out, &name, &risk_rows, &summary).map_err(|e| e.to_string())?;
-            println!("{risk}\n{markdown}");
+            let run = confmerge_bench::risk::write_risk_run(
+                &tools,
+                &eps,
+                episodes,
+                &seed_list,
+                &out,
+                &mut rows,
+                &mut timings,
+            )
+            .map_err(|e| e.to_string())?;
+            println!("{}\n{}", run.risk_markdown, run.markdown);
         }
     }
     Ok(())

@@ -131,6 +131,10 @@ pub struct ReproduceOutput {
     pub online_curves: Vec<OnlineCurveRow>,
     /// The risk calibration's rows of `risk.md` (without the header).
     pub risk: String,
+    /// The online rule's rows of `risk.md` (without the header).
+    pub online_risk: String,
+    /// The risk calibration's settings tested (rows of `risk.csv`).
+    pub risk_tests: Vec<crate::risk::RiskTest>,
 }
 
 /// The whole reproduction.
@@ -260,16 +264,22 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
     stage("sweep", t);
     let t = Instant::now();
     let seed_list: Vec<u64> = (0..cfg.seeds as u64).map(|s| SWEEP_SEED_BASE + s).collect();
-    let study = crate::risk::risk_study(&tools, &cfg.eps, cfg.risk_episodes, &seed_list)?;
-    let risk_rows = study.rows;
-    for (episode, timing) in study.episodes {
-        episodes.push(episode);
-        timings.push(timing);
-    }
-    let (summary, markdown) =
-        write_sweep_tables(out, &episodes, &timings, &SummaryContext::from_config(scenario), None)?;
-    crate::risk::write_risk(out, &name, &risk_rows, &summary)?;
-    let risk = crate::risk::risk_table_rows(&name, &risk_rows, &summary);
+    let crate::risk::RiskRun {
+        summary,
+        markdown,
+        risk,
+        online: online_risk,
+        tests: risk_tests,
+        ..
+    } = crate::risk::write_risk_run(
+        &tools,
+        &cfg.eps,
+        cfg.risk_episodes,
+        &seed_list,
+        out,
+        &mut episodes,
+        &mut timings,
+    )?;
     let missed: usize = summary.iter().map(|r| r.missed_candidates).sum();
     eprintln!(
         "sweep: {missed} planned candidates missed in {} episodes",
@@ -331,6 +341,8 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
         online,
         online_curves,
         risk,
+        online_risk,
+        risk_tests,
     })
 }
 
@@ -360,6 +372,9 @@ pub fn reproduce_suite(cfg: &ReproduceConfig) -> Result<ReproduceOutput, Harness
     let mut main = None;
     let (mut joint, mut online, mut online_curves) = (Vec::new(), Vec::new(), Vec::new());
     let mut risk = String::from(crate::risk::RISK_TABLE_HEADER);
+    let mut online_risk = String::from(crate::risk::ONLINE_RISK_TABLE_HEADER);
+    // Each scenario's risk choices, for the shift cases that deploy them elsewhere.
+    let mut risk_choices: Vec<(&str, Vec<(f64, f64)>)> = Vec::new();
     for preset in confmerge_env::PRESETS {
         let scenario = (preset.build)();
         eprintln!("== scenario {}: {}", preset.name, preset.description);
@@ -385,6 +400,8 @@ pub fn reproduce_suite(cfg: &ReproduceConfig) -> Result<ReproduceOutput, Harness
         }));
         joint.extend(output.joint.iter().cloned());
         risk.push_str(&output.risk);
+        online_risk.push_str(&output.online_risk);
+        risk_choices.push((preset.name, crate::risk::chosen_scales(&output.risk_tests)));
         online.extend(output.online.iter().cloned());
         online_curves.extend(output.online_curves.iter().cloned());
         if preset.name == "paper" {
@@ -404,7 +421,20 @@ pub fn reproduce_suite(cfg: &ReproduceConfig) -> Result<ReproduceOutput, Harness
         let out = scenario_dir(&cfg.out, &format!("{from}-in-{to}"));
         create_dir(&out)?;
         crate::sweep::forget_settings(&out)?;
-        let (episodes, timings) = sweep_with_bar(&tools, &cfg.policies, &cfg.eps, cfg.seeds, &out)?;
+        let (mut episodes, mut timings) = sweep_with_bar(&tools, &cfg.policies, &cfg.eps, cfg.seeds, &out)?;
+        // The risk choices made in `from`, deployed in `to`: the fixed scales, and the online
+        // rule starting from them.
+        let choices = risk_choices
+            .iter()
+            .find(|(name, _)| *name == from)
+            .map(|(_, c)| c.clone())
+            .unwrap_or_default();
+        let seed_list: Vec<u64> = (0..cfg.seeds as u64).map(|s| SWEEP_SEED_BASE + s).collect();
+        let (rules, runs) = crate::risk::deploy_risk_choices(&tools, &choices, &seed_list)?;
+        for (episode, timing) in runs {
+            episodes.push(episode);
+            timings.push(timing);
+        }
         let (summary, _) = write_sweep_tables(
             &out,
             &episodes,
@@ -413,6 +443,12 @@ pub fn reproduce_suite(cfg: &ReproduceConfig) -> Result<ReproduceOutput, Harness
             tools.shift.as_deref(),
         )?;
         rows.extend(summary.iter().map(|r| ScenarioRow::of(to, from, r)));
+        write_csv(&out.join("risk_online.csv"), &rules)?;
+        online_risk.push_str(&crate::risk::online_table_rows(
+            &format!("{from} in {to}"),
+            &rules,
+            &summary,
+        ));
         times.push(StageTimes {
             stage: format!("{from}-in-{to}: sweep"),
             seconds: start.elapsed().as_secs_f64(),
@@ -467,7 +503,11 @@ pub fn reproduce_suite(cfg: &ReproduceConfig) -> Result<ReproduceOutput, Harness
     write_csv(&cfg.out.join("scenarios.csv"), &rows)?;
     write_file(&cfg.out.join("scenarios.md"), scenarios_markdown(&rows).as_bytes())?;
     write_file(&cfg.out.join("bounds.md"), bounds_markdown(&rows).as_bytes())?;
-    write_file(&cfg.out.join("risk_scenarios.md"), risk.as_bytes())?;
+    write_file(
+        &cfg.out.join("risk_scenarios.md"),
+        format!("{risk}\nThe online rule (conformal decision theory), on the test seeds in order:\n\n{online_risk}")
+            .as_bytes(),
+    )?;
     write_file(&cfg.out.join("joint.md"), joint_markdown(&joint).as_bytes())?;
     // The streams under shift, and the default scenario's own as the reference (every
     // scenario's own stream is in its `online.csv`).

@@ -181,18 +181,143 @@ pub fn ltt_policy(
     tools.policy_labelled("conformal-rss", LTT_POLICY, Some(eps), &params)
 }
 
+/// The online variant, for shift: conformal decision theory (Lekeufack, Angelopoulos, Bajcsy,
+/// Jordan, Malik 2023, "Conformal Decision Theory: Safe Autonomous Decisions from Imperfect
+/// Predictions"). Their parameter is an aggressiveness `lambda`, updated after each decision by
+/// `lambda <- lambda + eta (eps - loss)`; ours is the margin scale `theta` (a conservativeness,
+/// `theta = -lambda`), updated after each episode by `theta <- max(0, theta + eta (loss - eps))`
+/// with `loss` 1 for an episode with an eq. (5) violation or a collision, else 0.
+///
+/// **The long-run bound.** Summing the updates gives the identity
+/// `mean loss = eps + (theta_T - theta_0 - R) / (eta T)` after `T` episodes, where `R >= 0` is
+/// what the floor at 0 added back ([`OnlineRisk::floor_credit`]). So
+/// `mean loss <= eps + (theta_max - theta_0) / (eta T)` with `theta_max` the largest scale
+/// reached, and if every scale at or above some `theta_safe` ends its episodes without loss,
+/// `theta` never exceeds `max(theta_0, theta_safe + eta (1 - eps))`: the mean loss exceeds
+/// `eps` by at most `O(1 / (eta T))` on any sequence of episodes, shifted or not. No
+/// exchangeability is assumed, which is what the offline test needs; in exchange the
+/// guarantee is on the long-run average, not on each episode.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct OnlineRisk {
+    /// The episode risk asked for.
+    pub eps: f64,
+    /// The step size `eta`.
+    pub eta: f64,
+    /// The scale the rule started from, `theta_0`.
+    pub start: f64,
+    /// The scale now (the one the next episode runs at).
+    pub scale: f64,
+    /// The largest scale reached so far, `theta_max`.
+    pub highest: f64,
+    /// Episodes observed, `T`.
+    pub episodes: usize,
+    /// Of them, those with a loss.
+    pub losses: usize,
+    /// Sum of the scales the episodes ran at (for their mean).
+    pub scale_sum: f64,
+    /// `R`: what the floor at 0 has added back to the scale, summed.
+    pub floor_credit: f64,
+}
+
+/// The step size of the online rule: a lossy episode raises the scale by `eta (1 - eps)`, a
+/// clean one lowers it by `eta eps` (at eps 0.1, 0.045 and 0.005: nine clean episodes undo a
+/// lossy one, as the rule's fixed point `mean loss = eps` asks).
+pub const DEFAULT_CDT_STEP: f64 = 0.05;
+
+/// The policy label of the planner whose scale the online rule sets, in result tables.
+pub const CDT_POLICY: &str = "conformal-cdt";
+
+impl OnlineRisk {
+    /// The rule at risk `eps` with step `eta`, starting from scale `start`.
+    pub fn new(eps: f64, eta: f64, start: f64) -> Result<Self, HarnessError> {
+        check_eps(eps)?;
+        if !(eta.is_finite() && eta > 0.0) {
+            return Err(HarnessError::Study(format!(
+                "the step eta must be finite and > 0, got {eta}"
+            )));
+        }
+        if !(start.is_finite() && start >= 0.0) {
+            return Err(HarnessError::Study(format!(
+                "the starting margin scale must be finite and >= 0, got {start}"
+            )));
+        }
+        Ok(Self {
+            eps,
+            eta,
+            start,
+            scale: start,
+            highest: start,
+            episodes: 0,
+            losses: 0,
+            scale_sum: 0.0,
+            floor_credit: 0.0,
+        })
+    }
+
+    /// Records one episode run at [`OnlineRisk::scale`] and moves the scale.
+    pub fn observe(&mut self, lossy: bool) {
+        let loss = if lossy { 1.0 } else { 0.0 };
+        self.episodes += 1;
+        self.losses += lossy as usize;
+        self.scale_sum += self.scale;
+        let next = self.scale + self.eta * (loss - self.eps);
+        if next < 0.0 {
+            self.floor_credit -= next;
+        }
+        self.scale = next.max(0.0);
+        self.highest = self.highest.max(self.scale);
+    }
+
+    /// The share of lossy episodes so far.
+    pub fn mean_loss(&self) -> f64 {
+        self.losses as f64 / self.episodes.max(1) as f64
+    }
+
+    /// The bound on [`OnlineRisk::mean_loss`] the identity gives:
+    /// `eps + (theta_max - theta_0) / (eta T)`.
+    pub fn bound(&self) -> f64 {
+        self.eps + (self.highest - self.start) / (self.eta * self.episodes.max(1) as f64)
+    }
+}
+
+/// Runs [`CDT_POLICY`] on `seeds` in order at risk `eps`, the online rule starting from scale
+/// `start`: each episode at the rule's scale, the rule told its outcome before the next. Returns
+/// the rule after the last episode and the episodes.
+pub fn online_risk(
+    tools: &Toolbox,
+    eps: f64,
+    eta: f64,
+    start: f64,
+    seeds: &[u64],
+) -> Result<(OnlineRisk, Vec<(EpisodeRow, crate::episode::TimingRow)>), HarnessError> {
+    let mut rule = OnlineRisk::new(eps, eta, start)?;
+    let mut episodes = Vec::with_capacity(seeds.len());
+    for &seed in seeds {
+        let params = [("margin_scale".to_string(), rule.scale)];
+        let mut policy = tools.policy_labelled("conformal-rss", CDT_POLICY, Some(eps), &params)?;
+        let run = crate::episode::run_episode(&tools.config, policy.as_mut(), eps, seed, &mut [])?;
+        rule.observe(crate::summary::violated(&run.0));
+        episodes.push(run);
+    }
+    Ok((rule, episodes))
+}
+
 /// What [`risk_study`] returns.
 #[derive(Clone, Debug)]
 pub struct RiskStudy {
     /// The tests, as rows of `risk.csv`.
     pub rows: Vec<RiskTest>,
-    /// The chosen planner's episodes on the test seeds.
+    /// The online rule after the test seeds, one per eps (rows of `risk_online.csv`).
+    pub online: Vec<OnlineRisk>,
+    /// The chosen planner's episodes on the test seeds ([`LTT_POLICY`]), then the online
+    /// rule's ([`CDT_POLICY`]).
     pub episodes: Vec<(EpisodeRow, crate::episode::TimingRow)>,
 }
 
 /// The risk calibration of a reproduction: [`learn_then_test`] at every eps of `eps_list`
 /// (`episodes` calibration episodes per setting), then [`LTT_POLICY`] at the chosen scale
-/// (scale 1, `conformal-rss` itself, where none is certified) on the test `seeds`.
+/// (scale 1, `conformal-rss` itself, where none is certified) and [`CDT_POLICY`] starting
+/// from it on the test `seeds` ([`deploy_risk_choices`]).
 pub fn risk_study(
     tools: &Toolbox,
     eps_list: &[f64],
@@ -200,16 +325,100 @@ pub fn risk_study(
     seeds: &[u64],
 ) -> Result<RiskStudy, HarnessError> {
     let mut rows = Vec::new();
-    let mut runs = Vec::new();
+    let mut starts = Vec::new();
     for &eps in eps_list {
         let choice = learn_then_test(tools, eps, DEFAULT_RISK_DELTA, DEFAULT_SCALES, episodes)?;
-        let scale = choice.scale.unwrap_or(DEFAULT_SCALES[0]);
+        starts.push((eps, choice.scale.unwrap_or(DEFAULT_SCALES[0])));
         rows.extend(choice.tests);
+    }
+    let (online, episodes) = deploy_risk_choices(tools, &starts, seeds)?;
+    Ok(RiskStudy { rows, online, episodes })
+}
+
+/// The scales chosen in `tests` (the rows of one or more [`learn_then_test`] runs): `(eps,
+/// scale)` per eps, in order.
+pub fn chosen_scales(tests: &[RiskTest]) -> Vec<(f64, f64)> {
+    tests.iter().filter(|t| t.chosen).map(|t| (t.eps, t.scale)).collect()
+}
+
+/// Runs, for each `(eps, scale)` of `choices`, [`LTT_POLICY`] at that scale on `seeds`, then
+/// [`CDT_POLICY`] on the same seeds in order, its online rule starting from that scale
+/// ([`online_risk`]): in the scenario the scales were chosen for, or under shift, in another
+/// (the toolbox's). The eps run in parallel; each online sequence is sequential, so the rows
+/// do not depend on the number of threads. Returns the online rules and the episodes (the
+/// fixed scales' first).
+pub fn deploy_risk_choices(
+    tools: &Toolbox,
+    choices: &[(f64, f64)],
+    seeds: &[u64],
+) -> Result<(Vec<OnlineRisk>, Vec<(EpisodeRow, crate::episode::TimingRow)>), HarnessError> {
+    use rayon::prelude::*;
+    let mut runs = Vec::new();
+    for &(eps, scale) in choices {
         runs.extend(run_policy_episodes(&tools.config, eps, seeds, &|| {
             ltt_policy(tools, eps, scale)
         })?);
     }
-    Ok(RiskStudy { rows, episodes: runs })
+    let online: Vec<(OnlineRisk, Vec<_>)> = choices
+        .par_iter()
+        .map(|&(eps, start)| online_risk(tools, eps, DEFAULT_CDT_STEP, start, seeds))
+        .collect::<Result<_, _>>()?;
+    let mut rules = Vec::new();
+    for (rule, episodes) in online {
+        rules.push(rule);
+        runs.extend(episodes);
+    }
+    Ok((rules, runs))
+}
+
+/// [`risk_study`] on the test `seeds` beside a sweep's `episodes` and `timings` (its rows are
+/// added to them), then every table of the run into `out`: the sweep's
+/// ([`crate::tables::write_sweep_tables`]) and the risk files ([`write_risk`]). Returns the
+/// summary rows, the sweep's Markdown and the risk tables' rows (without headers) for a
+/// suite's tables. What `confmerge risk` and the reproduction share.
+pub fn write_risk_run(
+    tools: &Toolbox,
+    eps_list: &[f64],
+    risk_episodes: usize,
+    seeds: &[u64],
+    out: &std::path::Path,
+    episodes: &mut Vec<EpisodeRow>,
+    timings: &mut Vec<crate::episode::TimingRow>,
+) -> Result<RiskRun, HarnessError> {
+    let study = risk_study(tools, eps_list, risk_episodes, seeds)?;
+    for (episode, timing) in study.episodes {
+        episodes.push(episode);
+        timings.push(timing);
+    }
+    let ctx = crate::summary::SummaryContext::from_config(&tools.config);
+    let (summary, markdown) = crate::tables::write_sweep_tables(out, episodes, timings, &ctx, tools.shift.as_deref())?;
+    let name = confmerge_env::ScenarioStamp::of(&tools.config).name;
+    let risk_markdown = write_risk(out, &name, &study.rows, &study.online, &summary)?;
+    Ok(RiskRun {
+        risk_markdown,
+        risk: risk_table_rows(&name, &study.rows, &summary),
+        online: online_table_rows(&name, &study.online, &summary),
+        summary,
+        markdown,
+        tests: study.rows,
+    })
+}
+
+/// What [`write_risk_run`] returns.
+#[derive(Clone, Debug)]
+pub struct RiskRun {
+    /// The run's summary rows (the sweep's and the risk study's policies).
+    pub summary: Vec<crate::summary::SummaryRow>,
+    /// The sweep's Markdown table.
+    pub markdown: String,
+    /// `risk.md`'s text.
+    pub risk_markdown: String,
+    /// The Learn-then-Test rows of `risk.md`, without the header.
+    pub risk: String,
+    /// The online rule's rows of `risk.md`, without the header.
+    pub online: String,
+    /// The settings tested (rows of `risk.csv`).
+    pub tests: Vec<RiskTest>,
 }
 
 /// The header of the risk tables (`risk.md`, and the suite's `risk_scenarios.md`).
@@ -242,22 +451,10 @@ pub fn risk_table_rows(scenario: &str, rows: &[RiskTest], summary: &[crate::summ
         let scale = chosen.map_or("-".to_string(), |t| {
             format!("{}{}", t.scale, if t.valid { "" } else { " (none certified)" })
         });
-        let cells = match summary.iter().find(|s| s.policy == LTT_POLICY && s.eps == Some(r.eps)) {
-            Some(s) => format!(
-                "{:.3} [{:.3}, {:.3}] | {:.3} | {:.2} | {} | {:.3}",
-                s.violation_rate,
-                s.violation_lo,
-                s.violation_hi,
-                s.collision_rate,
-                s.mean_merge_time_all,
-                oracle.map_or("-".to_string(), |o| format!(
-                    "{:.2}",
-                    s.mean_merge_time_all / o.mean_merge_time_all
-                )),
-                s.success_rate
-            ),
-            None => "- | - | - | - | -".to_string(),
-        };
+        let cells = summary_cells(
+            summary.iter().find(|s| s.policy == LTT_POLICY && s.eps == Some(r.eps)),
+            oracle,
+        );
         out.push_str(&format!(
             "| {scenario} | {} | {} | {} | {scale} | {cells} |\n",
             r.eps,
@@ -268,15 +465,73 @@ pub fn risk_table_rows(scenario: &str, rows: &[RiskTest], summary: &[crate::summ
     out
 }
 
-/// Writes a run's `risk.csv` and `risk.md` into `out`; returns the Markdown.
+/// The header of the online rule's tables (in `risk.md` and the suite's `risk_scenarios.md`).
+pub const ONLINE_RISK_TABLE_HEADER: &str = "| scenario | eps | eta | start scale | episodes | realised loss | bound eps + (highest - start) / (eta T) | final scale | highest scale | mean scale | test: violation or collision (95% CI) | collision | merge time s, all | x oracle | success |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
+
+/// The rows of the online rule's table for one scenario: per eps, the rule after the test
+/// seeds, then what [`CDT_POLICY`] gave beside the oracle (from the run's summary rows).
+pub fn online_table_rows(scenario: &str, rules: &[OnlineRisk], summary: &[crate::summary::SummaryRow]) -> String {
+    let oracle = summary.iter().find(|r| r.policy == "oracle");
+    rules
+        .iter()
+        .map(|r| {
+            let cells = summary_cells(
+                summary.iter().find(|s| s.policy == CDT_POLICY && s.eps == Some(r.eps)),
+                oracle,
+            );
+            format!(
+                "| {scenario} | {} | {} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {cells} |\n",
+                r.eps,
+                r.eta,
+                r.start,
+                r.episodes,
+                r.mean_loss(),
+                r.bound(),
+                r.scale,
+                r.highest,
+                r.scale_sum / r.episodes.max(1) as f64
+            )
+        })
+        .collect()
+}
+
+/// The test columns of a risk table: violation or collision with its interval, collision,
+/// merge time over all episodes, its ratio to the oracle's, success.
+fn summary_cells(row: Option<&crate::summary::SummaryRow>, oracle: Option<&crate::summary::SummaryRow>) -> String {
+    match row {
+        Some(s) => format!(
+            "{:.3} [{:.3}, {:.3}] | {:.3} | {:.2} | {} | {:.3}",
+            s.violation_rate,
+            s.violation_lo,
+            s.violation_hi,
+            s.collision_rate,
+            s.mean_merge_time_all,
+            oracle.map_or("-".to_string(), |o| format!(
+                "{:.2}",
+                s.mean_merge_time_all / o.mean_merge_time_all
+            )),
+            s.success_rate
+        ),
+        None => "- | - | - | - | -".to_string(),
+    }
+}
+
+/// Writes a run's `risk.csv`, `risk_online.csv` and `risk.md` (both tables) into `out`;
+/// returns the Markdown.
 pub fn write_risk(
     out: &std::path::Path,
     scenario: &str,
     rows: &[RiskTest],
+    online: &[OnlineRisk],
     summary: &[crate::summary::SummaryRow],
 ) -> Result<String, HarnessError> {
-    let markdown = format!("{RISK_TABLE_HEADER}{}", risk_table_rows(scenario, rows, summary));
+    let markdown = format!(
+        "{RISK_TABLE_HEADER}{}\nThe online rule (conformal decision theory), on the test seeds in order:\n\n{ONLINE_RISK_TABLE_HEADER}{}",
+        risk_table_rows(scenario, rows, summary),
+        online_table_rows(scenario, online, summary)
+    );
     crate::output::write_csv(&out.join("risk.csv"), rows)?;
+    crate::output::write_csv(&out.join("risk_online.csv"), online)?;
     crate::output::write_file(&out.join("risk.md"), markdown.as_bytes())?;
     Ok(markdown)
 }
@@ -347,5 +602,68 @@ mod tests {
             certified > 100,
             "only {certified} of 200 draws certified scale 0.8 (risk 0.05)"
         );
+    }
+
+    /// The online rule's identity, exact on constructed loss streams:
+    /// `eta * (losses - eps T) = theta_T - theta_0 - R` (dyadic eps and eta, so every sum is
+    /// exact in floating point), and the bound it gives holds.
+    #[test]
+    fn the_online_rule_keeps_its_average_loss_identity() {
+        let (eps, eta) = (0.125, 0.0625);
+        let streams: [Vec<bool>; 4] = [
+            vec![false; 400],                                  // clean: the scale hits the floor
+            vec![true; 50],                                    // every episode lossy
+            (0..800).map(|i| i % 8 == 0).collect(),            // exactly eps
+            (0..640).map(|i| i % 3 == 0 || i > 600).collect(), // above eps, then a burst
+        ];
+        for stream in &streams {
+            for start in [0.0, 0.5, 2.0] {
+                let mut rule = OnlineRisk::new(eps, eta, start).unwrap();
+                for &lossy in stream {
+                    rule.observe(lossy);
+                    assert!(rule.scale >= 0.0 && rule.highest >= rule.scale);
+                }
+                let t = stream.len() as f64;
+                let losses = stream.iter().filter(|&&l| l).count() as f64;
+                assert_eq!(rule.losses as f64, losses);
+                assert_eq!(
+                    eta * (losses - eps * t),
+                    rule.scale - start - rule.floor_credit,
+                    "identity broken for start {start}"
+                );
+                assert!(rule.mean_loss() <= rule.bound() + 1e-15);
+            }
+        }
+        // A stream exactly at eps from scale 0 never leaves [0, eta]: the bound is eps + 1/T.
+        let mut rule = OnlineRisk::new(eps, eta, 0.0).unwrap();
+        for i in 0..800 {
+            rule.observe(i % 8 == 7);
+        }
+        assert!(rule.highest <= eta * (1.0 - eps) + 1e-15);
+        assert_eq!(rule.mean_loss(), eps);
+    }
+
+    /// The long-run guarantee on a closed loop of its own: a loss whose probability falls with
+    /// the scale (0.5 at scale 0, 0 from scale 1 on, as a planner whose margins grow safer).
+    /// Whatever the start, the average loss after T episodes is at most
+    /// `eps + (max(start, 1 + eta) - start) / (eta T)`, and near eps.
+    #[test]
+    fn the_online_rule_brings_the_average_loss_to_eps() {
+        let (eps, eta, t) = (0.1, DEFAULT_CDT_STEP, 20_000);
+        let mut rng = confmerge_env::EpisodeRng::new(11, 0);
+        for start in [0.0, 1.0, 3.0] {
+            let mut rule = OnlineRisk::new(eps, eta, start).unwrap();
+            for _ in 0..t {
+                let risk = (0.5 * (1.0 - rule.scale)).max(0.0);
+                rule.observe(rng.bernoulli(risk));
+            }
+            let bound = eps + ((1.0 + eta).max(start) - start) / (eta * t as f64);
+            assert!(rule.highest <= (1.0 + eta).max(start));
+            assert!(rule.mean_loss() <= bound, "{} > {bound}", rule.mean_loss());
+            assert!((rule.mean_loss() - eps).abs() < 0.01, "mean loss {}", rule.mean_loss());
+        }
+        assert!(OnlineRisk::new(eps, 0.0, 1.0).is_err());
+        assert!(OnlineRisk::new(eps, eta, -1.0).is_err());
+        assert!(OnlineRisk::new(1.5, eta, 1.0).is_err());
     }
 }
