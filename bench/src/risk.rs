@@ -181,6 +181,9 @@ pub fn ltt_policy(
     tools.policy_labelled("conformal-rss", LTT_POLICY, Some(eps), &params)
 }
 
+/// One episode's rows, as the sweeps return them.
+pub type EpisodeRun = (EpisodeRow, crate::episode::TimingRow);
+
 /// The online variant, for shift: conformal decision theory (Lekeufack, Angelopoulos, Bajcsy,
 /// Jordan, Malik 2023, "Conformal Decision Theory: Safe Autonomous Decisions from Imperfect
 /// Predictions"). Their parameter is an aggressiveness `lambda`, updated after each decision by
@@ -289,7 +292,7 @@ pub fn online_risk(
     eta: f64,
     start: f64,
     seeds: &[u64],
-) -> Result<(OnlineRisk, Vec<(EpisodeRow, crate::episode::TimingRow)>), HarnessError> {
+) -> Result<(OnlineRisk, Vec<EpisodeRun>), HarnessError> {
     let mut rule = OnlineRisk::new(eps, eta, start)?;
     let mut episodes = Vec::with_capacity(seeds.len());
     for &seed in seeds {
@@ -311,7 +314,7 @@ pub struct RiskStudy {
     pub online: Vec<OnlineRisk>,
     /// The chosen planner's episodes on the test seeds ([`LTT_POLICY`]), then the online
     /// rule's ([`CDT_POLICY`]).
-    pub episodes: Vec<(EpisodeRow, crate::episode::TimingRow)>,
+    pub episodes: Vec<EpisodeRun>,
 }
 
 /// The risk calibration of a reproduction: [`learn_then_test`] at every eps of `eps_list`
@@ -351,7 +354,7 @@ pub fn deploy_risk_choices(
     tools: &Toolbox,
     choices: &[(f64, f64)],
     seeds: &[u64],
-) -> Result<(Vec<OnlineRisk>, Vec<(EpisodeRow, crate::episode::TimingRow)>), HarnessError> {
+) -> Result<(Vec<OnlineRisk>, Vec<EpisodeRun>), HarnessError> {
     use rayon::prelude::*;
     let mut runs = Vec::new();
     for &(eps, scale) in choices {
