@@ -295,12 +295,45 @@ pub fn cubic(p0: f64, v0: f64, dist: f64, t: f64, w: f64) -> [f64; 4] {
     [a, b, v0, p0]
 }
 
+/// Time to cover `dist >= 0` from speed `v0 >= 0` at constant acceleration `accel > 0`: the
+/// earliest a vehicle whose acceleration is at most `accel` can get there.
+#[inline]
+pub fn time_at_full_accel(dist: f64, v0: f64, accel: f64) -> f64 {
+    // Written as 2 d / (v0 + sqrt(v0² + 2 a d)) (the root of d = v0 t + a t²/2 without the
+    // cancellation of -v0 + sqrt(...) when a d is small against v0²).
+    let dist = dist.max(0.0);
+    2.0 * dist / (v0 + (v0 * v0 + 2.0 * accel * dist).sqrt()).max(f64::MIN_POSITIVE)
+}
+
+/// An HDV's arrival window `[arrival - early, arrival + late]` cut to what physics allows: no
+/// arrival before `floor` (the earliest the HDV can reach the candidate, [`time_at_full_accel`]
+/// with the scenario's `hdv_accel_limit`). Where the window reaches past `floor` it is cut there
+/// (the true arrival lies in the cut window whenever it lay in the window, so coverage is kept);
+/// a window wholly before `floor` is provably wrong and is moved to start at `floor`, its width
+/// kept. Returns the arrival (clamped into the new window) and its margins.
+pub fn floor_arrival(arrival: f64, margin: Margin, floor: f64) -> (f64, Margin) {
+    let (lo, hi) = (arrival - margin.early, arrival + margin.late);
+    if lo >= floor || floor.is_nan() {
+        return (arrival, margin);
+    }
+    let new_lo = floor;
+    let new_hi = if hi >= floor { hi } else { floor + (hi - lo) };
+    let mu = arrival.clamp(new_lo, new_hi);
+    (
+        mu,
+        Margin {
+            early: mu - new_lo,
+            late: new_hi - mu,
+        },
+    )
+}
+
 /// Lower bound on the time to cover `dist` from `v0` under `u <= u_max`, `v <= v_max`.
 fn earliest_arrival(lim: &PlannerLimits, dist: f64, v0: f64) -> f64 {
     let t_acc = ((lim.v_max - v0) / lim.u_max).max(0.0);
     let d_acc = v0 * t_acc + 0.5 * lim.u_max * t_acc * t_acc;
     if dist <= d_acc {
-        (-v0 + (v0 * v0 + 2.0 * lim.u_max * dist).sqrt()) / lim.u_max
+        time_at_full_accel(dist, v0, lim.u_max)
     } else {
         t_acc + (dist - d_acc) / lim.v_max
     }
@@ -437,6 +470,8 @@ pub struct ClearanceCheck<'a> {
     pub clearance: Clearance,
     /// HDV speeds now, m/s.
     pub speeds: &'a [f64],
+    /// HDV positions now, m (where an HDV already through the candidate is placed from).
+    pub positions: &'a [f64],
 }
 
 /// Lowest speed the clearance's time headways divide by, m/s (a stopped HDV then needs a long
@@ -450,8 +485,8 @@ impl ClearanceCheck<'_> {
     /// past it at `t`, one not there before `mu - C-` at least `v (mu - C- - t)` short of it,
     /// both as long as it keeps its current speed (an approximation: speeds are measured, not
     /// bounded; the gate checks the measured states again at the lane change). An HDV already
-    /// through the candidate is placed from its observed arrival at its current speed, not from
-    /// its measured position (to be tightened).
+    /// through the candidate (its arrival observed, at or before `now`) is placed from its
+    /// measured position: `p + v (t - now)`.
     /// So the CAV needs `t - mu - C+ >= (length + d(v_m, v)) / v` behind it and
     /// `mu - C- - t >= (length + d(v, v_m)) / v` ahead of it ([`Clearance::required_gap`]).
     /// HDVs with an infinite margin are left to the windows, which forbid their whole range.
@@ -462,6 +497,11 @@ impl ClearanceCheck<'_> {
             let (mu, m) = (req.arrivals[i * l_count + l], req.margins[i * l_count + l]);
             if !mu.is_finite() || m.early.is_infinite() || m.late.is_infinite() {
                 return true;
+            }
+            if mu <= req.now {
+                // Through the candidate: the CAV will be behind it.
+                let ahead = self.positions[i] + v * (t - req.now) - req.candidates[l];
+                return ahead >= c.length + c.required_gap(v_m, v);
             }
             let v = v.max(CLEARANCE_MIN_SPEED);
             let (latest, earliest) = (mu + m.late, mu - m.early);
@@ -486,11 +526,8 @@ pub fn plan_with_clearance(
 ) -> Result<Option<Plan>, PlanError> {
     let n = check_request(req)?;
     if let Some(c) = check {
-        if c.speeds.len() != n {
-            return Err(PlanError::Shape {
-                expected: n,
-                got: c.speeds.len(),
-            });
+        if let Some(len) = [c.speeds.len(), c.positions.len()].into_iter().find(|&len| len != n) {
+            return Err(PlanError::Shape { expected: n, got: len });
         }
     }
     // The speed limits contain the current speed (which the margin of `from_config` may

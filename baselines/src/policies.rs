@@ -10,7 +10,9 @@ use confmerge_predict::{ConstantVelocityPredictor, Predictor, PredictorStream};
 
 use crate::bounds::{Label, Margin, UncertaintyBound};
 use crate::clearance::{Clearance, DEFAULT_GATE_REACTION};
-use crate::planner::{plan, plan_with_clearance, ClearanceCheck, Plan, PlanRequest, PlannerLimits};
+use crate::planner::{
+    floor_arrival, plan, plan_with_clearance, time_at_full_accel, ClearanceCheck, Plan, PlanRequest, PlannerLimits,
+};
 
 /// What a policy asks the CAV to do.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
@@ -291,6 +293,9 @@ pub struct PlannerPolicy {
     margin_scale: f64,
     /// The clearance plans keep at their lane change ([`PlannerPolicy::with_plan_clearance`]).
     plan_clearance: Option<Clearance>,
+    /// The HDVs' acceleration limit the arrivals are floored with
+    /// ([`PlannerPolicy::with_arrival_floor`]), m/s².
+    arrival_floor: Option<f64>,
     pub(crate) diag: Diagnostics,
 }
 
@@ -327,6 +332,7 @@ impl PlannerPolicy {
             gate: None,
             margin_scale: 1.0,
             plan_clearance: None,
+            arrival_floor: None,
             diag: Diagnostics::default(),
         }
     }
@@ -342,12 +348,21 @@ impl PlannerPolicy {
         self
     }
 
-    /// The planner with every margin of its bound times `scale` (`>= 0`; [`Margin::scaled`]):
-    /// the knob a risk calibration turns (`confmerge_bench::learn_then_test`). Learning bounds
-    /// still learn from their own, unscaled, windows.
-    pub fn with_margin_scale(mut self, scale: f64) -> Self {
+    /// The planner with every margin of its bound times `scale` (finite, `>= 0`;
+    /// [`Margin::scaled`]): the knob a risk calibration turns (`confmerge_bench::learn_then_test`).
+    /// Learning bounds still learn from their own, unscaled, windows. A negative, NaN or infinite
+    /// scale is refused ([`PolicyError::ParamRange`]): `inf * 0` would make a zero margin NaN.
+    pub fn with_margin_scale(mut self, scale: f64) -> Result<Self, PolicyError> {
+        if !(scale.is_finite() && scale >= 0.0) {
+            return Err(PolicyError::ParamRange {
+                policy: self.label.clone(),
+                param: "margin_scale".to_string(),
+                value: scale,
+                expected: "a finite factor >= 0",
+            });
+        }
         self.margin_scale = scale;
-        self
+        Ok(self)
     }
 
     /// The planner whose plans keep `clearance` at their lane change, with the HDVs placed at
@@ -356,6 +371,18 @@ impl PlannerPolicy {
     /// gate that checks it at the last step.
     pub fn with_plan_clearance(mut self, clearance: Clearance) -> Self {
         self.plan_clearance = Some(clearance);
+        self
+    }
+
+    /// The planner with no arrival earlier than the HDV can physically reach the candidate, at
+    /// its current speed and at most `accel_limit` (the scenario's `hdv_accel_limit`): each
+    /// window is cut, or moved, to start there ([`crate::planner::floor_arrival`]). The learned
+    /// predictor's errors are largest in relative terms for HDVs about to reach a candidate
+    /// (traced: paper seed 10000031, an HDV 9 m short of candidate 0 at 25 m/s predicted to
+    /// arrive in 0.04 s, not 0.36 s, so its window slid forward with time and the plan with it);
+    /// the floor removes that bias where it is provable, and only there.
+    pub fn with_arrival_floor(mut self, accel_limit: f64) -> Self {
+        self.arrival_floor = Some(accel_limit);
         self
     }
 
@@ -486,10 +513,19 @@ impl MergePolicy for PlannerPolicy {
                         self.margins.push(Margin::symmetric(0.0));
                     }
                     None => {
-                        self.arrivals.push(traffic.time + self.mu[i * l_count + l]);
+                        let mut arrival = traffic.time + self.mu[i * l_count + l];
                         // Indexed like the calibration data: steps since the HDV came into view.
-                        let window = self.bound.window(traffic.observed_steps(i), l);
-                        self.margins.push(window.scaled(self.margin_scale));
+                        let mut margin = self
+                            .bound
+                            .window(traffic.observed_steps(i), l)
+                            .scaled(self.margin_scale);
+                        if let Some(accel) = self.arrival_floor {
+                            let dist = traffic.candidates[l] - traffic.hdv_p[i];
+                            let floor = traffic.time + time_at_full_accel(dist, traffic.hdv_v[i].max(0.0), accel);
+                            (arrival, margin) = floor_arrival(arrival, margin, floor);
+                        }
+                        self.arrivals.push(arrival);
+                        self.margins.push(margin);
                     }
                 }
             }
@@ -508,6 +544,7 @@ impl MergePolicy for PlannerPolicy {
         let check = self.plan_clearance.map(|clearance| ClearanceCheck {
             clearance,
             speeds: traffic.hdv_v,
+            positions: traffic.hdv_p,
         });
         let result = plan_with_clearance(&req, &self.limits, check.as_ref()).unwrap_or(None);
         self.diag.record_plan(traffic, result.as_ref(), start);
@@ -986,6 +1023,11 @@ const PLANNER_PARAMS: &[ParamSpec] = &[
         default: 0.0,
         description: "1: plans keep the RSS clearance at the lane change (HDVs placed from their bounds at their speeds); 0: eq. (5) only",
     },
+    ParamSpec {
+        name: "arrival_floor",
+        default: 0.0,
+        description: "1: no predicted arrival earlier than the HDV can reach the candidate at hdv_accel_limit (windows cut or moved to start there); 0: the predictor's arrivals as they are",
+    },
 ];
 
 /// [`PLANNER_PARAMS`] with the gate on.
@@ -997,9 +1039,11 @@ const GATED_PLANNER_PARAMS: &[ParamSpec] = &[
     PLANNER_PARAMS[1],
     PLANNER_PARAMS[2],
     PLANNER_PARAMS[3],
+    PLANNER_PARAMS[4],
 ];
 
-/// [`PLANNER_PARAMS`] with the gate and the plan's clearance on: the space-safe planner.
+/// [`PLANNER_PARAMS`] with the gate, the plan's clearance and the arrival floor on: the
+/// space-safe planner.
 const SPACE_SAFE_PARAMS: &[ParamSpec] = &[
     GATED_PLANNER_PARAMS[0],
     PLANNER_PARAMS[1],
@@ -1007,6 +1051,10 @@ const SPACE_SAFE_PARAMS: &[ParamSpec] = &[
     ParamSpec {
         default: 1.0,
         ..PLANNER_PARAMS[3]
+    },
+    ParamSpec {
+        default: 1.0,
+        ..PLANNER_PARAMS[4]
     },
 ];
 
@@ -1019,32 +1067,32 @@ fn planner_from_registry(
 ) -> Result<Box<dyn MergePolicy>, PolicyError> {
     // Values in `PLANNER_PARAMS` order; a caller that builds `PolicyInputs` by hand with fewer
     // gets the defaults for the rest.
-    let [gate, reaction, scale, clearance] =
-        [0, 1, 2, 3].map(|i| inputs.params.get(i).copied().unwrap_or(PLANNER_PARAMS[i].default));
+    let [gate, reaction, scale, clearance, floor] =
+        [0, 1, 2, 3, 4].map(|i| inputs.params.get(i).copied().unwrap_or(PLANNER_PARAMS[i].default));
     let range = |param: &str, value: f64, expected: &'static str| PolicyError::ParamRange {
         policy: name.to_string(),
         param: param.to_string(),
         value,
         expected,
     };
-    for (param, value) in [("gate", gate), ("clearance", clearance)] {
+    for (param, value) in [("gate", gate), ("clearance", clearance), ("arrival_floor", floor)] {
         if value != 0.0 && value != 1.0 {
             return Err(range(param, value, "0 (off) or 1 (on)"));
         }
     }
-    if reaction < 0.0 {
-        return Err(range("gate_reaction", reaction, "a time >= 0 s"));
+    if !(reaction.is_finite() && reaction >= 0.0) {
+        return Err(range("gate_reaction", reaction, "a finite time >= 0 s"));
     }
-    if scale < 0.0 {
-        return Err(range("margin_scale", scale, "a factor >= 0"));
-    }
-    let mut policy = planner(name, name, bound, inputs)?.with_margin_scale(scale);
+    let mut policy = planner(name, name, bound, inputs)?.with_margin_scale(scale)?;
     let distance = Clearance::from_config(inputs.config, reaction);
     if gate == 1.0 {
         policy = policy.with_gate(distance);
     }
     if clearance == 1.0 {
         policy = policy.with_plan_clearance(distance);
+    }
+    if floor == 1.0 {
+        policy = policy.with_arrival_floor(inputs.config.hdv_accel_limit);
     }
     Ok(Box::new(policy))
 }

@@ -59,3 +59,53 @@ proptest! {
         prop_assert!(c.required_gap(v_rear, v_front) >= c.standstill);
     }
 }
+
+proptest! {
+    /// `time_at_full_accel` is the root of `d = v t + a t² / 2`, never later than at constant
+    /// speed.
+    #[test]
+    fn full_acceleration_covers_the_distance_in_the_time_given(
+        d in 0.0f64..500.0,
+        v in 0.0f64..40.0,
+        a in 0.1f64..5.0,
+    ) {
+        let t = confmerge_baselines::planner::time_at_full_accel(d, v, a);
+        prop_assert!(t >= 0.0);
+        prop_assert!((v * t + 0.5 * a * t * t - d).abs() <= 1e-9 * d.max(1.0));
+        if v > 0.0 {
+            prop_assert!(t <= d / v + 1e-12);
+        }
+    }
+
+    /// The arrival floor keeps coverage: every arrival at or after the floor that lay in the
+    /// window lies in the floored one; the floored window starts at or after the floor, holds
+    /// its arrival, and equals the window when that already started after the floor.
+    #[test]
+    fn the_arrival_floor_keeps_every_arrival_the_window_covered(
+        mu in -10.0f64..60.0,
+        early in 0.0f64..5.0,
+        late in 0.0f64..5.0,
+        floor in -10.0f64..60.0,
+        at in 0.0f64..1.0,
+    ) {
+        use confmerge_baselines::{planner::floor_arrival, Margin};
+        let m = Margin { early, late };
+        let (mu2, m2) = floor_arrival(mu, m, floor);
+        let (lo, hi) = (mu - early, mu + late);
+        let (lo2, hi2) = (mu2 - m2.early, mu2 + m2.late);
+        prop_assert!(m2.early >= 0.0 && m2.late >= 0.0);
+        prop_assert!(lo2 >= floor.min(lo) - 1e-9);
+        if lo >= floor {
+            prop_assert_eq!((mu2, m2), (mu, m));
+        } else {
+            prop_assert!((lo2 - floor).abs() <= 1e-9);
+        }
+        let truth = lo + at * (hi - lo);
+        if truth >= floor {
+            prop_assert!(truth >= lo2 - 1e-9 && truth <= hi2 + 1e-9, "{truth} not in [{lo2}, {hi2}]");
+        }
+        if hi < floor {
+            prop_assert!((hi2 - lo2 - (hi - lo)).abs() <= 1e-9, "a window wholly before the floor keeps its width");
+        }
+    }
+}
