@@ -71,6 +71,33 @@ impl Clearance {
         d.max(0.0) + self.standstill
     }
 
+    /// The fastest a rear vehicle may go behind a front one at `v_front` with a bumper-to-bumper
+    /// `gap`: the largest `v_rear >= 0` with `required_gap(v_rear, v_front) <= gap` (the
+    /// distance grows with `v_rear`); `None` when the gap is below `d0` (no speed will do).
+    #[inline]
+    pub fn max_rear_speed(&self, gap: f64, v_front: f64) -> Option<f64> {
+        let slack = gap - self.standstill;
+        if slack < 0.0 {
+            return None;
+        }
+        // v rho + (v² - v_f²) / 2b = slack, for v >= 0.
+        let br = self.braking * self.reaction;
+        Some(-br + (br * br + v_front * v_front + 2.0 * self.braking * slack).sqrt())
+    }
+
+    /// The slowest a front vehicle may go ahead of a rear one at `v_rear` with a bumper-to-bumper
+    /// `gap`: the smallest `v_front >= 0` with `required_gap(v_rear, v_front) <= gap` (the
+    /// distance shrinks as `v_front` grows); `None` when the gap is below `d0`.
+    #[inline]
+    pub fn min_front_speed(&self, gap: f64, v_rear: f64) -> Option<f64> {
+        let slack = gap - self.standstill;
+        if slack < 0.0 {
+            return None;
+        }
+        let square = v_rear * v_rear + 2.0 * self.braking * (v_rear * self.reaction - slack);
+        Some(square.max(0.0).sqrt())
+    }
+
     /// Whether a rear vehicle at `(p, v)` = `rear` is far enough behind a front one at `front`.
     #[inline]
     pub fn holds(&self, rear: (f64, f64), front: (f64, f64)) -> bool {

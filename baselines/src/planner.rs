@@ -230,6 +230,21 @@ pub fn speed_violation(lim: &PlannerLimits, t: f64, slack: f64, v0: f64, w: f64)
 /// them within `[v_min, v_max]` is a quadratic inequality in `x` whose root caps that side of the
 /// interval (the feasible set is convex, so it stays one interval).
 pub fn choose_terminal_speed(lim: &PlannerLimits, t: f64, dist: f64, v0: f64) -> Option<f64> {
+    let (lo, hi) = terminal_speed_range(lim, t, dist, v0)?;
+    Some(energy_optimal_within(t, dist, v0, lo, hi))
+}
+
+/// The energy-optimal terminal speed change `w = 1.5 (dist - v0 t) / t` (`u(T) = 0`), clamped
+/// into `[lo, hi]`.
+#[inline]
+fn energy_optimal_within(t: f64, dist: f64, v0: f64, lo: f64, hi: f64) -> f64 {
+    (1.5 * (dist - v0 * t) / t).clamp(lo, hi.max(lo))
+}
+
+/// Every terminal speed change `w = v_m - v0` for which the cubic reaching `dist` in time `t`
+/// keeps (2)–(3) over the whole horizon: the interval `[w_lo, w_hi]` ([`choose_terminal_speed`]
+/// explains the closed form), `None` when it is empty.
+pub fn terminal_speed_range(lim: &PlannerLimits, t: f64, dist: f64, v0: f64) -> Option<(f64, f64)> {
     let s = dist - v0 * t;
     let t2 = t * t;
     // Linear constraints on x = w T.
@@ -276,15 +291,14 @@ pub fn choose_terminal_speed(lim: &PlannerLimits, t: f64, dist: f64, v0: f64) ->
         return None;
     }
     lo = start;
-    hi = end;
-    let x = (1.5 * s).clamp(lo, hi.max(lo));
-    let w = x / t;
+    hi = end.max(start);
     debug_assert!(
-        speed_violation(lim, t, s, v0, w) <= 1e-6,
-        "speed violated by {}",
-        speed_violation(lim, t, s, v0, w)
+        [lo, hi, (1.5 * s).clamp(lo, hi)]
+            .iter()
+            .all(|&x| speed_violation(lim, t, s, v0, x / t) <= 1e-6),
+        "speed violated at an end of [{lo}, {hi}]"
     );
-    Some(w)
+    Some((lo / t, hi / t))
 }
 
 /// Coefficients of the cubic through `p(0) = p0, v(0) = v0, p(T) = p0 + dist, v(T) = v0 + w`.
@@ -479,40 +493,50 @@ pub struct ClearanceCheck<'a> {
 const CLEARANCE_MIN_SPEED: f64 = 1.0;
 
 impl ClearanceCheck<'_> {
-    /// Whether merging at candidate `l` at time `t` with speed `v_m` keeps the clearance to
-    /// every bounded HDV, each placed at `t` from its bound at the candidate at its current
+    /// The merge speeds `[v_lo, v_hi]` that keep, merging at candidate `l` at time `t`, the
+    /// clearance to every bounded HDV (`None`: no speed does), each placed at `t` from its bound at the candidate at its current
     /// speed: an HDV through the candidate by `mu + C+` at `v` is at least `v (t - mu - C+)`
     /// past it at `t`, one not there before `mu - C-` at least `v (mu - C- - t)` short of it,
     /// both as long as it keeps its current speed (an approximation: speeds are measured, not
     /// bounded; the gate checks the measured states again at the lane change). An HDV already
     /// through the candidate (its arrival observed, at or before `now`) is placed from its
     /// measured position: `p + v (t - now)`.
-    /// So the CAV needs `t - mu - C+ >= (length + d(v_m, v)) / v` behind it and
-    /// `mu - C- - t >= (length + d(v, v_m)) / v` ahead of it ([`Clearance::required_gap`]).
+    /// So the CAV needs `v (t - mu - C+) - length >= d(v_m, v)` behind it, which caps `v_m`
+    /// ([`Clearance::max_rear_speed`]), and `v (mu - C- - t) - length >= d(v, v_m)` ahead of it,
+    /// which floors `v_m` ([`Clearance::min_front_speed`]); `d` is [`Clearance::required_gap`].
     /// HDVs with an infinite margin are left to the windows, which forbid their whole range.
-    fn holds(&self, req: &PlanRequest<'_>, l: usize, t: f64, v_m: f64) -> bool {
+    fn merge_speeds(&self, req: &PlanRequest<'_>, l: usize, t: f64) -> Option<(f64, f64)> {
         let l_count = req.candidates.len();
         let c = &self.clearance;
-        self.speeds.iter().enumerate().all(|(i, &v)| {
+        let (mut v_lo, mut v_hi) = (0.0f64, f64::INFINITY);
+        for (i, &v) in self.speeds.iter().enumerate() {
             let (mu, m) = (req.arrivals[i * l_count + l], req.margins[i * l_count + l]);
             if !mu.is_finite() || m.early.is_infinite() || m.late.is_infinite() {
-                return true;
+                continue;
             }
-            if mu <= req.now {
+            // Distance of the HDV past the candidate at `t` (negative: short of it), at least.
+            let (ahead, behind) = if mu <= req.now {
                 // Through the candidate: the CAV will be behind it.
-                let ahead = self.positions[i] + v * (t - req.now) - req.candidates[l];
-                return ahead >= c.length + c.required_gap(v_m, v);
-            }
-            let v = v.max(CLEARANCE_MIN_SPEED);
-            let (latest, earliest) = (mu + m.late, mu - m.early);
-            if t >= latest {
-                t - latest >= (c.length + c.required_gap(v_m, v)) / v
-            } else if t <= earliest {
-                earliest - t >= (c.length + c.required_gap(v, v_m)) / v
+                (Some(self.positions[i] + v * (t - req.now) - req.candidates[l]), None)
             } else {
-                false
+                let v = v.max(CLEARANCE_MIN_SPEED);
+                let (latest, earliest) = (mu + m.late, mu - m.early);
+                if t >= latest {
+                    (Some(v * (t - latest)), None)
+                } else if t <= earliest {
+                    (None, Some(v * (earliest - t)))
+                } else {
+                    return None;
+                }
+            };
+            if let Some(d) = ahead {
+                v_hi = v_hi.min(c.max_rear_speed(d - c.length, v)?);
             }
-        })
+            if let Some(d) = behind {
+                v_lo = v_lo.max(c.min_front_speed(d - c.length, v.max(CLEARANCE_MIN_SPEED))?);
+            }
+        }
+        (v_lo <= v_hi).then_some((v_lo, v_hi))
     }
 }
 
@@ -574,11 +598,21 @@ pub fn plan_with_clearance(
                 k += 1;
                 continue;
             }
-            if let Some(w) = choose_terminal_speed(lim, t, dist, req.v) {
-                if check.is_some_and(|c| !c.holds(req, l, t_abs, req.v + w)) {
-                    k += 1;
-                    continue;
+            if let Some((mut w_lo, mut w_hi)) = terminal_speed_range(lim, t, dist, req.v) {
+                // With a clearance to keep, the merge speed is the energy-optimal one among those
+                // that keep it (it is the energy-optimal one when that keeps it).
+                if let Some(c) = check {
+                    let Some((v_lo, v_hi)) = c.merge_speeds(req, l, t_abs) else {
+                        k += 1;
+                        continue;
+                    };
+                    (w_lo, w_hi) = (w_lo.max(v_lo - req.v), w_hi.min(v_hi - req.v));
+                    if w_lo > w_hi {
+                        k += 1;
+                        continue;
+                    }
                 }
+                let w = energy_optimal_within(t, dist, req.v, w_lo, w_hi);
                 best = Some(Plan {
                     candidate: l,
                     merge_position: c,
