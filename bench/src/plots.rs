@@ -298,14 +298,74 @@ pub fn prediction_band(series: &[BandSeries], eps: f64, path: &Path) -> Result<(
     })
 }
 
-/// Violation rate (with its Wilson interval) against the mean merge time over every episode
-/// (failed merges at the time limit), one point per policy and eps; the marker says the eps,
-/// the legend each point's failure rate, so no label overlaps a point.
-pub fn violation_vs_merge_time(rows: &[SummaryRow], path: &Path) -> Result<(), HarnessError> {
-    let x_max = rows.iter().map(|r| r.mean_merge_time_all).fold(1.0, f64::max) * 1.1;
-    let y_max = rows.iter().map(|r| r.violation_hi).fold(0.01, f64::max) * 1.1;
+/// One colour per policy in the Pareto figure (more policies than [`PALETTE`] has colours).
+const POLICY_COLOURS: [RGBColor; 16] = [
+    RGBColor(31, 119, 180),
+    RGBColor(214, 39, 40),
+    RGBColor(44, 160, 44),
+    RGBColor(255, 127, 14),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+    RGBColor(188, 189, 34),
+    RGBColor(23, 190, 207),
+    RGBColor(0, 0, 0),
+    RGBColor(174, 199, 232),
+    RGBColor(255, 152, 150),
+    RGBColor(152, 223, 138),
+    RGBColor(197, 176, 213),
+    RGBColor(196, 156, 148),
+];
+
+/// The points of `points` (x, y) not dominated by another (none with both x and y smaller or
+/// equal, one strictly), sorted by x: the trade-off curve of a minimisation in both.
+pub fn pareto_front(points: &[(f64, f64)]) -> Vec<(f64, f64)> {
+    let mut sorted: Vec<(f64, f64)> = points
+        .iter()
+        .copied()
+        .filter(|(x, y)| x.is_finite() && y.is_finite())
+        .collect();
+    sorted.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.total_cmp(&b.1)));
+    let mut front: Vec<(f64, f64)> = Vec::new();
+    for p in sorted {
+        if front.last().is_none_or(|last| p.1 < last.1) {
+            front.push(p);
+        }
+    }
+    front
+}
+
+/// The trade-off figure: violation-or-collision rate (with its Wilson interval) against the
+/// mean merge time over every episode (failed merges at the time limit), one point per policy
+/// and eps (colour: the policy; marker: the eps), the Pareto front of those points (the
+/// oracle's aside: it sees the future and dominates all) dashed, and
+/// the risk calibration's `settings` (the margin scales Learn-then-Test tested, on its own
+/// calibration seeds) as small hollow markers joined per eps. The legend sits beside the plot
+/// and gives each policy's failed-merge share per eps, so no label covers a point.
+pub fn violation_vs_merge_time(
+    rows: &[SummaryRow],
+    settings: &[crate::risk::RiskTest],
+    path: &Path,
+) -> Result<(), HarnessError> {
+    let setting_points: Vec<(f64, f64)> = settings
+        .iter()
+        .map(|t| (t.mean_merge_time_all, t.losses as f64 / t.episodes.max(1) as f64))
+        .collect();
+    let x_max = rows
+        .iter()
+        .map(|r| r.mean_merge_time_all)
+        .chain(setting_points.iter().map(|p| p.0))
+        .fold(1.0, f64::max)
+        * 1.05;
+    let y_max = rows
+        .iter()
+        .map(|r| r.violation_hi)
+        .chain(setting_points.iter().map(|p| p.1))
+        .fold(0.01, f64::max)
+        * 1.05;
     let mut eps_values: Vec<f64> = Vec::new();
-    for e in rows.iter().filter_map(|r| r.eps) {
+    for e in rows.iter().filter_map(|r| r.eps).chain(settings.iter().map(|t| t.eps)) {
         if !eps_values.contains(&e) {
             eps_values.push(e);
         }
@@ -316,10 +376,14 @@ pub fn violation_vs_merge_time(rows: &[SummaryRow], path: &Path) -> Result<(), H
             names.push(&r.policy);
         }
     }
-    save_png(path, 1000, 600, |root| {
-        let mut chart = ChartBuilder::on(root)
+    let colour =
+        |policy: &str| POLICY_COLOURS[names.iter().position(|n| *n == policy).unwrap_or(0) % POLICY_COLOURS.len()];
+    let eps_marker = |eps: Option<f64>| eps.and_then(|e| eps_values.iter().position(|&x| x == e));
+    save_png(path, 1400, 700, |root| {
+        let (plot, side) = root.split_horizontally(1000);
+        let mut chart = ChartBuilder::on(&plot)
             .caption(
-                "Closed loop: violation or collision rate against mean merge time (failures at the time limit)",
+                "Violation or collision rate against mean merge time (failures at the time limit)",
                 ("sans-serif", 18),
             )
             .margin(12)
@@ -332,39 +396,142 @@ pub fn violation_vs_merge_time(rows: &[SummaryRow], path: &Path) -> Result<(), H
             .y_desc("violation or collision rate")
             .label_style(("sans-serif", 14))
             .draw()?;
+        // The risk calibration's settings, per eps, in the order tested.
+        for &eps in &eps_values {
+            let line: Vec<(f64, f64)> = settings
+                .iter()
+                .zip(&setting_points)
+                .filter(|(t, _)| t.eps == eps)
+                .map(|(_, &p)| p)
+                .collect();
+            if line.is_empty() {
+                continue;
+            }
+            let c = colour(crate::risk::LTT_POLICY);
+            chart.draw_series(std::iter::once(PathElement::new(line.clone(), c.mix(0.5))))?;
+            chart.draw_series(line.iter().map(|&p| Circle::new(p, 3, c.stroke_width(1))))?;
+        }
+        // The oracle sees the future and dominates every point: the front is of the others.
+        let points: Vec<(f64, f64)> = rows
+            .iter()
+            .filter(|r| r.policy != "oracle")
+            .map(|r| (r.mean_merge_time_all, r.violation_rate))
+            .collect();
+        let front = pareto_front(&points);
+        chart.draw_series(DashedLineSeries::new(front, 6, 4, BLACK.mix(0.6).stroke_width(2)))?;
         for r in rows {
-            let c = PALETTE[names.iter().position(|n| *n == r.policy).unwrap_or(0) % PALETTE.len()];
-            let shape = r.eps.and_then(|e| eps_values.iter().position(|&x| x == e));
+            let c = colour(&r.policy);
             let (x, y) = (r.mean_merge_time_all, r.violation_rate);
             chart.draw_series(std::iter::once(PathElement::new(
                 vec![(x, r.violation_lo), (x, r.violation_hi)],
                 c,
             )))?;
-            let label = format!(
-                "{}{}: failed {:.1}%",
-                r.policy,
-                r.eps.map_or(String::new(), |e| format!(" eps {e}")),
-                100.0 * (1.0 - r.success_rate)
-            );
-            // One marker shape per eps, in the plot and in its legend entry.
-            macro_rules! point {
-                ($shape:expr) => {
-                    chart
-                        .draw_series(std::iter::once($shape((x, y), 6)))?
-                        .label(label)
-                        .legend(move |(lx, ly)| $shape((lx + 10, ly), 5))
-                };
-            }
-            match shape {
-                Some(0) | None => point!(|at, size| Circle::new(at, size, c.filled())),
-                Some(1) => point!(|at, size| TriangleMarker::new(at, size + 1, c.filled())),
-                Some(2) => point!(|at, size| Cross::new(at, size, c.stroke_width(3))),
-                _ => point!(|at, size| Circle::new(at, size, c.stroke_width(2))),
-            };
+            marker(&mut chart, eps_marker(r.eps), (x, y), c)?;
         }
-        legend(&mut chart, SeriesLabelPosition::UpperRight)?;
+        // The legend panel: policies by colour (failed-merge share per eps), eps by marker.
+        let text = ("sans-serif", 14).into_font();
+        let mut y = 30;
+        side.draw(&Text::new(
+            "policy: failed merges per eps",
+            (10, y),
+            text.clone().style(FontStyle::Bold),
+        ))?;
+        y += 24;
+        for name in &names {
+            let failed: Vec<String> = rows
+                .iter()
+                .filter(|r| r.policy == *name)
+                .map(|r| format!("{:.1}%", 100.0 * (1.0 - r.success_rate)))
+                .collect();
+            side.draw(&Rectangle::new([(12, y - 5), (26, y + 5)], colour(name).filled()))?;
+            side.draw(&Text::new(
+                format!("{name}: {}", failed.join(" / ")),
+                (34, y - 8),
+                text.clone(),
+            ))?;
+            y += 20;
+        }
+        y += 14;
+        side.draw(&Text::new("marker: eps", (10, y), text.clone().style(FontStyle::Bold)))?;
+        y += 24;
+        for (i, e) in eps_values.iter().enumerate() {
+            draw_marker(&side, Some(i), (19, y), BLACK)?;
+            side.draw(&Text::new(format!("eps {e}"), (34, y - 8), text.clone()))?;
+            y += 20;
+        }
+        draw_marker(&side, None, (19, y), BLACK)?;
+        side.draw(&Text::new("no eps (naive, oracle, ...)", (34, y - 8), text.clone()))?;
+        y += 30;
+        side.draw(&PathElement::new(
+            vec![(10, y), (28, y)],
+            BLACK.mix(0.6).stroke_width(2),
+        ))?;
+        side.draw(&Text::new("Pareto front (the oracle aside)", (34, y - 8), text.clone()))?;
+        y += 20;
+        let c = colour(crate::risk::LTT_POLICY);
+        side.draw(&Circle::new((19, y), 3, c.stroke_width(1)))?;
+        side.draw(&Text::new(
+            "margin scales tested by Learn-then-Test",
+            (34, y - 8),
+            text.clone(),
+        ))?;
+        y += 18;
+        side.draw(&Text::new(
+            "(calibration seeds; scale 1 to 0)",
+            (34, y - 8),
+            text.clone(),
+        ))?;
         Ok(())
     })
+}
+
+/// The marker of eps number `shape` (`None`: a policy without eps) at `at` in a chart.
+fn marker<DB: DrawingBackend>(
+    chart: &mut ChartContext<
+        '_,
+        DB,
+        Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+    >,
+    shape: Option<usize>,
+    at: (f64, f64),
+    c: RGBColor,
+) -> DrawResult
+where
+    DB::ErrorType: 'static,
+{
+    match shape {
+        Some(0) => chart.draw_series(std::iter::once(Circle::new(at, 6, c.filled())))?,
+        Some(1) => chart.draw_series(std::iter::once(TriangleMarker::new(at, 7, c.filled())))?,
+        Some(2) => chart.draw_series(std::iter::once(Cross::new(at, 6, c.stroke_width(3))))?,
+        Some(_) => chart.draw_series(std::iter::once(Circle::new(at, 6, c.stroke_width(2))))?,
+        None => chart.draw_series(std::iter::once(
+            EmptyElement::at(at) + Rectangle::new([(-5, -5), (5, 5)], c.filled()),
+        ))?,
+    };
+    Ok(())
+}
+
+/// The same markers on a pixel drawing area (the legend).
+fn draw_marker<DB: DrawingBackend>(
+    area: &DrawingArea<DB, plotters::coord::Shift>,
+    shape: Option<usize>,
+    at: (i32, i32),
+    c: RGBColor,
+) -> DrawResult
+where
+    DB::ErrorType: 'static,
+{
+    match shape {
+        Some(0) => area.draw(&Circle::new(at, 6, c.filled()))?,
+        Some(1) => area.draw(&TriangleMarker::new(at, 7, c.filled()))?,
+        Some(2) => area.draw(&Cross::new(at, 6, c.stroke_width(3)))?,
+        Some(_) => area.draw(&Circle::new(at, 6, c.stroke_width(2)))?,
+        None => area.draw(&Rectangle::new(
+            [(at.0 - 5, at.1 - 5), (at.0 + 5, at.1 + 5)],
+            c.filled(),
+        ))?,
+    }
+    Ok(())
 }
 
 /// Histogram of the realised minimum merge headway per policy and eps (a collision counts as
@@ -596,4 +763,30 @@ pub fn online_coverage(curves: &[OnlineCurveRow], eps: f64, path: &Path) -> Resu
         }
         Ok(())
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::pareto_front;
+
+    /// The front holds exactly the points no other point dominates.
+    #[test]
+    fn the_pareto_front_is_the_undominated_points() {
+        let mut rng = confmerge_env::EpisodeRng::new(3, 0);
+        for _ in 0..200 {
+            let points: Vec<(f64, f64)> = (0..12)
+                .map(|_| ((rng.uniform() * 10.0).round(), (rng.uniform() * 10.0).round()))
+                .collect();
+            let front = pareto_front(&points);
+            let dominated = |p: &(f64, f64)| {
+                points
+                    .iter()
+                    .any(|q| q.0 <= p.0 && q.1 <= p.1 && (q.0 < p.0 || q.1 < p.1))
+            };
+            for p in &points {
+                assert_eq!(front.contains(p), !dominated(p), "{p:?} in {points:?}");
+            }
+            assert!(front.windows(2).all(|w| w[0].0 < w[1].0 && w[0].1 > w[1].1));
+        }
+    }
 }

@@ -287,7 +287,7 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
     );
     stage("risk", t);
     let t = Instant::now();
-    crate::plots::violation_vs_merge_time(&summary, &out.join("violation_vs_merge_time.png"))?;
+    crate::plots::violation_vs_merge_time(&summary, &risk_tests, &out.join("violation_vs_merge_time.png"))?;
     let headways: Vec<(String, Vec<f64>)> = cell_groups(&episodes)
         .iter()
         .map(|g| {

@@ -42,11 +42,12 @@ pub fn binomial_cdf(k: usize, n: usize, p: f64) -> f64 {
         return 0.0;
     }
     let (ln_p, ln_q) = (p.ln(), (-p).ln_1p());
+    let ln_odds = ln_p - ln_q;
     let mut log_pmf = n as f64 * ln_q;
     let mut tail = 0.0;
     for i in 0..=k {
         tail += log_pmf.exp();
-        log_pmf += ((n - i) as f64).ln() - ((i + 1) as f64).ln() + ln_p - ln_q;
+        log_pmf += ((n - i) as f64).ln() - ((i + 1) as f64).ln() + ln_odds;
     }
     tail.min(1.0)
 }

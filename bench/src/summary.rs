@@ -269,8 +269,10 @@ pub fn summarise(rows: &[EpisodeRow], ctx: &SummaryContext) -> SummaryRow {
 /// The metrics a learned agent is ranked by, per cell, as Markdown: the merge score with its
 /// interval and its parts beside it (`results/merge_score.md`).
 pub fn merge_score_markdown(rows: &[SummaryRow]) -> String {
-    let mut s = String::from(
-        "| policy | eps | merge score (95% CI) | success | eq. (5) violation | collision: at fault / suffered | follower brakes > 3 m/s² | follower min accel p05 m/s² | comfortable | merge time s, all |\n|---|---|---|---|---|---|---|---|---|---|\n",
+    // The threshold named from the constant the episodes are scored with.
+    let mut s = format!(
+        "| policy | eps | merge score (95% CI) | success | eq. (5) violation | collision: at fault / suffered | follower brakes > {} m/s² | follower min accel p05 m/s² | comfortable | merge time s, all |\n|---|---|---|---|---|---|---|---|---|---|\n",
+        -crate::episode::HARD_BRAKE
     );
     for r in rows {
         s.push_str(&format!(

@@ -98,6 +98,18 @@ pub const PRESETS: &[Preset] = &[
             ..ScenarioConfig::default()
         },
     },
+    Preset {
+        name: "dense-inflow",
+        gym_name: "DenseInflow",
+        description: "near-capacity flow with light upstream inflow: `dense`'s platoon (gaps 0.8-1.8 s at 18-26 m/s, \
+                      6-12 HDVs) and Poisson arrivals at 0.2 veh/s 200 m upstream, so the platoon never ends",
+        sources: "`dense` and `inflow` combined (their sources); the rate 0.2 veh/s (720 veh/h) on top of a \
+                  near-capacity platoon is this project's choice, the mix issue #28 asked for",
+        build: || ScenarioConfig {
+            inflow_rate: 0.2,
+            ..(PRESETS[2].build)()
+        },
+    },
 ];
 
 /// Which scenario a model or a calibration was made for: the preset it equals (or `custom`) and
