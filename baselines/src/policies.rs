@@ -962,6 +962,14 @@ pub enum PolicyError {
         /// What the parameter takes.
         expected: &'static str,
     },
+    /// The same parameter is given twice (which one would win is a guess, not a choice).
+    #[error("parameter `{param}` of `{policy}` is given twice")]
+    RepeatedParam {
+        /// The policy's name.
+        policy: String,
+        /// The parameter's name.
+        param: String,
+    },
     /// A policy that takes `eps` was built without one; holds its name.
     #[error("policy `{0}` takes eps; none given")]
     MissingEps(String),
@@ -1339,7 +1347,13 @@ impl PolicySpec {
     /// (`name = value` pairs); an unknown name or a non-finite value is an error.
     pub fn param_values(&self, given: &[(String, f64)]) -> Result<Vec<f64>, PolicyError> {
         let mut values: Vec<f64> = self.params.iter().map(|p| p.default).collect();
-        for (name, value) in given {
+        for (k, (name, value)) in given.iter().enumerate() {
+            if given[..k].iter().any(|(earlier, _)| earlier == name) {
+                return Err(PolicyError::RepeatedParam {
+                    policy: self.name.into(),
+                    param: name.clone(),
+                });
+            }
             let Some(i) = self.params.iter().position(|p| p.name == name) else {
                 return Err(PolicyError::UnknownParam {
                     policy: self.name.into(),

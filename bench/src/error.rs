@@ -73,6 +73,22 @@ pub enum HarnessError {
     /// A study cannot run on the data given (too few vehicles, say); holds why.
     #[error("{0}")]
     Study(String),
+    /// An output would replace an input (or another output of the same run).
+    #[error("{output} would overwrite {input}: choose another output")]
+    OverwritesInput {
+        /// The output's path.
+        output: String,
+        /// The file it would replace (an input, or another output).
+        input: String,
+    },
+    /// A label that is not a plain name (it would place outputs elsewhere than `--out`).
+    #[error("{what} `{name}` must be a plain name: letters, digits, `-`, `_` and `.`, not starting with `.`, at most 64 characters")]
+    NotAName {
+        /// What the name names (`--label`, ...).
+        what: String,
+        /// The name given.
+        name: String,
+    },
     /// More seeds than a sweep cell may have.
     #[error("{seeds} seeds per cell exceed the limit of {limit}")]
     TooManySeeds {

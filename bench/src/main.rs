@@ -290,8 +290,8 @@ fn run(cli: Cli) -> Result<(), String> {
             episodes,
             first_seed,
         } => {
-            let data = confmerge_predict::collect_dataset(&scenario, first_seed..first_seed + episodes)
-                .map_err(|e| e.to_string())?;
+            let seeds = confmerge_bench::sweep::seed_range(first_seed, episodes).map_err(|e| e.to_string())?;
+            let data = confmerge_predict::collect_dataset(&scenario, seeds).map_err(|e| e.to_string())?;
             data.save(&out).map_err(|e| e.to_string())?;
             eprintln!(
                 "{episodes} episodes, {} HDV trajectories -> {}",
@@ -309,6 +309,8 @@ fn run(cli: Cli) -> Result<(), String> {
             out,
             seed,
         } => {
+            // A label is a name: checked before any file is read.
+            confmerge_bench::output::check_name("--label", &label).map_err(|e| e.to_string())?;
             let train = confmerge_predict::TrainConfig::default();
             let eps = [0.1, 0.05, 0.01];
             let rows = match (ngsim, dataset) {
@@ -321,7 +323,8 @@ fn run(cli: Cli) -> Result<(), String> {
                 (None, Some(path)) => {
                     let load = |p: &std::path::Path| confmerge_predict::Dataset::load(p).map_err(|e| e.to_string());
                     let data = load(&path)?;
-                    let test = test.as_deref().map(load).transpose()?;
+                    let test_path = test;
+                    let test = test_path.as_deref().map(load).transpose()?;
                     let mut deployed = Vec::new();
                     for item in &deploy {
                         let (name, dir) = item
@@ -339,6 +342,9 @@ fn run(cli: Cli) -> Result<(), String> {
                         open_loop_table: true,
                         deployed: &deployed,
                     };
+                    let inputs: Vec<&std::path::Path> =
+                        std::iter::once(path.as_path()).chain(test_path.as_deref()).collect();
+                    study.check_files(&inputs, &out).map_err(|e| e.to_string())?;
                     recording_study(&study, data, test, &out, &train, &eps)
                         .map_err(|e| e.to_string())?
                         .0
@@ -369,6 +375,15 @@ fn run(cli: Cli) -> Result<(), String> {
             frame,
             frame_at,
         } => {
+            let plans = out.as_ref().map(|out| {
+                out.with_file_name(format!(
+                    "{}_plans.csv",
+                    out.file_stem().map_or("episode".into(), |s| s.to_string_lossy())
+                ))
+            });
+            let outputs: Vec<PathBuf> = [&out, &plans, &video, &frame].into_iter().flatten().cloned().collect();
+            let inputs: Vec<&std::path::Path> = cli.config.iter().map(|c| c.as_path()).collect();
+            confmerge_bench::output::check_outputs_spare_inputs(&inputs, &outputs).map_err(|e| e.to_string())?;
             let tools = load_tools(scenario.clone(), &model_dir, shift)?;
             let mut p = tools
                 .policy_with(&policy, Some(eps), &params)
@@ -401,13 +416,9 @@ fn run(cli: Cli) -> Result<(), String> {
                 confmerge_bench::plots::write_rgb_png(path, size.0 as u32, size.1 as u32, image)
                     .map_err(|e| e.to_string())?;
             }
-            if let Some(out) = &out {
+            if let (Some(out), Some(plans)) = (&out, &plans) {
                 write_file(out, &rec.to_csv().map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
-                let plans = out.with_file_name(format!(
-                    "{}_plans.csv",
-                    out.file_stem().map_or("episode".into(), |s| s.to_string_lossy())
-                ));
-                write_file(&plans, &rec.plans_to_csv().map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
+                write_file(plans, &rec.plans_to_csv().map_err(|e| e.to_string())?).map_err(|e| e.to_string())?;
             }
             if let (Some(path), Some(frames)) = (&video, frames) {
                 eprintln!("wrote {} ({frames} frames)", path.display());

@@ -11,6 +11,68 @@ pub fn run_dir(out: &std::path::Path) -> std::path::PathBuf {
     out.join("run")
 }
 
+/// Checks that `name` (a `--label`, say) is a plain file-name part: letters, digits, `-`, `_`
+/// and `.`, not starting with `.` (so no `..`, no separator, no hidden file), 1 to 64 bytes.
+pub fn check_name(what: &str, name: &str) -> Result<(), HarnessError> {
+    let plain = !name.is_empty()
+        && name.len() <= 64
+        && !name.starts_with('.')
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'));
+    if plain {
+        Ok(())
+    } else {
+        Err(HarnessError::NotAName {
+            what: what.to_string(),
+            name: name.to_string(),
+        })
+    }
+}
+
+/// `path` made absolute and resolved as far as it exists: the file itself if it exists, else
+/// its resolved folder joined with its name (two spellings of one file compare equal).
+fn resolved(path: &std::path::Path) -> std::path::PathBuf {
+    if let Ok(p) = path.canonicalize() {
+        return p;
+    }
+    match (path.parent(), path.file_name()) {
+        (Some(parent), Some(name)) => {
+            let parent = if parent.as_os_str().is_empty() {
+                std::path::Path::new(".")
+            } else {
+                parent
+            };
+            parent
+                .canonicalize()
+                .map_or_else(|_| path.to_path_buf(), |p| p.join(name))
+        }
+        _ => path.to_path_buf(),
+    }
+}
+
+/// Refuses a run whose `outputs` would replace one of its `inputs` or each other (the same
+/// file however spelt): an output must never replace an input, and two outputs of one run in
+/// one file keep only the last.
+pub fn check_outputs_spare_inputs(
+    inputs: &[&std::path::Path],
+    outputs: &[std::path::PathBuf],
+) -> Result<(), HarnessError> {
+    let inputs: Vec<_> = inputs.iter().map(|p| (resolved(p), p.display().to_string())).collect();
+    let mut seen: Vec<(std::path::PathBuf, String)> = Vec::new();
+    for output in outputs {
+        let at = resolved(output);
+        if let Some((_, input)) = inputs.iter().chain(&seen).find(|(p, _)| *p == at) {
+            return Err(HarnessError::OverwritesInput {
+                output: output.display().to_string(),
+                input: input.clone(),
+            });
+        }
+        seen.push((at, output.display().to_string()));
+    }
+    Ok(())
+}
+
 /// One column of a table, typed from its CSV text: what Python receives as a numpy array (or
 /// a list of strings).
 #[derive(Clone, Debug, PartialEq)]

@@ -145,8 +145,6 @@ pub fn ngsim_study(
     train_cfg: &TrainConfig,
     eps: &[f64],
 ) -> Result<(Vec<CoverageRow>, Vec<ResampledRow>), HarnessError> {
-    let data = confmerge_predict::ngsim::load_ngsim(path)?;
-    let test = test_path.map(confmerge_predict::ngsim::load_ngsim).transpose()?;
     let study = RecordingStudy {
         label: "ngsim",
         title: "NGSIM US-101",
@@ -156,6 +154,10 @@ pub fn ngsim_study(
         open_loop_table: false,
         deployed: &[],
     };
+    let inputs: Vec<&Path> = std::iter::once(path).chain(test_path).collect();
+    study.check_files(&inputs, out)?;
+    let data = confmerge_predict::ngsim::load_ngsim(path)?;
+    let test = test_path.map(confmerge_predict::ngsim::load_ngsim).transpose()?;
     recording_study(&study, data, test, out, train_cfg, eps)
 }
 
@@ -184,6 +186,51 @@ pub struct RecordingStudy<'a> {
     pub deployed: &'a [(&'a str, &'a crate::Toolbox)],
 }
 
+/// The files [`recording_study`] writes with each label (`<label>_<name>`).
+const RECORDING_FILES: &[&str] = &[
+    "model.json",
+    "online.csv",
+    "coverage.csv",
+    "coverage_per_step.csv",
+    "coverage_by_time.csv",
+    "coverage_vs_t.png",
+    "test_mse.json",
+    "coverage_resampled.csv",
+    "open_loop.md",
+];
+
+impl RecordingStudy<'_> {
+    /// Every file the study may write into `out` (to check that none replaces an input).
+    pub fn outputs(&self, out: &Path) -> Vec<std::path::PathBuf> {
+        let mut files: Vec<_> = RECORDING_FILES
+            .iter()
+            .map(|name| out.join(format!("{}_{name}", self.label)))
+            .collect();
+        if self.toolbox_files {
+            files.extend(["model.json", "calibration.bin"].map(|name| out.join(name)));
+        }
+        files
+    }
+
+    /// Checks the study's label and that no file it writes into `out` replaces `inputs` (the
+    /// data set and test files) and that the test file is not the training file (test
+    /// vehicles are never seen in training).
+    pub fn check_files(&self, inputs: &[&Path], out: &Path) -> Result<(), HarnessError> {
+        crate::output::check_name("--label", self.label)?;
+        crate::output::check_outputs_spare_inputs(inputs, &self.outputs(out))?;
+        crate::output::check_outputs_spare_inputs(
+            &inputs[..1],
+            &inputs[1..].iter().map(|p| p.to_path_buf()).collect::<Vec<_>>(),
+        )
+        .map_err(|_| {
+            HarnessError::Study(format!(
+                "--test {} is the training file: test vehicles must not be seen in training",
+                inputs[1].display()
+            ))
+        })
+    }
+}
+
 /// Open-loop coverage on a recorded data set (NGSIM, another simulator's episodes): train the
 /// paper's network on a seeded split of its trajectories, calibrate on another, and measure
 /// coverage on the rest (or on `test`), with the split study when the test set is a split.
@@ -197,6 +244,7 @@ pub fn recording_study(
     eps: &[f64],
 ) -> Result<(Vec<CoverageRow>, Vec<ResampledRow>), HarnessError> {
     let label = study.label;
+    crate::output::check_name("--label", label)?;
     create_dir(out)?;
     let split_test = test.is_none();
     let (train_set, calibration, test) = if study.by_episode {

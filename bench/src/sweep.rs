@@ -101,6 +101,24 @@ pub fn check_threads() -> Result<(), HarnessError> {
 /// Most seeds per sweep cell (a count from an input never allocates terabytes).
 pub const MAX_SEEDS: usize = 10_000_000;
 
+/// The episode seeds `first..first + count`, refused when `count` exceeds [`MAX_SEEDS`] or the
+/// range would pass `u64::MAX` (it would wrap around and come back empty).
+pub fn seed_range(first: u64, count: u64) -> Result<std::ops::Range<u64>, HarnessError> {
+    if count > MAX_SEEDS as u64 {
+        return Err(HarnessError::TooManySeeds {
+            seeds: usize::try_from(count).unwrap_or(usize::MAX),
+            limit: MAX_SEEDS,
+        });
+    }
+    let end = first.checked_add(count).ok_or_else(|| {
+        HarnessError::Study(format!(
+            "seeds {first} onwards: {count} episodes pass the largest seed {}",
+            u64::MAX
+        ))
+    })?;
+    Ok(first..end)
+}
+
 /// Checks a sweep's inputs before anything runs: known policy names, valid eps, no duplicate
 /// (a repeated cell would count its episodes twice), and at most [`MAX_SEEDS`] seeds.
 pub fn check_sweep(policies: &[String], eps: &[f64], seeds: usize) -> Result<(), HarnessError> {

@@ -275,3 +275,136 @@ fn config_defaults_prints_a_config_that_reads_back_and_the_examples_are_valid() 
     }
     assert!(examples >= 4, "{examples} examples");
 }
+
+/// Counts and seeds that overflow: a clear error before anything is allocated or written
+/// (hardening round two: `collect --episodes 2^64-1` panicked, `--episodes 2^32` aborted, and
+/// `--first-seed 2^64-1 --episodes 1` wrapped around to an empty data set); a parameter given
+/// twice and a config with a repeated key are refused.
+#[test]
+fn overflowing_counts_and_repeated_names_are_refused() {
+    let dir = std::env::temp_dir().join(format!("confmerge-overflow-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let out = dir.join("data.json");
+    let o = out.to_str().unwrap();
+    let models = model_dir();
+    let m = models.to_str().unwrap();
+    for (args, expected) in [
+        (
+            vec!["collect", "--out", o, "--episodes", "18446744073709551615"],
+            "exceed the limit",
+        ),
+        (
+            vec!["collect", "--out", o, "--episodes", "4294967296"],
+            "exceed the limit",
+        ),
+        (
+            vec![
+                "collect",
+                "--out",
+                o,
+                "--first-seed",
+                "18446744073709551615",
+                "--episodes",
+                "1",
+            ],
+            "pass the largest seed",
+        ),
+        (
+            vec![
+                "simulate",
+                "--model-dir",
+                m,
+                "--policy",
+                "conformal",
+                "--param",
+                "gate=1",
+                "--param",
+                "gate=0",
+            ],
+            "given twice",
+        ),
+    ] {
+        let (ok, err) = confmerge(&args);
+        assert!(!ok && err.contains(expected), "{args:?}: {err}");
+    }
+    assert!(!out.exists(), "nothing written");
+    let config = dir.join("twice.json");
+    std::fs::write(&config, "{\"dt\": 0.1, \"dt\": 0.2}").unwrap();
+    let (ok, err) = confmerge(&["simulate", "--config", config.to_str().unwrap()]);
+    assert!(
+        !ok && err.contains("given twice") && err.contains("twice.json"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// An output never replaces an input or another output, and a label is a name, not a path
+/// (hardening round two: `coverage --dataset D/model.json --toolbox --out D` overwrote the data
+/// set with the model, `--label ../escaped` wrote into the parent of `--out`, and
+/// `simulate --video same.gif --frame same.gif` left a PNG named .gif).
+#[test]
+fn outputs_never_replace_inputs() {
+    let dir = std::env::temp_dir().join(format!("confmerge-inputs-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let d = dir.to_str().unwrap();
+    let data = dir.join("model.json");
+    let (ok, err) = confmerge(&["collect", "--out", data.to_str().unwrap(), "--episodes", "4"]);
+    assert!(ok, "{err}");
+    let before = std::fs::read(&data).unwrap();
+    let x_model = dir.join("x_model.json");
+    std::fs::copy(&data, &x_model).unwrap();
+    for (args, expected) in [
+        (
+            vec!["coverage", "--dataset", data.to_str().unwrap(), "--toolbox", "--out", d],
+            "would overwrite",
+        ),
+        (
+            vec![
+                "coverage",
+                "--dataset",
+                x_model.to_str().unwrap(),
+                "--label",
+                "x",
+                "--out",
+                d,
+            ],
+            "would overwrite",
+        ),
+        (
+            vec![
+                "coverage",
+                "--dataset",
+                data.to_str().unwrap(),
+                "--test",
+                data.to_str().unwrap(),
+                "--label",
+                "y",
+                "--out",
+                d,
+            ],
+            "is the training file",
+        ),
+        (
+            vec![
+                "coverage",
+                "--dataset",
+                data.to_str().unwrap(),
+                "--label",
+                "../escaped",
+                "--out",
+                d,
+            ],
+            "plain name",
+        ),
+        (
+            vec!["simulate", "--video", "/tmp/same.gif", "--frame", "/tmp/same.gif"],
+            "would overwrite",
+        ),
+    ] {
+        let (ok, err) = confmerge(&args);
+        assert!(!ok && err.contains(expected), "{args:?}: {err}");
+    }
+    assert_eq!(std::fs::read(&data).unwrap(), before, "the data set is untouched");
+    assert!(!dir.parent().unwrap().join("escaped_coverage.csv").exists());
+    std::fs::remove_dir_all(&dir).unwrap();
+}

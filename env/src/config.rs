@@ -506,21 +506,28 @@ impl ScenarioConfig {
     /// the keys it names), validated; unknown keys are errors.
     pub fn from_toml_str_over(base: &Self, text: &str) -> Result<Self, EnvError> {
         let over: serde_json::Value = toml::from_str(text).map_err(|e| EnvError::Parse(e.to_string()))?;
-        Self::overlay(base, over)
+        Self::overlay(base, over, text)
     }
 
-    /// `base` with the keys of JSON text over it, validated; unknown keys are errors.
+    /// `base` with the keys of JSON text over it, validated; unknown keys and keys given twice
+    /// are errors (TOML refuses a repeated key; JSON parsers keep the last one, silently). A
+    /// UTF-8 byte-order mark is skipped, as TOML's parser skips it.
     pub fn from_json_str_over(base: &Self, text: &str) -> Result<Self, EnvError> {
-        let over: serde_json::Value = serde_json::from_str(text).map_err(|e| EnvError::Parse(e.to_string()))?;
-        Self::overlay(base, over)
+        let body = text.strip_prefix('\u{feff}').unwrap_or(text);
+        let UniqueKeys(over) = serde_json::from_str(body).map_err(|e| EnvError::Parse(e.to_string()))?;
+        Self::overlay(base, serde_json::Value::Object(over), body)
     }
 
     /// `base` with the keys of a `.toml` or `.json` file over it (chosen by the extension).
     pub fn from_path_over(base: &Self, path: &Path) -> Result<Self, EnvError> {
         let text = std::fs::read_to_string(path).map_err(|e| EnvError::Io(format!("{}: {e}", path.display())))?;
+        let in_file = |e: EnvError| match e {
+            EnvError::Parse(m) => EnvError::Parse(format!("{}: {m}", path.display())),
+            other => other,
+        };
         match path.extension().and_then(|e| e.to_str()) {
-            Some("json") => Self::from_json_str_over(base, &text),
-            Some("toml") => Self::from_toml_str_over(base, &text),
+            Some("json") => Self::from_json_str_over(base, &text).map_err(in_file),
+            Some("toml") => Self::from_toml_str_over(base, &text).map_err(in_file),
             _ => Err(EnvError::Parse(format!(
                 "{}: config files must end in .toml or .json",
                 path.display()
@@ -528,13 +535,40 @@ impl ScenarioConfig {
         }
     }
 
-    fn overlay(base: &Self, over: serde_json::Value) -> Result<Self, EnvError> {
+    /// `base` with the keys of `over` (parsed from `text`) over it, validated. A value of the
+    /// wrong type is reported with its key and the line of `text` that holds it.
+    fn overlay(base: &Self, over: serde_json::Value, text: &str) -> Result<Self, EnvError> {
         let serde_json::Value::Object(over) = over else {
             return Err(EnvError::Parse("a config is a table of keys and values".into()));
         };
-        let mut merged = serde_json::to_value(base).expect("a config serialises");
-        merged.as_object_mut().expect("a config is an object").extend(over);
-        let cfg: Self = serde_json::from_value(merged).map_err(|e| EnvError::Parse(e.to_string()))?;
+        let base_value = serde_json::to_value(base).expect("a config serialises");
+        let with = |entries: &mut dyn Iterator<Item = (&String, &serde_json::Value)>| {
+            let mut merged = base_value.clone();
+            let table = merged.as_object_mut().expect("a config is an object");
+            for (k, v) in entries {
+                table.insert(k.clone(), v.clone());
+            }
+            serde_json::from_value::<Self>(merged)
+        };
+        let cfg = match with(&mut over.iter()) {
+            Ok(cfg) => cfg,
+            // The error of the whole table names no key: find the first key that fails alone.
+            Err(e) => {
+                let Some((key, value, err)) = over
+                    .iter()
+                    .find_map(|(k, v)| with(&mut std::iter::once((k, v))).err().map(|err| (k, v, err)))
+                else {
+                    return Err(EnvError::Parse(e.to_string()));
+                };
+                let line = key_line(text, key).map_or(String::new(), |n| format!(" (line {n})"));
+                let hint = if value.is_null() {
+                    "; NaN and infinities are not config values"
+                } else {
+                    ""
+                };
+                return Err(EnvError::Parse(format!("`{key}`{line}: {err}{hint}")));
+            }
+        };
         cfg.validate()?;
         Ok(cfg)
     }
@@ -584,6 +618,47 @@ impl ScenarioConfig {
     pub fn max_steps(&self) -> usize {
         (self.time_limit / self.dt).round() as usize
     }
+}
+
+/// A JSON table whose keys are each given once ([`ScenarioConfig::from_json_str_over`]).
+struct UniqueKeys(serde_json::Map<String, serde_json::Value>);
+
+impl<'de> Deserialize<'de> for UniqueKeys {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        struct Table;
+        impl<'de> serde::de::Visitor<'de> for Table {
+            type Value = UniqueKeys;
+            fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str("a config: a table of keys and values")
+            }
+            fn visit_map<A: serde::de::MapAccess<'de>>(self, mut map: A) -> Result<UniqueKeys, A::Error> {
+                let mut out = serde_json::Map::new();
+                while let Some(key) = map.next_key::<String>()? {
+                    if out.contains_key(&key) {
+                        return Err(serde::de::Error::custom(format!("key `{key}` is given twice")));
+                    }
+                    out.insert(key, map.next_value()?);
+                }
+                Ok(UniqueKeys(out))
+            }
+        }
+        deserializer.deserialize_map(Table)
+    }
+}
+
+/// The line (from 1) of config text `text` where key `key` is set: the first line that starts
+/// with `key` (TOML) or `"key"` (JSON) followed by `=` or `:`.
+fn key_line(text: &str, key: &str) -> Option<usize> {
+    let quoted = format!("\"{key}\"");
+    text.lines()
+        .position(|line| {
+            let line = line.trim_start().trim_start_matches(['{', ',']).trim_start();
+            [key, quoted.as_str()].iter().any(|k| {
+                line.strip_prefix(k)
+                    .is_some_and(|rest| rest.trim_start().starts_with(['=', ':']))
+            })
+        })
+        .map(|i| i + 1)
 }
 
 #[cfg(test)]
@@ -702,6 +777,56 @@ mod tests {
             ScenarioConfig::from_json_str_over(&peak, r#"{"dt": -1.0}"#).is_err(),
             "validated"
         );
+    }
+
+    /// A value of the wrong type is reported with its key and line, in TOML and JSON; a JSON key
+    /// given twice is refused; a byte-order mark is skipped in JSON as in TOML.
+    #[test]
+    fn a_bad_value_names_its_key_and_line() {
+        let cases: [(&str, bool, &str); 7] = [
+            (
+                "dt = 0.1\ncav_u_max = \"fast\"\n",
+                true,
+                "`cav_u_max` (line 2): invalid type: string \"fast\"",
+            ),
+            ("dt = nan\n", true, "`dt` (line 1): invalid type: null"),
+            ("hdv_count_min = 5.0\n", true, "`hdv_count_min` (line 1)"),
+            (
+                "{\n  \"dt\": 0.1,\n  \"num_candidates\": 1180591620717411303424\n}",
+                false,
+                "`num_candidates` (line 3)",
+            ),
+            ("{\"dt\": 0.1, \"dt\": 0.2}", false, "key `dt` is given twice"),
+            ("{\"dt\": true}", false, "`dt` (line 1): invalid type: boolean"),
+            ("[1, 2]", false, "a config: a table of keys and values"),
+        ];
+        for (text, toml, expected) in cases {
+            let err = if toml {
+                ScenarioConfig::from_toml_str(text)
+            } else {
+                ScenarioConfig::from_json_str(text)
+            }
+            .unwrap_err()
+            .to_string();
+            assert!(err.contains(expected), "{text:?}: {err}");
+        }
+        assert!(ScenarioConfig::from_toml_str("dt = nan")
+            .unwrap_err()
+            .to_string()
+            .contains("NaN"));
+        let bom = ScenarioConfig::from_json_str("\u{feff}{\"dt\": 0.05}").unwrap();
+        assert_eq!(bom.dt, 0.05);
+        // From a file, the error names the file too.
+        let dir = std::env::temp_dir().join(format!("confmerge-config-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("bad.toml");
+        std::fs::write(&path, "dt = 0.1\ncav_u_max = \"fast\"\n").unwrap();
+        let err = ScenarioConfig::from_path(&path).unwrap_err().to_string();
+        assert!(
+            err.contains("bad.toml") && err.contains("`cav_u_max` (line 2)"),
+            "{err}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

@@ -13,12 +13,19 @@ use crate::config::ScenarioConfig;
 use crate::env::{EnvOptions, Info, MergeEnv, ACTION_DIM};
 use crate::error::{ActionError, EnvError};
 
+/// Most environments one [`VecMergeEnv`] steps.
+pub const MAX_VEC_ENVS: usize = 4096;
+
 /// What a vector step cannot do; nothing is stepped when it fails.
 #[derive(Clone, Debug, Error, PartialEq)]
 pub enum VecEnvError {
     /// [`VecMergeEnv::new`] was asked for zero environments.
     #[error("num_envs must be >= 1")]
     NoEnvs,
+    /// More environments than [`MAX_VEC_ENVS`] (a count from an input never allocates
+    /// gigabytes); holds the number asked for.
+    #[error("num_envs must be at most {MAX_VEC_ENVS}, got {0}")]
+    TooMany(usize),
     /// The seeds are not one per environment (`got` is 0 when a step must reset an environment
     /// and no reset seeds were given).
     #[error("need {expected} seeds, got {got}")]
@@ -104,6 +111,9 @@ impl VecMergeEnv {
     ) -> Result<Self, VecEnvError> {
         if num_envs == 0 {
             return Err(VecEnvError::NoEnvs);
+        }
+        if num_envs > MAX_VEC_ENVS {
+            return Err(VecEnvError::TooMany(num_envs));
         }
         let env = MergeEnv::with_options(cfg, options)?;
         let obs_len = env.observation().len();

@@ -7,6 +7,8 @@ entry point, so ``gymnasium.make_vec("confmerge/RampMerge-v0", num_envs=N)`` is 
 from __future__ import annotations
 
 import json
+import math
+import numbers
 from typing import Any
 
 import gymnasium
@@ -14,7 +16,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
-from . import _confmerge
+from . import _checks, _confmerge
 
 __all__ = [
     "ENV_OPTIONS",
@@ -82,7 +84,13 @@ def scenarios() -> list[dict[str, str]]:
 
 def _config_json(config: dict[str, Any], scenario: str | None = None) -> str:
     # The preset and the overrides are merged and validated in Rust; unknown keys raise ValueError.
-    return _confmerge.scenario_config_json(scenario, json.dumps(config))
+    # numpy scalars are the numbers they hold; NaN and infinities are no config values (JSON
+    # has no word for them).
+    plain = _checks.plain(_checks.mapping("config", config))
+    for key, value in plain.items():
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"config field {key} must be finite, got {value}")
+    return _confmerge.scenario_config_json(scenario, json.dumps(plain))
 
 
 def _spaces(env: Any, flat: bool) -> tuple[spaces.Box, spaces.Box]:
@@ -105,6 +113,22 @@ ENV_OPTIONS: dict[str, Any] = {
     "render_span": 100.0,
     "render_modes": False,
 }
+
+
+def _check_options(options: dict[str, Any]) -> dict[str, Any]:
+    """The env's options (``ENV_OPTIONS``) checked, each by its kind: before any is used, so a
+    bad one is refused where it is given (``configure`` included), not at a later reset."""
+    out = dict(options)
+    for key, value in options.items():
+        if key in ("flat_observation", "clip_actions", "render_modes"):
+            out[key] = _checks.flag(key, value)
+        elif key in ("render_width", "render_height"):
+            out[key] = _checks.count(key, value, 1, _confmerge.MAX_RENDER_SIDE)
+        elif key == "render_span":
+            out[key] = _checks.number(key, value, positive=True)
+        elif key == "observation" and not isinstance(value, str):
+            raise TypeError(f"observation must be a str, got {type(value).__name__} {value!r}")
+    return out
 
 
 class RampMergeEnv(gymnasium.Env):
@@ -138,7 +162,7 @@ class RampMergeEnv(gymnasium.Env):
 
     def _apply(self, changes: dict[str, Any], built: Any = None) -> None:
         # Scenario fields go to Rust (validated there); the env's options are checked here.
-        options = {k: v for k, v in changes.items() if k in ENV_OPTIONS}
+        options = _check_options({k: v for k, v in changes.items() if k in ENV_OPTIONS})
         fields = {k: v for k, v in changes.items() if k not in ENV_OPTIONS and k != "scenario"}
         scenario = changes.get("scenario", self._scenario)
         merged_options = {**self._options, **options}
@@ -171,9 +195,11 @@ class RampMergeEnv(gymnasium.Env):
         """Changes the configuration from the next ``reset`` on (highway-env's way); keys are
         those of ``config``. An unknown key or a bad value raises ``ValueError`` here, not at
         the reset."""
+        config = _checks.mapping("config", config)
         unknown = set(config) - set(self.default_config())
         if unknown:
             raise ValueError(f"unknown config keys: {', '.join(sorted(unknown))}")
+        _check_options({k: v for k, v in config.items() if k in ENV_OPTIONS})
         pending = {**self._pending, **config}
         # Validate now (builds a throwaway env with the pending changes).
         fields = {k: v for k, v in pending.items() if k not in ENV_OPTIONS and k != "scenario"}
@@ -185,8 +211,10 @@ class RampMergeEnv(gymnasium.Env):
         return obs.reshape(-1) if self._flat else obs
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        seed = _checks.optional_seed("seed", seed)
+        options = _checks.mapping("options", options)
         super().reset(seed=seed)
-        changes = {**self._pending, **((options or {}).get("config") or {})}
+        changes = {**self._pending, **_checks.mapping('options["config"]', options.get("config"))}
         if changes:
             self._apply(changes)
             self._pending = {}
@@ -265,7 +293,11 @@ class RampMergeVecEnv(VectorEnv):
         self._upcoming: list[int] | None = None
         # The time limit is the scenario's `time_limit`; `max_episode_steps` (passed by
         # gymnasium.make_vec from the registration) must agree with it.
-        self.num_envs = int(num_envs)
+        self.num_envs = _checks.count("num_envs", num_envs, 1, _confmerge.MAX_VEC_ENVS)
+        flat_observation = _checks.flag("flat_observation", flat_observation)
+        clip_actions = _checks.flag("clip_actions", clip_actions)
+        if not isinstance(observation, str):
+            raise TypeError(f"observation must be a str, got {type(observation).__name__} {observation!r}")
         # Render options mean nothing to a vector env without rendering; the others are fields.
         self._config = {k: v for k, v in config.items() if not k.startswith("render_")}
         config_json = _config_json(self._config, scenario)
@@ -279,12 +311,17 @@ class RampMergeVecEnv(VectorEnv):
         self.action_space = gymnasium.vector.utils.batch_space(self.single_action_space, self.num_envs)
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
+        _checks.mapping("options", options)
         if seed is None:
             seeds = [int(s) for s in np.random.SeedSequence().generate_state(self.num_envs, dtype=np.uint64) % (2**63)]
-        elif isinstance(seed, int):
-            seeds = [seed + i for i in range(self.num_envs)]
+        elif isinstance(seed, (numbers.Integral, numbers.Real, str, bytes)) or _checks._is_bool(seed):
+            first = _checks.seed("seed", seed)
+            _checks.seed("seed + num_envs - 1", first + self.num_envs - 1)
+            seeds = [first + i for i in range(self.num_envs)]
         else:
-            seeds = [int(s) for s in seed]
+            seeds = _checks.seeds("seed", seed, 0)
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"seed must hold one seed per env ({self.num_envs}), got {len(seeds)}")
         # Env i runs episode seed seeds[i], as a single RampMergeEnv reset with seed=seeds[i] does;
         # later episodes draw their seeds from the env's own generator, seeded with seeds[i].
         # Each env keeps its own generator, exactly as gymnasium.Env.np_random would, so autoreset
@@ -298,6 +335,8 @@ class RampMergeVecEnv(VectorEnv):
 
     def step(self, actions):
         a = np.ascontiguousarray(np.asarray(actions, dtype=np.float64))
+        if a.shape != (self.num_envs, 2):
+            raise ValueError(f"actions must have shape ({self.num_envs}, 2), one action per env, got {a.shape}")
         if self._same_step:
             if self._upcoming is None:
                 raise RuntimeError("step() called before reset(); call reset() first")
@@ -375,14 +414,16 @@ def _tools(
     calibration: Any = None,
 ) -> Any:
     if predictor is not None:
-        if model_dir is not None or shift:
+        if model_dir is not None or _checks.flag("shift", shift):
             raise ValueError("predictor= replaces the model of model_dir (and a shift study): give one or the other")
         from .predictors import tools_with
 
         return tools_with(predictor, calibration, config, scenario)
     if calibration is not None:
         raise ValueError("calibration= goes with predictor=; the model of model_dir comes with its own calibration")
-    return _confmerge.Tools(None if model_dir is None else str(model_dir), _config_json(config, scenario), bool(shift))
+    return _confmerge.Tools(
+        None if model_dir is None else str(model_dir), _config_json(config, scenario), _checks.flag("shift", shift)
+    )
 
 
 def make_policy(
@@ -406,8 +447,15 @@ def make_policy(
     raises ``FileNotFoundError``. ``predictor`` and ``calibration`` put a predictor of one's own
     in the model's place (``confmerge.predictors``: an object with ``stream()`` or a built-in's
     name, and its ``confmerge.calibrate``)."""
-    pairs = [(str(k), float(v)) for k, v in (params or {}).items()]
-    return Policy(_tools(model_dir, config, scenario, shift, predictor, calibration).policy(name, float(eps), pairs))
+    pairs = _param_pairs(params)
+    return Policy(
+        _tools(model_dir, config, scenario, shift, predictor, calibration).policy(name, _checks.number("eps", eps), pairs)
+    )
+
+
+def _param_pairs(params: Any) -> list[tuple[str, float]]:
+    """A policy's ``params`` (a dict of name to number, or None) as the binding takes them."""
+    return [(str(k), _checks.number(f"params[{k!r}]", v)) for k, v in _checks.mapping("params", params).items()]
 
 
 def record_video(
@@ -432,9 +480,20 @@ def record_video(
     steps, playing in real time; the last frame holds 1.5 s. Only ``.gif`` is written (convert
     with ``ffmpeg -i episode.gif episode.mp4``). Returns the episode's row (the fields of the
     sweep table) with ``frames``. Bad sizes, frame rates or paths raise ``ValueError``."""
-    pairs = [(str(k), float(v)) for k, v in (params or {}).items()]
+    pairs = _param_pairs(params)
     tools = _tools(model_dir, config, scenario, shift)
-    frames, row = tools.video(str(policy), float(eps), pairs, int(seed), str(path), float(fps), int(width), int(height), float(span), bool(show_modes))
+    frames, row = tools.video(
+        str(policy),
+        _checks.number("eps", eps),
+        pairs,
+        _checks.seed("seed", seed),
+        str(path),
+        _checks.number("fps", fps, positive=True),
+        _checks.count("width", width, 1, _confmerge.MAX_RENDER_SIDE),
+        _checks.count("height", height, 1, _confmerge.MAX_RENDER_SIDE),
+        _checks.number("span", span, positive=True),
+        _checks.flag("show_modes", show_modes),
+    )
     return {**json.loads(row), "frames": frames}
 
 
@@ -464,9 +523,16 @@ def sweep(
     ``max_retries`` and ``cache_dir``. ``predictor`` and ``calibration`` as in ``make_policy``
     (local only: a Python predictor's calls hold the interpreter's lock, so its episodes run one
     at a time)."""
-    seed_list = [SWEEP_SEED_BASE + i for i in range(seeds)] if isinstance(seeds, int) else [int(s) for s in seeds]
-    eps_list = [float(e) for e in np.atleast_1d(np.asarray(eps, dtype=np.float64))]
+    seed_list = _checks.seeds("seeds", seeds, SWEEP_SEED_BASE)
+    eps_list = _checks.probabilities("eps", eps)
+    if isinstance(policies, (str, bytes)):
+        raise TypeError(f"policies must be a list of policy names, got the str {policies!r}")
     names = [str(p) for p in policies]
+    if not names:
+        raise ValueError("policies must name at least one policy")
+    _checks.flag("shift", shift)
+    if executor not in ("local", "ray"):
+        raise ValueError(f"executor must be 'local' or 'ray', got {executor!r}")
     if executor == "ray" and predictor is not None:
         raise ValueError("predictor= runs on the local executor")
     if executor == "ray" and seed_list:
@@ -476,7 +542,13 @@ def sweep(
     if executor not in ("local", "ray"):
         raise ValueError(f"executor must be 'local' or 'ray', got {executor!r}")
     table = _tools(model_dir, config, scenario, shift, predictor, calibration).sweep(names, eps_list, seed_list)
-    return {name: np.asarray(column) for name, column in table.items()}
+    return _table(table)
+
+
+def _table(table: dict[str, Any]) -> dict[str, np.ndarray]:
+    """An episode table from the binding as numpy columns; the seed column is uint64 (seeds
+    reach 2**64 - 1, which float64 would round)."""
+    return {name: np.asarray(column, dtype=np.uint64) if name == "seed" else np.asarray(column) for name, column in table.items()}
 
 
 gymnasium.register(

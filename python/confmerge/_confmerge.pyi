@@ -13,6 +13,8 @@ __all__ = [
     "EpisodeTable",
     "Evaluation",
     "ExternalEpisode",
+    "MAX_RENDER_SIDE",
+    "MAX_VEC_ENVS",
     "Policy",
     "RecordedData",
     "ReferenceStream",
@@ -34,6 +36,8 @@ __all__ = [
 
 CODE_VERSION: str
 ENV_DOC: str
+MAX_RENDER_SIDE: int
+MAX_VEC_ENVS: int
 SWEEP_SEED_BASE: int
 
 @final

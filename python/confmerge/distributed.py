@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from . import _confmerge, _config_json, policies as _registry
+from . import _checks, _confmerge, _config_json, _table, policies as _registry
 
 __all__ = ["evaluate_chunks", "sweep"]
 
@@ -43,6 +43,22 @@ FAIL_ONCE_ENV = "CONFMERGE_RAY_FAIL_ONCE"
 _WORKER_TOOLS: dict[str, Any] = {}
 
 
+def _start(num_cpus: Any, max_retries: Any) -> tuple[int, int]:
+    """Checks a task's ``num_cpus`` and ``max_retries`` (of ``ray_options``) before any task is
+    sent, joins or starts Ray, and refuses a ``num_cpus`` the cluster cannot give (such a task
+    would wait for its CPUs forever)."""
+    import ray
+
+    num_cpus = _checks.count("ray_options num_cpus", num_cpus, 1)
+    max_retries = _checks.count("ray_options max_retries", max_retries, 0)
+    if not ray.is_initialized():
+        ray.init()  # joins the cluster of RAY_ADDRESS if set, else starts a local one
+    available = ray.cluster_resources().get("CPU", 0)
+    if num_cpus > available:
+        raise ValueError(f"ray_options num_cpus={num_cpus} per task, but the Ray cluster has {available:g} CPUs: no task could start")
+    return num_cpus, max_retries
+
+
 def _run_chunk(key: str, files: tuple[str, bytes, str, bool], names: list[str], eps: list[float], seeds: list[int], threads: int) -> dict[str, Any]:
     marker = os.environ.get(FAIL_ONCE_ENV)
     if marker and not os.path.exists(marker):
@@ -54,7 +70,7 @@ def _run_chunk(key: str, files: tuple[str, bytes, str, bool], names: list[str], 
         model_json, calibration, config_json, shift = files
         tools = _WORKER_TOOLS.setdefault(key, _confmerge.Tools.from_files(model_json, calibration, config_json, shift))
     table = tools.sweep(names, eps, seeds)
-    return {name: np.asarray(column) for name, column in table.items()}
+    return _table(table)
 
 
 def _files(model_dir: str | None) -> tuple[str, bytes]:
@@ -99,16 +115,14 @@ def sweep(
     module doc). ``chunk_size`` seeds per task, ``num_cpus`` CPUs (and rayon threads) per task."""
     import ray
 
-    if chunk_size < 1 or num_cpus < 1 or max_retries < 0:
-        raise ValueError(f"chunk_size and num_cpus must be >= 1 and max_retries >= 0, got {chunk_size}, {num_cpus}, {max_retries}")
-    if not ray.is_initialized():
-        ray.init()  # joins the cluster of RAY_ADDRESS if set, else starts a local one
+    chunk_size = _checks.count("ray_options chunk_size", chunk_size, 1)
+    num_cpus, max_retries = _start(num_cpus, max_retries)
     model_json, calibration = _files(model_dir)
     config_json = _config_json(config, scenario)
     tools = _confmerge.Tools.from_files(model_json, calibration, config_json, shift)
     # The local sweep of no seeds checks the names and eps exactly as the local path does (a
     # ValueError here, before any task starts) and gives the columns of an empty table.
-    empty = {name: np.asarray(column) for name, column in tools.sweep(policies, eps, []).items()}
+    empty = _table(tools.sweep(policies, eps, []))
     if not policies or not seeds:
         return empty
     uses_eps = {p["name"]: p["uses_eps"] for p in _registry()}
@@ -214,14 +228,11 @@ def evaluate_chunks(
     seed order. Each chunk's rows depend on its seeds alone, so the table equals the local one."""
     import ray
 
-    if isinstance(num_cpus, bool) or not isinstance(num_cpus, int) or num_cpus < 1:
-        raise ValueError(f"ray_options num_cpus must be an integer >= 1, got {num_cpus!r}")
-    if isinstance(max_retries, bool) or not isinstance(max_retries, int) or max_retries < 0:
-        raise ValueError(f"ray_options max_retries must be an integer >= 0, got {max_retries!r}")
     if not chunks:
+        _checks.count("ray_options num_cpus", num_cpus, 1)
+        _checks.count("ray_options max_retries", max_retries, 0)
         return
-    if not ray.is_initialized():
-        ray.init()  # joins the cluster of RAY_ADDRESS if set, else starts a local one
+    num_cpus, max_retries = _start(num_cpus, max_retries)
     files = None
     if setup["shield"] is not None:
         files = ray.put((*_files(model_dir), setup["config_json"], bool(shift)))

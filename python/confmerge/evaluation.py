@@ -35,12 +35,11 @@ from __future__ import annotations
 import json
 import sys
 import time
-import numbers
 from typing import Any, Callable
 
 import numpy as np
 
-from . import SWEEP_SEED_BASE, RampMergeEnv, _config_json, _confmerge, _tools, sweep
+from . import SWEEP_SEED_BASE, RampMergeEnv, _checks, _config_json, _confmerge, _tools, sweep
 
 __all__ = ["AgentError", "compare", "evaluate", "summary"]
 
@@ -51,27 +50,7 @@ class AgentError(RuntimeError):
 
 
 #: Most episodes one evaluation runs (``confmerge_bench::MAX_SEEDS``, the sweep's limit per cell).
-MAX_SEEDS = 10_000_000
-
-
-def _seed_list(seeds: Any) -> list[int]:
-    """``seeds`` as episode seeds: a count ``n`` (``SWEEP_SEED_BASE + i``) or an iterable of seeds."""
-    if isinstance(seeds, (bool, np.bool_)) or isinstance(seeds, (str, bytes)):
-        raise TypeError(f"seeds must be a count or an iterable of integer seeds, got {seeds!r}")
-    if isinstance(seeds, numbers.Integral):
-        if not 0 <= seeds <= MAX_SEEDS:
-            raise ValueError(f"seeds must be a count in [0, {MAX_SEEDS}], got {seeds}")
-        return [SWEEP_SEED_BASE + i for i in range(int(seeds))]
-    out = []
-    for s in seeds:
-        if isinstance(s, (bool, np.bool_)) or not isinstance(s, numbers.Integral):
-            raise TypeError(f"seeds must be integers, got {s!r}")
-        if not 0 <= s < 2**64:
-            raise ValueError(f"seeds must lie in [0, 2**64), got {s}")
-        out.append(int(s))
-        if len(out) > MAX_SEEDS:
-            raise ValueError(f"seeds must hold at most {MAX_SEEDS} seeds")
-    return out
+MAX_SEEDS = _checks.MAX_SEEDS
 
 
 def _kind(agent: Any, batched: bool | None) -> str:
@@ -227,7 +206,7 @@ def evaluate(
     Errors: an agent that raises gives ``AgentError`` naming the episode seed and step; a NaN,
     wrong-shaped or (strict) out-of-range action a ``ValueError`` naming them too."""
     kind = _kind(agent, batched)
-    seed_list = _seed_list(seeds)
+    seed_list = _checks.seeds("seeds", seeds, SWEEP_SEED_BASE)
     label = str(name if name is not None else getattr(agent, "name", None) or type(agent).__name__)
     if shield is not None and eps is None:
         eps = 0.1
@@ -236,9 +215,8 @@ def evaluate(
         raise ValueError("predictor= runs on the local executor")
     if predictor is not None and shield is None:
         raise ValueError("predictor= is the shield's predictor: give shield= too (an agent alone predicts nothing of ours)")
-    for arg, value in (("num_envs", num_envs), ("chunk_size", chunk_size)):
-        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
-            raise ValueError(f"{arg} must be an integer >= 1, got {value!r}")
+    num_envs = _checks.count("num_envs", num_envs, 1, _confmerge.MAX_VEC_ENVS)
+    chunk_size = _checks.count("chunk_size", chunk_size, 1)
     if executor not in ("local", "ray"):
         raise ValueError(f"executor must be 'local' or 'ray', got {executor!r}")
     setup = {
@@ -247,8 +225,8 @@ def evaluate(
         "config": dict(config),
         "num_envs": int(num_envs),
         "observation": str(observation),
-        "flat_observation": bool(flat_observation),
-        "clip_actions": bool(clip_actions),
+        "flat_observation": _checks.flag("flat_observation", flat_observation),
+        "clip_actions": _checks.flag("clip_actions", clip_actions),
         "shield": None if shield is None else str(shield),
     }
     # The model and calibration only where they are used: by a shield (whose predictor may be

@@ -64,7 +64,7 @@ from typing import Any
 
 import numpy as np
 
-from . import _config_json, _confmerge
+from . import _checks, _config_json, _confmerge
 
 try:
     import highway_env  # noqa: F401  (registers its environments)
@@ -361,7 +361,9 @@ def _map(function: Any, jobs: list, processes: int) -> list:
     """``function`` over ``jobs`` in order, in ``processes`` processes (1: here). Forked where
     the system forks (Linux: a calling script needs no ``__main__`` guard); spawned elsewhere,
     where it does, as for any ``multiprocessing`` pool."""
-    if processes <= 1 or len(jobs) <= 1:
+    # Never more workers than jobs, nor than the machine has cores.
+    processes = min(processes, len(jobs), os.cpu_count() or 1)
+    if processes <= 1:
         return [function(j) for j in jobs]
     import multiprocessing
 
@@ -389,10 +391,16 @@ def sweep(
     """Every policy x eps x seed in highway-env (seeds: a count, from ``SWEEP_SEED_BASE`` as
     our sweeps, or a list); returns a ``confmerge._confmerge.EpisodeTable`` (``columns()``,
     ``write(out)``). Rows are in (policy, eps, seed) order whatever ``processes``."""
-    for what, values in (("policy", list(policies)), ("eps", list(eps))):
+    if isinstance(policies, (str, bytes)):
+        raise TypeError(f"policies must be a list of policy names, got the str {policies!r}")
+    eps = _checks.probabilities("eps", eps)
+    for what, values in (("policy", list(policies)), ("eps", eps)):
         if len(set(values)) != len(values):
             raise ValueError(f"a {what} is given twice: {values}")
-    seed_list = list(range(_confmerge.SWEEP_SEED_BASE, _confmerge.SWEEP_SEED_BASE + int(seeds))) if np.isscalar(seeds) else [int(s) for s in seeds]
+    seed_list = _checks.seeds("seeds", seeds, _confmerge.SWEEP_SEED_BASE)
+    processes = _checks.count("processes", processes, 1)
+    frames_per_step = _checks.count("frames_per_step", frames_per_step, 1)
+    shift = _checks.flag("shift", shift)
     # Bad names, files and scenarios fail here, not in a worker.
     tools = _confmerge.Tools(model_dir, RampMergeScene(scenario, frames_per_step, **config).scenario_json, bool(shift))
     for name in policies:
@@ -421,9 +429,12 @@ def _uses_eps(policy: str) -> bool:
 
 def collect(seeds: list[int], path: str, scenario: str = "paper", processes: int = 1, frames_per_step: int = 1, **config: Any) -> int:
     """Records the data-collection episodes ``seeds`` in highway-env (its drivers under our
-    behaviour policy's CAV) and writes them as a data set file ``path`` for ``confmerge
-    coverage --dataset``; returns the number of HDV trajectories."""
-    seeds = [int(s) for s in seeds]
+    behaviour policy's CAV; a list of seeds, or a count ``n`` for seeds ``0..n``) and writes
+    them as a data set file ``path`` for ``confmerge coverage --dataset``; returns the number of
+    HDV trajectories."""
+    seeds = _checks.seeds("seeds", seeds, 0)
+    processes = _checks.count("processes", processes, 1)
+    frames_per_step = _checks.count("frames_per_step", frames_per_step, 1)
     work = [(scenario, config, frames_per_step, part) for part in _chunks(seeds, processes)]
     recorded = sorted((s, d) for part in _map(_collect_chunk, work, processes) for s, d in part)
     data = _confmerge.RecordedData(_config_json(config, scenario))

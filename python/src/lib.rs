@@ -1494,6 +1494,8 @@ fn _confmerge(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(scenario_config_json, m)?)?;
     m.add("ENV_DOC", confmerge_env::ENV_DOC)?;
     m.add("SWEEP_SEED_BASE", confmerge_bench::SWEEP_SEED_BASE)?;
+    m.add("MAX_RENDER_SIDE", confmerge_env::MAX_RENDER_SIDE)?;
+    m.add("MAX_VEC_ENVS", confmerge_env::MAX_VEC_ENVS)?;
     m.add("CODE_VERSION", confmerge_bench::CODE_VERSION)?;
     m.add_function(wrap_pyfunction!(default_config_json, m)?)?;
     Ok(())
