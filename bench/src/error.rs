@@ -106,12 +106,14 @@ pub enum HarnessError {
         limit: usize,
     },
     /// Another sweep is writing into the same folder.
-    #[error("{out} is being written by another sweep (process {owner}); wait for it or use another --out")]
+    #[error("{out} is being written by another sweep (process {owner}); wait for it or use another --out (if no sweep runs, remove {lock})")]
     Locked {
         /// The output folder.
         out: String,
         /// The process that holds the lock.
         owner: String,
+        /// The lock file.
+        lock: String,
     },
     /// The folder holds a sweep with other settings, whose tables this one would overwrite.
     #[error("{out} holds a sweep with other settings ({theirs}); this one has {mine}: use another --out")]

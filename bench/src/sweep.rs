@@ -322,7 +322,11 @@ impl OutputLock {
         // The lock appears with its owner already written: a file with the PID, then a hard
         // link to the lock's name (which fails if the lock exists).
         let mine = out.join("cells").join(format!(".sweep.lock.{me}"));
-        std::fs::write(&mine, &me).map_err(write_err)?;
+        if let Err(source) = std::fs::write(&mine, &me) {
+            // A full disk may leave the file half written: not left behind.
+            let _ = std::fs::remove_file(&mine);
+            return Err(write_err(source));
+        }
         let result = (|| {
             for _ in 0..2 {
                 match std::fs::hard_link(&mine, &path) {
@@ -333,6 +337,7 @@ impl OutputLock {
                             return Err(HarnessError::Locked {
                                 out: out.display().to_string(),
                                 owner: owner.trim().to_string(),
+                                lock: path.display().to_string(),
                             });
                         }
                         // A lock left by a process that is gone (a killed sweep): taken over.
@@ -344,6 +349,7 @@ impl OutputLock {
             Err(HarnessError::Locked {
                 out: out.display().to_string(),
                 owner: "unknown".into(),
+                lock: path.display().to_string(),
             })
         })();
         let _ = std::fs::remove_file(&mine);
@@ -354,10 +360,11 @@ impl OutputLock {
 /// Whether the process that wrote a lock still runs. Our own process counts as running (a
 /// second sweep into the same folder from another thread waits its turn); where processes
 /// cannot be looked up (no `/proc`), every owner counts as running and the message says which
-/// file to remove.
+/// file to remove. A lock whose content is no process number (empty, damaged, foreign) is
+/// stale: a sweep writes its number before the lock appears.
 fn owner_alive(owner: &str) -> bool {
     let Ok(pid) = owner.parse::<u32>() else {
-        return true; // not written by a sweep: leave it alone
+        return false;
     };
     if pid == std::process::id() || !Path::new("/proc/self").exists() {
         return true;

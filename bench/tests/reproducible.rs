@@ -223,11 +223,15 @@ fn an_interrupted_sweep_resumes_from_finished_cells_of_the_same_inputs_only() {
     std::fs::write(sweep_dir.join("cells/.sweep.lock"), "1").unwrap();
     let err = sweep(&tools, &policies, &[0.1], 6, &sweep_dir).unwrap_err().to_string();
     assert!(err.contains("being written by another sweep"), "{err}");
-    std::fs::write(sweep_dir.join("cells/.sweep.lock"), "4294967295").unwrap();
-    assert!(
-        sweep(&tools, &policies, &[0.1], 6, &sweep_dir).is_ok(),
-        "a stale lock is taken over"
-    );
+    assert!(err.contains(".sweep.lock"), "the message names the lock file: {err}");
+    // A gone process's lock, and an empty, damaged or foreign one (no process number), are stale.
+    for stale in ["4294967295", "", "garbage", "\u{0}\u{1}"] {
+        std::fs::write(sweep_dir.join("cells/.sweep.lock"), stale).unwrap();
+        assert!(
+            sweep(&tools, &policies, &[0.1], 6, &sweep_dir).is_ok(),
+            "a stale lock {stale:?} is taken over"
+        );
+    }
     assert!(!sweep_dir.join("cells/.sweep.lock").exists(), "released at the end");
     // The cache key covers the code: other code, another folder of cells.
     assert_ne!(
