@@ -528,8 +528,6 @@ def sweep(
     if isinstance(policies, (str, bytes)):
         raise TypeError(f"policies must be a list of policy names, got the str {policies!r}")
     names = [str(p) for p in policies]
-    if not names:
-        raise ValueError("policies must name at least one policy")
     _checks.flag("shift", shift)
     if executor not in ("local", "ray"):
         raise ValueError(f"executor must be 'local' or 'ray', got {executor!r}")

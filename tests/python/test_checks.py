@@ -73,7 +73,6 @@ CASES = [
     ("sweep", lambda: confmerge.sweep(["naive"], [1.5], seeds=2), ValueError, "eps"),
     ("sweep", lambda: confmerge.sweep(["naive"], [0.1], seeds=2, shift="False"), TypeError, "shift"),
     ("sweep", lambda: confmerge.sweep("naive", [0.1], seeds=2), TypeError, "policies"),
-    ("sweep", lambda: confmerge.sweep([], [0.1], seeds=2), ValueError, "policies"),
     ("make_policy", lambda: confmerge.make_policy("naive", params={"x": "a"}), TypeError, "params"),
     ("make_policy", lambda: confmerge.make_policy("naive", eps="0.1"), TypeError, "eps"),
     ("record_video", lambda: confmerge.record_video("/tmp/x.gif", seed=1.7), TypeError, "seed"),

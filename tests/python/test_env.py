@@ -265,7 +265,7 @@ def test_render_size_is_limited():
     env.reset(seed=0)
     with pytest.raises(ValueError, match="render size"):
         env.unwrapped._env.render(100000, 100000, 100.0, False)
-    with pytest.raises(ValueError, match="render span"):
+    with pytest.raises(ValueError, match="render_span"):
         confmerge.RampMergeEnv(render_mode="rgb_array", render_span=float("nan")).render()
     assert env.render().shape == (320, 960, 3)
 

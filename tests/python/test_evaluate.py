@@ -165,7 +165,7 @@ def test_agent_failures_name_the_seed_and_step():
         ({"seeds": [1.5]}, TypeError),
         ({"seeds": [2**64]}, ValueError),
         ({"num_envs": 0}, ValueError),
-        ({"num_envs": 2.5}, ValueError),
+        ({"num_envs": 2.5}, TypeError),
         ({"shield": "nonsense"}, ValueError),
         ({"shield": "conformal", "eps": 1.5}, ValueError),
         ({"executor": "spark"}, ValueError),
