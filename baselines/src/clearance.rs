@@ -77,8 +77,8 @@ impl Clearance {
     #[inline]
     pub fn max_rear_speed(&self, gap: f64, v_front: f64) -> Option<f64> {
         let slack = gap - self.standstill;
-        if slack < 0.0 {
-            return None;
+        if slack.is_nan() || slack < 0.0 {
+            return None; // below d0, or NaN
         }
         // v rho + (v² - v_f²) / 2b = slack, for v >= 0.
         let br = self.braking * self.reaction;
@@ -91,8 +91,8 @@ impl Clearance {
     #[inline]
     pub fn min_front_speed(&self, gap: f64, v_rear: f64) -> Option<f64> {
         let slack = gap - self.standstill;
-        if slack < 0.0 {
-            return None;
+        if slack.is_nan() || slack < 0.0 {
+            return None; // below d0, or NaN
         }
         let square = v_rear * v_rear + 2.0 * self.braking * (v_rear * self.reaction - slack);
         Some(square.max(0.0).sqrt())

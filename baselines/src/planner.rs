@@ -327,7 +327,8 @@ pub fn time_at_full_accel(dist: f64, v0: f64, accel: f64) -> f64 {
 /// kept. Returns the arrival (clamped into the new window) and its margins.
 pub fn floor_arrival(arrival: f64, margin: Margin, floor: f64) -> (f64, Margin) {
     let (lo, hi) = (arrival - margin.early, arrival + margin.late);
-    if lo >= floor || floor.is_nan() {
+    // NaN anywhere: left as it is, for the planner's check to refuse (`PlanError`).
+    if lo >= floor || floor.is_nan() || lo.is_nan() || hi.is_nan() || arrival.is_nan() {
         return (arrival, margin);
     }
     let new_lo = floor;
@@ -514,17 +515,20 @@ impl ClearanceCheck<'_> {
             if !mu.is_finite() || m.early.is_infinite() || m.late.is_infinite() {
                 continue;
             }
-            // Distance of the HDV past the candidate at `t` (negative: short of it), at least.
-            let (ahead, behind) = if mu <= req.now {
-                // Through the candidate: the CAV will be behind it.
-                (Some(self.positions[i] + v * (t - req.now) - req.candidates[l]), None)
+            // Through the candidate (its arrival observed, and measured there; a predicted
+            // arrival clamped at `now` is not enough): placed from its position, the CAV behind.
+            let through = mu <= req.now && self.positions[i] + confmerge_env::CROSSING_TOLERANCE >= req.candidates[l];
+            // Its distance past the candidate at `t` (at least), or short of it, and the speed
+            // the distances are taken at.
+            let (ahead, behind, v) = if through {
+                (Some(self.positions[i] + v * (t - req.now) - req.candidates[l]), None, v)
             } else {
                 let v = v.max(CLEARANCE_MIN_SPEED);
                 let (latest, earliest) = (mu + m.late, mu - m.early);
                 if t >= latest {
-                    (Some(v * (t - latest)), None)
+                    (Some(v * (t - latest)), None, v)
                 } else if t <= earliest {
-                    (None, Some(v * (earliest - t)))
+                    (None, Some(v * (earliest - t)), v)
                 } else {
                     return None;
                 }
@@ -533,7 +537,7 @@ impl ClearanceCheck<'_> {
                 v_hi = v_hi.min(c.max_rear_speed(d - c.length, v)?);
             }
             if let Some(d) = behind {
-                v_lo = v_lo.max(c.min_front_speed(d - c.length, v.max(CLEARANCE_MIN_SPEED))?);
+                v_lo = v_lo.max(c.min_front_speed(d - c.length, v)?);
             }
         }
         (v_lo <= v_hi).then_some((v_lo, v_hi))
@@ -541,7 +545,7 @@ impl ClearanceCheck<'_> {
 }
 
 /// [`plan`] whose plans also keep `check`'s clearance at the lane change
-/// ([`ClearanceCheck::holds`] at the plan's merge time and speed): eq. (5)'s time headway
+/// ([`ClearanceCheck::merge_speeds`] at the plan's merge time): eq. (5)'s time headway
 /// becomes, for each HDV, the larger of `delta` and the RSS distance in time.
 pub fn plan_with_clearance(
     req: &PlanRequest<'_>,

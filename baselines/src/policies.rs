@@ -381,9 +381,17 @@ impl PlannerPolicy {
     /// (traced: paper seed 10000031, an HDV 9 m short of candidate 0 at 25 m/s predicted to
     /// arrive in 0.04 s, not 0.36 s, so its window slid forward with time and the plan with it);
     /// the floor removes that bias where it is provable, and only there.
-    pub fn with_arrival_floor(mut self, accel_limit: f64) -> Self {
+    pub fn with_arrival_floor(mut self, accel_limit: f64) -> Result<Self, PolicyError> {
+        if !(accel_limit.is_finite() && accel_limit > 0.0) {
+            return Err(PolicyError::ParamRange {
+                policy: self.label.clone(),
+                param: "arrival_floor".to_string(),
+                value: accel_limit,
+                expected: "an HDV acceleration limit > 0 m/s²",
+            });
+        }
         self.arrival_floor = Some(accel_limit);
-        self
+        Ok(self)
     }
 
     /// `cmd` (a planned step), or the postponement if it starts a lane change the gate refuses.
@@ -1100,7 +1108,7 @@ fn planner_from_registry(
         policy = policy.with_plan_clearance(distance);
     }
     if floor == 1.0 {
-        policy = policy.with_arrival_floor(inputs.config.hdv_accel_limit);
+        policy = policy.with_arrival_floor(inputs.config.hdv_accel_limit)?;
     }
     Ok(Box::new(policy))
 }

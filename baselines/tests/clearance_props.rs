@@ -61,6 +61,32 @@ proptest! {
 }
 
 proptest! {
+    /// The closed-form speeds invert the distance: the fastest rear speed behind a gap needs
+    /// exactly that gap (or `d0`, when even standing still would do), the slowest front speed
+    /// needs at most it, and a gap below `d0` admits no speed.
+    #[test]
+    fn the_speed_limits_invert_the_rss_distance(gap in 0.0f64..200.0, v in 0.0f64..40.0) {
+        let c = clearance();
+        match c.max_rear_speed(gap, v) {
+            Some(rear) => {
+                prop_assert!(rear >= 0.0);
+                prop_assert!((c.required_gap(rear, v) - gap).abs() <= 1e-7 * gap.max(1.0));
+                prop_assert!(c.required_gap(rear + 0.01, v) > gap);
+            }
+            None => prop_assert!(gap < c.standstill),
+        }
+        match c.min_front_speed(gap, v) {
+            Some(front) => {
+                prop_assert!(c.required_gap(v, front) <= gap + 1e-7 * gap.max(1.0));
+                if front > 0.01 {
+                    prop_assert!(c.required_gap(v, front - 0.01) > gap);
+                }
+            }
+            None => prop_assert!(gap < c.standstill),
+        }
+        prop_assert!(c.max_rear_speed(f64::NAN, v).is_none() && c.min_front_speed(f64::NAN, v).is_none());
+    }
+
     /// `time_at_full_accel` is the root of `d = v t + a t² / 2`, never later than at constant
     /// speed.
     #[test]

@@ -218,16 +218,18 @@ impl RecordingStudy<'_> {
     pub fn check_files(&self, inputs: &[&Path], out: &Path) -> Result<(), HarnessError> {
         crate::output::check_name("--label", self.label)?;
         crate::output::check_outputs_spare_inputs(inputs, &self.outputs(out))?;
-        crate::output::check_outputs_spare_inputs(
-            &inputs[..1],
-            &inputs[1..].iter().map(|p| p.to_path_buf()).collect::<Vec<_>>(),
-        )
-        .map_err(|_| {
-            HarnessError::Study(format!(
-                "--test {} is the training file: test vehicles must not be seen in training",
-                inputs[1].display()
-            ))
-        })
+        let Some((training, tests)) = inputs.split_first() else {
+            return Ok(());
+        };
+        for test in tests {
+            crate::output::check_outputs_spare_inputs(&[training], &[test.to_path_buf()]).map_err(|_| {
+                HarnessError::Study(format!(
+                    "--test {} is the training file: test vehicles must not be seen in training",
+                    test.display()
+                ))
+            })?;
+        }
+        Ok(())
     }
 }
 

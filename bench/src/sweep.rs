@@ -332,7 +332,10 @@ impl OutputLock {
                 match std::fs::hard_link(&mine, &path) {
                     Ok(()) => return Ok(Self { path: path.clone() }),
                     Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
-                        let owner = std::fs::read_to_string(&path).unwrap_or_default();
+                        // Unreadable (released between the link and the read, say): try again.
+                        let Ok(owner) = std::fs::read_to_string(&path) else {
+                            continue;
+                        };
                         if owner_alive(owner.trim()) {
                             return Err(HarnessError::Locked {
                                 out: out.display().to_string(),

@@ -314,8 +314,8 @@ class RampMergeVecEnv(VectorEnv):
         _checks.mapping("options", options)
         if seed is None:
             seeds = [int(s) for s in np.random.SeedSequence().generate_state(self.num_envs, dtype=np.uint64) % (2**63)]
-        elif isinstance(seed, (numbers.Integral, numbers.Real, str, bytes)) or _checks._is_bool(seed):
-            first = _checks.seed("seed", seed)
+        elif np.ndim(seed) == 0:  # one seed (a number, or a numpy scalar or 0-d array): the first
+            first = _checks.seed("seed", seed.item() if isinstance(seed, np.ndarray) else seed)
             _checks.seed("seed + num_envs - 1", first + self.num_envs - 1)
             seeds = [first + i for i in range(self.num_envs)]
         else:
@@ -454,8 +454,12 @@ def make_policy(
 
 
 def _param_pairs(params: Any) -> list[tuple[str, float]]:
-    """A policy's ``params`` (a dict of name to number, or None) as the binding takes them."""
-    return [(str(k), _checks.number(f"params[{k!r}]", v)) for k, v in _checks.mapping("params", params).items()]
+    """A policy's ``params`` (a dict of name to number, or None) as the binding takes them; a
+    switch may be given as a bool (``{"gate": True}`` is 1)."""
+    return [
+        (str(k), float(v) if isinstance(v, (bool, np.bool_)) else _checks.number(f"params[{k!r}]", v))
+        for k, v in _checks.mapping("params", params).items()
+    ]
 
 
 def record_video(
@@ -524,10 +528,13 @@ def sweep(
     (local only: a Python predictor's calls hold the interpreter's lock, so its episodes run one
     at a time)."""
     seed_list = _checks.seeds("seeds", seeds, SWEEP_SEED_BASE)
-    eps_list = _checks.probabilities("eps", eps)
     if isinstance(policies, (str, bytes)):
         raise TypeError(f"policies must be a list of policy names, got the str {policies!r}")
     names = [str(p) for p in policies]
+    # An empty eps list is a sweep of the policies without one; with a policy that takes eps
+    # it would run nothing of it, silently.
+    uses_eps = {name: uses for name, _, uses, _ in _confmerge.policies()}
+    eps_list = _checks.probabilities("eps", eps, allow_empty=not any(uses_eps.get(n, False) for n in names))
     _checks.flag("shift", shift)
     if executor not in ("local", "ray"):
         raise ValueError(f"executor must be 'local' or 'ray', got {executor!r}")

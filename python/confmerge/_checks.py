@@ -102,14 +102,15 @@ def number(name: str, value: Any, positive: bool = False) -> float:
     return v
 
 
-def probabilities(name: str, value: Any) -> list[float]:
-    """A non-empty list of miscoverages, each in (0, 1): one number or an iterable of them."""
+def probabilities(name: str, value: Any, allow_empty: bool = False) -> list[float]:
+    """A list of miscoverages, each in (0, 1): one number or an iterable of them; empty only
+    with ``allow_empty``."""
     if isinstance(value, (str, bytes)) or value is None:
         raise TypeError(f"{name} must be a number in (0, 1) or a list of them, got {value!r}")
     items = [value] if isinstance(value, numbers.Real) else list(np.atleast_1d(np.asarray(value, dtype=object)))
     out = [number(name, e) for e in items]
-    if not out:
-        raise ValueError(f"{name} must hold at least one value")
+    if not out and not allow_empty:
+        raise ValueError(f"{name} must hold at least one value (a policy given takes eps)")
     bad = [e for e in out if not 0.0 < e < 1.0]
     if bad:
         raise ValueError(f"{name} must lie in (0, 1), got {bad[0]}")

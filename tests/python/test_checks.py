@@ -63,13 +63,14 @@ CASES = [
     ("RampMergeVecEnv.reset", lambda: vec_reset("12"), TypeError, "seed"),
     ("RampMergeVecEnv.reset", lambda: vec_reset(2**64 - 1), ValueError, "seed"),
     ("RampMergeVecEnv.reset", lambda: vec_reset([1]), ValueError, "one seed per env"),
+    ("RampMergeVecEnv.reset", lambda: vec_reset(np.array(1.5)), TypeError, "seed"),
     ("RampMergeVecEnv.step", lambda: vec_step(np.zeros(2)), ValueError, "shape"),
     ("sweep", lambda: confmerge.sweep(["naive"], [0.1], seeds=-5), ValueError, "seeds"),
     ("sweep", lambda: confmerge.sweep(["naive"], [0.1], seeds="12"), TypeError, "seeds"),
     ("sweep", lambda: confmerge.sweep(["naive"], [0.1], seeds=True), TypeError, "seeds"),
     ("sweep", lambda: confmerge.sweep(["naive"], [0.1], seeds=[1.5]), TypeError, "seeds"),
     ("sweep", lambda: confmerge.sweep(["naive"], [0.1], seeds=[-1]), ValueError, "seeds"),
-    ("sweep", lambda: confmerge.sweep(["naive"], [], seeds=2), ValueError, "eps"),
+    ("sweep", lambda: confmerge.sweep(["conformal"], [], seeds=2), ValueError, "eps"),
     ("sweep", lambda: confmerge.sweep(["naive"], [1.5], seeds=2), ValueError, "eps"),
     ("sweep", lambda: confmerge.sweep(["naive"], [0.1], seeds=2, shift="False"), TypeError, "shift"),
     ("sweep", lambda: confmerge.sweep("naive", [0.1], seeds=2), TypeError, "policies"),
@@ -117,6 +118,12 @@ def test_numpy_scalars_are_the_numbers_they_hold():
     two = confmerge.sweep(["naive"], np.array([0.1]), seeds=[confmerge.SWEEP_SEED_BASE, confmerge.SWEEP_SEED_BASE + 1])
     np.testing.assert_array_equal(one["merge_time"], two["merge_time"])
     assert _checks.count("n", 3.0) == 3, "a float without a fraction is a count"
+    # A 0-d array is one seed, not a count; a switch may be a bool; eps may be empty when no
+    # policy takes one.
+    vec = confmerge.RampMergeVecEnv(num_envs=2)
+    np.testing.assert_array_equal(vec.reset(seed=np.array(5))[0], vec.reset(seed=5)[0])
+    assert confmerge.make_policy("conformal", params={"gate": True}).name
+    assert len(confmerge.sweep(["naive"], [], seeds=2)["seed"]) == 2
 
 
 def test_seeds_beyond_two_to_the_63_stay_exact_unsigned_integers():
