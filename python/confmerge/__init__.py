@@ -544,8 +544,6 @@ def sweep(
         from . import distributed
 
         return distributed.sweep(names, eps_list, seed_list, model_dir, config, scenario, shift, **(ray_options or {}))
-    if executor not in ("local", "ray"):
-        raise ValueError(f"executor must be 'local' or 'ray', got {executor!r}")
     table = _tools(model_dir, config, scenario, shift, predictor, calibration).sweep(names, eps_list, seed_list)
     return _table(table)
 
