@@ -321,7 +321,12 @@ fn run(cli: Cli) -> Result<(), String> {
                 }
                 (Some(_), _) => return Err("--deploy is for --dataset".into()),
                 (None, Some(path)) => {
-                    let load = |p: &std::path::Path| confmerge_predict::Dataset::load(p).map_err(|e| e.to_string());
+                    let load = |p: &std::path::Path| {
+                        let data = confmerge_predict::Dataset::load(p).map_err(|e| e.to_string())?;
+                        data.check_scenario(&scenario, &p.display().to_string())
+                            .map_err(|e| e.to_string())?;
+                        Ok::<_, String>(data)
+                    };
                     let data = load(&path)?;
                     let test_path = test;
                     let test = test_path.as_deref().map(load).transpose()?;

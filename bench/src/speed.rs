@@ -36,14 +36,65 @@ pub fn env_round(env: &mut MergeEnv, seed: &mut u64, seconds: f64) -> SpeedRound
     }
 }
 
+/// Time a peer round may take beyond its `seconds` (Python start-up and highway-env's import
+/// take a few seconds), s; a peer still running then is killed and the round is an error.
+pub const PEER_ALLOWANCE_S: f64 = 120.0;
+
 /// One round of the Python peer `script` (bench/peers/highway_env_merge.py) for `seconds`,
-/// run by `python`; it prints `<steps/s> <vehicle-s/s>` with `--quiet`.
+/// run by `python`; it prints `<steps/s> <vehicle-s/s>` with `--quiet`. A peer that has not
+/// finished after `seconds` + [`PEER_ALLOWANCE_S`] is killed (a hung peer never hangs the
+/// bench).
 pub fn peer_round(python: &Path, script: &Path, seconds: f64) -> Result<SpeedRound, String> {
-    let out = Command::new(python)
+    peer_round_within(python, script, seconds, seconds + PEER_ALLOWANCE_S)
+}
+
+/// [`peer_round`] with its time limit, s.
+fn peer_round_within(python: &Path, script: &Path, seconds: f64, limit: f64) -> Result<SpeedRound, String> {
+    use std::io::Read;
+    let mut child = Command::new(python)
         .arg(script)
         .args(["--rounds", "1", "--quiet", "--seconds", &seconds.to_string()])
-        .output()
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
         .map_err(|e| format!("cannot run {}: {e}", python.display()))?;
+    // The pipes are drained while the peer runs, so a chatty peer never blocks on a full pipe.
+    let drain = |pipe: Option<Box<dyn Read + Send>>| {
+        std::thread::spawn(move || {
+            let mut bytes = Vec::new();
+            if let Some(mut pipe) = pipe {
+                let _ = pipe.read_to_end(&mut bytes);
+            }
+            bytes
+        })
+    };
+    let stdout = drain(child.stdout.take().map(|p| Box::new(p) as Box<dyn Read + Send>));
+    let stderr = drain(child.stderr.take().map(|p| Box::new(p) as Box<dyn Read + Send>));
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs_f64(limit);
+    let status = loop {
+        match child
+            .try_wait()
+            .map_err(|e| format!("waiting for {}: {e}", python.display()))?
+        {
+            Some(status) => break status,
+            None if std::time::Instant::now() >= deadline => {
+                let _ = child.kill();
+                let _ = child.wait();
+                return Err(format!(
+                    "{} {} did not finish a {seconds} s round within {limit} s: killed",
+                    python.display(),
+                    script.display()
+                ));
+            }
+            None => std::thread::sleep(std::time::Duration::from_millis(20)),
+        }
+    };
+    let out = std::process::Output {
+        status,
+        stdout: stdout.join().unwrap_or_default(),
+        stderr: stderr.join().unwrap_or_default(),
+    };
     if !out.status.success() {
         return Err(format!(
             "{} {} failed: {}",
@@ -182,6 +233,20 @@ mod tests {
             let e = compare_with_peer(rounds, seconds, None).unwrap_err();
             assert!(e.contains("must"), "{rounds} {seconds}: {e}");
         }
+    }
+
+    #[test]
+    fn a_peer_that_never_answers_is_killed_at_its_limit() {
+        let dir = std::env::temp_dir().join(format!("confmerge-peer-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let script = dir.join("silent.sh");
+        std::fs::write(&script, "exec sleep 600\n").unwrap();
+        let e = peer_round_within(Path::new("/bin/sh"), &script, 0.1, 0.3).unwrap_err();
+        assert!(e.contains("did not finish") && e.contains("killed"), "{e}");
+        // A peer that answers in time is read as before.
+        std::fs::write(&script, "echo 100 250\n").unwrap();
+        let round = peer_round_within(Path::new("/bin/sh"), &script, 0.1, 30.0).unwrap();
+        assert_eq!((round.steps_per_s, round.vehicle_s_per_s), (100.0, 250.0));
     }
 
     #[test]

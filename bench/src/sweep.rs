@@ -215,10 +215,12 @@ pub fn sweep_reporting(
     for cell in cells(policies, eps) {
         progress(&cell, 0);
         let path = cell_path(out, &fingerprint, &cell, &seed_list);
-        if let Some(rows) = read_cell(&path, &fingerprint, &cell, &seed_list) {
+        // The timing of a cached cell is the one measured when it ran (kept beside it).
+        let cached = read_cell(&path, &fingerprint, &cell, &seed_list)
+            .and_then(|rows| Some((rows, read_timing(&path, &cell, &seed_list)?)));
+        if let Some((rows, times)) = cached {
             episodes.extend(rows);
-            // The timing of a cached cell is the one measured when it ran (kept beside it).
-            timings.extend(read_timing(&path));
+            timings.extend(times);
             progress(&cell, seeds);
             continue;
         }
@@ -238,14 +240,18 @@ fn timing_path(path: &Path) -> std::path::PathBuf {
     path.with_extension("timing.csv")
 }
 
-fn read_timing(path: &Path) -> Vec<TimingRow> {
-    csv::Reader::from_path(timing_path(path))
-        .ok()
-        .map(|mut r| r.deserialize::<TimingRow>().filter_map(Result::ok).collect::<Vec<_>>())
-        .unwrap_or_default()
-        .into_iter()
-        .map(|t| TimingRow { from_cache: true, ..t })
-        .collect()
+/// The timing rows kept beside a cached cell, if they are whole: one readable row per episode
+/// of `cell` on `seeds`, in order. A damaged timing file makes the cell run again (its
+/// episodes come out the same; their timing is measured anew) rather than lose its rows from
+/// `timing_episodes.csv` without a word.
+fn read_timing(path: &Path, cell: &Cell, seeds: &[u64]) -> Option<Vec<TimingRow>> {
+    let mut reader = csv::Reader::from_path(timing_path(path)).ok()?;
+    let rows: Vec<TimingRow> = reader.deserialize().collect::<Result<_, _>>().ok()?;
+    let matches = rows.len() == seeds.len()
+        && rows.iter().zip(seeds).all(|(row, &seed)| {
+            row.seed == seed && row.policy == cell.policy && row.eps.to_bits() == cell.eps.to_bits()
+        });
+    matches.then(|| rows.into_iter().map(|t| TimingRow { from_cache: true, ..t }).collect())
 }
 
 /// A sweep's settings, kept in `OUT/cells/sweep.json`: a later sweep into the same folder with
@@ -356,7 +362,27 @@ impl OutputLock {
             })
         })();
         let _ = std::fs::remove_file(&mine);
+        if result.is_ok() {
+            remove_stale_lock_files(&out.join("cells"));
+        }
         result
+    }
+}
+
+/// Removes the `.sweep.lock.<pid>` files of processes that are gone (a sweep killed between
+/// writing its file and linking it), so none stays behind for good.
+fn remove_stale_lock_files(cells: &Path) {
+    let Ok(entries) = std::fs::read_dir(cells) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let name = entry.file_name();
+        let Some(pid) = name.to_str().and_then(|n| n.strip_prefix(".sweep.lock.")) else {
+            continue;
+        };
+        if !owner_alive(pid) {
+            let _ = std::fs::remove_file(entry.path());
+        }
     }
 }
 

@@ -99,17 +99,33 @@ impl Toolbox {
         calibration_bin: &[u8],
         allow_shift: bool,
     ) -> Result<Self, HarnessError> {
-        let model = LstmPredictor::from_json(model_json, "the embedded reference model")?;
-        let origin = "the embedded reference calibration";
+        Self::from_bytes(
+            config,
+            (model_json, "the embedded reference model"),
+            (calibration_bin, "the embedded reference calibration"),
+            allow_shift,
+        )
+    }
+
+    /// A model file's text and a calibration file's bytes, read elsewhere (the Ray workers get
+    /// them through the object store), checked as [`Toolbox::load_for`] checks files; the
+    /// `origin`s name where they came from in errors.
+    pub fn from_bytes(
+        config: ScenarioConfig,
+        (model_json, model_origin): (&str, &str),
+        (calibration_bin, calibration_origin): (&[u8], &str),
+        allow_shift: bool,
+    ) -> Result<Self, HarnessError> {
+        let model = LstmPredictor::from_json(model_json, model_origin)?;
         let calibration =
             CalibrationTable::from_compact(calibration_bin).map_err(|reason| HarnessError::Calibration {
-                path: origin.into(),
+                path: calibration_origin.into(),
                 reason,
             })?;
         Self::from_parts(
             config,
-            (model, "the embedded reference model"),
-            (calibration, origin),
+            (model, model_origin),
+            (calibration, calibration_origin),
             allow_shift,
         )
     }

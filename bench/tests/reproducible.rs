@@ -180,6 +180,18 @@ fn an_interrupted_sweep_resumes_from_finished_cells_of_the_same_inputs_only() {
     let (third, timings) = sweep(&tools, &policies, &[0.1], 6, &sweep_dir).unwrap();
     assert_eq!(computed(&timings), 6, "the edited cell alone is recomputed");
     assert_eq!(to_csv(&first).unwrap(), to_csv(&third).unwrap());
+    // A damaged timing file (a cut row) makes its cell run again rather than drop its rows.
+    let timing = cached.with_extension("timing.csv");
+    let text = std::fs::read_to_string(&timing).unwrap();
+    std::fs::write(&timing, &text[..text.len() - 9]).unwrap();
+    let (fourth, timings) = sweep(&tools, &policies, &[0.1], 6, &sweep_dir).unwrap();
+    assert_eq!(
+        computed(&timings),
+        6,
+        "the cell of the damaged timing file alone is recomputed"
+    );
+    assert_eq!(timings.len(), 12, "no timing row is lost");
+    assert_eq!(to_csv(&first).unwrap(), to_csv(&fourth).unwrap());
     // A cell copied into the folder of other inputs, checksum file and all, is not taken for
     // theirs: its checksum file names the inputs it was computed from.
     let other_inputs = Toolbox {
@@ -233,6 +245,13 @@ fn an_interrupted_sweep_resumes_from_finished_cells_of_the_same_inputs_only() {
         );
     }
     assert!(!sweep_dir.join("cells/.sweep.lock").exists(), "released at the end");
+    // The file a killed sweep wrote before linking it as the lock does not stay for good.
+    std::fs::write(sweep_dir.join("cells/.sweep.lock.4294967295"), "4294967295").unwrap();
+    sweep(&tools, &policies, &[0.1], 6, &sweep_dir).unwrap();
+    assert!(
+        !sweep_dir.join("cells/.sweep.lock.4294967295").exists(),
+        "a gone process's file is removed"
+    );
     // The cache key covers the code: other code, another folder of cells.
     assert_ne!(
         tools.fingerprint(),

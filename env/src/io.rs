@@ -1,7 +1,55 @@
 //! Writing files so that an interruption never leaves half a file behind.
 
-use std::io::Write;
+use std::io::{Read, Write};
 use std::path::Path;
+
+/// Longest line a data file may have, bytes. A real CSV row is a few hundred bytes; a file
+/// without line breaks (`/dev/zero`, a binary file given by mistake) would otherwise make a
+/// CSV reader grow one record until memory runs out, and abort.
+pub const MAX_LINE_BYTES: usize = 1 << 20;
+
+/// A reader that fails with [`std::io::ErrorKind::InvalidData`] once a line runs past
+/// [`MAX_LINE_BYTES`], so a line-oriented parser on top of it holds at most one such line.
+#[derive(Debug)]
+pub struct LineLimited<R> {
+    inner: R,
+    since_newline: usize,
+}
+
+impl<R: Read> LineLimited<R> {
+    /// Wraps `inner`.
+    pub fn new(inner: R) -> Self {
+        Self {
+            inner,
+            since_newline: 0,
+        }
+    }
+}
+
+impl<R: Read> Read for LineLimited<R> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        let n = self.inner.read(buf)?;
+        for &b in &buf[..n] {
+            if b == b'\n' {
+                self.since_newline = 0;
+            } else {
+                self.since_newline += 1;
+                if self.since_newline > MAX_LINE_BYTES {
+                    return Err(std::io::Error::new(
+                        std::io::ErrorKind::InvalidData,
+                        format!("a line longer than {MAX_LINE_BYTES} bytes (not a text data file?)"),
+                    ));
+                }
+            }
+        }
+        Ok(n)
+    }
+}
+
+/// Opens `path` for line-oriented reading, lines capped at [`MAX_LINE_BYTES`].
+pub fn open_lines(path: &Path) -> std::io::Result<LineLimited<std::io::BufReader<std::fs::File>>> {
+    Ok(LineLimited::new(std::io::BufReader::new(std::fs::File::open(path)?)))
+}
 
 /// Writes `bytes` to `path` through a temporary file in the same folder, then renames it into
 /// place (atomic on POSIX file systems).
@@ -45,6 +93,27 @@ pub fn fnv1a(bytes: impl IntoIterator<Item = u8>) -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_file_without_line_breaks_is_refused_not_read_into_memory() {
+        let mut reader = open_lines(Path::new("/dev/zero")).unwrap();
+        let mut sink = [0u8; 8192];
+        let mut read = 0usize;
+        let err = loop {
+            match reader.read(&mut sink) {
+                Ok(n) => read += n,
+                Err(e) => break e,
+            }
+        };
+        assert_eq!(err.kind(), std::io::ErrorKind::InvalidData);
+        assert!(err.to_string().contains("longer than"), "{err}");
+        assert!(read <= MAX_LINE_BYTES + sink.len());
+        let text = b"a,b\n1,2\n".repeat(1000);
+        let mut ok = LineLimited::new(&text[..]);
+        let mut all = Vec::new();
+        ok.read_to_end(&mut all).unwrap();
+        assert_eq!(all, text);
+    }
 
     #[test]
     fn fnv1a_known_values() {

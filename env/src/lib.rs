@@ -30,7 +30,7 @@ pub use env::{
     KINEMATICS_FEATURES, OBS_FEATURES,
 };
 pub use error::{ActionError, ConfigError, EnvError};
-pub use io::{fnv1a, fnv1a_hex, write_atomic};
+pub use io::{fnv1a, fnv1a_hex, open_lines, write_atomic, LineLimited, MAX_LINE_BYTES};
 pub use observed::ObservedTraffic;
 pub use presets::{preset, preset_names, Preset, ScenarioStamp, PRESETS};
 pub use record::{PlanEvent, RecordRow, Recording};

@@ -12,6 +12,15 @@ use confmerge_env::{CavLane, EpisodeRng, ScenarioConfig, Traffic, World, HDV_OBS
 
 use crate::error::PredictError;
 
+/// Largest magnitude of an observation entry (positions in m, speeds in m/s): a road of a
+/// thousand kilometres. Beyond it a value is a unit or parsing mistake, which would otherwise
+/// dominate the normalisation and train a useless model without a word.
+pub const MAX_OBSERVATION: f32 = 1e6;
+
+/// Largest time to arrival a target may hold, s (a day). A target is never negative: it is
+/// masked (`NaN`, `null`) once the candidate is reached.
+pub const MAX_TARGET: f32 = 86_400.0;
+
 /// One HDV's recorded trajectory.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Trajectory {
@@ -55,6 +64,23 @@ impl Trajectory {
                     value: o[feature] as f64,
                 });
             }
+            if let Some(feature) = o.iter().position(|v| v.abs() > MAX_OBSERVATION) {
+                return Err(PredictError::ObservationOutOfRange {
+                    trajectory: index,
+                    step,
+                    feature,
+                    value: o[feature] as f64,
+                });
+            }
+        }
+        let out_of_range = |t: &f32| !t.is_nan() && !(0.0..=MAX_TARGET).contains(t);
+        if let Some(at) = self.targets.iter().position(out_of_range) {
+            return Err(PredictError::TargetOutOfRange {
+                trajectory: index,
+                step: at / num_candidates.max(1),
+                candidate: at % num_candidates.max(1),
+                value: self.targets[at] as f64,
+            });
         }
         Ok(())
     }
@@ -158,6 +184,37 @@ impl Dataset {
         Ok(data)
     }
 
+    /// Checks that the data set was recorded on `cfg`'s candidates and time step: a model
+    /// trained on it predicts arrival times at these points, step by step, and is deployed
+    /// in the scenario (`--toolbox`, `--deploy`), so another `dt` or other points would give a
+    /// model that is silently wrong there. `origin` names the file in the error.
+    pub fn check_scenario(&self, cfg: &ScenarioConfig, origin: &str) -> Result<(), PredictError> {
+        let scenario: Vec<f64> = (0..cfg.num_candidates).map(|l| cfg.candidate_position(l)).collect();
+        let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * a.abs().max(b.abs()).max(1.0);
+        let reason = if !close(self.dt, cfg.dt) {
+            Some(format!("dt is {:?} s but the scenario's is {:?} s", self.dt, cfg.dt))
+        } else if self.candidates.len() != scenario.len()
+            || !self.candidates.iter().zip(&scenario).all(|(a, b)| close(*a, *b))
+        {
+            Some(format!(
+                "candidates are {:?} m but the scenario's are {:?} m",
+                self.candidates, scenario
+            ))
+        } else {
+            None
+        };
+        match reason {
+            Some(reason) => Err(PredictError::DataFormat {
+                path: origin.to_string(),
+                line: 0,
+                reason: format!(
+                    "{reason} (record it on the scenario's, or give the scenario with --config / --scenario)"
+                ),
+            }),
+            None => Ok(()),
+        }
+    }
+
     /// Checks that there is at least one trajectory and that every one passes
     /// [`Trajectory::validate`].
     pub fn validate(&self) -> Result<(), PredictError> {
@@ -191,6 +248,22 @@ impl Dataset {
             trajectories: indices.iter().map(|&i| self.trajectories[i].clone()).collect(),
         }
     }
+}
+
+/// Checks that no column name (trimmed) appears twice in a CSV header: a repeated column
+/// would be read from its first copy and the second ignored without a word.
+pub fn unique_columns<'a>(headers: impl IntoIterator<Item = &'a str>, path: &str) -> Result<(), PredictError> {
+    let mut seen = std::collections::HashSet::new();
+    for h in headers {
+        if !seen.insert(h.trim()) {
+            return Err(PredictError::DataFormat {
+                path: path.to_string(),
+                line: 1,
+                reason: format!("column `{}` appears twice", h.trim()),
+            });
+        }
+    }
+    Ok(())
 }
 
 /// 2^53: above it not every integer is an `f64`, so ids and frames could not be told apart.

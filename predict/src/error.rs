@@ -38,6 +38,32 @@ pub enum PredictError {
         /// The offending value.
         value: f64,
     },
+    /// An observation entry is finite but beyond [`crate::dataset::MAX_OBSERVATION`] in
+    /// magnitude (a unit or parsing mistake).
+    #[error("observation out of range in trajectory {trajectory}, step {step}, feature {feature}: {value} (|value| must be at most 1e6)")]
+    ObservationOutOfRange {
+        /// Index of the trajectory in its data set.
+        trajectory: usize,
+        /// Step of the trajectory.
+        step: usize,
+        /// Index of the offending entry of `o_n(t)`.
+        feature: usize,
+        /// The offending value.
+        value: f64,
+    },
+    /// A target (time to arrival, s) is negative, infinite or beyond
+    /// [`crate::dataset::MAX_TARGET`]; a reached candidate is masked with `NaN` (`null`).
+    #[error("target out of range in trajectory {trajectory}, step {step}, candidate {candidate}: {value} s (a time to arrival in 0..=86400 s, or null once reached)")]
+    TargetOutOfRange {
+        /// Index of the trajectory in its data set.
+        trajectory: usize,
+        /// Step of the trajectory.
+        step: usize,
+        /// Candidate index.
+        candidate: usize,
+        /// The offending value.
+        value: f64,
+    },
     /// Nothing to work on: a data set without trajectories, no observations or targets to fit a
     /// normalisation on, or a recording with no rows or no vehicle reaching an arrival point; the
     /// text says which.

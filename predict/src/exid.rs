@@ -48,15 +48,15 @@ impl Table {
             line,
             reason,
         };
-        let mut r = csv::ReaderBuilder::new()
-            .from_path(path)
-            .map_err(|e| err(0, e.to_string()))?;
-        let headers = r
+        let file = confmerge_env::open_lines(path).map_err(|e| err(0, e.to_string()))?;
+        let mut r = csv::ReaderBuilder::new().from_reader(file);
+        let headers: Vec<String> = r
             .headers()
             .map_err(|e| err(1, e.to_string()))?
             .iter()
             .map(|h| h.trim().to_string())
             .collect();
+        crate::dataset::unique_columns(headers.iter().map(String::as_str), &shown)?;
         let mut rows = Vec::new();
         for (i, rec) in r.records().enumerate() {
             let line = i as u64 + 2;

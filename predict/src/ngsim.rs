@@ -3,9 +3,9 @@
 //!
 //! - **Columns** are found by name: `Vehicle_ID`, `Frame_ID`, `local_y(m)` (longitudinal
 //!   position, m), `v_Vel(m)` (speed, m/s), `Space_Headway(m)` (front-to-front distance to the
-//!   leader, m; 0 when there is none). Rows must be grouped by vehicle with strictly increasing
-//!   frames; a malformed row, a missing column or a non-increasing frame is an error naming the
-//!   file and line.
+//!   leader, m; 0 when there is none), `Global_Time` (ms, must advance 100 ms a frame). Rows must be grouped by vehicle with strictly increasing
+//!   frames; a malformed row, a missing or repeated column, a line over
+//!   [`confmerge_env::MAX_LINE_BYTES`] or a non-increasing frame is an error naming the file and line.
 //! - **Arrival points**: [`NGSIM_POINTS`] = 10 points 50 m apart from 100 m to 550 m along the
 //!   640 m section; arrival times are interpolated within the 0.1 s frame.
 //! - **Observation** `o_n(t)` as in the simulator: the leader's position is
@@ -60,28 +60,26 @@ fn column(headers: &csv::StringRecord, name: &str, path: &str) -> Result<usize, 
 /// Reads the NGSIM CSV into one track per vehicle, in file order.
 pub fn read_ngsim(path: &Path) -> Result<Vec<Track>, PredictError> {
     let shown = path.display().to_string();
-    let mut reader =
-        csv::ReaderBuilder::new()
-            .flexible(false)
-            .from_path(path)
-            .map_err(|e| PredictError::DataFormat {
-                path: shown.clone(),
-                line: 0,
-                reason: e.to_string(),
-            })?;
+    let file = confmerge_env::open_lines(path).map_err(|e| PredictError::DataFormat {
+        path: shown.clone(),
+        line: 0,
+        reason: e.to_string(),
+    })?;
+    let mut reader = csv::ReaderBuilder::new().flexible(false).from_reader(file);
     let headers = reader.headers().map_err(|e| PredictError::DataFormat {
         path: shown.clone(),
         line: 1,
         reason: e.to_string(),
     })?;
     let headers = headers.clone();
+    crate::dataset::unique_columns(headers.iter(), &shown)?;
     let c_id = column(&headers, "Vehicle_ID", &shown)?;
     let c_frame = column(&headers, "Frame_ID", &shown)?;
     let c_y = column(&headers, "local_y(m)", &shown)?;
     let c_v = column(&headers, "v_Vel(m)", &shown)?;
     let c_gap = column(&headers, "Space_Headway(m)", &shown)?;
-    // Optional: when present, it must advance NGSIM_DT per frame (the loader's time base).
-    let c_time = headers.iter().position(|h| h.trim() == "Global_Time");
+    // It must advance NGSIM_DT per frame: the loader's time base.
+    let c_time = column(&headers, "Global_Time", &shown)?;
     let mut last_time: Option<(u64, i64, f64)> = None;
     let mut tracks: Vec<Track> = Vec::new();
     let mut seen: HashMap<u64, ()> = HashMap::new();
@@ -116,8 +114,10 @@ pub fn read_ngsim(path: &Path) -> Result<Vec<Track>, PredictError> {
             field(c_v, "v_Vel(m)")?,
             field(c_gap, "Space_Headway(m)")?,
         );
-        if v < 0.0 || gap < 0.0 {
-            return Err(bad("negative speed or headway".into()));
+        for (value, name) in [(v, "v_Vel(m)"), (gap, "Space_Headway(m)")] {
+            if value < 0.0 {
+                return Err(bad(format!("`{name}` is negative: {value}")));
+            }
         }
         let new_vehicle = tracks.last().is_none_or(|t| t.id != id);
         if new_vehicle {
@@ -136,21 +136,19 @@ pub fn read_ngsim(path: &Path) -> Result<Vec<Track>, PredictError> {
                 )));
             }
         }
-        if let Some(c) = c_time {
-            let time_ms = field(c, "Global_Time")?;
-            if let Some((last_id, last_frame, last_ms)) = last_time.filter(|(i, _, _)| *i == id) {
-                let expected = (frame - last_frame) as f64 * NGSIM_DT * 1000.0;
-                if ((time_ms - last_ms) - expected).abs() > 1.0 {
-                    return Err(bad(format!(
-                        "Global_Time advances {} ms over {} frames of vehicle {last_id}; the loader assumes {} s per frame",
-                        time_ms - last_ms,
-                        frame - last_frame,
-                        NGSIM_DT
-                    )));
-                }
+        let time_ms = field(c_time, "Global_Time")?;
+        if let Some((last_id, last_frame, last_ms)) = last_time.filter(|(i, _, _)| *i == id) {
+            let expected = (frame - last_frame) as f64 * NGSIM_DT * 1000.0;
+            if ((time_ms - last_ms) - expected).abs() > 1.0 {
+                return Err(bad(format!(
+                    "Global_Time advances {} ms over {} frames of vehicle {last_id}; the loader assumes {} s per frame",
+                    time_ms - last_ms,
+                    frame - last_frame,
+                    NGSIM_DT
+                )));
             }
-            last_time = Some((id, frame, time_ms));
         }
+        last_time = Some((id, frame, time_ms));
         t.frames.push(frame);
         t.position.push(y);
         t.speed.push(v);

@@ -257,6 +257,32 @@ fn bad_input_gives_typed_errors() {
         ),
         "{err}"
     );
+    // Finite but meaningless values: a position of 1e30 m, a negative or infinite time to
+    // arrival. Each names the trajectory, step and entry.
+    let mut s = small_splits();
+    s.train.trajectories[1].obs[4][2] = 1e30;
+    assert!(matches!(
+        s.train.validate(),
+        Err(PredictError::ObservationOutOfRange {
+            trajectory: 1,
+            step: 4,
+            feature: 2,
+            ..
+        })
+    ));
+    for bad in [-1e9_f32, -0.5, f32::INFINITY, 1e6] {
+        let mut s = small_splits();
+        s.train.trajectories[2].targets[3 * 10 + 7] = bad;
+        match s.train.validate() {
+            Err(PredictError::TargetOutOfRange {
+                trajectory: 2,
+                step: 3,
+                candidate: 7,
+                value,
+            }) => assert_eq!(value, bad as f64),
+            other => panic!("{bad}: {other:?}"),
+        }
+    }
     let empty = Dataset {
         candidates: vec![1.0],
         dt: 0.1,
@@ -276,4 +302,22 @@ fn bad_input_gives_typed_errors() {
         model.predict_dataset(&other),
         Err(PredictError::CandidateMismatch { model: 10, data: 2 })
     ));
+}
+
+#[test]
+fn a_data_set_must_be_recorded_on_the_scenario_it_is_deployed_in() {
+    let cfg = confmerge_env::ScenarioConfig::default();
+    let data = small_splits().train;
+    data.check_scenario(&cfg, "d.json").unwrap();
+    let mut other_dt = data.clone();
+    other_dt.dt = 1e300;
+    let err = other_dt.check_scenario(&cfg, "d.json").unwrap_err().to_string();
+    assert!(err.contains("d.json") && err.contains("dt is 1e300"), "{err}");
+    let mut shifted = data.clone();
+    shifted.candidates.iter_mut().for_each(|c| *c += 1000.0);
+    let err = shifted.check_scenario(&cfg, "d.json").unwrap_err().to_string();
+    assert!(err.contains("candidates are [1200.0"), "{err}");
+    let mut fewer = data;
+    fewer.candidates.pop();
+    assert!(fewer.check_scenario(&cfg, "d.json").is_err());
 }

@@ -61,7 +61,7 @@ fn columns_are_found_by_name() {
         .lines()
         .map(|l| {
             let f: Vec<&str> = l.split(',').collect();
-            format!("{},{},{},{},{}\n", f[6], f[10], f[0], f[5], f[1])
+            format!("{},{},{},{},{},{}\n", f[6], f[10], f[3], f[0], f[5], f[1])
         })
         .collect();
     let a = load_ngsim(&write("a.csv", &synthetic())).unwrap();
@@ -117,6 +117,43 @@ fn malformed_files_name_file_and_line() {
     let slow = synthetic().replacen("1,101,60,100,", "1,101,60,200,", 1);
     match load_ngsim(&write("time.csv", &slow)) {
         Err(PredictError::DataFormat { reason, .. }) => assert!(reason.contains("Global_Time"), "{reason}"),
+        other => panic!("{other:?}"),
+    }
+    // Global_Time is required (the time base is checked against it), a column may not
+    // repeat, and a negative speed or headway names its column.
+    let no_time = synthetic().replacen("Global_Time", "Time", 1);
+    match load_ngsim(&write("notime.csv", &no_time)) {
+        Err(PredictError::DataFormat { line: 1, reason, .. }) => assert!(reason.contains("`Global_Time`"), "{reason}"),
+        other => panic!("{other:?}"),
+    }
+    let repeated = synthetic().replacen("Total_Frames", "local_y(m)", 1);
+    match load_ngsim(&write("repeated.csv", &repeated)) {
+        Err(PredictError::DataFormat { line: 1, reason, .. }) => {
+            assert!(reason.contains("`local_y(m)` appears twice"), "{reason}")
+        }
+        other => panic!("{other:?}"),
+    }
+    for (from, to, what) in [
+        (
+            "1,100,60,0,5.0,90,20.0,",
+            "1,100,60,0,5.0,90,-20.0,",
+            "`v_Vel(m)` is negative: -20",
+        ),
+        (
+            "1,100,60,0,5.0,90,20.0,0.0,,,30.0,",
+            "1,100,60,0,5.0,90,20.0,0.0,,,-3.0,",
+            "`Space_Headway(m)` is negative: -3",
+        ),
+    ] {
+        let text = synthetic().replacen(from, to, 1);
+        match load_ngsim(&write("negative.csv", &text)) {
+            Err(PredictError::DataFormat { line: 2, reason, .. }) => assert!(reason.contains(what), "{reason}"),
+            other => panic!("{to}: {other:?}"),
+        }
+    }
+    // A file without line breaks is refused after one line's worth, not read into memory.
+    match load_ngsim(std::path::Path::new("/dev/zero")) {
+        Err(PredictError::DataFormat { reason, .. }) => assert!(reason.contains("longer than"), "{reason}"),
         other => panic!("{other:?}"),
     }
     let regrouped = format!("{}\n{}", synthetic().trim_end(), "1,999,60,0,5.0,300,20,0,,,0,0");

@@ -24,7 +24,6 @@ import json
 import os
 import pathlib
 import tempfile
-import zipfile
 from typing import Any
 
 import numpy as np
@@ -59,7 +58,7 @@ def _start(num_cpus: Any, max_retries: Any) -> tuple[int, int]:
     return num_cpus, max_retries
 
 
-def _run_chunk(key: str, files: tuple[str, bytes, str, bool], names: list[str], eps: list[float], seeds: list[int], threads: int) -> dict[str, Any]:
+def _run_chunk(key: str, files: tuple[str, bytes, str, bool, str | None], names: list[str], eps: list[float], seeds: list[int], threads: int) -> dict[str, Any]:
     marker = os.environ.get(FAIL_ONCE_ENV)
     if marker and not os.path.exists(marker):
         pathlib.Path(marker).touch()
@@ -67,8 +66,7 @@ def _run_chunk(key: str, files: tuple[str, bytes, str, bool], names: list[str], 
     os.environ.setdefault("RAYON_NUM_THREADS", str(threads))
     tools = _WORKER_TOOLS.get(key)
     if tools is None:
-        model_json, calibration, config_json, shift = files
-        tools = _WORKER_TOOLS.setdefault(key, _confmerge.Tools.from_files(model_json, calibration, config_json, shift))
+        tools = _WORKER_TOOLS.setdefault(key, _confmerge.Tools.from_files(*files))
     table = tools.sweep(names, eps, seeds)
     return _table(table)
 
@@ -83,19 +81,67 @@ def _files(model_dir: str | None) -> tuple[str, bytes]:
     return model.read_text(), (folder / "calibration.bin").read_bytes()
 
 
-def _save(path: pathlib.Path, table: dict[str, np.ndarray]) -> None:
+#: Keys of a cached chunk's file that are not columns of its table.
+_FINGERPRINT, _CHECKSUM = "__fingerprint__", "__checksum__"
+
+
+def _checksum(table: dict[str, np.ndarray]) -> str:
+    """SHA-256 of a chunk's table: every column's name, dtype, shape and bytes, in name order."""
+    digest = hashlib.sha256()
+    for name in sorted(table):
+        column = np.ascontiguousarray(table[name])
+        digest.update(json.dumps([name, column.dtype.str, column.shape]).encode())
+        digest.update(column.tobytes())
+    return digest.hexdigest()
+
+
+def _save(path: pathlib.Path, table: dict[str, np.ndarray], fingerprint: str) -> None:
+    """Saves a chunk with the fingerprint of the job that made it and its table's checksum (a
+    temporary file, then a rename), as a sweep cell is saved with its own."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "wb") as f:
-        np.savez(f, **table)
-    os.replace(tmp, path)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **table, **{_FINGERPRINT: np.array(fingerprint), _CHECKSUM: np.array(_checksum(table))})
+        os.replace(tmp, path)
+    except BaseException:
+        pathlib.Path(tmp).unlink(missing_ok=True)
+        raise
 
 
-def _load(path: pathlib.Path) -> dict[str, np.ndarray] | None:
+def _load(path: pathlib.Path, fingerprint: str, expected: dict[str, np.ndarray | None]) -> dict[str, np.ndarray] | None:
+    """A cached chunk if it is the one this job would make, else ``None`` (absent, damaged, of
+    another job, edited, or not the job's rows: run the chunk again). ``expected`` has the
+    job's columns as keys and its rows' ``policy``, ``eps`` and ``seed`` (see ``_job_rows``)."""
     try:
         with np.load(path, allow_pickle=False) as data:
-            return {k: data[k] for k in data.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile):
-        return None  # absent or damaged: run the chunk again
+            table = {k: data[k] for k in data.files}
+        stamp, checksum = str(table.pop(_FINGERPRINT)[()]), str(table.pop(_CHECKSUM)[()])
+    except Exception:
+        # A damaged zip raises whatever zipfile meets in it (BadZipFile, NotImplementedError,
+        # struct.error, MemoryError, ...); for a cache each is the same: a miss.
+        return None
+    if stamp != fingerprint or checksum != _checksum(table) or table.keys() != expected.keys():
+        return None
+    if any(column.ndim != 1 or column.dtype.kind not in "biufU" or len(column) != len(expected["seed"]) for column in table.values()):
+        return None
+    if table["seed"].dtype != np.uint64 or table["policy"].dtype.kind != "U":
+        return None
+    same_rows = np.array_equal(table["policy"], expected["policy"]) and np.array_equal(table["seed"], expected["seed"])
+    if not same_rows or not np.array_equal(table["eps"].astype(float), expected["eps"], equal_nan=True):
+        return None
+    return table
+
+
+def _job_rows(names: list[str], eps: list[float], seeds: list[int], uses_eps: dict[str, bool], columns: list[str]) -> dict[str, np.ndarray | None]:
+    """What a job's table holds: its ``columns`` and each row's ``policy``, ``eps`` and
+    ``seed``, in the Rust sweep's order (policy, eps, then seeds; NaN eps for a policy without
+    one)."""
+    cells = [(p, float(e)) for p in names for e in (eps if uses_eps[p] else [float("nan")])]
+    rows: dict[str, np.ndarray | None] = dict.fromkeys(columns)
+    rows["policy"] = np.array([p for p, _ in cells for _ in seeds], dtype=str)
+    rows["eps"] = np.array([e for _, e in cells for _ in seeds], dtype=float)
+    rows["seed"] = np.array([s for _ in cells for s in seeds], dtype=np.uint64)
+    return rows
 
 
 def sweep(
@@ -118,8 +164,9 @@ def sweep(
     chunk_size = _checks.count("ray_options chunk_size", chunk_size, 1)
     num_cpus, max_retries = _start(num_cpus, max_retries)
     model_json, calibration = _files(model_dir)
+    origin = None if model_dir is None else str(model_dir)
     config_json = _config_json(config, scenario)
-    tools = _confmerge.Tools.from_files(model_json, calibration, config_json, shift)
+    tools = _confmerge.Tools.from_files(model_json, calibration, config_json, shift, origin)
     # The local sweep of no seeds checks the names and eps exactly as the local path does (a
     # ValueError here, before any task starts) and gives the columns of an empty table.
     empty = _table(tools.sweep(policies, eps, []))
@@ -140,12 +187,18 @@ def sweep(
     cache = pathlib.Path(cache_dir) / key.hexdigest()[:16] if cache_dir else None
     if cache:
         cache.mkdir(parents=True, exist_ok=True)
+    if cache:
+        # The columns every chunk has: those of one episode's table (an empty sweep has none).
+        columns = list(_table(tools.sweep(policies[:1], eps[:1], seeds[:1])))
     results: dict[int, dict[str, np.ndarray]] = {}
-    files = ray.put((model_json, calibration, config_json, bool(shift)))
+    files = ray.put((model_json, calibration, config_json, bool(shift), origin))
     task = ray.remote(num_cpus=num_cpus, max_retries=max_retries, retry_exceptions=False)(_run_chunk)
     pending = {}
+    # A chunk file is tied to its job by a fingerprint of the sweep's key, its index and its
+    # seeds, and to its content by a checksum; what fails either is run again.
+    stamps = [hashlib.sha256(key.digest() + json.dumps([j, names, chunk]).encode()).hexdigest() for j, (names, _, chunk) in enumerate(jobs)]
     for j, (names, _, chunk) in enumerate(jobs):
-        cached = _load(cache / f"chunk{j}.npz") if cache else None
+        cached = _load(cache / f"chunk{j}.npz", stamps[j], _job_rows(names, eps, chunk, uses_eps, columns)) if cache else None
         if cached is not None:
             results[j] = cached
         else:
@@ -155,7 +208,7 @@ def sweep(
         j = pending.pop(done[0])
         results[j] = ray.get(done[0])
         if cache:
-            _save(cache / f"chunk{j}.npz", results[j])
+            _save(cache / f"chunk{j}.npz", results[j], stamps[j])
     return _merge(policies, eps, uses_eps, jobs, results)
 
 
@@ -235,7 +288,8 @@ def evaluate_chunks(
     num_cpus, max_retries = _start(num_cpus, max_retries)
     files = None
     if setup["shield"] is not None:
-        files = ray.put((*_files(model_dir), setup["config_json"], bool(shift)))
+        origin = None if model_dir is None else str(model_dir)
+        files = ray.put((*_files(model_dir), setup["config_json"], bool(shift), origin))
     agent_ref = ray.put(agent)
     task = ray.remote(num_cpus=num_cpus, max_retries=max_retries, retry_exceptions=False)(_evaluate_chunk)
     pending = {task.remote(agent_ref, kind, label, eps, chunk, setup, files, num_cpus): j for j, chunk in enumerate(chunks)}

@@ -369,14 +369,34 @@ impl Tools {
 
     /// The tools from a model file's text and a calibration file's bytes (what a `reproduce`
     /// folder holds), checked as `model_dir` loading checks them; for workers that get the
-    /// files through Ray's object store.
+    /// files through Ray's object store. `model_dir` is the folder they were read from (`None`:
+    /// the embedded reference files), named in errors.
     #[staticmethod]
-    #[pyo3(signature = (model_json, calibration, config_json, shift=false))]
-    fn from_files(model_json: &str, calibration: &[u8], config_json: &str, shift: bool) -> PyResult<Self> {
+    #[pyo3(signature = (model_json, calibration, config_json, shift=false, model_dir=None))]
+    fn from_files(
+        model_json: &str,
+        calibration: &[u8],
+        config_json: &str,
+        shift: bool,
+        model_dir: Option<&str>,
+    ) -> PyResult<Self> {
         confmerge_bench::check_threads().map_err(harness_error)?;
         let cfg = config_from_json(config_json)?;
+        let inner = match model_dir {
+            Some(dir) => {
+                let dir = std::path::Path::new(dir);
+                let (model, calibration_file) = (dir.join("model.json"), dir.join("calibration.bin"));
+                Toolbox::from_bytes(
+                    cfg,
+                    (model_json, &model.display().to_string()),
+                    (calibration, &calibration_file.display().to_string()),
+                    shift,
+                )
+            }
+            None => Toolbox::from_embedded(cfg, model_json, calibration, shift),
+        };
         Ok(Self {
-            inner: Toolbox::from_embedded(cfg, model_json, calibration, shift).map_err(harness_error)?,
+            inner: inner.map_err(harness_error)?,
             errors: Default::default(),
         })
     }

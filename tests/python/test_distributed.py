@@ -54,6 +54,57 @@ def test_a_ray_sweep_equals_the_local_sweep_and_resumes_from_its_chunks(local_ra
     assert chunks[0].exists() and all(c.stat().st_mtime_ns == stamps[c] for c in chunks[1:])
 
 
+def test_a_cached_chunk_that_is_not_its_jobs_own_is_run_again(local_ray, tmp_path):
+    from confmerge import distributed
+
+    local = confmerge.sweep(["naive", "conformal"], eps=[0.1], seeds=12)
+    options = {"chunk_size": 4, "num_cpus": 1, "cache_dir": str(tmp_path)}
+    assert_same_table(local, confmerge.sweep(["naive", "conformal"], eps=[0.1], seeds=12, executor="ray", ray_options=options))
+    chunks = sorted(tmp_path.glob("*/chunk*.npz"))
+    assert len(chunks) == 3
+
+    def read(path):
+        with np.load(path) as data:
+            return {k: data[k] for k in data.files if not k.startswith("__")}
+
+    def damage(how):
+        first, second = chunks[0].read_bytes(), chunks[1].read_bytes()
+        if how == "swapped":
+            chunks[0].write_bytes(second)
+            chunks[1].write_bytes(first)
+        else:
+            table = read(chunks[0])
+            with np.load(chunks[0]) as data:
+                stamp = str(data["__fingerprint__"])
+            if how == "edited":  # a value changed, the old checksum kept
+                with np.load(chunks[0]) as data:
+                    kept = {k: data[k] for k in data.files}
+                kept["merge_time"] = kept["merge_time"] + 1.0
+                np.savez(chunks[0], **kept)
+                return
+            if how == "doubled":  # rows doubled, with a checksum that matches them
+                table = {k: np.concatenate([v, v]) for k, v in table.items()}
+            elif how == "missing column":
+                del table["merge_time"]
+            elif how == "other seeds":
+                table["seed"] = table["seed"] + np.uint64(1)
+            distributed._save(chunks[0], table, stamp)
+
+    for how in ["swapped", "edited", "doubled", "missing column", "other seeds"]:
+        damage(how)
+        again = confmerge.sweep(["naive", "conformal"], eps=[0.1], seeds=12, executor="ray", ray_options=options)
+        assert_same_table(local, again)
+        for c in chunks:  # every damaged chunk was run again and saved right
+            assert distributed._load(c, str(np.load(c)["__fingerprint__"]), {**read(c)}) is not None, how
+
+
+def test_a_damaged_calibration_is_named_by_its_file(local_ray, tmp_path):
+    (tmp_path / "model.json").write_text((RESULTS / "model.json").read_text())
+    (tmp_path / "calibration.bin").write_bytes((RESULTS / "calibration.bin").read_bytes()[:-7])
+    with pytest.raises(ValueError, match=str(tmp_path / "calibration.bin")):
+        confmerge.sweep(["conformal"], eps=[0.1], seeds=2, model_dir=str(tmp_path), executor="ray")
+
+
 def test_a_killed_task_is_retried(local_ray, tmp_path, monkeypatch):
     marker = tmp_path / "killed"
     # Workers started from here on inherit the variable: the first task to start exits its
