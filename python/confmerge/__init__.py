@@ -64,7 +64,7 @@ def conformal_bound(scores: Any, eps: float) -> float:
     """The split-conformal bound of ``scores`` (any sequence of numbers) at miscoverage ``eps``:
     the ``ceil((K+1)(1-eps))``-th smallest, ``inf`` when that rank exceeds ``K``. NaN scores
     and ``eps`` outside ``(0, 1)`` raise ``ValueError``."""
-    return _confmerge.conformal_bound(np.ascontiguousarray(scores, dtype=np.float64), float(eps))
+    return _confmerge.conformal_bound(_checks.numbers_array("scores", scores), _checks.number("eps", eps))
 
 
 def default_config(scenario: str | None = None) -> dict[str, Any]:
@@ -528,9 +528,7 @@ def sweep(
     (local only: a Python predictor's calls hold the interpreter's lock, so its episodes run one
     at a time)."""
     seed_list = _checks.seeds("seeds", seeds, SWEEP_SEED_BASE)
-    if isinstance(policies, (str, bytes)):
-        raise TypeError(f"policies must be a list of policy names, got the str {policies!r}")
-    names = [str(p) for p in policies]
+    names = _checks.names("policies", policies)
     # An empty eps list is a sweep of the policies without one; with a policy that takes eps
     # it would run nothing of it, silently.
     uses_eps = {name: uses for name, _, uses, _ in _confmerge.policies()}

@@ -117,6 +117,48 @@ def probabilities(name: str, value: Any, allow_empty: bool = False) -> list[floa
     return out
 
 
+def _shown(value: Any) -> str:
+    """A short ``type value`` for a message (a table given by mistake is not printed whole)."""
+    text = repr(value)
+    return f"{type(value).__name__} {text if len(text) <= 60 else text[:57] + '...'}"
+
+
+def text(name: str, value: Any) -> str:
+    """A str (Python or numpy), e.g. a policy name."""
+    if not isinstance(value, str):
+        raise TypeError(f"{name} must be a str, got {_shown(value)}")
+    return str(value)
+
+
+def names(name: str, value: Any) -> list[str]:
+    """A list of names: an iterable of str (a list, tuple or array); not one str."""
+    if isinstance(value, (str, bytes)):
+        raise TypeError(f"{name} must be a list of names, got the str {value!r}")
+    try:
+        items = list(value)
+    except TypeError:
+        raise TypeError(f"{name} must be a list of names, got {_shown(value)}") from None
+    return [text(f"{name}[{i}]", item) for i, item in enumerate(items)]
+
+
+def numbers_array(name: str, value: Any) -> np.ndarray:
+    """A sequence of real numbers (a list, tuple or array of ints or floats; not bools, strs or
+    None) as a contiguous 1-D float64 array; NaN is left to the caller to judge."""
+    if value is None or isinstance(value, (str, bytes, dict)):
+        raise TypeError(f"{name} must be a sequence of numbers, got {_shown(value)}")
+    try:
+        array = np.asarray(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a sequence of numbers, got {_shown(value)}") from None
+    if array.ndim != 1:
+        raise ValueError(f"{name} must be a one-dimensional sequence of numbers, got shape {array.shape}")
+    if array.dtype.kind == "O":
+        array = np.array([number(f"{name}[{i}]", v) if v is not None else math.nan for i, v in enumerate(array)])
+    elif array.dtype.kind not in "iuf":
+        raise TypeError(f"{name} must hold numbers, got an array of {array.dtype}")
+    return np.ascontiguousarray(array, dtype=np.float64)
+
+
 def mapping(name: str, value: Any) -> dict[str, Any]:
     """A dict, or None for an empty one."""
     if value is None:

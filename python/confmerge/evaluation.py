@@ -354,6 +354,7 @@ def compare(
     The baseline is run with ``sweep`` unless its rows are given as ``reference``. ``format`` as
     in ``summary``; ``"markdown"`` gives the baseline's and the table's summary rows, then the
     paired rows, as ``results/summary.md`` lays them out."""
+    _checks.text("baseline", baseline)
     config_json = _config_json(config, scenario)
     if reference is None:
         seeds = list(dict.fromkeys(int(s) for s in np.asarray(table["seed"], dtype=np.uint64).tolist()))

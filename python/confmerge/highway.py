@@ -391,10 +391,9 @@ def sweep(
     """Every policy x eps x seed in highway-env (seeds: a count, from ``SWEEP_SEED_BASE`` as
     our sweeps, or a list); returns a ``confmerge._confmerge.EpisodeTable`` (``columns()``,
     ``write(out)``). Rows are in (policy, eps, seed) order whatever ``processes``."""
-    if isinstance(policies, (str, bytes)):
-        raise TypeError(f"policies must be a list of policy names, got the str {policies!r}")
+    policies = _checks.names("policies", policies)
     eps = _checks.probabilities("eps", eps)
-    for what, values in (("policy", list(policies)), ("eps", eps)):
+    for what, values in (("policy", policies), ("eps", eps)):
         if len(set(values)) != len(values):
             raise ValueError(f"a {what} is given twice: {values}")
     seed_list = _checks.seeds("seeds", seeds, _confmerge.SWEEP_SEED_BASE)
@@ -453,11 +452,43 @@ STUDY_SWEEPS = (
 )
 
 
+#: The columns of a sweep's ``summary.csv`` that ``report`` shows.
+REPORT_COLUMNS = (
+    "success_rate",
+    "violation_rate",
+    "violation_lo",
+    "violation_hi",
+    "collision_rate",
+    "collision_lo",
+    "collision_hi",
+    "mean_merge_time",
+)
+
+
+def _summary_numbers(row: dict[str, Any], path: str, line: int) -> dict[str, Any]:
+    """A ``summary.csv`` row with ``REPORT_COLUMNS`` as floats; a missing column or a cell that is
+    not a number is a ``ValueError`` naming the file, line and column."""
+    out: dict[str, Any] = {"episodes": row.get("episodes") or ""}
+    for key in REPORT_COLUMNS:
+        cell = row.get(key)
+        if cell is None:
+            raise ValueError(f"{path}: no column {key!r} (not a confmerge summary.csv?)")
+        try:
+            out[key] = float(cell)
+        except ValueError:
+            raise ValueError(f"{path}:{line}: {key} is not a number: {cell!r}") from None
+    if not row.get("policy"):
+        raise ValueError(f"{path}:{line}: no policy")
+    return out
+
+
 def report(out: str) -> str:
     """The study's tables side by side (``highway.md`` in ``out``): the open-loop tables the
     Rust study wrote and the closed-loop summaries of ``STUDY_SWEEPS``."""
     import csv
 
+    if not os.path.isdir(out):
+        raise FileNotFoundError(f"{out}: no such folder (the study's output, made by scripts/highway-study)")
     parts = ["# highway-env beside our world\n", "Made by `scripts/highway-study` (see the README).\n"]
     for label, title in (("highway", "Open loop in highway-env's data"), ("paper", "Open loop in our world's data")):
         path = os.path.join(out, f"{label}_open_loop.md")
@@ -469,9 +500,9 @@ def report(out: str) -> str:
         path = os.path.join(out, folder, "summary.csv")
         if not os.path.exists(path):
             continue
-        with open(path) as f:
-            for r in csv.DictReader(f):
-                rows.append((r["policy"], world, model, r))
+        with open(path, newline="") as f:
+            for line, r in enumerate(csv.DictReader(f), start=2):
+                rows.append((r.get("policy") or "", world, model, _summary_numbers(r, path, line)))
     if rows:
         lines = [
             "## Closed loop\n",
@@ -480,7 +511,7 @@ def report(out: str) -> str:
         ]
         order = {name: i for i, (_, _, name) in enumerate(STUDY_SWEEPS)}
         for policy, world, model, r in sorted(rows, key=lambda x: (x[0], order[x[2]])):
-            f = lambda k: float(r[k])  # noqa: E731
+            f = r.__getitem__
             lines.append(
                 f"| {policy} | {world} | {model} | {r['episodes']} | {f('success_rate'):.3f} "
                 f"| {f('violation_rate'):.3f} [{f('violation_lo'):.3f}, {f('violation_hi'):.3f}] "

@@ -82,6 +82,16 @@ CASES = [
     ("evaluate", lambda: confmerge.evaluate(lambda o: np.zeros(2), seeds="12"), TypeError, "seeds"),
     ("evaluate", lambda: confmerge.evaluate(lambda o: np.zeros(2), seeds=2, num_envs=True), TypeError, "num_envs"),
     ("evaluate", lambda: confmerge.evaluate(lambda o: np.zeros(2), seeds=2, flat_observation="no"), TypeError, "flat_observation"),
+    ("conformal_bound", lambda: confmerge.conformal_bound(None, 0.1), TypeError, "scores"),
+    ("conformal_bound", lambda: confmerge.conformal_bound("123", 0.1), TypeError, "scores"),
+    ("conformal_bound", lambda: confmerge.conformal_bound([1.0, "a"], 0.1), TypeError, "scores must hold numbers"),
+    ("conformal_bound", lambda: confmerge.conformal_bound([[1.0, 2.0]], 0.1), ValueError, "scores"),
+    ("conformal_bound", lambda: confmerge.conformal_bound([True, False], 0.1), TypeError, "scores"),
+    ("conformal_bound", lambda: confmerge.conformal_bound([1.0, 2.0], "0.1"), TypeError, "eps"),
+    ("conformal_bound", lambda: confmerge.conformal_bound([1.0, float("nan")], 0.1), ValueError, "NaN"),
+    ("sweep", lambda: confmerge.sweep([1], [0.1], seeds=2), TypeError, "policies\\[0\\]"),
+    ("sweep", lambda: confmerge.sweep(None, [0.1], seeds=2), TypeError, "policies"),
+    ("compare", lambda: confmerge.compare(confmerge.sweep(["naive"], [0.1], seeds=1), baseline={"x": 1}), TypeError, "baseline"),
 ]
 
 #: highway-env's entry points (where it is installed).
@@ -90,7 +100,24 @@ HIGHWAY_CASES = [
     (lambda h: h.sweep(["naive"], seeds=2.7), TypeError, "seeds"),
     (lambda h: h.sweep(["naive"], seeds=2, processes=0), ValueError, "processes"),
     (lambda h: h.collect("12", "/tmp/x.json"), TypeError, "seeds"),
+    (lambda h: h.sweep([None], seeds=2), TypeError, "policies\\[0\\]"),
+    (lambda h: h.report("/nonexistent/highway-study"), FileNotFoundError, "no such folder"),
 ]
+
+
+def test_the_highway_report_names_a_damaged_summary(tmp_path):
+    highway = pytest.importorskip("confmerge.highway", reason="highway-env is not installed")
+    folder = tmp_path / highway.STUDY_SWEEPS[0][0]
+    folder.mkdir()
+    (folder / "summary.csv").write_text("policy,episodes\nnaive,10\n")
+    with pytest.raises(ValueError, match="no column 'success_rate'"):
+        highway.report(str(tmp_path))
+    header = "policy,episodes," + ",".join(highway.REPORT_COLUMNS)
+    (folder / "summary.csv").write_text(header + "\nnaive,10," + ",".join(["0.5"] * 7) + ",abc\n")
+    with pytest.raises(ValueError, match="summary.csv:2: mean_merge_time is not a number"):
+        highway.report(str(tmp_path))
+    (folder / "summary.csv").write_text(header + "\nnaive,10," + ",".join(["0.5"] * 8) + "\n")
+    assert "| naive |" in highway.report(str(tmp_path))
 
 
 @pytest.mark.parametrize("entry,call,exception,message", CASES, ids=[f"{c[0]}-{i}" for i, c in enumerate(CASES)])
