@@ -8,6 +8,7 @@ pub mod clearance;
 pub mod evaluation;
 pub mod planner;
 pub mod policies;
+pub mod registry;
 pub mod shield;
 
 pub use bounds::{
@@ -18,8 +19,11 @@ pub use clearance::{Clearance, DEFAULT_GATE_REACTION};
 pub use evaluation::{coverage, Coverage};
 pub use planner::{plan, slot_is_free, Plan, PlanError, PlanRequest, PlannerLimits};
 pub use policies::{
-    agent_policy_names, execute, merge_policy_names, missed_target, planner, policy_names, policy_spec, Command,
-    Decision, Diagnostics, GapAcceptancePolicy, HeadwayPolicy, Labelled, MergePolicy, OraclePolicy, ParamSpec,
-    PlannerPolicy, PolicyError, PolicyInputs, PolicySpec, SlotNeighbour, POLICIES,
+    execute, missed_target, Command, Decision, Diagnostics, GapAcceptancePolicy, HeadwayPolicy, Labelled, MergePolicy,
+    OraclePolicy, PlannerPolicy, PolicyError, SlotNeighbour,
+};
+pub use registry::{
+    agent_policy_names, merge_policy_names, planner, policy_names, policy_spec, ParamSpec, PolicyInputs, PolicySpec,
+    POLICIES,
 };
 pub use shield::{GreedyPolicy, RandomPolicy, Shield, Shielded};

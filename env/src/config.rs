@@ -667,12 +667,8 @@ mod tests {
 
     #[test]
     fn the_commented_toml_reads_back_and_documents_every_key() {
-        for preset in crate::PRESETS {
-            let cfg = (preset.build)();
-            let text = cfg.to_commented_toml();
-            assert_eq!(ScenarioConfig::from_toml_str(&text).unwrap(), cfg, "{}", preset.name);
-        }
         let text = ScenarioConfig::default().to_commented_toml();
+        assert_eq!(ScenarioConfig::from_toml_str(&text).unwrap(), ScenarioConfig::default());
         let keys = serde_json::to_value(ScenarioConfig::default()).unwrap();
         let keys = keys.as_object().unwrap();
         assert_eq!(CONFIG_DOCS.len(), keys.len(), "every field has its doc");
@@ -760,23 +756,6 @@ mod tests {
                 Ok(()) => panic!("{field}: broken config accepted"),
             }
         }
-    }
-
-    #[test]
-    fn a_file_over_a_preset_overrides_only_its_keys() {
-        let peak = (crate::preset("peak").unwrap().build)();
-        let cfg = ScenarioConfig::from_toml_str_over(&peak, "delta = 1.5\n").unwrap();
-        assert_eq!(cfg.delta, 1.5);
-        assert_eq!(
-            cfg.idm_time_headway_max, peak.idm_time_headway_max,
-            "the preset's value stays"
-        );
-        assert!(ScenarioConfig::from_json_str_over(&peak, r#"{"deltaa": 1.0}"#).is_err());
-        assert!(ScenarioConfig::from_json_str_over(&peak, "[1, 2]").is_err());
-        assert!(
-            ScenarioConfig::from_json_str_over(&peak, r#"{"dt": -1.0}"#).is_err(),
-            "validated"
-        );
     }
 
     /// A value of the wrong type is reported with its key and line, in TOML and JSON; a JSON key

@@ -71,20 +71,32 @@ pub enum EnvError {
         /// The presets there are.
         known: String,
     },
-    /// A frame size outside `MIN_RENDER_SIDE..=MAX_RENDER_SIDE` per side.
-    #[error("render size {width} x {height} is outside {min}..={max} pixels per side", min = crate::render::MIN_RENDER_SIDE, max = crate::render::MAX_RENDER_SIDE)]
+    /// A frame size outside the renderer's limits per side (`MIN_RENDER_SIDE..=MAX_RENDER_SIDE`,
+    /// carried here so that this module needs nothing of the renderer).
+    #[error("render size {width} x {height} is outside {min}..={max} pixels per side")]
     RenderSize {
         /// Width asked for.
         width: usize,
         /// Height asked for.
         height: usize,
+        /// Smallest side.
+        min: usize,
+        /// Largest side.
+        max: usize,
     },
     /// An observation kind that does not exist.
     #[error("unknown observation kind `{0}` (known: raw, kinematics)")]
     UnknownObservation(String),
-    /// A rendered stretch of road outside `RENDER_SPAN_RANGE`.
-    #[error("render span {0} m is outside {lo}..={hi} m", lo = crate::render::RENDER_SPAN_RANGE.0, hi = crate::render::RENDER_SPAN_RANGE.1)]
-    RenderSpan(f64),
+    /// A rendered stretch of road outside the renderer's `RENDER_SPAN_RANGE`.
+    #[error("render span {span} m is outside {lo}..={hi} m")]
+    RenderSpan {
+        /// Span asked for, m.
+        span: f64,
+        /// Shortest span, m.
+        lo: f64,
+        /// Longest span, m.
+        hi: f64,
+    },
     /// An observed state of another simulator that the coordinator's view cannot take (see
     /// [`crate::ObservedTraffic`]): holds what is wrong with it.
     #[error("observed traffic rejected: {0}")]

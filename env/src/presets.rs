@@ -166,6 +166,32 @@ mod tests {
     use super::*;
 
     #[test]
+    fn every_preset_reads_back_from_its_commented_toml() {
+        for preset in PRESETS {
+            let cfg = (preset.build)();
+            let text = cfg.to_commented_toml();
+            assert_eq!(ScenarioConfig::from_toml_str(&text).unwrap(), cfg, "{}", preset.name);
+        }
+    }
+
+    #[test]
+    fn a_file_over_a_preset_overrides_only_its_keys() {
+        let peak = (preset("peak").unwrap().build)();
+        let cfg = ScenarioConfig::from_toml_str_over(&peak, "delta = 1.5\n").unwrap();
+        assert_eq!(cfg.delta, 1.5);
+        assert_eq!(
+            cfg.idm_time_headway_max, peak.idm_time_headway_max,
+            "the preset's value stays"
+        );
+        assert!(ScenarioConfig::from_json_str_over(&peak, r#"{"deltaa": 1.0}"#).is_err());
+        assert!(ScenarioConfig::from_json_str_over(&peak, "[1, 2]").is_err());
+        assert!(
+            ScenarioConfig::from_json_str_over(&peak, r#"{"dt": -1.0}"#).is_err(),
+            "validated"
+        );
+    }
+
+    #[test]
     fn every_preset_is_valid_and_named_once() {
         for (i, p) in PRESETS.iter().enumerate() {
             (p.build)().validate().unwrap_or_else(|e| panic!("{}: {e}", p.name));

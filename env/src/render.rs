@@ -129,11 +129,17 @@ impl RenderOptions {
             return Err(EnvError::RenderSize {
                 width: self.width,
                 height: self.height,
+                min: MIN_RENDER_SIDE,
+                max: MAX_RENDER_SIDE,
             });
         }
         let (lo, hi) = RENDER_SPAN_RANGE;
         if !(lo..=hi).contains(&self.span) {
-            return Err(EnvError::RenderSpan(self.span));
+            return Err(EnvError::RenderSpan {
+                span: self.span,
+                lo,
+                hi,
+            });
         }
         Ok(())
     }
@@ -622,7 +628,7 @@ mod tests {
                 span,
                 ..RenderOptions::default()
             };
-            assert!(matches!(render_rgb(&w, &o, None), Err(EnvError::RenderSpan(_))));
+            assert!(matches!(render_rgb(&w, &o, None), Err(EnvError::RenderSpan { .. })));
         }
     }
 

@@ -28,7 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from . import _checks, _confmerge, _config_json, _table, policies as _registry
+from . import _checks, _confmerge
+from ._binding import _config_json, _table, policies as _registry
 
 __all__ = ["evaluate_chunks", "sweep"]
 
@@ -244,10 +245,9 @@ def _merge(
     return {name: np.concatenate([p[name] for p in parts])[order] for name in columns}
 
 
-def _evaluate_chunk(agent: Any, kind: str, label: str, eps: float, seeds: list[int], setup: dict[str, Any], files: Any, threads: int) -> str:
-    """One chunk of ``confmerge.evaluate`` on a worker: its rows as CSV text (exact floats)."""
-    from . import evaluation
-
+def _evaluate_chunk(run: Any, agent: Any, kind: str, label: str, eps: float, seeds: list[int], setup: dict[str, Any], files: Any, threads: int) -> str:
+    """One chunk of ``confmerge.evaluate`` on a worker, run by ``run`` (evaluation's, handed in
+    so that this module needs nothing of it): its rows as CSV text (exact floats)."""
     marker = os.environ.get(FAIL_ONCE_ENV)
     if marker and not os.path.exists(marker):
         pathlib.Path(marker).touch()
@@ -259,11 +259,11 @@ def _evaluate_chunk(agent: Any, kind: str, label: str, eps: float, seeds: list[i
         tools = _WORKER_TOOLS.get(key)
         if tools is None:
             tools = _WORKER_TOOLS.setdefault(key, _confmerge.Tools.from_files(*files))
-    table = evaluation._run(agent, kind, tools, label, eps, seeds, setup, evaluation._Progress(0, False))
-    return table.csv()
+    return run(agent, kind, tools, label, eps, seeds, setup).csv()
 
 
 def evaluate_chunks(
+    run: Any,
     agent: Any,
     kind: str,
     label: str,
@@ -275,7 +275,8 @@ def evaluate_chunks(
     num_cpus: int = 1,
     max_retries: int = 3,
 ):
-    """``confmerge.evaluate``'s chunks as Ray tasks (called by it with ``executor="ray"``): the
+    """``confmerge.evaluate``'s chunks as Ray tasks, each run by ``run(agent, kind, tools, label,
+    eps, seeds, setup)`` (called by it with ``executor="ray"``): the
     agent is put in the object store once (pickled) and every task reads it from there. Yields
     ``(index, EpisodeTable)`` as chunks finish, in completion order; the caller puts them back in
     seed order. Each chunk's rows depend on its seeds alone, so the table equals the local one."""
@@ -292,7 +293,7 @@ def evaluate_chunks(
         files = ray.put((*_files(model_dir), setup["config_json"], bool(shift), origin))
     agent_ref = ray.put(agent)
     task = ray.remote(num_cpus=num_cpus, max_retries=max_retries, retry_exceptions=False)(_evaluate_chunk)
-    pending = {task.remote(agent_ref, kind, label, eps, chunk, setup, files, num_cpus): j for j, chunk in enumerate(chunks)}
+    pending = {task.remote(run, agent_ref, kind, label, eps, chunk, setup, files, num_cpus): j for j, chunk in enumerate(chunks)}
     while pending:  # completion order
         done, _ = ray.wait(list(pending), num_returns=1)
         j = pending.pop(done[0])

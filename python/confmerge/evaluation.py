@@ -39,7 +39,11 @@ from typing import Any, Callable
 
 import numpy as np
 
-from . import SWEEP_SEED_BASE, RampMergeEnv, _checks, _config_json, _confmerge, _tools, sweep
+from . import _checks, _confmerge
+from ._binding import SWEEP_SEED_BASE, _config_json
+from .envs import RampMergeEnv
+from .policy import _tools
+from .sweeps import sweep
 
 __all__ = ["AgentError", "compare", "evaluate", "summary"]
 
@@ -275,7 +279,7 @@ def evaluate(
     if executor == "ray":
         from . import distributed
 
-        for j, part in distributed.evaluate_chunks(agent, kind, label, eps_value, [chunks[j] for j in todo], setup, model_dir, shift, **(ray_options or {})):
+        for j, part in distributed.evaluate_chunks(_run_quietly, agent, kind, label, eps_value, [chunks[j] for j in todo], setup, model_dir, shift, **(ray_options or {})):
             finished(todo[j], part)
             bar.add(len(chunks[todo[j]]))
     else:
@@ -286,6 +290,11 @@ def evaluate(
     for part in parts:
         table.extend(part)
     return _columns(table)
+
+
+def _run_quietly(agent: Any, kind: str, tools: Any, label: str, eps: float, seeds: list[int], setup: dict[str, Any]) -> Any:
+    """``_run`` without a progress bar: a Ray task's chunk."""
+    return _run(agent, kind, tools, label, eps, seeds, setup, _Progress(0, False))
 
 
 def _columns(table: Any) -> dict[str, np.ndarray]:

@@ -64,7 +64,8 @@ from typing import Any
 
 import numpy as np
 
-from . import _checks, _config_json, _confmerge
+from . import _checks, _confmerge
+from ._binding import _config_json
 
 try:
     import highway_env  # noqa: F401  (registers its environments)

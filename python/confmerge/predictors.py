@@ -28,9 +28,17 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from . import _config_json, _confmerge
+from . import _checks, _confmerge
+from ._binding import _config_json
 
-__all__ = ["Calibration", "Predictor", "PredictorStream", "ReferenceStream", "calibrate", "open_loop_coverage"]
+__all__ = ["Calibration", "Predictor", "PredictorStream", "ReferenceStream", "calibrate", "conformal_bound", "open_loop_coverage"]
+
+def conformal_bound(scores: Any, eps: float) -> float:
+    """The split-conformal bound of ``scores`` (any sequence of numbers) at miscoverage ``eps``:
+    the ``ceil((K+1)(1-eps))``-th smallest, ``inf`` when that rank exceeds ``K``. NaN scores
+    and ``eps`` outside ``(0, 1)`` raise ``ValueError``."""
+    return _confmerge.conformal_bound(_checks.numbers_array("scores", scores), _checks.number("eps", eps))
+
 
 #: A calibration set: ``Calibration.load(path)``, ``Calibration.reference()`` (the package's),
 #: ``save(path)`` (``calibration.bin``), ``trajectories``, ``num_candidates``, ``checksum``.

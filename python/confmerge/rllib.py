@@ -13,7 +13,7 @@ from typing import Any, Callable
 
 import gymnasium
 
-from . import scenarios
+from ._binding import scenarios
 
 __all__ = ["register"]
 

@@ -7,7 +7,8 @@ from typing import Any
 import gymnasium
 import numpy as np
 
-from . import RampMergeEnv, _rust_env, _tools
+from .envs import RampMergeEnv, _rust_env
+from .policy import _tools
 
 __all__ = ["SafetyShield"]
 

@@ -1,9 +1,7 @@
 """Sweeps on Ray against the local sweep, and the RLlib registration (no training)."""
 
-import os
 import pathlib
 
-import gymnasium
 import numpy as np
 import pytest
 

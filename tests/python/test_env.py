@@ -7,6 +7,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import confmerge
+from confmerge._binding import _config_json
 
 
 @pytest.mark.parametrize("flat", [False, True])
@@ -236,7 +237,7 @@ def test_inflow_scenario_brings_vehicles_during_the_episode():
 
 
 def _confmerge_config(env):
-    return confmerge._config_json(env.unwrapped._config, env.unwrapped._scenario)
+    return _config_json(env.unwrapped._config, env.unwrapped._scenario)
 
 
 def test_config_kwargs_and_reset_options():

@@ -12,6 +12,8 @@ highway = pytest.importorskip("confmerge.highway", reason="highway-env is not in
 
 import confmerge  # noqa: E402
 from confmerge import _confmerge  # noqa: E402
+from confmerge._binding import _config_json  # noqa: E402
+from confmerge.policy import _tools  # noqa: E402
 
 SEEDS = [confmerge.SWEEP_SEED_BASE + i for i in range(4)]
 
@@ -57,7 +59,7 @@ def test_a_vehicle_sees_its_leader_across_a_segment_end(scene: highway.RampMerge
 
 
 def test_policies_run_in_highway_env_and_merge_at_the_candidate(scene: highway.RampMergeScene) -> None:
-    tools = confmerge._tools(None, {}, "paper")
+    tools = _tools(None, {}, "paper")
     for policy in ["conformal", "naive", "gap-acceptance"]:
         for seed in SEEDS[:2]:
             cav, hdv_p, hdv_v = scene.start(seed)
@@ -116,7 +118,7 @@ def test_run_and_sweep_give_the_same_rows_in_any_number_of_processes() -> None:
 
 
 def test_an_episode_goes_on_with_its_policy_only_when_over(scene: highway.RampMergeScene) -> None:
-    tools = confmerge._tools(None, {}, "paper")
+    tools = _tools(None, {}, "paper")
     cav, hdv_p, hdv_v = scene.start(SEEDS[0])
     episode = tools.external_episode("naive", 0.1, [], SEEDS[0], cav, hdv_p, hdv_v)
     with pytest.raises(ValueError, match="not over"):
@@ -162,7 +164,7 @@ def test_written_tables_and_bad_input(tmp_path) -> None:
         highway.RampMergeScene(frames_per_step=0)
     with pytest.raises(ValueError):
         highway.RampMergeScene(dt=-1.0)
-    tools = confmerge._tools(None, {}, "paper")
+    tools = _tools(None, {}, "paper")
     with pytest.raises(ValueError, match="front of the platoon first"):
         tools.external_episode("naive", 0.1, [], 1, (0.0, 20.0), [10.0, 20.0], [25.0, 25.0])
     with pytest.raises(ValueError, match="HDV positions: value 0 is NaN"):
@@ -183,4 +185,4 @@ def test_written_tables_and_bad_input(tmp_path) -> None:
 
 
 def scene_config() -> str:
-    return confmerge._config_json({}, "paper")
+    return _config_json({}, "paper")
