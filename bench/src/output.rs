@@ -174,3 +174,68 @@ pub fn write_file(path: &std::path::Path, bytes: &[u8]) -> Result<(), HarnessErr
         source,
     })
 }
+
+/// The file listing a run folder's results and the version that made them (see [`manifest`]).
+pub const MANIFEST: &str = "MANIFEST.md";
+
+/// What [`manifest`] leaves out of a run folder, by path relative to it: what differs between
+/// runs or is a cache (`run/`, `cells/`), what other commands write there (`highway/` by
+/// `scripts/highway-study`, `agents.md` by `examples/agents.py`, `quick/` by `reproduce
+/// --quick`), the per-scenario calibration files (large, and not committed), and the
+/// manifest itself.
+pub fn manifest_skips(relative: &str) -> bool {
+    let parts: Vec<&str> = relative.split('/').collect();
+    let name = parts.last().copied().unwrap_or("");
+    parts.iter().any(|p| matches!(*p, "run" | "cells" | "highway" | "quick") || p.starts_with('.'))
+        || matches!(relative, "agents.md" | MANIFEST)
+        || (parts.first() == Some(&"scenarios") && name.starts_with("calibration."))
+        || name.ends_with(".tmp")
+}
+
+/// `MANIFEST.md` of the run folder `out`: the version of confmerge that wrote it, then every
+/// result file (those [`manifest_skips`] leaves aside excepted) with its size and FNV-1a, in
+/// path order, so that a result names the version that made it and a changed or stale file is
+/// found by comparing (`readme.rs` tests the committed one).
+pub fn manifest(out: &std::path::Path) -> Result<String, HarnessError> {
+    fn walk(dir: &std::path::Path, root: &std::path::Path, files: &mut Vec<String>) -> std::io::Result<()> {
+        for entry in std::fs::read_dir(dir)? {
+            let path = entry?.path();
+            let relative = path
+                .strip_prefix(root)
+                .expect("under the root")
+                .to_string_lossy()
+                .replace('\\', "/");
+            if manifest_skips(&relative) {
+                continue;
+            }
+            if path.is_dir() {
+                walk(&path, root, files)?;
+            } else {
+                files.push(relative);
+            }
+        }
+        Ok(())
+    }
+    let read_err = |source| HarnessError::Write {
+        path: out.display().to_string(),
+        source,
+    };
+    let mut files = Vec::new();
+    walk(out, out, &mut files).map_err(read_err)?;
+    files.sort();
+    let mut text = format!(
+        "# What made these files\n\nconfmerge {} (`confmerge reproduce`), the same version as the crates and the Python package. \
+         Every result file of this folder with its size and FNV-1a 64 (what differs between runs, in `run/`, is left out).\n\n\
+         | file | bytes | fnv1a |\n|---|---:|---|\n",
+        env!("CARGO_PKG_VERSION")
+    );
+    for file in &files {
+        let bytes = std::fs::read(out.join(file)).map_err(read_err)?;
+        text.push_str(&format!(
+            "| {file} | {} | {} |\n",
+            bytes.len(),
+            confmerge_env::fnv1a_hex(bytes.iter().copied())
+        ));
+    }
+    Ok(text)
+}

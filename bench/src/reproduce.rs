@@ -521,6 +521,9 @@ pub fn reproduce_suite(cfg: &ReproduceConfig) -> Result<ReproduceOutput, Harness
     write_csv(&run.join("timing_suite.csv"), &times)?;
     let total: f64 = times.iter().map(|t| t.seconds).sum();
     eprintln!("suite: {total:.1} s of stages");
+    // Last: it lists every file written above.
+    let manifest = crate::output::manifest(&cfg.out)?;
+    write_file(&cfg.out.join(crate::output::MANIFEST), manifest.as_bytes())?;
     let mut main = main.expect("paper is a preset");
     main.markdown = format!("{}\n{}", main.markdown, scenarios_markdown(&rows));
     Ok(main)

@@ -59,3 +59,30 @@ fn the_embedded_reference_is_the_committed_calibration() {
         "the same inputs, the same sweep cells"
     );
 }
+
+/// `results/MANIFEST.md` names the version that made the results, which is this version, and
+/// lists every result file as it is: a file edited, added or left stale by a code change
+/// without rerunning command 1 fails here.
+#[test]
+fn the_manifest_names_this_version_and_every_result_as_it_is() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let results = root.join("results");
+    let committed = std::fs::read_to_string(results.join(confmerge_bench::output::MANIFEST))
+        .expect("results/MANIFEST.md: run command 1");
+    assert!(
+        committed.contains(&format!("confmerge {} ", env!("CARGO_PKG_VERSION"))),
+        "the results were made by another version: rerun command 1"
+    );
+    assert_eq!(
+        confmerge_bench::output::manifest(&results).unwrap(),
+        committed,
+        "results/ differs from its manifest: rerun command 1"
+    );
+    use confmerge_bench::output::manifest_skips;
+    for skipped in ["run/RUN.md", "cells/x.csv", "scenarios/dense/calibration.bin", "highway/highway.md", "agents.md", "MANIFEST.md", "a.csv.tmp"] {
+        assert!(manifest_skips(skipped), "{skipped}");
+    }
+    for kept in ["summary.md", "scenarios/dense/summary.csv", "calibration.bin", "model.json"] {
+        assert!(!manifest_skips(kept), "{kept}");
+    }
+}

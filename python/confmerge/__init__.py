@@ -16,6 +16,9 @@ from .policy import Policy, make_policy, record_video
 from .predictors import Calibration, Predictor, ReferenceStream, calibrate, conformal_bound, open_loop_coverage
 from .sweeps import sweep
 
+#: The package's version, the crates' (one version for both; ``confmerge --version`` prints it).
+__version__: str = _confmerge.__version__
+
 __all__ = [
     "ENV_OPTIONS",
     "POLICIES",

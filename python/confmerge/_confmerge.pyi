@@ -35,6 +35,7 @@ __all__ = [
 ]
 
 CODE_VERSION: str
+__version__: str
 ENV_DOC: str
 MAX_RENDER_SIDE: int
 MAX_VEC_ENVS: int

@@ -1517,6 +1517,7 @@ fn _confmerge(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("MAX_RENDER_SIDE", confmerge_env::MAX_RENDER_SIDE)?;
     m.add("MAX_VEC_ENVS", confmerge_env::MAX_VEC_ENVS)?;
     m.add("CODE_VERSION", confmerge_bench::CODE_VERSION)?;
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add_function(wrap_pyfunction!(default_config_json, m)?)?;
     Ok(())
 }
