@@ -186,7 +186,9 @@ pub const MANIFEST: &str = "MANIFEST.md";
 pub fn manifest_skips(relative: &str) -> bool {
     let parts: Vec<&str> = relative.split('/').collect();
     let name = parts.last().copied().unwrap_or("");
-    parts.iter().any(|p| matches!(*p, "run" | "cells" | "highway" | "quick") || p.starts_with('.'))
+    parts
+        .iter()
+        .any(|p| matches!(*p, "run" | "cells" | "highway" | "quick") || p.starts_with('.'))
         || matches!(relative, "agents.md" | MANIFEST)
         || (parts.first() == Some(&"scenarios") && name.starts_with("calibration."))
         || name.ends_with(".tmp")

@@ -20,8 +20,9 @@ use crate::studies::{
 use crate::summary::{cell_groups, realised_headway, SummaryContext, SummaryRow};
 use crate::sweep::{sweep_reporting, Cell, SWEEP_SEED_BASE};
 use crate::tables::{
-    bounds_markdown, coverage_bins, joint_markdown, online_markdown, open_loop_markdown, scenarios_markdown,
-    shield_markdown, write_sweep_tables, JointRow, OnlineCurveRow, OnlineRow, ScenarioRow, StageTimes,
+    bounds_markdown, coverage_bins, headline_markdown, joint_markdown, online_markdown, open_loop_markdown,
+    scenarios_markdown, shield_markdown, write_sweep_tables, JointRow, OnlineCurveRow, OnlineRow, ScenarioRow,
+    StageTimes,
 };
 use crate::toolbox::Toolbox;
 
@@ -502,6 +503,7 @@ pub fn reproduce_suite(cfg: &ReproduceConfig) -> Result<ReproduceOutput, Harness
     });
     write_csv(&cfg.out.join("scenarios.csv"), &rows)?;
     write_file(&cfg.out.join("scenarios.md"), scenarios_markdown(&rows).as_bytes())?;
+    write_file(&cfg.out.join("headline.md"), headline_markdown(&rows).as_bytes())?;
     write_file(&cfg.out.join("bounds.md"), bounds_markdown(&rows).as_bytes())?;
     write_file(
         &cfg.out.join("risk_scenarios.md"),

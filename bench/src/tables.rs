@@ -321,7 +321,7 @@ pub fn joint_markdown(rows: &[JointRow]) -> String {
 
 /// One row of the table of every scenario: a policy's headline figures in one scenario (or a
 /// shift case: a scenario's model and calibration deployed in another).
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct ScenarioRow {
     /// The scenario the episodes ran in.
     pub scenario: String,
@@ -452,6 +452,54 @@ pub fn scenarios_markdown(rows: &[ScenarioRow]) -> String {
     s
 }
 
+/// The policies of the headline table, with the eps shown (`None`: a policy without one).
+pub const HEADLINE_POLICIES: [(&str, Option<f64>); 4] = [
+    ("naive", None),
+    ("conformal", Some(0.1)),
+    ("conformal-ltt", Some(0.1)),
+    ("oracle", None),
+];
+
+/// `headline.md`, the README's one table: in every scenario with its own model and
+/// calibration, the naive planner, the paper's planner and the space-safe planner with its
+/// risk calibrated (eps 0.1), and the oracle: success, violations, collisions and the mean
+/// merge time over every episode, also as a multiple of the oracle's.
+pub fn headline_markdown(rows: &[ScenarioRow]) -> String {
+    let mut s = String::from(
+        "| scenario | policy | eps | success | violation (95% CI) | collision | merge time s, all | x oracle |\n|---|---|---|---|---|---|---|---|\n",
+    );
+    let own = |r: &&ScenarioRow| r.scenario == r.calibrated_on;
+    let mut scenarios: Vec<&str> = Vec::new();
+    for r in rows.iter().filter(own) {
+        if !scenarios.contains(&r.scenario.as_str()) {
+            scenarios.push(&r.scenario);
+        }
+    }
+    for scenario in scenarios {
+        let find = |policy: &str, eps: Option<f64>| {
+            rows.iter()
+                .filter(own)
+                .find(|r| r.scenario == scenario && r.policy == policy && r.eps == eps)
+        };
+        let oracle = find("oracle", None).map(|r| r.mean_merge_time_all);
+        for (policy, eps) in HEADLINE_POLICIES {
+            let Some(r) = find(policy, eps) else { continue };
+            let ratio = oracle.map_or("-".to_string(), |o| format!("{:.2}", r.mean_merge_time_all / o));
+            s.push_str(&format!(
+                "| {scenario} | {policy} | {} | {:.3} | {:.3} [{:.3}, {:.3}] | {:.3} | {:.2} | {ratio} |\n",
+                eps_text(r.eps),
+                r.success_rate,
+                r.violation_rate,
+                r.violation_lo,
+                r.violation_hi,
+                r.collision_rate,
+                r.mean_merge_time_all,
+            ));
+        }
+    }
+    s
+}
+
 /// The shield study's table: each agent without and with the conformal safety shield, and how
 /// often the shield acted (share of episodes with an intervention; interventions per episode).
 pub fn shield_markdown(summary: &[SummaryRow], episodes: &[EpisodeRow]) -> String {
@@ -494,4 +542,69 @@ pub fn shield_markdown(summary: &[SummaryRow], episodes: &[EpisodeRow]) -> Strin
         ));
     }
     s
+}
+
+#[cfg(test)]
+mod headline_tests {
+    use super::*;
+
+    fn row(scenario: &str, calibrated_on: &str, policy: &str, eps: Option<f64>, time: f64) -> ScenarioRow {
+        ScenarioRow {
+            scenario: scenario.into(),
+            calibrated_on: calibrated_on.into(),
+            policy: policy.into(),
+            eps,
+            episodes: 10,
+            success_rate: 1.0,
+            violation_rate: 0.0,
+            violation_lo: 0.0,
+            violation_hi: 0.3,
+            collision_rate: 0.0,
+            mean_merge_time: Some(time),
+            mean_merge_time_all: time,
+            decision_coverage: None,
+            decision_joint_coverage: None,
+            mean_infeasible_steps: 0.0,
+            monotone_fraction: 1.0,
+            behind_platoon_rate: None,
+        }
+    }
+
+    #[test]
+    fn the_headline_shows_each_own_scenario_in_the_policies_order_against_its_oracle() {
+        let rows = vec![
+            row("paper", "paper", "oracle", None, 8.0),
+            row("paper", "paper", "conformal", Some(0.05), 99.0),
+            row("paper", "paper", "conformal", Some(0.1), 16.0),
+            row("paper", "paper", "naive", None, 10.0),
+            row("peak", "paper", "conformal", Some(0.1), 50.0),
+            row("peak", "peak", "conformal", Some(0.1), 12.0),
+        ];
+        let text = headline_markdown(&rows);
+        let lines: Vec<&str> = text.lines().skip(2).collect();
+        assert_eq!(lines.len(), 4, "{text}");
+        assert!(
+            lines[0].starts_with("| paper | naive | - |") && lines[0].ends_with("| 10.00 | 1.25 |"),
+            "{}",
+            lines[0]
+        );
+        assert!(lines[1].starts_with("| paper | conformal | 0.1 |") && lines[1].ends_with("| 2.00 |"));
+        assert!(lines[2].starts_with("| paper | oracle |"));
+        assert!(
+            lines[3].starts_with("| peak | conformal | 0.1 |") && lines[3].ends_with("| - |"),
+            "no oracle in peak here"
+        );
+    }
+
+    /// The committed suite's rows give the committed headline (what command 1 wrote).
+    #[test]
+    fn the_committed_headline_is_made_from_the_committed_scenarios() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+        let Ok(headline) = std::fs::read_to_string(root.join("results/headline.md")) else {
+            panic!("results/headline.md: run command 1");
+        };
+        let mut reader = csv::Reader::from_path(root.join("results/scenarios.csv")).unwrap();
+        let rows: Vec<ScenarioRow> = reader.deserialize().collect::<Result<_, _>>().unwrap();
+        assert_eq!(headline_markdown(&rows), headline);
+    }
 }

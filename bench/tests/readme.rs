@@ -79,10 +79,23 @@ fn the_manifest_names_this_version_and_every_result_as_it_is() {
         "results/ differs from its manifest: rerun command 1"
     );
     use confmerge_bench::output::manifest_skips;
-    for skipped in ["run/RUN.md", "cells/x.csv", "scenarios/dense/calibration.bin", "highway/highway.md", "agents.md", "MANIFEST.md", "a.csv.tmp"] {
+    for skipped in [
+        "run/RUN.md",
+        "cells/x.csv",
+        "scenarios/dense/calibration.bin",
+        "highway/highway.md",
+        "agents.md",
+        "MANIFEST.md",
+        "a.csv.tmp",
+    ] {
         assert!(manifest_skips(skipped), "{skipped}");
     }
-    for kept in ["summary.md", "scenarios/dense/summary.csv", "calibration.bin", "model.json"] {
+    for kept in [
+        "summary.md",
+        "scenarios/dense/summary.csv",
+        "calibration.bin",
+        "model.json",
+    ] {
         assert!(!manifest_skips(kept), "{kept}");
     }
 }
