@@ -5,6 +5,9 @@ site_description: Safe merging in mixed traffic with confidence, as an RL enviro
 docs_dir: target/docs-src
 site_dir: target/site
 strict: true
+# The Rust API (cargo doc's output, copied under rust/ by scripts/docs) is linked from api/rust.md.
+not_in_nav: |
+  /rust/**
 theme:
   name: material
   features:

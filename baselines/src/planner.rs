@@ -545,7 +545,7 @@ impl ClearanceCheck<'_> {
 }
 
 /// [`plan`] whose plans also keep `check`'s clearance at the lane change
-/// ([`ClearanceCheck::merge_speeds`] at the plan's merge time): eq. (5)'s time headway
+/// (`ClearanceCheck::merge_speeds` at the plan's merge time): eq. (5)'s time headway
 /// becomes, for each HDV, the larger of `delta` and the RSS distance in time.
 pub fn plan_with_clearance(
     req: &PlanRequest<'_>,

@@ -4,7 +4,7 @@
 //! [`MergePolicy`](confmerge_baselines::MergePolicy) to hand to [`run_episode`](crate::run_episode).
 //! [`AgentEpisode`] is the harness's side of such an episode: it decodes each action as the env
 //! does (clipped by default, refused when strict), passes it through an optional [`Shield`],
-//! steps the env with the command and measures the step with the same [`StepMeter`] and row as
+//! steps the env with the command and measures the step with the same `StepMeter` and row as
 //! `run_episode`, so every column of the agent's [`EpisodeRow`] means what it means for the
 //! reference policies. The columns a policy reports of itself (infeasible steps, coverage at the
 //! decision, monotone bounds) come from the shield's planner when there is one, and are empty

@@ -515,7 +515,7 @@ impl OnlineStudy {
     }
 
     /// One row per (bound, eps), and each run's long-run coverage and coverage over the last
-    /// twentieth of the stream at [`CURVE_POINTS`] points along it.
+    /// twentieth of the stream at `CURVE_POINTS` points along it.
     pub fn finish(self) -> (Vec<OnlineRow>, Vec<OnlineCurveRow>) {
         let mut rows = Vec::new();
         let mut curves = Vec::new();
@@ -633,7 +633,7 @@ impl JointStudy {
 const TEST_PLATOON_BATCH: usize = 20;
 
 /// The studies that need whole test platoons (every HDV of the test episodes of `sizes`,
-/// [`TEST_PLATOON_BATCH`] episodes at a time): whole-platoon coverage of each bound kind, and
+/// `TEST_PLATOON_BATCH` episodes at a time): whole-platoon coverage of each bound kind, and
 /// the online study (fixed against adaptive) over the platoons as one stream, episode by
 /// episode, under study name `study`.
 pub fn platoon_studies(

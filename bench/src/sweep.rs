@@ -41,7 +41,7 @@ pub fn cells(policies: &[String], eps: &[f64]) -> Vec<Cell> {
 }
 
 /// Runs `seeds` episodes of one cell in parallel (same seeds for every policy); those of a
-/// policy that learns across episodes ([`MergePolicy::learns`]) one after another in the order
+/// policy that learns across episodes ([`confmerge_baselines::MergePolicy::learns`]) one after another in the order
 /// given, with one policy, so that what it learns does not depend on the thread count.
 pub fn run_cell(tools: &Toolbox, cell: &Cell, seeds: &[u64]) -> Result<Vec<(EpisodeRow, TimingRow)>, HarnessError> {
     let eps = (!cell.eps.is_nan()).then_some(cell.eps);

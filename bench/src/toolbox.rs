@@ -209,14 +209,14 @@ impl Toolbox {
         })
     }
 
-    /// Builds policy `name` of the registry ([`POLICIES`]) at miscoverage `eps` (given only to
+    /// Builds policy `name` of the registry ([`confmerge_baselines::POLICIES`]) at miscoverage `eps` (given only to
     /// policies that use it; ignored by the others), with its default parameters.
     pub fn policy(&self, name: &str, eps: f64) -> Result<Box<dyn MergePolicy>, HarnessError> {
         self.policy_with(name, Some(eps), &[])
     }
 
     /// Builds policy `name` with `eps` (`None` for policies without one) and parameters
-    /// `params` (`name = value` pairs over the defaults of its [`PolicySpec`]).
+    /// `params` (`name = value` pairs over the defaults of its [`confmerge_baselines::PolicySpec`]).
     pub fn policy_with(
         &self,
         name: &str,

@@ -1,39 +1,63 @@
-//! The README quotes its result tables verbatim from files in `results/`, each between
-//! `<!-- results/NAME -->` and `<!-- end results/NAME -->`, so that no number there drifts from
-//! the committed results.
+//! The README and the documentation pages (`docs/*.md`) quote their result tables verbatim from
+//! files in `results/`, each between `<!-- results/NAME -->` and `<!-- end results/NAME -->`,
+//! so that no number there drifts from the committed results.
+
+/// The README and every page of `docs/`, with their paths.
+fn pages(root: &std::path::Path) -> Vec<(String, String)> {
+    let mut pages = vec![("README.md".to_string(), std::fs::read_to_string(root.join("README.md")).unwrap())];
+    let mut dirs = vec![root.join("docs")];
+    while let Some(dir) = dirs.pop() {
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                dirs.push(path);
+            } else if path.extension().is_some_and(|e| e == "md") {
+                let name = path.strip_prefix(root).unwrap().display().to_string();
+                pages.push((name, std::fs::read_to_string(&path).unwrap()));
+            }
+        }
+    }
+    pages.sort();
+    pages
+}
 
 #[test]
-fn readme_tables_are_the_committed_results() {
+fn quoted_tables_are_the_committed_results() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
-    let readme = std::fs::read_to_string(root.join("README.md")).unwrap();
     let mut checked = Vec::new();
-    let mut rest = readme.as_str();
-    while let Some(at) = rest.find("<!-- results/") {
-        let open_end = rest[at..].find(" -->\n").expect("marker closes") + at;
-        let name = &rest[at + "<!-- ".len()..open_end];
-        let body_start = open_end + " -->\n".len();
-        let close = format!("<!-- end {name} -->");
-        let body_end = rest[body_start..]
-            .find(&close)
-            .unwrap_or_else(|| panic!("README does not close the block of {name}"))
-            + body_start;
-        let file = std::fs::read_to_string(root.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
-        assert_eq!(
-            &rest[body_start..body_end],
-            file,
-            "README's block differs from {name}: paste the file between the markers"
-        );
-        checked.push(name.to_string());
-        rest = &rest[body_end + close.len()..];
+    for (page, text) in pages(root) {
+        let mut rest = text.as_str();
+        while let Some(at) = rest.find("<!-- results/") {
+            let open_end = rest[at..].find(" -->\n").expect("marker closes") + at;
+            let name = &rest[at + "<!-- ".len()..open_end];
+            let body_start = open_end + " -->\n".len();
+            let close = format!("<!-- end {name} -->");
+            let body_end = rest[body_start..]
+                .find(&close)
+                .unwrap_or_else(|| panic!("{page} does not close the block of {name}"))
+                + body_start;
+            let file = std::fs::read_to_string(root.join(name)).unwrap_or_else(|e| panic!("{page}: {name}: {e}"));
+            assert_eq!(
+                &rest[body_start..body_end],
+                file,
+                "{page}'s block differs from {name}: paste the file between the markers"
+            );
+            checked.push((page.clone(), name.to_string()));
+            rest = &rest[body_end + close.len()..];
+        }
     }
-    for expected in [
-        "results/summary.md",
-        "results/open_loop.md",
-        "results/scenarios.md",
-        "results/shield.md",
-        "results/highway/highway.md",
+    for (page, expected) in [
+        ("README.md", "results/headline.md"),
+        ("docs/results.md", "results/summary.md"),
+        ("docs/results.md", "results/open_loop.md"),
+        ("docs/scenarios.md", "results/scenarios.md"),
+        ("docs/shield.md", "results/shield.md"),
+        ("docs/highway-env.md", "results/highway/highway.md"),
     ] {
-        assert!(checked.iter().any(|c| c == expected), "README quotes no {expected}");
+        assert!(
+            checked.iter().any(|(p, c)| p == page && c == expected),
+            "{page} quotes no {expected}"
+        );
     }
 }
 

@@ -1,5 +1,5 @@
 //! The scalar type of the network (`f32` for training and inference, `f64` for the
-//! finite-difference gradient check) and the arithmetic on a block of lanes ([`Simd`]).
+//! finite-difference gradient check) and the arithmetic on a block of lanes (`Simd`).
 
 use std::fmt::Debug;
 use std::ops::{Add, AddAssign, Div, Mul, Neg, Sub};
@@ -52,7 +52,7 @@ pub trait Real:
     fn sigmoid(self) -> Self {
         Self::ONE / (Self::ONE + (-self).exp())
     }
-    /// The fastest [`Simd`] for this type on this build, usable when [`Real::fast_available`].
+    /// The fastest `Simd` for this type on this build, usable when [`Real::fast_available`].
     type Fast: Simd<Self>;
     /// Whether this CPU can run [`Real::Fast`].
     fn fast_available() -> bool;

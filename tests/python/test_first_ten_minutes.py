@@ -1,5 +1,6 @@
-"""The README's first-ten-minutes block, run as written from an empty folder (no checkout there:
-the reference model ships in the package)."""
+"""The named blocks of the README and the documentation pages, run as written from an empty folder
+(no checkout there: the reference model ships in the package), each with what it must print or
+write; `test_docs.py` runs every other Python block."""
 
 import pathlib
 import subprocess
@@ -7,11 +8,17 @@ import sys
 
 import pytest
 
-README = pathlib.Path(__file__).resolve().parents[2] / "README.md"
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+#: Where the blocks live: the README and every page of the site.
+PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
+#: The blocks the tests below run by name.
+NAMED = ["python-overview", "first-ten-minutes", "highway-overview", "evaluate-your-own-agent", "evaluate-your-own-predictor"]
 
 
 def _block(name: str = "first-ten-minutes") -> str:
-    text = README.read_text()
+    pages = [p.read_text() for p in PAGES if f"<!-- {name} -->" in p.read_text()]
+    assert len(pages) == 1, f"the block {name} is on {len(pages)} pages, not one"
+    text = pages[0]
     start = text.index(f"<!-- {name} -->")
     end = text.index(f"<!-- end {name} -->")
     body = text[start:end]
