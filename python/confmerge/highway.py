@@ -490,7 +490,7 @@ def report(out: str) -> str:
 
     if not os.path.isdir(out):
         raise FileNotFoundError(f"{out}: no such folder (the study's output, made by scripts/highway-study)")
-    parts = ["# highway-env beside our world\n", "Made by `scripts/highway-study` (see the README).\n"]
+    parts = ["# highway-env beside our world\n", "Made by `scripts/highway-study` (see docs/highway-env.md).\n"]
     for label, title in (("highway", "Open loop in highway-env's data"), ("paper", "Open loop in our world's data")):
         path = os.path.join(out, f"{label}_open_loop.md")
         if os.path.exists(path):
