@@ -48,6 +48,12 @@ enum Command {
         /// paper's per-step table, no pooling).
         #[arg(long, default_value_t = 0)]
         pool_min: usize,
+        /// Run one stage alone from the files the stages before it left: a scenario's
+        /// (simulate, train, calibrate+coverage, platoons+online, sweep, risk, figures, ngsim; of
+        /// `--scenario`, default paper, in the folder the suite gives it) or the suite's (shift,
+        /// shield, tables).
+        #[arg(long, value_name = "NAME")]
+        stage: Option<String>,
     },
     /// Open-loop coverage on recorded data: train, calibrate and test on a seeded split of its
     /// vehicles, or test on the vehicles of `--test`. The data: real NGSIM US-101 (`--ngsim`) or
@@ -269,13 +275,27 @@ fn run(cli: Cli) -> Result<(), String> {
             );
             print!("{}", scenario.to_commented_toml());
         }
-        Command::Reproduce { out, quick, pool_min } => {
+        Command::Reproduce {
+            out,
+            quick,
+            pool_min,
+            stage,
+        } => {
             let mut cfg = if quick {
                 ReproduceConfig::quick(out)
             } else {
                 ReproduceConfig::full(out)
             };
             cfg.pool_min = pool_min;
+            if let Some(name) = stage {
+                // One stage alone, in the folder the suite gives the scenario (`--out` for paper).
+                let preset = cli.scenario.as_deref().unwrap_or("paper");
+                cfg.out = confmerge_bench::reproduce::suite_dir(&cfg.out, preset);
+                if preset != "paper" {
+                    cfg.ngsim = None;
+                }
+                return confmerge_bench::reproduce::reproduce_stage(&cfg, &scenario, &name).map_err(|e| e.to_string());
+            }
             // Every preset unless a scenario is chosen (then that one alone, into `--out`).
             let output = if cli.scenario.is_none() && cli.config.is_none() {
                 reproduce_suite(&cfg)

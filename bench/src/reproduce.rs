@@ -4,9 +4,12 @@ use serde::Serialize;
 use std::path::PathBuf;
 use std::time::Instant;
 
-use confmerge_baselines::{agent_policy_names, merge_policy_names};
+use confmerge_baselines::{agent_policy_names, merge_policy_names, CalibrationTable};
 use confmerge_env::{ScenarioConfig, ScenarioStamp};
-use confmerge_predict::{collect_splits, train, ConstantVelocityPredictor, SplitSizes, TrainConfig};
+use confmerge_predict::{
+    collect_splits, train, ConstantVelocityPredictor, LstmPredictor, Predictor, SimulatedSplits, SplitSizes,
+    TrainConfig,
+};
 
 use crate::episode::run_episode;
 use crate::episode::{EpisodeRow, TimingRow};
@@ -21,8 +24,8 @@ use crate::summary::{cell_groups, realised_headway, SummaryContext, SummaryRow};
 use crate::sweep::{sweep_reporting, Cell, SWEEP_SEED_BASE};
 use crate::tables::{
     bounds_markdown, coverage_bins, headline_markdown, joint_markdown, online_markdown, open_loop_markdown,
-    scenarios_markdown, shield_markdown, write_sweep_tables, JointRow, OnlineCurveRow, OnlineRow, ScenarioRow,
-    StageTimes,
+    scenarios_markdown, shield_markdown, write_sweep_tables, CoverageRow, JointRow, OnlineCurveRow, OnlineRow,
+    ResampledRow, ScenarioRow, StageTimes,
 };
 use crate::toolbox::Toolbox;
 
@@ -138,45 +141,239 @@ pub struct ReproduceOutput {
     pub risk_tests: Vec<crate::risk::RiskTest>,
 }
 
-/// The whole reproduction.
-pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<ReproduceOutput, HarnessError> {
-    let out = &cfg.out;
-    create_dir(out)?;
-    let mut times = Vec::new();
-    let mut stage = |name: &str, start: Instant| {
-        let seconds = start.elapsed().as_secs_f64();
-        let peak_rss_mb = crate::run_info::peak_rss_mb();
-        eprintln!(
-            "[{name}] {seconds:.2} s, peak RSS {:.0} MB",
-            peak_rss_mb.unwrap_or(f64::NAN)
-        );
-        times.push(StageTimes {
-            stage: name.into(),
-            seconds,
-            peak_rss_mb,
-        });
-    };
-    let t = Instant::now();
-    let splits = collect_splits(scenario, &cfg.splits)?;
-    stage("simulate", t);
+/// One stage of a scenario's reproduction: what it reads (the files of the stages before it,
+/// in the scenario's folder) and what it writes there. [`reproduce`] runs them in order, each
+/// timed with its memory peak; `reproduce --stage NAME` runs one alone from the files an earlier
+/// run left. A new study is one more entry.
+pub struct Stage {
+    /// Name, as `--stage` takes it and `timing_stages.csv` records it.
+    pub name: &'static str,
+    /// What it reads.
+    pub reads: &'static str,
+    /// What it writes.
+    pub writes: &'static str,
+    run: fn(&mut ScenarioRun<'_>) -> Result<(), HarnessError>,
+}
 
-    let t = Instant::now();
+impl std::fmt::Debug for Stage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Stage").field("name", &self.name).finish()
+    }
+}
+
+/// The stages of one scenario, in order.
+pub const STAGES: &[Stage] = &[
+    Stage {
+        name: "simulate",
+        reads: "the scenario",
+        writes: "nothing: the training, calibration and test trajectories stay in memory (a stage run alone simulates them again: seeded, a fraction of a second)",
+        run: stage_simulate,
+    },
+    Stage {
+        name: "train",
+        reads: "the training trajectories",
+        writes: "model.json, run/train_report.json",
+        run: stage_train,
+    },
+    Stage {
+        name: "calibrate+coverage",
+        reads: "model.json, the calibration and test trajectories",
+        writes: "calibration.bin, calibration_counts.png, coverage.csv, coverage_per_step.csv, coverage_by_time.csv, coverage_vs_t.png, prediction_band.png, test_mse.json, coverage_resampled.csv, open_loop.md",
+        run: stage_calibrate,
+    },
+    Stage {
+        name: "platoons+online",
+        reads: "model.json, calibration.bin",
+        writes: "joint.csv, online.csv, online_curves.csv",
+        run: stage_platoons,
+    },
+    Stage {
+        name: "sweep",
+        reads: "model.json, calibration.bin",
+        writes: "cells/ (every policy x eps cell, resumable)",
+        run: stage_sweep,
+    },
+    Stage {
+        name: "risk",
+        reads: "model.json, calibration.bin, cells/",
+        writes: "episodes.csv, summary.csv, summary.md, paired.csv, merge_score.md, risk.csv, risk_online.csv, risk.md, run/timing_episodes.csv",
+        run: stage_risk,
+    },
+    Stage {
+        name: "figures",
+        reads: "episodes.csv, risk.csv, model.json, calibration.bin",
+        writes: "violation_vs_merge_time.png, headway_histogram.png, trajectories.png",
+        run: stage_figures,
+    },
+    Stage {
+        name: "ngsim",
+        reads: "the NGSIM recording (paper only; skipped when absent), coverage.csv, coverage_resampled.csv, online.csv, online_curves.csv",
+        writes: "ngsim_model.json, ngsim_coverage*.csv, ngsim_coverage_vs_t.png, ngsim_test_mse.json, and open_loop.md, online.csv, online_curves.csv with the NGSIM rows",
+        run: stage_ngsim,
+    },
+];
+
+/// The stage named `name`, of the scenario's ([`STAGES`]) or of the suite's ([`SUITE_STAGES`]).
+pub fn stage_names() -> Vec<&'static str> {
+    STAGES
+        .iter()
+        .map(|s| s.name)
+        .chain(SUITE_STAGES.iter().map(|s| s.name))
+        .collect()
+}
+
+/// What a scenario's stages hand on in memory. A stage takes what it needs from here, or, run
+/// alone, from the files its predecessors wrote (model.json and calibration.bin read back are
+/// bit for bit what was written: JSON floats round-trip, the calibration is lossless).
+pub struct ScenarioRun<'a> {
+    cfg: &'a ReproduceConfig,
+    scenario: &'a ScenarioConfig,
+    splits: Option<SimulatedSplits>,
+    model: Option<LstmPredictor>,
+    calibration: Option<CalibrationTable>,
+    tools: Option<Toolbox>,
+    swept: Option<(Vec<EpisodeRow>, Vec<TimingRow>)>,
+    times: Vec<StageTimes>,
+}
+
+impl std::fmt::Debug for ScenarioRun<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ScenarioRun")
+            .field("out", &self.cfg.out)
+            .field("times", &self.times)
+            .finish()
+    }
+}
+
+impl<'a> ScenarioRun<'a> {
+    /// A run of `scenario` into `cfg.out` with nothing in memory yet.
+    pub fn new(cfg: &'a ReproduceConfig, scenario: &'a ScenarioConfig) -> Self {
+        Self {
+            cfg,
+            scenario,
+            splits: None,
+            model: None,
+            calibration: None,
+            tools: None,
+            swept: None,
+            times: Vec::new(),
+        }
+    }
+
+    fn out(&self) -> &'a std::path::Path {
+        &self.cfg.out
+    }
+
+    /// Runs `stage`, timed, its memory peak recorded.
+    pub fn run(&mut self, stage: &Stage) -> Result<(), HarnessError> {
+        let start = Instant::now();
+        (stage.run)(self)?;
+        self.times.push(timed(stage.name, start));
+        Ok(())
+    }
+
+    fn splits(&mut self) -> Result<&mut SimulatedSplits, HarnessError> {
+        if self.splits.is_none() {
+            self.splits = Some(collect_splits(self.scenario, &self.cfg.splits)?);
+        }
+        Ok(self.splits.as_mut().expect("filled"))
+    }
+
+    fn model(&mut self) -> Result<&LstmPredictor, HarnessError> {
+        if self.model.is_none() {
+            self.model = Some(LstmPredictor::load(&self.out().join("model.json"))?);
+        }
+        Ok(self.model.as_ref().expect("filled"))
+    }
+
+    fn calibration(&mut self) -> Result<&CalibrationTable, HarnessError> {
+        if self.calibration.is_none() {
+            let path = self.out().join("calibration.bin");
+            let bytes = std::fs::read(&path).map_err(|source| HarnessError::CalibrationRead {
+                path: path.display().to_string(),
+                source,
+            })?;
+            let table = CalibrationTable::from_compact(&bytes).map_err(|reason| HarnessError::Calibration {
+                path: path.display().to_string(),
+                reason,
+            })?;
+            self.calibration = Some(table);
+        }
+        Ok(self.calibration.as_ref().expect("filled"))
+    }
+
+    /// The tools of the closed-loop stages: the model and calibration handed over (not
+    /// copied: the calibration is the run's largest allocation).
+    fn tools(&mut self) -> Result<&Toolbox, HarnessError> {
+        if self.tools.is_none() {
+            self.model()?;
+            self.calibration()?;
+            let (model, calibration) = (self.model.take().expect("read"), self.calibration.take().expect("read"));
+            self.tools = Some(Toolbox::trained(self.scenario.clone(), model, calibration));
+        }
+        Ok(self.tools.as_ref().expect("filled"))
+    }
+
+    /// The model and calibration, wherever they are now (before or after the tools took them).
+    fn model_and_calibration(&mut self) -> Result<(&dyn Predictor, &CalibrationTable), HarnessError> {
+        if self.tools.is_none() {
+            self.model()?;
+            self.calibration()?;
+            return Ok((
+                self.model.as_ref().expect("read"),
+                self.calibration.as_ref().expect("read"),
+            ));
+        }
+        let tools = self.tools.as_ref().expect("checked");
+        Ok((&*tools.model, &tools.calibration))
+    }
+}
+
+fn timed(stage: &str, start: Instant) -> StageTimes {
+    let seconds = start.elapsed().as_secs_f64();
+    let peak_rss_mb = crate::run_info::peak_rss_mb();
+    eprintln!(
+        "[{stage}] {seconds:.2} s, peak RSS {:.0} MB",
+        peak_rss_mb.unwrap_or(f64::NAN)
+    );
+    StageTimes {
+        stage: stage.into(),
+        seconds,
+        peak_rss_mb,
+    }
+}
+
+fn stage_simulate(run: &mut ScenarioRun<'_>) -> Result<(), HarnessError> {
+    run.splits()?;
+    Ok(())
+}
+
+fn stage_train(run: &mut ScenarioRun<'_>) -> Result<(), HarnessError> {
+    let (cfg, scenario, out) = (run.cfg, run.scenario, run.out());
+    let splits = run.splits()?;
     let (mut model, report) = train(&splits.train, &cfg.train)?;
     // Held no longer than needed: the peak memory of the later stages is what is left.
-    let (calibration_data, test_data) = (splits.calibration, splits.test);
-    drop(splits.train);
+    splits.train.trajectories = Vec::new();
     model.scenario = Some(ScenarioStamp::of(scenario));
     model.save(&out.join("model.json"))?;
-    let run = crate::output::run_dir(out);
-    create_dir(&run)?;
+    let dir = crate::output::run_dir(out);
+    create_dir(&dir)?;
     write_file(
-        &run.join("train_report.json"),
+        &dir.join("train_report.json"),
         serde_json::to_string_pretty(&report).expect("serialises").as_bytes(),
     )?;
-    stage("train", t);
+    run.model = Some(model);
+    Ok(())
+}
 
-    let t = Instant::now();
-    let mut calibration = crate::calibrate::calibrate(scenario, &model, &calibration_data, &cfg.splits, cfg.pool_min)?;
+fn stage_calibrate(run: &mut ScenarioRun<'_>) -> Result<(), HarnessError> {
+    let (cfg, scenario, out) = (run.cfg, run.scenario, run.out());
+    run.model()?;
+    run.splits()?;
+    let model = run.model.as_ref().expect("read");
+    let splits = run.splits.as_ref().expect("simulated");
+    let (calibration_data, test_data) = (&splits.calibration, &splits.test);
+    let mut calibration = crate::calibrate::calibrate(scenario, model, calibration_data, &cfg.splits, cfg.pool_min)?;
     calibration.model = Some(model.fingerprint());
     // Compact and lossless; the Python wheel embeds the reference one.
     write_file(&out.join("calibration.bin"), &calibration.to_compact())?;
@@ -190,9 +387,9 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
     let cv = ConstantVelocityPredictor::new(test_data.candidates.clone());
     let (cov_rows, step_rows) = open_loop_study(
         "simulated",
-        &[&model, &cv],
-        &calibration_data,
-        &test_data,
+        &[model, &cv],
+        calibration_data,
+        test_data,
         &cfg.eps,
         cfg.pool_min,
     )?;
@@ -210,20 +407,21 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
         &out.join("coverage_vs_t.png"),
     )?;
     band_figure(
-        &model,
-        &calibration_data,
-        &test_data,
+        model,
+        calibration_data,
+        test_data,
         cfg.eps[0],
         scenario.dt,
         &out.join("prediction_band.png"),
     )?;
-    let mse = test_mse(&test_data, &[&model, &cv], &out.join("test_mse.json"))?;
-    let resampled = resampled_coverage("simulated", &[&model, &cv], &calibration_data, &test_data, &cfg.eps)?;
+    let mse = test_mse(test_data, &[model, &cv], &out.join("test_mse.json"))?;
+    let resampled = resampled_coverage("simulated", &[model, &cv], calibration_data, test_data, &cfg.eps)?;
     write_csv(&out.join("coverage_resampled.csv"), &resampled)?;
-    drop((calibration_data, test_data));
-    let mut open_loop_rows = cov_rows.clone();
-    let mut open_loop_resampled = resampled.clone();
-    // Logged under their stage (before its timing line), not after the later ones.
+    // The NGSIM stage rewrites it with its rows added.
+    write_file(
+        &out.join("open_loop.md"),
+        open_loop_markdown(&cov_rows, &resampled, cfg.eps[0]).as_bytes(),
+    )?;
     for (p, m) in &mse {
         eprintln!("test MSE {p}: {m:.4} s^2");
     }
@@ -240,40 +438,60 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
             r.predictor, r.bound, r.eps, r.coverage, r.nominal, r.mean_width
         );
     }
-    stage("calibrate+coverage", t);
+    // The trajectories are not needed after this stage.
+    run.splits = None;
+    run.calibration = Some(calibration);
+    Ok(())
+}
 
-    let t = Instant::now();
+fn stage_platoons(run: &mut ScenarioRun<'_>) -> Result<(), HarnessError> {
+    let (cfg, scenario, out) = (run.cfg, run.scenario, run.out());
     let name = ScenarioStamp::of(scenario).name;
+    let (model, calibration) = run.model_and_calibration()?;
     let PlatoonStudies {
         joint,
-        mut online,
-        mut online_curves,
-    } = platoon_studies(&name, scenario, &cfg.splits, &model, &calibration, &cfg.eps)?;
-    stage("platoons+online", t);
+        online,
+        online_curves,
+    } = platoon_studies(&name, scenario, &cfg.splits, model, calibration, &cfg.eps)?;
+    write_csv(&out.join("joint.csv"), &joint)?;
+    // The NGSIM stage rewrites them with its rows added.
+    write_online(out, &online, &online_curves)
+}
 
-    let t = Instant::now();
-    let tools = Toolbox::trained(scenario.clone(), model, calibration);
+fn stage_sweep(run: &mut ScenarioRun<'_>) -> Result<(), HarnessError> {
+    let (cfg, out) = (run.cfg, run.out());
+    let start = Instant::now();
+    let tools = run.tools()?;
     // The reproduction owns its folders: the last run's sweep settings are not a conflict.
     crate::sweep::forget_settings(out)?;
-    let (mut episodes, mut timings) = sweep_with_bar(&tools, &cfg.policies, &cfg.eps, cfg.seeds, out)?;
-    let sweep_seconds = t.elapsed().as_secs_f64();
+    let swept = sweep_with_bar(tools, &cfg.policies, &cfg.eps, cfg.seeds, out)?;
     eprintln!(
         "sweep: {} episodes, {:.0} episodes/s",
-        episodes.len(),
-        episodes.len() as f64 / sweep_seconds.max(1e-9)
+        swept.0.len(),
+        swept.0.len() as f64 / start.elapsed().as_secs_f64().max(1e-9)
     );
-    stage("sweep", t);
-    let t = Instant::now();
+    run.swept = Some(swept);
+    Ok(())
+}
+
+fn stage_risk(run: &mut ScenarioRun<'_>) -> Result<(), HarnessError> {
+    let (cfg, out) = (run.cfg, run.out());
+    run.tools()?;
+    let (mut episodes, mut timings) = match run.swept.take() {
+        Some(swept) => swept,
+        // Run alone: the sweep's cells, read back from its cache.
+        None => sweep_with_bar(
+            run.tools.as_ref().expect("built"),
+            &cfg.policies,
+            &cfg.eps,
+            cfg.seeds,
+            out,
+        )?,
+    };
+    let tools = run.tools.as_ref().expect("built");
     let seed_list: Vec<u64> = (0..cfg.seeds as u64).map(|s| SWEEP_SEED_BASE + s).collect();
-    let crate::risk::RiskRun {
-        summary,
-        markdown,
-        risk,
-        online: online_risk,
-        tests: risk_tests,
-        ..
-    } = crate::risk::write_risk_run(
-        &tools,
+    let risk = crate::risk::write_risk_run(
+        tools,
         &cfg.eps,
         cfg.risk_episodes,
         &seed_list,
@@ -281,13 +499,19 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
         &mut episodes,
         &mut timings,
     )?;
-    let missed: usize = summary.iter().map(|r| r.missed_candidates).sum();
+    let missed: usize = risk.summary.iter().map(|r| r.missed_candidates).sum();
     eprintln!(
         "sweep: {missed} planned candidates missed in {} episodes",
         episodes.len()
     );
-    stage("risk", t);
-    let t = Instant::now();
+    Ok(())
+}
+
+fn stage_figures(run: &mut ScenarioRun<'_>) -> Result<(), HarnessError> {
+    let (cfg, scenario, out) = (run.cfg, run.scenario, run.out());
+    let episodes: Vec<EpisodeRow> = read_rows(&out.join("episodes.csv"))?;
+    let summary = crate::summary::summary_rows(&episodes, &SummaryContext::from_config(scenario));
+    let risk_tests: Vec<crate::risk::RiskTest> = read_rows(&out.join("risk.csv"))?;
     crate::plots::violation_vs_merge_time(&summary, &risk_tests, &out.join("violation_vs_merge_time.png"))?;
     let headways: Vec<(String, Vec<f64>)> = cell_groups(&episodes)
         .iter()
@@ -300,6 +524,7 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
         })
         .collect();
     crate::plots::headway_histograms(&headways, scenario.delta, &out.join("headway_histogram.png"))?;
+    let tools = run.tools()?;
     let mut recordings = Vec::new();
     for name in &cfg.policies {
         let mut policy = tools.policy(name, cfg.eps[0])?;
@@ -307,42 +532,108 @@ pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<Rep
         run_episode(scenario, policy.as_mut(), cfg.eps[0], FIGURE_SEED, &mut [&mut rec])?;
         recordings.push((name.clone(), rec));
     }
-    crate::plots::trajectories(&recordings, &out.join("trajectories.png"))?;
-    stage("figures", t);
-    if let Some(path) = &cfg.ngsim {
-        let t = Instant::now();
-        if path.exists() {
-            let (rows, resampled) = ngsim_study(path, None, out, cfg.splits.seed, &cfg.train, &cfg.eps)?;
-            open_loop_rows.extend(rows);
-            open_loop_resampled.extend(resampled);
-            let (rows, curves) = ngsim_shift_study(path, cfg.splits.seed, &cfg.train, &cfg.eps)?;
-            online.extend(rows);
-            online_curves.extend(curves);
-            stage("ngsim", t);
-        } else {
-            eprintln!(
-                "ngsim: {} not found; the real-data study is skipped (confmerge coverage --ngsim PATH --out DIR runs it)",
-                path.display()
-            );
-        }
+    crate::plots::trajectories(&recordings, &out.join("trajectories.png"))
+}
+
+/// The study name prefix of the NGSIM rows in `online.csv` (the stage replaces its own rows).
+const NGSIM_STUDY: &str = "ngsim";
+
+fn stage_ngsim(run: &mut ScenarioRun<'_>) -> Result<(), HarnessError> {
+    let (cfg, out) = (run.cfg, run.out());
+    let Some(path) = &cfg.ngsim else {
+        return Ok(());
+    };
+    if !path.exists() {
+        eprintln!(
+            "ngsim: {} not found; the real-data study is skipped (confmerge coverage --ngsim PATH --out DIR runs it)",
+            path.display()
+        );
+        return Ok(());
     }
+    let (rows, resampled) = ngsim_study(path, None, out, cfg.splits.seed, &cfg.train, &cfg.eps)?;
+    let mut open_loop: Vec<CoverageRow> = read_rows(&out.join("coverage.csv"))?;
+    let mut open_loop_resampled: Vec<ResampledRow> = read_rows(&out.join("coverage_resampled.csv"))?;
+    open_loop.extend(rows);
+    open_loop_resampled.extend(resampled);
     write_file(
         &out.join("open_loop.md"),
-        open_loop_markdown(&open_loop_rows, &open_loop_resampled, cfg.eps[0]).as_bytes(),
+        open_loop_markdown(&open_loop, &open_loop_resampled, cfg.eps[0]).as_bytes(),
     )?;
-    write_online(out, &online, &online_curves)?;
-    write_csv(&out.join("joint.csv"), &joint)?;
-    write_csv(&run.join("timing_stages.csv"), &times)?;
-    write_file(&run.join("RUN.md"), run_info(out).as_bytes())?;
+    let (rows, curves) = ngsim_shift_study(path, cfg.splits.seed, &cfg.train, &cfg.eps)?;
+    let mut online: Vec<OnlineRow> = read_rows(&out.join("online.csv"))?;
+    let mut online_curves: Vec<OnlineCurveRow> = read_rows(&out.join("online_curves.csv"))?;
+    online.retain(|r| !r.study.starts_with(NGSIM_STUDY));
+    online_curves.retain(|c| !c.study.starts_with(NGSIM_STUDY));
+    online.extend(rows);
+    online_curves.extend(curves);
+    write_online(out, &online, &online_curves)
+}
+
+/// Rows of a CSV file the harness wrote (`write_csv`); a missing or damaged file is an error
+/// naming it (a stage run alone before the stage that writes it, say).
+fn read_rows<T: serde::de::DeserializeOwned>(path: &std::path::Path) -> Result<Vec<T>, HarnessError> {
+    let bytes = std::fs::read(path)
+        .map_err(|e| HarnessError::Study(format!("{}: {e} (run the stage that writes it first)", path.display())))?;
+    crate::output::from_csv(&bytes).map_err(|e| HarnessError::Study(format!("{}: {e}", path.display())))
+}
+
+/// The whole reproduction of one scenario: every stage of [`STAGES`] in order, then what it
+/// made, read back from its files.
+pub fn reproduce(cfg: &ReproduceConfig, scenario: &ScenarioConfig) -> Result<ReproduceOutput, HarnessError> {
+    create_dir(&cfg.out)?;
+    let mut run = ScenarioRun::new(cfg, scenario);
+    for stage in STAGES {
+        run.run(stage)?;
+    }
+    let dir = crate::output::run_dir(&cfg.out);
+    create_dir(&dir)?;
+    write_csv(&dir.join("timing_stages.csv"), &run.times)?;
+    write_file(&dir.join("RUN.md"), run_info(&cfg.out).as_bytes())?;
+    let times = run.times;
     Ok(ReproduceOutput {
+        times,
+        ..scenario_output(&cfg.out, scenario)?
+    })
+}
+
+/// Runs the stage `name` of `scenario` alone, in `cfg.out`, from the files the stages before it
+/// wrote there; a suite stage ([`SUITE_STAGES`]) runs in the suite's folder `cfg.out`.
+pub fn reproduce_stage(cfg: &ReproduceConfig, scenario: &ScenarioConfig, name: &str) -> Result<(), HarnessError> {
+    create_dir(&cfg.out)?;
+    if let Some(stage) = STAGES.iter().find(|s| s.name == name) {
+        return ScenarioRun::new(cfg, scenario).run(stage);
+    }
+    if let Some(stage) = SUITE_STAGES.iter().find(|s| s.name == name) {
+        let start = Instant::now();
+        (stage.run)(cfg)?;
+        timed(stage.name, start);
+        return Ok(());
+    }
+    Err(HarnessError::Study(format!(
+        "no stage `{name}` (stages: {})",
+        stage_names().join(", ")
+    )))
+}
+
+/// What a scenario's run made, read back from its folder: the summary (from `episodes.csv`),
+/// `summary.md`, the platoon and online studies' rows, and the risk calibration's.
+fn scenario_output(out: &std::path::Path, scenario: &ScenarioConfig) -> Result<ReproduceOutput, HarnessError> {
+    let name = ScenarioStamp::of(scenario).name;
+    let episodes: Vec<EpisodeRow> = read_rows(&out.join("episodes.csv"))?;
+    let summary = crate::summary::summary_rows(&episodes, &SummaryContext::from_config(scenario));
+    let risk_tests: Vec<crate::risk::RiskTest> = read_rows(&out.join("risk.csv"))?;
+    let rules: Vec<crate::risk::OnlineRisk> = read_rows(&out.join("risk_online.csv"))?;
+    let markdown = std::fs::read_to_string(out.join("summary.md"))
+        .map_err(|e| HarnessError::Study(format!("{}: {e}", out.join("summary.md").display())))?;
+    Ok(ReproduceOutput {
+        risk: crate::risk::risk_table_rows(&name, &risk_tests, &summary),
+        online_risk: crate::risk::online_table_rows(&name, &rules, &summary),
         summary,
         markdown,
-        times,
-        joint,
-        online,
-        online_curves,
-        risk,
-        online_risk,
+        times: Vec::new(),
+        joint: read_rows(&out.join("joint.csv"))?,
+        online: read_rows(&out.join("online.csv"))?,
+        online_curves: read_rows(&out.join("online_curves.csv"))?,
         risk_tests,
     })
 }
@@ -358,108 +649,92 @@ pub fn scenario_dir(out: &std::path::Path, name: &str) -> PathBuf {
     out.join("scenarios").join(name)
 }
 
+/// The folder of a scenario's run in the suite: `OUT` for `paper`, `OUT/scenarios/<name>` else.
+pub fn suite_dir(out: &std::path::Path, name: &str) -> PathBuf {
+    if name == "paper" {
+        out.to_path_buf()
+    } else {
+        scenario_dir(out, name)
+    }
+}
+
 /// The shift cases of the suite: (scenario the model and calibration are made for, scenario
 /// they are deployed in).
 pub const SHIFT_CASES: [(&str, &str); 2] = [("paper", "peak"), ("paper", "inflow")];
 
-/// The whole benchmark: [`reproduce`] of `paper` into `cfg.out` (the NGSIM study included), of
-/// every other preset into `OUT/scenarios/<name>/` (each with its own model and calibration,
-/// the same seeds for every policy), the [`SHIFT_CASES`] (a preset's model and calibration
-/// deployed in another, into `OUT/scenarios/<from>-in-<to>/`), and the table of them all
-/// (`scenarios.csv`, `scenarios.md`).
-pub fn reproduce_suite(cfg: &ReproduceConfig) -> Result<ReproduceOutput, HarnessError> {
-    let mut rows = Vec::new();
-    let mut times = Vec::new();
-    let mut main = None;
-    let (mut joint, mut online, mut online_curves) = (Vec::new(), Vec::new(), Vec::new());
-    let mut risk = String::from(crate::risk::RISK_TABLE_HEADER);
-    let mut online_risk = String::from(crate::risk::ONLINE_RISK_TABLE_HEADER);
-    // Each scenario's risk choices, for the shift cases that deploy them elsewhere.
-    let mut risk_choices: Vec<(&str, Vec<(f64, f64)>)> = Vec::new();
-    for preset in confmerge_env::PRESETS {
-        let scenario = (preset.build)();
-        eprintln!("== scenario {}: {}", preset.name, preset.description);
-        let output = if preset.name == "paper" {
-            reproduce(cfg, &scenario)?
-        } else {
-            let sub = ReproduceConfig {
-                out: scenario_dir(&cfg.out, preset.name),
-                ngsim: None,
-                ..cfg.clone()
-            };
-            reproduce(&sub, &scenario)?
-        };
-        rows.extend(
-            output
-                .summary
-                .iter()
-                .map(|r| ScenarioRow::of(preset.name, preset.name, r)),
-        );
-        times.extend(output.times.iter().map(|t| StageTimes {
-            stage: format!("{}: {}", preset.name, t.stage),
-            ..t.clone()
-        }));
-        joint.extend(output.joint.iter().cloned());
-        risk.push_str(&output.risk);
-        online_risk.push_str(&output.online_risk);
-        risk_choices.push((preset.name, crate::risk::chosen_scales(&output.risk_tests)));
-        online.extend(output.online.iter().cloned());
-        online_curves.extend(output.online_curves.iter().cloned());
-        if preset.name == "paper" {
-            main = Some(output);
-        }
+/// One stage of the suite, after every scenario's [`STAGES`]: reads the scenarios' folders,
+/// writes its own.
+pub struct SuiteStage {
+    /// Name, as `--stage` takes it.
+    pub name: &'static str,
+    /// What it reads.
+    pub reads: &'static str,
+    /// What it writes.
+    pub writes: &'static str,
+    run: fn(&ReproduceConfig) -> Result<(), HarnessError>,
+}
+
+impl std::fmt::Debug for SuiteStage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SuiteStage").field("name", &self.name).finish()
     }
+}
+
+/// The suite's stages, in order.
+pub const SUITE_STAGES: &[SuiteStage] = &[
+    SuiteStage {
+        name: "shift",
+        reads: "each shift case's model.json, calibration.bin and risk.csv (the scenario it was made for)",
+        writes: "scenarios/<from>-in-<to>/: the sweep's tables, risk_online.csv, online.csv, online_curves.csv",
+        run: suite_shift,
+    },
+    SuiteStage {
+        name: "shield",
+        reads: "paper's model.json, calibration.bin",
+        writes: "scenarios/shield/: the stand-in agents' sweep tables; shield.md",
+        run: suite_shield,
+    },
+    SuiteStage {
+        name: "tables",
+        reads: "every scenario's and shift case's episodes.csv, risk.csv, risk_online.csv, joint.csv, online.csv, online_curves.csv",
+        writes: "scenarios.csv, scenarios.md, headline.md, bounds.md, risk_scenarios.md, joint.md, online.md, online_coverage.png, MANIFEST.md",
+        run: suite_tables,
+    },
+];
+
+/// The shift case `(from, to)`'s folder.
+fn shift_dir(out: &std::path::Path, (from, to): (&str, &str)) -> PathBuf {
+    scenario_dir(out, &format!("{from}-in-{to}"))
+}
+
+fn suite_shift(cfg: &ReproduceConfig) -> Result<(), HarnessError> {
     for (from, to) in SHIFT_CASES {
-        let start = Instant::now();
         eprintln!("== shift: {from}'s model and calibration in {to}");
-        let model_dir = if from == "paper" {
-            cfg.out.clone()
-        } else {
-            scenario_dir(&cfg.out, from)
-        };
         let deployed = (confmerge_env::preset(to)?.build)();
-        let tools = Toolbox::load_for(deployed.clone(), &model_dir, true)?;
-        let out = scenario_dir(&cfg.out, &format!("{from}-in-{to}"));
+        let tools = Toolbox::load_for(deployed.clone(), &suite_dir(&cfg.out, from), true)?;
+        let out = shift_dir(&cfg.out, (from, to));
         create_dir(&out)?;
         crate::sweep::forget_settings(&out)?;
         let (mut episodes, mut timings) = sweep_with_bar(&tools, &cfg.policies, &cfg.eps, cfg.seeds, &out)?;
         // The risk choices made in `from`, deployed in `to`: the fixed scales, and the online
         // rule starting from them.
-        let choices = risk_choices
-            .iter()
-            .find(|(name, _)| *name == from)
-            .map(|(_, c)| c.clone())
-            .unwrap_or_default();
+        let made: Vec<crate::risk::RiskTest> = read_rows(&suite_dir(&cfg.out, from).join("risk.csv"))?;
         let seed_list: Vec<u64> = (0..cfg.seeds as u64).map(|s| SWEEP_SEED_BASE + s).collect();
-        let (rules, runs) = crate::risk::deploy_risk_choices(&tools, &choices, &seed_list)?;
+        let (rules, runs) = crate::risk::deploy_risk_choices(&tools, &crate::risk::chosen_scales(&made), &seed_list)?;
         for (episode, timing) in runs {
             episodes.push(episode);
             timings.push(timing);
         }
-        let (summary, _) = write_sweep_tables(
+        write_sweep_tables(
             &out,
             &episodes,
             &timings,
             &SummaryContext::from_config(&deployed),
             tools.shift.as_deref(),
         )?;
-        rows.extend(summary.iter().map(|r| ScenarioRow::of(to, from, r)));
         write_csv(&out.join("risk_online.csv"), &rules)?;
-        online_risk.push_str(&crate::risk::online_table_rows(
-            &format!("{from} in {to}"),
-            &rules,
-            &summary,
-        ));
-        times.push(StageTimes {
-            stage: format!("{from}-in-{to}: sweep"),
-            seconds: start.elapsed().as_secs_f64(),
-            peak_rss_mb: crate::run_info::peak_rss_mb(),
-        });
-        let start = Instant::now();
         let PlatoonStudies {
-            online: shift_rows,
-            online_curves: shift_curves,
-            ..
+            online, online_curves, ..
         } = platoon_studies(
             &format!("{from} in {to}"),
             &deployed,
@@ -468,16 +743,12 @@ pub fn reproduce_suite(cfg: &ReproduceConfig) -> Result<ReproduceOutput, Harness
             &tools.calibration,
             &cfg.eps,
         )?;
-        write_online(&out, &shift_rows, &shift_curves)?;
-        online.extend(shift_rows);
-        online_curves.extend(shift_curves);
-        times.push(StageTimes {
-            stage: format!("{from}-in-{to}: online"),
-            seconds: start.elapsed().as_secs_f64(),
-            peak_rss_mb: crate::run_info::peak_rss_mb(),
-        });
+        write_online(&out, &online, &online_curves)?;
     }
-    let start = Instant::now();
+    Ok(())
+}
+
+fn suite_shield(cfg: &ReproduceConfig) -> Result<(), HarnessError> {
     eprintln!("== shield: stand-in agents without and with the conformal safety shield, in paper");
     let shield_out = scenario_dir(&cfg.out, "shield");
     create_dir(&shield_out)?;
@@ -495,12 +766,44 @@ pub fn reproduce_suite(cfg: &ReproduceConfig) -> Result<ReproduceOutput, Harness
     write_file(
         &cfg.out.join("shield.md"),
         shield_markdown(&summary, &episodes).as_bytes(),
-    )?;
-    times.push(StageTimes {
-        stage: "shield: sweep".to_string(),
-        seconds: start.elapsed().as_secs_f64(),
-        peak_rss_mb: crate::run_info::peak_rss_mb(),
-    });
+    )
+}
+
+/// The suite's tables from its folders: every scenario's own run, then the shift cases.
+fn suite_tables(cfg: &ReproduceConfig) -> Result<(), HarnessError> {
+    let mut rows = Vec::new();
+    let (mut joint, mut online, mut online_curves) = (Vec::new(), Vec::new(), Vec::new());
+    let mut risk = String::from(crate::risk::RISK_TABLE_HEADER);
+    let mut online_risk = String::from(crate::risk::ONLINE_RISK_TABLE_HEADER);
+    for preset in confmerge_env::PRESETS {
+        let output = scenario_output(&suite_dir(&cfg.out, preset.name), &(preset.build)())?;
+        rows.extend(
+            output
+                .summary
+                .iter()
+                .map(|r| ScenarioRow::of(preset.name, preset.name, r)),
+        );
+        joint.extend(output.joint);
+        risk.push_str(&output.risk);
+        online_risk.push_str(&output.online_risk);
+        online.extend(output.online);
+        online_curves.extend(output.online_curves);
+    }
+    for (from, to) in SHIFT_CASES {
+        let out = shift_dir(&cfg.out, (from, to));
+        let deployed = (confmerge_env::preset(to)?.build)();
+        let episodes: Vec<EpisodeRow> = read_rows(&out.join("episodes.csv"))?;
+        let summary = crate::summary::summary_rows(&episodes, &SummaryContext::from_config(&deployed));
+        rows.extend(summary.iter().map(|r| ScenarioRow::of(to, from, r)));
+        let rules: Vec<crate::risk::OnlineRisk> = read_rows(&out.join("risk_online.csv"))?;
+        online_risk.push_str(&crate::risk::online_table_rows(
+            &format!("{from} in {to}"),
+            &rules,
+            &summary,
+        ));
+        online.extend(read_rows::<OnlineRow>(&out.join("online.csv"))?);
+        online_curves.extend(read_rows::<OnlineCurveRow>(&out.join("online_curves.csv"))?);
+    }
     write_csv(&cfg.out.join("scenarios.csv"), &rows)?;
     write_file(&cfg.out.join("scenarios.md"), scenarios_markdown(&rows).as_bytes())?;
     write_file(&cfg.out.join("headline.md"), headline_markdown(&rows).as_bytes())?;
@@ -513,19 +816,56 @@ pub fn reproduce_suite(cfg: &ReproduceConfig) -> Result<ReproduceOutput, Harness
     write_file(&cfg.out.join("joint.md"), joint_markdown(&joint).as_bytes())?;
     // The streams under shift, and the default scenario's own as the reference (every
     // scenario's own stream is in its `online.csv`).
-    let headline = |study: &str| study == "paper" || study.starts_with("ngsim") || study.contains(" in ");
+    let headline = |study: &str| study == "paper" || study.starts_with(NGSIM_STUDY) || study.contains(" in ");
     let rows_shown: Vec<OnlineRow> = online.into_iter().filter(|r| headline(&r.study)).collect();
     write_file(&cfg.out.join("online.md"), online_markdown(&rows_shown).as_bytes())?;
     let shown: Vec<OnlineCurveRow> = online_curves.into_iter().filter(|c| headline(&c.study)).collect();
     crate::plots::online_coverage(&shown, cfg.eps[0], &cfg.out.join("online_coverage.png"))?;
+    // Last: it lists every file written above.
+    let manifest = crate::output::manifest(&cfg.out)?;
+    write_file(&cfg.out.join(crate::output::MANIFEST), manifest.as_bytes())
+}
+
+/// The whole benchmark: [`reproduce`] of every preset, `paper` into `cfg.out` (the NGSIM study
+/// included) and the others into `OUT/scenarios/<name>/` (each with its own model and
+/// calibration, the same seeds for every policy), then the [`SUITE_STAGES`]: the
+/// [`SHIFT_CASES`] (a preset's model and calibration deployed in another, into
+/// `OUT/scenarios/<from>-in-<to>/`), the shield study and the tables of them all.
+pub fn reproduce_suite(cfg: &ReproduceConfig) -> Result<ReproduceOutput, HarnessError> {
+    let mut times = Vec::new();
+    let mut main = None;
+    for preset in confmerge_env::PRESETS {
+        let scenario = (preset.build)();
+        eprintln!("== scenario {}: {}", preset.name, preset.description);
+        let sub = ReproduceConfig {
+            out: suite_dir(&cfg.out, preset.name),
+            ngsim: if preset.name == "paper" {
+                cfg.ngsim.clone()
+            } else {
+                None
+            },
+            ..cfg.clone()
+        };
+        let output = reproduce(&sub, &scenario)?;
+        times.extend(output.times.iter().map(|t| StageTimes {
+            stage: format!("{}: {}", preset.name, t.stage),
+            ..t.clone()
+        }));
+        if preset.name == "paper" {
+            main = Some(output);
+        }
+    }
+    for stage in SUITE_STAGES {
+        let start = Instant::now();
+        (stage.run)(cfg)?;
+        times.push(timed(&format!("suite: {}", stage.name), start));
+    }
     let run = crate::output::run_dir(&cfg.out);
     create_dir(&run)?;
     write_csv(&run.join("timing_suite.csv"), &times)?;
     let total: f64 = times.iter().map(|t| t.seconds).sum();
     eprintln!("suite: {total:.1} s of stages");
-    // Last: it lists every file written above.
-    let manifest = crate::output::manifest(&cfg.out)?;
-    write_file(&cfg.out.join(crate::output::MANIFEST), manifest.as_bytes())?;
+    let rows: Vec<ScenarioRow> = read_rows(&cfg.out.join("scenarios.csv"))?;
     let mut main = main.expect("paper is a preset");
     main.markdown = format!("{}\n{}", main.markdown, scenarios_markdown(&rows));
     Ok(main)

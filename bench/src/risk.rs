@@ -50,7 +50,7 @@ pub const DEFAULT_RISK_EPISODES: usize = 500;
 pub const LTT_POLICY: &str = "conformal-ltt";
 
 /// One tested setting (a row of `risk.csv`).
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct RiskTest {
     /// The episode risk asked for.
     pub eps: f64,
@@ -200,7 +200,7 @@ pub type EpisodeRun = (EpisodeRow, crate::episode::TimingRow);
 /// `eps` by at most `O(1 / (eta T))` on any sequence of episodes, shifted or not. No
 /// exchangeability is assumed, which is what the offline test needs; in exchange the
 /// guarantee is on the long-run average, not on each episode.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct OnlineRisk {
     /// The episode risk asked for.
     pub eps: f64,

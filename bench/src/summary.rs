@@ -29,7 +29,7 @@ impl SummaryContext {
 
 /// Summary of one cell. Empty (`None`) where a statistic has no data or no meaning (coverage
 /// for a policy without a bound, headways without a merge).
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct SummaryRow {
     /// Registry name of the policy.
     pub policy: String,

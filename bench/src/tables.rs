@@ -14,7 +14,7 @@ use crate::summary::{
 pub const RESPLITS: usize = 200;
 
 /// One row of the open-loop coverage table.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct CoverageRow {
     /// Data set: `simulated` or `ngsim`.
     pub data: String,
@@ -117,7 +117,7 @@ pub fn coverage_bins(steps: &[CoverageStepRow], dt: f64, bin_s: f64) -> Vec<Cove
 }
 
 /// Coverage over random re-splits of the calibration and test trajectories together.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct ResampledRow {
     /// Data set: `simulated` or `ngsim`.
     pub data: String,
@@ -215,7 +215,7 @@ pub fn open_loop_markdown(rows: &[CoverageRow], resampled: &[ResampledRow], eps:
 }
 
 /// One row of the online study: a bound run over a test stream with delayed labels.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct OnlineRow {
     /// Which stream: the data, and for a shift, what the model and calibration were made on.
     pub study: String,
@@ -242,7 +242,7 @@ pub struct OnlineRow {
 }
 
 /// One point of an online study's coverage curve.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct OnlineCurveRow {
     /// Which stream, as in [`OnlineRow::study`].
     pub study: String,
@@ -261,7 +261,7 @@ pub struct OnlineCurveRow {
 }
 
 /// One row of the whole-platoon coverage table (open loop, test platoons).
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct JointRow {
     /// Data set (scenario name).
     pub data: String,

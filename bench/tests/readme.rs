@@ -4,7 +4,10 @@
 
 /// The README and every page of `docs/`, with their paths.
 fn pages(root: &std::path::Path) -> Vec<(String, String)> {
-    let mut pages = vec![("README.md".to_string(), std::fs::read_to_string(root.join("README.md")).unwrap())];
+    let mut pages = vec![(
+        "README.md".to_string(),
+        std::fs::read_to_string(root.join("README.md")).unwrap(),
+    )];
     let mut dirs = vec![root.join("docs")];
     while let Some(dir) = dirs.pop() {
         for entry in std::fs::read_dir(&dir).unwrap() {

@@ -81,6 +81,22 @@ fn one_and_two_threads_write_identical_files() {
         assert_eq!(n1, n2);
         assert!(b1 == b2, "{n1} differs between 1 and 2 threads");
     }
+    // Each stage run alone, from the files the run left, writes what the whole run wrote.
+    let out = base.join("t1");
+    for stage in confmerge_bench::reproduce::STAGES {
+        confmerge_bench::reproduce::reproduce_stage(&tiny(&out), &ScenarioConfig::default(), stage.name).unwrap();
+        for ((n1, b1), (n2, b2)) in one.iter().zip(&deterministic_files(&out)) {
+            assert_eq!(n1, n2);
+            assert!(b1 == b2, "{n1} differs after the stage {} ran alone", stage.name);
+        }
+    }
+    let err = confmerge_bench::reproduce::reproduce_stage(&tiny(&out), &ScenarioConfig::default(), "nope")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("no stage `nope`") && err.contains("figures") && err.contains("tables"),
+        "{err}"
+    );
     std::fs::remove_dir_all(&base).unwrap();
 }
 
