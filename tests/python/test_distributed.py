@@ -184,3 +184,12 @@ def test_evaluate_on_ray_equals_the_local_evaluation(local_ray, tmp_path):
     assert_same_table(cached, again)
     with pytest.raises(ValueError, match="num_cpus"):
         confmerge.evaluate(agent, seeds=3, name="threshold", executor="ray", ray_options={"num_cpus": 0})
+
+
+def test_seeds_beyond_two_to_the_63_stay_exact_on_ray_and_bad_ones_are_refused_before_dispatch(local_ray):
+    seeds = [2**63 + 1, 2**63 + 2, 2**64 - 1]
+    table = confmerge.sweep(["naive"], [0.1], seeds=seeds, executor="ray", ray_options={"chunk_size": 2})
+    assert table["seed"].dtype == np.uint64 and [int(s) for s in table["seed"]] == seeds
+    for bad, exception in (([-1], ValueError), ([2**64], ValueError), ("12", TypeError), ([1.5], TypeError)):
+        with pytest.raises(exception, match="seeds"):
+            confmerge.sweep(["naive"], [0.1], seeds=bad, executor="ray")
