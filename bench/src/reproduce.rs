@@ -288,16 +288,7 @@ impl<'a> ScenarioRun<'a> {
 
     fn calibration(&mut self) -> Result<&CalibrationTable, HarnessError> {
         if self.calibration.is_none() {
-            let path = self.out().join("calibration.bin");
-            let bytes = std::fs::read(&path).map_err(|source| HarnessError::CalibrationRead {
-                path: path.display().to_string(),
-                source,
-            })?;
-            let table = CalibrationTable::from_compact(&bytes).map_err(|reason| HarnessError::Calibration {
-                path: path.display().to_string(),
-                reason,
-            })?;
-            self.calibration = Some(table);
+            self.calibration = Some(crate::toolbox::read_calibration(&self.out().join("calibration.bin"))?);
         }
         Ok(self.calibration.as_ref().expect("filled"))
     }

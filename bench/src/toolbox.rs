@@ -43,6 +43,19 @@ impl std::fmt::Debug for Toolbox {
     }
 }
 
+/// Reads a `calibration.bin` (as `reproduce` writes it, [`CalibrationTable::to_compact`]); an
+/// unreadable or damaged file is an error naming it.
+pub fn read_calibration(path: &std::path::Path) -> Result<CalibrationTable, HarnessError> {
+    let bytes = std::fs::read(path).map_err(|source| HarnessError::CalibrationRead {
+        path: path.display().to_string(),
+        source,
+    })?;
+    CalibrationTable::from_compact(&bytes).map_err(|reason| HarnessError::Calibration {
+        path: path.display().to_string(),
+        reason,
+    })
+}
+
 impl Toolbox {
     /// Tools from a model just trained and its calibration, for the scenario they were made in
     /// (no checks: `reproduce` made both).
@@ -72,15 +85,7 @@ impl Toolbox {
             });
         }
         let model = LstmPredictor::load(&dir.join("model.json"))?;
-        let path = dir.join("calibration.bin");
-        let bytes = std::fs::read(&path).map_err(|source| HarnessError::CalibrationRead {
-            path: path.display().to_string(),
-            source,
-        })?;
-        let calibration = CalibrationTable::from_compact(&bytes).map_err(|reason| HarnessError::Calibration {
-            path: path.display().to_string(),
-            reason,
-        })?;
+        let calibration = read_calibration(&dir.join("calibration.bin"))?;
         let origin = |file: &str| dir.join(file).display().to_string();
         Self::from_parts(
             config,

@@ -945,18 +945,7 @@ impl Calibration {
     /// Reads a `calibration.bin` (as `reproduce` and `save` write it).
     #[staticmethod]
     fn load(path: &str) -> PyResult<Self> {
-        let bytes = std::fs::read(path).map_err(|e| {
-            harness_error(HarnessError::CalibrationRead {
-                path: path.into(),
-                source: e,
-            })
-        })?;
-        let inner = confmerge_baselines::CalibrationTable::from_compact(&bytes).map_err(|reason| {
-            harness_error(HarnessError::Calibration {
-                path: path.into(),
-                reason,
-            })
-        })?;
+        let inner = confmerge_bench::toolbox::read_calibration(std::path::Path::new(path)).map_err(harness_error)?;
         Ok(Self { inner })
     }
 
