@@ -201,7 +201,7 @@ pub const STAGES: &[Stage] = &[
     },
     Stage {
         name: "figures",
-        reads: "episodes.csv, risk.csv, model.json, calibration.bin",
+        reads: "episodes.csv, summary.csv, risk.csv, model.json, calibration.bin",
         writes: "violation_vs_merge_time.png, headway_histogram.png, trajectories.png",
         run: stage_figures,
     },
@@ -501,7 +501,7 @@ fn stage_risk(run: &mut ScenarioRun<'_>) -> Result<(), HarnessError> {
 fn stage_figures(run: &mut ScenarioRun<'_>) -> Result<(), HarnessError> {
     let (cfg, scenario, out) = (run.cfg, run.scenario, run.out());
     let episodes: Vec<EpisodeRow> = read_rows(&out.join("episodes.csv"))?;
-    let summary = crate::summary::summary_rows(&episodes, &SummaryContext::from_config(scenario));
+    let summary: Vec<SummaryRow> = read_rows(&out.join("summary.csv"))?;
     let risk_tests: Vec<crate::risk::RiskTest> = read_rows(&out.join("risk.csv"))?;
     crate::plots::violation_vs_merge_time(&summary, &risk_tests, &out.join("violation_vs_merge_time.png"))?;
     let headways: Vec<(String, Vec<f64>)> = cell_groups(&episodes)
@@ -606,12 +606,11 @@ pub fn reproduce_stage(cfg: &ReproduceConfig, scenario: &ScenarioConfig, name: &
     )))
 }
 
-/// What a scenario's run made, read back from its folder: the summary (from `episodes.csv`),
+/// What a scenario's run made, read back from its folder: the summary (`summary.csv`),
 /// `summary.md`, the platoon and online studies' rows, and the risk calibration's.
 fn scenario_output(out: &std::path::Path, scenario: &ScenarioConfig) -> Result<ReproduceOutput, HarnessError> {
     let name = ScenarioStamp::of(scenario).name;
-    let episodes: Vec<EpisodeRow> = read_rows(&out.join("episodes.csv"))?;
-    let summary = crate::summary::summary_rows(&episodes, &SummaryContext::from_config(scenario));
+    let summary: Vec<SummaryRow> = read_rows(&out.join("summary.csv"))?;
     let risk_tests: Vec<crate::risk::RiskTest> = read_rows(&out.join("risk.csv"))?;
     let rules: Vec<crate::risk::OnlineRisk> = read_rows(&out.join("risk_online.csv"))?;
     let markdown = std::fs::read_to_string(out.join("summary.md"))
@@ -687,7 +686,7 @@ pub const SUITE_STAGES: &[SuiteStage] = &[
     },
     SuiteStage {
         name: "tables",
-        reads: "every scenario's and shift case's episodes.csv, risk.csv, risk_online.csv, joint.csv, online.csv, online_curves.csv",
+        reads: "every scenario's and shift case's summary.csv, summary.md, risk.csv, risk_online.csv, joint.csv, online.csv, online_curves.csv",
         writes: "scenarios.csv, scenarios.md, headline.md, bounds.md, risk_scenarios.md, joint.md, online.md, online_coverage.png, MANIFEST.md",
         run: suite_tables,
     },
@@ -782,9 +781,7 @@ fn suite_tables(cfg: &ReproduceConfig) -> Result<(), HarnessError> {
     }
     for (from, to) in SHIFT_CASES {
         let out = shift_dir(&cfg.out, (from, to));
-        let deployed = (confmerge_env::preset(to)?.build)();
-        let episodes: Vec<EpisodeRow> = read_rows(&out.join("episodes.csv"))?;
-        let summary = crate::summary::summary_rows(&episodes, &SummaryContext::from_config(&deployed));
+        let summary: Vec<SummaryRow> = read_rows(&out.join("summary.csv"))?;
         rows.extend(summary.iter().map(|r| ScenarioRow::of(to, from, r)));
         let rules: Vec<crate::risk::OnlineRisk> = read_rows(&out.join("risk_online.csv"))?;
         online_risk.push_str(&crate::risk::online_table_rows(
