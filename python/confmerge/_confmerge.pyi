@@ -32,6 +32,7 @@ __all__ = [
     "scenario_config_json",
     "scenarios",
     "starting_state",
+    "__version__",
 ]
 
 CODE_VERSION: str

@@ -188,7 +188,6 @@ def sweep(
     cache = pathlib.Path(cache_dir) / key.hexdigest()[:16] if cache_dir else None
     if cache:
         cache.mkdir(parents=True, exist_ok=True)
-    if cache:
         # The columns every chunk has: those of one episode's table (an empty sweep has none).
         columns = list(_table(tools.sweep(policies[:1], eps[:1], seeds[:1])))
     results: dict[int, dict[str, np.ndarray]] = {}
