@@ -51,6 +51,10 @@ pub fn peer_round(python: &Path, script: &Path, seconds: f64) -> Result<SpeedRou
 /// [`peer_round`] with its time limit, s.
 fn peer_round_within(python: &Path, script: &Path, seconds: f64, limit: f64) -> Result<SpeedRound, String> {
     use std::io::Read;
+    let limit_span = std::time::Duration::try_from_secs_f64(limit)
+        .ok()
+        .filter(|d| !d.is_zero())
+        .ok_or_else(|| format!("a peer round's time limit must be a positive number of seconds, got {limit}"))?;
     let mut child = Command::new(python)
         .arg(script)
         .args(["--rounds", "1", "--quiet", "--seconds", &seconds.to_string()])
@@ -71,7 +75,10 @@ fn peer_round_within(python: &Path, script: &Path, seconds: f64, limit: f64) -> 
     };
     let stdout = drain(child.stdout.take().map(|p| Box::new(p) as Box<dyn Read + Send>));
     let stderr = drain(child.stderr.take().map(|p| Box::new(p) as Box<dyn Read + Send>));
-    let deadline = std::time::Instant::now() + std::time::Duration::from_secs_f64(limit);
+    let now = std::time::Instant::now();
+    let deadline = now
+        .checked_add(limit_span)
+        .unwrap_or(now + std::time::Duration::from_secs(MAX_ROUND_SECONDS as u64));
     let status = loop {
         match child
             .try_wait()
@@ -243,6 +250,10 @@ mod tests {
         std::fs::write(&script, "exec sleep 600\n").unwrap();
         let e = peer_round_within(Path::new("/bin/sh"), &script, 0.1, 0.3).unwrap_err();
         assert!(e.contains("did not finish") && e.contains("killed"), "{e}");
+        for bad in [f64::NAN, -1.0, 0.0] {
+            let e = peer_round_within(Path::new("/bin/sh"), &script, 0.1, bad).unwrap_err();
+            assert!(e.contains("time limit"), "{e}");
+        }
         // A peer that answers in time is read as before.
         std::fs::write(&script, "echo 100 250\n").unwrap();
         let round = peer_round_within(Path::new("/bin/sh"), &script, 0.1, 30.0).unwrap();
