@@ -134,17 +134,19 @@ const SPACE_SAFE_PARAMS: &[ParamSpec] = &[
     },
 ];
 
-/// The planner policy named `name` with the bound kind `bound` of the bound registry, behind
-/// the clearance gate if its `gate` parameter ([`PLANNER_PARAMS`]) is 1.
+/// The planner policy named `name` with the bound kind `bound` of the bound registry and the
+/// switches of its parameters ([`PLANNER_PARAMS`] order; `params`, the policy's own list, gives
+/// the defaults of values `inputs` leaves out).
 fn planner_from_registry(
     name: &str,
     bound: &str,
+    params: &[ParamSpec],
     inputs: &PolicyInputs<'_>,
 ) -> Result<Box<dyn MergePolicy>, PolicyError> {
     // Values in `PLANNER_PARAMS` order; a caller that builds `PolicyInputs` by hand with fewer
-    // gets the defaults for the rest.
+    // gets the rest from `params`, the policy's own defaults (not the paper planner's).
     let [gate, reaction, scale, clearance, floor] =
-        [0, 1, 2, 3, 4].map(|i| inputs.params.get(i).copied().unwrap_or(PLANNER_PARAMS[i].default));
+        [0, 1, 2, 3, 4].map(|i| inputs.params.get(i).copied().unwrap_or(params[i].default));
     let range = |param: &str, value: f64, expected: &'static str| PolicyError::ParamRange {
         policy: name.to_string(),
         param: param.to_string(),
@@ -210,7 +212,7 @@ pub const POLICIES: &[PolicySpec] = &[
         privileged: false,
         agent: false,
         params: PLANNER_PARAMS,
-        build: |inputs| planner_from_registry("conformal", "conformal", inputs),
+        build: |inputs| planner_from_registry("conformal", "conformal", PLANNER_PARAMS, inputs),
     },
     PolicySpec {
         name: "conformal-gated",
@@ -220,7 +222,7 @@ pub const POLICIES: &[PolicySpec] = &[
         privileged: false,
         agent: false,
         params: GATED_PLANNER_PARAMS,
-        build: |inputs| planner_from_registry("conformal-gated", "conformal", inputs),
+        build: |inputs| planner_from_registry("conformal-gated", "conformal", GATED_PLANNER_PARAMS, inputs),
     },
     PolicySpec {
         name: "conformal-rss",
@@ -230,7 +232,7 @@ pub const POLICIES: &[PolicySpec] = &[
         privileged: false,
         agent: false,
         params: SPACE_SAFE_PARAMS,
-        build: |inputs| planner_from_registry("conformal-rss", "conformal", inputs),
+        build: |inputs| planner_from_registry("conformal-rss", "conformal", SPACE_SAFE_PARAMS, inputs),
     },
     PolicySpec {
         name: "naive",
@@ -240,7 +242,7 @@ pub const POLICIES: &[PolicySpec] = &[
         privileged: false,
         agent: false,
         params: PLANNER_PARAMS,
-        build: |inputs| planner_from_registry("naive", "none", inputs),
+        build: |inputs| planner_from_registry("naive", "none", PLANNER_PARAMS, inputs),
     },
     PolicySpec {
         name: "gaussian",
@@ -250,7 +252,7 @@ pub const POLICIES: &[PolicySpec] = &[
         privileged: false,
         agent: false,
         params: PLANNER_PARAMS,
-        build: |inputs| planner_from_registry("gaussian", "gaussian", inputs),
+        build: |inputs| planner_from_registry("gaussian", "gaussian", PLANNER_PARAMS, inputs),
     },
     PolicySpec {
         name: "one-sided",
@@ -260,7 +262,7 @@ pub const POLICIES: &[PolicySpec] = &[
         privileged: false,
         agent: false,
         params: PLANNER_PARAMS,
-        build: |inputs| planner_from_registry("one-sided", "one-sided", inputs),
+        build: |inputs| planner_from_registry("one-sided", "one-sided", PLANNER_PARAMS, inputs),
     },
     PolicySpec {
         name: "joint",
@@ -270,7 +272,7 @@ pub const POLICIES: &[PolicySpec] = &[
         privileged: false,
         agent: false,
         params: PLANNER_PARAMS,
-        build: |inputs| planner_from_registry("joint", "joint", inputs),
+        build: |inputs| planner_from_registry("joint", "joint", PLANNER_PARAMS, inputs),
     },
     PolicySpec {
         name: "monotone",
@@ -280,7 +282,7 @@ pub const POLICIES: &[PolicySpec] = &[
         privileged: false,
         agent: false,
         params: PLANNER_PARAMS,
-        build: |inputs| planner_from_registry("monotone", "monotone", inputs),
+        build: |inputs| planner_from_registry("monotone", "monotone", PLANNER_PARAMS, inputs),
     },
     PolicySpec {
         name: "adaptive",
@@ -290,7 +292,7 @@ pub const POLICIES: &[PolicySpec] = &[
         privileged: false,
         agent: false,
         params: PLANNER_PARAMS,
-        build: |inputs| planner_from_registry("adaptive", "adaptive", inputs),
+        build: |inputs| planner_from_registry("adaptive", "adaptive", PLANNER_PARAMS, inputs),
     },
     PolicySpec {
         name: "oracle",

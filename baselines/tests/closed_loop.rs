@@ -349,3 +349,59 @@ fn with_inflow_every_hdv_is_predicted_and_labelled_from_its_entry() {
         "{checked_entrants} inflow vehicles followed to the last candidate"
     );
 }
+
+// ---- A policy built with fewer parameter values than it has gets its own defaults. ----
+
+/// `PolicyInputs::params` filled by hand with none of the values is the policy with its own
+/// defaults (`conformal-rss`'s gate, plan clearance and arrival floor on), not the paper
+/// planner's: every planner of the registry plans the same episode the same way both ways.
+#[test]
+fn a_planner_built_without_its_values_takes_its_own_defaults() {
+    let cfg = quiet_config();
+    let candidates: Vec<f64> = (0..cfg.num_candidates).map(|l| cfg.candidate_position(l)).collect();
+    let predictor = ConstantVelocityPredictor::new(candidates);
+    let calibration = constant_table(&cfg, 0.3);
+    for spec in POLICIES
+        .iter()
+        .filter(|s| s.params.iter().any(|p| p.name == "margin_scale"))
+    {
+        let defaults = spec.param_values(&[]).unwrap();
+        let episode = |params: &[f64]| {
+            let inputs = PolicyInputs {
+                config: &cfg,
+                predictor: &predictor,
+                calibration: &calibration,
+                eps: Some(0.1),
+                params,
+            };
+            let mut policy = (spec.build)(&inputs).unwrap();
+            // A slower HDV just behind the CAV: the plan's clearance moves the merge (with it,
+            // at candidate 4 at 7.0 s; without, at candidate 6 at 8.3 s).
+            let mut world = World::new(cfg.clone()).unwrap();
+            world.reset(1);
+            world.set_state((100.0, 20.0), &[(135.0, 25.0), (95.0, 20.0), (60.0, 25.0)]);
+            let (rec, _) = run_counting_misses(&mut world, policy.as_mut());
+            let diag = policy.diagnostics();
+            (
+                diag.plans.clone(),
+                diag.gate_postponements,
+                rec.map(|r| (r.time, r.candidate)),
+            )
+        };
+        let (full, short) = (episode(&defaults), episode(&[]));
+        assert!(!full.0.is_empty(), "{}: no plans", spec.name);
+        // The episode tells a planner that keeps the clearance in its plans from one that
+        // does not (the paper's defaults, which a short `params` used to get).
+        let clearance = spec.params.iter().position(|p| p.name == "clearance").unwrap();
+        if defaults[clearance] == 1.0 {
+            let mut without = defaults.clone();
+            without[clearance] = 0.0;
+            assert!(episode(&without) != full, "{}: the episode does not tell", spec.name);
+        }
+        assert!(
+            full == short,
+            "{}: built without its values it plans otherwise",
+            spec.name
+        );
+    }
+}
