@@ -5,7 +5,7 @@
 #![allow(unsafe_code)]
 
 use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::cell::Cell;
 
 use confmerge_baselines::planner::{plan, PlanRequest, PlannerLimits};
 use confmerge_env::{MergeEnv, ScenarioConfig};
@@ -13,11 +13,20 @@ use confmerge_predict::network::{init_params, Layout as NetLayout};
 use confmerge_predict::{LstmPredictor, Normalisation, Predictor};
 
 struct Counting;
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+
+thread_local! {
+    /// Allocations made by this thread. Counted per thread: the test harness's main thread
+    /// allocates while the test runs (it records the test it started), and a global count took
+    /// those in whenever the scheduler let them fall inside a measured loop (seen in CI on a
+    /// loaded machine: "the streaming predictor allocated 4 times"). A `const` thread local
+    /// without a destructor needs no allocation of its own.
+    static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
+}
 
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::SeqCst);
+        // `try_with`: a thread being torn down may allocate after its locals are gone.
+        let _ = ALLOCATIONS.try_with(|n| n.set(n.get() + 1));
         unsafe { System.alloc(layout) }
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
@@ -28,10 +37,11 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
+/// Allocations this thread makes while running `f` (the hot loops under test run on it alone).
 fn allocations_during(f: impl FnOnce()) -> usize {
-    let before = ALLOCATIONS.load(Ordering::SeqCst);
+    let before = ALLOCATIONS.with(Cell::get);
     f();
-    ALLOCATIONS.load(Ordering::SeqCst) - before
+    ALLOCATIONS.with(Cell::get) - before
 }
 
 /// Allocations of up to 300 steps of `env` from seed 3 with `action(k)` at step `k`.
@@ -47,7 +57,6 @@ fn stepping_allocations(env: &mut MergeEnv, action: impl Fn(usize) -> [f64; 2]) 
     })
 }
 
-// One test function, so no other test thread allocates while counting.
 #[test]
 fn hot_loops_do_not_allocate() {
     let cfg = ScenarioConfig::default();
