@@ -523,6 +523,11 @@ impl ScenarioConfig {
         let text = std::fs::read_to_string(path).map_err(|e| EnvError::Io(format!("{}: {e}", path.display())))?;
         let in_file = |e: EnvError| match e {
             EnvError::Parse(m) => EnvError::Parse(format!("{}: {m}", path.display())),
+            EnvError::Config(ConfigError::Invalid { field, rule }) => EnvError::InvalidInFile {
+                path: path.display().to_string(),
+                field,
+                rule,
+            },
             other => other,
         };
         match path.extension().and_then(|e| e.to_str()) {
@@ -805,6 +810,13 @@ mod tests {
             err.contains("bad.toml") && err.contains("`cav_u_max` (line 2)"),
             "{err}"
         );
+        // A value that breaks a rule, too (TOML and JSON).
+        for (name, text) in [("rule.toml", "dt = -1.0\n"), ("rule.json", "{\"dt\": -1.0}")] {
+            let path = dir.join(name);
+            std::fs::write(&path, text).unwrap();
+            let err = ScenarioConfig::from_path(&path).unwrap_err().to_string();
+            assert!(err.contains(name) && err.contains("`dt` must be > 0"), "{err}");
+        }
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -60,6 +60,16 @@ pub enum EnvError {
     /// neither a `.toml` nor a `.json` extension; holds the message.
     #[error("cannot parse config: {0}")]
     Parse(String),
+    /// A config file's values break a rule ([`ConfigError::Invalid`], with the file named).
+    #[error("invalid config in {path}: `{field}` {rule}")]
+    InvalidInFile {
+        /// The file, as given.
+        path: String,
+        /// Name of the offending field, as spelled in the file.
+        field: &'static str,
+        /// The rule it breaks, e.g. `must be > 0`.
+        rule: String,
+    },
     /// A config file cannot be read; holds the path and the system's message.
     #[error("I/O error: {0}")]
     Io(String),
