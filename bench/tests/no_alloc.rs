@@ -15,11 +15,11 @@ use confmerge_predict::{LstmPredictor, Normalisation, Predictor};
 struct Counting;
 
 thread_local! {
-    /// Allocations made by this thread. Counted per thread: the test harness's main thread
-    /// allocates while the test runs (it records the test it started), and a global count took
-    /// those in whenever the scheduler let them fall inside a measured loop (seen in CI on a
-    /// loaded machine: "the streaming predictor allocated 4 times"). A `const` thread local
-    /// without a destructor needs no allocation of its own.
+    /// Allocations made by this thread. Counted per thread: other threads of the process (the
+    /// test harness's own) may allocate while a loop is measured, and a global count took those
+    /// in once (seen in CI on a loaded machine: "the streaming predictor allocated 4 times"; the
+    /// loops under test run on one thread and do not allocate when run alone). A `const`
+    /// thread local without a destructor needs no allocation of its own.
     static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
 }
 
