@@ -279,8 +279,122 @@ pub fn split_study(
     eps: f64,
     seed: u64,
 ) -> Result<SplitStudy, BoundError> {
-    // Without pooling the cells are independent, so their layout does not matter.
-    split_study_pooled(scores, 1, calibration, test, splits, eps, seed, 0)
+    let mut studies = split_studies(scores, calibration, test, splits, &[eps], seed)?;
+    Ok(studies.pop().expect("one study per eps"))
+}
+
+/// [`split_study`] at every eps of `eps_list` in one pass: the splits depend only on `seed`, so
+/// each study is the one [`split_study`] returns at its eps (tested against
+/// [`split_study_pooled`], which builds each split's cells as the calibration table does).
+///
+/// Without pooling the cells are independent, so each is taken alone: its unmasked scores are
+/// gathered once, by trajectory, and each split reads them with the trajectory's role in the
+/// split (calibration, test or neither) into one reused buffer. Nothing is allocated per
+/// split, and a cell's scores lie together in memory (the per-split tables of
+/// [`split_study_pooled`] spent most of the re-split study's time in the allocator).
+pub fn split_studies(
+    scores: &[Vec<f64>],
+    calibration: usize,
+    test: usize,
+    splits: usize,
+    eps_list: &[f64],
+    seed: u64,
+) -> Result<Vec<SplitStudy>, BoundError> {
+    for &eps in eps_list {
+        check_eps(eps)?;
+    }
+    if calibration + test > scores.len() {
+        return Err(BoundError::Shape(format!(
+            "{calibration} + {test} trajectories asked of a pool of {}",
+            scores.len()
+        )));
+    }
+    let cells = scores.iter().map(|s| s.len()).max().unwrap_or(0);
+    // The unmasked scores of each cell with their trajectory, cell by cell (`start[c]..start[c + 1]`).
+    let mut start = vec![0usize; cells + 1];
+    for s in scores {
+        for (cell, r) in s.iter().enumerate() {
+            start[cell + 1] += !r.is_nan() as usize;
+        }
+    }
+    for c in 0..cells {
+        start[c + 1] += start[c];
+    }
+    let mut entries = vec![(0usize, 0.0f64); start[cells]];
+    let mut fill = start.clone();
+    for (i, s) in scores.iter().enumerate() {
+        for (cell, &r) in s.iter().enumerate().filter(|(_, r)| !r.is_nan()) {
+            entries[fill[cell]] = (i, r);
+            fill[cell] += 1;
+        }
+    }
+    const NEITHER: u8 = 0;
+    const CALIBRATION: u8 = 1;
+    const TEST: u8 = 2;
+    let ranks: Vec<Vec<Option<usize>>> = eps_list
+        .iter()
+        .map(|&eps| (0..=scores.len()).map(|k| conformal_rank(k, eps)).collect())
+        .collect::<Result<_, _>>()?;
+    let mut studies: Vec<SplitStudy> = eps_list
+        .iter()
+        .map(|_| SplitStudy {
+            per_split: Vec::with_capacity(splits),
+            cells: vec![
+                CellTotals {
+                    min_k: usize::MAX,
+                    ..CellTotals::default()
+                };
+                cells
+            ],
+        })
+        .collect();
+    let mut rng = confmerge_env::EpisodeRng::new(seed, 3);
+    let mut order: Vec<usize> = (0..scores.len()).collect();
+    let mut role = vec![NEITHER; scores.len()];
+    let mut calib: Vec<f64> = Vec::with_capacity(scores.len());
+    let mut tested: Vec<f64> = Vec::with_capacity(scores.len());
+    let mut covered = vec![0usize; eps_list.len()];
+    for _ in 0..splits {
+        confmerge_predict::train::shuffle(&mut order, &mut rng);
+        role.fill(NEITHER);
+        for (n, &i) in order[..calibration + test].iter().enumerate() {
+            role[i] = if n < calibration { CALIBRATION } else { TEST };
+        }
+        covered.fill(0);
+        let mut total = 0usize;
+        for cell in 0..cells {
+            calib.clear();
+            tested.clear();
+            for &(i, r) in &entries[start[cell]..start[cell + 1]] {
+                match role[i] {
+                    CALIBRATION => calib.push(r),
+                    TEST => tested.push(r),
+                    _ => {}
+                }
+            }
+            if tested.is_empty() {
+                continue;
+            }
+            let k = calib.len();
+            total += tested.len();
+            for (e, study) in studies.iter_mut().enumerate() {
+                let bound = match ranks[e][k] {
+                    None => f64::INFINITY,
+                    Some(q) => *calib.select_nth_unstable_by(q - 1, f64::total_cmp).1,
+                };
+                let inside = tested.iter().filter(|&&s| s <= bound).count();
+                let st = &mut study.cells[cell];
+                st.total += tested.len() as f64;
+                st.covered += inside as f64;
+                st.min_k = st.min_k.min(k);
+                covered[e] += inside;
+            }
+        }
+        for (study, &c) in studies.iter_mut().zip(&covered) {
+            study.per_split.push(c as f64 / total.max(1) as f64);
+        }
+    }
+    Ok(studies)
 }
 
 /// [`split_study`] with each split's calibration cells pooled as [`cell_scores`] does
@@ -461,5 +575,40 @@ mod tests {
         let misses = (stream.labels - stream.hits) as f64;
         assert_eq!(adaptive.labels(), 14);
         assert!((adaptive.level() - (0.1 + 0.01 * (14.0 * 0.1 - misses))).abs() < 1e-12);
+    }
+    /// The one-pass study gives, at each eps, exactly what the per-split tables give: the same
+    /// splits, bounds and counts (ragged trajectories, masked cells, ties and cells with too few
+    /// calibration scores for a finite bound included).
+    #[test]
+    fn the_one_pass_study_is_the_per_split_tables_study_at_every_eps() {
+        let mut rng = confmerge_env::EpisodeRng::new(5, 0);
+        let scores: Vec<Vec<f64>> = (0..60)
+            .map(|i| {
+                (0..(20 + i % 7))
+                    .map(|cell| {
+                        let u = rng.uniform();
+                        // Masked late, sometimes early; values on a coarse grid, so ties occur.
+                        if cell > 16 + i % 5 || u < 0.1 {
+                            f64::NAN
+                        } else {
+                            (u * 8.0).floor() / 4.0
+                        }
+                    })
+                    .collect()
+            })
+            .collect();
+        let eps_list = [0.3, 0.1, 0.05, 0.01];
+        let studies = split_studies(&scores, 30, 25, 40, &eps_list, 9).unwrap();
+        for (study, &eps) in studies.iter().zip(&eps_list) {
+            let tables = split_study_pooled(&scores, 1, 30, 25, 40, eps, 9, 0).unwrap();
+            assert_eq!(study, &tables, "eps {eps}");
+            assert_eq!(study, &split_study(&scores, 30, 25, 40, eps, 9).unwrap());
+        }
+        // At eps 0.01 no cell has enough calibration scores for a finite bound (q = 31 > K = 30):
+        // every test score is covered.
+        assert!(studies[3].per_split.iter().all(|&c| c == 1.0));
+        assert!(studies[1].per_split.iter().all(|&c| c < 1.0));
+        assert!(split_studies(&scores, 50, 11, 1, &[0.1], 9).is_err());
+        assert!(split_studies(&scores, 30, 25, 1, &[0.1, 1.5], 9).is_err());
     }
 }

@@ -3,7 +3,7 @@
 use std::path::Path;
 
 use confmerge_baselines::evaluation::{
-    joint_coverage, nonconformity_scores, split_study, stream_coverage, Stream, STREAM_BLOCK,
+    joint_coverage, nonconformity_scores, split_studies, stream_coverage, Stream, STREAM_BLOCK,
 };
 use confmerge_baselines::{
     coverage, AdaptiveConformal, BoundKind, BoundTable, CalibrationTable, UncertaintyBound, ADAPTIVE_GAMMA,
@@ -91,8 +91,8 @@ pub fn resampled_coverage(
     let mut rows = Vec::new();
     for p in predictors {
         let scores = nonconformity_scores(&pool, &p.predict_dataset(&pool)?);
-        for &eps in eps_list {
-            let study = split_study(&scores, calibration.len(), test.len(), RESPLITS, eps, 23)?;
+        let studies = split_studies(&scores, calibration.len(), test.len(), RESPLITS, eps_list, 23)?;
+        for (&eps, study) in eps_list.iter().zip(studies) {
             rows.push(ResampledRow {
                 data: data_label.into(),
                 predictor: p.name().into(),
