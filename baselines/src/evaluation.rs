@@ -377,11 +377,14 @@ pub fn split_studies(
             }
             let k = calib.len();
             total += tested.len();
+            // Every rank asked for lies in the tail from the lowest of them: one selection puts
+            // that tail at the end, and sorted it holds each eps's bound at its rank.
+            if let Some(q_low) = ranks.iter().filter_map(|r| r[k]).min() {
+                calib.select_nth_unstable_by(q_low - 1, f64::total_cmp);
+                calib[q_low - 1..].sort_unstable_by(f64::total_cmp);
+            }
             for (e, study) in studies.iter_mut().enumerate() {
-                let bound = match ranks[e][k] {
-                    None => f64::INFINITY,
-                    Some(q) => *calib.select_nth_unstable_by(q - 1, f64::total_cmp).1,
-                };
+                let bound = ranks[e][k].map_or(f64::INFINITY, |q| calib[q - 1]);
                 let inside = tested.iter().filter(|&&s| s <= bound).count();
                 let st = &mut study.cells[cell];
                 st.total += tested.len() as f64;
