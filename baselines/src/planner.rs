@@ -366,6 +366,28 @@ fn latest_arrival(lim: &PlannerLimits, dist: f64, v0: f64) -> f64 {
     }
 }
 
+/// How far below the bound [`latest_cubic_arrival`] divides by, m/s: room for the tolerances
+/// of [`terminal_speed_range`], so that no merge time it accepts lies beyond the bound.
+const LATEST_MEAN_SPEED_SLACK: f64 = 1e-6;
+
+/// Upper bound on the time of any cubic plan over `dist` from `v0`: no merge later than this
+/// keeps `v >= v_min` (`terminal_speed_range` is `None` beyond it; property-tested).
+///
+/// A cubic's speed is a quadratic in `s` and stays `>= v_min` on `[0, T]`. Gauss-Radau
+/// quadrature with nodes `0` and `2T/3` (weights 1/4 and 3/4) integrates quadratics exactly,
+/// so its mean speed is `v0 / 4 + 3 v(2T/3) / 4 >= v_min + (v0 - v_min) / 4`, and `dist / T`
+/// must reach that. The bang-bang bound ([`latest_arrival`]: brake to `v_min`, then cruise)
+/// allows about twice as long, and the planner's search tried every step in between: 99% of
+/// its calls of [`terminal_speed_range`] were merge times past this bound.
+pub fn latest_cubic_arrival(lim: &PlannerLimits, dist: f64, v0: f64) -> f64 {
+    let mean_speed_floor = lim.v_min + 0.25 * (v0 - lim.v_min).max(0.0) - LATEST_MEAN_SPEED_SLACK;
+    if mean_speed_floor > 0.0 {
+        dist / mean_speed_floor
+    } else {
+        f64::INFINITY
+    }
+}
+
 /// Whether the world can execute a one-step merge: the constant acceleration that covers
 /// `dist` in one step `dt` from speed `v` (what [`Plan::tracking_accel`] commands in the merge
 /// step) satisfies eq. (2) and ends the step within eq. (3). The cubic through the same end
@@ -576,7 +598,8 @@ pub fn plan_with_clearance(
             continue;
         }
         let k_lo = ((earliest_arrival(lim, dist, req.v) / dt) - 1e-9).ceil().max(1.0) as usize;
-        let k_hi = (((latest_arrival(lim, dist, req.v) / dt) + 1e-9).floor() as usize).min(max_steps);
+        let latest = latest_arrival(lim, dist, req.v).min(latest_cubic_arrival(lim, dist, req.v));
+        let k_hi = (((latest / dt) + 1e-9).floor() as usize).min(max_steps);
         let k_hi = match &best {
             Some(b) => k_hi.min(b.steps.saturating_sub(1)), // only strictly earlier plans help
             None => k_hi,

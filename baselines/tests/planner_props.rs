@@ -1,7 +1,9 @@
 //! Property tests of the planner against an independent brute force over a fine grid of merge
 //! times and merge speeds.
 
-use confmerge_baselines::planner::{cubic, plan, PlanRequest, PlannerLimits};
+use confmerge_baselines::planner::{
+    cubic, latest_cubic_arrival, plan, terminal_speed_range, PlanRequest, PlannerLimits,
+};
 use confmerge_baselines::Margin;
 use confmerge_env::{EpisodeRng, ScenarioConfig};
 use proptest::prelude::*;
@@ -115,6 +117,54 @@ proptest! {
             }
             None => prop_assert!(brute.is_none(), "planner found nothing, brute force found {:?}", brute),
         }
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(2000))]
+
+    /// No cubic plan merges after [`latest_cubic_arrival`]: past it `terminal_speed_range` finds
+    /// no merge speed, and the brute force of this file none either; and the bound is tight
+    /// (the profile that touches `v_min` at `2T/3` reaches it), so the search skips no plan it
+    /// would have found.
+    #[test]
+    fn no_cubic_plan_merges_after_the_latest_cubic_arrival(
+        v0 in 5.05f64..34.95,
+        dist in 1.0f64..600.0,
+        beyond in 1.0f64..3.0,
+    ) {
+        let lim = limits();
+        let latest = latest_cubic_arrival(&lim, dist, v0);
+        let t = latest * beyond + 1e-9;
+        prop_assert!(terminal_speed_range(&lim, t, dist, v0).is_none(), "feasible at {t} > {latest}");
+        let w_steps = 400;
+        let brute_feasible = (0..=w_steps).any(|i| {
+            let w = (lim.v_min - v0) + (lim.v_max - lim.v_min) * i as f64 / w_steps as f64;
+            kinematics_ok(&lim, v0, dist, t, w, 0.0)
+        });
+        prop_assert!(!brute_feasible, "the brute force found a plan at {} > {}", t, latest);
+    }
+}
+
+/// The bound is the mean speed of the quadratic profile that touches `v_min` at `2T/3`: with
+/// acceleration limits out of the way that profile is a plan, so no later merge time is lost.
+#[test]
+fn the_latest_cubic_arrival_is_reached_without_acceleration_limits() {
+    let lim = PlannerLimits {
+        u_min: -1e3,
+        u_max: 1e3,
+        ..limits()
+    };
+    for (v0, dist) in [(25.0, 200.0), (10.0, 50.0), (33.0, 480.0)] {
+        let latest = latest_cubic_arrival(&lim, dist, v0);
+        assert!(
+            terminal_speed_range(&lim, latest * (1.0 - 1e-6), dist, v0).is_some(),
+            "{v0} {dist}"
+        );
+        assert!(
+            terminal_speed_range(&lim, latest * (1.0 + 1e-6), dist, v0).is_none(),
+            "{v0} {dist}"
+        );
     }
 }
 
