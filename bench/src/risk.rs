@@ -347,25 +347,35 @@ pub fn chosen_scales(tests: &[RiskTest]) -> Vec<(f64, f64)> {
 /// Runs, for each `(eps, scale)` of `choices`, [`LTT_POLICY`] at that scale on `seeds`, then
 /// [`CDT_POLICY`] on the same seeds in order, its online rule starting from that scale
 /// ([`online_risk`]): in the scenario the scales were chosen for, or under shift, in another
-/// (the toolbox's). The eps run in parallel; each online sequence is sequential, so the rows
-/// do not depend on the number of threads. Returns the online rules and the episodes (the
-/// fixed scales' first).
+/// (the toolbox's). The eps run in parallel, and beside the fixed scales' episodes (each
+/// online sequence is one thread's, and there are fewer of them than seeds); each online
+/// sequence is sequential, so the rows do not depend on the number of threads. Returns the
+/// online rules and the episodes (the fixed scales' first).
 pub fn deploy_risk_choices(
     tools: &Toolbox,
     choices: &[(f64, f64)],
     seeds: &[u64],
 ) -> Result<(Vec<OnlineRisk>, Vec<EpisodeRun>), HarnessError> {
     use rayon::prelude::*;
-    let mut runs = Vec::new();
-    for &(eps, scale) in choices {
-        runs.extend(run_policy_episodes(&tools.config, eps, seeds, &|| {
-            ltt_policy(tools, eps, scale)
-        })?);
-    }
-    let online: Vec<(OnlineRisk, Vec<_>)> = choices
-        .par_iter()
-        .map(|&(eps, start)| online_risk(tools, eps, DEFAULT_CDT_STEP, start, seeds))
-        .collect::<Result<_, _>>()?;
+    let (fixed, online) = rayon::join(
+        || -> Result<Vec<EpisodeRun>, HarnessError> {
+            let mut runs = Vec::new();
+            for &(eps, scale) in choices {
+                runs.extend(run_policy_episodes(&tools.config, eps, seeds, &|| {
+                    ltt_policy(tools, eps, scale)
+                })?);
+            }
+            Ok(runs)
+        },
+        || -> Result<Vec<(OnlineRisk, Vec<EpisodeRun>)>, HarnessError> {
+            choices
+                .par_iter()
+                .map(|&(eps, start)| online_risk(tools, eps, DEFAULT_CDT_STEP, start, seeds))
+                .collect()
+        },
+    );
+    let mut runs = fixed?;
+    let online = online?;
     let mut rules = Vec::new();
     for (rule, episodes) in online {
         rules.push(rule);

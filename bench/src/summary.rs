@@ -388,27 +388,33 @@ pub fn cell_groups(episodes: &[EpisodeRow]) -> Vec<Vec<EpisodeRow>> {
         .collect()
 }
 
-/// Summary rows per (policy, eps) in sweep order.
+/// Summary rows per (policy, eps) in sweep order. The cells are summarised in parallel: their
+/// bootstrap intervals (2000 resamples each) are most of a table's time, and each draws from
+/// its own fixed seed, so the rows do not depend on the number of threads.
 pub fn summary_rows(episodes: &[EpisodeRow], ctx: &SummaryContext) -> Vec<SummaryRow> {
-    cell_groups(episodes).iter().map(|rows| summarise(rows, ctx)).collect()
+    use rayon::prelude::*;
+    cell_groups(episodes)
+        .par_iter()
+        .map(|rows| summarise(rows, ctx))
+        .collect()
 }
 
 /// Policies every cell is compared with on the same seeds, where the sweep ran them.
 pub const PAIRED_REFERENCES: [&str; 2] = ["naive", "oracle"];
 
-/// Every cell against each reference in [`PAIRED_REFERENCES`] (but itself).
+/// Every cell against each reference in [`PAIRED_REFERENCES`] (but itself), in parallel as
+/// [`summary_rows`].
 pub fn paired_rows(episodes: &[EpisodeRow]) -> Vec<PairedRow> {
+    use rayon::prelude::*;
     let groups = cell_groups(episodes);
-    let mut out = Vec::new();
+    let mut pairs = Vec::new();
     for reference in PAIRED_REFERENCES {
         let Some(base) = groups.iter().find(|g| g[0].policy == reference) else {
             continue;
         };
-        for g in groups.iter().filter(|g| g[0].policy != reference) {
-            out.push(paired(g, base));
-        }
+        pairs.extend(groups.iter().filter(|g| g[0].policy != reference).map(|g| (g, base)));
     }
-    out
+    pairs.par_iter().map(|(g, base)| paired(g, base)).collect()
 }
 
 /// A number for a reader: `-` where there is none, `inf` for an unbounded one.
