@@ -283,6 +283,18 @@ pub fn split_study(
     Ok(studies.pop().expect("one study per eps"))
 }
 
+/// The number of cells of a split study's `scores` (the longest trajectory's), after checking
+/// that the pool holds `calibration + test` trajectories.
+fn split_cells(scores: &[Vec<f64>], calibration: usize, test: usize) -> Result<usize, BoundError> {
+    if calibration + test > scores.len() {
+        return Err(BoundError::Shape(format!(
+            "{calibration} + {test} trajectories asked of a pool of {}",
+            scores.len()
+        )));
+    }
+    Ok(scores.iter().map(|s| s.len()).max().unwrap_or(0))
+}
+
 /// [`split_study`] at every eps of `eps_list` in one pass: the splits depend only on `seed`, so
 /// each study is the one [`split_study`] returns at its eps (tested against
 /// [`split_study_pooled`], which builds each split's cells as the calibration table does).
@@ -303,13 +315,7 @@ pub fn split_studies(
     for &eps in eps_list {
         check_eps(eps)?;
     }
-    if calibration + test > scores.len() {
-        return Err(BoundError::Shape(format!(
-            "{calibration} + {test} trajectories asked of a pool of {}",
-            scores.len()
-        )));
-    }
-    let cells = scores.iter().map(|s| s.len()).max().unwrap_or(0);
+    let cells = split_cells(scores, calibration, test)?;
     // The unmasked scores of each cell with their trajectory, cell by cell (`start[c]..start[c + 1]`).
     let mut start = vec![0usize; cells + 1];
     for s in scores {
@@ -415,13 +421,7 @@ pub fn split_study_pooled(
     pool_min: usize,
 ) -> Result<SplitStudy, BoundError> {
     check_eps(eps)?;
-    if calibration + test > scores.len() {
-        return Err(BoundError::Shape(format!(
-            "{calibration} + {test} trajectories asked of a pool of {}",
-            scores.len()
-        )));
-    }
-    let cells = scores.iter().map(|s| s.len()).max().unwrap_or(0);
+    let cells = split_cells(scores, calibration, test)?;
     let steps = cells / l_count.max(1);
     let mut totals = vec![
         CellTotals {
