@@ -376,7 +376,7 @@ const LATEST_MEAN_SPEED_SLACK: f64 = 1e-6;
 /// A cubic's speed is a quadratic in `s` and stays `>= v_min` on `[0, T]`. Gauss-Radau
 /// quadrature with nodes `0` and `2T/3` (weights 1/4 and 3/4) integrates quadratics exactly,
 /// so its mean speed is `v0 / 4 + 3 v(2T/3) / 4 >= v_min + (v0 - v_min) / 4`, and `dist / T`
-/// must reach that. The bang-bang bound ([`latest_arrival`]: brake to `v_min`, then cruise)
+/// must reach that. The bang-bang bound (`latest_arrival`: brake to `v_min`, then cruise)
 /// allows about twice as long, and the planner's search tried every step in between: 99% of
 /// its calls of [`terminal_speed_range`] were merge times past this bound.
 pub fn latest_cubic_arrival(lim: &PlannerLimits, dist: f64, v0: f64) -> f64 {
