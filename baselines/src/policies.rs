@@ -488,6 +488,14 @@ impl MergePolicy for PlannerPolicy {
         } else if self.reported.len() < n * l_count {
             self.make_room(traffic);
         }
+        // After the merge the CAV idles to the episode's end (the merge record settles up to
+        // `settle_horizon` later): a bound that does not learn needs no more predictions. One that
+        // learns goes on predicting every step, as in training, since its labels' predictions move
+        // its level for the episodes after this one.
+        let merged = traffic.cav.lane != CavLane::Ramp;
+        if merged && !self.bound.learns() {
+            return Command::IDLE;
+        }
         self.obs.clear();
         for i in 0..n {
             self.obs.push(traffic.hdv_observation(i));
@@ -497,10 +505,10 @@ impl MergePolicy for PlannerPolicy {
             .take_while(|&i| traffic.arrival(i, l_count - 1).is_some())
             .count();
         self.stream.retire(cleared);
-        // The hidden state advances every step, also after the merge, like in training.
+        // The hidden state advances every step it is needed, like in training.
         self.stream.step(&self.obs, &mut self.mu[..n * l_count]);
         self.report_labels(traffic);
-        if traffic.cav.lane != CavLane::Ramp {
+        if merged {
             return Command::IDLE;
         }
         self.arrivals.clear();

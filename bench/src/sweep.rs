@@ -210,30 +210,72 @@ pub fn sweep_reporting(
     let _lock = OutputLock::take(out)?;
     check_settings(out, policies, eps, seeds)?;
     let seed_list: Vec<u64> = (0..seeds as u64).map(|s| SWEEP_SEED_BASE + s).collect();
-    let mut episodes = Vec::new();
-    let mut timings = Vec::new();
-    for cell in cells(policies, eps) {
-        progress(&cell, 0);
-        let path = cell_path(out, &fingerprint, &cell, &seed_list);
-        // The timing of a cached cell is the one measured when it ran (kept beside it).
-        let cached = read_cell(&path, &fingerprint, &cell, &seed_list)
-            .and_then(|rows| Some((rows, read_timing(&path, &cell, &seed_list)?)));
-        if let Some((rows, times)) = cached {
-            episodes.extend(rows);
-            timings.extend(times);
-            progress(&cell, seeds);
-            continue;
+    let all = cells(policies, eps);
+    // The timing of a cached cell is the one measured when it ran (kept beside it).
+    let mut done: Vec<Option<CellRun>> = all
+        .iter()
+        .map(|cell| {
+            let path = cell_path(out, &fingerprint, cell, &seed_list);
+            read_cell(&path, &fingerprint, cell, &seed_list)
+                .and_then(|rows| Some((rows, read_timing(&path, cell, &seed_list)?)))
+        })
+        .collect();
+    // A cell whose policy learns runs its episodes one after another; on a thread of its own,
+    // beside the other cells (each parallel over its seeds), no core idles for it.
+    let mut serial = Vec::new();
+    for (i, cell) in all.iter().enumerate() {
+        let eps = (!cell.eps.is_nan()).then_some(cell.eps);
+        if done[i].is_none() && tools.policy_with(&cell.policy, eps, &[])?.learns() {
+            serial.push(i);
         }
-        let results = run_cell(tools, &cell, &seed_list)?;
-        let (rows, times): (Vec<_>, Vec<_>) = results.into_iter().unzip();
+    }
+    let run_and_keep = |cell: &Cell| -> Result<CellRun, HarnessError> {
+        let path = cell_path(out, &fingerprint, cell, &seed_list);
+        let (rows, times): (Vec<_>, Vec<_>) = run_cell(tools, cell, &seed_list)?.into_iter().unzip();
         write_csv(&timing_path(&path), &times)?;
         write_cell(&path, &fingerprint, &rows)?;
+        Ok((
+            rows,
+            times
+                .into_iter()
+                .map(|t| TimingRow { from_cache: false, ..t })
+                .collect(),
+        ))
+    };
+    std::thread::scope(|scope| -> Result<(), HarnessError> {
+        let learning = scope.spawn(|| {
+            serial
+                .iter()
+                .map(|&i| Ok((i, run_and_keep(&all[i])?)))
+                .collect::<Result<Vec<_>, HarnessError>>()
+        });
+        for (i, cell) in all.iter().enumerate().filter(|(i, _)| !serial.contains(i)) {
+            progress(cell, 0);
+            if done[i].is_none() {
+                done[i] = Some(run_and_keep(cell)?);
+            }
+            progress(cell, seeds);
+        }
+        let learned = learning
+            .join()
+            .unwrap_or_else(|panic| std::panic::resume_unwind(panic))?;
+        for (i, run) in learned {
+            progress(&all[i], 0);
+            done[i] = Some(run);
+            progress(&all[i], seeds);
+        }
+        Ok(())
+    })?;
+    let (mut episodes, mut timings) = (Vec::new(), Vec::new());
+    for (rows, times) in done.into_iter().map(|run| run.expect("every cell was read or run")) {
         episodes.extend(rows);
-        timings.extend(times.into_iter().map(|t| TimingRow { from_cache: false, ..t }));
-        progress(&cell, seeds);
+        timings.extend(times);
     }
     Ok((episodes, timings))
 }
+
+/// A cell's episode rows and their timings.
+type CellRun = (Vec<EpisodeRow>, Vec<TimingRow>);
 
 /// `<cell>.timing.csv`: the timing rows of a cell, measured when it ran.
 fn timing_path(path: &Path) -> std::path::PathBuf {
