@@ -366,21 +366,27 @@ fn latest_arrival(lim: &PlannerLimits, dist: f64, v0: f64) -> f64 {
     }
 }
 
-/// How far below the bound [`latest_cubic_arrival`] divides by, m/s: room for the tolerances
-/// of [`terminal_speed_range`], so that no merge time it accepts lies beyond the bound.
+/// How far below the bound [`latest_cubic_arrival`] divides by, m/s: room for rounding, so that
+/// no merge time [`terminal_speed_range`] accepts lies beyond the bound.
 const LATEST_MEAN_SPEED_SLACK: f64 = 1e-6;
 
-/// Upper bound on the time of any cubic plan over `dist` from `v0`: no merge later than this
-/// keeps `v >= v_min` (`terminal_speed_range` is `None` beyond it; property-tested).
+/// Upper bound on the time of any cubic plan over `dist` from `v0 >= v_min`: no merge later
+/// than this keeps `v >= v_min` (`terminal_speed_range` is `None` beyond it; property-tested).
+/// From below `v_min` there is no such bound (the CAV may speed up to it at any pace): `+inf`.
 ///
 /// A cubic's speed is a quadratic in `s` and stays `>= v_min` on `[0, T]`. Gauss-Radau
 /// quadrature with nodes `0` and `2T/3` (weights 1/4 and 3/4) integrates quadratics exactly,
 /// so its mean speed is `v0 / 4 + 3 v(2T/3) / 4 >= v_min + (v0 - v_min) / 4`, and `dist / T`
 /// must reach that. The bang-bang bound (`latest_arrival`: brake to `v_min`, then cruise)
-/// allows about twice as long, and the planner's search tried every step in between: 99% of
-/// its calls of [`terminal_speed_range`] were merge times past this bound.
+/// allows up to twice as long where `v0` is well above `v_min`, and the planner's search tried
+/// every step in between: 99% of its calls of [`terminal_speed_range`] in `dense` were merge
+/// times past this bound. (The planner's limits contain the current speed, so `v0 >= v_min`
+/// there.)
 pub fn latest_cubic_arrival(lim: &PlannerLimits, dist: f64, v0: f64) -> f64 {
-    let mean_speed_floor = lim.v_min + 0.25 * (v0 - lim.v_min).max(0.0) - LATEST_MEAN_SPEED_SLACK;
+    if v0 < lim.v_min {
+        return f64::INFINITY;
+    }
+    let mean_speed_floor = lim.v_min + 0.25 * (v0 - lim.v_min) - LATEST_MEAN_SPEED_SLACK;
     if mean_speed_floor > 0.0 {
         dist / mean_speed_floor
     } else {

@@ -123,10 +123,9 @@ proptest! {
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(2000))]
 
-    /// No cubic plan merges after [`latest_cubic_arrival`]: past it `terminal_speed_range` finds
-    /// no merge speed, and the brute force of this file none either; and the bound is tight
-    /// (the profile that touches `v_min` at `2T/3` reaches it), so the search skips no plan it
-    /// would have found.
+    /// From `v0 >= v_min` (as in the planner, whose limits contain the current speed) no cubic
+    /// plan merges after [`latest_cubic_arrival`]: past it `terminal_speed_range` finds no merge
+    /// speed, and the brute force of this file none either (tightness: the next test).
     #[test]
     fn no_cubic_plan_merges_after_the_latest_cubic_arrival(
         v0 in 5.05f64..34.95,
@@ -166,6 +165,10 @@ fn the_latest_cubic_arrival_is_reached_without_acceleration_limits() {
             "{v0} {dist}"
         );
     }
+    // From below `v_min` the CAV may speed up at any pace: no bound (a plan 25 s out exists).
+    let lim = limits();
+    assert_eq!(latest_cubic_arrival(&lim, 100.0, 0.0), f64::INFINITY);
+    assert!(terminal_speed_range(&lim, 25.0, 100.0, 0.0).is_some());
 }
 
 #[test]

@@ -195,7 +195,9 @@ pub fn sweep(
 }
 
 /// [`sweep`], calling `progress(cell, episodes)` as each cell starts (0) and finishes (its
-/// episode count), for a progress bar.
+/// episode count), for a progress bar. The cells of a policy that learns run on a thread of
+/// their own beside the others (so even `RAYON_NUM_THREADS=1` runs two threads then, with the
+/// same rows); they are reported when the other cells are done.
 pub fn sweep_reporting(
     tools: &Toolbox,
     policies: &[String],
@@ -242,17 +244,27 @@ pub fn sweep_reporting(
                 .collect(),
         ))
     };
+    // Set when another cell fails, so that the learning thread stops after its current cell
+    // (its finished cells are kept, as the others' are) instead of running the rest first.
+    let failed = std::sync::atomic::AtomicBool::new(false);
     std::thread::scope(|scope| -> Result<(), HarnessError> {
         let learning = scope.spawn(|| {
             serial
                 .iter()
+                .take_while(|_| !failed.load(std::sync::atomic::Ordering::Relaxed))
                 .map(|&i| Ok((i, run_and_keep(&all[i])?)))
                 .collect::<Result<Vec<_>, HarnessError>>()
         });
         for (i, cell) in all.iter().enumerate().filter(|(i, _)| !serial.contains(i)) {
             progress(cell, 0);
             if done[i].is_none() {
-                done[i] = Some(run_and_keep(cell)?);
+                match run_and_keep(cell) {
+                    Ok(run) => done[i] = Some(run),
+                    Err(e) => {
+                        failed.store(true, std::sync::atomic::Ordering::Relaxed);
+                        return Err(e);
+                    }
+                }
             }
             progress(cell, seeds);
         }
