@@ -165,10 +165,10 @@ fn the_latest_cubic_arrival_is_reached_without_acceleration_limits() {
             "{v0} {dist}"
         );
     }
-    // From below `v_min` the CAV may speed up at any pace: no bound (a plan 25 s out exists).
-    let lim = limits();
-    assert_eq!(latest_cubic_arrival(&lim, 100.0, 0.0), f64::INFINITY);
-    assert!(terminal_speed_range(&lim, 25.0, 100.0, 0.0).is_some());
+    // From below `v_min` the mean-speed argument fails (the CAV may speed up at any pace): no
+    // bound. (Neither is `terminal_speed_range` meant for a speed outside the limits: the
+    // planner widens its limits to contain the current speed.)
+    assert_eq!(latest_cubic_arrival(&limits(), 100.0, 0.0), f64::INFINITY);
 }
 
 #[test]
