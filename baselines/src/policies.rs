@@ -425,31 +425,33 @@ impl PlannerPolicy {
         }
     }
 
-    /// Tells the bound of every arrival that became known since the last step (with each
-    /// prediction made of it, if it learns), and records this step's predictions for it.
+    /// Tells a bound that learns of every arrival that became known since the last step, with
+    /// each prediction made of it, and records this step's predictions for it. A bound that does
+    /// not learn is told nothing (the loop over every HDV and candidate was about a sixth of
+    /// a fixed-bound planner's `act`, for nothing).
     fn report_labels(&mut self, traffic: &Traffic<'_>) {
+        if !self.bound.learns() {
+            return;
+        }
         let l_count = traffic.candidates.len();
-        let learns = self.bound.learns();
         for cell in 0..traffic.num_hdvs() * l_count {
             let (hdv, candidate) = (cell / l_count, cell % l_count);
             match traffic.arrival(hdv, candidate) {
                 Some(truth) if !self.reported[cell] => {
                     self.reported[cell] = true;
-                    if learns {
-                        for &(t, predicted, margin) in &self.pending[cell] {
-                            self.bound.observe(&Label {
-                                t,
-                                candidate,
-                                hdv,
-                                predicted,
-                                truth,
-                                margin,
-                            });
-                        }
-                        self.pending[cell].clear();
+                    for &(t, predicted, margin) in &self.pending[cell] {
+                        self.bound.observe(&Label {
+                            t,
+                            candidate,
+                            hdv,
+                            predicted,
+                            truth,
+                            margin,
+                        });
                     }
+                    self.pending[cell].clear();
                 }
-                None if learns => {
+                None => {
                     let t = traffic.observed_steps(hdv);
                     let window = self.bound.window(t, candidate);
                     self.pending[cell].push((t, traffic.time + self.mu[cell], window));
