@@ -579,6 +579,7 @@ mod tests {
         assert_eq!(adaptive.labels(), 14);
         assert!((adaptive.level() - (0.1 + 0.01 * (14.0 * 0.1 - misses))).abs() < 1e-12);
     }
+
     /// The one-pass study gives, at each eps, exactly what the per-split tables give: the same
     /// splits, bounds and counts (ragged trajectories, masked cells, ties and cells with too few
     /// calibration scores for a finite bound included).

@@ -378,7 +378,8 @@ const LATEST_MEAN_SPEED_SLACK: f64 = 1e-6;
 /// quadrature with nodes `0` and `2T/3` (weights 1/4 and 3/4) integrates quadratics exactly,
 /// so its mean speed is `v0 / 4 + 3 v(2T/3) / 4 >= v_min + (v0 - v_min) / 4`, and `dist / T`
 /// must reach that. The bang-bang bound (`latest_arrival`: brake to `v_min`, then cruise)
-/// allows up to twice as long where `v0` is well above `v_min`, and the planner's search tried
+/// allows about twice as long at traffic speeds (`v0` = 25, `v_min` = 5 m/s; the two meet at
+/// `v0 = v_min`), and the planner's search tried
 /// every step in between: 99% of its calls of [`terminal_speed_range`] in `dense` were merge
 /// times past this bound. (The planner's limits contain the current speed, so `v0 >= v_min`
 /// there.)
