@@ -389,8 +389,7 @@ pub fn cell_groups(episodes: &[EpisodeRow]) -> Vec<Vec<EpisodeRow>> {
 }
 
 /// Summary rows per (policy, eps) in sweep order. The cells are summarised in parallel: their
-/// bootstrap intervals (2000 resamples each, about 8% of a `paper` sweep's profile) ran on one
-/// core, and each starts a fresh generator from the same fixed seed, so the rows do not depend
+/// bootstrap intervals (2000 resamples each) ran on one core before, and each starts a fresh generator from the same fixed seed, so the rows do not depend
 /// on the number of threads.
 pub fn summary_rows(episodes: &[EpisodeRow], ctx: &SummaryContext) -> Vec<SummaryRow> {
     use rayon::prelude::*;
