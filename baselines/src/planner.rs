@@ -343,6 +343,25 @@ pub fn floor_arrival(arrival: f64, margin: Margin, floor: f64) -> (f64, Margin) 
     )
 }
 
+/// [`floor_arrival`] for an HDV `dist` m short of the candidate at speed `v0 >= 0`, its floor
+/// `now` plus [`time_at_full_accel`] at `accel > 0`: the same result bit for bit, the floor
+/// computed only where it can bind. The floor is at or before a window's start `lo` exactly
+/// when the HDV at full acceleration covers `dist` within `tau = lo - now`:
+/// `v0 tau + accel tau² / 2 >= dist`, which needs no square root and no division. Tested with a
+/// margin far above rounding (`tau` shortened by `1e-9` s, `dist` lengthened by `1e-9` of itself
+/// and `1e-9` m), a window that passes is returned as it is; the others go to the floor. Computing
+/// the floor for every HDV and candidate each step had taken about a tenth of a `dense` sweep of
+/// `conformal-rss`.
+#[inline]
+pub fn floor_arrival_from(now: f64, arrival: f64, margin: Margin, dist: f64, v0: f64, accel: f64) -> (f64, Margin) {
+    let tau = arrival - margin.early - now - 1e-9;
+    // False for NaN anywhere.
+    if tau >= 0.0 && (v0 + 0.5 * accel * tau) * tau >= dist.max(0.0) * (1.0 + 1e-9) + 1e-9 {
+        return (arrival, margin);
+    }
+    floor_arrival(arrival, margin, now + time_at_full_accel(dist, v0, accel))
+}
+
 /// Lower bound on the time to cover `dist` from `v0` under `u <= u_max`, `v <= v_max`.
 fn earliest_arrival(lim: &PlannerLimits, dist: f64, v0: f64) -> f64 {
     let t_acc = ((lim.v_max - v0) / lim.u_max).max(0.0);
@@ -615,15 +634,25 @@ pub fn plan_with_clearance(
             continue;
         }
         windows(req, lim, n, l, &mut win);
+        // The windows by start, walked with the times: `reach` is the latest end of those started
+        // before `t_abs`, so `t_abs` is inside a window exactly when `reach > t_abs` (and inside
+        // the one ending at `reach`). Jumping to that end skips only forbidden times, so the
+        // times tried are those of a scan of every window at every time, in the same order.
+        win[..n].sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+        let (mut started, mut reach) = (0, f64::NEG_INFINITY);
         let mut k = k_lo;
         while k <= k_hi {
             let t_abs = req.now + k as f64 * dt;
+            while started < n && win[started].0 < t_abs {
+                reach = reach.max(win[started].1);
+                started += 1;
+            }
             // Inside a forbidden window? Jump to its end.
-            if let Some(&(_, hi)) = win[..n].iter().find(|&&(lo, hi)| t_abs > lo && t_abs < hi) {
-                if hi.is_infinite() {
+            if reach > t_abs {
+                if reach.is_infinite() {
                     break;
                 }
-                let next = ((hi - req.now) / dt - 1e-9).ceil() as usize;
+                let next = ((reach - req.now) / dt - 1e-9).ceil() as usize;
                 k = next.max(k + 1);
                 continue;
             }

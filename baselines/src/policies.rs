@@ -10,9 +10,7 @@ use confmerge_predict::{ConstantVelocityPredictor, Predictor, PredictorStream};
 
 use crate::bounds::{Label, Margin, UncertaintyBound};
 use crate::clearance::Clearance;
-use crate::planner::{
-    floor_arrival, plan, plan_with_clearance, time_at_full_accel, ClearanceCheck, Plan, PlanRequest, PlannerLimits,
-};
+use crate::planner::{floor_arrival_from, plan, plan_with_clearance, ClearanceCheck, Plan, PlanRequest, PlannerLimits};
 
 /// What a policy asks the CAV to do.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
@@ -539,8 +537,8 @@ impl MergePolicy for PlannerPolicy {
                             .scaled(self.margin_scale);
                         if let Some(accel) = self.arrival_floor {
                             let dist = traffic.candidates[l] - traffic.hdv_p[i];
-                            let floor = traffic.time + time_at_full_accel(dist, traffic.hdv_v[i].max(0.0), accel);
-                            (arrival, margin) = floor_arrival(arrival, margin, floor);
+                            let v0 = traffic.hdv_v[i].max(0.0);
+                            (arrival, margin) = floor_arrival_from(traffic.time, arrival, margin, dist, v0, accel);
                         }
                         self.arrivals.push(arrival);
                         self.margins.push(margin);

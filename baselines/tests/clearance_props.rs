@@ -103,6 +103,39 @@ proptest! {
         }
     }
 
+    /// `floor_arrival_from`, which skips the floor where it cannot bind, is `floor_arrival` with
+    /// the floor `now + time_at_full_accel(...)` bit for bit: over windows starting anywhere,
+    /// within 1 ms of the floor, and within 1e-8 s of it, where the skip's test decides (HDVs at
+    /// rest, at the candidate or past it included).
+    #[test]
+    fn the_floor_skipped_where_it_cannot_bind_changes_no_bit(
+        now in 0.0f64..60.0,
+        dist in prop_oneof![Just(0.0f64), Just(-0.01), 0.0f64..1e-6, 0.0f64..400.0],
+        v0 in prop_oneof![Just(0.0f64), 0.0f64..1e-6, 0.0f64..40.0],
+        accel in 0.1f64..5.0,
+        (early, late) in (0.0f64..5.0, 0.0f64..5.0),
+        start in 0usize..3,
+        offset in -1e-6f64..1e-6,
+        anywhere in -10.0f64..80.0,
+    ) {
+        use confmerge_baselines::planner::{floor_arrival, floor_arrival_from, time_at_full_accel};
+        use confmerge_baselines::Margin;
+        let m = Margin { early, late };
+        let floor = now + time_at_full_accel(dist, v0, accel);
+        let lo = match start {
+            0 => floor + 1e3 * offset,
+            1 => floor + 1e-2 * offset,
+            _ => anywhere,
+        };
+        let mu = lo + early;
+        let (a, ma) = floor_arrival_from(now, mu, m, dist, v0, accel);
+        let (b, mb) = floor_arrival(mu, m, floor);
+        prop_assert_eq!(
+            (a.to_bits(), ma.early.to_bits(), ma.late.to_bits()),
+            (b.to_bits(), mb.early.to_bits(), mb.late.to_bits())
+        );
+    }
+
     /// The arrival floor keeps coverage: every arrival at or after the floor that lay in the
     /// window lies in the floored one; the floored window starts at or after the floor, holds
     /// its arrival, and equals the window when that already started after the floor.
