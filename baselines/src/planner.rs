@@ -525,16 +525,50 @@ pub fn plan(req: &PlanRequest<'_>, lim: &PlannerLimits) -> Result<Option<Plan>, 
     plan_with_clearance(req, lim, None)
 }
 
-/// The clearance a plan must keep at its lane change ([`plan_with_clearance`]): the RSS
-/// distance, and each HDV's current speed (row `n` = HDV `n`, as in the request).
+/// What a plan must keep on measured states ([`plan_with_clearance`]): the clearance at its
+/// lane change (the RSS distance), and slots only between HDVs that are far enough apart now;
+/// with each HDV's current speed and position (row `n` = HDV `n`, as in the request).
 #[derive(Clone, Copy, Debug)]
 pub struct ClearanceCheck<'a> {
-    /// The distance's parameters.
-    pub clearance: Clearance,
+    /// The distance plans keep at their lane change (`None`: eq. (5) alone).
+    pub clearance: Option<Clearance>,
     /// HDV speeds now, m/s.
     pub speeds: &'a [f64],
     /// HDV positions now, m (where an HDV already through the candidate is placed from).
     pub positions: &'a [f64],
+    /// The smallest measured headway, s, between consecutive HDVs (front to front, over the
+    /// follower's speed) for the slot between them to be planned; `0` plans every slot. Eq. (5)
+    /// puts the CAV `delta` behind its leader and `delta` ahead of its follower, so they must be
+    /// `2 delta` apart when it merges; a gap that is narrower now opens only if the follower
+    /// yields, which the predictor, open loop, forecasts for drivers who do not (traced in
+    /// `docs/safe-in-space.md`).
+    pub min_slot_headway: f64,
+}
+
+impl ClearanceCheck<'_> {
+    /// Which slots the measured headways close: entry `i` for the slot between HDVs `i` and
+    /// `i + 1` (the first `n - 1` entries; `false` where every slot is planned).
+    fn closed_slots(&self, n: usize) -> [bool; MAX_HDVS] {
+        let mut closed = [false; MAX_HDVS];
+        if self.min_slot_headway > 0.0 {
+            for i in 1..n {
+                let gap = self.positions[i - 1] - self.positions[i];
+                closed[i - 1] = gap < self.min_slot_headway * self.speeds[i].max(CLEARANCE_MIN_SPEED);
+            }
+        }
+        closed
+    }
+}
+
+/// Forbids, in the windows `win` of one candidate, every time between the windows of HDVs `i`
+/// and `i + 1` where `closed[i]` ([`ClearanceCheck::closed_slots`]): the leader's window is
+/// stretched to where the follower's begins.
+fn close_slots(win: &mut [(f64, f64)], closed: &[bool; MAX_HDVS]) {
+    for i in 1..win.len() {
+        if closed[i - 1] {
+            win[i - 1].1 = win[i - 1].1.max(win[i].0);
+        }
+    }
 }
 
 /// Lowest speed the clearance's time headways divide by, m/s (a stopped HDV then needs a long
@@ -556,7 +590,9 @@ impl ClearanceCheck<'_> {
     /// HDVs with an infinite margin are left to the windows, which forbid their whole range.
     fn merge_speeds(&self, req: &PlanRequest<'_>, l: usize, t: f64) -> Option<(f64, f64)> {
         let l_count = req.candidates.len();
-        let c = &self.clearance;
+        let Some(c) = &self.clearance else {
+            return Some((0.0, f64::INFINITY));
+        };
         let (mut v_lo, mut v_hi) = (0.0f64, f64::INFINITY);
         for (i, &v) in self.speeds.iter().enumerate() {
             let (mu, m) = (req.arrivals[i * l_count + l], req.margins[i * l_count + l]);
@@ -594,7 +630,8 @@ impl ClearanceCheck<'_> {
 
 /// [`plan`] whose plans also keep `check`'s clearance at the lane change
 /// (`ClearanceCheck::merge_speeds` at the plan's merge time): eq. (5)'s time headway
-/// becomes, for each HDV, the larger of `delta` and the RSS distance in time.
+/// becomes, for each HDV, the larger of `delta` and the RSS distance in time; and merge only
+/// into slots whose HDVs are far enough apart now ([`ClearanceCheck::min_slot_headway`]).
 pub fn plan_with_clearance(
     req: &PlanRequest<'_>,
     lim: &PlannerLimits,
@@ -617,6 +654,7 @@ pub fn plan_with_clearance(
     let max_steps = (lim.horizon / dt).floor() as usize;
     let mut best: Option<Plan> = None;
     let mut win = [(0.0, 0.0); MAX_HDVS];
+    let closed = check.map_or([false; MAX_HDVS], |c| c.closed_slots(n));
     for (l, &c) in req.candidates.iter().enumerate() {
         let dist = c - req.p;
         // A candidate within the crossing tolerance counts as reached (the world's rule).
@@ -634,6 +672,7 @@ pub fn plan_with_clearance(
             continue;
         }
         windows(req, lim, n, l, &mut win);
+        close_slots(&mut win[..n], &closed);
         // The windows by start, walked with the times: `reach` is the latest end of those started
         // before `t_abs`, so `t_abs` is inside a window exactly when `reach > t_abs` (and inside
         // the one ending at `reach`). Jumping to that end skips only forbidden times, so the
@@ -664,7 +703,7 @@ pub fn plan_with_clearance(
             if let Some((mut w_lo, mut w_hi)) = terminal_speed_range(lim, t, dist, req.v) {
                 // With a clearance to keep, the merge speed is the energy-optimal one among those
                 // that keep it (it is the energy-optimal one when that keeps it).
-                if let Some(c) = check {
+                if let Some(c) = check.filter(|c| c.clearance.is_some()) {
                     let Some((v_lo, v_hi)) = c.merge_speeds(req, l, t_abs) else {
                         k += 1;
                         continue;

@@ -294,6 +294,9 @@ pub struct PlannerPolicy {
     /// The HDVs' acceleration limit the arrivals are floored with
     /// ([`PlannerPolicy::with_arrival_floor`]), m/s².
     arrival_floor: Option<f64>,
+    /// The measured headway a slot's HDVs need, in units of `2 delta`
+    /// ([`PlannerPolicy::with_slot_headway`]; 0: every slot).
+    slot_headway: f64,
     pub(crate) diag: Diagnostics,
 }
 
@@ -331,6 +334,7 @@ impl PlannerPolicy {
             margin_scale: 1.0,
             plan_clearance: None,
             arrival_floor: None,
+            slot_headway: 0.0,
             diag: Diagnostics::default(),
         }
     }
@@ -389,6 +393,25 @@ impl PlannerPolicy {
             });
         }
         self.arrival_floor = Some(accel_limit);
+        Ok(self)
+    }
+
+    /// The planner that merges only into slots whose HDVs are, now, at least `factor` times
+    /// `2 delta` apart (front to front over the follower's speed;
+    /// [`crate::planner::ClearanceCheck::min_slot_headway`]). Eq. (5) needs `2 delta` between
+    /// them at the merge; traced in `dense` (seed 10000003, `conformal-rss` at margin scale 0),
+    /// the LSTM forecast 2 s between two HDVs 1.7 s apart whose follower did not yield, and the
+    /// CAV followed that slot past every candidate. `factor` finite and `>= 0` (0: every slot).
+    pub fn with_slot_headway(mut self, factor: f64) -> Result<Self, PolicyError> {
+        if !(factor.is_finite() && factor >= 0.0) {
+            return Err(PolicyError::ParamRange {
+                policy: self.label.clone(),
+                param: "slot_headway".to_string(),
+                value: factor,
+                expected: "a finite factor >= 0 on 2 delta",
+            });
+        }
+        self.slot_headway = factor;
         Ok(self)
     }
 
@@ -557,10 +580,11 @@ impl MergePolicy for PlannerPolicy {
         let start = std::time::Instant::now();
         // A request the planner rejects (say, a NaN prediction) is treated like an infeasible one:
         // the CAV falls back to slowing down, the conservative choice, and the step is counted.
-        let check = self.plan_clearance.map(|clearance| ClearanceCheck {
-            clearance,
+        let check = (self.plan_clearance.is_some() || self.slot_headway > 0.0).then_some(ClearanceCheck {
+            clearance: self.plan_clearance,
             speeds: traffic.hdv_v,
             positions: traffic.hdv_p,
+            min_slot_headway: self.slot_headway * 2.0 * self.limits.delta,
         });
         let result = plan_with_clearance(&req, &self.limits, check.as_ref()).unwrap_or(None);
         self.diag.record_plan(traffic, result.as_ref(), start);

@@ -104,7 +104,15 @@ const PLANNER_PARAMS: &[ParamSpec] = &[
         default: 0.0,
         description: "1: no predicted arrival earlier than the HDV can reach the candidate at hdv_accel_limit (windows cut or moved to start there); 0: the predictor's arrivals as they are",
     },
+    ParamSpec {
+        name: "slot_headway",
+        default: 0.0,
+        description: "a slot between consecutive HDVs is planned only where their measured headway (front to front, over the follower's speed) is at least this factor times 2 delta; 0: every slot",
+    },
 ];
+
+/// The space-safe planner's `slot_headway`: ...
+pub const DEFAULT_SLOT_HEADWAY: f64 = 1.0;
 
 /// [`PLANNER_PARAMS`] with the gate on.
 const GATED_PLANNER_PARAMS: &[ParamSpec] = &[
@@ -116,6 +124,7 @@ const GATED_PLANNER_PARAMS: &[ParamSpec] = &[
     PLANNER_PARAMS[2],
     PLANNER_PARAMS[3],
     PLANNER_PARAMS[4],
+    PLANNER_PARAMS[5],
 ];
 
 /// [`PLANNER_PARAMS`] with the gate, the plan's clearance and the arrival floor on: the
@@ -132,6 +141,10 @@ const SPACE_SAFE_PARAMS: &[ParamSpec] = &[
         default: 1.0,
         ..PLANNER_PARAMS[4]
     },
+    ParamSpec {
+        default: DEFAULT_SLOT_HEADWAY,
+        ..PLANNER_PARAMS[5]
+    },
 ];
 
 /// The planner policy named `name` with the bound kind `bound` of the bound registry and the
@@ -145,8 +158,8 @@ fn planner_from_registry(
 ) -> Result<Box<dyn MergePolicy>, PolicyError> {
     // Values in `PLANNER_PARAMS` order; a caller that builds `PolicyInputs` by hand with fewer
     // gets the rest from `params`, the policy's own defaults (not the paper planner's).
-    let [gate, reaction, scale, clearance, floor] =
-        [0, 1, 2, 3, 4].map(|i| inputs.params.get(i).copied().unwrap_or(params[i].default));
+    let [gate, reaction, scale, clearance, floor, slot_headway] =
+        [0, 1, 2, 3, 4, 5].map(|i| inputs.params.get(i).copied().unwrap_or(params[i].default));
     let range = |param: &str, value: f64, expected: &'static str| PolicyError::ParamRange {
         policy: name.to_string(),
         param: param.to_string(),
@@ -161,7 +174,9 @@ fn planner_from_registry(
     if !(reaction.is_finite() && reaction >= 0.0) {
         return Err(range("gate_reaction", reaction, "a finite time >= 0 s"));
     }
-    let mut policy = planner(name, name, bound, inputs)?.with_margin_scale(scale)?;
+    let mut policy = planner(name, name, bound, inputs)?
+        .with_margin_scale(scale)?
+        .with_slot_headway(slot_headway)?;
     let distance = Clearance::from_config(inputs.config, reaction);
     if gate == 1.0 {
         policy = policy.with_gate(distance);

@@ -40,13 +40,18 @@ fn headway_ok(lim: &PlannerLimits, req: &PlanRequest<'_>, l: usize, t_abs: f64) 
 
 /// Smallest merge time on the dt grid over every candidate and a grid of 301 merge speeds.
 fn brute_force(req: &PlanRequest<'_>, lim: &PlannerLimits) -> Option<f64> {
+    brute_force_where(req, lim, &|l, t_abs| headway_ok(lim, req, l, t_abs))
+}
+
+/// [`brute_force`] over the merge times `free(candidate, t_abs)` allows.
+fn brute_force_where(req: &PlanRequest<'_>, lim: &PlannerLimits, free: &dyn Fn(usize, f64) -> bool) -> Option<f64> {
     let max_k = (lim.horizon / lim.dt).floor() as usize;
     for k in 1..=max_k {
         let t = k as f64 * lim.dt;
         let t_abs = req.now + t;
         for (l, &c) in req.candidates.iter().enumerate() {
             let dist = c - req.p;
-            if dist <= 0.0 || !headway_ok(lim, req, l, t_abs) {
+            if dist <= 0.0 || !free(l, t_abs) {
                 continue;
             }
             for j in 0..=300 {
@@ -111,6 +116,57 @@ proptest! {
                 prop_assert!(kinematics_ok(&lim, v, cands[pl.candidate] - p, t, pl.merge_speed - v, -1e-7));
                 prop_assert!(headway_ok(&lim, &req, pl.candidate, pl.merge_time));
                 // Minimal: no brute-force plan is earlier.
+                if let Some(b) = brute {
+                    prop_assert!(pl.merge_time <= b + 1e-9, "planner {} later than brute force {}", pl.merge_time, b);
+                }
+            }
+            None => prop_assert!(brute.is_none(), "planner found nothing, brute force found {:?}", brute),
+        }
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(200))]
+
+    /// With a smallest slot headway, the plan is the brute force's earliest over the merge times
+    /// that keep eq. (5) and lie in no closed slot: none between HDVs `i` and `i + 1` measured
+    /// less than the headway apart (front to front over the follower's speed), that is after
+    /// the start of `i`'s window and before the start of `i + 1`'s. With headway 0 it is `plan`.
+    #[test]
+    fn plans_merge_only_into_slots_wide_enough_now(
+        (p, v, arrivals, margins) in scenario(),
+        seed in any::<u64>(),
+        min_slot_headway in prop_oneof![Just(0.0f64), 0.5f64..4.0],
+    ) {
+        use confmerge_baselines::planner::{plan_with_clearance, ClearanceCheck};
+        let given = limits();
+        let cands: Vec<f64> = (0..10).map(|l| 200.0 + 20.0 * l as f64).collect();
+        let req = PlanRequest { now: 0.0, p, v, candidates: &cands, arrivals: &arrivals, margins: &margins };
+        let n = arrivals.len() / cands.len();
+        let mut rng = EpisodeRng::new(seed, 1);
+        let speeds: Vec<f64> = (0..n).map(|_| rng.range(0.0, 35.0)).collect();
+        let mut positions = Vec::with_capacity(n);
+        let mut x = 300.0;
+        for _ in 0..n {
+            positions.push(x);
+            x -= rng.range(5.0, 90.0);
+        }
+        let check = ClearanceCheck { clearance: None, speeds: &speeds, positions: &positions, min_slot_headway };
+        let got = plan_with_clearance(&req, &given, Some(&check)).unwrap();
+        if min_slot_headway == 0.0 {
+            prop_assert_eq!(got.map(|p| (p.candidate, p.steps)), plan(&req, &given).unwrap().map(|p| (p.candidate, p.steps)));
+        }
+        let lim = PlannerLimits { v_min: given.v_min.min(v), v_max: given.v_max.max(v), ..given };
+        let l_count = cands.len();
+        let start = |i: usize, l: usize| arrivals[i * l_count + l] - lim.delta - margins[i * l_count + l].early;
+        let closed = |i: usize| positions[i] - positions[i + 1] < min_slot_headway * speeds[i + 1].max(1.0);
+        let free = |l: usize, t: f64| {
+            headway_ok(&lim, &req, l, t) && !(0..n.saturating_sub(1)).any(|i| closed(i) && t > start(i, l) && t < start(i + 1, l))
+        };
+        let brute = brute_force_where(&req, &lim, &free);
+        match got {
+            Some(pl) => {
+                prop_assert!(free(pl.candidate, pl.merge_time), "merges into a closed slot at {}", pl.merge_time);
                 if let Some(b) = brute {
                     prop_assert!(pl.merge_time <= b + 1e-9, "planner {} later than brute force {}", pl.merge_time, b);
                 }
