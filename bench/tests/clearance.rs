@@ -112,3 +112,47 @@ fn no_lane_change_starts_without_the_clearance_in_the_closed_loop() {
     }
     assert!(merges > 100, "only {merges} merges checked");
 }
+
+/// The 30 first `dense` test seeds on which `conformal-ltt` failed to merge at eps 0.1 in command
+/// 1's run before the slot headway (it ran `conformal-rss` at margin scale 0, so the calibration,
+/// which scale 0 ignores, does not matter). Traced (10000003): the LSTM forecast 2 s between HDVs
+/// 3 and 4 where 1.7 s kept them apart (a selfish follower), and the CAV followed that slot past
+/// every candidate; the plan was lost with the CAV beside a gap of 45-55 m on most of them.
+const DENSE_SLOT_FAILURES: &[u64] = &[
+    10_000_003, 10_000_007, 10_000_013, 10_000_031, 10_000_038, 10_000_064, 10_000_067, 10_000_070, 10_000_071,
+    10_000_074, 10_000_079, 10_000_081, 10_000_090, 10_000_100, 10_000_102, 10_000_117, 10_000_119, 10_000_123,
+    10_000_155, 10_000_173, 10_000_176, 10_000_183, 10_000_199, 10_000_203, 10_000_206, 10_000_213, 10_000_231,
+    10_000_238, 10_000_243, 10_000_253,
+];
+
+#[test]
+fn slots_wide_enough_now_rescue_the_traced_dense_failures() {
+    let tools = dense();
+    let (mut rescued, mut lossy) = (0, 0);
+    for &seed in DENSE_SLOT_FAILURES {
+        let run = |slot_headway: f64| {
+            let params = [
+                ("margin_scale".to_string(), 0.0),
+                ("slot_headway".to_string(), slot_headway),
+            ];
+            let mut policy = tools.policy_with("conformal-rss", Some(0.1), &params).unwrap();
+            run_episode(&tools.config, policy.as_mut(), 0.1, seed, &mut [])
+                .unwrap()
+                .0
+        };
+        let old = run(0.0);
+        assert!(
+            !old.merged,
+            "seed {seed}: merges without the slot headway; trace it again"
+        );
+        let new = run(confmerge_baselines::DEFAULT_SLOT_HEADWAY);
+        assert!(!new.collision, "seed {seed}: {new:?}");
+        rescued += usize::from(new.merged);
+        lossy += usize::from(new.violation);
+    }
+    // Measured when written: 25 of the 30 merge, 5 of them with an eq. (5) violation.
+    assert!(
+        rescued >= 20 && rescued - lossy >= 15,
+        "{rescued} merged, {lossy} with a violation"
+    );
+}
