@@ -355,16 +355,27 @@ impl PlannerPolicy {
     /// Learning bounds still learn from their own, unscaled, windows. A negative, NaN or infinite
     /// scale is refused ([`PolicyError::ParamRange`]): `inf * 0` would make a zero margin NaN.
     pub fn with_margin_scale(mut self, scale: f64) -> Result<Self, PolicyError> {
-        if !(scale.is_finite() && scale >= 0.0) {
-            return Err(PolicyError::ParamRange {
-                policy: self.label.clone(),
-                param: "margin_scale".to_string(),
-                value: scale,
-                expected: "a finite factor >= 0",
-            });
-        }
-        self.margin_scale = scale;
+        self.margin_scale = self.checked(
+            "margin_scale",
+            scale,
+            "a finite factor >= 0",
+            scale.is_finite() && scale >= 0.0,
+        )?;
         Ok(self)
+    }
+
+    /// `value` of parameter `param` where `valid`, else [`PolicyError::ParamRange`] saying what
+    /// was `expected`.
+    fn checked(&self, param: &str, value: f64, expected: &'static str, valid: bool) -> Result<f64, PolicyError> {
+        if valid {
+            return Ok(value);
+        }
+        Err(PolicyError::ParamRange {
+            policy: self.label.clone(),
+            param: param.to_string(),
+            value,
+            expected,
+        })
     }
 
     /// The planner whose plans keep `clearance` at their lane change, with the HDVs placed at
@@ -384,15 +395,13 @@ impl PlannerPolicy {
     /// arrive in 0.04 s, not 0.36 s, so its window slid forward with time and the plan with it);
     /// the floor removes that bias where it is provable, and only there.
     pub fn with_arrival_floor(mut self, accel_limit: f64) -> Result<Self, PolicyError> {
-        if !(accel_limit.is_finite() && accel_limit > 0.0) {
-            return Err(PolicyError::ParamRange {
-                policy: self.label.clone(),
-                param: "arrival_floor".to_string(),
-                value: accel_limit,
-                expected: "an HDV acceleration limit > 0 m/s²",
-            });
-        }
-        self.arrival_floor = Some(accel_limit);
+        let valid = accel_limit.is_finite() && accel_limit > 0.0;
+        self.arrival_floor = Some(self.checked(
+            "arrival_floor",
+            accel_limit,
+            "an HDV acceleration limit > 0 m/s²",
+            valid,
+        )?);
         Ok(self)
     }
 
@@ -403,15 +412,8 @@ impl PlannerPolicy {
     /// the LSTM forecast 2 s between two HDVs 1.7 s apart whose follower did not yield, and the
     /// CAV followed that slot past every candidate. `factor` finite and `>= 0` (0: every slot).
     pub fn with_slot_headway(mut self, factor: f64) -> Result<Self, PolicyError> {
-        if !(factor.is_finite() && factor >= 0.0) {
-            return Err(PolicyError::ParamRange {
-                policy: self.label.clone(),
-                param: "slot_headway".to_string(),
-                value: factor,
-                expected: "a finite factor >= 0 on 2 delta",
-            });
-        }
-        self.slot_headway = factor;
+        let valid = factor.is_finite() && factor >= 0.0;
+        self.slot_headway = self.checked("slot_headway", factor, "a finite factor >= 0 on 2 delta", valid)?;
         Ok(self)
     }
 
