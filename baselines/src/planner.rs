@@ -355,7 +355,7 @@ pub fn floor_arrival(arrival: f64, margin: Margin, floor: f64) -> (f64, Margin) 
 #[inline]
 pub fn floor_arrival_from(now: f64, arrival: f64, margin: Margin, dist: f64, v0: f64, accel: f64) -> (f64, Margin) {
     let tau = arrival - margin.early - now - 1e-9;
-    // False for NaN anywhere.
+    // False for a NaN window or speed (a NaN `dist` counts as 0, as `time_at_full_accel` has it).
     if tau >= 0.0 && (v0 + 0.5 * accel * tau) * tau >= dist.max(0.0) * (1.0 + 1e-9) + 1e-9 {
         return (arrival, margin);
     }
@@ -537,13 +537,29 @@ pub struct ClearanceCheck<'a> {
     /// HDV positions now, m (where an HDV already through the candidate is placed from).
     pub positions: &'a [f64],
     /// The smallest measured headway, s, between consecutive HDVs (front to front, over the
-    /// follower's speed) for the slot between them to be planned; `0` plans every slot. Eq. (5)
-    /// puts the CAV `delta` behind its leader and `delta` ahead of its follower, so they must be
-    /// `2 delta` apart when it merges; a gap that is narrower now opens only if the follower
-    /// yields, which the predictor, open loop, forecasts for drivers who do not (traced in
-    /// `docs/safe-in-space.md`).
+    /// follower's speed) for the slot between them to be planned; `0` (or less) plans every
+    /// slot. Eq. (5) puts the CAV `delta` behind its leader and `delta` ahead of its follower,
+    /// so they must be `2 delta` apart when it merges; a gap that is narrower now opens only if
+    /// the follower falls back or the leader pulls away, which the predictor, open loop,
+    /// forecast for drivers who did neither (traced in `docs/safe-in-space.md`).
     pub min_slot_headway: f64,
 }
+
+/// Forbids, in the windows `win` of one candidate, every time between the windows of HDVs `i`
+/// and `i + 1` where `closed[i]` ([`ClearanceCheck::closed_slots`]): the leader's window becomes
+/// the hull of the two (from the earlier start to the later end, so also where the predictions
+/// put the follower's window before the leader's).
+fn close_slots(win: &mut [(f64, f64)], closed: &[bool]) {
+    for i in 1..win.len() {
+        if closed[i - 1] {
+            win[i - 1] = (win[i - 1].0.min(win[i].0), win[i - 1].1.max(win[i].1));
+        }
+    }
+}
+
+/// Lowest speed the clearance's time headways divide by, m/s (a stopped HDV then needs a long
+/// but finite headway, not an infinite one).
+const CLEARANCE_MIN_SPEED: f64 = 1.0;
 
 impl ClearanceCheck<'_> {
     /// Which slots the measured headways close: entry `i` for the slot between HDVs `i` and
@@ -558,24 +574,7 @@ impl ClearanceCheck<'_> {
         }
         closed
     }
-}
 
-/// Forbids, in the windows `win` of one candidate, every time between the windows of HDVs `i`
-/// and `i + 1` where `closed[i]` ([`ClearanceCheck::closed_slots`]): the leader's window is
-/// stretched to where the follower's begins.
-fn close_slots(win: &mut [(f64, f64)], closed: &[bool; MAX_HDVS]) {
-    for i in 1..win.len() {
-        if closed[i - 1] {
-            win[i - 1].1 = win[i - 1].1.max(win[i].0);
-        }
-    }
-}
-
-/// Lowest speed the clearance's time headways divide by, m/s (a stopped HDV then needs a long
-/// but finite headway, not an infinite one).
-const CLEARANCE_MIN_SPEED: f64 = 1.0;
-
-impl ClearanceCheck<'_> {
     /// The merge speeds `[v_lo, v_hi]` that keep, merging at candidate `l` at time `t`, the
     /// clearance to every bounded HDV (`None`: no speed does), each placed at `t` from its bound at the candidate at its current
     /// speed: an HDV through the candidate by `mu + C+` at `v` is at least `v (t - mu - C+)`
@@ -588,11 +587,8 @@ impl ClearanceCheck<'_> {
     /// ([`Clearance::max_rear_speed`]), and `v (mu - C- - t) - length >= d(v, v_m)` ahead of it,
     /// which floors `v_m` ([`Clearance::min_front_speed`]); `d` is [`Clearance::required_gap`].
     /// HDVs with an infinite margin are left to the windows, which forbid their whole range.
-    fn merge_speeds(&self, req: &PlanRequest<'_>, l: usize, t: f64) -> Option<(f64, f64)> {
+    fn merge_speeds(&self, c: &Clearance, req: &PlanRequest<'_>, l: usize, t: f64) -> Option<(f64, f64)> {
         let l_count = req.candidates.len();
-        let Some(c) = &self.clearance else {
-            return Some((0.0, f64::INFINITY));
-        };
         let (mut v_lo, mut v_hi) = (0.0f64, f64::INFINITY);
         for (i, &v) in self.speeds.iter().enumerate() {
             let (mu, m) = (req.arrivals[i * l_count + l], req.margins[i * l_count + l]);
@@ -628,10 +624,10 @@ impl ClearanceCheck<'_> {
     }
 }
 
-/// [`plan`] whose plans also keep `check`'s clearance at the lane change
-/// (`ClearanceCheck::merge_speeds` at the plan's merge time): eq. (5)'s time headway
-/// becomes, for each HDV, the larger of `delta` and the RSS distance in time; and merge only
-/// into slots whose HDVs are far enough apart now ([`ClearanceCheck::min_slot_headway`]).
+/// [`plan`] whose plans also keep `check`'s clearance at the lane change, where it has one
+/// (`ClearanceCheck::merge_speeds` at the plan's merge time: eq. (5)'s time headway becomes,
+/// for each HDV, the larger of `delta` and the RSS distance in time), and merge only into slots
+/// whose HDVs are far enough apart now ([`ClearanceCheck::min_slot_headway`]).
 pub fn plan_with_clearance(
     req: &PlanRequest<'_>,
     lim: &PlannerLimits,
@@ -672,12 +668,15 @@ pub fn plan_with_clearance(
             continue;
         }
         windows(req, lim, n, l, &mut win);
-        close_slots(&mut win[..n], &closed);
+        close_slots(&mut win[..n], &closed[..n.saturating_sub(1)]);
         // The windows by start, walked with the times: `reach` is the latest end of those started
         // before `t_abs`, so `t_abs` is inside a window exactly when `reach > t_abs` (and inside
         // the one ending at `reach`). Jumping to that end skips only forbidden times, so the
-        // times tried are those of a scan of every window at every time, in the same order.
-        win[..n].sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+        // times tried are those of a scan of every window at every time, in the same order. A
+        // NaN start (an arrival and an early margin both `+inf`) contains no time, so it sorts
+        // last and never starts.
+        let start = |lo: f64| if lo.is_nan() { f64::INFINITY } else { lo };
+        win[..n].sort_unstable_by(|a, b| start(a.0).total_cmp(&start(b.0)));
         let (mut started, mut reach) = (0, f64::NEG_INFINITY);
         let mut k = k_lo;
         while k <= k_hi {
@@ -703,8 +702,8 @@ pub fn plan_with_clearance(
             if let Some((mut w_lo, mut w_hi)) = terminal_speed_range(lim, t, dist, req.v) {
                 // With a clearance to keep, the merge speed is the energy-optimal one among those
                 // that keep it (it is the energy-optimal one when that keeps it).
-                if let Some(c) = check.filter(|c| c.clearance.is_some()) {
-                    let Some((v_lo, v_hi)) = c.merge_speeds(req, l, t_abs) else {
+                if let Some((check, c)) = check.and_then(|ch| ch.clearance.as_ref().map(|c| (ch, c))) {
+                    let Some((v_lo, v_hi)) = check.merge_speeds(c, req, l, t_abs) else {
                         k += 1;
                         continue;
                     };

@@ -410,7 +410,8 @@ impl PlannerPolicy {
     /// [`crate::planner::ClearanceCheck::min_slot_headway`]). Eq. (5) needs `2 delta` between
     /// them at the merge; traced in `dense` (seed 10000003, `conformal-rss` at margin scale 0),
     /// the LSTM forecast 2 s between two HDVs 1.7 s apart whose follower did not yield, and the
-    /// CAV followed that slot past every candidate. `factor` finite and `>= 0` (0: every slot).
+    /// CAV followed that slot from candidate 4 to 8 until no plan was left. `factor` finite and
+    /// `>= 0` (0: every slot).
     pub fn with_slot_headway(mut self, factor: f64) -> Result<Self, PolicyError> {
         let valid = factor.is_finite() && factor >= 0.0;
         self.slot_headway = self.checked("slot_headway", factor, "a finite factor >= 0 on 2 delta", valid)?;

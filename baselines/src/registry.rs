@@ -76,8 +76,10 @@ impl std::fmt::Debug for PolicySpec {
 
 /// The parameters of every planner policy of the registry: the clearance gate
 /// ([`PlannerPolicy::with_gate`]) and its reaction time, the margin scale
-/// ([`PlannerPolicy::with_margin_scale`]) and the plan's clearance
-/// ([`PlannerPolicy::with_plan_clearance`]); by default the paper's planner unchanged.
+/// ([`PlannerPolicy::with_margin_scale`]), the plan's clearance
+/// ([`PlannerPolicy::with_plan_clearance`]), the arrival floor
+/// ([`PlannerPolicy::with_arrival_floor`]) and the slot headway
+/// ([`PlannerPolicy::with_slot_headway`]); by default the paper's planner unchanged.
 const PLANNER_PARAMS: &[ParamSpec] = &[
     ParamSpec {
         name: "gate",
@@ -131,8 +133,8 @@ const GATED_PLANNER_PARAMS: &[ParamSpec] = &[
     PLANNER_PARAMS[5],
 ];
 
-/// [`PLANNER_PARAMS`] with the gate, the plan's clearance and the arrival floor on: the
-/// space-safe planner.
+/// [`PLANNER_PARAMS`] with the gate, the plan's clearance and the arrival floor on, and the slot
+/// headway at [`DEFAULT_SLOT_HEADWAY`]: the space-safe planner.
 const SPACE_SAFE_PARAMS: &[ParamSpec] = &[
     GATED_PLANNER_PARAMS[0],
     PLANNER_PARAMS[1],

@@ -105,8 +105,8 @@ proptest! {
 
     /// `floor_arrival_from`, which skips the floor where it cannot bind, is `floor_arrival` with
     /// the floor `now + time_at_full_accel(...)` bit for bit: over windows starting anywhere,
-    /// within 1 ms of the floor, and within 1e-8 s of it, where the skip's test decides (HDVs at
-    /// rest, at the candidate or past it included).
+    /// within 1 ms of the floor, within 1e-8 s of it, where the skip's test decides, and a few
+    /// representable numbers from it (HDVs at rest, at the candidate or past it included).
     #[test]
     fn the_floor_skipped_where_it_cannot_bind_changes_no_bit(
         now in 0.0f64..60.0,
@@ -114,7 +114,8 @@ proptest! {
         v0 in prop_oneof![Just(0.0f64), 0.0f64..1e-6, 0.0f64..40.0],
         accel in 0.1f64..5.0,
         (early, late) in (0.0f64..5.0, 0.0f64..5.0),
-        start in 0usize..3,
+        start in 0usize..4,
+        ulps in -4i64..5,
         offset in -1e-6f64..1e-6,
         anywhere in -10.0f64..80.0,
     ) {
@@ -125,6 +126,7 @@ proptest! {
         let lo = match start {
             0 => floor + 1e3 * offset,
             1 => floor + 1e-2 * offset,
+            2 if floor.is_finite() && floor > 0.0 => f64::from_bits((floor.to_bits() as i64 + ulps) as u64),
             _ => anywhere,
         };
         let mu = lo + early;

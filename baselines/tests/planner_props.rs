@@ -130,8 +130,9 @@ proptest! {
 
     /// With a smallest slot headway, the plan is the brute force's earliest over the merge times
     /// that keep eq. (5) and lie in no closed slot: none between HDVs `i` and `i + 1` measured
-    /// less than the headway apart (front to front over the follower's speed), that is after
-    /// the start of `i`'s window and before the start of `i + 1`'s. With headway 0 it is `plan`.
+    /// less than the headway apart (front to front over the follower's speed), that is inside
+    /// the hull of their two windows (the generator's arrivals put a follower's window wholly
+    /// before its leader's now and then). With headway 0 it is `plan`.
     #[test]
     fn plans_merge_only_into_slots_wide_enough_now(
         (p, v, arrivals, margins) in scenario(),
@@ -159,9 +160,13 @@ proptest! {
         let lim = PlannerLimits { v_min: given.v_min.min(v), v_max: given.v_max.max(v), ..given };
         let l_count = cands.len();
         let start = |i: usize, l: usize| arrivals[i * l_count + l] - lim.delta - margins[i * l_count + l].early;
+        let end = |i: usize, l: usize| arrivals[i * l_count + l] + lim.delta + margins[i * l_count + l].late;
         let closed = |i: usize| positions[i] - positions[i + 1] < min_slot_headway * speeds[i + 1].max(1.0);
+        let in_hull = |i: usize, l: usize, t: f64| {
+            t > start(i, l).min(start(i + 1, l)) && t < end(i, l).max(end(i + 1, l))
+        };
         let free = |l: usize, t: f64| {
-            headway_ok(&lim, &req, l, t) && !(0..n.saturating_sub(1)).any(|i| closed(i) && t > start(i, l) && t < start(i + 1, l))
+            headway_ok(&lim, &req, l, t) && !(0..n.saturating_sub(1)).any(|i| closed(i) && in_hull(i, l, t))
         };
         let brute = brute_force_where(&req, &lim, &free);
         match got {
@@ -225,6 +230,60 @@ fn the_latest_cubic_arrival_is_reached_without_acceleration_limits() {
     // bound. (Neither is `terminal_speed_range` meant for a speed outside the limits: the
     // planner widens its limits to contain the current speed.)
     assert_eq!(latest_cubic_arrival(&limits(), 100.0, 0.0), f64::INFINITY);
+}
+
+/// An HDV whose arrival and early margin are both `+inf` has a NaN window start (`inf - inf`):
+/// a window that contains no time. It forbids nothing, and it does not hide the others from the
+/// search (the windows are walked by start, and a NaN one never starts).
+#[test]
+fn a_window_with_a_nan_start_forbids_nothing_and_hides_nothing() {
+    let lim = limits();
+    let cands: Vec<f64> = (0..10).map(|l| 200.0 + 20.0 * l as f64).collect();
+    let one = |mu: f64, early: f64| {
+        (
+            cands.iter().map(|_| mu).collect::<Vec<f64>>(),
+            vec![Margin { early, late: 0.3 }; 10],
+        )
+    };
+    let (never, never_m) = one(f64::INFINITY, f64::INFINITY);
+    let (soon, soon_m) = one(8.0, 2.0);
+    let with = |first: bool| {
+        let (mut arrivals, mut margins) = if first {
+            (never.clone(), never_m.clone())
+        } else {
+            (Vec::new(), Vec::new())
+        };
+        arrivals.extend(&soon);
+        margins.extend(&soon_m);
+        (arrivals, margins)
+    };
+    let (a2, m2) = with(true);
+    let (a1, m1) = with(false);
+    let req = |arrivals: &'_ [f64], margins: &'_ [Margin]| -> Option<(usize, usize)> {
+        let r = PlanRequest {
+            now: 0.0,
+            p: 0.0,
+            v: 20.0,
+            candidates: &cands,
+            arrivals,
+            margins,
+        };
+        plan(&r, &lim).unwrap().map(|p| (p.candidate, p.steps))
+    };
+    let both = req(&a2, &m2).expect("a plan exists");
+    assert_eq!(Some(both), req(&a1, &m1));
+    // The finite HDV's window binds: without it the CAV would merge earlier.
+    let alone = req(&never, &never_m).expect("a plan exists");
+    assert!(alone.1 < both.1 || alone.0 != both.0, "{alone:?} {both:?}");
+    let r = PlanRequest {
+        now: 0.0,
+        p: 0.0,
+        v: 20.0,
+        candidates: &cands,
+        arrivals: &a2,
+        margins: &m2,
+    };
+    assert!(confmerge_baselines::slot_is_free(&r, &lim, both.0, both.1 as f64 * lim.dt).unwrap());
 }
 
 #[test]

@@ -115,9 +115,10 @@ fn no_lane_change_starts_without_the_clearance_in_the_closed_loop() {
 
 /// The 30 first `dense` test seeds on which `conformal-ltt` failed to merge at eps 0.1 in command
 /// 1's run before the slot headway (it ran `conformal-rss` at margin scale 0, so the calibration,
-/// which scale 0 ignores, does not matter). Traced (10000003): the LSTM forecast 2 s between HDVs
-/// 3 and 4 where 1.7 s kept them apart (a selfish follower), and the CAV followed that slot past
-/// every candidate; the plan was lost with the CAV beside a gap of 45-55 m on most of them.
+/// which scale 0 ignores, does not matter). Traced on one of them (10000003): the LSTM forecast
+/// 2 s between HDVs 3 and 4 where 1.7 s kept them apart (a selfish follower), and the CAV followed
+/// that slot from candidate 4 to 8 until no plan was left; on most of the others the last plan
+/// was lost with the CAV beside a gap of 37-53 m (read from their recordings, not traced).
 const DENSE_SLOT_FAILURES: &[u64] = &[
     10_000_003, 10_000_007, 10_000_013, 10_000_031, 10_000_038, 10_000_064, 10_000_067, 10_000_070, 10_000_071,
     10_000_074, 10_000_079, 10_000_081, 10_000_090, 10_000_100, 10_000_102, 10_000_117, 10_000_119, 10_000_123,
