@@ -115,9 +115,10 @@ const PLANNER_PARAMS: &[ParamSpec] = &[
 
 /// The space-safe planner's `slot_headway` ([`PlannerPolicy::with_slot_headway`]): the
 /// `2 delta` of eq. (5) itself, measured now. Chosen on tuning seeds 30000000 onwards (neither
-/// the test seeds nor Learn-then-Test's calibration seeds): of the factors 0, 1.0, 1.1, 1.2 and
-/// 1.3, 1.0 gave the smallest mean merge time of `conformal-ltt`'s choice on its calibration
-/// episodes, summed over the six presets, at eps 0.1 and 0.05 (`docs/safe-in-space.md`).
+/// the test seeds nor Learn-then-Test's calibration seeds): with Learn-then-Test run on 200 of
+/// them per setting, of the factors 0, 1.0, 1.1, 1.2 and 1.3, 1.0 gave its choice the smallest
+/// mean merge time on those episodes, summed over the six presets, at eps 0.1 and at eps 0.05
+/// (`docs/safe-in-space.md`).
 pub const DEFAULT_SLOT_HEADWAY: f64 = 1.0;
 
 /// [`PLANNER_PARAMS`] with the gate on.
