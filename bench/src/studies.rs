@@ -1,5 +1,6 @@
 //! Open-loop studies: coverage per bound, re-splits, test error, the NGSIM study and the Fig. 2 view.
 
+use rayon::prelude::*;
 use std::path::Path;
 
 use confmerge_baselines::evaluation::{
@@ -86,28 +87,35 @@ pub fn resampled_coverage(
     test: &Dataset,
     eps_list: &[f64],
 ) -> Result<Vec<ResampledRow>, HarnessError> {
-    let mut pool = calibration.clone();
-    pool.trajectories.extend(test.trajectories.iter().cloned());
-    let mut rows = Vec::new();
-    for p in predictors {
-        let scores = nonconformity_scores(&pool, &p.predict_dataset(&pool)?);
-        let studies = split_studies(&scores, calibration.len(), test.len(), RESPLITS, eps_list, 23)?;
-        for (&eps, study) in eps_list.iter().zip(studies) {
-            rows.push(ResampledRow {
-                data: data_label.into(),
-                predictor: p.name().into(),
-                eps,
-                nominal: 1.0 - eps,
-                calibration: calibration.len(),
-                test: test.len(),
-                splits: RESPLITS,
-                mean_coverage: study.mean(),
-                q05: study.quantile(0.05),
-                q95: study.quantile(0.95),
-            });
-        }
-    }
-    Ok(rows)
+    // One predictor per thread (the re-split study is the open-loop stage's longest part); the
+    // rows in the predictors' order.
+    let per_predictor = predictors
+        .par_iter()
+        .map(|p| -> Result<Vec<ResampledRow>, HarnessError> {
+            // The pool's scores, calibration then test, without a copy of the pool: each
+            // trajectory is predicted on its own (the SIMD lanes never mix).
+            let mut scores = nonconformity_scores(calibration, &p.predict_dataset(calibration)?);
+            scores.extend(nonconformity_scores(test, &p.predict_dataset(test)?));
+            let studies = split_studies(&scores, calibration.len(), test.len(), RESPLITS, eps_list, 23)?;
+            Ok(eps_list
+                .iter()
+                .zip(studies)
+                .map(|(&eps, study)| ResampledRow {
+                    data: data_label.into(),
+                    predictor: p.name().into(),
+                    eps,
+                    nominal: 1.0 - eps,
+                    calibration: calibration.len(),
+                    test: test.len(),
+                    splits: RESPLITS,
+                    mean_coverage: study.mean(),
+                    q05: study.quantile(0.05),
+                    q95: study.quantile(0.95),
+                })
+                .collect())
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(per_predictor.into_iter().flatten().collect())
 }
 
 /// Masked test MSE of each predictor (s²), written to `path` as JSON.
@@ -651,8 +659,11 @@ pub fn platoon_studies(
         let platoons =
             confmerge_predict::collect_platoons(scenario, sizes, confmerge_predict::PlatoonSplit::Test, start..end)?;
         let predictions = model.predict_dataset(&platoons)?;
-        joint.feed(&platoons, &predictions);
-        online.feed(&platoons, &predictions);
+        // Two studies of the same batch, each with its own state: side by side.
+        rayon::join(
+            || joint.feed(&platoons, &predictions),
+            || online.feed(&platoons, &predictions),
+        );
     }
     let (online, online_curves) = online.finish();
     Ok(PlatoonStudies {
