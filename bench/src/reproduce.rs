@@ -364,60 +364,49 @@ fn stage_calibrate(run: &mut ScenarioRun<'_>) -> Result<(), HarnessError> {
     let model = run.model.as_ref().expect("read");
     let splits = run.splits.as_ref().expect("simulated");
     let (calibration_data, test_data) = (&splits.calibration, &splits.test);
+    let mut calibration = crate::calibrate::calibrate(scenario, model, calibration_data, &cfg.splits, cfg.pool_min)?;
+    calibration.model = Some(model.fingerprint());
+    // Compact and lossless; the Python wheel embeds the reference one.
+    write_file(&out.join("calibration.bin"), &calibration.to_compact())?;
+    crate::plots::calibration_counts(
+        &calibration.absolute().counts(),
+        calibration.steps,
+        calibration.num_candidates,
+        scenario.dt,
+        &out.join("calibration_counts.png"),
+    )?;
     let cv = ConstantVelocityPredictor::new(test_data.candidates.clone());
-    // The table and the open-loop studies read the same trajectories and write different files:
-    // run side by side (each is serial inside; every file comes out the same either way).
-    let calibrate = || -> Result<CalibrationTable, HarnessError> {
-        let mut calibration =
-            crate::calibrate::calibrate(scenario, model, calibration_data, &cfg.splits, cfg.pool_min)?;
-        calibration.model = Some(model.fingerprint());
-        // Compact and lossless; the Python wheel embeds the reference one.
-        write_file(&out.join("calibration.bin"), &calibration.to_compact())?;
-        crate::plots::calibration_counts(
-            &calibration.absolute().counts(),
-            calibration.steps,
-            calibration.num_candidates,
-            scenario.dt,
-            &out.join("calibration_counts.png"),
-        )?;
-        Ok(calibration)
-    };
-    let open_loop = || -> Result<_, HarnessError> {
-        let (cov_rows, step_rows) = open_loop_study(
-            "simulated",
-            &[model, &cv],
-            calibration_data,
-            test_data,
-            &cfg.eps,
-            cfg.pool_min,
-        )?;
-        write_csv(&out.join("coverage.csv"), &cov_rows)?;
-        write_csv(&out.join("coverage_per_step.csv"), &step_rows)?;
-        write_csv(
-            &out.join("coverage_by_time.csv"),
-            &coverage_bins(&step_rows, scenario.dt, 5.0),
-        )?;
-        crate::plots::coverage_vs_time(
-            "simulated",
-            &step_rows,
-            cfg.eps[0],
-            scenario.dt,
-            &out.join("coverage_vs_t.png"),
-        )?;
-        band_figure(
-            model,
-            calibration_data,
-            test_data,
-            cfg.eps[0],
-            scenario.dt,
-            &out.join("prediction_band.png"),
-        )?;
-        let mse = test_mse(test_data, &[model, &cv], &out.join("test_mse.json"))?;
-        Ok((cov_rows, mse))
-    };
-    let resampled = || resampled_coverage("simulated", &[model, &cv], calibration_data, test_data, &cfg.eps);
-    let (calibration, (open_loop, resampled)) = rayon::join(calibrate, || rayon::join(open_loop, resampled));
-    let (calibration, (cov_rows, mse), resampled) = (calibration?, open_loop?, resampled?);
+    let (cov_rows, step_rows) = open_loop_study(
+        "simulated",
+        &[model, &cv],
+        calibration_data,
+        test_data,
+        &cfg.eps,
+        cfg.pool_min,
+    )?;
+    write_csv(&out.join("coverage.csv"), &cov_rows)?;
+    write_csv(&out.join("coverage_per_step.csv"), &step_rows)?;
+    write_csv(
+        &out.join("coverage_by_time.csv"),
+        &coverage_bins(&step_rows, scenario.dt, 5.0),
+    )?;
+    crate::plots::coverage_vs_time(
+        "simulated",
+        &step_rows,
+        cfg.eps[0],
+        scenario.dt,
+        &out.join("coverage_vs_t.png"),
+    )?;
+    band_figure(
+        model,
+        calibration_data,
+        test_data,
+        cfg.eps[0],
+        scenario.dt,
+        &out.join("prediction_band.png"),
+    )?;
+    let mse = test_mse(test_data, &[model, &cv], &out.join("test_mse.json"))?;
+    let resampled = resampled_coverage("simulated", &[model, &cv], calibration_data, test_data, &cfg.eps)?;
     write_csv(&out.join("coverage_resampled.csv"), &resampled)?;
     // The NGSIM stage rewrites it with its rows added.
     write_file(

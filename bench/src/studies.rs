@@ -1,6 +1,5 @@
 //! Open-loop studies: coverage per bound, re-splits, test error, the NGSIM study and the Fig. 2 view.
 
-use rayon::prelude::*;
 use std::path::Path;
 
 use confmerge_baselines::evaluation::{
@@ -87,10 +86,10 @@ pub fn resampled_coverage(
     test: &Dataset,
     eps_list: &[f64],
 ) -> Result<Vec<ResampledRow>, HarnessError> {
-    // One predictor per thread (the re-split study is the open-loop stage's longest part); the
-    // rows in the predictors' order.
+    // One predictor after the other: two at once, each with its pool's scores, took command 1
+    // past its 200 MB (201.6 MB in `inflow`).
     let per_predictor = predictors
-        .par_iter()
+        .iter()
         .map(|p| -> Result<Vec<ResampledRow>, HarnessError> {
             // The pool's scores, calibration then test, without a copy of the pool: each
             // trajectory is predicted on its own (the SIMD lanes never mix).
