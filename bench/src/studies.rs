@@ -86,35 +86,29 @@ pub fn resampled_coverage(
     test: &Dataset,
     eps_list: &[f64],
 ) -> Result<Vec<ResampledRow>, HarnessError> {
-    // One predictor after the other: two at once, each with its pool's scores, took command 1
-    // past its 200 MB (201.6 MB in `inflow`).
-    let per_predictor = predictors
-        .iter()
-        .map(|p| -> Result<Vec<ResampledRow>, HarnessError> {
-            // The pool's scores, calibration then test, without a copy of the pool: each
-            // trajectory is predicted on its own (the SIMD lanes never mix).
-            let mut scores = nonconformity_scores(calibration, &p.predict_dataset(calibration)?);
-            scores.extend(nonconformity_scores(test, &p.predict_dataset(test)?));
-            let studies = split_studies(&scores, calibration.len(), test.len(), RESPLITS, eps_list, 23)?;
-            Ok(eps_list
-                .iter()
-                .zip(studies)
-                .map(|(&eps, study)| ResampledRow {
-                    data: data_label.into(),
-                    predictor: p.name().into(),
-                    eps,
-                    nominal: 1.0 - eps,
-                    calibration: calibration.len(),
-                    test: test.len(),
-                    splits: RESPLITS,
-                    mean_coverage: study.mean(),
-                    q05: study.quantile(0.05),
-                    q95: study.quantile(0.95),
-                })
-                .collect())
-        })
-        .collect::<Result<Vec<_>, _>>()?;
-    Ok(per_predictor.into_iter().flatten().collect())
+    let mut rows = Vec::new();
+    for p in predictors {
+        // The pool's scores, calibration then test, without a copy of the pool: each
+        // trajectory is predicted on its own (the SIMD lanes never mix).
+        let mut scores = nonconformity_scores(calibration, &p.predict_dataset(calibration)?);
+        scores.extend(nonconformity_scores(test, &p.predict_dataset(test)?));
+        let studies = split_studies(&scores, calibration.len(), test.len(), RESPLITS, eps_list, 23)?;
+        for (&eps, study) in eps_list.iter().zip(studies) {
+            rows.push(ResampledRow {
+                data: data_label.into(),
+                predictor: p.name().into(),
+                eps,
+                nominal: 1.0 - eps,
+                calibration: calibration.len(),
+                test: test.len(),
+                splits: RESPLITS,
+                mean_coverage: study.mean(),
+                q05: study.quantile(0.05),
+                q95: study.quantile(0.95),
+            });
+        }
+    }
+    Ok(rows)
 }
 
 /// Masked test MSE of each predictor (s²), written to `path` as JSON.
