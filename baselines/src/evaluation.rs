@@ -1,6 +1,7 @@
 //! Open-loop evaluation of a bound: coverage on test trajectories, nonconformity scores, and
 //! the split study (coverage over random calibration/test re-splits).
 
+use rayon::prelude::*;
 use serde::Serialize;
 
 use confmerge_predict::Dataset;
@@ -295,15 +296,21 @@ fn split_cells(scores: &[Vec<f64>], calibration: usize, test: usize) -> Result<u
     Ok(scores.iter().map(|s| s.len()).max().unwrap_or(0))
 }
 
+/// A trajectory's role in one split of [`split_studies`].
+const NEITHER: u8 = 0;
+const CALIBRATION: u8 = 1;
+const TEST: u8 = 2;
+
 /// [`split_study`] at every eps of `eps_list` in one pass: the splits depend only on `seed`, so
 /// each study is the one [`split_study`] returns at its eps (tested against
 /// [`split_study_pooled`], which builds each split's cells as the calibration table does).
 ///
-/// Without pooling the cells are independent, so each is taken alone: its unmasked scores are
-/// gathered once, by trajectory, and each split reads them with the trajectory's role in the
-/// split (calibration, test or neither) into one reused buffer. Nothing is allocated per
-/// split, and a cell's scores lie together in memory (the per-split tables of
-/// [`split_study_pooled`] spent most of the re-split study's time in the allocator).
+/// Without pooling the cells are independent, so each is taken alone, on the threads of the
+/// rayon pool: its unmasked scores are gathered once, by trajectory, and each split reads them
+/// with the trajectory's role in the split (calibration, test or neither, drawn for every split
+/// first) into a buffer its thread reuses. Nothing is allocated per split or per cell, and a
+/// cell's scores lie together in memory (the per-split tables of [`split_study_pooled`] spent
+/// most of the re-split study's time in the allocator).
 pub fn split_studies(
     scores: &[Vec<f64>],
     calibration: usize,
@@ -334,44 +341,90 @@ pub fn split_studies(
             fill[cell] += 1;
         }
     }
-    const NEITHER: u8 = 0;
-    const CALIBRATION: u8 = 1;
-    const TEST: u8 = 2;
     let ranks: Vec<Vec<Option<usize>>> = eps_list
         .iter()
         .map(|&eps| (0..=scores.len()).map(|k| conformal_rank(k, eps)).collect())
         .collect::<Result<_, _>>()?;
-    let mut studies: Vec<SplitStudy> = eps_list
-        .iter()
-        .map(|_| SplitStudy {
-            per_split: Vec::with_capacity(splits),
-            cells: vec![
-                CellTotals {
-                    min_k: usize::MAX,
-                    ..CellTotals::default()
-                };
-                cells
-            ],
-        })
-        .collect();
+    let e_count = eps_list.len();
+    // Every split's roles first, in split order (one random stream), then the cells side by
+    // side: a cell's totals and each split's counts are sums of whole numbers, the same in any
+    // order, so the study is the one a split-by-split pass gives, bit for bit.
+    let n = scores.len();
     let mut rng = confmerge_env::EpisodeRng::new(seed, 3);
-    let mut order: Vec<usize> = (0..scores.len()).collect();
-    let mut role = vec![NEITHER; scores.len()];
-    let mut calib: Vec<f64> = Vec::with_capacity(scores.len());
-    let mut tested: Vec<f64> = Vec::with_capacity(scores.len());
-    let mut covered = vec![0usize; eps_list.len()];
-    for _ in 0..splits {
+    let mut order: Vec<usize> = (0..n).collect();
+    let mut roles = vec![NEITHER; splits * n];
+    for role in roles.chunks_mut(n.max(1)).take(splits) {
         confmerge_predict::train::shuffle(&mut order, &mut rng);
-        role.fill(NEITHER);
-        for (n, &i) in order[..calibration + test].iter().enumerate() {
-            role[i] = if n < calibration { CALIBRATION } else { TEST };
+        for (k, &i) in order[..calibration + test].iter().enumerate() {
+            role[i] = if k < calibration { CALIBRATION } else { TEST };
         }
-        covered.fill(0);
-        let mut total = 0usize;
-        for cell in 0..cells {
+    }
+    let mut cell_totals = vec![
+        CellTotals {
+            min_k: usize::MAX,
+            ..CellTotals::default()
+        };
+        cells * e_count
+    ];
+    let counts = cell_totals
+        .par_chunks_mut(e_count.max(1))
+        .enumerate()
+        .fold(
+            || SplitCounts::new(splits, e_count),
+            |mut counts, (cell, totals)| {
+                let cell_entries = &entries[start[cell]..start[cell + 1]];
+                counts.add_cell(cell_entries, &roles, n, &ranks, totals);
+                counts
+            },
+        )
+        .reduce(|| SplitCounts::new(splits, e_count), SplitCounts::merged);
+    let (covered, total) = (&counts.covered, &counts.total);
+    Ok((0..e_count)
+        .map(|e| SplitStudy {
+            per_split: (0..splits)
+                .map(|split| covered[split * e_count + e] as f64 / total[split].max(1) as f64)
+                .collect(),
+            cells: cell_totals.iter().skip(e).step_by(e_count).copied().collect(),
+        })
+        .collect())
+}
+
+/// What [`split_studies`] counts per split, summed over the cells one thread took: the test
+/// scores covered per (split, eps) and the test scores per split (whole numbers, so the sums do
+/// not depend on how the cells were shared out), with the thread's buffers.
+struct SplitCounts {
+    covered: Vec<usize>,
+    total: Vec<usize>,
+    calib: Vec<f64>,
+    tested: Vec<f64>,
+}
+
+impl SplitCounts {
+    fn new(splits: usize, e_count: usize) -> Self {
+        Self {
+            covered: vec![0; splits * e_count],
+            total: vec![0; splits],
+            calib: Vec::new(),
+            tested: Vec::new(),
+        }
+    }
+
+    /// Adds one cell, its unmasked scores `entries` (by trajectory), over every split (`roles`:
+    /// `n` per split), to the counts and to the cell's totals (one per eps).
+    fn add_cell(
+        &mut self,
+        entries: &[(usize, f64)],
+        roles: &[u8],
+        n: usize,
+        ranks: &[Vec<Option<usize>>],
+        totals: &mut [CellTotals],
+    ) {
+        let e_count = totals.len();
+        for (split, role) in roles.chunks(n.max(1)).enumerate().take(self.total.len()) {
+            let (calib, tested) = (&mut self.calib, &mut self.tested);
             calib.clear();
             tested.clear();
-            for &(i, r) in &entries[start[cell]..start[cell + 1]] {
+            for &(i, r) in entries {
                 match role[i] {
                     CALIBRATION => calib.push(r),
                     TEST => tested.push(r),
@@ -382,28 +435,29 @@ pub fn split_studies(
                 continue;
             }
             let k = calib.len();
-            total += tested.len();
+            self.total[split] += tested.len();
             // Every rank asked for lies in the tail from the lowest of them: one selection puts
             // that tail at the end, and sorted it holds each eps's bound at its rank.
             if let Some(q_low) = ranks.iter().filter_map(|r| r[k]).min() {
                 calib.select_nth_unstable_by(q_low - 1, f64::total_cmp);
                 calib[q_low - 1..].sort_unstable_by(f64::total_cmp);
             }
-            for (e, study) in studies.iter_mut().enumerate() {
+            for (e, st) in totals.iter_mut().enumerate() {
                 let bound = ranks[e][k].map_or(f64::INFINITY, |q| calib[q - 1]);
                 let inside = tested.iter().filter(|&&s| s <= bound).count();
-                let st = &mut study.cells[cell];
                 st.total += tested.len() as f64;
                 st.covered += inside as f64;
                 st.min_k = st.min_k.min(k);
-                covered[e] += inside;
+                self.covered[split * e_count + e] += inside;
             }
         }
-        for (study, &c) in studies.iter_mut().zip(&covered) {
-            study.per_split.push(c as f64 / total.max(1) as f64);
-        }
     }
-    Ok(studies)
+
+    fn merged(mut self, other: Self) -> Self {
+        self.covered.iter_mut().zip(&other.covered).for_each(|(a, b)| *a += b);
+        self.total.iter_mut().zip(&other.total).for_each(|(a, b)| *a += b);
+        self
+    }
 }
 
 /// [`split_study`] with each split's calibration cells pooled as [`cell_scores`] does
