@@ -8,7 +8,6 @@
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 
 use confmerge_baselines::policy_names;
-use confmerge_baselines::CalibrationTable;
 use confmerge_bench::{run_episode, Toolbox};
 use confmerge_env::ScenarioConfig;
 use confmerge_predict::*;
@@ -16,16 +15,13 @@ use confmerge_predict::*;
 /// A small trained model and calibration (a few seconds), shared by the benchmarks.
 fn toolbox() -> (Toolbox, SimulatedSplits) {
     let cfg = ScenarioConfig::default();
-    let splits = collect_splits(
-        &cfg,
-        &SplitSizes {
-            train: 3000,
-            calibration: 200,
-            test: 20,
-            seed: 1,
-        },
-    )
-    .unwrap();
+    let sizes = SplitSizes {
+        train: 3000,
+        calibration: 200,
+        test: 20,
+        seed: 1,
+    };
+    let splits = collect_splits(&cfg, &sizes).unwrap();
     let (model, _) = train(
         &splits.train,
         &TrainConfig {
@@ -35,11 +31,8 @@ fn toolbox() -> (Toolbox, SimulatedSplits) {
         },
     )
     .unwrap();
-    let calibration = CalibrationTable::from_predictions(
-        &splits.calibration,
-        &model.predict_dataset(&splits.calibration).unwrap(),
-    )
-    .unwrap();
+    // As command 1 calibrates, with the platoon maxima the joint bound needs.
+    let calibration = confmerge_bench::calibrate(&cfg, &model, &splits.calibration, &sizes, 0).unwrap();
     (Toolbox::trained(cfg, model, calibration), splits)
 }
 
