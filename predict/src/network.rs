@@ -331,6 +331,16 @@ impl<R: Real> BlockStep<R> {
     }
 }
 
+/// Gate `k`'s input before its activation: `W_ih[k] z2 + W_hh[k] h + b_ih[k] + b_hh[k]`.
+#[inline(always)]
+fn gate_input<R: Real, V: Simd<R>>(net: &Net<R>, k: usize, z2: &[V; HIDDEN2], h_prev: &[V; STATE]) -> V {
+    let mut a = neuron(&net.w_ih[k], net.b_ih[k] + net.b_hh[k], z2);
+    for j in 0..STATE {
+        a = a.mul_add_scalar(net.w_hh[k][j], h_prev[j]);
+    }
+    a
+}
+
 /// The recurrent state of a block, `h` and `c`.
 type State<V> = ([V; STATE], [V; STATE]);
 
@@ -354,18 +364,22 @@ fn cell_forward<R: Real, V: Simd<R>>(
     }
     store_all(&z1, &mut s.z1);
     store_all(&z2, &mut s.z2);
+    // The four gates of a state unit side by side: their exponentials are independent chains
+    // of dependent operations, which the CPU overlaps when they sit in one straight run of
+    // code (a loop over all gates one at a time left it waiting on each chain in turn).
     let mut gates = [V::zero(); GATES];
-    for k in 0..GATES {
-        let a = neuron(&net.w_ih[k], net.b_ih[k] + net.b_hh[k], &z2);
-        let mut a = a;
-        for j in 0..STATE {
-            a = a.mul_add_scalar(net.w_hh[k][j], h_prev[j]);
-        }
-        gates[k] = if (2 * STATE..3 * STATE).contains(&k) {
-            a.tanh()
-        } else {
-            a.sigmoid()
-        };
+    for j in 0..STATE {
+        let (i, f, g, o) = (j, STATE + j, 2 * STATE + j, 3 * STATE + j);
+        let (ai, af, ag, ao) = (
+            gate_input(net, i, &z2, h_prev),
+            gate_input(net, f, &z2, h_prev),
+            gate_input(net, g, &z2, h_prev),
+            gate_input(net, o, &z2, h_prev),
+        );
+        gates[i] = ai.sigmoid();
+        gates[f] = af.sigmoid();
+        gates[g] = ag.tanh();
+        gates[o] = ao.sigmoid();
     }
     store_all(&gates, &mut s.gates);
     let (mut h, mut c) = ([V::zero(); STATE], [V::zero(); STATE]);
@@ -433,6 +447,51 @@ fn heads_step<R: Real, V: Simd<R>>(
         }
     }
     dh
+}
+
+/// Every head's output before the final ReLU at one step, into `z4`, for inference: the
+/// arithmetic of [`heads_step`], head by head and operation by operation (so the same bits),
+/// done for two heads side by side. Each output is a chain of dependent additions; one head at
+/// a time, the CPU waited on each chain in turn (four at a time spill registers, and were
+/// slower than one). Measured by `cargo bench --bench speed -- lstm_stream_step` on a 2-core
+/// AMD EPYC: 848 ns a step of 8 HDVs before this and the gate order of [`cell_forward`], 762 ns
+/// after.
+#[inline(always)]
+fn heads_forward<R: Real, V: Simd<R>>(net: &Net<R>, h: &[V; STATE], z4: &mut [Lanes<R>]) {
+    let l_count = net.heads.len();
+    let mut first = 0;
+    while first + 2 <= l_count {
+        head_group::<R, V, 2>(net, first, h, z4);
+        first += 2;
+    }
+    while first < l_count {
+        head_group::<R, V, 1>(net, first, h, z4);
+        first += 1;
+    }
+}
+
+/// Heads `first..first + G` of [`heads_forward`].
+#[inline(always)]
+fn head_group<R: Real, V: Simd<R>, const G: usize>(net: &Net<R>, first: usize, h: &[V; STATE], z4: &mut [Lanes<R>]) {
+    let heads = &net.heads[first..first + G];
+    let mut a3 = [[V::zero(); HEAD_HIDDEN]; G];
+    for q in 0..G {
+        for m in 0..HEAD_HIDDEN {
+            a3[q][m] = neuron(&heads[q].w[m], heads[q].b[m], h).relu();
+        }
+    }
+    let mut out = [V::zero(); G];
+    for q in 0..G {
+        out[q] = V::splat(heads[q].b2);
+    }
+    for m in 0..HEAD_HIDDEN {
+        for q in 0..G {
+            out[q] = out[q].mul_add_scalar(heads[q].w2[m], a3[q][m]);
+        }
+    }
+    for q in 0..G {
+        out[q].store(&mut z4[first + q]);
+    }
 }
 
 /// Backward of the LSTM cell and the encoder at one step. `dh` and `dc` come in as the
@@ -786,8 +845,6 @@ pub struct BlockStream<R> {
     state: Vec<BlockStep<R>>,
     /// Head outputs before the final ReLU, `[block][L]`.
     z4: Vec<Lanes<R>>,
-    /// All-zero targets and mask for the heads (inference has no loss).
-    no_target: Vec<Lanes<R>>,
 }
 
 impl<R: Real> BlockStream<R> {
@@ -801,7 +858,6 @@ impl<R: Real> BlockStream<R> {
             x: Vec::new(),
             state: Vec::new(),
             z4: Vec::new(),
-            no_target: vec![[R::ZERO; BLOCK]; lay.num_candidates],
         };
         s.reset(0);
         s
@@ -898,17 +954,11 @@ impl<R: Real> BlockStream<R> {
     #[inline(always)]
     fn step_with<V: Simd<R>>(&mut self) {
         let l_count = self.net.num_candidates();
-        let mut sse = V::zero();
         let skip = self.first_block;
         for (block, (x, state)) in self.x.iter().zip(self.state.iter_mut()).enumerate().skip(skip) {
             let prev: State<V> = (load_all(&state.h), load_all(&state.c));
             let (h, _) = cell_forward(&self.net, x, &prev, state);
-            let io = StepTargets {
-                target: &self.no_target,
-                mask: &self.no_target,
-                z4: &mut self.z4[block * l_count..(block + 1) * l_count],
-            };
-            heads_step(&self.net, None, &h, io, &mut sse);
+            heads_forward(&self.net, &h, &mut self.z4[block * l_count..(block + 1) * l_count]);
         }
     }
 

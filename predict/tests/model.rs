@@ -72,8 +72,10 @@ fn training_is_deterministic_and_reduces_the_loss() {
     assert!(ra.best_validation_mse < first, "{:?}", ra.epochs);
 }
 
+/// The stream (its own gate and head order, for speed) does each lane's arithmetic operation for
+/// operation as the batch pass does: the same bits, not merely close.
 #[test]
-fn streaming_matches_batch_prediction() {
+fn streaming_is_batch_prediction_bit_for_bit() {
     let s = small_splits();
     let model = quick_train(&s.train);
     let items: Vec<&Trajectory> = s.test.trajectories.iter().take(3).collect();
@@ -88,10 +90,7 @@ fn streaming_matches_batch_prediction() {
         for (n, pred) in batch.iter().enumerate() {
             for l in 0..10 {
                 let (a, b) = (out[n * 10 + l], pred[k * 10 + l] as f64);
-                assert!(
-                    (a - b).abs() < 1e-4 * (1.0 + b.abs()),
-                    "step {k} hdv {n} l {l}: {a} vs {b}"
-                );
+                assert_eq!(a, b, "step {k} hdv {n} l {l}");
             }
         }
     }
