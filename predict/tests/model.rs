@@ -320,3 +320,40 @@ fn a_data_set_must_be_recorded_on_the_scenario_it_is_deployed_in() {
     fewer.candidates.pop();
     assert!(fewer.check_scenario(&cfg, "d.json").is_err());
 }
+
+/// Training keeps each chunk's buffers from batch to batch (`BatchScratch`): over batches of
+/// different sizes (so slots are reused by chunks of other lengths, and some stay idle), every
+/// gradient and loss is the same bits as with fresh buffers.
+#[test]
+fn kept_batch_buffers_give_the_gradients_of_fresh_ones() {
+    use confmerge_predict::network::init_params;
+    use confmerge_predict::predictor::EncodedTrajectory;
+    use confmerge_predict::train::{batch_gradient, batch_gradient_in, BatchScratch};
+    let s = small_splits();
+    let l_count = s.train.num_candidates();
+    let layout = Layout::new(l_count);
+    let mut rng = confmerge_env::EpisodeRng::new(3, 0);
+    let params = init_params(&layout, || rng.uniform());
+    let norm = Normalisation::fit(&s.train).unwrap();
+    let items: Vec<&Trajectory> = s.train.trajectories.iter().collect();
+    let encoded = EncodedTrajectory::encode_all(&norm, l_count, &items);
+    let all: Vec<&EncodedTrajectory> = encoded.iter().collect();
+    let mut scratch = BatchScratch::default();
+    let (mut kept, mut fresh) = (vec![0.0f32; layout.total], vec![0.0f32; layout.total]);
+    let mut start = 0;
+    for size in [64, 20, 97, 8, 64, 33] {
+        let batch = &all[start..start + size];
+        start += size;
+        let a = batch_gradient_in(&params, &layout, batch, 32, &mut kept, &mut scratch);
+        let b = batch_gradient(&params, &layout, batch, 32, &mut fresh);
+        assert_eq!(a.to_bits(), b.to_bits(), "loss, batch of {size}");
+        assert!(
+            kept.iter().zip(&fresh).all(|(x, y)| x.to_bits() == y.to_bits()),
+            "gradient, batch of {size}"
+        );
+        assert!(
+            kept.iter().any(|&g| g != 0.0),
+            "a gradient that is all zero proves nothing"
+        );
+    }
+}
