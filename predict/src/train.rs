@@ -182,9 +182,11 @@ pub fn batch_gradient(
 
 /// What [`batch_gradient`] needs per chunk of a batch: the network's workspace, the chunk's
 /// trajectories laid out in blocks, and its gradient. Kept from one batch to the next, so that
-/// training does not allocate, fault in and zero these buffers for every batch: when it did,
-/// an epoch of `paper`'s training took 0.122-0.127 s (median), against 0.081-0.082 s since
-/// (2-core AMD EPYC), with the same model to the bit.
+/// training does not allocate, fault in and zero these buffers for every batch. Blocks this
+/// large come from fresh pages of the OS each time until the allocator learns to keep them (in
+/// a fresh process, that is): `paper`'s training alone took 0.122-0.127 s an epoch (median)
+/// when they were allocated per batch, 0.081-0.082 s since (2-core AMD EPYC); `cargo bench
+/// --bench speed -- train_epoch` 82 -> 52-54 ms at batch 256, 53 -> 49-52 ms at 64. Same bits.
 #[derive(Debug, Default)]
 pub struct BatchScratch {
     slots: Vec<ChunkSlot>,
