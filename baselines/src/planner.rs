@@ -351,14 +351,22 @@ pub fn floor_arrival(arrival: f64, margin: Margin, floor: f64) -> (f64, Margin) 
 /// margin far above rounding (`tau` shortened by `1e-9` s, `dist` lengthened by `1e-9` of itself
 /// and `1e-9` m), a window that passes is returned as it is; the others go to the floor. Computing
 /// the floor for every HDV and candidate each step had taken about a tenth of a `dense` sweep of
-/// `conformal-rss`.
-#[inline]
+/// `conformal-rss`. The test is inlined into the caller's loop and the rest is a call: inlined
+/// whole it was not, and the result coming back through memory stalled each step's loop over the
+/// HDVs and candidates on the store (about a tenth of a planner's `act`, perf).
+#[inline(always)]
 pub fn floor_arrival_from(now: f64, arrival: f64, margin: Margin, dist: f64, v0: f64, accel: f64) -> (f64, Margin) {
     let tau = arrival - margin.early - now - 1e-9;
     // False for a NaN window or speed (a NaN `dist` counts as 0, as `time_at_full_accel` has it).
     if tau >= 0.0 && (v0 + 0.5 * accel * tau) * tau >= dist.max(0.0) * (1.0 + 1e-9) + 1e-9 {
         return (arrival, margin);
     }
+    floor_arrival_at(now, arrival, margin, dist, v0, accel)
+}
+
+/// [`floor_arrival_from`] where its test did not pass the window as it is.
+#[inline(never)]
+fn floor_arrival_at(now: f64, arrival: f64, margin: Margin, dist: f64, v0: f64, accel: f64) -> (f64, Margin) {
     floor_arrival(arrival, margin, now + time_at_full_accel(dist, v0, accel))
 }
 
@@ -431,6 +439,21 @@ fn last_step_admissible(lim: &PlannerLimits, dist: f64, v: f64) -> bool {
         && u <= lim.u_max + slack
         && v_end >= lim.v_min - slack * dt
         && v_end <= lim.v_max + slack * dt
+}
+
+/// `x.ceil()`, bit for bit, without the call into libm that the baseline x86-64 target makes of
+/// it (it has no rounding instruction): the planner takes a few per call, 1.7% of a sweep (perf).
+#[inline(always)]
+fn ceil(x: f64) -> f64 {
+    // From 2^52 up every double is an integer (and infinities and NaN are their own ceiling).
+    if x.abs() < 4_503_599_627_370_496.0 {
+        let truncated = x as i64 as f64;
+        let up = if truncated < x { truncated + 1.0 } else { truncated };
+        // `-0.5` rounds up to `-0.0`, as `f64::ceil` has it.
+        up.copysign(x)
+    } else {
+        x
+    }
 }
 
 /// Checks a request; errors name the offending entry.
@@ -657,7 +680,7 @@ pub fn plan_with_clearance(
         if confmerge_env::reaches(req.p, c) {
             continue;
         }
-        let k_lo = ((earliest_arrival(lim, dist, req.v) / dt) - 1e-9).ceil().max(1.0) as usize;
+        let k_lo = ceil((earliest_arrival(lim, dist, req.v) / dt) - 1e-9).max(1.0) as usize;
         let latest = latest_arrival(lim, dist, req.v).min(latest_cubic_arrival(lim, dist, req.v));
         let k_hi = (((latest / dt) + 1e-9).floor() as usize).min(max_steps);
         let k_hi = match &best {
@@ -690,7 +713,7 @@ pub fn plan_with_clearance(
                 if reach.is_infinite() {
                     break;
                 }
-                let next = ((reach - req.now) / dt - 1e-9).ceil() as usize;
+                let next = ceil((reach - req.now) / dt - 1e-9) as usize;
                 k = next.max(k + 1);
                 continue;
             }
@@ -733,6 +756,20 @@ pub fn plan_with_clearance(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        /// The planner's `ceil` is `f64::ceil` to the bit: on any double (its bits drawn whole, so
+        /// NaNs, infinities, zeros of both signs and subnormals come up), and on values about the
+        /// integers and halves where rounding is decided.
+        #[test]
+        fn ceil_is_the_standard_ceil_bit_for_bit(bits in any::<u64>(), k in -1e6f64..1e6, nudge in -4i64..=4) {
+            let near = f64::from_bits((k.round() + 0.5 * (nudge % 2) as f64).to_bits().wrapping_add_signed(nudge));
+            for x in [f64::from_bits(bits), near, 4_503_599_627_370_496.0 - 0.5, -4_503_599_627_370_496.0 + 0.5, -0.0, 0.0] {
+                prop_assert_eq!(ceil(x).to_bits(), x.ceil().to_bits(), "x = {:e}", x);
+            }
+        }
+    }
 
     fn limits() -> PlannerLimits {
         PlannerLimits::from_config(&ScenarioConfig::default())

@@ -82,12 +82,12 @@ pub fn fnv1a_hex(bytes: impl IntoIterator<Item = u8>) -> String {
 
 /// FNV-1a 64-bit hash of a byte stream (see [`fnv1a_hex`]).
 pub fn fnv1a(bytes: impl IntoIterator<Item = u8>) -> u64 {
-    let mut h: u64 = 0xcbf29ce484222325;
-    for b in bytes {
-        h ^= b as u64;
-        h = h.wrapping_mul(0x100000001b3);
-    }
-    h
+    // A fold, not a `for` loop: chained and flattened streams (a calibration set's residuals,
+    // say) fold through each part in turn, where `next` went back through every adapter for each
+    // byte (75 instructions a byte there, callgrind; 85 ms for a 9 MB set).
+    bytes.into_iter().fold(0xcbf29ce484222325, |h: u64, b| {
+        (h ^ b as u64).wrapping_mul(0x100000001b3)
+    })
 }
 
 #[cfg(test)]

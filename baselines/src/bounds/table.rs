@@ -287,8 +287,10 @@ impl CalibrationTable {
         let per_sample = self.samples(score);
         let views: Vec<&[f64]> = per_sample.iter().map(Vec::as_slice).collect();
         let (mut scores, pooled_from) = cell_scores(&views, self.steps, self.num_candidates, pool_min);
+        // Unstable is enough: scores equal under `total_cmp` are the same bits, so any order of
+        // them is the same list (and the stable sort was a twentieth of a short sweep, callgrind).
         for s in &mut scores {
-            s.sort_by(f64::total_cmp);
+            s.sort_unstable_by(f64::total_cmp);
         }
         let cells = Arc::new(Cells { scores, pooled_from });
         derived.push((key, cells.clone()));
