@@ -9,6 +9,7 @@ pub mod evaluation;
 pub mod planner;
 pub mod policies;
 pub mod registry;
+pub mod rounding;
 pub mod shield;
 
 pub use bounds::{

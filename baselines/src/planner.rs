@@ -14,6 +14,7 @@ use confmerge_env::{ScenarioConfig, MAX_CANDIDATES, MAX_HDVS};
 
 use crate::bounds::Margin;
 use crate::clearance::Clearance;
+use crate::rounding::{ceil, floor};
 
 /// Why the planner rejects a [`PlanRequest`] ([`check_request`] checks it before planning).
 #[derive(Clone, Debug, Error, PartialEq)]
@@ -441,21 +442,6 @@ fn last_step_admissible(lim: &PlannerLimits, dist: f64, v: f64) -> bool {
         && v_end <= lim.v_max + slack * dt
 }
 
-/// `x.ceil()`, bit for bit, without the call into libm that the baseline x86-64 target makes of
-/// it (it has no rounding instruction): the planner takes a few per call, 1.7% of a sweep (perf).
-#[inline(always)]
-fn ceil(x: f64) -> f64 {
-    // From 2^52 up every double is an integer (and infinities and NaN are their own ceiling).
-    if x.abs() < 4_503_599_627_370_496.0 {
-        let truncated = x as i64 as f64;
-        let up = if truncated < x { truncated + 1.0 } else { truncated };
-        // `-0.5` rounds up to `-0.0`, as `f64::ceil` has it.
-        up.copysign(x)
-    } else {
-        x
-    }
-}
-
 /// Checks a request; errors name the offending entry.
 pub fn check_request(req: &PlanRequest<'_>) -> Result<usize, PlanError> {
     let l_count = req.candidates.len();
@@ -670,7 +656,7 @@ pub fn plan_with_clearance(
         ..*lim
     };
     let dt = lim.dt;
-    let max_steps = (lim.horizon / dt).floor() as usize;
+    let max_steps = floor(lim.horizon / dt) as usize;
     let mut best: Option<Plan> = None;
     let mut win = [(0.0, 0.0); MAX_HDVS];
     let closed = check.map_or([false; MAX_HDVS], |c| c.closed_slots(n));
@@ -682,7 +668,7 @@ pub fn plan_with_clearance(
         }
         let k_lo = ceil((earliest_arrival(lim, dist, req.v) / dt) - 1e-9).max(1.0) as usize;
         let latest = latest_arrival(lim, dist, req.v).min(latest_cubic_arrival(lim, dist, req.v));
-        let k_hi = (((latest / dt) + 1e-9).floor() as usize).min(max_steps);
+        let k_hi = (floor((latest / dt) + 1e-9) as usize).min(max_steps);
         let k_hi = match &best {
             Some(b) => k_hi.min(b.steps.saturating_sub(1)), // only strictly earlier plans help
             None => k_hi,
@@ -756,20 +742,6 @@ pub fn plan_with_clearance(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use proptest::prelude::*;
-
-    proptest! {
-        /// The planner's `ceil` is `f64::ceil` to the bit: on any double (its bits drawn whole, so
-        /// NaNs, infinities, zeros of both signs and subnormals come up), and on values about the
-        /// integers and halves where rounding is decided.
-        #[test]
-        fn ceil_is_the_standard_ceil_bit_for_bit(bits in any::<u64>(), k in -1e6f64..1e6, nudge in -4i64..=4) {
-            let near = f64::from_bits((k.round() + 0.5 * (nudge % 2) as f64).to_bits().wrapping_add_signed(nudge));
-            for x in [f64::from_bits(bits), near, 4_503_599_627_370_496.0 - 0.5, -4_503_599_627_370_496.0 + 0.5, -0.0, 0.0] {
-                prop_assert_eq!(ceil(x).to_bits(), x.ceil().to_bits(), "x = {:e}", x);
-            }
-        }
-    }
 
     fn limits() -> PlannerLimits {
         PlannerLimits::from_config(&ScenarioConfig::default())

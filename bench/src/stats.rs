@@ -1,6 +1,6 @@
 //! Interval estimates, quantiles and the exact McNemar test.
 
-use confmerge_env::EpisodeRng;
+use confmerge_env::{EpisodeRng, IntSampler};
 
 /// The `q`-quantile of a non-empty list, interpolated linearly between order statistics
 /// (Hyndman and Fan's type 7, numpy's default), so readers can check it with `np.quantile`.
@@ -65,22 +65,80 @@ pub fn wilson(k: usize, n: usize) -> (f64, f64) {
     ((centre - half).max(0.0), (centre + half).min(1.0))
 }
 
-/// Percentile bootstrap 95% interval of the mean (2000 resamples, seeded).
+/// Resamples of every bootstrap.
+pub const RESAMPLES: usize = 2000;
+
+/// Percentile bootstrap 95% interval of the mean ([`RESAMPLES`] resamples, seeded).
 pub fn bootstrap_mean(values: &[f64], seed: u64) -> (f64, f64) {
-    if values.is_empty() {
-        return (f64::NAN, f64::NAN);
+    Bootstrap::new(seed, 0).mean_interval(values)
+}
+
+/// The bootstraps of one seed, those of lists of one length from resamples drawn once.
+///
+/// A bootstrap of `n` values at seed `s` draws the same `RESAMPLES x n` indices whatever the
+/// values are, and the cells of a sweep all have as many episodes: a summary's seven bootstraps
+/// per cell, over some thirty cells, drew the same indices about two hundred times (the draws and
+/// their division were nine tenths of writing a sweep's tables). Lists of the shared length read
+/// the drawn indices; the others draw their own, one resample at a time. Either way each
+/// resample's mean is the same sum in the same order, so the intervals are the same bits.
+#[derive(Clone, Debug)]
+pub struct Bootstrap {
+    seed: u64,
+    /// The length the drawn indices are for (0: none drawn).
+    shared_len: usize,
+    /// `RESAMPLES` rows of `shared_len` indices.
+    shared: Vec<u32>,
+}
+
+/// Longest list whose resamples [`Bootstrap`] keeps drawn (16 MB of indices).
+const MAX_SHARED_LEN: usize = 2000;
+
+impl Bootstrap {
+    /// Bootstraps at `seed`, with the resamples of lists of `shared_len` values drawn once (none
+    /// for 0, or a length above [`MAX_SHARED_LEN`]).
+    pub fn new(seed: u64, shared_len: usize) -> Self {
+        let shared_len = if shared_len <= MAX_SHARED_LEN { shared_len } else { 0 };
+        let mut shared = vec![0u32; RESAMPLES * shared_len];
+        if shared_len > 0 {
+            let mut rng = EpisodeRng::new(seed, 7);
+            let pick = IntSampler::new(0, shared_len - 1);
+            for p in &mut shared {
+                *p = pick.draw(&mut rng) as u32;
+            }
+        }
+        Self {
+            seed,
+            shared_len,
+            shared,
+        }
     }
-    let mut rng = EpisodeRng::new(seed, 7);
-    let mut means: Vec<f64> = (0..2000)
-        .map(|_| {
-            let s: f64 = (0..values.len())
-                .map(|_| values[rng.int_inclusive(0, values.len() - 1)])
-                .sum();
-            s / values.len() as f64
-        })
-        .collect();
-    means.sort_by(f64::total_cmp);
-    (means[50], means[1949])
+
+    /// The percentile bootstrap 95% interval of the mean of `values`.
+    pub fn mean_interval(&self, values: &[f64]) -> (f64, f64) {
+        let n = values.len();
+        if n == 0 {
+            return (f64::NAN, f64::NAN);
+        }
+        let mean = |picks: &[u32]| picks.iter().map(|&i| values[i as usize]).sum::<f64>() / n as f64;
+        let mut means: Vec<f64> = if n == self.shared_len {
+            self.shared.chunks_exact(n).map(mean).collect()
+        } else {
+            let mut rng = EpisodeRng::new(self.seed, 7);
+            // `int_inclusive`'s draws, without its division per draw.
+            let pick = IntSampler::new(0, n - 1);
+            let mut picks = vec![0u32; n];
+            (0..RESAMPLES)
+                .map(|_| {
+                    for p in &mut picks {
+                        *p = pick.draw(&mut rng) as u32;
+                    }
+                    mean(&picks)
+                })
+                .collect()
+        };
+        means.sort_by(f64::total_cmp);
+        (means[50], means[1949])
+    }
 }
 
 #[cfg(test)]
@@ -131,6 +189,43 @@ mod tests {
         let (lo, hi) = wilson(10, 100);
         assert!((lo - 0.0552).abs() < 1e-3 && (hi - 0.1744).abs() < 1e-3, "{lo} {hi}");
         assert_eq!(wilson(0, 0), (0.0, 1.0));
+    }
+
+    /// The intervals are those of the bootstrap as it was first written (`int_inclusive` drawn
+    /// inside each resample's sum), whether a list's resamples are shared or drawn for it.
+    #[test]
+    fn shared_and_own_resamples_give_the_first_bootstrap_bit_for_bit() {
+        let first = |values: &[f64], seed: u64| {
+            let mut rng = EpisodeRng::new(seed, 7);
+            let mut means: Vec<f64> = (0..2000)
+                .map(|_| {
+                    let s: f64 = (0..values.len())
+                        .map(|_| values[rng.int_inclusive(0, values.len() - 1)])
+                        .sum();
+                    s / values.len() as f64
+                })
+                .collect();
+            means.sort_by(f64::total_cmp);
+            (means[50], means[1949])
+        };
+        let mut rng = EpisodeRng::new(5, 0);
+        for (n, seed) in [(1, 11), (2, 11), (37, 3), (1000, 11), (999, 11)] {
+            let values: Vec<f64> = (0..n).map(|_| rng.range(-50.0, 60.0)).collect();
+            let want = first(&values, seed);
+            let bits = |(lo, hi): (f64, f64)| (lo.to_bits(), hi.to_bits());
+            assert_eq!(bits(bootstrap_mean(&values, seed)), bits(want), "n {n}");
+            assert_eq!(
+                bits(Bootstrap::new(seed, n).mean_interval(&values)),
+                bits(want),
+                "n {n}, shared"
+            );
+            assert_eq!(
+                bits(Bootstrap::new(seed, n + 1).mean_interval(&values)),
+                bits(want),
+                "n {n}, other shared"
+            );
+        }
+        assert!(Bootstrap::new(11, 10).mean_interval(&[]).0.is_nan());
     }
 
     #[test]

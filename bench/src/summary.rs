@@ -6,7 +6,7 @@ use confmerge_baselines::policy_spec;
 use confmerge_env::ScenarioConfig;
 
 use crate::episode::EpisodeRow;
-use crate::stats::{bootstrap_mean, mcnemar_exact, quantile, wilson};
+use crate::stats::{mcnemar_exact, quantile, wilson, Bootstrap};
 
 /// What a summary needs of the scenario.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -163,6 +163,11 @@ pub fn merge_time_or_limit(r: &EpisodeRow, ctx: &SummaryContext) -> f64 {
 
 /// The summary of one cell's episodes (all of one policy and eps).
 pub fn summarise(rows: &[EpisodeRow], ctx: &SummaryContext) -> SummaryRow {
+    summarise_with(rows, ctx, &Bootstrap::new(BOOTSTRAP_SEED, 0))
+}
+
+/// [`summarise`] with the bootstraps of `boot` (its seed [`BOOTSTRAP_SEED`]).
+fn summarise_with(rows: &[EpisodeRow], ctx: &SummaryContext, boot: &Bootstrap) -> SummaryRow {
     let n = rows.len();
     let rate = |k: usize| k as f64 / n.max(1) as f64;
     let count = |f: &dyn Fn(&EpisodeRow) -> bool| rows.iter().filter(|r| f(r)).count();
@@ -178,8 +183,8 @@ pub fn summarise(rows: &[EpisodeRow], ctx: &SummaryContext) -> SummaryRow {
     let ttcs: Vec<f64> = rows.iter().map(|r| r.min_ttc).filter(|t| !t.is_nan()).collect();
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
     let percentile = |v: &[f64], q: f64| (!v.is_empty()).then(|| quantile(v, q));
-    let (mt_lo, mt_hi) = bootstrap_mean(&merge_times, BOOTSTRAP_SEED);
-    let (all_lo, all_hi) = bootstrap_mean(&all_times, BOOTSTRAP_SEED);
+    let (mt_lo, mt_hi) = boot.mean_interval(&merge_times);
+    let (all_lo, all_hi) = boot.mean_interval(&all_times);
     let total = |f: fn(&EpisodeRow) -> usize| rows.iter().map(f).sum::<usize>();
     let decisions = total(|r| r.decision_predictions);
     let bounded = rows
@@ -197,7 +202,7 @@ pub fn summarise(rows: &[EpisodeRow], ctx: &SummaryContext) -> SummaryRow {
         .filter(|a| !a.is_nan())
         .collect();
     let scores: Vec<f64> = rows.iter().map(|r| r.merge_score).collect();
-    let (score_lo, score_hi) = bootstrap_mean(&scores, BOOTSTRAP_SEED);
+    let (score_lo, score_hi) = boot.mean_interval(&scores);
     let some_if = |ok: bool, x: f64| ok.then_some(x);
     SummaryRow {
         policy: rows.first().map_or(String::new(), |r| r.policy.clone()),
@@ -331,6 +336,11 @@ pub struct PairedRow {
 
 /// `policy` against `reference` on the seeds they share.
 pub fn paired(policy: &[EpisodeRow], reference: &[EpisodeRow]) -> PairedRow {
+    paired_with(policy, reference, &Bootstrap::new(BOOTSTRAP_SEED, 0))
+}
+
+/// [`paired`] with the bootstraps of `boot` (its seed [`BOOTSTRAP_SEED`]).
+fn paired_with(policy: &[EpisodeRow], reference: &[EpisodeRow], boot: &Bootstrap) -> PairedRow {
     let by_seed: std::collections::HashMap<u64, &EpisodeRow> = reference.iter().map(|r| (r.seed, r)).collect();
     let pairs: Vec<(&EpisodeRow, &EpisodeRow)> = policy
         .iter()
@@ -347,8 +357,8 @@ pub fn paired(policy: &[EpisodeRow], reference: &[EpisodeRow]) -> PairedRow {
         .collect();
     let only_policy = viol_diffs.iter().filter(|&&d| d > 0.0).count();
     let only_reference = viol_diffs.iter().filter(|&&d| d < 0.0).count();
-    let (t_lo, t_hi) = bootstrap_mean(&time_diffs, BOOTSTRAP_SEED);
-    let (v_lo, v_hi) = bootstrap_mean(&viol_diffs, BOOTSTRAP_SEED);
+    let (t_lo, t_hi) = boot.mean_interval(&time_diffs);
+    let (v_lo, v_hi) = boot.mean_interval(&viol_diffs);
     let has_times = !time_diffs.is_empty();
     PairedRow {
         policy: policy.first().map_or(String::new(), |r| r.policy.clone()),
@@ -393,10 +403,9 @@ pub fn cell_groups(episodes: &[EpisodeRow]) -> Vec<Vec<EpisodeRow>> {
 /// on the number of threads.
 pub fn summary_rows(episodes: &[EpisodeRow], ctx: &SummaryContext) -> Vec<SummaryRow> {
     use rayon::prelude::*;
-    cell_groups(episodes)
-        .par_iter()
-        .map(|rows| summarise(rows, ctx))
-        .collect()
+    let groups = cell_groups(episodes);
+    let boot = common_bootstrap(&groups);
+    groups.par_iter().map(|rows| summarise_with(rows, ctx, &boot)).collect()
 }
 
 /// Policies every cell is compared with on the same seeds, where the sweep ran them.
@@ -414,7 +423,20 @@ pub fn paired_rows(episodes: &[EpisodeRow]) -> Vec<PairedRow> {
         };
         pairs.extend(groups.iter().filter(|g| g[0].policy != reference).map(|g| (g, base)));
     }
-    pairs.par_iter().map(|(g, base)| paired(g, base)).collect()
+    let boot = common_bootstrap(&groups);
+    pairs.par_iter().map(|(g, base)| paired_with(g, base, &boot)).collect()
+}
+
+/// The bootstraps of a table's cells, with the resamples of the length most cells have (every
+/// cell of a sweep runs the same seeds) drawn once for all.
+fn common_bootstrap(groups: &[Vec<EpisodeRow>]) -> Bootstrap {
+    let mut lengths: Vec<usize> = groups.iter().map(Vec::len).collect();
+    lengths.sort_unstable();
+    let common = lengths
+        .chunk_by(|a, b| a == b)
+        .max_by_key(|run| run.len())
+        .map_or(0, |run| run[0]);
+    Bootstrap::new(BOOTSTRAP_SEED, common)
 }
 
 /// A number for a reader: `-` where there is none, `inf` for an unbounded one.

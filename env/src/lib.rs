@@ -35,7 +35,7 @@ pub use observed::ObservedTraffic;
 pub use presets::{preset, preset_names, Preset, ScenarioStamp, PRESETS};
 pub use record::{PlanEvent, RecordRow, Recording};
 pub use render::{render_rgb, NeighbourWindow, PlanOverlay, RenderOptions, MAX_RENDER_SIDE};
-pub use rng::EpisodeRng;
+pub use rng::{EpisodeRng, IntSampler};
 pub use vector::{Autoreset, VecEnvError, VecMergeEnv, MAX_VEC_ENVS};
 pub use world::{
     admissible_cav_accel, cav_position_after, crossing_time, reaches, CavLane, CavState, Collision, MergeRecord,

@@ -71,6 +71,61 @@ pub fn geometric_from_uniform(p: f64, u: f64) -> u32 {
     ((1.0 - u).ln() / (1.0 - p).ln()).floor() as u32
 }
 
+/// The draws below which `x % span` is exactly uniform on `0..span` (the largest multiple of
+/// `span` that fits).
+#[inline]
+fn rejection_zone(span: u64) -> u64 {
+    u64::MAX - (u64::MAX % span)
+}
+
+/// Uniform integers in `lo..=hi` made as [`EpisodeRng::int_inclusive`] makes them, value for
+/// value from the same stream, with its two divisions (the rejection zone's and the
+/// remainder's) done once for the range: for many draws of one range, a bootstrap's resamples
+/// say, where the remainder's division was most of the time.
+///
+/// The remainder is Lemire, Kaser and Kurz's direct computation ("Faster remainder by direct
+/// computation", 2019, Theorem 1): with `c = ceil(2^128 / span)`, `x % span` is the high 128
+/// bits of `((c x) mod 2^128) span` for every 64-bit `x` and `span`: four multiplications.
+#[derive(Clone, Copy, Debug)]
+pub struct IntSampler {
+    lo: usize,
+    span: u64,
+    zone: u64,
+    /// `ceil(2^128 / span)` modulo 2^128 (0 for a span of 1, whose remainders are 0).
+    inverse: u128,
+}
+
+impl IntSampler {
+    /// Draws in `lo..=hi` (`lo <= hi`).
+    pub fn new(lo: usize, hi: usize) -> Self {
+        let span = (hi - lo + 1) as u64;
+        Self {
+            lo,
+            span,
+            zone: rejection_zone(span),
+            // `u128::MAX / span + 1` is the ceiling for every span above 1 (powers of two
+            // included); for 1 it wraps to 0, which gives remainder 0.
+            inverse: (u128::MAX / span as u128).wrapping_add(1),
+        }
+    }
+
+    /// `x % span`, without a division.
+    #[inline(always)]
+    pub fn remainder(&self, x: u64) -> u64 {
+        let low = self.inverse.wrapping_mul(x as u128);
+        let (low_lo, low_hi) = (low as u64 as u128, (low >> 64) as u64 as u128);
+        let span = self.span as u128;
+        // The high 128 bits of the 192-bit `low * span`, of which only the top 64 are nonzero.
+        ((low_hi * span + ((low_lo * span) >> 64)) >> 64) as u64
+    }
+
+    /// The next draw of `rng` in the range: what `rng.int_inclusive(lo, hi)` would return.
+    #[inline]
+    pub fn draw(&self, rng: &mut EpisodeRng) -> usize {
+        self.lo + rng.draw_in_zone(self.zone, |x| self.remainder(x)) as usize
+    }
+}
+
 impl EpisodeRng {
     /// Stream `stream` of episode `seed`.
     pub fn new(seed: u64, stream: u64) -> Self {
@@ -97,12 +152,16 @@ impl EpisodeRng {
     /// Uniform integer in `lo..=hi`.
     pub fn int_inclusive(&mut self, lo: usize, hi: usize) -> usize {
         let span = (hi - lo + 1) as u64;
-        // Rejection sampling keeps the draw exactly uniform.
-        let zone = u64::MAX - (u64::MAX % span);
+        lo + self.draw_in_zone(rejection_zone(span), |x| x % span) as usize
+    }
+
+    /// `rem` of the first draw below `zone`: rejection sampling keeps the draw exactly uniform.
+    #[inline(always)]
+    fn draw_in_zone(&mut self, zone: u64, rem: impl Fn(u64) -> u64) -> u64 {
         loop {
             let x = self.inner.next_u64();
             if x < zone {
-                return lo + (x % span) as usize;
+                return rem(x);
             }
         }
     }
@@ -400,6 +459,31 @@ mod tests {
         }
         assert_eq!(rng.failures_before_success(0.0), u32::MAX);
         assert_eq!(rng.failures_before_success(1.0), 0);
+    }
+
+    proptest::proptest! {
+        /// The sampler's remainder is `%` for any draw and span (spans of every size, 1 and the
+        /// powers of two among them), and its draws are `int_inclusive`'s, value for value.
+        #[test]
+        fn the_sampler_draws_what_int_inclusive_draws(
+            x in proptest::prelude::any::<u64>(),
+            bits in 0u32..64,
+            low in proptest::prelude::any::<u64>(),
+            lo in 0usize..1000,
+            seed in proptest::prelude::any::<u64>(),
+        ) {
+            for span in [(low >> bits).max(1), 1 << bits, u64::MAX, u64::MAX - 1, 1, 2, 3, 1000] {
+                let sampler = IntSampler::new(0, (span - 1) as usize);
+                proptest::prop_assert_eq!(sampler.remainder(x), x % span, "span {}", span);
+                proptest::prop_assert_eq!(sampler.remainder(u64::MAX), u64::MAX % span, "span {}", span);
+            }
+            let hi = lo + (low % 5000) as usize;
+            let (mut a, mut b) = (EpisodeRng::new(seed, 7), EpisodeRng::new(seed, 7));
+            let sampler = IntSampler::new(lo, hi);
+            for _ in 0..100 {
+                proptest::prop_assert_eq!(sampler.draw(&mut a), b.int_inclusive(lo, hi));
+            }
+        }
     }
 
     #[test]

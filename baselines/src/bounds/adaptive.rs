@@ -22,7 +22,7 @@ pub const ADAPTIVE_GAMMA: f64 = 0.0005;
 /// gives the exact rank [`super::conformal_rank`] gives.
 pub fn score_at_level(sorted: &[f64], alpha: f64) -> f64 {
     let n = sorted.len() as f64 + 1.0;
-    let q = n - (n * alpha + 1e-9).floor();
+    let q = n - crate::rounding::floor(n * alpha + 1e-9);
     if q > sorted.len() as f64 {
         f64::INFINITY
     } else if q < 1.0 {
