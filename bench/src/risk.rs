@@ -327,19 +327,11 @@ pub fn risk_study(
     episodes: usize,
     seeds: &[u64],
 ) -> Result<RiskStudy, HarnessError> {
-    use rayon::prelude::*;
-    // The eps side by side: each test's episodes run in parallel over their seeds, and while the
-    // last episodes of one finish, another eps's keep the other core busy (one after the other,
-    // the stage kept 1.8 of 2 cores busy). Every test is a function of its seeds alone, so the
-    // rows are the same.
-    let choices: Vec<RiskChoice> = eps_list
-        .par_iter()
-        .map(|&eps| learn_then_test(tools, eps, DEFAULT_RISK_DELTA, DEFAULT_SCALES, episodes))
-        .collect::<Result<_, _>>()?;
     let mut rows = Vec::new();
     let mut starts = Vec::new();
-    for choice in choices {
-        starts.push((choice.eps, choice.scale.unwrap_or(DEFAULT_SCALES[0])));
+    for &eps in eps_list {
+        let choice = learn_then_test(tools, eps, DEFAULT_RISK_DELTA, DEFAULT_SCALES, episodes)?;
+        starts.push((eps, choice.scale.unwrap_or(DEFAULT_SCALES[0])));
         rows.extend(choice.tests);
     }
     let (online, episodes) = deploy_risk_choices(tools, &starts, seeds)?;
