@@ -483,6 +483,7 @@ fn windows(req: &PlanRequest<'_>, lim: &PlannerLimits, n: usize, l: usize, out: 
     // An HDV that was past the candidate before the episode began (arrival `-inf`) forbids
     // nothing; an HDV with an infinite margin is unbounded.
     let mut unbounded = [false; MAX_HDVS];
+    let mut any_unbounded = false;
     for i in 0..n {
         let (mu, c) = (req.arrivals[i * l_count + l], req.margins[i * l_count + l]);
         out[i] = if mu == f64::NEG_INFINITY {
@@ -491,6 +492,10 @@ fn windows(req: &PlanRequest<'_>, lim: &PlannerLimits, n: usize, l: usize, out: 
             (mu - lim.delta - c.early, mu + lim.delta + c.late)
         };
         unbounded[i] = (c.early.is_infinite() || c.late.is_infinite()) && mu.is_finite();
+        any_unbounded |= unbounded[i];
+    }
+    if !any_unbounded {
+        return;
     }
     // An unbounded HDV arrives somewhere between its leader and its follower (no overtaking in
     // one lane): forbid everything from the leader's window to the follower's. (Only the

@@ -539,8 +539,10 @@ impl MergePolicy for PlannerPolicy {
         }
         self.arrivals.clear();
         self.margins.clear();
-        for l in 0..l_count {
-            let c = self.bound.window(traffic.step, l);
+        let mut row = [Margin::symmetric(0.0); MAX_CANDIDATES];
+        let row = &mut row[..l_count];
+        self.bound.window_row(traffic.step, row);
+        for (l, &c) in row.iter().enumerate() {
             let last = self.last_margin[l];
             if c.early > last.early + 1e-12 || c.late > last.late + 1e-12 {
                 self.diag.bounds_monotone = false;
@@ -548,6 +550,8 @@ impl MergePolicy for PlannerPolicy {
             self.last_margin[l] = c;
         }
         for i in 0..n {
+            // Indexed like the calibration data: steps since the HDV came into view.
+            self.bound.window_row(traffic.observed_steps(i), row);
             for l in 0..l_count {
                 match traffic.arrival(i, l) {
                     Some(tau) => {
@@ -556,11 +560,7 @@ impl MergePolicy for PlannerPolicy {
                     }
                     None => {
                         let mut arrival = traffic.time + self.mu[i * l_count + l];
-                        // Indexed like the calibration data: steps since the HDV came into view.
-                        let mut margin = self
-                            .bound
-                            .window(traffic.observed_steps(i), l)
-                            .scaled(self.margin_scale);
+                        let mut margin = row[l].scaled(self.margin_scale);
                         if let Some(accel) = self.arrival_floor {
                             let dist = traffic.candidates[l] - traffic.hdv_p[i];
                             let v0 = traffic.hdv_v[i].max(0.0);

@@ -224,6 +224,14 @@ impl Label {
 pub trait UncertaintyBound: Send {
     /// The margins of cell `(t, l)`, s: each `>= 0`, `+inf` where no finite margin is justified.
     fn window(&self, t: usize, l: usize) -> Margin;
+    /// The margins of cells `(t, 0)` to `(t, out.len() - 1)`, each [`UncertaintyBound::window`]'s,
+    /// in one call: a planner reads a row per HDV each step, and a call through the trait object
+    /// per cell was 3% of a sweep's instructions (callgrind).
+    fn window_row(&self, t: usize, out: &mut [Margin]) {
+        for (l, m) in out.iter_mut().enumerate() {
+            *m = self.window(t, l);
+        }
+    }
     /// `C^l(t)` of a symmetric bound (the larger side of [`UncertaintyBound::window`]).
     fn margin(&self, t: usize, l: usize) -> f64 {
         self.window(t, l).envelope()
@@ -243,6 +251,10 @@ impl<T: UncertaintyBound + Sync> UncertaintyBound for std::sync::Arc<T> {
     #[inline]
     fn window(&self, t: usize, l: usize) -> Margin {
         (**self).window(t, l)
+    }
+    #[inline]
+    fn window_row(&self, t: usize, out: &mut [Margin]) {
+        (**self).window_row(t, out)
     }
 }
 
