@@ -6,7 +6,7 @@
 //! `inflow` sweep `floor` (perf).
 
 /// From 2^52 up every double is an integer (and infinities and NaN are their own floor and
-/// ceiling).
+/// ceiling: `f64::floor` returns even a signalling NaN as it is, checked in the test).
 const ALL_INTEGERS_FROM: f64 = 4_503_599_627_370_496.0;
 
 /// `x.floor()`, bit for bit.
@@ -42,13 +42,16 @@ mod tests {
 
     proptest! {
         /// Both are the standard functions to the bit: on any double (its bits drawn whole, so
-        /// NaNs, infinities, zeros of both signs and subnormals come up), and on values about the
-        /// integers and halves where rounding is decided.
+        /// NaNs, infinities, zeros of both signs and subnormals come up), on signalling NaNs, and on
+        /// values about the integers and halves where rounding is decided.
         #[test]
         fn floor_and_ceil_are_the_standard_ones_bit_for_bit(bits in any::<u64>(), k in -1e6f64..1e6, nudge in -4i64..=4) {
             let near = f64::from_bits((k.round() + 0.5 * (nudge % 2) as f64).to_bits().wrapping_add_signed(nudge));
             let edge = ALL_INTEGERS_FROM - 0.5;
-            for x in [f64::from_bits(bits), near, edge, -edge, ALL_INTEGERS_FROM, -0.0, 0.0, -0.5, 0.5] {
+            let signalling = [f64::from_bits(0x7FF0_0000_0000_0001), f64::from_bits(0xFFF0_0000_0000_0001)];
+            for x in [f64::from_bits(bits), near, edge, -edge, ALL_INTEGERS_FROM, -0.0, 0.0, -0.5, 0.5, signalling[0], signalling[1]] {
+                // Through `black_box`, so that `f64`'s side is computed at run time, not folded.
+                let x = std::hint::black_box(x);
                 prop_assert_eq!(floor(x).to_bits(), x.floor().to_bits(), "floor of {:e}", x);
                 prop_assert_eq!(ceil(x).to_bits(), x.ceil().to_bits(), "ceil of {:e}", x);
             }

@@ -76,9 +76,10 @@ pub fn bootstrap_mean(values: &[f64], seed: u64) -> (f64, f64) {
 /// The bootstraps of one seed, those of lists of one length from resamples drawn once.
 ///
 /// A bootstrap of `n` values at seed `s` draws the same `RESAMPLES x n` indices whatever the
-/// values are, and the cells of a sweep all have as many episodes: a summary's seven bootstraps
-/// per cell, over some thirty cells, drew the same indices about two hundred times (the draws and
-/// their division were nine tenths of writing a sweep's tables). Lists of the shared length read
+/// values are, and the cells of a sweep all have as many episodes: four of a cell's seven
+/// bootstraps are of lists of every episode (all merge times, scores, and per reference the
+/// violation differences), so over some thirty cells a summary drew the same indices a hundred
+/// times (the draws and their division were nine tenths of writing a sweep's tables). Lists of the shared length read
 /// the drawn indices; the others draw their own, one resample at a time. Either way each
 /// resample's mean is the same sum in the same order, so the intervals are the same bits.
 #[derive(Clone, Debug)]
@@ -100,11 +101,11 @@ impl Bootstrap {
         let shared_len = if shared_len <= MAX_SHARED_LEN { shared_len } else { 0 };
         let mut shared = vec![0u32; RESAMPLES * shared_len];
         if shared_len > 0 {
-            let mut rng = EpisodeRng::new(seed, 7);
-            let pick = IntSampler::new(0, shared_len - 1);
-            for p in &mut shared {
-                *p = pick.draw(&mut rng) as u32;
-            }
+            draw_indices(
+                &IntSampler::new(0, shared_len - 1),
+                &mut EpisodeRng::new(seed, 7),
+                &mut shared,
+            );
         }
         Self {
             seed,
@@ -124,20 +125,26 @@ impl Bootstrap {
             self.shared.chunks_exact(n).map(mean).collect()
         } else {
             let mut rng = EpisodeRng::new(self.seed, 7);
-            // `int_inclusive`'s draws, without its division per draw.
             let pick = IntSampler::new(0, n - 1);
             let mut picks = vec![0u32; n];
             (0..RESAMPLES)
                 .map(|_| {
-                    for p in &mut picks {
-                        *p = pick.draw(&mut rng) as u32;
-                    }
+                    draw_indices(&pick, &mut rng, &mut picks);
                     mean(&picks)
                 })
                 .collect()
         };
         means.sort_by(f64::total_cmp);
-        (means[50], means[1949])
+        // The 2.5% and 97.5% points of the sorted means (50th and 1950th of 2000).
+        (means[RESAMPLES / 40], means[RESAMPLES - 1 - RESAMPLES / 40])
+    }
+}
+
+/// `picks` filled with the next draws of `pick`: `int_inclusive`'s, without its division per
+/// draw. As `u32`, half the memory of `usize`: no list here has 2^32 values (32 GB of them).
+fn draw_indices(pick: &IntSampler, rng: &mut EpisodeRng, picks: &mut [u32]) {
+    for p in picks {
+        *p = pick.draw(rng) as u32;
     }
 }
 
