@@ -96,7 +96,7 @@ const MAX_SHARED_LEN: usize = 2000;
 
 impl Bootstrap {
     /// Bootstraps at `seed`, with the resamples of lists of `shared_len` values drawn once (none
-    /// for 0, or a length above [`MAX_SHARED_LEN`]).
+    /// for 0, or a length above `MAX_SHARED_LEN`, 2000).
     pub fn new(seed: u64, shared_len: usize) -> Self {
         let shared_len = if shared_len <= MAX_SHARED_LEN { shared_len } else { 0 };
         let mut shared = vec![0u32; RESAMPLES * shared_len];
