@@ -79,9 +79,10 @@ pub fn bootstrap_mean(values: &[f64], seed: u64) -> (f64, f64) {
 /// values are, and the cells of a sweep all have as many episodes: four of a cell's seven
 /// bootstraps are of lists of every episode (all merge times, scores, and per reference the
 /// violation differences), so over some thirty cells a summary drew the same indices a hundred
-/// times (the draws and their division were nine tenths of writing a sweep's tables). Lists of the shared length read
-/// the drawn indices; the others draw their own, one resample at a time. Either way each
-/// resample's mean is the same sum in the same order, so the intervals are the same bits.
+/// times (the draws and their division were nine tenths of writing a sweep's tables). Lists of
+/// the shared length read the drawn indices; the others draw their own, one resample at a time.
+/// Either way each resample's mean is the same sum in the same order, so the intervals are the
+/// same bits.
 #[derive(Clone, Debug)]
 pub struct Bootstrap {
     seed: u64,

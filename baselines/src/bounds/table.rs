@@ -288,7 +288,7 @@ impl CalibrationTable {
         let views: Vec<&[f64]> = per_sample.iter().map(Vec::as_slice).collect();
         let (mut scores, pooled_from) = cell_scores(&views, self.steps, self.num_candidates, pool_min);
         // Unstable is enough: scores equal under `total_cmp` are the same bits, so any order of
-        // them is the same list (and the stable sort was a twentieth of a short sweep, callgrind).
+        // them is the same list (and the stable sort was 3% of a short sweep's instructions, callgrind).
         for s in &mut scores {
             s.sort_unstable_by(f64::total_cmp);
         }
