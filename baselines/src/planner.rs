@@ -557,6 +557,12 @@ pub struct ClearanceCheck<'a> {
     /// the follower falls back or the leader pulls away, which the predictor, open loop,
     /// forecast for drivers who did neither (traced in `docs/safe-in-space.md`).
     pub min_slot_headway: f64,
+    /// How far inside the clearance's merge speeds, m/s, the merge speed is kept where it can
+    /// be: the energy-optimal speed clamped into `[v_lo + m, v_hi - m]` of
+    /// `ClearanceCheck::merge_speeds` (their midpoint where they are closer than `2 m`), then into
+    /// what the acceleration and speed limits allow. `0`: the energy-optimal speed among those
+    /// that keep the clearance.
+    pub merge_speed_margin: f64,
 }
 
 /// Forbids, in the windows `win` of one candidate, every time between the windows of HDVs `i`
@@ -601,7 +607,7 @@ impl ClearanceCheck<'_> {
     /// ([`Clearance::max_rear_speed`]), and `v (mu - C- - t) - length >= d(v, v_m)` ahead of it,
     /// which floors `v_m` ([`Clearance::min_front_speed`]); `d` is [`Clearance::required_gap`].
     /// HDVs with an infinite margin are left to the windows, which forbid their whole range.
-    fn merge_speeds(&self, c: &Clearance, req: &PlanRequest<'_>, l: usize, t: f64) -> Option<(f64, f64)> {
+    pub fn merge_speeds(&self, c: &Clearance, req: &PlanRequest<'_>, l: usize, t: f64) -> Option<(f64, f64)> {
         let l_count = req.candidates.len();
         let (mut v_lo, mut v_hi) = (0.0f64, f64::INFINITY);
         for (i, &v) in self.speeds.iter().enumerate() {
@@ -635,6 +641,21 @@ impl ClearanceCheck<'_> {
             }
         }
         (v_lo <= v_hi).then_some((v_lo, v_hi))
+    }
+}
+
+/// The merge speeds `margin` inside the clearance's `[v_lo, v_hi]` (its midpoint where it is
+/// narrower than `2 margin`); `None` for no margin.
+fn robust_speeds(v_lo: f64, v_hi: f64, margin: f64) -> Option<(f64, f64)> {
+    if margin <= 0.0 {
+        return None;
+    }
+    let (a, b) = (v_lo + margin, v_hi - margin);
+    if a <= b {
+        Some((a, b))
+    } else {
+        let mid = 0.5 * (v_lo + v_hi);
+        Some((mid, mid))
     }
 }
 
@@ -714,6 +735,7 @@ pub fn plan_with_clearance(
                 continue;
             }
             if let Some((mut w_lo, mut w_hi)) = terminal_speed_range(lim, t, dist, req.v) {
+                let mut robust = None;
                 // With a clearance to keep, the merge speed is the energy-optimal one among those
                 // that keep it (it is the energy-optimal one when that keeps it).
                 if let Some((check, c)) = check.and_then(|ch| ch.clearance.as_ref().map(|c| (ch, c))) {
@@ -726,8 +748,12 @@ pub fn plan_with_clearance(
                         k += 1;
                         continue;
                     }
+                    robust = robust_speeds(v_lo, v_hi, check.merge_speed_margin);
                 }
-                let w = energy_optimal_within(t, dist, req.v, w_lo, w_hi);
+                let w = match robust {
+                    Some((a, b)) => energy_optimal_within(t, dist, req.v, a - req.v, b - req.v).clamp(w_lo, w_hi),
+                    None => energy_optimal_within(t, dist, req.v, w_lo, w_hi),
+                };
                 best = Some(Plan {
                     candidate: l,
                     merge_position: c,

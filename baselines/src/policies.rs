@@ -297,6 +297,9 @@ pub struct PlannerPolicy {
     /// The measured headway a slot's HDVs need, in units of `2 delta`
     /// ([`PlannerPolicy::with_slot_headway`]; 0: every slot).
     slot_headway: f64,
+    /// How far inside the clearance's merge speeds plans merge, m/s
+    /// ([`PlannerPolicy::with_merge_speed_margin`]; 0: at the energy-optimal one).
+    merge_speed_margin: f64,
     pub(crate) diag: Diagnostics,
 }
 
@@ -335,6 +338,7 @@ impl PlannerPolicy {
             plan_clearance: None,
             arrival_floor: None,
             slot_headway: 0.0,
+            merge_speed_margin: 0.0,
             diag: Diagnostics::default(),
         }
     }
@@ -415,6 +419,16 @@ impl PlannerPolicy {
     pub fn with_slot_headway(mut self, factor: f64) -> Result<Self, PolicyError> {
         let valid = factor.is_finite() && factor >= 0.0;
         self.slot_headway = self.checked("slot_headway", factor, "a finite factor >= 0 on 2 delta", valid)?;
+        Ok(self)
+    }
+
+    /// The planner whose plans merge `margin` m/s inside the merge speeds that keep the plan's
+    /// clearance ([`crate::planner::ClearanceCheck::merge_speed_margin`]), where they can: a
+    /// merge speed at the edge of that range keeps the clearance only if the neighbours are
+    /// where their bounds put them. `margin` finite and `>= 0`.
+    pub fn with_merge_speed_margin(mut self, margin: f64) -> Result<Self, PolicyError> {
+        let valid = margin.is_finite() && margin >= 0.0;
+        self.merge_speed_margin = self.checked("merge_speed_margin", margin, "a finite speed >= 0 m/s", valid)?;
         Ok(self)
     }
 
@@ -588,6 +602,7 @@ impl MergePolicy for PlannerPolicy {
             speeds: traffic.hdv_v,
             positions: traffic.hdv_p,
             min_slot_headway: self.slot_headway * 2.0 * self.limits.delta,
+            merge_speed_margin: self.merge_speed_margin,
         });
         let result = plan_with_clearance(&req, &self.limits, check.as_ref()).unwrap_or(None);
         self.diag.record_plan(traffic, result.as_ref(), start);

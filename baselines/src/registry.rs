@@ -78,8 +78,9 @@ impl std::fmt::Debug for PolicySpec {
 /// ([`PlannerPolicy::with_gate`]) and its reaction time, the margin scale
 /// ([`PlannerPolicy::with_margin_scale`]), the plan's clearance
 /// ([`PlannerPolicy::with_plan_clearance`]), the arrival floor
-/// ([`PlannerPolicy::with_arrival_floor`]) and the slot headway
-/// ([`PlannerPolicy::with_slot_headway`]); by default the paper's planner unchanged.
+/// ([`PlannerPolicy::with_arrival_floor`]), the slot headway
+/// ([`PlannerPolicy::with_slot_headway`]) and the merge speed margin
+/// ([`PlannerPolicy::with_merge_speed_margin`]); by default the paper's planner unchanged.
 const PLANNER_PARAMS: &[ParamSpec] = &[
     ParamSpec {
         name: "gate",
@@ -111,6 +112,11 @@ const PLANNER_PARAMS: &[ParamSpec] = &[
         default: 0.0,
         description: "a slot between consecutive HDVs is planned only where their measured headway (front to front, over the follower's speed) is at least this factor times 2 delta; 0: every slot",
     },
+    ParamSpec {
+        name: "merge_speed_margin",
+        default: 0.0,
+        description: "plans merge this far inside the merge speeds that keep the clearance, where they can, m/s; 0: the energy-optimal speed among them",
+    },
 ];
 
 /// The space-safe planner's `slot_headway` ([`PlannerPolicy::with_slot_headway`]): the
@@ -120,6 +126,17 @@ const PLANNER_PARAMS: &[ParamSpec] = &[
 /// mean merge time on those episodes, summed over the six presets, at eps 0.1 and at eps 0.05
 /// (`docs/safe-in-space.md`).
 pub const DEFAULT_SLOT_HEADWAY: f64 = 1.0;
+
+/// The space-safe planner's `merge_speed_margin` ([`PlannerPolicy::with_merge_speed_margin`]),
+/// m/s. Merging at the edge of the speeds that keep the clearance, the plan holds only while
+/// the follower comes no nearer than its bound put it; 1 m/s more of the CAV's speed takes
+/// about `v / b` = 6 m (a quarter of a second at 25 m/s) off the follower's RSS distance.
+/// Chosen on tuning seeds 30000000 onwards (neither the test seeds nor Learn-then-Test's):
+/// `confmerge risk` on 1000 of them in every preset, of the margins 0, 1, 2, 3 and 4 m/s, 1
+/// brought the most (preset, eps) cells to the targets (success 0.98, 0.97 in
+/// `dense-inflow`, and episode risk at most eps): 12 of 18 against 8 at 0, 11 at 2 and 10 at 3
+/// and 4 (`docs/safe-in-space.md`).
+pub const DEFAULT_MERGE_SPEED_MARGIN: f64 = 1.0;
 
 /// [`PLANNER_PARAMS`] with the gate on.
 const GATED_PLANNER_PARAMS: &[ParamSpec] = &[
@@ -132,10 +149,12 @@ const GATED_PLANNER_PARAMS: &[ParamSpec] = &[
     PLANNER_PARAMS[3],
     PLANNER_PARAMS[4],
     PLANNER_PARAMS[5],
+    PLANNER_PARAMS[6],
 ];
 
-/// [`PLANNER_PARAMS`] with the gate, the plan's clearance and the arrival floor on, and the slot
-/// headway at [`DEFAULT_SLOT_HEADWAY`]: the space-safe planner.
+/// [`PLANNER_PARAMS`] with the gate, the plan's clearance and the arrival floor on, the slot
+/// headway at [`DEFAULT_SLOT_HEADWAY`] and the merge speed margin at
+/// [`DEFAULT_MERGE_SPEED_MARGIN`]: the space-safe planner.
 const SPACE_SAFE_PARAMS: &[ParamSpec] = &[
     GATED_PLANNER_PARAMS[0],
     PLANNER_PARAMS[1],
@@ -152,6 +171,10 @@ const SPACE_SAFE_PARAMS: &[ParamSpec] = &[
         default: DEFAULT_SLOT_HEADWAY,
         ..PLANNER_PARAMS[5]
     },
+    ParamSpec {
+        default: DEFAULT_MERGE_SPEED_MARGIN,
+        ..PLANNER_PARAMS[6]
+    },
 ];
 
 /// The planner policy named `name` with the bound kind `bound` of the bound registry and the
@@ -165,8 +188,8 @@ fn planner_from_registry(
 ) -> Result<Box<dyn MergePolicy>, PolicyError> {
     // Values in `PLANNER_PARAMS` order; a caller that builds `PolicyInputs` by hand with fewer
     // gets the rest from `params`, the policy's own defaults (not the paper planner's).
-    let [gate, reaction, scale, clearance, floor, slot_headway] =
-        [0, 1, 2, 3, 4, 5].map(|i| inputs.params.get(i).copied().unwrap_or(params[i].default));
+    let [gate, reaction, scale, clearance, floor, slot_headway, speed_margin] =
+        [0, 1, 2, 3, 4, 5, 6].map(|i| inputs.params.get(i).copied().unwrap_or(params[i].default));
     let range = |param: &str, value: f64, expected: &'static str| PolicyError::ParamRange {
         policy: name.to_string(),
         param: param.to_string(),
@@ -183,7 +206,8 @@ fn planner_from_registry(
     }
     let mut policy = planner(name, name, bound, inputs)?
         .with_margin_scale(scale)?
-        .with_slot_headway(slot_headway)?;
+        .with_slot_headway(slot_headway)?
+        .with_merge_speed_margin(speed_margin)?;
     let distance = Clearance::from_config(inputs.config, reaction);
     if gate == 1.0 {
         policy = policy.with_gate(distance);

@@ -152,7 +152,7 @@ proptest! {
             positions.push(x);
             x -= rng.range(5.0, 90.0);
         }
-        let check = ClearanceCheck { clearance: None, speeds: &speeds, positions: &positions, min_slot_headway };
+        let check = ClearanceCheck { clearance: None, speeds: &speeds, positions: &positions, min_slot_headway, merge_speed_margin: 0.0 };
         let got = plan_with_clearance(&req, &given, Some(&check)).unwrap();
         if min_slot_headway == 0.0 {
             prop_assert_eq!(got.map(|p| (p.candidate, p.steps)), plan(&req, &given).unwrap().map(|p| (p.candidate, p.steps)));
@@ -308,4 +308,62 @@ fn unbounded_hdv_rules_out_the_slots_next_to_it() {
         "{}",
         pl.merge_time
     );
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(300))]
+
+    /// A merge speed margin moves only the merge speed: the plan merges at the same candidate at
+    /// the same time as without it, within the acceleration and speed limits, at a speed that
+    /// keeps the clearance ([`ClearanceCheck::merge_speeds`]) and lies `margin` inside it where
+    /// the limits allow (at the middle of it where it is narrower than `2 margin`).
+    #[test]
+    fn a_merge_speed_margin_moves_only_the_merge_speed(
+        (p, v, arrivals, margins) in scenario(),
+        seed in any::<u64>(),
+        margin in 0.25f64..6.0,
+    ) {
+        use confmerge_baselines::planner::{plan_with_clearance, ClearanceCheck};
+        use confmerge_baselines::Clearance;
+        let given = limits();
+        let cands: Vec<f64> = (0..10).map(|l| 200.0 + 20.0 * l as f64).collect();
+        let req = PlanRequest { now: 0.0, p, v, candidates: &cands, arrivals: &arrivals, margins: &margins };
+        let n = arrivals.len() / cands.len();
+        let mut rng = EpisodeRng::new(seed, 2);
+        let speeds: Vec<f64> = (0..n).map(|_| rng.range(15.0, 35.0)).collect();
+        let mut positions = Vec::with_capacity(n);
+        let mut x = rng.range(150.0, 400.0);
+        for _ in 0..n {
+            positions.push(x);
+            x -= rng.range(20.0, 90.0);
+        }
+        let clearance = Clearance::from_config(&ScenarioConfig::default(), 0.5);
+        let check = |merge_speed_margin: f64| ClearanceCheck {
+            clearance: Some(clearance),
+            speeds: &speeds,
+            positions: &positions,
+            min_slot_headway: 0.0,
+            merge_speed_margin,
+        };
+        let (plain, robust) = (check(0.0), check(margin));
+        let without = plan_with_clearance(&req, &given, Some(&plain)).unwrap();
+        let with = plan_with_clearance(&req, &given, Some(&robust)).unwrap();
+        prop_assert_eq!(with.as_ref().map(|p| (p.candidate, p.steps)), without.as_ref().map(|p| (p.candidate, p.steps)));
+        let Some(pl) = with else { return Ok(()) };
+        let lim = PlannerLimits { v_min: given.v_min.min(v), v_max: given.v_max.max(v), ..given };
+        let (t, dist) = (pl.steps as f64 * lim.dt, cands[pl.candidate] - p);
+        prop_assert!(kinematics_ok(&lim, v, dist, t, pl.merge_speed - v, -1e-7));
+        let (v_lo, v_hi) = robust.merge_speeds(&clearance, &req, pl.candidate, pl.merge_time).unwrap();
+        prop_assert!(pl.merge_speed >= v_lo - 1e-9 && pl.merge_speed <= v_hi + 1e-9);
+        // Where the limits allow a speed `margin` inside (or at the middle), the speed is one.
+        let (w_lo, w_hi) = terminal_speed_range(&lim, t, dist, v).unwrap();
+        let (mut a, mut b) = (v_lo + margin, v_hi - margin);
+        if a > b {
+            (a, b) = (0.5 * (v_lo + v_hi), 0.5 * (v_lo + v_hi));
+        }
+        if a.max(v + w_lo) <= b.min(v + w_hi) {
+            prop_assert!(pl.merge_speed >= a - 1e-9 && pl.merge_speed <= b + 1e-9,
+                "merge speed {} outside [{}, {}]", pl.merge_speed, a, b);
+        }
+    }
 }

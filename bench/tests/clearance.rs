@@ -132,9 +132,11 @@ fn slots_wide_enough_now_rescue_the_traced_dense_failures() {
     let (mut rescued, mut lossy) = (0, 0);
     for &seed in DENSE_SLOT_FAILURES {
         let run = |slot_headway: f64| {
+            // The merge speed margin as when the slot headway was measured (none).
             let params = [
                 ("margin_scale".to_string(), 0.0),
                 ("slot_headway".to_string(), slot_headway),
+                ("merge_speed_margin".to_string(), 0.0),
             ];
             let mut policy = tools.policy_with("conformal-rss", Some(0.1), &params).unwrap();
             run_episode(&tools.config, policy.as_mut(), 0.1, seed, &mut [])
@@ -154,6 +156,52 @@ fn slots_wide_enough_now_rescue_the_traced_dense_failures() {
     // Measured when written: 25 of the 30 merge, 5 of them with an eq. (5) violation.
     assert!(
         rescued >= 20 && rescued - lossy >= 15,
+        "{rescued} merged, {lossy} with a violation"
+    );
+}
+
+/// The `dense` test seeds on which `conformal-ltt` failed to merge at eps 0.1 (margin scale 0,
+/// its choice there) before the merge speed margin (`confmerge risk --scenario dense` on command
+/// 1's run of 2026-12-25). Traced (10000168): at 8.0 s the plan merges at candidate 0 at 8.8 s
+/// at 19.1 m/s, the floor the follower's clearance sets (HDV 2 at 23.7 m/s, 42 m behind); half a
+/// second later that floor is out of reach, the plan moves to candidates 2, 1, 3, ... until none
+/// is left at 13 s. Planned 1 m/s inside, the CAV accelerates from 8.0 s, loses candidate 0 at
+/// 9.0 s too, and merges at candidate 1 at 9.8 s at 21 m/s.
+const DENSE_SPEED_FAILURES: &[u64] = &[
+    10_000_007, 10_000_067, 10_000_074, 10_000_083, 10_000_093, 10_000_137, 10_000_154, 10_000_159, 10_000_168,
+    10_000_173, 10_000_184, 10_000_201, 10_000_206, 10_000_302, 10_000_320, 10_000_412, 10_000_463, 10_000_489,
+    10_000_518, 10_000_522, 10_000_551, 10_000_572, 10_000_588, 10_000_612, 10_000_649, 10_000_684, 10_000_766,
+    10_000_791, 10_000_816, 10_000_833, 10_000_878, 10_000_879, 10_000_885, 10_000_897, 10_000_904, 10_000_922,
+    10_000_944, 10_000_986, 10_000_996,
+];
+
+#[test]
+fn a_merge_speed_inside_the_clearance_rescues_dense_failures() {
+    let tools = dense();
+    let (mut rescued, mut lossy) = (0, 0);
+    for &seed in DENSE_SPEED_FAILURES {
+        let run = |margin: Option<f64>| {
+            let mut params = vec![("margin_scale".to_string(), 0.0)];
+            params.extend(margin.map(|m| ("merge_speed_margin".to_string(), m)));
+            let mut policy = tools.policy_with("conformal-rss", Some(0.1), &params).unwrap();
+            run_episode(&tools.config, policy.as_mut(), 0.1, seed, &mut [])
+                .unwrap()
+                .0
+        };
+        let old = run(Some(0.0));
+        assert!(
+            !old.merged,
+            "seed {seed}: merges without the merge speed margin; trace it again"
+        );
+        // The registry's default for the space-safe planner.
+        let new = run(None);
+        assert!(!new.collision, "seed {seed}: {new:?}");
+        rescued += usize::from(new.merged);
+        lossy += usize::from(new.violation);
+    }
+    // Measured when written: 16 of the 39 merge, 1 of them with an eq. (5) violation.
+    assert!(
+        rescued >= 12 && rescued - lossy >= 10,
         "{rescued} merged, {lossy} with a violation"
     );
 }
