@@ -48,7 +48,7 @@ pub use reproduce::{
     SHIFT_CASES,
 };
 pub use risk::{
-    fixed_sequence, learn_then_test, ltt_policy, RiskChoice, RiskStudy, RiskTest, DEFAULT_RISK_DELTA,
+    fixed_sequence, learn_then_test, ltt_policy, RiskChoice, RiskPlanner, RiskStudy, RiskTest, DEFAULT_RISK_DELTA,
     DEFAULT_RISK_EPISODES, DEFAULT_SCALES, LTT_POLICY, RISK_SEED_BASE,
 };
 #[cfg(feature = "cli")]

@@ -183,9 +183,13 @@ enum Command {
         /// Miscoverages of the bounded policies, comma separated, each in (0, 1).
         #[arg(long, value_delimiter = ',', default_value = "0.1,0.05,0.01")]
         eps: Vec<f64>,
-        /// Episodes per cell: seeds 10000000 onwards (at most 10,000,000).
+        /// Episodes per cell: seeds `--first-seed` onwards (at most 10,000,000).
         #[arg(long, default_value_t = 1000)]
         seeds: usize,
+        /// The first episode seed (the test seeds start at 10000000; the parameters of the
+        /// space-safe planner were chosen on seeds 30000000 onwards).
+        #[arg(long, default_value_t = confmerge_bench::SWEEP_SEED_BASE)]
+        first_seed: u64,
         /// Folder with model.json and calibration.bin (from `reproduce`).
         #[arg(long, default_value = "results")]
         model_dir: PathBuf,
@@ -214,9 +218,18 @@ enum Command {
         /// Calibration episodes per tested setting.
         #[arg(long, default_value_t = confmerge_bench::DEFAULT_RISK_EPISODES)]
         episodes: usize,
-        /// Test episodes: seeds 10000000 onwards.
+        /// Test episodes: seeds `--first-seed` onwards.
         #[arg(long, default_value_t = 1000)]
         seeds: usize,
+        /// The first test seed (10000000, the sweep's; the parameters of the space-safe planner
+        /// were chosen on seeds 30000000 onwards). The calibration seeds (20000000 onwards)
+        /// are refused.
+        #[arg(long, default_value_t = confmerge_bench::SWEEP_SEED_BASE)]
+        first_seed: u64,
+        /// A parameter of the calibrated planner (`conformal-rss`) over its default, as
+        /// NAME=VALUE (repeatable; every one but `margin_scale`, which the calibration chooses).
+        #[arg(long = "param", value_parser = parse_param)]
+        params: Vec<(String, f64)>,
         /// Folder with model.json and calibration.bin (from `reproduce`).
         #[arg(long, default_value = "results")]
         model_dir: PathBuf,
@@ -463,6 +476,7 @@ fn run(cli: Cli) -> Result<(), String> {
             policies,
             eps,
             seeds,
+            first_seed,
             model_dir,
             shift,
             out,
@@ -475,7 +489,7 @@ fn run(cli: Cli) -> Result<(), String> {
             };
             let ctx = SummaryContext::from_config(&tools.config);
             let (episodes, timings) =
-                sweep_with_bar(&tools, &policies, &eps, seeds, &out).map_err(|e| e.to_string())?;
+                sweep_with_bar(&tools, &policies, &eps, first_seed, seeds, &out).map_err(|e| e.to_string())?;
             let (_, markdown) = write_sweep_tables(&out, &episodes, &timings, &ctx, tools.shift.as_deref())
                 .map_err(|e| e.to_string())?;
             println!("{markdown}");
@@ -484,18 +498,23 @@ fn run(cli: Cli) -> Result<(), String> {
             eps,
             episodes,
             seeds,
+            first_seed,
+            params,
             model_dir,
             out,
         } => {
+            let seed_list: Vec<u64> = confmerge_bench::sweep::seed_range(first_seed, seeds as u64)
+                .map_err(|e| e.to_string())?
+                .collect();
+            confmerge_bench::risk::check_test_seeds(&seed_list, episodes).map_err(|e| e.to_string())?;
             let tools = load_tools(scenario, &model_dir, false)?;
+            let planner = confmerge_bench::RiskPlanner::with_params(&tools, params).map_err(|e| e.to_string())?;
             let reference = ["conformal", "conformal-gated", "conformal-rss", "oracle"].map(String::from);
             let (mut rows, mut timings) =
-                sweep_with_bar(&tools, &reference, &eps, seeds, &out).map_err(|e| e.to_string())?;
-            let seed_list: Vec<u64> = (0..seeds as u64)
-                .map(|s| confmerge_bench::SWEEP_SEED_BASE + s)
-                .collect();
+                sweep_with_bar(&tools, &reference, &eps, first_seed, seeds, &out).map_err(|e| e.to_string())?;
             let run = confmerge_bench::risk::write_risk_run(
                 &tools,
+                &planner,
                 &eps,
                 episodes,
                 &seed_list,

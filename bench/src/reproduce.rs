@@ -97,6 +97,7 @@ pub fn sweep_with_bar(
     tools: &Toolbox,
     policies: &[String],
     eps: &[f64],
+    first_seed: u64,
     seeds: usize,
     out: &std::path::Path,
 ) -> Result<(Vec<EpisodeRow>, Vec<TimingRow>), HarnessError> {
@@ -107,13 +108,21 @@ pub fn sweep_with_bar(
         indicatif::ProgressStyle::with_template("sweep {bar:30} {pos}/{len} episodes {msg} [{elapsed}]")
             .expect("valid template"),
     );
-    let result = sweep_reporting(tools, policies, eps, seeds, out, &mut |cell: &Cell, done| {
-        if done == 0 {
-            bar.set_message(format!("{} eps {}", cell.policy, cell.eps));
-        } else {
-            bar.inc(done as u64);
-        }
-    });
+    let result = sweep_reporting(
+        tools,
+        policies,
+        eps,
+        first_seed,
+        seeds,
+        out,
+        &mut |cell: &Cell, done| {
+            if done == 0 {
+                bar.set_message(format!("{} eps {}", cell.policy, cell.eps));
+            } else {
+                bar.inc(done as u64);
+            }
+        },
+    );
     bar.finish_and_clear();
     result
 }
@@ -455,7 +464,7 @@ fn stage_sweep(run: &mut ScenarioRun<'_>) -> Result<(), HarnessError> {
     let tools = run.tools()?;
     // The reproduction owns its folders: the last run's sweep settings are not a conflict.
     crate::sweep::forget_settings(out)?;
-    let swept = sweep_with_bar(tools, &cfg.policies, &cfg.eps, cfg.seeds, out)?;
+    let swept = sweep_with_bar(tools, &cfg.policies, &cfg.eps, SWEEP_SEED_BASE, cfg.seeds, out)?;
     eprintln!(
         "sweep: {} episodes, {:.0} episodes/s",
         swept.0.len(),
@@ -475,6 +484,7 @@ fn stage_risk(run: &mut ScenarioRun<'_>) -> Result<(), HarnessError> {
             run.tools.as_ref().expect("built"),
             &cfg.policies,
             &cfg.eps,
+            SWEEP_SEED_BASE,
             cfg.seeds,
             out,
         )?,
@@ -483,6 +493,7 @@ fn stage_risk(run: &mut ScenarioRun<'_>) -> Result<(), HarnessError> {
     let seed_list: Vec<u64> = (0..cfg.seeds as u64).map(|s| SWEEP_SEED_BASE + s).collect();
     let risk = crate::risk::write_risk_run(
         tools,
+        &crate::risk::RiskPlanner::default(),
         &cfg.eps,
         cfg.risk_episodes,
         &seed_list,
@@ -705,12 +716,18 @@ fn suite_shift(cfg: &ReproduceConfig) -> Result<(), HarnessError> {
         let out = shift_dir(&cfg.out, (from, to));
         create_dir(&out)?;
         crate::sweep::forget_settings(&out)?;
-        let (mut episodes, mut timings) = sweep_with_bar(&tools, &cfg.policies, &cfg.eps, cfg.seeds, &out)?;
+        let (mut episodes, mut timings) =
+            sweep_with_bar(&tools, &cfg.policies, &cfg.eps, SWEEP_SEED_BASE, cfg.seeds, &out)?;
         // The risk choices made in `from`, deployed in `to`: the fixed scales, and the online
         // rule starting from them.
         let made: Vec<crate::risk::RiskTest> = read_rows(&suite_dir(&cfg.out, from).join("risk.csv"))?;
         let seed_list: Vec<u64> = (0..cfg.seeds as u64).map(|s| SWEEP_SEED_BASE + s).collect();
-        let (rules, runs) = crate::risk::deploy_risk_choices(&tools, &crate::risk::chosen_scales(&made), &seed_list)?;
+        let (rules, runs) = crate::risk::deploy_risk_choices(
+            &tools,
+            &crate::risk::RiskPlanner::default(),
+            &crate::risk::chosen_scales(&made),
+            &seed_list,
+        )?;
         for (episode, timing) in runs {
             episodes.push(episode);
             timings.push(timing);
@@ -745,7 +762,7 @@ fn suite_shield(cfg: &ReproduceConfig) -> Result<(), HarnessError> {
     let tools = Toolbox::load((confmerge_env::preset("paper")?.build)(), &cfg.out)?;
     let agents: Vec<String> = agent_policy_names().iter().map(|s| s.to_string()).collect();
     crate::sweep::forget_settings(&shield_out)?;
-    let (episodes, timings) = sweep_with_bar(&tools, &agents, &cfg.eps, cfg.seeds, &shield_out)?;
+    let (episodes, timings) = sweep_with_bar(&tools, &agents, &cfg.eps, SWEEP_SEED_BASE, cfg.seeds, &shield_out)?;
     let (summary, _) = write_sweep_tables(
         &shield_out,
         &episodes,

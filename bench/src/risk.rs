@@ -137,6 +137,7 @@ pub fn fixed_sequence<E>(
 /// toolbox's scenario at episode risk `eps`: `episodes` calibration episodes per setting.
 pub fn learn_then_test(
     tools: &Toolbox,
+    planner: &RiskPlanner,
     eps: f64,
     delta: f64,
     scales: &[f64],
@@ -156,7 +157,7 @@ pub fn learn_then_test(
     }
     let seeds: Vec<u64> = (0..episodes as u64).map(|i| RISK_SEED_BASE + i).collect();
     fixed_sequence(eps, delta, scales, |scale| {
-        let rows = run_policy_episodes(&tools.config, eps, &seeds, &|| ltt_policy(tools, eps, scale))?;
+        let rows = run_policy_episodes(&tools.config, eps, &seeds, &|| ltt_policy(tools, planner, eps, scale))?;
         let ctx = crate::summary::SummaryContext::from_config(&tools.config);
         let time: f64 = rows
             .iter()
@@ -170,15 +171,60 @@ pub fn learn_then_test(
     })
 }
 
-/// The planner a risk calibration chose, labelled [`LTT_POLICY`]: `conformal-rss` at `eps`
-/// with margin scale `scale`.
+/// The planner a risk calibration tunes: `conformal-rss`, with `params` over its defaults
+/// (`confmerge risk --param`; say, `merge_speed_margin=0` to calibrate the planner without
+/// it). Every parameter but `margin_scale`, which is what the calibration sets.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct RiskPlanner {
+    params: Vec<(String, f64)>,
+}
+
+/// The policy a [`RiskPlanner`] is made from.
+const RISK_PLANNER_POLICY: &str = "conformal-rss";
+
+impl RiskPlanner {
+    /// `conformal-rss` with `params` over its defaults: each a parameter of it, finite, in
+    /// its range, given once, and not `margin_scale` (checked by building it from `tools`
+    /// once, before any episode runs).
+    pub fn with_params(tools: &Toolbox, params: Vec<(String, f64)>) -> Result<Self, HarnessError> {
+        if params.iter().any(|(name, _)| name == "margin_scale") {
+            return Err(HarnessError::Study(
+                "`margin_scale` is what the risk calibration chooses; leave it out of the planner's parameters".into(),
+            ));
+        }
+        let planner = Self { params };
+        planner.policy(tools, LTT_POLICY, 0.1, DEFAULT_SCALES[0])?;
+        Ok(planner)
+    }
+
+    /// The parameters over `conformal-rss`'s defaults.
+    pub fn params(&self) -> &[(String, f64)] {
+        &self.params
+    }
+
+    /// The planner at `eps` with margin scale `scale`, labelled `label`.
+    fn policy(
+        &self,
+        tools: &Toolbox,
+        label: &str,
+        eps: f64,
+        scale: f64,
+    ) -> Result<Box<dyn confmerge_baselines::MergePolicy>, HarnessError> {
+        let mut params = self.params.clone();
+        params.push(("margin_scale".to_string(), scale));
+        tools.policy_labelled(RISK_PLANNER_POLICY, label, Some(eps), &params)
+    }
+}
+
+/// The planner a risk calibration chose, labelled [`LTT_POLICY`]: `planner` at `eps` with
+/// margin scale `scale`.
 pub fn ltt_policy(
     tools: &Toolbox,
+    planner: &RiskPlanner,
     eps: f64,
     scale: f64,
 ) -> Result<Box<dyn confmerge_baselines::MergePolicy>, HarnessError> {
-    let params = [("margin_scale".to_string(), scale)];
-    tools.policy_labelled("conformal-rss", LTT_POLICY, Some(eps), &params)
+    planner.policy(tools, LTT_POLICY, eps, scale)
 }
 
 /// One episode's rows, as the sweeps return them.
@@ -288,6 +334,7 @@ impl OnlineRisk {
 /// the rule after the last episode and the episodes.
 pub fn online_risk(
     tools: &Toolbox,
+    planner: &RiskPlanner,
     eps: f64,
     eta: f64,
     start: f64,
@@ -296,13 +343,27 @@ pub fn online_risk(
     let mut rule = OnlineRisk::new(eps, eta, start)?;
     let mut episodes = Vec::with_capacity(seeds.len());
     for &seed in seeds {
-        let params = [("margin_scale".to_string(), rule.scale)];
-        let mut policy = tools.policy_labelled("conformal-rss", CDT_POLICY, Some(eps), &params)?;
+        let mut policy = planner.policy(tools, CDT_POLICY, eps, rule.scale)?;
         let run = crate::episode::run_episode(&tools.config, policy.as_mut(), eps, seed, &mut [])?;
         rule.observe(crate::summary::violated(&run.0));
         episodes.push(run);
     }
     Ok((rule, episodes))
+}
+
+/// Refuses test `seeds` among the calibration seeds of a study with `episodes` episodes per
+/// setting ([`RISK_SEED_BASE`] onwards): the guarantee is for episodes the calibration has not
+/// seen.
+pub fn check_test_seeds(seeds: &[u64], episodes: usize) -> Result<(), HarnessError> {
+    let calibration = RISK_SEED_BASE..RISK_SEED_BASE.saturating_add(episodes as u64);
+    match seeds.iter().find(|s| calibration.contains(s)) {
+        Some(seed) => Err(HarnessError::Study(format!(
+            "test seed {seed} is a calibration seed ({} to {}): the test episodes must be new to the calibration",
+            calibration.start,
+            calibration.end - 1
+        ))),
+        None => Ok(()),
+    }
 }
 
 /// What [`risk_study`] returns.
@@ -323,18 +384,20 @@ pub struct RiskStudy {
 /// from it on the test `seeds` ([`deploy_risk_choices`]).
 pub fn risk_study(
     tools: &Toolbox,
+    planner: &RiskPlanner,
     eps_list: &[f64],
     episodes: usize,
     seeds: &[u64],
 ) -> Result<RiskStudy, HarnessError> {
+    check_test_seeds(seeds, episodes)?;
     let mut rows = Vec::new();
     let mut starts = Vec::new();
     for &eps in eps_list {
-        let choice = learn_then_test(tools, eps, DEFAULT_RISK_DELTA, DEFAULT_SCALES, episodes)?;
+        let choice = learn_then_test(tools, planner, eps, DEFAULT_RISK_DELTA, DEFAULT_SCALES, episodes)?;
         starts.push((eps, choice.scale.unwrap_or(DEFAULT_SCALES[0])));
         rows.extend(choice.tests);
     }
-    let (online, episodes) = deploy_risk_choices(tools, &starts, seeds)?;
+    let (online, episodes) = deploy_risk_choices(tools, planner, &starts, seeds)?;
     Ok(RiskStudy { rows, online, episodes })
 }
 
@@ -353,6 +416,7 @@ pub fn chosen_scales(tests: &[RiskTest]) -> Vec<(f64, f64)> {
 /// online rules and the episodes (the fixed scales' first).
 pub fn deploy_risk_choices(
     tools: &Toolbox,
+    planner: &RiskPlanner,
     choices: &[(f64, f64)],
     seeds: &[u64],
 ) -> Result<(Vec<OnlineRisk>, Vec<EpisodeRun>), HarnessError> {
@@ -362,7 +426,7 @@ pub fn deploy_risk_choices(
             let mut runs = Vec::new();
             for &(eps, scale) in choices {
                 runs.extend(run_policy_episodes(&tools.config, eps, seeds, &|| {
-                    ltt_policy(tools, eps, scale)
+                    ltt_policy(tools, planner, eps, scale)
                 })?);
             }
             Ok(runs)
@@ -370,7 +434,7 @@ pub fn deploy_risk_choices(
         || -> Result<Vec<(OnlineRisk, Vec<EpisodeRun>)>, HarnessError> {
             choices
                 .par_iter()
-                .map(|&(eps, start)| online_risk(tools, eps, DEFAULT_CDT_STEP, start, seeds))
+                .map(|&(eps, start)| online_risk(tools, planner, eps, DEFAULT_CDT_STEP, start, seeds))
                 .collect()
         },
     );
@@ -391,6 +455,7 @@ pub fn deploy_risk_choices(
 /// suite's tables. What `confmerge risk` and the reproduction share.
 pub fn write_risk_run(
     tools: &Toolbox,
+    planner: &RiskPlanner,
     eps_list: &[f64],
     risk_episodes: usize,
     seeds: &[u64],
@@ -398,7 +463,7 @@ pub fn write_risk_run(
     episodes: &mut Vec<EpisodeRow>,
     timings: &mut Vec<crate::episode::TimingRow>,
 ) -> Result<RiskRun, HarnessError> {
-    let study = risk_study(tools, eps_list, risk_episodes, seeds)?;
+    let study = risk_study(tools, planner, eps_list, risk_episodes, seeds)?;
     for (episode, timing) in study.episodes {
         episodes.push(episode);
         timings.push(timing);

@@ -191,7 +191,7 @@ pub fn sweep(
     seeds: usize,
     out: &Path,
 ) -> Result<(Vec<EpisodeRow>, Vec<TimingRow>), HarnessError> {
-    sweep_reporting(tools, policies, eps, seeds, out, &mut |_, _| {})
+    sweep_reporting(tools, policies, eps, SWEEP_SEED_BASE, seeds, out, &mut |_, _| {})
 }
 
 /// [`sweep`], calling `progress(cell, episodes)` as each cell starts (0) and finishes (its
@@ -202,16 +202,17 @@ pub fn sweep_reporting(
     tools: &Toolbox,
     policies: &[String],
     eps: &[f64],
+    first_seed: u64,
     seeds: usize,
     out: &Path,
     progress: &mut dyn FnMut(&Cell, usize),
 ) -> Result<(Vec<EpisodeRow>, Vec<TimingRow>), HarnessError> {
     check_sweep(policies, eps, seeds)?;
+    let seed_list: Vec<u64> = seed_range(first_seed, seeds as u64)?.collect();
     let fingerprint = tools.fingerprint();
     create_dir(&out.join("cells").join(&fingerprint))?;
     let _lock = OutputLock::take(out)?;
-    check_settings(out, policies, eps, seeds)?;
-    let seed_list: Vec<u64> = (0..seeds as u64).map(|s| SWEEP_SEED_BASE + s).collect();
+    check_settings(out, policies, eps, first_seed, seeds)?;
     let all = cells(policies, eps);
     // The timing of a cached cell is the one measured when it ran (kept beside it).
     let mut done: Vec<Option<CellRun>> = all
@@ -316,7 +317,14 @@ fn read_timing(path: &Path, cell: &Cell, seeds: &[u64]) -> Option<Vec<TimingRow>
 struct SweepSettings {
     policies: Vec<String>,
     eps: Vec<f64>,
+    /// The first seed (records written before it was a setting held the sweep's seeds).
+    #[serde(default = "sweep_seed_base")]
+    first_seed: u64,
     seeds: usize,
+}
+
+fn sweep_seed_base() -> u64 {
+    SWEEP_SEED_BASE
 }
 
 /// Forgets which sweep `out` holds (its `cells/sweep.json`), so that a sweep of other settings
@@ -333,11 +341,18 @@ pub fn forget_settings(out: &Path) -> Result<(), HarnessError> {
     }
 }
 
-fn check_settings(out: &Path, policies: &[String], eps: &[f64], seeds: usize) -> Result<(), HarnessError> {
+fn check_settings(
+    out: &Path,
+    policies: &[String],
+    eps: &[f64],
+    first_seed: u64,
+    seeds: usize,
+) -> Result<(), HarnessError> {
     let path = out.join("cells").join("sweep.json");
     let mine = SweepSettings {
         policies: policies.to_vec(),
         eps: eps.to_vec(),
+        first_seed,
         seeds,
     };
     if let Ok(text) = std::fs::read_to_string(&path) {
@@ -347,10 +362,13 @@ fn check_settings(out: &Path, policies: &[String], eps: &[f64], seeds: usize) ->
                 return Err(HarnessError::OtherSweep {
                     out: out.display().to_string(),
                     theirs: format!(
-                        "policies {:?}, eps {:?}, {} seeds",
-                        theirs.policies, theirs.eps, theirs.seeds
+                        "policies {:?}, eps {:?}, {} seeds from {}",
+                        theirs.policies, theirs.eps, theirs.seeds, theirs.first_seed
                     ),
-                    mine: format!("policies {:?}, eps {:?}, {} seeds", mine.policies, mine.eps, mine.seeds),
+                    mine: format!(
+                        "policies {:?}, eps {:?}, {} seeds from {}",
+                        mine.policies, mine.eps, mine.seeds, mine.first_seed
+                    ),
                 })
             }
             // An unreadable record is replaced (the cells themselves are checked one by one).

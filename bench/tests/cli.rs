@@ -408,3 +408,94 @@ fn outputs_never_replace_inputs() {
     assert!(!dir.parent().unwrap().join("escaped_coverage.csv").exists());
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// `risk --param` and `--first-seed`: the calibrated planner's parameters are checked before
+/// any episode runs (`margin_scale` is the calibration's to choose), the test seeds may not be
+/// calibration seeds, and a sweep from `--first-seed` runs those seeds and keeps its cache apart.
+#[test]
+fn risk_and_sweep_take_their_seeds_and_the_planner_parameters() {
+    let dir = model_dir();
+    let d = dir.to_str().unwrap();
+    let out = dir.join("risk-seeds");
+    let o = out.to_str().unwrap();
+    for (args, expected) in [
+        (
+            vec!["risk", "--model-dir", d, "--out", o, "--param", "margin_scale=0.5"],
+            "what the risk calibration chooses",
+        ),
+        (
+            vec!["risk", "--model-dir", d, "--out", o, "--param", "merge_speed_margin=-1"],
+            "finite speed >= 0 m/s, got -1",
+        ),
+        (
+            vec!["risk", "--model-dir", d, "--out", o, "--param", "slot_width=1"],
+            "no parameter `slot_width`",
+        ),
+        (
+            vec![
+                "risk",
+                "--model-dir",
+                d,
+                "--out",
+                o,
+                "--first-seed",
+                "20000100",
+                "--seeds",
+                "5",
+            ],
+            "test seed 20000100 is a calibration seed",
+        ),
+        (
+            vec![
+                "risk",
+                "--model-dir",
+                d,
+                "--out",
+                o,
+                "--first-seed",
+                "18446744073709551615",
+            ],
+            "pass the largest seed",
+        ),
+    ] {
+        let (ok, err) = confmerge(&args);
+        assert!(!ok && err.contains(expected), "{args:?}: {err}");
+    }
+    assert!(!out.exists(), "refused before anything is written");
+    let sweep = |first: &str| {
+        let (ok, err) = confmerge(&[
+            "sweep",
+            "--model-dir",
+            d,
+            "--out",
+            o,
+            "--policies",
+            "naive",
+            "--seeds",
+            "3",
+            "--first-seed",
+            first,
+        ]);
+        assert!(ok, "{err}");
+        let text = std::fs::read_to_string(out.join("episodes.csv")).unwrap();
+        text.lines()
+            .skip(1)
+            .map(|l| l.split(',').nth(2).unwrap().to_string())
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(sweep("30000000"), ["30000000", "30000001", "30000002"]);
+    // Another first seed in the same folder is another sweep: refused, not mixed.
+    let (ok, err) = confmerge(&[
+        "sweep",
+        "--model-dir",
+        d,
+        "--out",
+        o,
+        "--policies",
+        "naive",
+        "--seeds",
+        "3",
+    ]);
+    assert!(!ok && err.contains("3 seeds from 30000000"), "{err}");
+    std::fs::remove_dir_all(&out).unwrap();
+}
