@@ -557,10 +557,11 @@ pub struct ClearanceCheck<'a> {
     /// the follower falls back or the leader pulls away, which the predictor, open loop,
     /// forecast for drivers who did neither (traced in `docs/safe-in-space.md`).
     pub min_slot_headway: f64,
-    /// How far inside the clearance's merge speeds, m/s, the merge speed is kept where it can
-    /// be: the energy-optimal speed clamped into `[v_lo + m, v_hi - m]` of
-    /// `ClearanceCheck::merge_speeds` (their midpoint where they are closer than `2 m`), then into
-    /// what the acceleration and speed limits allow. `0`: the energy-optimal speed among those
+    /// How far inside the clearance's merge speeds, m/s (finite, `>= 0`), the merge speed is kept
+    /// where it can be: the energy-optimal speed clamped into `[v_lo + m, v_hi - m]` of
+    /// [`ClearanceCheck::merge_speeds`] (a side no neighbour bounds keeps no margin; their
+    /// midpoint where they are closer than `2 m`), then into what the acceleration and speed
+    /// limits allow. Used only with a `clearance`; `0`: the energy-optimal speed among those
     /// that keep the clearance.
     pub merge_speed_margin: f64,
 }
@@ -645,12 +646,15 @@ impl ClearanceCheck<'_> {
 }
 
 /// The merge speeds `margin` inside the clearance's `[v_lo, v_hi]` (its midpoint where it is
-/// narrower than `2 margin`); `None` for no margin.
+/// narrower than `2 margin`); `None` for no margin. A side the clearance does not bound (`v_lo`
+/// 0, `v_hi` infinite: no neighbour limits it) keeps no margin.
 fn robust_speeds(v_lo: f64, v_hi: f64, margin: f64) -> Option<(f64, f64)> {
+    debug_assert!(margin.is_finite() && margin >= 0.0, "merge speed margin {margin}");
     if margin <= 0.0 {
         return None;
     }
-    let (a, b) = (v_lo + margin, v_hi - margin);
+    let a = if v_lo > 0.0 { v_lo + margin } else { f64::NEG_INFINITY };
+    let b = if v_hi.is_finite() { v_hi - margin } else { f64::INFINITY };
     if a <= b {
         Some((a, b))
     } else {
@@ -788,6 +792,44 @@ mod tests {
             arrivals: &[],
             margins: &[],
         }
+    }
+
+    /// A follower whose clearance floors the merge speed: the plan without a margin merges on
+    /// that floor, with a margin of 1 m/s exactly 1 m/s above it, at the same time. A leader
+    /// 4 s out holds the merge to 5 s from now (its window ends at `mu + delta`); the follower,
+    /// due at 6.2 s at 25 m/s, is then 30 m short of the candidate, where a CAV at 22 m/s (the
+    /// energy-optimal speed: 110 m in 5 s) needs about 23.3 m/s.
+    #[test]
+    fn a_merge_speed_margin_lifts_a_speed_on_the_follower_s_floor() {
+        let lim = limits();
+        let cands = [200.0];
+        let arrivals = [4.0, 6.2];
+        let margins = [Margin::symmetric(0.0); 2];
+        let req = PlanRequest {
+            now: 0.0,
+            p: 90.0,
+            v: 22.0,
+            candidates: &cands,
+            arrivals: &arrivals,
+            margins: &margins,
+        };
+        let (speeds, positions) = ([25.0, 25.0], [150.0, 45.0]);
+        let clearance = Clearance::from_config(&ScenarioConfig::default(), 0.5);
+        let check = |merge_speed_margin| ClearanceCheck {
+            clearance: Some(clearance),
+            speeds: &speeds,
+            positions: &positions,
+            min_slot_headway: 0.0,
+            merge_speed_margin,
+        };
+        let plain = plan_with_clearance(&req, &lim, Some(&check(0.0))).unwrap().unwrap();
+        let robust = plan_with_clearance(&req, &lim, Some(&check(1.0))).unwrap().unwrap();
+        assert_eq!((plain.candidate, plain.steps), (0, 50));
+        assert_eq!((robust.candidate, robust.steps), (0, 50));
+        let (v_lo, v_hi) = check(0.0).merge_speeds(&clearance, &req, 0, plain.merge_time).unwrap();
+        assert!((v_lo - 23.26).abs() < 0.01 && v_hi > v_lo + 2.0, "[{v_lo}, {v_hi}]");
+        assert!((plain.merge_speed - v_lo).abs() < 1e-9, "{plain:?}");
+        assert!((robust.merge_speed - (v_lo + 1.0)).abs() < 1e-9, "{robust:?}");
     }
 
     #[test]

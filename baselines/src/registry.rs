@@ -115,7 +115,7 @@ const PLANNER_PARAMS: &[ParamSpec] = &[
     ParamSpec {
         name: "merge_speed_margin",
         default: 0.0,
-        description: "plans merge this far inside the merge speeds that keep the clearance, where they can, m/s; 0: the energy-optimal speed among them",
+        description: "with clearance = 1, plans merge this far inside the merge speeds that keep the clearance, where they can, m/s; 0: the energy-optimal speed among them",
     },
 ];
 

@@ -315,8 +315,9 @@ proptest! {
 
     /// A merge speed margin moves only the merge speed: the plan merges at the same candidate at
     /// the same time as without it, within the acceleration and speed limits, at a speed that
-    /// keeps the clearance ([`ClearanceCheck::merge_speeds`]) and lies `margin` inside it where
-    /// the limits allow (at the middle of it where it is narrower than `2 margin`).
+    /// keeps the clearance ([`ClearanceCheck::merge_speeds`]): the energy-optimal one clamped
+    /// `margin` inside that range (a side no neighbour bounds keeps no margin; the middle where
+    /// the range is narrower than `2 margin`), then into what the limits allow.
     #[test]
     fn a_merge_speed_margin_moves_only_the_merge_speed(
         (p, v, arrivals, margins) in scenario(),
@@ -355,15 +356,15 @@ proptest! {
         prop_assert!(kinematics_ok(&lim, v, dist, t, pl.merge_speed - v, -1e-7));
         let (v_lo, v_hi) = robust.merge_speeds(&clearance, &req, pl.candidate, pl.merge_time).unwrap();
         prop_assert!(pl.merge_speed >= v_lo - 1e-9 && pl.merge_speed <= v_hi + 1e-9);
-        // Where the limits allow a speed `margin` inside (or at the middle), the speed is one.
+        // The speed written out: energy-optimal, into the margin's range, into the limits.
         let (w_lo, w_hi) = terminal_speed_range(&lim, t, dist, v).unwrap();
-        let (mut a, mut b) = (v_lo + margin, v_hi - margin);
-        if a > b {
-            (a, b) = (0.5 * (v_lo + v_hi), 0.5 * (v_lo + v_hi));
-        }
-        if a.max(v + w_lo) <= b.min(v + w_hi) {
-            prop_assert!(pl.merge_speed >= a - 1e-9 && pl.merge_speed <= b + 1e-9,
-                "merge speed {} outside [{}, {}]", pl.merge_speed, a, b);
-        }
+        let a = if v_lo > 0.0 { v_lo + margin } else { f64::NEG_INFINITY };
+        let b = if v_hi.is_finite() { v_hi - margin } else { f64::INFINITY };
+        let (a, b) = if a <= b { (a, b) } else { (0.5 * (v_lo + v_hi), 0.5 * (v_lo + v_hi)) };
+        let energy_optimal = v + 1.5 * (dist - v * t) / t;
+        let expected = energy_optimal.clamp(a, b).clamp((v + w_lo).max(v_lo), (v + w_hi).min(v_hi));
+        prop_assert!((pl.merge_speed - expected).abs() < 1e-9, "merge speed {} against {}", pl.merge_speed, expected);
+        let unmargined = energy_optimal.clamp((v + w_lo).max(v_lo), (v + w_hi).min(v_hi));
+        prop_assert!((without.unwrap().merge_speed - unmargined).abs() < 1e-9);
     }
 }

@@ -222,12 +222,14 @@ enum Command {
         #[arg(long, default_value_t = 1000)]
         seeds: usize,
         /// The first test seed (10000000, the sweep's; the parameters of the space-safe planner
-        /// were chosen on seeds 30000000 onwards). The calibration seeds (20000000 onwards)
-        /// are refused.
+        /// were chosen on seeds 30000000 onwards). The `--episodes` calibration seeds from
+        /// 20000000 are refused.
         #[arg(long, default_value_t = confmerge_bench::SWEEP_SEED_BASE)]
         first_seed: u64,
-        /// A parameter of the calibrated planner (`conformal-rss`) over its default, as
-        /// NAME=VALUE (repeatable; every one but `margin_scale`, which the calibration chooses).
+        /// A parameter of the calibrated planner (`conformal-rss`, as `conformal-ltt` and
+        /// `conformal-cdt`) over its default, as NAME=VALUE (repeatable; every one but
+        /// `margin_scale`, which the calibration chooses). The reference rows beside them
+        /// (`conformal-rss` among them) keep their defaults; `risk.md` names the parameters.
         #[arg(long = "param", value_parser = parse_param)]
         params: Vec<(String, f64)>,
         /// Folder with model.json and calibration.bin (from `reproduce`).

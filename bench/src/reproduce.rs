@@ -490,7 +490,7 @@ fn stage_risk(run: &mut ScenarioRun<'_>) -> Result<(), HarnessError> {
         )?,
     };
     let tools = run.tools.as_ref().expect("built");
-    let seed_list: Vec<u64> = (0..cfg.seeds as u64).map(|s| SWEEP_SEED_BASE + s).collect();
+    let seed_list: Vec<u64> = crate::sweep::seed_range(SWEEP_SEED_BASE, cfg.seeds as u64)?.collect();
     let risk = crate::risk::write_risk_run(
         tools,
         &crate::risk::RiskPlanner::default(),
@@ -721,7 +721,7 @@ fn suite_shift(cfg: &ReproduceConfig) -> Result<(), HarnessError> {
         // The risk choices made in `from`, deployed in `to`: the fixed scales, and the online
         // rule starting from them.
         let made: Vec<crate::risk::RiskTest> = read_rows(&suite_dir(&cfg.out, from).join("risk.csv"))?;
-        let seed_list: Vec<u64> = (0..cfg.seeds as u64).map(|s| SWEEP_SEED_BASE + s).collect();
+        let seed_list: Vec<u64> = crate::sweep::seed_range(SWEEP_SEED_BASE, cfg.seeds as u64)?.collect();
         let (rules, runs) = crate::risk::deploy_risk_choices(
             &tools,
             &crate::risk::RiskPlanner::default(),

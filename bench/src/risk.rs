@@ -471,7 +471,7 @@ pub fn write_risk_run(
     let ctx = crate::summary::SummaryContext::from_config(&tools.config);
     let (summary, markdown) = crate::tables::write_sweep_tables(out, episodes, timings, &ctx, tools.shift.as_deref())?;
     let name = confmerge_env::ScenarioStamp::of(&tools.config).name;
-    let risk_markdown = write_risk(out, &name, &study.rows, &study.online, &summary)?;
+    let risk_markdown = write_risk(out, &name, planner, &study.rows, &study.online, &summary)?;
     Ok(RiskRun {
         risk_markdown,
         risk: risk_table_rows(&name, &study.rows, &summary),
@@ -599,12 +599,24 @@ fn summary_cells(row: Option<&crate::summary::SummaryRow>, oracle: Option<&crate
 pub fn write_risk(
     out: &std::path::Path,
     scenario: &str,
+    planner: &RiskPlanner,
     rows: &[RiskTest],
     online: &[OnlineRisk],
     summary: &[crate::summary::SummaryRow],
 ) -> Result<String, HarnessError> {
+    // The planner's parameters where they are not conformal-rss's defaults (a reproduction's
+    // files are the same as before there was a choice).
+    let params = if planner.params().is_empty() {
+        String::new()
+    } else {
+        let list: Vec<String> = planner.params().iter().map(|(k, v)| format!("`{k}={v}`")).collect();
+        format!(
+            "The calibrated planner: `conformal-rss` with {} (the reference rows keep their defaults).\n\n",
+            list.join(", ")
+        )
+    };
     let markdown = format!(
-        "{RISK_TABLE_HEADER}{}\nThe online rule (conformal decision theory), on the test seeds in order:\n\n{ONLINE_RISK_TABLE_HEADER}{}",
+        "{params}{RISK_TABLE_HEADER}{}\nThe online rule (conformal decision theory), on the test seeds in order:\n\n{ONLINE_RISK_TABLE_HEADER}{}",
         risk_table_rows(scenario, rows, summary),
         online_table_rows(scenario, online, summary)
     );

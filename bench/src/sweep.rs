@@ -317,7 +317,8 @@ fn read_timing(path: &Path, cell: &Cell, seeds: &[u64]) -> Option<Vec<TimingRow>
 struct SweepSettings {
     policies: Vec<String>,
     eps: Vec<f64>,
-    /// The first seed (records written before it was a setting held the sweep's seeds).
+    /// The first seed; absent in records written before it was a setting, whose sweeps all
+    /// started at [`SWEEP_SEED_BASE`].
     #[serde(default = "sweep_seed_base")]
     first_seed: u64,
     seeds: usize,

@@ -497,5 +497,31 @@ fn risk_and_sweep_take_their_seeds_and_the_planner_parameters() {
         "3",
     ]);
     assert!(!ok && err.contains("3 seeds from 30000000"), "{err}");
+    // The risk files name the calibrated planner's parameters.
+    let risk_out = dir.join("risk-params");
+    let (ok, err) = confmerge(&[
+        "risk",
+        "--model-dir",
+        d,
+        "--out",
+        risk_out.to_str().unwrap(),
+        "--eps",
+        "0.1",
+        "--episodes",
+        "4",
+        "--seeds",
+        "2",
+        "--first-seed",
+        "30000000",
+        "--param",
+        "merge_speed_margin=0",
+    ]);
+    assert!(ok, "{err}");
+    let risk = std::fs::read_to_string(risk_out.join("risk.md")).unwrap();
+    assert!(
+        risk.starts_with("The calibrated planner: `conformal-rss` with `merge_speed_margin=0`"),
+        "{risk}"
+    );
     std::fs::remove_dir_all(&out).unwrap();
+    std::fs::remove_dir_all(&risk_out).unwrap();
 }
