@@ -126,33 +126,44 @@ const DENSE_SLOT_FAILURES: &[u64] = &[
     10_000_238, 10_000_243, 10_000_253,
 ];
 
-#[test]
-fn slots_wide_enough_now_rescue_the_traced_dense_failures() {
+/// Runs `conformal-rss` at margin scale 0 (eps 0.1) on each of `seeds` with `before` and with
+/// `after` over its defaults: every episode fails to merge with `before` (else `what` has
+/// changed and the seed needs tracing again), none collides with `after`. Returns how many merge
+/// with `after` and how many of those violate eq. (5).
+fn rescued(seeds: &[u64], before: &[(&str, f64)], after: &[(&str, f64)], what: &str) -> (usize, usize) {
     let tools = dense();
-    let (mut rescued, mut lossy) = (0, 0);
-    for &seed in DENSE_SLOT_FAILURES {
-        let run = |slot_headway: f64| {
-            // The merge speed margin as when the slot headway was measured (none).
-            let params = [
-                ("margin_scale".to_string(), 0.0),
-                ("slot_headway".to_string(), slot_headway),
-                ("merge_speed_margin".to_string(), 0.0),
-            ];
-            let mut policy = tools.policy_with("conformal-rss", Some(0.1), &params).unwrap();
-            run_episode(&tools.config, policy.as_mut(), 0.1, seed, &mut [])
-                .unwrap()
-                .0
-        };
-        let old = run(0.0);
-        assert!(
-            !old.merged,
-            "seed {seed}: merges without the slot headway; trace it again"
-        );
-        let new = run(confmerge_baselines::DEFAULT_SLOT_HEADWAY);
+    let run = |seed: u64, over: &[(&str, f64)]| {
+        let mut params = vec![("margin_scale".to_string(), 0.0)];
+        params.extend(over.iter().map(|&(k, v)| (k.to_string(), v)));
+        let mut policy = tools.policy_with("conformal-rss", Some(0.1), &params).unwrap();
+        run_episode(&tools.config, policy.as_mut(), 0.1, seed, &mut [])
+            .unwrap()
+            .0
+    };
+    let (mut merged, mut lossy) = (0, 0);
+    for &seed in seeds {
+        let old = run(seed, before);
+        assert!(!old.merged, "seed {seed}: merges without {what}; trace it again");
+        let new = run(seed, after);
         assert!(!new.collision, "seed {seed}: {new:?}");
-        rescued += usize::from(new.merged);
+        merged += usize::from(new.merged);
         lossy += usize::from(new.violation);
     }
+    (merged, lossy)
+}
+
+#[test]
+fn slots_wide_enough_now_rescue_the_traced_dense_failures() {
+    // The merge speed margin as when the slot headway was measured (none).
+    let (rescued, lossy) = rescued(
+        DENSE_SLOT_FAILURES,
+        &[("slot_headway", 0.0), ("merge_speed_margin", 0.0)],
+        &[
+            ("slot_headway", confmerge_baselines::DEFAULT_SLOT_HEADWAY),
+            ("merge_speed_margin", 0.0),
+        ],
+        "the slot headway",
+    );
     // Measured when written: 25 of the 30 merge, 5 of them with an eq. (5) violation.
     assert!(
         rescued >= 20 && rescued - lossy >= 15,
@@ -177,28 +188,13 @@ const DENSE_SPEED_FAILURES: &[u64] = &[
 
 #[test]
 fn a_merge_speed_inside_the_clearance_rescues_dense_failures() {
-    let tools = dense();
-    let (mut rescued, mut lossy) = (0, 0);
-    for &seed in DENSE_SPEED_FAILURES {
-        let run = |margin: Option<f64>| {
-            let mut params = vec![("margin_scale".to_string(), 0.0)];
-            params.extend(margin.map(|m| ("merge_speed_margin".to_string(), m)));
-            let mut policy = tools.policy_with("conformal-rss", Some(0.1), &params).unwrap();
-            run_episode(&tools.config, policy.as_mut(), 0.1, seed, &mut [])
-                .unwrap()
-                .0
-        };
-        let old = run(Some(0.0));
-        assert!(
-            !old.merged,
-            "seed {seed}: merges without the merge speed margin; trace it again"
-        );
-        // The registry's default for the space-safe planner.
-        let new = run(None);
-        assert!(!new.collision, "seed {seed}: {new:?}");
-        rescued += usize::from(new.merged);
-        lossy += usize::from(new.violation);
-    }
+    // With the registry's default for the space-safe planner.
+    let (rescued, lossy) = rescued(
+        DENSE_SPEED_FAILURES,
+        &[("merge_speed_margin", 0.0)],
+        &[],
+        "the merge speed margin",
+    );
     // Measured when written: 16 of the 39 merge, 1 of them with an eq. (5) violation.
     assert!(
         rescued >= 12 && rescued - lossy >= 10,
