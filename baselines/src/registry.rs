@@ -119,13 +119,16 @@ const PLANNER_PARAMS: &[ParamSpec] = &[
     },
 ];
 
-/// The space-safe planner's `slot_headway` ([`PlannerPolicy::with_slot_headway`]): the
-/// `2 delta` of eq. (5) itself, measured now. Chosen on tuning seeds 30000000 onwards (neither
-/// the test seeds nor Learn-then-Test's calibration seeds): with Learn-then-Test run on 200 of
-/// them per setting, of the factors 0, 1.0, 1.1, 1.2 and 1.3, 1.0 gave its choice the smallest
-/// mean merge time on those episodes, summed over the six presets, at eps 0.1 and at eps 0.05
-/// (`docs/safe-in-space.md`).
-pub const DEFAULT_SLOT_HEADWAY: f64 = 1.0;
+/// The space-safe planner's `slot_headway` ([`PlannerPolicy::with_slot_headway`]): a little
+/// more than the `2 delta` of eq. (5) itself, measured now. Chosen on tuning seeds 30000000
+/// onwards (neither the test seeds nor Learn-then-Test's calibration seeds). First, without the
+/// merge speed margin, with Learn-then-Test run on 200 of them per setting: of the factors 0,
+/// 1.0, 1.1, 1.2 and 1.3, 1.0 gave its choice the smallest mean merge time summed over the six
+/// presets at eps 0.1 and 0.05. Then, with the margin, by the targets on two blocks of
+/// 1000 (`confmerge risk --first-seed 30000000` and `30001000`): 1.05 met as many (preset, eps)
+/// cells as 1.0 on the first (12 of 18) and more on the second (12 against 11), faster both
+/// times, with `dense` at eps 0.1 0.972 / 0.973 against 0.958 / 0.959 (`docs/safe-in-space.md`).
+pub const DEFAULT_SLOT_HEADWAY: f64 = 1.05;
 
 /// The space-safe planner's `merge_speed_margin` ([`PlannerPolicy::with_merge_speed_margin`]),
 /// m/s. Merging at the edge of the speeds that keep the clearance, the plan holds only while

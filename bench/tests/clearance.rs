@@ -154,14 +154,11 @@ fn rescued(seeds: &[u64], before: &[(&str, f64)], after: &[(&str, f64)], what: &
 
 #[test]
 fn slots_wide_enough_now_rescue_the_traced_dense_failures() {
-    // The merge speed margin as when the slot headway was measured (none).
+    // The slot headway and the merge speed margin as when this was measured (1, none).
     let (rescued, lossy) = rescued(
         DENSE_SLOT_FAILURES,
         &[("slot_headway", 0.0), ("merge_speed_margin", 0.0)],
-        &[
-            ("slot_headway", confmerge_baselines::DEFAULT_SLOT_HEADWAY),
-            ("merge_speed_margin", 0.0),
-        ],
+        &[("slot_headway", 1.0), ("merge_speed_margin", 0.0)],
         "the slot headway",
     );
     // Measured when written: 25 of the 30 merge, 5 of them with an eq. (5) violation.
@@ -188,11 +185,11 @@ const DENSE_SPEED_FAILURES: &[u64] = &[
 
 #[test]
 fn a_merge_speed_inside_the_clearance_rescues_dense_failures() {
-    // With the registry's default for the space-safe planner.
+    // With the registry's default margin, at the slot headway this was measured with (1).
     let (rescued, lossy) = rescued(
         DENSE_SPEED_FAILURES,
-        &[("merge_speed_margin", 0.0)],
-        &[],
+        &[("slot_headway", 1.0), ("merge_speed_margin", 0.0)],
+        &[("slot_headway", 1.0)],
         "the merge speed margin",
     );
     // Measured when written: 16 of the 39 merge, 1 of them with an eq. (5) violation.

@@ -197,8 +197,8 @@ def test_every_planner_takes_the_clearance_gate_and_a_margin_scale():
         confmerge.make_policy("conformal", model_dir=RESULTS, params={"gate": 2})
     with pytest.raises(ValueError, match="margin_scale.*>= 0"):
         confmerge.make_policy("conformal-rss", model_dir=RESULTS, params={"margin_scale": -0.1})
-    # The slot headway: on (1) for the space-safe planner, off for the paper's, refused below 0.
-    assert rss["params"]["slot_headway"][0] == 1.0
+    # The slot headway: on (1.05) for the space-safe planner, off for the paper's, refused below 0.
+    assert rss["params"]["slot_headway"][0] == 1.05
     assert next(p for p in confmerge.policies() if p["name"] == "conformal")["params"]["slot_headway"][0] == 0.0
     with pytest.raises(ValueError, match="slot_headway.*>= 0"):
         confmerge.make_policy("conformal", model_dir=RESULTS, params={"slot_headway": -0.5})
