@@ -136,10 +136,9 @@ pub const DEFAULT_SLOT_HEADWAY: f64 = 1.05;
 /// about `v / b` = 6 m (a quarter of a second at 25 m/s) off the follower's RSS distance.
 /// Chosen on tuning seeds 30000000 onwards (neither the test seeds nor Learn-then-Test's):
 /// `confmerge risk` on 1000 of them in every preset (the slot headway at 1.0 then), of the
-/// margins 0, 1, 2, 3 and 4 m/s, 1
-/// brought the most (preset, eps) cells to the targets (success 0.98, 0.97 in
-/// `dense-inflow`, and episode risk at most eps): 12 of 18 against 8 at 0, 11 at 2 and 10 at 3
-/// and 4 (`docs/safe-in-space.md`).
+/// margins 0, 1, 2, 3 and 4 m/s, 1 brought the most (preset, eps) cells to the targets
+/// (success 0.98, 0.97 in `dense-inflow`, and episode risk at most eps): 12 of 18 against 8 at
+/// 0, 11 at 2 and 10 at 3 and 4 (`docs/safe-in-space.md`).
 pub const DEFAULT_MERGE_SPEED_MARGIN: f64 = 1.0;
 
 /// [`PLANNER_PARAMS`] with the gate on.
