@@ -481,8 +481,9 @@ pub fn check_request(req: &PlanRequest<'_>) -> Result<usize, PlanError> {
 fn windows(req: &PlanRequest<'_>, lim: &PlannerLimits, n: usize, l: usize, out: &mut [(f64, f64); MAX_HDVS]) {
     let l_count = req.candidates.len();
     // An HDV that was past the candidate before the episode began (arrival `-inf`) forbids
-    // nothing; an HDV with an infinite margin is unbounded.
-    let mut unbounded = [false; MAX_HDVS];
+    // nothing; an HDV with an infinite margin is unbounded on that side.
+    let mut early_unbounded = [false; MAX_HDVS];
+    let mut late_unbounded = [false; MAX_HDVS];
     let mut any_unbounded = false;
     for i in 0..n {
         let (mu, c) = (req.arrivals[i * l_count + l], req.margins[i * l_count + l]);
@@ -491,28 +492,34 @@ fn windows(req: &PlanRequest<'_>, lim: &PlannerLimits, n: usize, l: usize, out: 
         } else {
             (mu - lim.delta - c.early, mu + lim.delta + c.late)
         };
-        unbounded[i] = (c.early.is_infinite() || c.late.is_infinite()) && mu.is_finite();
-        any_unbounded |= unbounded[i];
+        early_unbounded[i] = c.early.is_infinite() && mu.is_finite();
+        late_unbounded[i] = c.late.is_infinite() && mu.is_finite();
+        any_unbounded |= early_unbounded[i] || late_unbounded[i];
     }
     if !any_unbounded {
         return;
     }
-    // An unbounded HDV arrives somewhere between its leader and its follower (no overtaking in
-    // one lane): forbid everything from the leader's window to the follower's. (Only the
-    // unbounded ones: an empty window of a passed HDV used to be taken for one and forbid the
-    // gap in front of the first HDV behind it.)
+    // No overtaking in one lane: an HDV arrives after its leader and before its follower. So an
+    // HDV with no early bound arrives no earlier than the nearest HDV in front with one, and an
+    // HDV with no late bound no later than the nearest one behind with one: its window starts at
+    // that leader's window and ends at that follower's. Each side is its own bound: a finite
+    // early margin keeps the slot in front of an HDV whose late margin is infinite (at eps 0.01
+    // a one-sided bound's late cells run out of calibration scores about 28 s into view, and
+    // with both sides taken as unbounded every slot behind that HDV's leader was closed: `dense`
+    // seed 10000027, traced in `docs/safe-in-space.md`). An empty window of a passed HDV is not
+    // taken for a bound (it had forbidden the gap in front of the first HDV behind it).
     for i in 0..n {
-        if unbounded[i] {
+        if early_unbounded[i] {
             out[i].0 = (0..i)
                 .rev()
-                .find(|&j| !unbounded[j] && out[j].0.is_finite())
+                .find(|&j| !early_unbounded[j] && out[j].0.is_finite())
                 .map_or(f64::NEG_INFINITY, |j| out[j].0);
         }
     }
     for i in (0..n).rev() {
-        if unbounded[i] {
+        if late_unbounded[i] {
             out[i].1 = (i + 1..n)
-                .find(|&j| !unbounded[j] && out[j].1.is_finite())
+                .find(|&j| !late_unbounded[j] && out[j].1.is_finite())
                 .map_or(f64::INFINITY, |j| out[j].1);
         }
     }
@@ -607,13 +614,15 @@ impl ClearanceCheck<'_> {
     /// So the CAV needs `v (t - mu - C+) - length >= d(v_m, v)` behind it, which caps `v_m`
     /// ([`Clearance::max_rear_speed`]), and `v (mu - C- - t) - length >= d(v, v_m)` ahead of it,
     /// which floors `v_m` ([`Clearance::min_front_speed`]); `d` is [`Clearance::required_gap`].
-    /// HDVs with an infinite margin are left to the windows, which forbid their whole range.
+    /// An HDV with one infinite margin is placed from its finite side where `t` lies beyond it;
+    /// elsewhere it is left to the windows, which forbid its range (from its leader's window to
+    /// its follower's on the unbounded side).
     pub fn merge_speeds(&self, c: &Clearance, req: &PlanRequest<'_>, l: usize, t: f64) -> Option<(f64, f64)> {
         let l_count = req.candidates.len();
         let (mut v_lo, mut v_hi) = (0.0f64, f64::INFINITY);
         for (i, &v) in self.speeds.iter().enumerate() {
             let (mu, m) = (req.arrivals[i * l_count + l], req.margins[i * l_count + l]);
-            if !mu.is_finite() || m.early.is_infinite() || m.late.is_infinite() {
+            if !mu.is_finite() {
                 continue;
             }
             // Through the candidate (its arrival observed, and measured there; a predicted
@@ -630,6 +639,10 @@ impl ClearanceCheck<'_> {
                     (Some(v * (t - latest)), None, v)
                 } else if t <= earliest {
                     (None, Some(v * (earliest - t)), v)
+                } else if m.early.is_infinite() || m.late.is_infinite() {
+                    // Where an unbounded side leaves the HDV's place open, the windows keep the
+                    // CAV away from it (they forbid its leader's window to its follower's).
+                    continue;
                 } else {
                     return None;
                 }
@@ -830,6 +843,59 @@ mod tests {
         assert!((v_lo - 23.26).abs() < 0.01 && v_hi > v_lo + 2.0, "[{v_lo}, {v_hi}]");
         assert!((plain.merge_speed - v_lo).abs() < 1e-9, "{plain:?}");
         assert!((robust.merge_speed - (v_lo + 1.0)).abs() < 1e-9, "{robust:?}");
+    }
+
+    /// Each side of a margin is its own bound: the follower of the test above with no late bound
+    /// (a one-sided bound's cell with too few calibration scores) arrives no earlier than its
+    /// finite early side says, so the CAV still merges in front of it, at the same time, on the
+    /// floor its clearance sets from that side. (Taken as unbounded on both sides, it had closed
+    /// every slot after its leader's window: no plan.) With no early bound instead it may be
+    /// anywhere behind its leader, and the CAV merges behind it.
+    #[test]
+    fn an_infinite_side_leaves_the_other_side_s_slot() {
+        let lim = limits();
+        let cands = [200.0];
+        let arrivals = [4.0, 6.2];
+        let (speeds, positions) = ([25.0, 25.0], [150.0, 45.0]);
+        let clearance = Clearance::from_config(&ScenarioConfig::default(), 0.5);
+        let check = ClearanceCheck {
+            clearance: Some(clearance),
+            speeds: &speeds,
+            positions: &positions,
+            min_slot_headway: 0.0,
+            merge_speed_margin: 0.0,
+        };
+        let plan_for = |follower: Margin| {
+            let margins = [Margin::symmetric(0.0), follower];
+            let req = PlanRequest {
+                now: 0.0,
+                p: 90.0,
+                v: 22.0,
+                candidates: &cands,
+                arrivals: &arrivals,
+                margins: &margins,
+            };
+            let plan = plan_with_clearance(&req, &lim, Some(&check)).unwrap().unwrap();
+            let speeds = check.merge_speeds(&clearance, &req, 0, plan.merge_time);
+            (plan, speeds)
+        };
+        let (bounded, bounded_speeds) = plan_for(Margin::symmetric(0.0));
+        let (open_late, open_late_speeds) = plan_for(Margin {
+            early: 0.0,
+            late: f64::INFINITY,
+        });
+        assert_eq!(
+            (open_late.candidate, open_late.steps),
+            (bounded.candidate, bounded.steps)
+        );
+        assert_eq!(open_late.merge_speed, bounded.merge_speed);
+        assert_eq!(open_late_speeds.unwrap().0, bounded_speeds.unwrap().0);
+        assert!((bounded_speeds.unwrap().0 - 23.26).abs() < 0.01, "{bounded_speeds:?}");
+        let (open_early, _) = plan_for(Margin {
+            early: f64::INFINITY,
+            late: 0.0,
+        });
+        assert!(open_early.merge_time >= 6.2 + lim.delta - 1e-9, "{open_early:?}");
     }
 
     #[test]

@@ -198,3 +198,37 @@ fn a_merge_speed_inside_the_clearance_rescues_dense_failures() {
         "{rescued} merged, {lossy} with a violation"
     );
 }
+
+/// The first 27 of the 75 `dense` test seeds on which `conformal-ltt` failed to merge at eps 0.01
+/// (margin scale 0.3, its choice there) in command 1's run before each side of a margin became
+/// its own bound. Traced (10000027): the CAV waits behind HDVs that yield to it, then at 21 s
+/// plans the gap behind HDV 7 and runs for candidate 9 at 25 m/s; at 28.2 s, 280 steps into
+/// view, the one-sided bound's late cells of HDVs 8-11 hold fewer calibration scores than eps
+/// 0.01 needs and their late margins become infinite, and the windows, taking each of them as
+/// unbounded on both sides, closed every slot after HDV 7's window: no plan, and the CAV left the
+/// ramp at 29.4 s. With their finite early margins kept, the plan holds and it merges at 24.9 s.
+/// (Measured with command 1's calibration: 61 of the 75 merge, 24 of these 27, none with a
+/// violation; with the windows of before, none of the 27.)
+const DENSE_OPEN_SIDE_FAILURES: &[u64] = &[
+    10_000_027, 10_000_039, 10_000_049, 10_000_052, 10_000_054, 10_000_072, 10_000_077, 10_000_107, 10_000_117,
+    10_000_124, 10_000_131, 10_000_209, 10_000_220, 10_000_221, 10_000_225, 10_000_230, 10_000_252, 10_000_283,
+    10_000_285, 10_000_288, 10_000_294, 10_000_302, 10_000_370, 10_000_383, 10_000_385, 10_000_396, 10_000_402,
+];
+
+#[test]
+fn an_infinite_late_margin_keeps_the_slot_in_front_of_its_hdv() {
+    let tools = dense();
+    let params = [("margin_scale".to_string(), 0.3)];
+    let (mut merged, mut lossy) = (0, 0);
+    for &seed in DENSE_OPEN_SIDE_FAILURES {
+        let mut policy = tools.policy_with("conformal-rss", Some(0.01), &params).unwrap();
+        let row = run_episode(&tools.config, policy.as_mut(), 0.01, seed, &mut [])
+            .unwrap()
+            .0;
+        assert!(!row.collision, "seed {seed}: {row:?}");
+        merged += usize::from(row.merged);
+        lossy += usize::from(row.violation);
+    }
+    // Measured when written (this file's calibration): 24 of the 27 merge, none with a violation.
+    assert!(merged >= 18 && lossy <= 2, "{merged} merged, {lossy} with a violation");
+}
