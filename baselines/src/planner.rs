@@ -503,10 +503,11 @@ fn windows(req: &PlanRequest<'_>, lim: &PlannerLimits, n: usize, l: usize, out: 
     // HDV with no early bound arrives no earlier than the nearest HDV in front with one, and an
     // HDV with no late bound no later than the nearest one behind with one: its window starts at
     // that leader's window and ends at that follower's. Each side is its own bound: a finite
-    // early margin keeps the slot in front of an HDV whose late margin is infinite (at eps 0.01
-    // a one-sided bound's late cells run out of calibration scores about 28 s into view, and
-    // with both sides taken as unbounded every slot behind that HDV's leader was closed: `dense`
-    // seed 10000027, traced in `docs/safe-in-space.md`). An empty window of a passed HDV is not
+    // early margin keeps the slot in front of an HDV whose late margin is infinite (a bound's
+    // cell with too few calibration scores is infinite, and the arrival floor cuts its early
+    // side to the earliest arrival physics allows: at eps 0.01 about 28 s into view; with both
+    // sides taken as unbounded every slot behind that HDV's leader was closed, `dense` seed
+    // 10000027, traced in `docs/safe-in-space.md`). An empty window of a passed HDV is not
     // taken for a bound (it had forbidden the gap in front of the first HDV behind it).
     for i in 0..n {
         if early_unbounded[i] {
@@ -846,9 +847,9 @@ mod tests {
     }
 
     /// Each side of a margin is its own bound: the follower of the test above with no late bound
-    /// (a one-sided bound's cell with too few calibration scores) arrives no earlier than its
-    /// finite early side says, so the CAV still merges in front of it, at the same time, on the
-    /// floor its clearance sets from that side. (Taken as unbounded on both sides, it had closed
+    /// (a bound's cell with too few calibration scores, cut by the arrival floor) arrives no
+    /// earlier than its finite early side says, so the CAV still merges in front of it, at the
+    /// same time, on the floor its clearance sets from that side. (Taken as unbounded on both sides, it had closed
     /// every slot after its leader's window: no plan.) With no early bound instead it may be
     /// anywhere behind its leader, and the CAV merges behind it.
     #[test]
