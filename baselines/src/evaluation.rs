@@ -7,7 +7,7 @@ use serde::Serialize;
 use confmerge_predict::Dataset;
 
 use crate::bounds::table::cell_scores;
-use crate::bounds::{check_eps, conformal_rank, BoundError, Label, UncertaintyBound};
+use crate::bounds::{check_eps, BoundError, ConformalRank, Label, UncertaintyBound};
 
 /// Open-loop coverage of a bound on test trajectories.
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -343,7 +343,7 @@ pub fn split_studies(
     }
     let ranks: Vec<Vec<Option<usize>>> = eps_list
         .iter()
-        .map(|&eps| (0..=scores.len()).map(|k| conformal_rank(k, eps)).collect())
+        .map(|&eps| ConformalRank::new(eps).map(|rank| (0..=scores.len()).map(|k| rank.of(k)).collect()))
         .collect::<Result<_, _>>()?;
     let e_count = eps_list.len();
     // Every split's roles first, in split order (one random stream), then the cells side by
@@ -474,7 +474,7 @@ pub fn split_study_pooled(
     seed: u64,
     pool_min: usize,
 ) -> Result<SplitStudy, BoundError> {
-    check_eps(eps)?;
+    let rank = ConformalRank::new(eps)?;
     let cells = split_cells(scores, calibration, test)?;
     let steps = cells / l_count.max(1);
     let mut totals = vec![
@@ -498,7 +498,7 @@ pub fn split_study_pooled(
         for (cell, st) in totals.iter_mut().enumerate() {
             let calib = &mut calib_cells[cell];
             let k = calib.len();
-            let bound = match conformal_rank(k, eps)? {
+            let bound = match rank.of(k) {
                 None => f64::INFINITY,
                 Some(q) => *calib.select_nth_unstable_by(q - 1, f64::total_cmp).1,
             };

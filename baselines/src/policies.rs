@@ -563,9 +563,16 @@ impl MergePolicy for PlannerPolicy {
             }
             self.last_margin[l] = c;
         }
+        let mut row_steps = traffic.step;
         for i in 0..n {
-            // Indexed like the calibration data: steps since the HDV came into view.
-            self.bound.window_row(traffic.observed_steps(i), row);
+            // Indexed like the calibration data: steps since the HDV came into view. HDVs in
+            // view equally long (the platoon at the start, typically) share a row, which the
+            // bound fills once (3% of a `dense-inflow` sweep's instructions, callgrind).
+            let steps = traffic.observed_steps(i);
+            if steps != row_steps {
+                self.bound.window_row(steps, row);
+                row_steps = steps;
+            }
             for l in 0..l_count {
                 match traffic.arrival(i, l) {
                     Some(tau) => {

@@ -3,32 +3,57 @@
 
 use super::{check_eps, BoundError};
 
-/// `floor(n * eps)` in exact decimal arithmetic on the decimal `eps` a user wrote (the shortest
-/// decimal that round-trips to the same `f64`, so that `0.1` means one tenth, not
-/// `0.1000000000000000055…`). `eps` is in `(0, 1)`.
-fn floor_times(n: u128, eps: f64) -> u128 {
-    // Display of an f64 never uses an exponent: "0.000…0ddd".
-    let text = format!("{eps}");
-    let frac = text.split_once('.').map_or("", |(_, f)| f);
-    let zeros = frac.bytes().take_while(|&b| b == b'0').count();
-    // eps < 10^-zeros; n <= 2^64 < 10^20, so n * eps < 1 when zeros >= 20.
-    if zeros >= 20 {
-        return 0;
+/// `eps` as the exact decimal a user wrote (the shortest decimal that round-trips to the same
+/// `f64`, so that `0.1` means one tenth, not `0.1000000000000000055…`), read once for every
+/// rank: a table's cells are thousands, and formatting `eps` for each had been half the cost of
+/// building a bound, 6% of a short sweep's instructions (callgrind).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ConformalRank {
+    /// `eps = digits / 10^places`; `places = 0` where `eps < 10^-20` (then `floor(n eps) = 0`).
+    digits: u128,
+    places: u32,
+}
+
+impl ConformalRank {
+    /// The ranks at miscoverage `eps` in `(0, 1)`.
+    pub fn new(eps: f64) -> Result<Self, BoundError> {
+        let eps = check_eps(eps)?;
+        // Display of an f64 never uses an exponent: "0.000…0ddd".
+        let text = format!("{eps}");
+        let frac = text.split_once('.').map_or("", |(_, f)| f);
+        let zeros = frac.bytes().take_while(|&b| b == b'0').count();
+        // eps < 10^-zeros; n <= 2^64 < 10^20, so n * eps < 1 when zeros >= 20.
+        if zeros >= 20 {
+            return Ok(Self { digits: 0, places: 0 });
+        }
+        // At most 17 significant digits after at most 19 zeros: 10^36 and n * digits fit in u128.
+        Ok(Self {
+            digits: frac.parse().expect("decimal digits"),
+            places: frac.len() as u32,
+        })
     }
-    // At most 17 significant digits after at most 19 zeros: 10^36 and n * digits fit in u128.
-    let digits = frac.len() as u32;
-    let num: u128 = frac.parse().expect("decimal digits");
-    n * num / 10u128.pow(digits)
+
+    /// `floor(n * eps)`, exactly.
+    fn floor_times(&self, n: u128) -> u128 {
+        n * self.digits / 10u128.pow(self.places)
+    }
+
+    /// The conformal rank of `k` scores, `q = ceil((K + 1)(1 - eps)) = (K + 1) - floor((K + 1)
+    /// eps)`; `None` when `q > K` (the bound is `+inf`; it is never clamped to the largest score).
+    #[inline]
+    pub fn of(&self, k: usize) -> Option<usize> {
+        let n = k as u128 + 1;
+        let q = n - self.floor_times(n);
+        (q <= k as u128).then_some(q as usize)
+    }
 }
 
 /// The conformal rank `q = ceil((K + 1)(1 - eps)) = (K + 1) - floor((K + 1) eps)`, computed in
 /// exact integer arithmetic for any `eps` in `(0, 1)`, however many digits it has. `None` when
-/// `q > K` (the bound is `+inf`; it is never clamped to the largest score).
+/// `q > K` (the bound is `+inf`; it is never clamped to the largest score). For many ranks at
+/// one `eps`, [`ConformalRank`].
 pub fn conformal_rank(k: usize, eps: f64) -> Result<Option<usize>, BoundError> {
-    let eps = check_eps(eps)?;
-    let n = k as u128 + 1;
-    let q = n - floor_times(n, eps);
-    Ok((q <= k as u128).then_some(q as usize))
+    Ok(ConformalRank::new(eps)?.of(k))
 }
 
 /// The split-conformal bound from nonconformity scores: the `q`-th smallest, or `+inf`.

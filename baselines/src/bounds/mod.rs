@@ -12,7 +12,7 @@ pub mod gaussian;
 pub mod table;
 
 pub use adaptive::{score_at_level, AdaptiveConformal, ADAPTIVE_GAMMA};
-pub use conformal::{conformal_bound, conformal_rank};
+pub use conformal::{conformal_bound, conformal_rank, ConformalRank};
 pub use gaussian::{normal_quantile, normal_upper_quantile};
 pub use table::{cell_scores, BoundTable, CalibrationTable, Cells, Score, MONOTONE_POOL_MIN};
 

@@ -7,7 +7,7 @@ use serde::Serialize;
 
 use confmerge_predict::Dataset;
 
-use super::conformal::conformal_rank;
+use super::conformal::ConformalRank;
 use super::gaussian::normal_upper_quantile;
 use super::{check_eps, BoundError, BoundKind, Margin, UncertaintyBound};
 
@@ -516,11 +516,12 @@ pub struct BoundTable {
 
 /// The conformal bound of every cell: its `q`-th smallest score, `+inf` when `q > K`.
 fn conformal_values(cells: &Cells, eps: f64) -> Result<Vec<f64>, BoundError> {
-    cells
+    let rank = ConformalRank::new(eps)?;
+    Ok(cells
         .scores
         .iter()
-        .map(|s| conformal_rank(s.len(), eps).map(|q| q.map_or(f64::INFINITY, |q| s[q - 1])))
-        .collect()
+        .map(|s| rank.of(s.len()).map_or(f64::INFINITY, |q| s[q - 1]))
+        .collect())
 }
 
 impl BoundTable {
