@@ -298,7 +298,7 @@ pub const BOUNDS: &[BoundSpec] = &[
         keeps_margin: true,
         build: |eps, table| {
             let eps = needs_eps("conformal", eps)?;
-            Ok(Box::new(BoundTable::new(BoundKind::Conformal { eps }, table)?))
+            Ok(Box::new(table.bound(BoundKind::Conformal { eps })?))
         },
     },
     BoundSpec {
@@ -308,7 +308,7 @@ pub const BOUNDS: &[BoundSpec] = &[
         keeps_margin: true,
         build: |eps, table| {
             let eps = needs_eps("gaussian", eps)?;
-            Ok(Box::new(BoundTable::new(BoundKind::Gaussian { eps }, table)?))
+            Ok(Box::new(table.bound(BoundKind::Gaussian { eps })?))
         },
     },
     BoundSpec {
@@ -318,7 +318,7 @@ pub const BOUNDS: &[BoundSpec] = &[
         keeps_margin: true,
         build: |eps, table| {
             let eps = needs_eps("one-sided", eps)?;
-            Ok(Box::new(BoundTable::new(BoundKind::OneSided { eps }, table)?))
+            Ok(Box::new(table.bound(BoundKind::OneSided { eps })?))
         },
     },
     BoundSpec {
@@ -328,7 +328,7 @@ pub const BOUNDS: &[BoundSpec] = &[
         keeps_margin: true,
         build: |eps, table| {
             let eps = needs_eps("joint", eps)?;
-            Ok(Box::new(BoundTable::new(BoundKind::Joint { eps }, table)?))
+            Ok(Box::new(table.bound(BoundKind::Joint { eps })?))
         },
     },
     BoundSpec {
@@ -338,7 +338,7 @@ pub const BOUNDS: &[BoundSpec] = &[
         keeps_margin: true,
         build: |eps, table| {
             let eps = needs_eps("monotone", eps)?;
-            Ok(Box::new(BoundTable::new(BoundKind::Monotone { eps }, table)?))
+            Ok(Box::new(table.bound(BoundKind::Monotone { eps })?))
         },
     },
     BoundSpec {
@@ -357,7 +357,7 @@ pub const BOUNDS: &[BoundSpec] = &[
         description: "no margin (C = 0): the naive planner",
         uses_eps: false,
         keeps_margin: false,
-        build: |_, table| Ok(Box::new(BoundTable::new(BoundKind::None, table)?)),
+        build: |_, table| Ok(Box::new(table.bound(BoundKind::None)?)),
     },
 ];
 

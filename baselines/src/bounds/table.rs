@@ -78,10 +78,16 @@ pub struct CalibrationTable {
     pub model: Option<String>,
     /// Score lists already derived, by score and pooling threshold (bounds are built often).
     derived: Mutex<Vec<DerivedCells>>,
+    /// Bound tables already built, by kind and pooling threshold: a sweep builds a policy per
+    /// worker and split, each with its bound, and building them had been 1-3% of a sweep.
+    bounds: Mutex<Vec<BuiltBound>>,
 }
 
 /// Cells derived for one (score, pooling threshold).
 type DerivedCells = ((Score, usize), Arc<Cells>);
+
+/// A bound table built for one (kind, pooling threshold).
+type BuiltBound = ((BoundKind, usize), Arc<BoundTable>);
 
 impl Clone for CalibrationTable {
     fn clone(&self) -> Self {
@@ -94,6 +100,7 @@ impl Clone for CalibrationTable {
             scenario: self.scenario.clone(),
             model: self.model.clone(),
             derived: Mutex::new(Vec::new()),
+            bounds: Mutex::new(Vec::new()),
         }
     }
 }
@@ -184,6 +191,7 @@ impl CalibrationTable {
             scenario: None,
             model: None,
             derived: Mutex::new(Vec::new()),
+            bounds: Mutex::new(Vec::new()),
         })
     }
 
@@ -262,6 +270,7 @@ impl CalibrationTable {
             .fold(self.steps, usize::max);
         self.platoon_maxima.extend(maxima);
         self.derived.lock().unwrap_or_else(|e| e.into_inner()).clear();
+        self.bounds.lock().unwrap_or_else(|e| e.into_inner()).clear();
         Ok(())
     }
 
@@ -295,6 +304,25 @@ impl CalibrationTable {
         let cells = Arc::new(Cells { scores, pooled_from });
         derived.push((key, cells.clone()));
         cells
+    }
+
+    /// The bound of `kind` on this table at its pooling ([`BoundTable::new`]), built once and
+    /// shared by every policy that asks for it.
+    pub fn bound(&self, kind: BoundKind) -> Result<Arc<BoundTable>, BoundError> {
+        let key = (kind, self.pool_min);
+        let lock = || self.bounds.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some((_, b)) = lock().iter().find(|(k, _)| *k == key) {
+            return Ok(b.clone());
+        }
+        // Built outside the lock (it derives cells under a lock of its own); two threads that
+        // build the same bound at once build the same table, and the first one kept serves.
+        let built = Arc::new(BoundTable::new(kind, self)?);
+        let mut bounds = lock();
+        if let Some((_, b)) = bounds.iter().find(|(k, _)| *k == key) {
+            return Ok(b.clone());
+        }
+        bounds.push((key, built.clone()));
+        Ok(built)
     }
 
     /// The cells of the paper's symmetric score `|r|` at the table's own pooling.
@@ -982,5 +1010,35 @@ mod tests {
         assert!((g.margin(0, 1) - 1.6448536269514722 * (14.0f64 / 3.0).sqrt()).abs() < 1e-7);
         let n = BoundTable::new(BoundKind::None, &table).unwrap();
         assert_eq!(n.margin(9, 0), 0.0);
+    }
+
+    /// The shared bound is the one `BoundTable::new` builds, built once per kind and pooling.
+    #[test]
+    fn a_shared_bound_is_built_once_per_kind_and_pooling() {
+        let rows: Vec<Vec<f32>> = (0..40)
+            .map(|i| vec![i as f32 * 0.1 - 2.0, 1.5 - i as f32 * 0.07])
+            .collect();
+        let mut table = CalibrationTable::new(1, 0, rows, Vec::new()).unwrap();
+        for kind in [
+            BoundKind::Conformal { eps: 0.1 },
+            BoundKind::Gaussian { eps: 0.1 },
+            BoundKind::OneSided { eps: 0.05 },
+            BoundKind::Monotone { eps: 0.2 },
+            BoundKind::None,
+        ] {
+            let shared = table.bound(kind).unwrap();
+            assert_eq!(*shared, BoundTable::new(kind, &table).unwrap(), "{kind:?}");
+            assert!(
+                Arc::ptr_eq(&shared, &table.bound(kind).unwrap()),
+                "{kind:?} built twice"
+            );
+        }
+        let conformal = BoundKind::Conformal { eps: 0.1 };
+        let unpooled = table.bound(conformal).unwrap();
+        table.pool_min = 30;
+        let pooled = table.bound(conformal).unwrap();
+        assert!(!Arc::ptr_eq(&unpooled, &pooled));
+        assert_eq!(*pooled, BoundTable::new(conformal, &table).unwrap());
+        assert!(table.bound(BoundKind::Conformal { eps: 1.5 }).is_err());
     }
 }
