@@ -808,17 +808,14 @@ mod tests {
         }
     }
 
-    /// A follower whose clearance floors the merge speed: the plan without a margin merges on
-    /// that floor, with a margin of 1 m/s exactly 1 m/s above it, at the same time. A leader
-    /// 4 s out holds the merge to 5 s from now (its window ends at `mu + delta`); the follower,
-    /// due at 6.2 s at 25 m/s, is then 30 m short of the candidate, where a CAV at 22 m/s (the
-    /// energy-optimal speed: 110 m in 5 s) needs about 23.3 m/s.
-    #[test]
-    fn a_merge_speed_margin_lifts_a_speed_on_the_follower_s_floor() {
+    /// A leader due at the candidate (200 m) in 4 s and a follower due there in 6.2 s, both at
+    /// 25 m/s, the follower 45 m behind now; the CAV at 90 m at 22 m/s. The plan with `margins`
+    /// (leader, follower) and the merge speed margin `merge_speed_margin`, and the speeds that
+    /// keep the clearance at its merge time.
+    fn plan_beside_a_follower(margins: [Margin; 2], merge_speed_margin: f64) -> (Plan, Option<(f64, f64)>) {
         let lim = limits();
         let cands = [200.0];
         let arrivals = [4.0, 6.2];
-        let margins = [Margin::symmetric(0.0); 2];
         let req = PlanRequest {
             now: 0.0,
             p: 90.0,
@@ -829,74 +826,60 @@ mod tests {
         };
         let (speeds, positions) = ([25.0, 25.0], [150.0, 45.0]);
         let clearance = Clearance::from_config(&ScenarioConfig::default(), 0.5);
-        let check = |merge_speed_margin| ClearanceCheck {
+        let check = ClearanceCheck {
             clearance: Some(clearance),
             speeds: &speeds,
             positions: &positions,
             min_slot_headway: 0.0,
             merge_speed_margin,
         };
-        let plain = plan_with_clearance(&req, &lim, Some(&check(0.0))).unwrap().unwrap();
-        let robust = plan_with_clearance(&req, &lim, Some(&check(1.0))).unwrap().unwrap();
+        let plan = plan_with_clearance(&req, &lim, Some(&check)).unwrap().unwrap();
+        let speeds = check.merge_speeds(&clearance, &req, 0, plan.merge_time);
+        (plan, speeds)
+    }
+
+    /// A follower whose clearance floors the merge speed: the plan without a margin merges on
+    /// that floor, with a margin of 1 m/s exactly 1 m/s above it, at the same time. The leader
+    /// holds the merge to 5 s from now (its window ends at `mu + delta`); the follower is then
+    /// 30 m short of the candidate, where a CAV at 22 m/s (the energy-optimal speed: 110 m in
+    /// 5 s) needs about 23.3 m/s.
+    #[test]
+    fn a_merge_speed_margin_lifts_a_speed_on_the_follower_s_floor() {
+        let (plain, speeds) = plan_beside_a_follower([Margin::symmetric(0.0); 2], 0.0);
+        let (robust, _) = plan_beside_a_follower([Margin::symmetric(0.0); 2], 1.0);
         assert_eq!((plain.candidate, plain.steps), (0, 50));
         assert_eq!((robust.candidate, robust.steps), (0, 50));
-        let (v_lo, v_hi) = check(0.0).merge_speeds(&clearance, &req, 0, plain.merge_time).unwrap();
+        let (v_lo, v_hi) = speeds.unwrap();
         assert!((v_lo - 23.26).abs() < 0.01 && v_hi > v_lo + 2.0, "[{v_lo}, {v_hi}]");
         assert!((plain.merge_speed - v_lo).abs() < 1e-9, "{plain:?}");
         assert!((robust.merge_speed - (v_lo + 1.0)).abs() < 1e-9, "{robust:?}");
     }
 
-    /// Each side of a margin is its own bound: the follower of the test above with no late bound
-    /// (a bound's cell with too few calibration scores, cut by the arrival floor) arrives no
-    /// earlier than its finite early side says, so the CAV still merges in front of it, at the
-    /// same time, on the floor its clearance sets from that side. (Taken as unbounded on both sides, it had closed
-    /// every slot after its leader's window: no plan.) With no early bound instead it may be
-    /// anywhere behind its leader, and the CAV merges behind it.
+    /// Each side of a margin is its own bound: the follower above with no late bound (a bound's
+    /// cell with too few calibration scores, cut by the arrival floor) arrives no earlier than
+    /// its finite early side says, so the CAV still merges in front of it, at the same time, on
+    /// the floor its clearance sets from that side. (Taken as unbounded on both sides, it had
+    /// closed every slot after its leader's window: no plan.) With no early bound instead it may
+    /// be anywhere behind its leader, and the CAV merges behind it.
     #[test]
     fn an_infinite_side_leaves_the_other_side_s_slot() {
-        let lim = limits();
-        let cands = [200.0];
-        let arrivals = [4.0, 6.2];
-        let (speeds, positions) = ([25.0, 25.0], [150.0, 45.0]);
-        let clearance = Clearance::from_config(&ScenarioConfig::default(), 0.5);
-        let check = ClearanceCheck {
-            clearance: Some(clearance),
-            speeds: &speeds,
-            positions: &positions,
-            min_slot_headway: 0.0,
-            merge_speed_margin: 0.0,
-        };
-        let plan_for = |follower: Margin| {
-            let margins = [Margin::symmetric(0.0), follower];
-            let req = PlanRequest {
-                now: 0.0,
-                p: 90.0,
-                v: 22.0,
-                candidates: &cands,
-                arrivals: &arrivals,
-                margins: &margins,
-            };
-            let plan = plan_with_clearance(&req, &lim, Some(&check)).unwrap().unwrap();
-            let speeds = check.merge_speeds(&clearance, &req, 0, plan.merge_time);
-            (plan, speeds)
-        };
-        let (bounded, bounded_speeds) = plan_for(Margin::symmetric(0.0));
-        let (open_late, open_late_speeds) = plan_for(Margin {
+        let bounded = Margin::symmetric(0.0);
+        let (plain, plain_speeds) = plan_beside_a_follower([bounded; 2], 0.0);
+        let open_late = Margin {
             early: 0.0,
             late: f64::INFINITY,
-        });
-        assert_eq!(
-            (open_late.candidate, open_late.steps),
-            (bounded.candidate, bounded.steps)
-        );
-        assert_eq!(open_late.merge_speed, bounded.merge_speed);
-        assert_eq!(open_late_speeds.unwrap().0, bounded_speeds.unwrap().0);
-        assert!((bounded_speeds.unwrap().0 - 23.26).abs() < 0.01, "{bounded_speeds:?}");
-        let (open_early, _) = plan_for(Margin {
+        };
+        let (plan, speeds) = plan_beside_a_follower([bounded, open_late], 0.0);
+        assert_eq!((plan.candidate, plan.steps), (plain.candidate, plain.steps));
+        assert_eq!(plan.merge_speed, plain.merge_speed);
+        assert_eq!(speeds.unwrap().0, plain_speeds.unwrap().0);
+        assert!((plain_speeds.unwrap().0 - 23.26).abs() < 0.01, "{plain_speeds:?}");
+        let open_early = Margin {
             early: f64::INFINITY,
             late: 0.0,
-        });
-        assert!(open_early.merge_time >= 6.2 + lim.delta - 1e-9, "{open_early:?}");
+        };
+        let (behind, _) = plan_beside_a_follower([bounded, open_early], 0.0);
+        assert!(behind.merge_time >= 6.2 + limits().delta - 1e-9, "{behind:?}");
     }
 
     #[test]
