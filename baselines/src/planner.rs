@@ -503,24 +503,27 @@ fn windows(req: &PlanRequest<'_>, lim: &PlannerLimits, n: usize, l: usize, out: 
     // HDV with no early bound arrives no earlier than the nearest HDV in front with one, and an
     // HDV with no late bound no later than the nearest one behind with one: its window starts at
     // that leader's window and ends at that follower's. Each side is its own bound: a finite
-    // early margin keeps the slot in front of an HDV whose late margin is infinite (a bound's
-    // cell with too few calibration scores is infinite, and the arrival floor cuts its early
-    // side to the earliest arrival physics allows: at eps 0.01 about 28 s into view; with both
-    // sides taken as unbounded every slot behind that HDV's leader was closed, `dense` seed
-    // 10000027, traced in `docs/safe-in-space.md`). An empty window of a passed HDV is not
-    // taken for a bound (it had forbidden the gap in front of the first HDV behind it).
+    // early margin keeps the slot in front of an HDV whose late margin is infinite (where a
+    // calibration cell has too few scores for eps its bound is infinite, and the arrival floor
+    // cuts the early side to the earliest arrival physics allows). A side taken from a
+    // neighbour that would leave the window empty (the neighbour's bound put it on the wrong
+    // side of this HDV's own, so one of them missed) is taken from the next neighbour out, which
+    // bounds it too. An empty window of a passed HDV is not taken for a bound (it had forbidden
+    // the gap in front of the first HDV behind it).
     for i in 0..n {
         if early_unbounded[i] {
+            let end = out[i].1;
             out[i].0 = (0..i)
                 .rev()
-                .find(|&j| !early_unbounded[j] && out[j].0.is_finite())
+                .find(|&j| !early_unbounded[j] && out[j].0.is_finite() && out[j].0 <= end)
                 .map_or(f64::NEG_INFINITY, |j| out[j].0);
         }
     }
     for i in (0..n).rev() {
         if late_unbounded[i] {
+            let start = out[i].0;
             out[i].1 = (i + 1..n)
-                .find(|&j| !late_unbounded[j] && out[j].1.is_finite())
+                .find(|&j| !late_unbounded[j] && out[j].1.is_finite() && out[j].1 >= start)
                 .map_or(f64::INFINITY, |j| out[j].1);
         }
     }
@@ -616,8 +619,8 @@ impl ClearanceCheck<'_> {
     /// ([`Clearance::max_rear_speed`]), and `v (mu - C- - t) - length >= d(v, v_m)` ahead of it,
     /// which floors `v_m` ([`Clearance::min_front_speed`]); `d` is [`Clearance::required_gap`].
     /// An HDV with one infinite margin is placed from its finite side where `t` lies beyond it;
-    /// elsewhere it is left to the windows, which forbid its range (from its leader's window to
-    /// its follower's on the unbounded side).
+    /// elsewhere it is left to the windows, which forbid its range (on the unbounded side up to
+    /// its follower's window, or from its leader's).
     pub fn merge_speeds(&self, c: &Clearance, req: &PlanRequest<'_>, l: usize, t: f64) -> Option<(f64, f64)> {
         let l_count = req.candidates.len();
         let (mut v_lo, mut v_hi) = (0.0f64, f64::INFINITY);
@@ -642,7 +645,8 @@ impl ClearanceCheck<'_> {
                     (None, Some(v * (earliest - t)), v)
                 } else if m.early.is_infinite() || m.late.is_infinite() {
                     // Where an unbounded side leaves the HDV's place open, the windows keep the
-                    // CAV away from it (they forbid its leader's window to its follower's).
+                    // CAV away from it (they forbid its range, up to its follower's window or from
+                    // its leader's).
                     continue;
                 } else {
                     return None;
@@ -951,6 +955,43 @@ mod tests {
         )
         .unwrap()
         .is_none());
+    }
+
+    /// One-sided infinite margins in a row, checked time by time (`slot_is_free`): with `d =
+    /// delta`, A at 4 s and D at 14 s are bounded (margin 0); B at 8 s and C at 11 s have an
+    /// early margin of 1 s and no late bound, so each forbids from its own start to D's end and
+    /// the slot between A and B stays open; E at 21 s (early margin 0, no late bound) is followed
+    /// by F, bounded at 15 s, whose window ends before E's starts (one of the two bounds missed):
+    /// E's window ends at the next follower's, G's at 30 s, not at F's (which would leave it empty).
+    #[test]
+    fn a_row_of_open_late_sides_takes_each_end_from_a_follower_behind() {
+        let lim = limits();
+        let d = lim.delta;
+        let cands = [200.0];
+        let arrivals = [4.0, 8.0, 11.0, 14.0, 21.0, 15.0, 30.0];
+        let open = |early| Margin {
+            early,
+            late: f64::INFINITY,
+        };
+        let zero = Margin::symmetric(0.0);
+        let margins = [zero, open(1.0), open(1.0), zero, open(0.0), zero, zero];
+        let req = PlanRequest {
+            now: 0.0,
+            p: 0.0,
+            v: 20.0,
+            candidates: &cands,
+            arrivals: &arrivals,
+            margins: &margins,
+        };
+        let free = |t: f64| slot_is_free(&req, &lim, 0, t).unwrap();
+        assert!(free(4.0 + d + 0.01) && free(7.0 - d - 0.01), "the slot between A and B");
+        assert!(!free(7.0 - d + 0.01) && !free(14.0 + d - 0.01), "B and C up to D's end");
+        assert!(free(16.0 + d + 0.01) && free(21.0 - d - 0.01), "before E");
+        assert!(
+            !free(21.0 - d + 0.01) && !free(25.0) && !free(30.0 + d - 0.01),
+            "E up to G's end"
+        );
+        assert!(free(30.0 + d + 0.01), "behind G");
     }
 
     #[test]

@@ -69,9 +69,19 @@ pub struct RiskTest {
     /// Mean merge time over the calibration episodes, a failed merge at the time limit, s:
     /// what the choice among valid settings minimises.
     pub mean_merge_time_all: f64,
+    /// Share of the calibration episodes that merged (`NaN` where the count did not say, as
+    /// [`fixed_sequence`]'s does not, and in files written before it was recorded): reported,
+    /// not part of the choice, whose mean merge time already counts a failure at the limit.
+    #[serde(default = "not_recorded")]
+    pub success: f64,
     /// The setting the planner [`LTT_POLICY`] runs at this eps: the choice, or the first
     /// setting where none is certified.
     pub chosen: bool,
+}
+
+/// What a [`RiskTest`] read from a file without a success column holds there.
+fn not_recorded() -> f64 {
+    f64::NAN
 }
 
 /// What the fixed-sequence test found at one `eps`.
@@ -110,6 +120,7 @@ pub fn fixed_sequence<E>(
             p_value,
             valid,
             mean_merge_time_all,
+            success: f64::NAN,
             chosen: false,
         });
         if !valid {
@@ -156,19 +167,26 @@ pub fn learn_then_test(
         )));
     }
     let seeds: Vec<u64> = (0..episodes as u64).map(|i| RISK_SEED_BASE + i).collect();
-    fixed_sequence(eps, delta, scales, |scale| {
+    let mut success: Vec<f64> = Vec::with_capacity(scales.len());
+    let mut choice = fixed_sequence(eps, delta, scales, |scale| {
         let rows = run_policy_episodes(&tools.config, eps, &seeds, &|| ltt_policy(tools, planner, eps, scale))?;
         let ctx = crate::summary::SummaryContext::from_config(&tools.config);
         let time: f64 = rows
             .iter()
             .map(|(r, _)| crate::summary::merge_time_or_limit(r, &ctx))
             .sum();
-        Ok((
+        let n = rows.len().max(1) as f64;
+        success.push(rows.iter().filter(|(r, _)| r.merged).count() as f64 / n);
+        Ok::<_, HarnessError>((
             rows.iter().filter(|(r, _)| crate::summary::violated(r)).count(),
             rows.len(),
-            time / rows.len().max(1) as f64,
+            time / n,
         ))
-    })
+    })?;
+    for (test, success) in choice.tests.iter_mut().zip(success) {
+        test.success = success;
+    }
+    Ok(choice)
 }
 
 /// The planner a risk calibration tunes: `conformal-rss`, with `params` over its defaults
@@ -500,7 +518,7 @@ pub struct RiskRun {
 }
 
 /// The header of the risk tables (`risk.md`, and the suite's `risk_scenarios.md`).
-pub const RISK_TABLE_HEADER: &str = "| scenario | eps | delta | tested: scale (losses / episodes, p, mean merge time s) | chosen scale | test: violation or collision (95% CI) | collision | merge time s, all | x oracle | success |\n|---|---|---|---|---|---|---|---|---|---|\n";
+pub const RISK_TABLE_HEADER: &str = "| scenario | eps | delta | tested: scale (losses / episodes, p, mean merge time s, success) | chosen scale | test: violation or collision (95% CI) | collision | merge time s, all | x oracle | success |\n|---|---|---|---|---|---|---|---|---|---|\n";
 
 /// The rows of the risk table for one scenario: per eps, the settings tested (`x` marks the
 /// one not rejected) and the one chosen, then what the chosen planner gave on the test seeds
@@ -520,8 +538,8 @@ pub fn risk_table_rows(scenario: &str, rows: &[RiskTest], summary: &[crate::summ
             .map(|t| {
                 let mark = if t.valid { "" } else { " x" };
                 format!(
-                    "{} ({}/{}, {:.3}, {:.1}){mark}",
-                    t.scale, t.losses, t.episodes, t.p_value, t.mean_merge_time_all
+                    "{} ({}/{}, {:.3}, {:.1}, {:.3}){mark}",
+                    t.scale, t.losses, t.episodes, t.p_value, t.mean_merge_time_all, t.success
                 )
             })
             .collect();

@@ -202,12 +202,13 @@ fn a_merge_speed_inside_the_clearance_rescues_dense_failures() {
 /// The first 27 of the 75 `dense` test seeds on which `conformal-ltt` failed to merge at eps 0.01
 /// (margin scale 0.3, its choice there) in command 1's run before each side of a margin became
 /// its own bound. Traced (10000027): the CAV waits behind HDVs that yield to it, then at 21 s
-/// plans the gap behind HDV 7 and runs for candidate 9 at 25 m/s; at 28.2 s, that long into
-/// view, the calibration cells of HDVs 8-11 hold fewer scores than eps 0.01 needs and their
-/// bounds become infinite, cut by the arrival floor to finite early margins (the earliest arrival
-/// physics allows) and infinite late ones; the windows, taking each of them as unbounded on both
-/// sides, closed every slot after HDV 7's window: no plan, and the CAV left the ramp at 29.4 s.
-/// With their early margins kept, the plan holds and it merges at 24.9 s.
+/// plans the gap behind HDV 7, at candidate 4 from 23.3 s; at 23.5 s a bound behind that slot
+/// becomes infinite there (a calibration cell with fewer scores than eps 0.01 needs, cut by the
+/// arrival floor to a finite early margin and an infinite late one), the windows, taking such an
+/// HDV as unbounded on both sides, closed every slot after HDV 7's, and the plan moved on to
+/// candidates 5 to 9 until at 28.2 s the bounds of HDVs 8-11 at candidate 9 were infinite too: no
+/// plan, and the CAV left the ramp at 29.4 s. With the early margins kept, it keeps candidate 4
+/// and merges there at 24.9 s.
 /// (Measured with command 1's calibration: 61 of the 75 merge, 24 of these 27, none with a
 /// violation; with the windows of before, none of the 27.)
 const DENSE_OPEN_SIDE_FAILURES: &[u64] = &[

@@ -78,16 +78,17 @@ pub struct CalibrationTable {
     pub model: Option<String>,
     /// Score lists already derived, by score and pooling threshold (bounds are built often).
     derived: Mutex<Vec<DerivedCells>>,
-    /// Bound tables already built, by kind and pooling threshold: a sweep builds a policy per
-    /// worker and split, each with its bound, and building them had been 1-3% of a sweep.
+    /// Bound tables already built, by kind and layout (pooling threshold, steps, candidates): a
+    /// sweep builds a policy per worker and split, each with its bound, and building them had
+    /// been 1-3% of a sweep.
     bounds: Mutex<Vec<BuiltBound>>,
 }
 
 /// Cells derived for one (score, pooling threshold).
 type DerivedCells = ((Score, usize), Arc<Cells>);
 
-/// A bound table built for one (kind, pooling threshold).
-type BuiltBound = ((BoundKind, usize), Arc<BoundTable>);
+/// A bound table built for one (kind, (pooling threshold, steps, candidates)).
+type BuiltBound = ((BoundKind, (usize, usize, usize)), Arc<BoundTable>);
 
 impl Clone for CalibrationTable {
     fn clone(&self) -> Self {
@@ -307,9 +308,9 @@ impl CalibrationTable {
     }
 
     /// The bound of `kind` on this table at its pooling ([`BoundTable::new`]), built once and
-    /// shared by every policy that asks for it.
+    /// shared by every policy that asks for it (built again if a public field it reads changes).
     pub fn bound(&self, kind: BoundKind) -> Result<Arc<BoundTable>, BoundError> {
-        let key = (kind, self.pool_min);
+        let key = (kind, (self.pool_min, self.steps, self.num_candidates));
         let lock = || self.bounds.lock().unwrap_or_else(|e| e.into_inner());
         if let Some((_, b)) = lock().iter().find(|(k, _)| *k == key) {
             return Ok(b.clone());
