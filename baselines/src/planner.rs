@@ -812,8 +812,9 @@ mod tests {
         }
     }
 
-    /// A leader due at the candidate (200 m) in 4 s and a follower due there in 6.2 s, both at
-    /// 25 m/s, the follower 45 m behind now; the CAV at 90 m at 22 m/s. The plan with `margins`
+    /// A leader predicted at the candidate (200 m) in 4 s and a follower in 6.2 s, both at 25 m/s,
+    /// the follower at 45 m now, 45 m behind the CAV at 90 m at 22 m/s (only the predictions
+    /// place them at the candidate; the positions count once through it). The plan with `margins`
     /// (leader, follower) and the merge speed margin `merge_speed_margin`, and the speeds that
     /// keep the clearance at its merge time.
     fn plan_beside_a_follower(margins: [Margin; 2], merge_speed_margin: f64) -> (Plan, Option<(f64, f64)>) {
