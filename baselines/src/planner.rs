@@ -822,12 +822,11 @@ mod tests {
         let cands = [200.0];
         let arrivals = [4.0, 6.2];
         let req = PlanRequest {
-            now: 0.0,
             p: 90.0,
             v: 22.0,
-            candidates: &cands,
             arrivals: &arrivals,
             margins: &margins,
+            ..empty_road(&cands)
         };
         let (speeds, positions) = ([25.0, 25.0], [150.0, 45.0]);
         let clearance = Clearance::from_config(&ScenarioConfig::default(), 0.5);
@@ -977,12 +976,9 @@ mod tests {
         let zero = Margin::symmetric(0.0);
         let margins = [zero, open(1.0), open(1.0), zero, open(0.0), zero, zero];
         let req = PlanRequest {
-            now: 0.0,
-            p: 0.0,
-            v: 20.0,
-            candidates: &cands,
             arrivals: &arrivals,
             margins: &margins,
+            ..empty_road(&cands)
         };
         let free = |t: f64| slot_is_free(&req, &lim, 0, t).unwrap();
         assert!(free(4.0 + d + 0.01) && free(7.0 - d - 0.01), "the slot between A and B");

@@ -2,7 +2,7 @@
 //! committed `dense` model (results/scenarios/dense), where eq. (5) alone lets bodies overlap.
 
 use confmerge_baselines::{Clearance, MergePolicy, DEFAULT_GATE_REACTION};
-use confmerge_bench::{run_episode, Toolbox, SWEEP_SEED_BASE};
+use confmerge_bench::{run_episode, EpisodeRow, Toolbox, SWEEP_SEED_BASE};
 use confmerge_env::{CavLane, World};
 
 /// `dense` with command 1's committed model and a calibration made here by
@@ -126,30 +126,46 @@ const DENSE_SLOT_FAILURES: &[u64] = &[
     10_000_238, 10_000_243, 10_000_253,
 ];
 
+/// One episode of `conformal-rss` in `dense` at `eps`, with `params` over its defaults.
+fn run_space_safe(eps: f64, seed: u64, params: &[(&str, f64)]) -> EpisodeRow {
+    let tools = dense();
+    let params: Vec<(String, f64)> = params.iter().map(|&(k, v)| (k.to_string(), v)).collect();
+    let mut policy = tools.policy_with("conformal-rss", Some(eps), &params).unwrap();
+    run_episode(&tools.config, policy.as_mut(), eps, seed, &mut [])
+        .unwrap()
+        .0
+}
+
+/// Runs [`run_space_safe`] on each of `seeds`: none collides. Returns how many merge and how
+/// many of those violate eq. (5).
+fn merges(eps: f64, seeds: &[u64], params: &[(&str, f64)]) -> (usize, usize) {
+    let (mut merged, mut lossy) = (0, 0);
+    for &seed in seeds {
+        let row = run_space_safe(eps, seed, params);
+        assert!(!row.collision, "seed {seed}: {row:?}");
+        merged += usize::from(row.merged);
+        lossy += usize::from(row.violation);
+    }
+    (merged, lossy)
+}
+
 /// Runs `conformal-rss` at margin scale 0 (eps 0.1) on each of `seeds` with `before` and with
 /// `after` over its defaults: every episode fails to merge with `before` (else `what` has
 /// changed and the seed needs tracing again), none collides with `after`. Returns how many merge
 /// with `after` and how many of those violate eq. (5).
 fn rescued(seeds: &[u64], before: &[(&str, f64)], after: &[(&str, f64)], what: &str) -> (usize, usize) {
-    let tools = dense();
-    let run = |seed: u64, over: &[(&str, f64)]| {
-        let mut params = vec![("margin_scale".to_string(), 0.0)];
-        params.extend(over.iter().map(|&(k, v)| (k.to_string(), v)));
-        let mut policy = tools.policy_with("conformal-rss", Some(0.1), &params).unwrap();
-        run_episode(&tools.config, policy.as_mut(), 0.1, seed, &mut [])
-            .unwrap()
-            .0
-    };
-    let (mut merged, mut lossy) = (0, 0);
-    for &seed in seeds {
-        let old = run(seed, before);
-        assert!(!old.merged, "seed {seed}: merges without {what}; trace it again");
-        let new = run(seed, after);
-        assert!(!new.collision, "seed {seed}: {new:?}");
-        merged += usize::from(new.merged);
-        lossy += usize::from(new.violation);
+    fn at_scale_0<'a>(over: &[(&'a str, f64)]) -> Vec<(&'a str, f64)> {
+        [("margin_scale", 0.0)]
+            .into_iter()
+            .chain(over.iter().copied())
+            .collect()
     }
-    (merged, lossy)
+    let before = at_scale_0(before);
+    for &seed in seeds {
+        let old = run_space_safe(0.1, seed, &before);
+        assert!(!old.merged, "seed {seed}: merges without {what}; trace it again");
+    }
+    merges(0.1, seeds, &at_scale_0(after))
 }
 
 #[test]
@@ -202,13 +218,13 @@ fn a_merge_speed_inside_the_clearance_rescues_dense_failures() {
 /// The first 27 of the 75 `dense` test seeds on which `conformal-ltt` failed to merge at eps 0.01
 /// (margin scale 0.3, its choice there) in command 1's run before each side of a margin became
 /// its own bound. Traced (10000027): the CAV waits behind HDVs that yield to it, then at 21 s
-/// plans the gap behind HDV 7, at candidate 4 from 23.3 s; at 23.5 s a bound behind that slot
-/// becomes infinite there (a calibration cell with fewer scores than eps 0.01 needs, cut by the
-/// arrival floor to a finite early margin and an infinite late one), the windows, taking such an
-/// HDV as unbounded on both sides, closed every slot after HDV 7's, and the plan moved on to
-/// candidates 5 to 9 until at 28.2 s the bounds of HDVs 8-11 at candidate 9 were infinite too: no
-/// plan, and the CAV left the ramp at 29.4 s. With the early margins kept, it keeps candidate 4
-/// and merges there at 24.9 s.
+/// plans the gap behind HDV 7, at candidate 4 from 23.3 s; at 23.5 s the bounds of HDVs 8-11
+/// at candidate 4 become infinite (calibration cells with fewer scores than eps 0.01 needs, cut
+/// by the arrival floor to finite early margins, 2.2-2.8 s, and infinite late ones), the windows,
+/// taking such an HDV as unbounded on both sides, closed every slot after HDV 7's, and the plan
+/// moved on to candidates 5 to 9 until at 28.2 s the bounds of HDVs 8-11 at candidate 9 were
+/// infinite too: no plan, and the CAV left the ramp at 29.4 s. With the early margins kept, it
+/// keeps candidate 4 and merges there at 24.9 s.
 /// (Measured with command 1's calibration: 61 of the 75 merge, 24 of these 27, none with a
 /// violation; with the windows of before, none of the 27.)
 const DENSE_OPEN_SIDE_FAILURES: &[u64] = &[
@@ -219,18 +235,7 @@ const DENSE_OPEN_SIDE_FAILURES: &[u64] = &[
 
 #[test]
 fn an_infinite_late_margin_keeps_the_slot_in_front_of_its_hdv() {
-    let tools = dense();
-    let params = [("margin_scale".to_string(), 0.3)];
-    let (mut merged, mut lossy) = (0, 0);
-    for &seed in DENSE_OPEN_SIDE_FAILURES {
-        let mut policy = tools.policy_with("conformal-rss", Some(0.01), &params).unwrap();
-        let row = run_episode(&tools.config, policy.as_mut(), 0.01, seed, &mut [])
-            .unwrap()
-            .0;
-        assert!(!row.collision, "seed {seed}: {row:?}");
-        merged += usize::from(row.merged);
-        lossy += usize::from(row.violation);
-    }
+    let (merged, lossy) = merges(0.01, DENSE_OPEN_SIDE_FAILURES, &[("margin_scale", 0.3)]);
     // Measured when written (this file's calibration): 24 of the 27 merge, none with a violation.
     assert!(merged >= 18 && lossy <= 2, "{merged} merged, {lossy} with a violation");
 }
