@@ -289,6 +289,9 @@ pub struct PlannerPolicy {
     gate: Option<Clearance>,
     /// The factor on every margin the bound gives ([`PlannerPolicy::with_margin_scale`]).
     margin_scale: f64,
+    /// The time before a predicted arrival within which its margin shrinks in proportion, s
+    /// ([`PlannerPolicy::with_margin_taper`]; 0: no taper).
+    margin_taper: f64,
     /// The clearance plans keep at their lane change ([`PlannerPolicy::with_plan_clearance`]).
     plan_clearance: Option<Clearance>,
     /// The HDVs' acceleration limit the arrivals are floored with
@@ -335,6 +338,7 @@ impl PlannerPolicy {
             last_margin: [Margin::symmetric(f64::INFINITY); MAX_CANDIDATES],
             gate: None,
             margin_scale: 1.0,
+            margin_taper: 0.0,
             plan_clearance: None,
             arrival_floor: None,
             slot_headway: 0.0,
@@ -365,6 +369,19 @@ impl PlannerPolicy {
             "a finite factor >= 0",
             scale.is_finite() && scale >= 0.0,
         )?;
+        Ok(self)
+    }
+
+    /// The planner whose margins shrink, for an arrival predicted less than `taper` seconds
+    /// ahead, in proportion to how far ahead it is ([`Margin::tapered`]; finite, `>= 0`; 0: no
+    /// taper). A calibration cell's quantile is that of every prediction in it, most of them for
+    /// HDVs far from the candidate; the margins that decide a merge are those of the HDVs beside
+    /// the CAV, about to arrive. The per-prediction guarantee does not hold for the tapered
+    /// margins: it is the episode risk of the whole family (scale times taper) that
+    /// Learn-then-Test certifies (`docs/safe-in-space.md`).
+    pub fn with_margin_taper(mut self, taper: f64) -> Result<Self, PolicyError> {
+        let valid = taper.is_finite() && taper >= 0.0;
+        self.margin_taper = self.checked("margin_taper", taper, "a finite time >= 0 s", valid)?;
         Ok(self)
     }
 
@@ -580,8 +597,9 @@ impl MergePolicy for PlannerPolicy {
                         self.margins.push(Margin::symmetric(0.0));
                     }
                     None => {
-                        let mut arrival = traffic.time + self.mu[i * l_count + l];
-                        let mut margin = row[l].scaled(self.margin_scale);
+                        let ahead = self.mu[i * l_count + l];
+                        let mut arrival = traffic.time + ahead;
+                        let mut margin = row[l].scaled(self.margin_scale).tapered(ahead, self.margin_taper);
                         if let Some(accel) = self.arrival_floor {
                             let dist = traffic.candidates[l] - traffic.hdv_p[i];
                             let v0 = traffic.hdv_v[i].max(0.0);

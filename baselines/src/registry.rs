@@ -79,8 +79,9 @@ impl std::fmt::Debug for PolicySpec {
 /// ([`PlannerPolicy::with_margin_scale`]), the plan's clearance
 /// ([`PlannerPolicy::with_plan_clearance`]), the arrival floor
 /// ([`PlannerPolicy::with_arrival_floor`]), the slot headway
-/// ([`PlannerPolicy::with_slot_headway`]) and the merge speed margin
-/// ([`PlannerPolicy::with_merge_speed_margin`]); by default the paper's planner unchanged.
+/// ([`PlannerPolicy::with_slot_headway`]), the merge speed margin
+/// ([`PlannerPolicy::with_merge_speed_margin`]) and the margin taper
+/// ([`PlannerPolicy::with_margin_taper`]); by default the paper's planner unchanged.
 const PLANNER_PARAMS: &[ParamSpec] = &[
     ParamSpec {
         name: "gate",
@@ -117,6 +118,11 @@ const PLANNER_PARAMS: &[ParamSpec] = &[
         default: 0.0,
         description: "with clearance = 1, plans merge this far inside the merge speeds that keep the clearance, where they can, m/s; 0: the energy-optimal speed among them",
     },
+    ParamSpec {
+        name: "margin_taper",
+        default: 0.0,
+        description: "an arrival predicted less than this far ahead, s, has its margins times (time ahead / margin_taper); 0: margins as calibrated",
+    },
 ];
 
 /// The space-safe planner's `slot_headway` ([`PlannerPolicy::with_slot_headway`]): a little
@@ -141,6 +147,16 @@ pub const DEFAULT_SLOT_HEADWAY: f64 = 1.05;
 /// 0, 11 at 2 and 10 at 3 and 4 (`docs/safe-in-space.md`).
 pub const DEFAULT_MERGE_SPEED_MARGIN: f64 = 1.0;
 
+/// The space-safe planner's `margin_taper` ([`PlannerPolicy::with_margin_taper`]), s: margins
+/// of arrivals predicted less than this far ahead shrink in proportion. Chosen on tuning seeds
+/// 30000000 onwards (neither the test seeds nor Learn-then-Test's calibration seeds) by the
+/// issue's targets: `confmerge risk --first-seed 30000000 --param margin_taper=h` in every
+/// preset, of the tapers 0, 5, 8, 12, 20 and 30 s, 12 brought the most (preset, eps) cells to
+/// success 0.98 (0.97 in `dense-inflow`) with episode risk at most eps: 15 of 18 against 13
+/// without, 14 at 5 and 8, 13 at 20 and 30; on a second block (`--first-seed 30001000`) 15
+/// against 13 again (`docs/safe-in-space.md`).
+pub const DEFAULT_MARGIN_TAPER: f64 = 12.0;
+
 /// [`PLANNER_PARAMS`] with the gate on.
 const GATED_PLANNER_PARAMS: &[ParamSpec] = &[
     ParamSpec {
@@ -153,11 +169,13 @@ const GATED_PLANNER_PARAMS: &[ParamSpec] = &[
     PLANNER_PARAMS[4],
     PLANNER_PARAMS[5],
     PLANNER_PARAMS[6],
+    PLANNER_PARAMS[7],
 ];
 
 /// [`PLANNER_PARAMS`] with the gate, the plan's clearance and the arrival floor on, the slot
 /// headway at [`DEFAULT_SLOT_HEADWAY`] and the merge speed margin at
-/// [`DEFAULT_MERGE_SPEED_MARGIN`]: the space-safe planner.
+/// [`DEFAULT_MERGE_SPEED_MARGIN`] and the margin taper at [`DEFAULT_MARGIN_TAPER`]: the
+/// space-safe planner.
 const SPACE_SAFE_PARAMS: &[ParamSpec] = &[
     GATED_PLANNER_PARAMS[0],
     PLANNER_PARAMS[1],
@@ -178,6 +196,10 @@ const SPACE_SAFE_PARAMS: &[ParamSpec] = &[
         default: DEFAULT_MERGE_SPEED_MARGIN,
         ..PLANNER_PARAMS[6]
     },
+    ParamSpec {
+        default: DEFAULT_MARGIN_TAPER,
+        ..PLANNER_PARAMS[7]
+    },
 ];
 
 /// The planner policy named `name` with the bound kind `bound` of the bound registry and the
@@ -191,8 +213,8 @@ fn planner_from_registry(
 ) -> Result<Box<dyn MergePolicy>, PolicyError> {
     // Values in `PLANNER_PARAMS` order; a caller that builds `PolicyInputs` by hand with fewer
     // gets the rest from `params`, the policy's own defaults (not the paper planner's).
-    let [gate, reaction, scale, clearance, floor, slot_headway, speed_margin] =
-        [0, 1, 2, 3, 4, 5, 6].map(|i| inputs.params.get(i).copied().unwrap_or(params[i].default));
+    let [gate, reaction, scale, clearance, floor, slot_headway, speed_margin, taper] =
+        [0, 1, 2, 3, 4, 5, 6, 7].map(|i| inputs.params.get(i).copied().unwrap_or(params[i].default));
     let range = |param: &str, value: f64, expected: &'static str| PolicyError::ParamRange {
         policy: name.to_string(),
         param: param.to_string(),
@@ -210,7 +232,8 @@ fn planner_from_registry(
     let mut policy = planner(name, name, bound, inputs)?
         .with_margin_scale(scale)?
         .with_slot_headway(slot_headway)?
-        .with_merge_speed_margin(speed_margin)?;
+        .with_merge_speed_margin(speed_margin)?
+        .with_margin_taper(taper)?;
     let distance = Clearance::from_config(inputs.config, reaction);
     if gate == 1.0 {
         policy = policy.with_gate(distance);

@@ -209,6 +209,13 @@ def test_every_planner_takes_the_clearance_gate_and_a_margin_scale():
         confmerge.make_policy("conformal-rss", model_dir=RESULTS, params={"merge_speed_margin": -1.0})
     with pytest.raises(ValueError, match="merge_speed_margin.*must be finite"):
         confmerge.make_policy("conformal-rss", model_dir=RESULTS, params={"merge_speed_margin": float("nan")})
+    # The margin taper: 12 s for the space-safe planner, none for the paper's, finite and >= 0.
+    assert rss["params"]["margin_taper"][0] == 12.0
+    assert next(p for p in confmerge.policies() if p["name"] == "conformal")["params"]["margin_taper"][0] == 0.0
+    with pytest.raises(ValueError, match="margin_taper.*finite time >= 0 s, got -2"):
+        confmerge.make_policy("conformal-rss", model_dir=RESULTS, params={"margin_taper": -2.0})
+    with pytest.raises(ValueError, match="margin_taper.*must be finite"):
+        confmerge.make_policy("conformal-rss", model_dir=RESULTS, params={"margin_taper": float("inf")})
     # The gate's postponements are a column of every row (0 without a gate).
     table = confmerge.sweep(["conformal", "conformal-gated"], eps=[0.1], seeds=4, model_dir=RESULTS)
     assert (table["gate_postponements"][table["policy"] == "conformal"] == 0).all()

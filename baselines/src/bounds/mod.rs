@@ -180,6 +180,25 @@ impl Margin {
         }
     }
 
+    /// The margin of a prediction `ahead` seconds before its arrival, tapered over `taper`
+    /// seconds: each finite side times `min(1, ahead / taper)` (`ahead` below 0 counts as 0), an
+    /// infinite side left infinite (no calibration score says how wide it is, however near the
+    /// arrival). `taper` 0 (or less) leaves the margin as it is. The calibration cell (step in
+    /// view, candidate) pools predictions at every distance from the candidate, so its quantile is
+    /// that of the far ones; an HDV about to arrive errs far less (the planner's margin family;
+    /// its risk is calibrated on whole episodes, `PlannerPolicy::with_margin_taper`).
+    pub fn tapered(&self, ahead: f64, taper: f64) -> Self {
+        if taper <= 0.0 || ahead >= taper {
+            return *self;
+        }
+        let factor = ahead.max(0.0) / taper;
+        let side = |c: f64| if c.is_finite() { c * factor } else { c };
+        Self {
+            early: side(self.early),
+            late: side(self.late),
+        }
+    }
+
     /// The larger side: the symmetric margin that contains this window.
     pub fn envelope(&self) -> f64 {
         self.early.max(self.late)
@@ -372,4 +391,43 @@ pub fn bound_spec(name: &str) -> Result<&'static BoundSpec, BoundError> {
 /// The names of every bound kind, comma separated (for help texts and errors).
 pub fn bound_names() -> String {
     BOUNDS.iter().map(|b| b.name).collect::<Vec<_>>().join(", ")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Margin;
+    use proptest::prelude::*;
+
+    /// A side: finite (0 to 10 s) or infinite (a cell with too few scores).
+    fn side() -> impl Strategy<Value = f64> {
+        prop_oneof![4 => 0.0..10.0f64, 1 => Just(f64::INFINITY)]
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(500))]
+
+        /// A tapered margin is the margin times `ahead / taper` on each finite side, never wider,
+        /// the same from `taper` seconds ahead on, infinite where it was, and no narrower the
+        /// further ahead the arrival is.
+        #[test]
+        fn a_taper_shrinks_finite_sides_in_proportion_to_the_time_ahead(
+            early in side(), late in side(), ahead in -5.0..20.0f64, later in 0.0..5.0f64, taper in 0.5..15.0f64,
+        ) {
+            let m = Margin { early, late };
+            let t = m.tapered(ahead, taper);
+            let factor = (ahead / taper).clamp(0.0, 1.0);
+            for (got, was) in [(t.early, early), (t.late, late)] {
+                prop_assert!(got <= was);
+                if was.is_finite() {
+                    prop_assert!((got - was * factor).abs() <= 1e-12 * was.max(1.0), "{got} vs {was} x {factor}");
+                } else {
+                    prop_assert!(got.is_infinite());
+                }
+            }
+            let further = m.tapered(ahead + later, taper);
+            prop_assert!(further.early >= t.early && further.late >= t.late);
+            prop_assert_eq!(m.tapered(taper + later, taper), m);
+            prop_assert_eq!(m.tapered(ahead, 0.0), m);
+        }
+    }
 }
