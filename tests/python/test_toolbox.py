@@ -202,20 +202,17 @@ def test_every_planner_takes_the_clearance_gate_and_a_margin_scale():
     assert next(p for p in confmerge.policies() if p["name"] == "conformal")["params"]["slot_headway"][0] == 0.0
     with pytest.raises(ValueError, match="slot_headway.*>= 0"):
         confmerge.make_policy("conformal", model_dir=RESULTS, params={"slot_headway": -0.5})
-    # The merge speed margin: 1 m/s for the space-safe planner, none for the paper's, finite and >= 0.
-    assert rss["params"]["merge_speed_margin"][0] == 1.0
-    assert next(p for p in confmerge.policies() if p["name"] == "conformal")["params"]["merge_speed_margin"][0] == 0.0
-    with pytest.raises(ValueError, match="merge_speed_margin.*>= 0 m/s, got -1"):
-        confmerge.make_policy("conformal-rss", model_dir=RESULTS, params={"merge_speed_margin": -1.0})
-    with pytest.raises(ValueError, match="merge_speed_margin.*must be finite"):
-        confmerge.make_policy("conformal-rss", model_dir=RESULTS, params={"merge_speed_margin": float("nan")})
-    # The margin taper: 12 s for the space-safe planner, none for the paper's, finite and >= 0.
-    assert rss["params"]["margin_taper"][0] == 12.0
-    assert next(p for p in confmerge.policies() if p["name"] == "conformal")["params"]["margin_taper"][0] == 0.0
-    with pytest.raises(ValueError, match="margin_taper.*finite time >= 0 s, got -2"):
-        confmerge.make_policy("conformal-rss", model_dir=RESULTS, params={"margin_taper": -2.0})
-    with pytest.raises(ValueError, match="margin_taper.*must be finite"):
-        confmerge.make_policy("conformal-rss", model_dir=RESULTS, params={"margin_taper": float("inf")})
+    # The merge speed margin (1 m/s) and the margin taper (12 s): on for the space-safe planner, off for the paper's,
+    # finite and >= 0.
+    paper = next(p for p in confmerge.policies() if p["name"] == "conformal")
+    for name, default, refused in [("merge_speed_margin", 1.0, ">= 0 m/s"), ("margin_taper", 12.0, "finite time >= 0 s")]:
+        assert rss["params"][name][0] == default
+        assert paper["params"][name][0] == 0.0
+        with pytest.raises(ValueError, match=f"{name}.*{refused}, got -2"):
+            confmerge.make_policy("conformal-rss", model_dir=RESULTS, params={name: -2.0})
+        for bad in (float("nan"), float("inf")):
+            with pytest.raises(ValueError, match=f"{name}.*must be finite"):
+                confmerge.make_policy("conformal-rss", model_dir=RESULTS, params={name: bad})
     # The gate's postponements are a column of every row (0 without a gate).
     table = confmerge.sweep(["conformal", "conformal-gated"], eps=[0.1], seeds=4, model_dir=RESULTS)
     assert (table["gate_postponements"][table["policy"] == "conformal"] == 0).all()
