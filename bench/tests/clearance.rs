@@ -1,5 +1,6 @@
 //! Safe in space: the clearance gate and the plan's clearance in the closed loop, on the
-//! committed `dense` model (results/scenarios/dense), where eq. (5) alone lets bodies overlap.
+//! committed `dense` model (results/scenarios/dense), where eq. (5) alone lets bodies overlap,
+//! and the margin taper on the committed `inflow` model.
 
 use confmerge_baselines::{Clearance, MergePolicy, DEFAULT_GATE_REACTION};
 use confmerge_bench::{run_episode, EpisodeRow, Toolbox, SWEEP_SEED_BASE};
@@ -11,15 +12,29 @@ use confmerge_env::{CavLane, World};
 /// collides on each listed seed), built once for the tests of this file.
 fn dense() -> &'static Toolbox {
     static TOOLS: std::sync::OnceLock<Toolbox> = std::sync::OnceLock::new();
-    TOOLS.get_or_init(|| {
-        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
-        let cfg = (confmerge_env::preset("dense").unwrap().build)();
-        let model = confmerge_predict::LstmPredictor::load(&root.join("results/scenarios/dense/model.json")).unwrap();
-        let sizes = confmerge_predict::SplitSizes::default();
-        let calibration = confmerge_bench::calibrate_on_scenario(&cfg, &model, &sizes, 0).unwrap();
-        Toolbox::trained(cfg, model, calibration)
-    })
+    TOOLS.get_or_init(|| trained("dense"))
 }
+
+/// `inflow`, built as [`dense`] is.
+fn inflow() -> &'static Toolbox {
+    static TOOLS: std::sync::OnceLock<Toolbox> = std::sync::OnceLock::new();
+    TOOLS.get_or_init(|| trained("inflow"))
+}
+
+/// Preset `scenario` with command 1's committed model and a calibration made here.
+fn trained(scenario: &str) -> Toolbox {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let cfg = (confmerge_env::preset(scenario).unwrap().build)();
+    let model_file = root.join(format!("results/scenarios/{scenario}/model.json"));
+    let model = confmerge_predict::LstmPredictor::load(&model_file).unwrap();
+    let sizes = confmerge_predict::SplitSizes::default();
+    let calibration = confmerge_bench::calibrate_on_scenario(&cfg, &model, &sizes, 0).unwrap();
+    Toolbox::trained(cfg, model, calibration)
+}
+
+/// The margin taper off: the rescues below were measured before it (at margin scale 0 it changes
+/// nothing; the open-side rescue at 0.3 passes with it too, checked when the taper came).
+const UNTAPERED: (&str, f64) = ("margin_taper", 0.0);
 
 /// The RSS condition written out independently of `Clearance::lane_change_clear`: every HDV,
 /// carried over the step, sorted by position; the nearest one strictly ahead of the CAV's
@@ -128,7 +143,11 @@ const DENSE_SLOT_FAILURES: &[u64] = &[
 
 /// One episode of `conformal-rss` in `dense` at `eps`, with `params` over its defaults.
 fn run_space_safe(eps: f64, seed: u64, params: &[(&str, f64)]) -> EpisodeRow {
-    let tools = dense();
+    run_on(dense(), eps, seed, params)
+}
+
+/// One episode of `conformal-rss` at `eps` with `params` over its defaults in `tools`' scenario.
+fn run_on(tools: &Toolbox, eps: f64, seed: u64, params: &[(&str, f64)]) -> EpisodeRow {
     let params: Vec<(String, f64)> = params.iter().map(|&(k, v)| (k.to_string(), v)).collect();
     let mut policy = tools.policy_with("conformal-rss", Some(eps), &params).unwrap();
     run_episode(&tools.config, policy.as_mut(), eps, seed, &mut [])
@@ -139,9 +158,14 @@ fn run_space_safe(eps: f64, seed: u64, params: &[(&str, f64)]) -> EpisodeRow {
 /// Runs [`run_space_safe`] on each of `seeds`: none collides. Returns how many merge and how
 /// many of those violate eq. (5).
 fn merges(eps: f64, seeds: &[u64], params: &[(&str, f64)]) -> (usize, usize) {
+    merges_on(dense(), eps, seeds, params)
+}
+
+/// [`merges`] in `tools`' scenario.
+fn merges_on(tools: &Toolbox, eps: f64, seeds: &[u64], params: &[(&str, f64)]) -> (usize, usize) {
     let (mut merged, mut lossy) = (0, 0);
     for &seed in seeds {
-        let row = run_space_safe(eps, seed, params);
+        let row = run_on(tools, eps, seed, params);
         assert!(!row.collision, "seed {seed}: {row:?}");
         merged += usize::from(row.merged);
         lossy += usize::from(row.violation);
@@ -155,7 +179,7 @@ fn merges(eps: f64, seeds: &[u64], params: &[(&str, f64)]) -> (usize, usize) {
 /// with `after` and how many of those violate eq. (5).
 fn rescued(seeds: &[u64], before: &[(&str, f64)], after: &[(&str, f64)], what: &str) -> (usize, usize) {
     fn at_scale_0<'a>(over: &[(&'a str, f64)]) -> Vec<(&'a str, f64)> {
-        [("margin_scale", 0.0)]
+        [("margin_scale", 0.0), UNTAPERED]
             .into_iter()
             .chain(over.iter().copied())
             .collect()
@@ -235,7 +259,29 @@ const DENSE_OPEN_SIDE_FAILURES: &[u64] = &[
 
 #[test]
 fn an_infinite_late_margin_keeps_the_slot_in_front_of_its_hdv() {
-    let (merged, lossy) = merges(0.01, DENSE_OPEN_SIDE_FAILURES, &[("margin_scale", 0.3)]);
+    let (merged, lossy) = merges(0.01, DENSE_OPEN_SIDE_FAILURES, &[("margin_scale", 0.3), UNTAPERED]);
     // Measured when written (this file's calibration): 24 of the 27 merge, none with a violation.
     assert!(merged >= 18 && lossy <= 2, "{merged} merged, {lossy} with a violation");
+}
+
+/// Calibration seeds 20000000 onwards of `inflow` on which `conformal-rss` at eps 0.01 and margin
+/// scale 0.2 (Learn-then-Test's choice there before the taper) fails to merge without the margin
+/// taper; the first is the traced one. At 9.2 s HDVs 3 and 4 are 3.3 s apart at candidate 1;
+/// untapered, their margins (0.63 s each, the cell's) and `delta` leave [14.06, 14.10] s, too
+/// little for the clearance, and the CAV crawls at 5 m/s to the ramp's end; tapered (3.2 and 6.5
+/// s ahead) they are 0.17 and 0.34 s, and the CAV merges at candidate 2 at 14.6 s.
+const INFLOW_WIDE_MARGIN_FAILURES: &[u64] = &[20_000_001, 20_000_004, 20_000_016, 20_000_019, 20_000_020, 20_000_021];
+
+#[test]
+fn a_taper_opens_the_slots_beside_the_cav_in_inflow() {
+    for &seed in INFLOW_WIDE_MARGIN_FAILURES {
+        let old = run_on(inflow(), 0.01, seed, &[("margin_scale", 0.2), UNTAPERED]);
+        assert!(!old.merged, "seed {seed}: merges without the taper; trace it again");
+    }
+    let (merged, lossy) = merges_on(inflow(), 0.01, INFLOW_WIDE_MARGIN_FAILURES, &[("margin_scale", 0.2)]);
+    eprintln!(
+        "{merged} of {} merged, {lossy} with a violation",
+        INFLOW_WIDE_MARGIN_FAILURES.len()
+    );
+    assert!(merged >= 4 && lossy == 0, "{merged} merged, {lossy} with a violation");
 }
