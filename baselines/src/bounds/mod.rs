@@ -181,8 +181,9 @@ impl Margin {
     }
 
     /// The margin of a prediction `ahead` seconds before its arrival, tapered over `taper`
-    /// seconds: each finite side times `min(1, ahead / taper)` (`ahead` below 0 counts as 0), an
-    /// infinite side left infinite (no calibration score says how wide it is, however near the
+    /// seconds: each finite side times `min(1, ahead / taper)` (`ahead` below 0, an arrival
+    /// predicted overdue, counts as 0: no margin, and the planner's arrival floor then puts the
+    /// window where the HDV can still arrive), an infinite side left infinite (no calibration score says how wide it is, however near the
     /// arrival). `taper` 0 (or less) leaves the margin as it is. The calibration cell (step in
     /// view, candidate) pools predictions at every distance from the candidate, so its quantile is
     /// that of the far ones; an HDV about to arrive errs far less (the planner's margin family;
