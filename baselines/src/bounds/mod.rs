@@ -181,10 +181,15 @@ impl Margin {
     }
 
     /// The margin of a prediction `ahead` seconds before its arrival, tapered over `taper`
-    /// seconds: each finite side times `min(1, ahead / taper)` (`ahead` below 0, an arrival
-    /// predicted overdue, counts as 0: no margin, and the planner's arrival floor then puts the
-    /// window where the HDV can still arrive), an infinite side left infinite (no calibration score says how wide it is, however near the
-    /// arrival). `taper` 0 (or less) leaves the margin as it is. The calibration cell (step in
+    /// seconds: each finite side times `min(1, ahead / taper)`, an infinite side left infinite (no
+    /// calibration score says how wide it is, however near the arrival). `ahead` below 0, an
+    /// arrival predicted overdue, counts as 0: no margin (where the planner has its arrival floor,
+    /// the floor then puts the window where the HDV can still arrive; without it, the window is
+    /// `delta` either side of the prediction). `taper` 0 (or less) leaves the margin as it is.
+    /// `ahead` is the predictor's own time to arrival, so an arrival predicted earlier than
+    /// physics allows is tapered on that prediction; tapering on the physically earliest time
+    /// instead (`time_at_full_accel`) was tried on the tuning seeds and moved no
+    /// `conformal-ltt` cell's success by more than 0.002. The calibration cell (step in
     /// view, candidate) pools predictions at every distance from the candidate, so its quantile is
     /// that of the far ones; an HDV about to arrive errs far less (the planner's margin family;
     /// its risk is calibrated on whole episodes, `PlannerPolicy::with_margin_taper`).
