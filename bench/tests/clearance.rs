@@ -265,11 +265,13 @@ fn an_infinite_late_margin_keeps_the_slot_in_front_of_its_hdv() {
 }
 
 /// Calibration seeds 20000000 onwards of `inflow` on which `conformal-rss` at eps 0.01 and margin
-/// scale 0.2 (Learn-then-Test's choice there, without the taper and with it) fails to merge without the margin
-/// taper; the first is the traced one. At 9.2 s HDVs 3 and 4 are 3.3 s apart at candidate 1;
-/// untapered, their margins (0.63 s each, the cell's) and `delta` leave [14.06, 14.10] s, too
-/// little for the clearance, and the CAV crawls at 5 m/s to the ramp's end; tapered (3.2 and 6.5
-/// s ahead) they are 0.17 and 0.34 s, and the CAV merges at candidate 2 at 14.6 s.
+/// scale 0.2 (Learn-then-Test's choice there, without the taper and with it) fails to merge
+/// without the margin taper; the first is the traced one (with command 1's calibration). At 9.2 s
+/// HDVs 3 and 4 are 3.3 s apart at candidate 1; untapered, their margins (0.63 s each, the
+/// cell's) and `delta` leave [14.06, 14.10] s, too little for the clearance, and the CAV crawls
+/// at 5 m/s to the ramp's end; tapered (3.2 and 6.5 s ahead) they are 0.17 and 0.34 s, and the
+/// CAV merges at candidate 2 at 14.6 s. (Measured when written, with this file's calibration:
+/// all six fail untapered, all six merge tapered, none with a violation.)
 const INFLOW_WIDE_MARGIN_FAILURES: &[u64] = &[20_000_001, 20_000_004, 20_000_016, 20_000_019, 20_000_020, 20_000_021];
 
 #[test]
