@@ -25,6 +25,6 @@ pub use policies::{
 };
 pub use registry::{
     agent_policy_names, merge_policy_names, planner, policy_names, policy_spec, ParamSpec, PolicyInputs, PolicySpec,
-    DEFAULT_MARGIN_TAPER, DEFAULT_MERGE_SPEED_MARGIN, DEFAULT_SLOT_HEADWAY, POLICIES,
+    DEFAULT_KINEMATIC_HORIZON, DEFAULT_MARGIN_TAPER, DEFAULT_MERGE_SPEED_MARGIN, DEFAULT_SLOT_HEADWAY, POLICIES,
 };
 pub use shield::{GreedyPolicy, RandomPolicy, Shield, Shielded};

@@ -6,7 +6,7 @@ use serde::Serialize;
 use confmerge_env::{
     reaches, CavLane, NeighbourWindow, PlanEvent, PlanOverlay, Traffic, World, HDV_OBS_DIM, MAX_CANDIDATES, MAX_HDVS,
 };
-use confmerge_predict::{ConstantVelocityPredictor, Predictor, PredictorStream};
+use confmerge_predict::{constant_velocity_time_to, ConstantVelocityPredictor, Predictor, PredictorStream};
 
 use crate::bounds::{Label, Margin, UncertaintyBound};
 use crate::clearance::Clearance;
@@ -292,6 +292,10 @@ pub struct PlannerPolicy {
     /// The time before a predicted arrival within which its margin shrinks in proportion, s
     /// ([`PlannerPolicy::with_margin_taper`]; 0: no taper).
     margin_taper: f64,
+    /// How near a candidate, in seconds at its current speed, an HDV must be for its window
+    /// there to be stretched to hold its constant-speed arrival
+    /// ([`PlannerPolicy::with_kinematic_horizon`]; 0: never).
+    kinematic_horizon: f64,
     /// The clearance plans keep at their lane change ([`PlannerPolicy::with_plan_clearance`]).
     plan_clearance: Option<Clearance>,
     /// The HDVs' acceleration limit the arrivals are floored with
@@ -339,6 +343,7 @@ impl PlannerPolicy {
             gate: None,
             margin_scale: 1.0,
             margin_taper: 0.0,
+            kinematic_horizon: 0.0,
             plan_clearance: None,
             arrival_floor: None,
             slot_headway: 0.0,
@@ -382,6 +387,21 @@ impl PlannerPolicy {
     pub fn with_margin_taper(mut self, taper: f64) -> Result<Self, PolicyError> {
         let valid = taper.is_finite() && taper >= 0.0;
         self.margin_taper = self.checked("margin_taper", taper, "a finite time >= 0 s", valid)?;
+        Ok(self)
+    }
+
+    /// The planner whose window for an HDV that reaches a candidate within `horizon` seconds at
+    /// its current speed also holds that constant-speed arrival ([`Margin::stretched_to`];
+    /// finite, `>= 0`; 0: the bound's windows as they are). At such horizons constant speed is
+    /// close to the truth, and the LSTM is not: in `inflow` every eq. (5) violation of
+    /// `conformal-rss` at eps 0.01 and margin scale 0.05 on its 500 calibration episodes was an
+    /// HDV 10-26 m behind the CAV at its lane change, arriving 0.47-0.97 s after it. At the
+    /// planner's last step before, the LSTM had predicted it 0.23-1.31 s later than it came, and
+    /// its constant-speed arrival was within 0.03 s of the truth (`docs/safe-in-space.md`). The stretch only widens windows, so it can cost slots
+    /// but never admits one the bound forbids.
+    pub fn with_kinematic_horizon(mut self, horizon: f64) -> Result<Self, PolicyError> {
+        let valid = horizon.is_finite() && horizon >= 0.0;
+        self.kinematic_horizon = self.checked("kinematic_horizon", horizon, "a finite time >= 0 s", valid)?;
         Ok(self)
     }
 
@@ -604,6 +624,13 @@ impl MergePolicy for PlannerPolicy {
                             let dist = traffic.candidates[l] - traffic.hdv_p[i];
                             let v0 = traffic.hdv_v[i].max(0.0);
                             (arrival, margin) = floor_arrival_from(traffic.time, arrival, margin, dist, v0, accel);
+                        }
+                        if self.kinematic_horizon > 0.0 {
+                            let dist = traffic.candidates[l] - traffic.hdv_p[i];
+                            let to_go = constant_velocity_time_to(dist, traffic.hdv_v[i]);
+                            if dist > 0.0 && to_go <= self.kinematic_horizon {
+                                margin = margin.stretched_to(arrival, traffic.time + to_go);
+                            }
                         }
                         self.arrivals.push(arrival);
                         self.margins.push(margin);

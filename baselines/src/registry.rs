@@ -80,8 +80,9 @@ impl std::fmt::Debug for PolicySpec {
 /// ([`PlannerPolicy::with_plan_clearance`]), the arrival floor
 /// ([`PlannerPolicy::with_arrival_floor`]), the slot headway
 /// ([`PlannerPolicy::with_slot_headway`]), the merge speed margin
-/// ([`PlannerPolicy::with_merge_speed_margin`]) and the margin taper
-/// ([`PlannerPolicy::with_margin_taper`]); by default the paper's planner unchanged.
+/// ([`PlannerPolicy::with_merge_speed_margin`]), the margin taper
+/// ([`PlannerPolicy::with_margin_taper`]) and the kinematic horizon
+/// ([`PlannerPolicy::with_kinematic_horizon`]); by default the paper's planner unchanged.
 const PLANNER_PARAMS: &[ParamSpec] = &[
     ParamSpec {
         name: "gate",
@@ -123,6 +124,11 @@ const PLANNER_PARAMS: &[ParamSpec] = &[
         default: 0.0,
         description: "an arrival predicted less than this far ahead, s, has its margins times (time ahead / margin_taper); 0: margins as calibrated",
     },
+    ParamSpec {
+        name: "kinematic_horizon",
+        default: 0.0,
+        description: "an HDV that reaches a candidate within this many seconds at its current speed has its window there stretched to hold that constant-speed arrival, s; 0: the bound's windows as they are",
+    },
 ];
 
 /// The space-safe planner's `slot_headway` ([`PlannerPolicy::with_slot_headway`]): a little
@@ -157,6 +163,17 @@ pub const DEFAULT_MERGE_SPEED_MARGIN: f64 = 1.0;
 /// against 13 again (`docs/safe-in-space.md`).
 pub const DEFAULT_MARGIN_TAPER: f64 = 12.0;
 
+/// The space-safe planner's `kinematic_horizon` ([`PlannerPolicy::with_kinematic_horizon`]), s:
+/// an HDV that reaches a candidate within 2 s at its current speed (40-60 m at the speeds of
+/// the presets) has its window there stretched to hold that arrival. Chosen on tuning seeds
+/// 30000000 onwards (neither the test seeds nor Learn-then-Test's calibration seeds) by the
+/// issue's targets: `confmerge risk --first-seed 30000000` in every preset, of the horizons 0,
+/// 1, 2, 3 and 4 s, 2 brought as many (preset, eps) cells to success 0.98 (0.97 in
+/// `dense-inflow`) with episode risk at most eps as none (15 of 18; 13 at 1, 3 and 4), on a
+/// second block (`--first-seed 30001000`) 15 as none, and cut the episode risk at eps 0.1 by
+/// five to thirty times in every preset (`docs/safe-in-space.md`).
+pub const DEFAULT_KINEMATIC_HORIZON: f64 = 2.0;
+
 /// [`PLANNER_PARAMS`] with the gate on.
 const GATED_PLANNER_PARAMS: &[ParamSpec] = &[
     ParamSpec {
@@ -170,12 +187,13 @@ const GATED_PLANNER_PARAMS: &[ParamSpec] = &[
     PLANNER_PARAMS[5],
     PLANNER_PARAMS[6],
     PLANNER_PARAMS[7],
+    PLANNER_PARAMS[8],
 ];
 
 /// [`PLANNER_PARAMS`] with the gate, the plan's clearance and the arrival floor on, the slot
 /// headway at [`DEFAULT_SLOT_HEADWAY`] and the merge speed margin at
-/// [`DEFAULT_MERGE_SPEED_MARGIN`] and the margin taper at [`DEFAULT_MARGIN_TAPER`]: the
-/// space-safe planner.
+/// [`DEFAULT_MERGE_SPEED_MARGIN`], the margin taper at [`DEFAULT_MARGIN_TAPER`] and the
+/// kinematic horizon at [`DEFAULT_KINEMATIC_HORIZON`]: the space-safe planner.
 const SPACE_SAFE_PARAMS: &[ParamSpec] = &[
     GATED_PLANNER_PARAMS[0],
     PLANNER_PARAMS[1],
@@ -200,6 +218,10 @@ const SPACE_SAFE_PARAMS: &[ParamSpec] = &[
         default: DEFAULT_MARGIN_TAPER,
         ..PLANNER_PARAMS[7]
     },
+    ParamSpec {
+        default: DEFAULT_KINEMATIC_HORIZON,
+        ..PLANNER_PARAMS[8]
+    },
 ];
 
 /// The planner policy named `name` with the bound kind `bound` of the bound registry and the
@@ -213,8 +235,8 @@ fn planner_from_registry(
 ) -> Result<Box<dyn MergePolicy>, PolicyError> {
     // Values in `PLANNER_PARAMS` order; a caller that builds `PolicyInputs` by hand with fewer
     // gets the rest from `params`, the policy's own defaults (not the paper planner's).
-    let [gate, reaction, scale, clearance, floor, slot_headway, speed_margin, taper] =
-        [0, 1, 2, 3, 4, 5, 6, 7].map(|i| inputs.params.get(i).copied().unwrap_or(params[i].default));
+    let [gate, reaction, scale, clearance, floor, slot_headway, speed_margin, taper, horizon] =
+        [0, 1, 2, 3, 4, 5, 6, 7, 8].map(|i| inputs.params.get(i).copied().unwrap_or(params[i].default));
     let range = |param: &str, value: f64, expected: &'static str| PolicyError::ParamRange {
         policy: name.to_string(),
         param: param.to_string(),
@@ -233,7 +255,8 @@ fn planner_from_registry(
         .with_margin_scale(scale)?
         .with_slot_headway(slot_headway)?
         .with_merge_speed_margin(speed_margin)?
-        .with_margin_taper(taper)?;
+        .with_margin_taper(taper)?
+        .with_kinematic_horizon(horizon)?;
     let distance = Clearance::from_config(inputs.config, reaction);
     if gate == 1.0 {
         policy = policy.with_gate(distance);

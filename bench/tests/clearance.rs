@@ -36,6 +36,9 @@ fn trained(scenario: &str) -> Toolbox {
 /// nothing; the open-side rescue at 0.3 passes with it too, checked when the taper came).
 const UNTAPERED: (&str, f64) = ("margin_taper", 0.0);
 
+/// The kinematic hull off: every test below but the last was measured before it.
+const NO_HULL: (&str, f64) = ("kinematic_horizon", 0.0);
+
 /// The RSS condition written out independently of `Clearance::lane_change_clear`: every HDV,
 /// carried over the step, sorted by position; the nearest one strictly ahead of the CAV's
 /// position after the step and the nearest one at or behind it.
@@ -179,7 +182,7 @@ fn merges_on(tools: &Toolbox, eps: f64, seeds: &[u64], params: &[(&str, f64)]) -
 /// with `after` and how many of those violate eq. (5).
 fn rescued(seeds: &[u64], before: &[(&str, f64)], after: &[(&str, f64)], what: &str) -> (usize, usize) {
     fn at_scale_0<'a>(over: &[(&'a str, f64)]) -> Vec<(&'a str, f64)> {
-        [("margin_scale", 0.0), UNTAPERED]
+        [("margin_scale", 0.0), UNTAPERED, NO_HULL]
             .into_iter()
             .chain(over.iter().copied())
             .collect()
@@ -259,7 +262,11 @@ const DENSE_OPEN_SIDE_FAILURES: &[u64] = &[
 
 #[test]
 fn an_infinite_late_margin_keeps_the_slot_in_front_of_its_hdv() {
-    let (merged, lossy) = merges(0.01, DENSE_OPEN_SIDE_FAILURES, &[("margin_scale", 0.3), UNTAPERED]);
+    let (merged, lossy) = merges(
+        0.01,
+        DENSE_OPEN_SIDE_FAILURES,
+        &[("margin_scale", 0.3), UNTAPERED, NO_HULL],
+    );
     // Measured when written (this file's calibration): 24 of the 27 merge, none with a violation.
     assert!(merged >= 18 && lossy <= 2, "{merged} merged, {lossy} with a violation");
 }
@@ -277,13 +284,43 @@ const INFLOW_WIDE_MARGIN_FAILURES: &[u64] = &[20_000_001, 20_000_004, 20_000_016
 #[test]
 fn a_taper_opens_the_slots_beside_the_cav_in_inflow() {
     for &seed in INFLOW_WIDE_MARGIN_FAILURES {
-        let old = run_on(inflow(), 0.01, seed, &[("margin_scale", 0.2), UNTAPERED]);
+        let old = run_on(inflow(), 0.01, seed, &[("margin_scale", 0.2), UNTAPERED, NO_HULL]);
         assert!(!old.merged, "seed {seed}: merges without the taper; trace it again");
     }
-    let (merged, lossy) = merges_on(inflow(), 0.01, INFLOW_WIDE_MARGIN_FAILURES, &[("margin_scale", 0.2)]);
+    let (merged, lossy) = merges_on(
+        inflow(),
+        0.01,
+        INFLOW_WIDE_MARGIN_FAILURES,
+        &[("margin_scale", 0.2), NO_HULL],
+    );
     eprintln!(
         "{merged} of {} merged, {lossy} with a violation",
         INFLOW_WIDE_MARGIN_FAILURES.len()
     );
     assert!(merged >= 4 && lossy == 0, "{merged} merged, {lossy} with a violation");
+}
+
+/// The 500 calibration seeds of `inflow` (as in Learn-then-Test), where `conformal-rss` at eps 0.01 and margin
+/// scale 0.05 merges in about 98% of episodes. Traced with command 1's calibration (500 seeds,
+/// `simulate`): every one of its five eq. (5) violations was an HDV 10-26 m behind the CAV at the
+/// lane change, slower than it, arriving 0.47-0.97 s after it; at the step before, the LSTM put
+/// that arrival 0.23-1.31 s later than it came (seed 20000114: 11.04 s predicted, 9.92 s true,
+/// 0.73 s at its speed), and its constant-speed arrival was within 0.03 s of the truth.
+/// (Measured when written, with this file's calibration: 492 merge either way, 5 of them with a
+/// violation without the hull, none with it.)
+#[test]
+fn the_kinematic_hull_keeps_the_cav_off_followers_about_to_arrive() {
+    let seeds: Vec<u64> = (20_000_000..20_000_500).collect();
+    let thin = ("margin_scale", 0.05);
+    let (merged_before, lossy_before) = merges_on(inflow(), 0.01, &seeds, &[thin, NO_HULL]);
+    let (merged, lossy) = merges_on(inflow(), 0.01, &seeds, &[thin]);
+    eprintln!("without the hull {merged_before} merged, {lossy_before} with a violation; with it {merged}, {lossy}");
+    assert!(
+        lossy_before >= 3,
+        "{lossy_before} violations without the hull: trace them again"
+    );
+    assert!(
+        lossy * 3 <= lossy_before && merged + 6 >= merged_before,
+        "with the hull {merged} merged, {lossy} with a violation; without {merged_before}, {lossy_before}"
+    );
 }

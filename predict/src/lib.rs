@@ -19,5 +19,7 @@ pub use dataset::{
 };
 pub use error::PredictError;
 pub use network::Layout;
-pub use predictor::{masked_mse, ConstantVelocityPredictor, LstmPredictor, Predictor, PredictorStream};
+pub use predictor::{
+    constant_velocity_time_to, masked_mse, ConstantVelocityPredictor, LstmPredictor, Predictor, PredictorStream,
+};
 pub use train::{train, TrainConfig, TrainReport};

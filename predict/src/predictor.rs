@@ -254,8 +254,16 @@ impl ConstantVelocityPredictor {
 
     #[inline]
     fn time_to(&self, l: usize, p: f64, v: f64) -> f64 {
-        ((self.candidates[l] - p) / v.max(CV_MIN_SPEED)).max(0.0)
+        constant_velocity_time_to(self.candidates[l] - p, v)
     }
+}
+
+/// Time to cover `dist` m at speed `v` m/s held (floored at [`CV_MIN_SPEED`]), s; 0 for a
+/// point already passed. The constant-velocity predictor's arrival, and the one the planner's
+/// kinematic hull holds in its windows.
+#[inline]
+pub fn constant_velocity_time_to(dist: f64, v: f64) -> f64 {
+    (dist / v.max(CV_MIN_SPEED)).max(0.0)
 }
 
 impl Predictor for ConstantVelocityPredictor {

@@ -202,10 +202,11 @@ def test_every_planner_takes_the_clearance_gate_and_a_margin_scale():
     assert next(p for p in confmerge.policies() if p["name"] == "conformal")["params"]["slot_headway"][0] == 0.0
     with pytest.raises(ValueError, match="slot_headway.*>= 0"):
         confmerge.make_policy("conformal", model_dir=RESULTS, params={"slot_headway": -0.5})
-    # The merge speed margin (1 m/s) and the margin taper (12 s): on for the space-safe planner, off for the paper's,
-    # finite and >= 0.
+    # The merge speed margin (1 m/s), the margin taper (12 s) and the kinematic horizon (2 s): on for the space-safe
+    # planner, off for the paper's, finite and >= 0.
     paper = next(p for p in confmerge.policies() if p["name"] == "conformal")
-    for name, default, refused in [("merge_speed_margin", 1.0, ">= 0 m/s"), ("margin_taper", 12.0, "finite time >= 0 s")]:
+    for name, default, refused in [("merge_speed_margin", 1.0, ">= 0 m/s"), ("margin_taper", 12.0, "finite time >= 0 s"),
+                                    ("kinematic_horizon", 2.0, "finite time >= 0 s")]:
         assert rss["params"][name][0] == default
         assert paper["params"][name][0] == 0.0
         with pytest.raises(ValueError, match=f"{name}.*{refused}, got -2"):

@@ -205,6 +205,19 @@ impl Margin {
         }
     }
 
+    /// The smallest margin around prediction `predicted` whose window holds both this one and
+    /// time `t`: a side grows only as far as `t` lies beyond it; an infinite side stays infinite,
+    /// and a NaN `t` leaves the margin as it is. The planner's kinematic hull
+    /// (`PlannerPolicy::with_kinematic_horizon`) stretches a window this way to hold an HDV's
+    /// constant-speed arrival.
+    pub fn stretched_to(&self, predicted: f64, t: f64) -> Self {
+        // `f64::max` ignores a NaN operand, so a NaN `t` changes neither side.
+        Self {
+            early: self.early.max(predicted - t),
+            late: self.late.max(t - predicted),
+        }
+    }
+
     /// The larger side: the symmetric margin that contains this window.
     pub fn envelope(&self) -> f64 {
         self.early.max(self.late)
@@ -434,6 +447,30 @@ mod tests {
             prop_assert!(further.early >= t.early && further.late >= t.late);
             prop_assert_eq!(m.tapered(taper + later, taper), m);
             prop_assert_eq!(m.tapered(ahead, 0.0), m);
+        }
+
+        /// A window stretched to a time holds that time and the window it was, is the window
+        /// itself where that already held the time, and is no wider than it must be: each side
+        /// is the old one or reaches exactly to the time.
+        #[test]
+        fn a_stretched_window_is_the_smallest_that_holds_the_time(
+            early in side(), late in side(), predicted in 0.0..60.0f64, t in -10.0..70.0f64,
+        ) {
+            let m = Margin { early, late };
+            let s = m.stretched_to(predicted, t);
+            // To rounding: `predicted - (predicted - t)` may differ from `t` in the last bit.
+            let slack = 1e-12 * predicted.abs().max(t.abs()).max(1.0);
+            prop_assert!(
+                t >= predicted - s.early - slack && t <= predicted + s.late + slack,
+                "{s:?} around {predicted} misses {t}"
+            );
+            prop_assert!(s.early >= early && s.late >= late);
+            if m.covers(predicted, t) {
+                prop_assert_eq!(s, m);
+            }
+            prop_assert!(s.early == early || s.early == predicted - t);
+            prop_assert!(s.late == late || s.late == t - predicted);
+            prop_assert_eq!(m.stretched_to(predicted, f64::NAN), m);
         }
     }
 }
