@@ -170,8 +170,8 @@ pub const DEFAULT_MARGIN_TAPER: f64 = 12.0;
 /// issue's targets: `confmerge risk --first-seed 30000000` in every preset, of the horizons 0,
 /// 1, 2, 3 and 4 s, 2 brought as many (preset, eps) cells to success 0.98 (0.97 in
 /// `dense-inflow`) with episode risk at most eps as none (15 of 18; 13 at 1, 3 and 4), on a
-/// second block (`--first-seed 30001000`) 15 as none, and cut the episode risk at eps 0.1 by
-/// five to thirty times in every preset (`docs/safe-in-space.md`).
+/// second block (`--first-seed 30001000`) 15 as none, and cut the episode risk at eps 0.1 six to
+/// eighteen times in the five presets where it was above 1% (`docs/safe-in-space.md`).
 pub const DEFAULT_KINEMATIC_HORIZON: f64 = 2.0;
 
 /// [`PLANNER_PARAMS`] with the gate on.
