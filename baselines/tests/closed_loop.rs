@@ -405,3 +405,59 @@ fn a_planner_built_without_its_values_takes_its_own_defaults() {
         );
     }
 }
+
+/// The kinematic hull in the loop, with a predictor that is late near the candidates: the
+/// constant-velocity predictor told every candidate is 40 m further on (about 1.5 s late at
+/// 27 m/s). The CAV runs beside a selfish HDV 12 m behind it, both at 27 m/s, so the HDV
+/// reaches any candidate about 0.45 s after the CAV, less than `delta`. Without the hull the
+/// planner, believing the HDV 1.9 s behind, merges in front of it and breaks eq. (5); with it,
+/// every window of that HDV within 2 s of its candidate holds its true (constant-speed) arrival,
+/// and the merge keeps `delta`. (When written: without, candidate 0 at 1.8 s with a headway of
+/// 0.53 s; with, candidate 4 at 4.2 s with 1.07 s.)
+#[test]
+fn the_kinematic_hull_holds_a_late_predicted_follower_off_the_merge() {
+    let cfg = quiet_config();
+    let late: Vec<f64> = (0..cfg.num_candidates)
+        .map(|l| cfg.candidate_position(l) + 40.0)
+        .collect();
+    let merge = |horizon: f64| {
+        let mut world = World::new(cfg.clone()).unwrap();
+        world.reset(3);
+        world.set_state((150.0, 27.0), &[(400.0, 27.0), (138.0, 27.0), (-200.0, 27.0)]);
+        world.set_drivers(
+            &[driver(27.0, 0.0), driver(27.0, 0.0), driver(27.0, 0.0)],
+            DriverMode::Attentive,
+        );
+        let bound = BoundTable::new(BoundKind::None, &constant_table(&cfg, 0.3)).unwrap();
+        let mut policy = PlannerPolicy::new(
+            "late",
+            &ConstantVelocityPredictor::new(late.clone()),
+            Box::new(bound),
+            false,
+            PlannerLimits::from_config(&cfg),
+        )
+        .with_kinematic_horizon(horizon)
+        .unwrap();
+        let (_, rec) = run(&mut world, &mut policy);
+        rec
+    };
+    let without = merge(0.0);
+    assert!(
+        without.min_headway <= cfg.delta,
+        "without the hull the late prediction no longer misleads the planner: {without:?}"
+    );
+    let with = merge(2.0);
+    assert!(with.min_headway > cfg.delta, "with the hull: {with:?}");
+    assert!(
+        PlannerPolicy::new(
+            "late",
+            &ConstantVelocityPredictor::new(late.clone()),
+            Box::new(BoundTable::new(BoundKind::None, &constant_table(&cfg, 0.3)).unwrap()),
+            false,
+            PlannerLimits::from_config(&cfg),
+        )
+        .with_kinematic_horizon(-1.0)
+        .is_err(),
+        "a negative horizon is refused"
+    );
+}

@@ -207,14 +207,17 @@ impl Margin {
 
     /// The smallest margin around prediction `predicted` whose window holds both this one and
     /// time `t`: a side grows only as far as `t` lies beyond it; an infinite side stays infinite,
-    /// and a NaN `t` leaves the margin as it is. The planner's kinematic hull
+    /// and a NaN `t` or `predicted` leaves the margin as it is. A NaN side stays NaN, so that the
+    /// planner still refuses it. The planner's kinematic hull
     /// (`PlannerPolicy::with_kinematic_horizon`) stretches a window this way to hold an HDV's
     /// constant-speed arrival.
     pub fn stretched_to(&self, predicted: f64, t: f64) -> Self {
-        // `f64::max` ignores a NaN operand, so a NaN `t` changes neither side.
+        // `f64::max` ignores a NaN operand: a NaN `t` or `predicted` changes no side, and a NaN
+        // side is kept as it is, not replaced by the stretch.
+        let side = |c: f64, reach: f64| if c.is_nan() { c } else { c.max(reach) };
         Self {
-            early: self.early.max(predicted - t),
-            late: self.late.max(t - predicted),
+            early: side(self.early, predicted - t),
+            late: side(self.late, t - predicted),
         }
     }
 
@@ -471,6 +474,11 @@ mod tests {
             prop_assert!(s.early == early || s.early == predicted - t);
             prop_assert!(s.late == late || s.late == t - predicted);
             prop_assert_eq!(m.stretched_to(predicted, f64::NAN), m);
+            prop_assert_eq!(m.stretched_to(f64::NAN, t), m);
+            let nan_early = Margin { early: f64::NAN, late }.stretched_to(predicted, t);
+            prop_assert!(nan_early.early.is_nan() && nan_early.late >= late);
+            let nan_late = Margin { early, late: f64::NAN }.stretched_to(predicted, t);
+            prop_assert!(nan_late.late.is_nan() && nan_late.early >= early);
         }
     }
 }
