@@ -397,8 +397,8 @@ impl PlannerPolicy {
     /// `conformal-rss` at eps 0.01 and margin scale 0.05 on its 500 calibration episodes was an
     /// HDV 10-26 m behind the CAV at its lane change, arriving 0.47-0.97 s after it. At the
     /// planner's last step before, the LSTM had predicted it 0.23-1.31 s later than it came, and
-    /// its constant-speed arrival was within 0.03 s of the truth (`docs/safe-in-space.md`). The stretch only widens windows, so it can cost slots
-    /// but never admits one the bound forbids.
+    /// its constant-speed arrival was within 0.03 s of the truth (`docs/safe-in-space.md`). The
+    /// stretch only widens windows, so it can cost slots but never admits one the bound forbids.
     pub fn with_kinematic_horizon(mut self, horizon: f64) -> Result<Self, PolicyError> {
         let valid = horizon.is_finite() && horizon >= 0.0;
         self.kinematic_horizon = self.checked("kinematic_horizon", horizon, "a finite time >= 0 s", valid)?;
