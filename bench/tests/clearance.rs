@@ -1,6 +1,6 @@
 //! Safe in space: the clearance gate and the plan's clearance in the closed loop, on the
 //! committed `dense` model (results/scenarios/dense), where eq. (5) alone lets bodies overlap,
-//! and the margin taper on the committed `inflow` model.
+//! and the margin taper and the kinematic hull on the committed `inflow` model.
 
 use confmerge_baselines::{Clearance, MergePolicy, DEFAULT_GATE_REACTION};
 use confmerge_bench::{run_episode, EpisodeRow, Toolbox, SWEEP_SEED_BASE};
@@ -300,8 +300,8 @@ fn a_taper_opens_the_slots_beside_the_cav_in_inflow() {
     assert!(merged >= 4 && lossy == 0, "{merged} merged, {lossy} with a violation");
 }
 
-/// The 500 calibration seeds of `inflow` (as in Learn-then-Test), where `conformal-rss` at eps 0.01 and margin
-/// scale 0.05 merges in about 98% of episodes. Traced with command 1's calibration (500 seeds,
+/// The 500 calibration seeds of `inflow` (as in Learn-then-Test), where `conformal-rss` at eps
+/// 0.01 and margin scale 0.05 merges in about 98% of episodes. Traced with command 1's calibration (500 seeds,
 /// `simulate`): every one of its five eq. (5) violations was an HDV 10-26 m behind the CAV at the
 /// lane change, slower than it, arriving 0.47-0.97 s after it; at the step before, the LSTM put
 /// that arrival 0.23-1.31 s later than it came (seed 20000114: 11.04 s predicted, 9.92 s true,
