@@ -420,6 +420,15 @@ fn the_kinematic_hull_holds_a_late_predicted_follower_off_the_merge() {
     let late: Vec<f64> = (0..cfg.num_candidates)
         .map(|l| cfg.candidate_position(l) + 40.0)
         .collect();
+    let late_planner = || {
+        PlannerPolicy::new(
+            "late",
+            &ConstantVelocityPredictor::new(late.clone()),
+            Box::new(BoundTable::new(BoundKind::None, &constant_table(&cfg, 0.3)).unwrap()),
+            false,
+            PlannerLimits::from_config(&cfg),
+        )
+    };
     let merge = |horizon: f64| {
         let mut world = World::new(cfg.clone()).unwrap();
         world.reset(3);
@@ -428,16 +437,7 @@ fn the_kinematic_hull_holds_a_late_predicted_follower_off_the_merge() {
             &[driver(27.0, 0.0), driver(27.0, 0.0), driver(27.0, 0.0)],
             DriverMode::Attentive,
         );
-        let bound = BoundTable::new(BoundKind::None, &constant_table(&cfg, 0.3)).unwrap();
-        let mut policy = PlannerPolicy::new(
-            "late",
-            &ConstantVelocityPredictor::new(late.clone()),
-            Box::new(bound),
-            false,
-            PlannerLimits::from_config(&cfg),
-        )
-        .with_kinematic_horizon(horizon)
-        .unwrap();
+        let mut policy = late_planner().with_kinematic_horizon(horizon).unwrap();
         let (_, rec) = run(&mut world, &mut policy);
         rec
     };
@@ -449,15 +449,7 @@ fn the_kinematic_hull_holds_a_late_predicted_follower_off_the_merge() {
     let with = merge(2.0);
     assert!(with.min_headway > cfg.delta, "with the hull: {with:?}");
     assert!(
-        PlannerPolicy::new(
-            "late",
-            &ConstantVelocityPredictor::new(late.clone()),
-            Box::new(BoundTable::new(BoundKind::None, &constant_table(&cfg, 0.3)).unwrap()),
-            false,
-            PlannerLimits::from_config(&cfg),
-        )
-        .with_kinematic_horizon(-1.0)
-        .is_err(),
+        late_planner().with_kinematic_horizon(-1.0).is_err(),
         "a negative horizon is refused"
     );
 }
